@@ -1,0 +1,53 @@
+"""The ``hapticbridge`` command line: thin, every subcommand calls the library.
+
+Each module listed in ``COMMAND_MODULES`` defines ``register(subparsers)``,
+which adds its subcommands and sets ``func`` on each parser. ``func(args)``
+returns the process exit code.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from typing import Optional, Sequence
+
+COMMAND_MODULES = [
+    "hapticbridge.cli.kin",        # fk, ik
+    "hapticbridge.cli.device",     # demo, info, run
+    "hapticbridge.cli.firmware",   # emulate
+    "hapticbridge.cli.recording",  # record, export, plot
+    "hapticbridge.cli.teleop",     # teleop leader/follower/demo
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+    parser = argparse.ArgumentParser(
+        prog="hapticbridge",
+        description="Bridge to the OMNI PHANToM / Geomagic Touch. SI units, base frame.")
+    parser.add_argument("--version", action="version", version=f"hapticbridge {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        if importlib.util.find_spec(name) is None:  # a subcommand group not built yet
+            continue
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+"""The exceptions hapticbridge raises. All derive from HapticBridgeError."""
+from __future__ import annotations
+
+__all__ = [
+    "HapticBridgeError",
+    "UnreachableError",
+    "URLError",
+    "TransportError",
+    "DeviceLost",
+    "FaultError",
+    "CommandError",
+]
+
+
+class HapticBridgeError(Exception):
+    """Base class of every hapticbridge error."""
+
+
+class UnreachableError(HapticBridgeError, ValueError):
+    """A Cartesian target lies outside the device's reachable set."""
+
+
+class URLError(HapticBridgeError, ValueError):
+    """A device URL is malformed or names an unknown scheme."""
+
+
+class TransportError(HapticBridgeError, OSError):
+    """A transport failed to open, read or write."""
+
+
+class DeviceLost(TransportError):
+    """The device vanished or went silent (unplugged, link timeout)."""
+
+
+class FaultError(HapticBridgeError, RuntimeError):
+    """A command was refused because the device is in a latched fault."""
+
+
+class CommandError(HapticBridgeError, ValueError):
+    """A command is malformed: NaN/inf, wrong shape, unknown mode."""

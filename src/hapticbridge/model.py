@@ -1,0 +1,113 @@
+"""Device models: geometry, limits and nominal figures of the OMNI family.
+
+Every length is in metres, every angle in radians, forces in newtons and
+torques in newton-metres. Values marked "estimate" are documented guesses
+(see ../shared/omni-model.md in the developers' notes and the README); they
+live here, in one place, so that they can be identified from data later.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+__all__ = ["DeviceModel", "OMNI", "TOUCH"]
+
+
+@dataclass(frozen=True)
+class DeviceModel:
+    """Geometry and limits of one OMNI-like device (SI units, base frame).
+
+    Joint angles follow the Denavit-Hartenberg convention of the project:
+    θ1 waist, θ2 shoulder, θ3 elbow measured ABSOLUTELY from the horizontal
+    (the parallelogram keeps it so). The elbow's mechanical range is given
+    relative to the shoulder (θ3 − θ2).
+    """
+
+    name: str = "OMNI"
+    #: base to shoulder height, upper arm, forearm (m)
+    l1: float = 0.135
+    l2: float = 0.135
+    l3: float = 0.135
+    #: joint ranges (rad): waist θ1, shoulder θ2, elbow relative θ3 − θ2
+    waist_range: tuple[float, float] = (-0.98, 0.98)
+    shoulder_range: tuple[float, float] = (0.0, 1.75)
+    elbow_rel_range: tuple[float, float] = (-0.81, 1.25)
+    #: encoder counts per joint revolution on the three actuated joints
+    counts_per_rev: int = 15000
+    #: nominal maximum exertable force at the tip (N) and the continuous one (estimate)
+    max_force: float = 3.3
+    max_continuous_force: float = 0.88
+    #: motor torque limits at the joints (N·m); estimate: 3.3 N at ≈ 0.18 m lever
+    torque_limits: tuple[float, float, float] = (0.6, 0.6, 0.6)
+    #: nominal rendering figures (stiffness N/m, damping N·s/m, workspace radius m)
+    nominal_stiffness: float = 700.0
+    nominal_damping: float = 5.0
+    workspace_radius: float = 0.10
+    #: velocity guard at the tip (m/s); the vendor's default software limit is similar
+    max_velocity: float = 2.0
+    #: extra fixed offset of the vendor origin in the base frame (m), a calibration parameter
+    vendor_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: gimbal: potentiometer ranges (rad) for yaw, pitch, roll in the URDF convention
+    gimbal_yaw_range: tuple[float, float] = (3.92, 8.83)
+    gimbal_pitch_range: tuple[float, float] = (-0.5, 1.75)
+    gimbal_roll_range: tuple[float, float] = (-2.58, 2.58)
+    #: gimbal potentiometer resolution (rad/count) and centre count (USB units)
+    gimbal_rad_per_count: float = math.radians(0.0735)
+    gimbal_center_count: int = 2048
+    #: pen point: distance from the gimbal centre along the stylus axis (m)
+    stylus_length: float = 0.039
+    #: the dynamics estimates used by the simulated device and gravity feed-forward
+    dynamics: "DynamicsParams" = field(default_factory=lambda: DynamicsParams())
+
+    @property
+    def rad_per_count(self) -> float:
+        """Encoder resolution of the actuated joints (rad/count)."""
+        return 2.0 * math.pi / self.counts_per_rev
+
+    @property
+    def reach_max(self) -> float:
+        """Largest distance from the shoulder (0, 0, l1) the tip can reach (m)."""
+        return self.l2 + self.l3
+
+    @property
+    def reach_min(self) -> float:
+        """Smallest distance from the shoulder (0, 0, l1) the tip can reach (m)."""
+        return abs(self.l2 - self.l3)
+
+    @property
+    def vendor_origin(self) -> tuple[float, float, float]:
+        """The vendor frame's origin in the base frame (m): the home tip plus offset."""
+        ox, oy, oz = self.vendor_offset
+        return (self.l2 + ox, oy, self.l1 - self.l3 + oz)
+
+    def with_(self, **changes) -> "DeviceModel":
+        """A copy with some fields changed (the model is frozen)."""
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class DynamicsParams:
+    """Rigid-body and friction estimates of the arm (SI). All are estimates.
+
+    Chosen so that the apparent mass at the tip is ≈ 45 g, backdrive friction
+    ≈ 0.26 N at the tip, in line with the vendor's datasheet figures.
+    """
+
+    #: rotor + capstan reflected inertia per joint (kg·m²)
+    rotor_inertia: tuple[float, float, float] = (4.0e-4, 4.0e-4, 4.0e-4)
+    #: point masses: upper arm and forearm (kg), centres at a fraction of the link
+    m2: float = 0.020
+    m3: float = 0.020
+    c2: float = 0.5
+    c3: float = 0.5
+    #: counterweight moment on the shoulder (kg·m) that partially balances the arm
+    counterbalance: float = 0.0
+    #: viscous friction (N·m·s/rad) and Coulomb friction (N·m) per joint
+    viscous: tuple[float, float, float] = (2.0e-4, 2.0e-4, 2.0e-4)
+    coulomb: tuple[float, float, float] = (0.008, 0.008, 0.008)
+    gravity: float = 9.81
+
+
+OMNI = DeviceModel()
+#: The Geomagic Touch: same geometry (no source says otherwise), softer nominal rendering.
+TOUCH = DeviceModel(name="TOUCH", nominal_stiffness=400.0, nominal_damping=4.0, workspace_radius=0.075)

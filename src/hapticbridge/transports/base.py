@@ -1,0 +1,196 @@
+"""The Transport ABC and the registry of URL schemes.
+
+A transport turns bytes or vendor calls into RawSamples and MotorCommands,
+in vendor units; nothing above it knows about wires. One class a scheme,
+found by name in ``REGISTRY`` (module paths, imported lazily so optional
+dependencies are only needed by the schemes that use them).
+
+Clocks (``Transport.clock``):
+- ``"host"``: the servo loop owns the clock; ``read`` returns at once with
+  the newest sample.
+- ``"virtual"``: lock-step; the loop runs as fast as the CPU allows, each
+  ``read`` advances the device by exactly one servo period.
+- ``"device"``: the device streams and owns the clock; ``read`` blocks until
+  the next fresh sample (or ``timeout``) and the loop ticks on each one.
+- ``"callback"``: a vendor scheduler calls us; the loop hands ``tick`` to
+  ``start_clock`` and the transport calls it once per frame from its thread.
+"""
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Callable, ClassVar, Optional
+from urllib.parse import parse_qsl
+
+from ..errors import URLError
+from ..model import DeviceModel, OMNI
+from ..types import (DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample,
+                     TORQUE_MODEL_NM)
+
+__all__ = ["Transport", "DeviceURL", "parse_url", "REGISTRY", "register",
+           "transport_class", "known_schemes", "CLOCKS"]
+
+CLOCKS = ("host", "virtual", "device", "callback")
+
+
+@dataclass(frozen=True)
+class DeviceURL:
+    """A parsed device URL: ``scheme:path?key=value&…``.
+
+    ``mock://`` → scheme "mock", path ""; ``serial:/dev/ttyACM0?baud=2000000``
+    → scheme "serial", path "/dev/ttyACM0", params {"baud": "2000000"}.
+    """
+
+    text: str
+    scheme: str
+    path: str
+    params: dict = field(default_factory=dict)
+
+    def get(self, key: str, default=None, type: Callable = str):
+        """A query parameter converted with ``type``; a clear error if it does not convert."""
+        if key not in self.params:
+            return default
+        raw = self.params[key]
+        try:
+            if type is bool:
+                low = raw.strip().lower()
+                if low in ("1", "true", "yes", "on"):
+                    return True
+                if low in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(raw)
+            return type(raw)
+        except (TypeError, ValueError):
+            raise URLError(f"{self.text!r}: parameter {key}={raw!r} is not a valid "
+                           f"{getattr(type, '__name__', type)}") from None
+
+
+def parse_url(url: str) -> DeviceURL:
+    """Split a device URL into scheme, path and query parameters.
+
+    The query is the part after the LAST '?' that has no '/' after it, so
+    pyserial URLs such as ``serial:socket://host:4000`` keep their own form.
+    """
+    if not isinstance(url, str) or not url.strip():
+        raise URLError(f"device URL must be a non-empty string, got {url!r}; "
+                       f"known schemes: {', '.join(known_schemes())}")
+    text = url.strip()
+    scheme, sep, rest = text.partition(":")
+    scheme = scheme.lower()
+    if not sep or not scheme or not scheme.replace("+", "").replace("-", "").isalnum():
+        raise URLError(f"malformed device URL {url!r}: expected SCHEME:… "
+                       f"(known schemes: {', '.join(known_schemes())})")
+    if scheme not in REGISTRY:
+        raise URLError(f"unknown scheme {scheme!r} in {url!r}; known schemes: "
+                       f"{', '.join(known_schemes())}")
+    path, params = rest, {}
+    q = rest.rfind("?")
+    if q >= 0 and "/" not in rest[q:]:
+        path, query = rest[:q], rest[q + 1:]
+        try:
+            params = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
+        except ValueError:
+            raise URLError(f"malformed query {query!r} in {url!r}: expected key=value&…") from None
+    if path.startswith("//") and scheme in ("mock",):
+        path = path[2:]
+    return DeviceURL(text=text, scheme=scheme, path=path, params=params)
+
+
+#: scheme → "module:Class" (lazily imported)
+REGISTRY: dict[str, str] = {
+    "mock": "hapticbridge.transports.mock:MockTransport",
+    "serial": "hapticbridge.transports.serial:SerialTransport",
+    "can": "hapticbridge.transports.can:CanTransport",
+    "openhaptics": "hapticbridge.transports.openhaptics:OpenHapticsTransport",
+    "replay": "hapticbridge.transports.replay:ReplayTransport",
+}
+
+
+def known_schemes() -> list[str]:
+    return sorted(REGISTRY)
+
+
+def register(scheme: str, target: str) -> None:
+    """Register (or replace) a transport: ``register("myboard", "pkg.mod:Cls")``."""
+    REGISTRY[scheme.lower()] = target
+
+
+def transport_class(scheme: str) -> type["Transport"]:
+    """The Transport class for a scheme, importing its module on first use."""
+    try:
+        target = REGISTRY[scheme.lower()]
+    except KeyError:
+        raise URLError(f"unknown scheme {scheme!r}; known schemes: {', '.join(known_schemes())}") from None
+    mod_name, _, cls_name = target.partition(":")
+    try:
+        mod = importlib.import_module(mod_name)
+    except ImportError as exc:
+        raise URLError(f"the {scheme!r} transport could not be loaded: {exc}") from exc
+    return getattr(mod, cls_name)
+
+
+class Transport(ABC):
+    """One device link. Subclasses set the class attributes and implement the I/O.
+
+    Units at this edge are the vendor's (see ``joint_units``, ``gimbal_units``,
+    ``torque_units``); calibration converts them to SI model units.
+    """
+
+    scheme: ClassVar[str] = ""
+    clock: ClassVar[str] = "host"
+    joint_units: ClassVar[str] = JOINT_COUNTS
+    gimbal_units: ClassVar[str] = "counts"
+    torque_units: ClassVar[str] = TORQUE_MODEL_NM
+
+    def __init__(self, url: DeviceURL, model: DeviceModel = OMNI) -> None:
+        self.url = url
+        self.model = model
+        self.period = 0.001
+        self.is_open = False
+
+    def configure(self, rate_hz: float) -> None:
+        """Tell the transport the servo rate before ``open`` (default 1000 Hz)."""
+        self.period = 1.0 / float(rate_hz)
+
+    @abstractmethod
+    def open(self) -> None:
+        """Connect to the device. Raises TransportError with a clear reason."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Zero the motors if still possible, then disconnect. Idempotent."""
+
+    @abstractmethod
+    def read(self, sample: RawSample, timeout: Optional[float] = None) -> bool:
+        """Fill ``sample`` with the newest reading; True if it is fresh.
+
+        Host/virtual clocks return at once; device clocks block up to
+        ``timeout`` seconds for the next frame and return False on timeout.
+        """
+
+    @abstractmethod
+    def write(self, cmd: MotorCommand) -> None:
+        """Send one motor command (vendor units, already clamped by safety)."""
+
+    def info(self) -> DeviceInfo:
+        """What the transport knows of the device's identity."""
+        return DeviceInfo(url=self.url.text, transport=self.scheme, model=self.model.name,
+                          clock=self.clock)
+
+    def calibration_defaults(self) -> dict:
+        """Per-transport calibration defaults (offsets, signs, scales) for calibration.py."""
+        return {}
+
+    # -- callback clocks only -------------------------------------------------
+    def start_clock(self, tick: Callable[[RawSample, MotorCommand], None]) -> None:
+        """Callback clocks: call ``tick(sample, cmd)`` once per frame from the
+        transport's thread; the transport reads into ``sample`` before and
+        writes ``cmd`` after each call."""
+        raise NotImplementedError(f"{type(self).__name__} has no callback clock")
+
+    def stop_clock(self) -> None:
+        raise NotImplementedError(f"{type(self).__name__} has no callback clock")
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.url.text!r} open={self.is_open}>"

@@ -1,0 +1,225 @@
+"""``hapticbridge demo | info | run``: the main job and a live view of any device."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from typing import Optional
+
+DEMO_URL = "mock://"
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="the main job on the simulated OMNI: a hand tracing a path "
+                                    "into a virtual wall rendered at 1 kHz",
+                       description="Open the simulated OMNI, let a simulated hand trace a circle "
+                                   "that dips into a virtual wall (a horizontal plane) and render "
+                                   "the wall at 1 kHz. Prints a live status line and a summary.")
+    p.add_argument("--seconds", type=float, default=10.0, help="device time to run (default 10 s)")
+    p.add_argument("--url", default=DEMO_URL, help="device URL (default: the simulated OMNI, mock://)")
+    p.add_argument("--lockstep", action="store_true", help="virtual time, as fast as the CPU allows")
+    p.add_argument("--stiffness", type=float, default=700.0, help="wall stiffness (N/m), default 700")
+    p.add_argument("--seed", type=int, default=0, help="simulation seed")
+    _common(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("info", help="open a device and print what it is and where the stylus is")
+    p.add_argument("url", nargs="?", default=DEMO_URL)
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("run", help="run the servo loop on a device with a live status line (Ctrl-C stops)")
+    p.add_argument("url", nargs="?", default=DEMO_URL)
+    p.add_argument("--seconds", type=float, default=None, help="stop after this much device time")
+    p.add_argument("--hold", action="store_true", help="hold the present pose instead of free")
+    _common(p)
+    p.set_defaults(func=cmd_run)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rt", action="store_true", help="SCHED_FIFO priority for the servo thread when permitted")
+    p.add_argument("--cpu", type=int, default=None, help="pin the servo thread to this CPU")
+    p.add_argument("--process", action="store_true", help="run the servo loop in its own process")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def _vec(v, scale=1.0, fmt="{:+7.1f}") -> str:
+    return "(" + ", ".join(fmt.format(x * scale) for x in v) + ")"
+
+
+def _status(dev, extra: str = "") -> str:
+    st = dev.state()
+    s = dev.stats()
+    fault = f"  FAULT: {st.fault}" if st.fault else ""
+    return (f"t={st.t:7.2f} s  rate={s['rate_hz']:7.1f} Hz  jitter p99={s.get('jitter_p99_us', s['period_p99_us']):6.1f} µs"
+            f"  missed={s['missed']}  p={_vec(st.position, 1000)} mm  |F|={math.sqrt(sum(f * f for f in st.force)):4.2f} N"
+            f"{extra}{fault}")
+
+
+class _Live:
+    """A status line refreshed in place on a terminal, a line a second otherwise."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+        self.last = 0.0
+
+    def show(self, line: str, force: bool = False) -> None:
+        if self.quiet:
+            return
+        now = time.monotonic()
+        if not force and now - self.last < (0.2 if self.tty else 1.0):
+            return
+        self.last = now
+        if self.tty:
+            sys.stderr.write("\r\x1b[K" + line)
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.tty and not self.quiet:
+            sys.stderr.write("\n")
+
+
+def _open(url: str, args, **extra):
+    import hapticbridge as hb
+    return hb.open(url, rt=getattr(args, "rt", False), cpu=getattr(args, "cpu", None),
+                   process=getattr(args, "process", False), **extra)
+
+
+class Wall:
+    """A horizontal virtual wall z ≥ height rendered as a spring-damper (N/m, N·s/m).
+
+    The stylus is pushed up whenever it goes below ``height`` (m, base frame)."""
+
+    def __init__(self, height: float, stiffness: float, damping: float = 2.0) -> None:
+        self.height, self.k, self.b = height, stiffness, damping
+        self.max_penetration = 0.0
+        self.contact_ticks = 0
+
+    def __call__(self, view):
+        pen = self.height - view.position[2]
+        if pen <= 0.0:
+            return None
+        if pen > self.max_penetration:
+            self.max_penetration = pen
+        self.contact_ticks += 1
+        vz = view.velocity[2]
+        return (0.0, 0.0, self.k * pen - (self.b * vz if vz < 0.0 else 0.0))
+
+
+def cmd_demo(args) -> int:
+    from ..sim.hand import CircleHand
+    url = args.url
+    if url == DEMO_URL:
+        url = f"mock://?seed={args.seed}" + ("&realtime=0" if args.lockstep else "")
+    if args.process:
+        print("demo: --process is not supported by the demo (the wall callback lives here); "
+              "use `hapticbridge run URL --process`", file=sys.stderr)
+        return 2
+    live = _Live(args.quiet)
+    with _open(url, args) as dev:
+        sim = getattr(dev.transport, "sim", None)
+        if sim is None:
+            print(f"demo: {url} is not a simulated device; the demo needs mock://", file=sys.stderr)
+            return 2
+        dev.run(0.02)
+        home = dev.measured_cp()
+        center = (float(home[0]), float(home[1]), float(home[2]))
+        radius = 0.03
+        wall = Wall(height=center[2] - 0.5 * radius, stiffness=args.stiffness)
+        sim.set_hand(CircleHand(center=center, radius=radius, freq=0.5, plane="xz"))
+        dev.on_tick(wall)
+        dev.free()
+        t0 = dev.state().t
+        max_force = 0.0
+        step = 0.05
+        try:
+            while dev.state().t - t0 < args.seconds - 1e-9:
+                st = dev.run(min(step, args.seconds - (dev.state().t - t0)))
+                max_force = max(max_force, math.sqrt(sum(f * f for f in st.force)))
+                live.show(_status(dev, f"  wall pen={wall.max_penetration * 1000:4.1f} mm"))
+        except KeyboardInterrupt:
+            pass
+        live.show(_status(dev), force=True)
+        live.done()
+        st, stats = dev.state(), dev.stats()
+        summary = {
+            "url": url, "device_time_s": round(st.t - t0, 6), "ticks": stats["ticks"],
+            "rate_hz": stats["rate_hz"], "period_p50_us": stats["period_p50_us"],
+            "period_p99_us": stats["period_p99_us"], "period_max_us": stats["period_max_us"],
+            "missed": stats["missed"], "compute_p50_us": stats["compute_p50_us"],
+            "compute_p99_us": stats["compute_p99_us"],
+            "wall_height_m": wall.height, "wall_stiffness_N_per_m": wall.k,
+            "max_penetration_mm": round(wall.max_penetration * 1000, 3),
+            "contact_fraction": round(wall.contact_ticks / max(1, stats["ticks"]), 4),
+            "max_force_N": round(max_force, 4), "fault": st.fault,
+        }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"demo: {summary['device_time_s']:.2f} s of device time on {url}: {summary['ticks']} ticks at "
+              f"{summary['rate_hz']:.1f} Hz, period p50 {summary['period_p50_us']:.1f} µs, "
+              f"p99 {summary['period_p99_us']:.1f} µs, {summary['missed']} missed")
+        print(f"      wall at z = {wall.height * 1000:.1f} mm, k = {wall.k:.0f} N/m: in contact "
+              f"{summary['contact_fraction'] * 100:.0f}% of ticks, deepest penetration "
+              f"{summary['max_penetration_mm']:.2f} mm, peak force {summary['max_force_N']:.2f} N"
+              + (f"; FAULT: {st.fault}" if st.fault else "; no fault"))
+    return 1 if st.fault else 0
+
+
+def cmd_info(args) -> int:
+    import hapticbridge as hb
+    with hb.open(args.url) as dev:
+        dev.run(0.05)
+        info, st, model = dev.info(), dev.state(), dev.model
+        out = {"info": info.as_dict(), "model": {
+            "name": model.name, "l1": model.l1, "l2": model.l2, "l3": model.l3,
+            "counts_per_rev": model.counts_per_rev, "max_force_N": model.max_force,
+            "torque_limits_Nm": list(model.torque_limits)},
+            "state": st.as_dict(), "clock": dev.clock, "rate_hz": dev.rate_hz}
+    if args.json:
+        print(json.dumps(out, indent=2, default=str))
+        return 0
+    i = out["info"]
+    print(f"{args.url}: {i['model']} via {i['transport']} ({dev.clock} clock, {out['rate_hz']:.0f} Hz)")
+    for key in ("serial", "firmware", "vendor"):
+        if i.get(key):
+            print(f"  {key}: {i[key]}")
+    for key, value in (i.get("extra") or {}).items():
+        print(f"  {key}: {value}")
+    print(f"  links l1, l2, l3 = {model.l1 * 1000:.2f}, {model.l2 * 1000:.2f}, {model.l3 * 1000:.2f} mm; "
+          f"max force {model.max_force} N; {model.counts_per_rev} counts/rev")
+    print(f"  joints (deg) {_vec([math.degrees(x) for x in st.q])}  tip (mm) {_vec(st.position, 1000)}"
+          f"  buttons {st.buttons:#x}" + (f"  FAULT: {st.fault}" if st.fault else ""))
+    return 0
+
+
+def cmd_run(args) -> int:
+    live = _Live(args.quiet)
+    with _open(args.url, args) as dev:
+        if args.hold:
+            dev.run(0.01)
+            dev.hold()
+        t0 = dev.state().t
+        try:
+            while args.seconds is None or dev.state().t - t0 < args.seconds - 1e-9:
+                step = 0.1 if args.seconds is None else min(0.1, args.seconds - (dev.state().t - t0))
+                dev.run(step)
+                live.show(_status(dev))
+        except KeyboardInterrupt:
+            pass
+        live.show(_status(dev), force=True)
+        live.done()
+        stats, st = dev.stats(), dev.state()
+    if args.json:
+        print(json.dumps({"stats": stats, "state": st.as_dict()}, indent=2, default=str))
+    else:
+        print(f"run: {stats['ticks']} ticks at {stats['rate_hz']:.1f} Hz, period p99 "
+              f"{stats['period_p99_us']:.1f} µs, max {stats['period_max_us']:.1f} µs, "
+              f"{stats['missed']} missed" + (f"; FAULT: {st.fault}" if st.fault else ""))
+    return 1 if st.fault else 0

@@ -1,0 +1,388 @@
+"""The public facade: ``hb.open(url)`` → Device.
+
+A Device owns one transport, its calibration, estimator, controller, safety
+and servo loop, and exposes the contract of the README: start/stop/close,
+run, state and measured_*, servo_* commands, on_tick, stats. It is
+thread-safe and a context manager that always leaves zero force on exit.
+"""
+from __future__ import annotations
+
+import atexit
+import math
+import threading
+import time
+import weakref
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from .calibration import Calibration
+from .control import Controller
+from .errors import CommandError, DeviceLost, FaultError, HapticBridgeError
+from .estimation import JointEstimator
+from .model import OMNI, TOUCH, DeviceModel
+from .pipeline import Pipeline
+from .safety import Safety
+from .servo import ServoLoop
+from .transports.base import Transport, parse_url, transport_class
+from .types import DeviceInfo, DeviceState
+
+__all__ = ["Device", "open_device", "MODELS"]
+
+MODELS = {"omni": OMNI, "touch": TOUCH}
+
+_open_devices: "weakref.WeakSet[Device]" = weakref.WeakSet()
+
+
+@atexit.register
+def _zero_all_at_exit() -> None:  # pragma: no cover - runs at interpreter exit
+    for dev in list(_open_devices):
+        try:
+            dev.close()
+        except Exception:
+            pass
+
+
+def _ro(values) -> np.ndarray:
+    a = np.array(values, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def _model_from(url_model: Optional[str], model: Optional[DeviceModel]) -> DeviceModel:
+    if model is not None:
+        return model
+    if url_model is None:
+        return OMNI
+    try:
+        return MODELS[url_model.lower()]
+    except KeyError:
+        raise CommandError(f"unknown device model {url_model!r}; known: {', '.join(MODELS)}") from None
+
+
+class Device:
+    """One haptic device behind a transport. Create it with ``hb.open(url)``.
+
+    Units: SI in the base frame (m, m/s, rad, rad/s, N, N·m, s). Commands
+    (``servo_*``) may be called from any thread; they take effect at the
+    next servo tick. ``on_tick`` callbacks run on the servo thread (in
+    lock-step, the thread that calls ``run``).
+    """
+
+    def __init__(self, transport: Transport, *, model: DeviceModel = OMNI,
+                 calibration: Optional[Calibration] = None, rate_hz: float = 1000.0,
+                 estimator: str = "steady", rt: bool = False, cpu: Optional[int] = None,
+                 max_force: Optional[float] = None, read_timeout: Optional[float] = None,
+                 user_budget_s: float = 0.0005) -> None:
+        if not (math.isfinite(rate_hz) and 10.0 <= rate_hz <= 10000.0):
+            raise CommandError(f"rate_hz must be between 10 and 10000 Hz, got {rate_hz!r}")
+        self.transport = transport
+        self.model = model
+        self.rate_hz = float(rate_hz)
+        self.period = 1.0 / self.rate_hz
+        self.rt, self.cpu = rt, cpu
+        transport.configure(self.rate_hz)
+        transport.open()
+        try:
+            self.calibration = calibration or Calibration.for_transport(transport)
+            self.safety = Safety(model, max_force=max_force)
+            self.controller = Controller(model, dt=self.period)
+            self.estimator = JointEstimator(dt=self.period, model=model, mode=estimator)
+            if read_timeout is None:
+                read_timeout = max(0.05, 50 * self.period)
+            self.pipeline = Pipeline(transport, model, self.calibration, self.estimator,
+                                     self.controller, self.safety, read_timeout=read_timeout,
+                                     user_budget_s=user_budget_s)
+            self.loop = ServoLoop(self.pipeline.step, period=self.period, rt=rt, cpu=cpu,
+                                  on_error=self._on_loop_error)
+        except BaseException:
+            transport.close()
+            raise
+        self._lock = threading.RLock()
+        self._started = False
+        self._closed = False
+        _open_devices.add(self)
+
+    # -- life cycle -----------------------------------------------------------
+    @property
+    def clock(self) -> str:
+        """"host", "virtual" (lock-step), "device" or "callback"."""
+        return self.transport.clock
+
+    @property
+    def lockstep(self) -> bool:
+        return self.transport.clock == "virtual"
+
+    def start(self) -> "Device":
+        """Start the servo loop (no-op in lock-step, where ``run`` drives time)."""
+        with self._lock:
+            self._check_open()
+            if self._started:
+                return self
+            clock = self.transport.clock
+            if clock in ("host", "device"):
+                self.loop.start_thread(clock)
+            elif clock == "callback":
+                self.transport.start_clock(self.loop.external(self.pipeline.process))
+            self._started = True
+            return self
+
+    def stop(self) -> None:
+        """Stop the servo loop and leave the motors at zero."""
+        with self._lock:
+            if not self._started:
+                return
+            clock = self.transport.clock
+            try:
+                if clock == "callback":
+                    self.transport.stop_clock()
+                elif clock in ("host", "device"):
+                    self.loop.stop()
+            finally:
+                self._started = False
+                self.controller.free()
+                try:
+                    self.pipeline.zero_output()
+                except Exception:  # noqa: BLE001 - the device may be gone; nothing more to zero
+                    pass
+
+    def close(self) -> None:
+        """Stop, zero the force and close the transport. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                self.stop()
+                try:
+                    self.pipeline.zero_output()
+                except Exception:  # noqa: BLE001
+                    pass
+            finally:
+                self._closed = True
+                _open_devices.discard(self)
+                self.transport.close()
+
+    def __enter__(self) -> "Device":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise HapticBridgeError("the device is closed")
+
+    def run(self, seconds: float) -> DeviceState:
+        """Block until ``seconds`` of DEVICE time have passed (starts the loop if
+        needed); in lock-step this runs the ticks in the calling thread, as fast
+        as the CPU allows. Returns the state at the end."""
+        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0):
+            raise CommandError(f"run() takes a finite, non-negative number of seconds, got {seconds!r}")
+        self._check_open()
+        if self.lockstep:
+            self._started = True
+            n = int(round(seconds * self.rate_hz))
+            if n:
+                self.loop.run_virtual(n)
+            return self.state()
+        self.start()
+        p = self.pipeline
+        with p.tick_event:
+            t_end = p.t + seconds
+            wall_deadline = time.monotonic() + 2.0 * seconds + 2.0
+            last_tick, last_progress = p.tick, time.monotonic()
+            while p.t < t_end - 0.5 * self.period:
+                now = time.monotonic()
+                if now > wall_deadline:
+                    break
+                if p.tick != last_tick:
+                    last_tick, last_progress = p.tick, now
+                elif now - last_progress > 1.0:
+                    raise DeviceLost(f"no servo tick for 1 s while running {self.transport.url.text!r}"
+                                     f" (fault: {self.safety.fault})")
+                p.tick_event.wait(0.05)
+        return self.state()
+
+    # -- reading --------------------------------------------------------------
+    def state(self) -> DeviceState:
+        """A consistent snapshot of the latest tick (SI units, base frame)."""
+        p = self.pipeline
+        with p.lock:
+            return DeviceState(
+                t=p.t, tick=p.tick, q=_ro(p.q), qd=_ro(p.qd), position=_ro(p.p),
+                velocity=_ro(p.v), gimbal=_ro(p.gimbal), buttons=int(p.buttons),
+                force=_ro(p.force), torque=_ro(p.torque), fault=self.safety.fault,
+                orientation=_ro(p.quat), raw=_ro(p.raw), mode=self.controller.mode)
+
+    def measured_js(self) -> np.ndarray:
+        """Joint angles θ1, θ2, θ3 (rad; θ3 absolute from the horizontal)."""
+        with self.pipeline.lock:
+            return _ro(self.pipeline.q)
+
+    def measured_jv(self) -> np.ndarray:
+        """Joint velocities (rad/s)."""
+        with self.pipeline.lock:
+            return _ro(self.pipeline.qd)
+
+    def measured_jf(self) -> np.ndarray:
+        """Joint torques sent to the motors at the last tick (N·m)."""
+        with self.pipeline.lock:
+            return _ro(self.pipeline.torque)
+
+    def measured_cp(self) -> np.ndarray:
+        """Tip (gimbal centre) position (m, base frame)."""
+        with self.pipeline.lock:
+            return _ro(self.pipeline.p)
+
+    def measured_cv(self) -> np.ndarray:
+        """Tip velocity (m/s, base frame)."""
+        with self.pipeline.lock:
+            return _ro(self.pipeline.v)
+
+    def measured_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Full stylus pose: (position (3,) m, orientation quaternion (x, y, z, w)), base frame."""
+        with self.pipeline.lock:
+            return _ro(self.pipeline.p), _ro(self.pipeline.quat)
+
+    def measured_cf(self) -> np.ndarray:
+        """The tip force commanded at the last tick, after safety (N, base frame)."""
+        with self.pipeline.lock:
+            return _ro(self.pipeline.force)
+
+    @property
+    def buttons(self) -> int:
+        return int(self.pipeline.buttons)
+
+    @property
+    def fault(self) -> Optional[str]:
+        """The latched fault, or None."""
+        return self.safety.fault
+
+    def clear_fault(self) -> None:
+        """Clear a latched fault; the device comes back in ``free`` mode (zero force)."""
+        with self.pipeline.lock:
+            self.controller.free()
+            self.safety.clear()
+            self.pipeline.fault_code = 0
+
+    # -- commanding -----------------------------------------------------------
+    def _command(self) -> None:
+        self._check_open()
+        if self.safety.faulted:
+            raise FaultError(f"device is in a latched fault ({self.safety.fault}); "
+                             f"output stays zero until clear_fault()")
+
+    def servo_cf(self, force: Sequence[float]) -> None:
+        """Command a tip force (N, base frame), clamped to the device's limit."""
+        self._command()
+        f = self.safety.validate_vector(force, "servo_cf force")
+        self.controller.set_cf(*f)
+
+    def servo_cp(self, position: Sequence[float], stiffness: Optional[float] = None,
+                 damping: Optional[float] = None, clamp: bool = False) -> None:
+        """Move the tip to ``position`` (m, base frame) with a Cartesian impedance.
+
+        Unreachable targets raise hb.UnreachableError (or, with ``clamp=True``,
+        are projected onto the reachable set)."""
+        self._command()
+        p = self.safety.validate_vector(position, "servo_cp position")
+        with self.pipeline.lock:
+            hint = tuple(self.pipeline.q)
+        self.controller.set_cp(*p, stiffness=stiffness, damping=damping, q_hint=hint, clamp=clamp)
+
+    def servo_jp(self, q: Sequence[float], kp: Optional[float] = None, kd: Optional[float] = None) -> None:
+        """Joint PD to the angles ``q`` (rad; θ3 absolute)."""
+        self._command()
+        v = self.safety.validate_vector(q, "servo_jp angles")
+        self.controller.set_jp(*v, kp=kp, kd=kd)
+
+    def servo_jf(self, torque: Sequence[float]) -> None:
+        """Command joint torques directly (N·m), clamped to the motor limits."""
+        self._command()
+        t = self.safety.validate_vector(torque, "servo_jf torque")
+        self.controller.set_jf(*t)
+
+    def free(self) -> None:
+        """No force: the stylus moves freely."""
+        self._check_open()
+        self.controller.free()
+
+    def hold(self) -> None:
+        """Hold the present pose."""
+        self._check_open()
+        with self.pipeline.lock:
+            q = tuple(self.pipeline.q)
+        self.controller.hold(q)
+
+    def on_tick(self, fn: Optional[Callable]) -> None:
+        """Call ``fn(view)`` every tick on the servo thread; it returns a tip
+        force (3 numbers, N, base frame) added to the command, or None.
+        An exception, a non-finite force or repeated overruns latch a fault.
+        ``None`` removes the callback."""
+        if fn is not None and not callable(fn):
+            raise CommandError(f"on_tick takes a callable or None, got {fn!r}")
+        self.pipeline.user_fn = fn
+
+    def add_tap(self, fn: Callable[[Pipeline], None]) -> None:
+        """Observe every tick (after the output is written): ``fn(pipeline)``."""
+        self.pipeline.taps.append(fn)
+
+    def remove_tap(self, fn: Callable[[Pipeline], None]) -> None:
+        try:
+            self.pipeline.taps.remove(fn)
+        except ValueError:
+            pass
+
+    # -- information ----------------------------------------------------------
+    def stats(self) -> dict:
+        """Servo timing statistics (see the README for the keys)."""
+        s = self.loop.stats()
+        p = self.pipeline
+        s.update(read_timeouts=p.read_timeouts, user_overruns=p.user_overruns,
+                 errors=p.errors, fault=self.safety.fault, clock=self.transport.clock)
+        return s
+
+    def info(self) -> DeviceInfo:
+        return self.transport.info()
+
+    def record(self, path, **options):
+        """Record every tick to an MCAP file (a context manager); see hapticbridge.record."""
+        from .record import Recorder
+        return Recorder(self, path, **options)
+
+    def _on_loop_error(self, exc: BaseException) -> bool:
+        from .pipeline import FAULT_CODES
+        self.safety.latch(FAULT_CODES["internal"], f"servo loop error: {type(exc).__name__}: {exc}")
+        try:
+            self.pipeline.zero_output()
+        except Exception:  # noqa: BLE001
+            pass
+        return True
+
+    def __repr__(self) -> str:
+        return f"<Device {self.transport.url.text!r} clock={self.clock} fault={self.fault!r}>"
+
+
+def open_device(url: str = "mock://", *, model: Optional[DeviceModel] = None,
+                calibration=None, rate_hz: float = 1000.0, estimator: str = "steady",
+                rt: bool = False, cpu: Optional[int] = None, process: bool = False,
+                max_force: Optional[float] = None, **options) -> "Device":
+    """Open the device at ``url`` (see the README for schemes and options).
+
+    ``calibration`` is a Calibration or a path to a JSON/TOML calibration
+    file; ``process=True`` runs the servo loop in its own process.
+    """
+    if process:
+        from .process_device import ProcessDevice
+        return ProcessDevice(url, model=model, calibration=calibration, rate_hz=rate_hz,
+                             estimator=estimator, rt=rt, cpu=cpu, max_force=max_force, **options)
+    parsed = parse_url(url)
+    mdl = _model_from(parsed.get("model"), model)
+    transport = transport_class(parsed.scheme)(parsed, mdl)
+    if options:
+        raise CommandError(f"unknown option(s) for open(): {', '.join(sorted(options))}")
+    cal = calibration
+    if cal is not None and not isinstance(cal, Calibration):
+        cal = Calibration.for_transport(transport, path=cal)
+    return Device(transport, model=mdl, calibration=cal, rate_hz=rate_hz, estimator=estimator,
+                  rt=rt, cpu=cpu, max_force=max_force)

@@ -1,0 +1,288 @@
+"""One servo tick, end to end: transport → calibration → estimator → kinematics
+→ controller (+ user tick) → safety → calibration⁻¹ → transport.
+
+Everything here runs on the servo thread 1000 times a second, so it is plain
+floats on preallocated lists: nothing allocated in a tick outlives it. The
+per-tick values are public attributes, updated in place (SI, base frame), so
+that taps (the recorder, the live view) can read them without copies.
+"""
+from __future__ import annotations
+
+import math
+import threading
+from time import perf_counter_ns
+from typing import Callable, Optional
+
+from .calibration import Calibration
+from .control import Controller
+from .errors import DeviceLost
+from .estimation import JointEstimator
+from .kinematics import fk_jacobian_fast
+from .model import DeviceModel
+from .safety import Safety
+from .transports.base import Transport
+from .types import MotorCommand, RawSample
+
+__all__ = ["Pipeline", "TickView", "FAULT_CODES"]
+
+try:  # the stylus orientation (issue 8); the pipeline works without it
+    from .stylus import stylus_quaternion_fast as _stylus_quat
+except ImportError:  # pragma: no cover - depends on build order
+    _stylus_quat = None
+
+#: fault codes written into the state and recordings (0 = no fault)
+FAULT_CODES = {
+    "none": 0,
+    "user_callback": 1,
+    "user_overrun": 2,
+    "bad_user_force": 3,
+    "transport": 4,
+    "link_lost": 5,
+    "velocity": 6,
+    "workspace": 7,
+    "internal": 8,
+    "device": 9,
+}
+
+
+class TickView:
+    """What ``on_tick`` callbacks receive: the live per-tick values (SI, base frame).
+
+    The attributes are the pipeline's own lists, valid during the call only:
+    copy what you keep (``list(view.position)``). Names match DeviceState.
+    """
+
+    __slots__ = ("_p",)
+
+    def __init__(self, pipeline: "Pipeline") -> None:
+        self._p = pipeline
+
+    t = property(lambda self: self._p.t, doc="device time (s)")
+    tick = property(lambda self: self._p.tick, doc="tick number")
+    q = property(lambda self: self._p.q, doc="joint angles (rad)")
+    qd = property(lambda self: self._p.qd, doc="joint velocities (rad/s)")
+    position = property(lambda self: self._p.p, doc="tip position (m, base frame)")
+    velocity = property(lambda self: self._p.v, doc="tip velocity (m/s, base frame)")
+    gimbal = property(lambda self: self._p.gimbal, doc="gimbal yaw, pitch, roll (rad)")
+    orientation = property(lambda self: self._p.quat, doc="stylus quaternion (x, y, z, w)")
+    buttons = property(lambda self: self._p.buttons, doc="button bitmask")
+    force = property(lambda self: self._p.force, doc="force commanded by the controller so far (N)")
+    fault = property(lambda self: self._p.safety.fault, doc="latched fault or None")
+
+
+class Pipeline:
+    """The tick of one device. Build it once; call ``step()`` (own clock) or
+    ``process(sample, cmd)`` (callback clocks) every servo period."""
+
+    def __init__(self, transport: Transport, model: DeviceModel, calibration: Calibration,
+                 estimator: JointEstimator, controller: Controller, safety: Safety,
+                 *, read_timeout: float = 0.05, user_budget_s: float = 0.0005,
+                 overrun_limit: int = 5) -> None:
+        self.transport = transport
+        self.model = model
+        self.calibration = calibration
+        self.estimator = estimator
+        self.controller = controller
+        self.safety = safety
+        self.read_timeout = read_timeout
+        self.user_budget_ns = int(user_budget_s * 1e9)
+        self.overrun_limit = overrun_limit
+        self.lock = threading.RLock()
+        self.tick_event = threading.Condition(self.lock)
+        # per-tick values, updated in place
+        self.t = 0.0
+        self.tick = 0
+        self.seq = -1
+        self.raw = [0.0, 0.0, 0.0]
+        self.q = estimator.q
+        self.qd = estimator.qd
+        self.p = [0.0, 0.0, 0.0]
+        self.v = [0.0, 0.0, 0.0]
+        self.J = (0.0,) * 9
+        self.gimbal = [0.0, 0.0, 0.0]
+        self.quat = [0.0, 0.0, 0.0, 1.0]
+        self.buttons = 0
+        self.force = [0.0, 0.0, 0.0]
+        self.torque = [0.0, 0.0, 0.0]
+        self.extra_torque = [0.0, 0.0, 0.0]
+        self.fault_code = 0
+        self.mode_code = 0
+        # bookkeeping
+        self.sample = RawSample()
+        self.cmd = MotorCommand()
+        self.taps: list[Callable[["Pipeline"], None]] = []
+        self.user_fn: Optional[Callable] = None
+        self.view = TickView(self)
+        self.initialised = False
+        self.read_timeouts = 0
+        self.user_overruns = 0
+        self._consecutive_overruns = 0
+        self.errors = 0
+        self.last_error: Optional[BaseException] = None
+
+    # -- the tick -------------------------------------------------------------
+    def step(self) -> bool:
+        """Read, process and write one tick (host, virtual and device clocks).
+
+        Returns True when a fresh sample was processed. Never raises for a
+        device problem: it latches a fault and keeps the output at zero.
+        """
+        sample, cmd = self.sample, self.cmd
+        try:
+            fresh = self.transport.read(sample, self.read_timeout)
+        except DeviceLost as exc:
+            self._fault_io("link_lost", exc)
+            return False
+        except Exception as exc:  # noqa: BLE001 - any transport failure is a fault, never silent
+            self._fault_io("transport", exc)
+            return False
+        if not fresh:
+            self.read_timeouts += 1
+            if self.transport.clock == "device":
+                return False
+        self.process(sample, cmd)
+        try:
+            self.transport.write(cmd)
+        except Exception as exc:  # noqa: BLE001
+            self._fault_io("transport", exc)
+        return True
+
+    def process(self, sample: RawSample, cmd: MotorCommand) -> None:
+        """Turn one RawSample into one MotorCommand (vendor units both)."""
+        with self.lock:
+            try:
+                self._process(sample, cmd)
+            except Exception as exc:  # noqa: BLE001 - a bug must zero the output, not kill the loop
+                self.errors += 1
+                self.last_error = exc
+                self.safety.latch(FAULT_CODES["internal"], f"internal error in the tick: {type(exc).__name__}: {exc}")
+                self.fault_code = self.safety.fault_code
+                cmd.zero()
+                cmd.enable = False
+            self.tick += 1
+            self.tick_event.notify_all()
+        for tap in self.taps:
+            try:
+                tap(self)
+            except Exception as exc:  # noqa: BLE001 - a tap never stops the servo
+                self.errors += 1
+                self.last_error = exc
+
+    def _process(self, sample: RawSample, cmd: MotorCommand) -> None:
+        cal, est, safety = self.calibration, self.estimator, self.safety
+        self.t = sample.t
+        self.seq = sample.seq
+        raw = self.raw
+        j = sample.joints
+        raw[0], raw[1], raw[2] = j[0], j[1], j[2]
+        q1, q2, q3 = cal.joints_to_q(j)
+        if not self.initialised:
+            est.reset((q1, q2, q3))
+            self.initialised = True
+        else:
+            est.update(q1, q2, q3)
+        q, qd = est.q, est.qd
+        r = fk_jacobian_fast(q[0], q[1], q[2], self.model)
+        p, v = self.p, self.v
+        p[0], p[1], p[2] = r[0], r[1], r[2]
+        J = r[3:]
+        self.J = J
+        d0, d1, d2 = qd[0], qd[1], qd[2]
+        v[0] = J[0] * d0 + J[1] * d1 + J[2] * d2
+        v[1] = J[3] * d0 + J[4] * d1 + J[5] * d2
+        v[2] = J[6] * d0 + J[7] * d1 + J[8] * d2
+        g = self.gimbal
+        g[0], g[1], g[2] = cal.gimbal_to_angles(sample.gimbal)
+        if _stylus_quat is not None:
+            qt = self.quat
+            qt[0], qt[1], qt[2], qt[3] = _stylus_quat(q[0], q[1], q[2], g[0], g[1], g[2], self.model)
+        self.buttons = sample.buttons
+
+        force, extra = self.force, self.extra_torque
+        safety.check_state(p, v)
+        self.controller.compute(q, qd, p, v, J, force, extra)
+        self.mode_code = self.controller.mode_code
+        if self.user_fn is not None and not safety.faulted:
+            self._run_user(force)
+
+        torque = self.torque
+        if safety.faulted:
+            force[0] = force[1] = force[2] = 0.0
+            torque[0] = torque[1] = torque[2] = 0.0
+            cmd.zero()
+            cmd.enable = False
+        else:
+            fx, fy, fz = safety.clamp_force(force[0], force[1], force[2])
+            force[0], force[1], force[2] = fx, fy, fz
+            t1, t2, t3 = safety.clamp_torque(
+                J[0] * fx + J[3] * fy + J[6] * fz + extra[0],
+                J[1] * fx + J[4] * fy + J[7] * fz + extra[1],
+                J[2] * fx + J[5] * fy + J[8] * fz + extra[2])
+            torque[0], torque[1], torque[2] = t1, t2, t3
+            cal.torque_to_motor(t1, t2, t3, cmd.values)
+            cmd.enable = True
+        cmd.seq = sample.seq
+        self.fault_code = safety.fault_code
+
+    def _run_user(self, force: list) -> None:
+        """Call the user's on_tick, guarded: an exception, a bad force or a
+        run of overruns latches a fault (zero output); one overrun zeroes this tick."""
+        safety = self.safety
+        start = perf_counter_ns()
+        try:
+            out = self.user_fn(self.view)
+        except Exception as exc:  # noqa: BLE001 - user code must never kill the loop
+            self.last_error = exc
+            safety.latch(FAULT_CODES["user_callback"], f"on_tick raised {type(exc).__name__}: {exc}")
+            return
+        elapsed = perf_counter_ns() - start
+        if elapsed > self.user_budget_ns:
+            self.user_overruns += 1
+            self._consecutive_overruns += 1
+            if self._consecutive_overruns >= self.overrun_limit:
+                safety.latch(FAULT_CODES["user_overrun"],
+                             f"on_tick overran its budget of {self.user_budget_ns / 1e3:.0f} µs "
+                             f"{self._consecutive_overruns} ticks in a row (last {elapsed / 1e3:.0f} µs)")
+            force[0] = force[1] = force[2] = 0.0
+            return
+        self._consecutive_overruns = 0
+        if out is None:
+            return
+        try:
+            fx, fy, fz = out
+            fx, fy, fz = float(fx), float(fy), float(fz)
+        except (TypeError, ValueError):
+            safety.latch(FAULT_CODES["bad_user_force"],
+                         f"on_tick must return a force of 3 numbers (N) or None, got {out!r}")
+            return
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+            safety.latch(FAULT_CODES["bad_user_force"], f"on_tick returned a non-finite force {out!r}")
+            return
+        force[0] += fx
+        force[1] += fy
+        force[2] += fz
+
+    def _fault_io(self, kind: str, exc: BaseException) -> None:
+        with self.lock:
+            self.errors += 1
+            self.last_error = exc
+            self.safety.latch(FAULT_CODES[kind], f"{kind.replace('_', ' ')}: {exc}")
+            self.fault_code = self.safety.fault_code
+            f, t = self.force, self.torque
+            f[0] = f[1] = f[2] = t[0] = t[1] = t[2] = 0.0
+            self.cmd.zero()
+            self.cmd.enable = False
+            self.tick_event.notify_all()
+        try:
+            self.transport.write(self.cmd)
+        except Exception:  # noqa: BLE001 - the link is gone; the firmware watchdog takes over
+            pass
+
+    def zero_output(self) -> None:
+        """Write one zero, motors-off command (used on stop and close)."""
+        with self.lock:
+            self.cmd.zero()
+            self.cmd.enable = False
+            f, t = self.force, self.torque
+            f[0] = f[1] = f[2] = t[0] = t[1] = t[2] = 0.0
+        self.transport.write(self.cmd)

@@ -1,0 +1,276 @@
+"""Process mode: the servo loop alone in its own process, same Device API.
+
+For applications whose own threads would steal the GIL from a 1 kHz loop.
+The child process opens the device and runs the servo thread; every tick it
+publishes the state into a shared-memory block (a seqlock: the counter is
+odd while a write is in progress), which ``state()`` and ``measured_*``
+read without a round trip. Commands, stats and control go over a pipe and
+are acknowledged, so errors (an unreachable target, a NaN) still raise in
+the caller. ``on_tick`` callbacks run in the child: they must be picklable
+(a module-level function).
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import struct
+import threading
+import time
+import traceback
+from multiprocessing import shared_memory
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from .errors import DeviceLost, HapticBridgeError
+from .types import DeviceInfo, DeviceState
+
+__all__ = ["ProcessDevice"]
+
+# seq, t, tick, q3, qd3, p3, v3, gimbal3, quat4, buttons, force3, torque3, raw3, fault_code, mode_code
+_FIELDS = 1 + 1 + 1 + 3 * 5 + 4 + 1 + 3 + 3 + 3 + 1 + 1
+_LAYOUT = struct.Struct(f"<{_FIELDS}d")
+_MODES = ("free", "hold", "cf", "cp", "jp", "jf")
+
+
+def _ro(a) -> np.ndarray:
+    arr = np.array(a, dtype=float)
+    arr.setflags(write=False)
+    return arr
+
+
+class _Publisher:
+    """The child's tap: writes the tick into shared memory (one pack_into per tick)."""
+
+    def __init__(self, buf) -> None:
+        self.buf = buf
+        self.seq = 0
+        self.pack = _LAYOUT.pack_into
+        self.counter = struct.Struct("<d").pack_into
+
+    def __call__(self, p) -> None:
+        s = self.seq + 1
+        self.counter(self.buf, 0, float(s))          # odd: write in progress
+        q, qd, pp, v, g, qt, f, tq, r = p.q, p.qd, p.p, p.v, p.gimbal, p.quat, p.force, p.torque, p.raw
+        self.pack(self.buf, 0, float(s), p.t, float(p.tick), q[0], q[1], q[2], qd[0], qd[1], qd[2],
+                  pp[0], pp[1], pp[2], v[0], v[1], v[2], g[0], g[1], g[2], qt[0], qt[1], qt[2], qt[3],
+                  float(p.buttons), f[0], f[1], f[2], tq[0], tq[1], tq[2], r[0], r[1], r[2],
+                  float(p.fault_code), float(p.mode_code))
+        self.seq = s + 1
+        self.counter(self.buf, 0, float(s + 1))      # even: consistent
+
+
+def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
+    """Entry point of the servo process: open, serve commands until told to close."""
+    from .device import open_device
+    shm = shared_memory.SharedMemory(name=shm_name)
+    dev = None
+    pub = None
+    try:
+        try:
+            dev = open_device(url, **options)
+        except BaseException as exc:  # report the open error to the parent
+            conn.send(("error", exc))
+            return
+        pub = _Publisher(shm.buf)
+        dev.add_tap(pub)
+        pub(dev.pipeline)
+        conn.send(("ok", dev.info()))
+        while True:
+            try:
+                msg = conn.recv()
+            except EOFError:  # the parent died: zero and leave
+                break
+            name, args, kwargs = msg
+            if name == "close":
+                dev.close()
+                conn.send(("ok", None))
+                break
+            try:
+                result = getattr(dev, name)(*args, **kwargs)
+                if name in ("state", "run"):
+                    result = result.as_dict() if result is not None else None
+                elif name in ("measured_js", "measured_cp", "measured_cv"):
+                    result = result.tolist()
+                conn.send(("ok", result))
+            except BaseException as exc:  # noqa: BLE001 - every error goes back to the caller
+                try:
+                    conn.send(("error", exc))
+                except Exception:
+                    conn.send(("error", HapticBridgeError(f"{type(exc).__name__}: {exc}\n"
+                                                          f"{traceback.format_exc()}")))
+    finally:
+        if dev is not None:
+            dev.close()
+        pub = None  # release the buffer view before closing
+        shm.close()
+
+
+class ProcessDevice:
+    """A Device whose servo loop runs in a child process (``hb.open(url, process=True)``)."""
+
+    def __init__(self, url: str, start_timeout: float = 30.0, **options) -> None:
+        self._shm = shared_memory.SharedMemory(create=True, size=_LAYOUT.size)
+        self._shm.buf[:_LAYOUT.size] = bytes(_LAYOUT.size)
+        ctx = mp.get_context("spawn")
+        self._conn, child_conn = ctx.Pipe()
+        self._lock = threading.Lock()
+        self._closed = False
+        self.url = url
+        self._proc = ctx.Process(target=_child_main, args=(url, options, self._shm.name, child_conn),
+                                 name="hapticbridge-servo-process", daemon=True)
+        self._proc.start()
+        child_conn.close()
+        if not self._conn.poll(start_timeout):
+            self._kill()
+            raise DeviceLost(f"the servo process did not start within {start_timeout} s")
+        status, value = self._conn.recv()
+        if status == "error":
+            self._kill()
+            raise value
+        self._info: DeviceInfo = value
+        self.model = options.get("model")
+
+    # -- plumbing -------------------------------------------------------------
+    def _call(self, name: str, *args, **kwargs):
+        with self._lock:
+            if self._closed:
+                raise HapticBridgeError("the device is closed")
+            try:
+                self._conn.send((name, args, kwargs))
+                status, value = self._conn.recv()
+            except (EOFError, OSError, BrokenPipeError) as exc:
+                raise DeviceLost(f"the servo process is gone ({exc})") from None
+        if status == "error":
+            raise value
+        return value
+
+    def _snapshot(self) -> tuple:
+        buf = self._shm.buf
+        for _ in range(1000):
+            v = _LAYOUT.unpack_from(buf, 0)
+            if int(v[0]) % 2 == 0 and struct.unpack_from("<d", buf, 0)[0] == v[0]:
+                return v
+            time.sleep(0)
+        raise DeviceLost("the servo process holds its state block mid-write (stuck?)")
+
+    def _kill(self) -> None:
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(2)
+        self._shm.close()
+        self._shm.unlink()
+
+    # -- the Device API -------------------------------------------------------
+    def start(self) -> "ProcessDevice":
+        self._call("start")
+        return self
+
+    def stop(self) -> None:
+        self._call("stop")
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._conn.send(("close", (), {}))
+                if self._conn.poll(10):
+                    self._conn.recv()
+            except (EOFError, OSError, BrokenPipeError):
+                pass
+        self._proc.join(10)
+        self._kill()
+
+    def __enter__(self) -> "ProcessDevice":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def run(self, seconds: float) -> DeviceState:
+        self._call("run", seconds)
+        return self.state()
+
+    def state(self) -> DeviceState:
+        v = self._snapshot()
+        fault = None
+        if v[34]:
+            fault = self._call("__getattribute__", "fault")
+        mode = _MODES[int(v[35])] if 0 <= int(v[35]) < len(_MODES) else str(int(v[35]))
+        return DeviceState(t=v[1], tick=int(v[2]), q=_ro(v[3:6]), qd=_ro(v[6:9]), position=_ro(v[9:12]),
+                           velocity=_ro(v[12:15]), gimbal=_ro(v[15:18]), orientation=_ro(v[18:22]),
+                           buttons=int(v[22]), force=_ro(v[23:26]), torque=_ro(v[26:29]),
+                           raw=_ro(v[29:32]), fault=fault, mode=mode)
+
+    def measured_js(self) -> np.ndarray:
+        return _ro(self._snapshot()[3:6])
+
+    def measured_jv(self) -> np.ndarray:
+        return _ro(self._snapshot()[6:9])
+
+    def measured_cp(self) -> np.ndarray:
+        return _ro(self._snapshot()[9:12])
+
+    def measured_cv(self) -> np.ndarray:
+        return _ro(self._snapshot()[12:15])
+
+    def measured_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        v = self._snapshot()
+        return _ro(v[9:12]), _ro(v[18:22])
+
+    def measured_jf(self) -> np.ndarray:
+        return _ro(self._snapshot()[26:29])
+
+    def measured_cf(self) -> np.ndarray:
+        return _ro(self._snapshot()[23:26])
+
+    @property
+    def fault(self) -> Optional[str]:
+        return self._call("__getattribute__", "fault")
+
+    def clear_fault(self) -> None:
+        self._call("clear_fault")
+
+    def servo_cf(self, force: Sequence[float]) -> None:
+        self._call("servo_cf", _plain(force))
+
+    def servo_cp(self, position: Sequence[float], stiffness: Optional[float] = None,
+                 damping: Optional[float] = None, clamp: bool = False) -> None:
+        self._call("servo_cp", _plain(position), stiffness=stiffness, damping=damping, clamp=clamp)
+
+    def servo_jp(self, q: Sequence[float], kp: Optional[float] = None, kd: Optional[float] = None) -> None:
+        self._call("servo_jp", _plain(q), kp=kp, kd=kd)
+
+    def servo_jf(self, torque: Sequence[float]) -> None:
+        self._call("servo_jf", _plain(torque))
+
+    def free(self) -> None:
+        self._call("free")
+
+    def hold(self) -> None:
+        self._call("hold")
+
+    def on_tick(self, fn: Optional[Callable]) -> None:
+        """``fn`` runs in the servo process: it must be picklable (module-level)."""
+        self._call("on_tick", fn)
+
+    def stats(self) -> dict:
+        s = self._call("stats")
+        s["process"] = True
+        return s
+
+    def info(self) -> DeviceInfo:
+        return self._info
+
+    def __repr__(self) -> str:
+        return f"<ProcessDevice {self.url!r} pid={self._proc.pid}>"
+
+
+def _plain(values) -> object:
+    """Numbers as plain Python (picklable, no numpy needed in the child); pass through oddities
+    so the child's validation produces the usual clear error."""
+    try:
+        return [float(x) for x in values]
+    except (TypeError, ValueError):
+        return values

@@ -1,0 +1,410 @@
+"""Safety: command validation, force and torque clamps, state guards, a fault latch.
+
+The pipeline runs every tick, in this order (SI units, base frame)::
+
+    safety.check_state(p, v)               velocity / workspace guards → latch
+    ... controller + on_tick fill F (N) and τ_extra (N·m) ...
+    F = safety.clamp_force(*F)             norm clamp to max_force, direction kept
+    τ = safety.clamp_torque(*(Jᵀ·F + τ_extra))   per-joint clamp to torque_limits
+
+and writes zero output while ``safety.faulted``. The clamps are also NaN
+safe: a non-finite value that reaches them latches a fault and yields zero.
+
+Fault latch: the FIRST fault wins and is kept (code, reason, wall time and
+the safety tick at which it happened) until ``clear()``; while latched the
+clamps return zeros, so output stays zero whatever the caller does.
+
+Guards:
+
+- velocity: ``|v| > max_velocity`` (m/s, tip speed) latches ``velocity``.
+- workspace (off by default): a ``SphereWorkspace`` or ``BoxWorkspace`` in
+  the base frame. ``workspace_action="latch"`` (default) latches
+  ``workspace`` when the tip leaves it; ``"count"`` only counts excursions
+  (``workspace_exits``), for logging studies without stopping them. Soft
+  walls belong in the controller or an ``on_tick`` callback, not here: a
+  safety guard that pushes is a controller in disguise.
+- user callback: ``guard_user(fn, state)`` runs an ``on_tick`` function,
+  latching ``user_callback`` if it raises, ``bad_user_force`` if it returns
+  anything but None or three finite numbers, and ``user_overrun`` after
+  ``overrun_limit`` consecutive ticks over ``user_budget_s``.
+
+Fault codes (``FAULT_CODES``, shared with the pipeline and recordings) are
+small ints, 0 meaning no fault.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from time import perf_counter_ns
+from typing import Any, Callable, Optional, Sequence, Union
+
+from .errors import CommandError
+from .model import OMNI, DeviceModel
+
+__all__ = ["FAULT_CODES", "FAULT_NAMES", "Safety", "SphereWorkspace", "BoxWorkspace",
+           "validate_vector", "validate_scalar"]
+
+#: fault codes written into the state and recordings (0 = no fault); the
+#: same numbers as ``hapticbridge.pipeline.FAULT_CODES``
+FAULT_CODES = {
+    "none": 0,
+    "user_callback": 1,
+    "user_overrun": 2,
+    "bad_user_force": 3,
+    "transport": 4,
+    "link_lost": 5,
+    "velocity": 6,
+    "workspace": 7,
+    "internal": 8,
+    "device": 9,
+    "bad_output": 10,
+}
+FAULT_NAMES = {code: name for name, code in FAULT_CODES.items()}
+
+
+def _bad(name: str, detail: str) -> CommandError:
+    return CommandError(f"{name}: {detail}")
+
+
+def validate_scalar(x: Any, name: str, *, minimum: Optional[float] = None,
+                    maximum: Optional[float] = None) -> float:
+    """``x`` as a finite float, optionally within [minimum, maximum]; else CommandError."""
+    if isinstance(x, (bool, str, bytes)) or x is None:
+        raise _bad(name, f"expected a number, got {x!r}")
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise _bad(name, f"expected a number, got {x!r}") from None
+    if not math.isfinite(v):
+        raise _bad(name, f"must be finite, got {v!r}")
+    if minimum is not None and v < minimum:
+        raise _bad(name, f"must be ≥ {minimum:g}, got {v:g}")
+    if maximum is not None and v > maximum:
+        raise _bad(name, f"must be ≤ {maximum:g}, got {v:g}")
+    return v
+
+
+def validate_vector(x: Any, name: str, n: int = 3) -> tuple:
+    """``x`` as a tuple of ``n`` finite floats; CommandError naming ``name`` otherwise.
+
+    Accepts any sequence or array of shape (n,) (lists, tuples, numpy arrays);
+    rejects strings, nested shapes, non-numbers, NaN and ±inf, saying which
+    element is bad.
+    """
+    if isinstance(x, (str, bytes)) or x is None:
+        raise _bad(name, f"expected {n} numbers, got {x!r}")
+    shape = getattr(x, "shape", None)
+    if shape is not None and tuple(shape) != (n,):
+        raise _bad(name, f"expected shape ({n},), got shape {tuple(shape)}")
+    try:
+        items = list(x)
+    except TypeError:
+        raise _bad(name, f"expected {n} numbers, got {x!r}") from None
+    if len(items) != n:
+        raise _bad(name, f"expected {n} numbers, got {len(items)}: {x!r}")
+    out = []
+    for i, item in enumerate(items):
+        if isinstance(item, (bool, str, bytes)) or item is None or hasattr(item, "__len__"):
+            raise _bad(name, f"element {i} is not a number: {item!r}")
+        try:
+            v = float(item)
+        except (TypeError, ValueError):
+            raise _bad(name, f"element {i} is not a number: {item!r}") from None
+        if not math.isfinite(v):
+            raise _bad(name, f"element {i} must be finite, got {v!r} in {items!r}")
+        out.append(v)
+    return tuple(out)
+
+
+class SphereWorkspace:
+    """A ball in the base frame: centre (m) and radius (m)."""
+
+    __slots__ = ("cx", "cy", "cz", "radius", "_r2")
+
+    def __init__(self, center: Sequence[float], radius: float) -> None:
+        self.cx, self.cy, self.cz = validate_vector(center, "workspace centre")
+        self.radius = validate_scalar(radius, "workspace radius", minimum=0.0)
+        if self.radius == 0.0:
+            raise CommandError("workspace radius must be > 0")
+        self._r2 = self.radius * self.radius
+
+    @classmethod
+    def nominal(cls, model: DeviceModel = OMNI) -> "SphereWorkspace":
+        """The model's nominal workspace: ``workspace_radius`` around the home tip."""
+        return cls(model.vendor_origin, model.workspace_radius)
+
+    def contains(self, x: float, y: float, z: float) -> bool:
+        dx, dy, dz = x - self.cx, y - self.cy, z - self.cz
+        return dx * dx + dy * dy + dz * dz <= self._r2
+
+    def describe(self, x: float, y: float, z: float) -> str:
+        d = math.sqrt((x - self.cx) ** 2 + (y - self.cy) ** 2 + (z - self.cz) ** 2)
+        return (f"tip ({x:.4f}, {y:.4f}, {z:.4f}) m is {d - self.radius:.4f} m outside the sphere of "
+                f"radius {self.radius:.4f} m at ({self.cx:.4f}, {self.cy:.4f}, {self.cz:.4f})")
+
+    def __repr__(self) -> str:
+        return f"SphereWorkspace(center=({self.cx}, {self.cy}, {self.cz}), radius={self.radius})"
+
+
+class BoxWorkspace:
+    """An axis-aligned box in the base frame: lower and upper corners (m)."""
+
+    __slots__ = ("lo", "hi")
+
+    def __init__(self, lo: Sequence[float], hi: Sequence[float]) -> None:
+        self.lo = validate_vector(lo, "workspace lower corner")
+        self.hi = validate_vector(hi, "workspace upper corner")
+        for i in range(3):
+            if not self.lo[i] < self.hi[i]:
+                raise CommandError(f"workspace box: lower corner {self.lo} must be below "
+                                   f"the upper corner {self.hi} on every axis")
+
+    def contains(self, x: float, y: float, z: float) -> bool:
+        lo, hi = self.lo, self.hi
+        return lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]
+
+    def describe(self, x: float, y: float, z: float) -> str:
+        return f"tip ({x:.4f}, {y:.4f}, {z:.4f}) m is outside the box {self.lo} .. {self.hi} m"
+
+    def __repr__(self) -> str:
+        return f"BoxWorkspace(lo={self.lo}, hi={self.hi})"
+
+
+Workspace = Union[SphereWorkspace, BoxWorkspace]
+
+
+class Safety:
+    """Validation, clamps, guards and the fault latch of one device (SI units).
+
+    max_force: tip force norm limit (N), default ``model.max_force``;
+    torque_limits: per-joint |τ| limits (N·m), default ``model.torque_limits``;
+    max_velocity: tip speed guard (m/s), default ``model.max_velocity``;
+    ``max_velocity=0`` switches the guard off;
+    workspace: None (off), ``"nominal"`` (the model's sphere), or a
+    ``SphereWorkspace`` / ``BoxWorkspace``; workspace_action "latch" or "count";
+    user_budget_s / overrun_limit: ``guard_user``'s time budget per call and
+    how many consecutive overruns latch a fault.
+    """
+
+    def __init__(self, model: DeviceModel = OMNI, max_force: Optional[float] = None,
+                 torque_limits: Optional[Sequence[float]] = None,
+                 max_velocity: Optional[float] = None,
+                 workspace: Union[None, str, Workspace] = None, *,
+                 workspace_action: str = "latch", user_budget_s: float = 0.0005,
+                 overrun_limit: int = 5) -> None:
+        self.model = model
+        mf = model.max_force if max_force is None else max_force
+        self.max_force = validate_scalar(mf, "max_force", minimum=0.0)
+        tl = model.torque_limits if torque_limits is None else torque_limits
+        t1, t2, t3 = validate_vector(tl, "torque_limits")
+        if min(t1, t2, t3) < 0.0:
+            raise CommandError(f"torque_limits must be ≥ 0, got {tl!r}")
+        self.torque_limits = (t1, t2, t3)
+        mv = model.max_velocity if max_velocity is None else max_velocity
+        self.max_velocity = validate_scalar(mv, "max_velocity", minimum=0.0)
+        if isinstance(workspace, str):
+            if workspace != "nominal":
+                raise CommandError(f"workspace must be None, 'nominal', a SphereWorkspace or a "
+                                   f"BoxWorkspace, got {workspace!r}")
+            workspace = SphereWorkspace.nominal(model)
+        if workspace is not None and not hasattr(workspace, "contains"):
+            raise CommandError(f"workspace must be None, 'nominal', a SphereWorkspace or a "
+                               f"BoxWorkspace, got {workspace!r}")
+        self.workspace = workspace
+        if workspace_action not in ("latch", "count"):
+            raise CommandError(f"workspace_action must be 'latch' or 'count', got {workspace_action!r}")
+        self.workspace_action = workspace_action
+        self.user_budget_ns = int(validate_scalar(user_budget_s, "user_budget_s", minimum=0.0) * 1e9)
+        if not isinstance(overrun_limit, int) or overrun_limit < 1:
+            raise CommandError(f"overrun_limit must be an int ≥ 1, got {overrun_limit!r}")
+        self.overrun_limit = overrun_limit
+        self._lock = threading.Lock()
+        # latch
+        self.faulted = False
+        self.fault: Optional[str] = None
+        self.fault_code = 0
+        self.fault_time: Optional[float] = None
+        self.fault_tick: Optional[int] = None
+        # counters
+        self.ticks = 0
+        self.force_clamps = 0
+        self.torque_clamps = 0
+        self.velocity_trips = 0
+        self.workspace_exits = 0
+        self.user_overruns = 0
+        self._consecutive_overruns = 0
+        self.faults_latched = 0
+        self._outside = False
+        # hot-path constants
+        self._f2 = self.max_force * self.max_force
+        self._v2 = self.max_velocity * self.max_velocity
+
+    # -- validation (application threads) ---------------------------------------
+    @staticmethod
+    def validate_vector(x: Any, name: str, n: int = 3) -> tuple:
+        """See :func:`validate_vector`: a tuple of ``n`` finite floats or CommandError."""
+        return validate_vector(x, name, n)
+
+    # -- fault latch --------------------------------------------------------------
+    def latch(self, code: int, reason: str) -> bool:
+        """Latch a fault; the first one wins. Returns True if this call latched it."""
+        with self._lock:
+            if self.faulted:
+                return False
+            self.fault_code = int(code) if code else FAULT_CODES["internal"]
+            self.fault = str(reason)
+            self.fault_time = time.monotonic()
+            self.fault_tick = self.ticks
+            self.faults_latched += 1
+            self.faulted = True
+            return True
+
+    def clear(self) -> Optional[str]:
+        """Clear the latched fault (output may resume); returns the cleared reason."""
+        with self._lock:
+            reason = self.fault
+            self.faulted = False
+            self.fault = None
+            self.fault_code = 0
+            self.fault_time = None
+            self.fault_tick = None
+            self._consecutive_overruns = 0
+            self._outside = False
+            return reason
+
+    @property
+    def fault_name(self) -> str:
+        """The latched fault's short name ("none" when clear)."""
+        return FAULT_NAMES.get(self.fault_code, "unknown")
+
+    # -- hot path: clamps -----------------------------------------------------------
+    def clamp_force(self, fx: float, fy: float, fz: float) -> tuple:
+        """Tip force (N) with its norm clamped to ``max_force``, direction kept.
+
+        Zero while faulted; a non-finite input latches ``bad_output`` and gives zero.
+        """
+        if self.faulted:
+            return (0.0, 0.0, 0.0)
+        n2 = fx * fx + fy * fy + fz * fz
+        if n2 <= self._f2:
+            return (fx, fy, fz)
+        if not math.isfinite(n2):
+            self.latch(FAULT_CODES["bad_output"], f"non-finite force command ({fx}, {fy}, {fz}) N")
+            return (0.0, 0.0, 0.0)
+        self.force_clamps += 1
+        s = self.max_force / math.sqrt(n2)
+        return (fx * s, fy * s, fz * s)
+
+    def clamp_torque(self, t1: float, t2: float, t3: float) -> tuple:
+        """Joint torques (N·m) each clamped to ±``torque_limits``.
+
+        Zero while faulted; a non-finite input latches ``bad_output`` and gives zero.
+        """
+        if self.faulted:
+            return (0.0, 0.0, 0.0)
+        l1, l2, l3 = self.torque_limits
+        if -l1 <= t1 <= l1 and -l2 <= t2 <= l2 and -l3 <= t3 <= l3:
+            return (t1, t2, t3)
+        if not (math.isfinite(t1) and math.isfinite(t2) and math.isfinite(t3)):
+            self.latch(FAULT_CODES["bad_output"], f"non-finite torque command ({t1}, {t2}, {t3}) N·m")
+            return (0.0, 0.0, 0.0)
+        self.torque_clamps += 1
+        return (l1 if t1 > l1 else (-l1 if t1 < -l1 else t1),
+                l2 if t2 > l2 else (-l2 if t2 < -l2 else t2),
+                l3 if t3 > l3 else (-l3 if t3 < -l3 else t3))
+
+    # -- hot path: guards -------------------------------------------------------------
+    def check_state(self, p: Sequence[float], v: Sequence[float]) -> bool:
+        """Velocity and workspace guards on the tip (m, m/s, base frame), once a tick.
+
+        Returns True when the state is fine (and no fault is latched).
+        """
+        self.ticks += 1
+        if self.faulted:
+            return False
+        vx, vy, vz = v[0], v[1], v[2]
+        v2 = vx * vx + vy * vy + vz * vz
+        if self._v2 > 0.0 and not v2 <= self._v2:
+            self.velocity_trips += 1
+            speed = math.sqrt(v2) if math.isfinite(v2) else v2
+            self.latch(FAULT_CODES["velocity"], f"velocity guard: tip speed {speed:.3f} m/s exceeds "
+                                                f"{self.max_velocity:.3f} m/s")
+            return False
+        ws = self.workspace
+        if ws is not None:
+            x, y, z = p[0], p[1], p[2]
+            if ws.contains(x, y, z):
+                self._outside = False
+            else:
+                if not self._outside:
+                    self.workspace_exits += 1
+                    self._outside = True
+                if self.workspace_action == "latch":
+                    self.latch(FAULT_CODES["workspace"], f"workspace guard: {ws.describe(x, y, z)}")
+                    return False
+        return True
+
+    def guard_user(self, fn: Callable, state: Any) -> Optional[tuple]:
+        """Run a user tick callback ``fn(state)`` under guard.
+
+        Returns its force as a tuple of 3 floats (N), or None (no force, or a
+        fault/overrun this tick). Latches ``user_callback`` on an exception,
+        ``bad_user_force`` on a malformed or non-finite result, and
+        ``user_overrun`` after ``overrun_limit`` consecutive calls slower than
+        ``user_budget_s`` (a single overrun only drops that tick's force).
+        """
+        if self.faulted:
+            return None
+        start = perf_counter_ns()
+        try:
+            out = fn(state)
+        except Exception as exc:  # noqa: BLE001 - user code must never kill the loop
+            self.latch(FAULT_CODES["user_callback"], f"on_tick raised {type(exc).__name__}: {exc}")
+            return None
+        if not self.check_overrun(perf_counter_ns() - start):
+            return None
+        if out is None:
+            return None
+        try:
+            fx, fy, fz = out
+            fx, fy, fz = float(fx), float(fy), float(fz)
+        except (TypeError, ValueError):
+            self.latch(FAULT_CODES["bad_user_force"],
+                       f"on_tick must return a force of 3 numbers (N) or None, got {out!r}")
+            return None
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+            self.latch(FAULT_CODES["bad_user_force"], f"on_tick returned a non-finite force {out!r}")
+            return None
+        return (fx, fy, fz)
+
+    def check_overrun(self, elapsed_ns: int, budget_ns: Optional[int] = None) -> bool:
+        """Account one user-callback duration (ns) against the budget.
+
+        Returns True when within budget. Over budget: counts it, and latches
+        ``user_overrun`` once ``overrun_limit`` happen in a row.
+        """
+        budget = self.user_budget_ns if budget_ns is None else budget_ns
+        if elapsed_ns <= budget:
+            self._consecutive_overruns = 0
+            return True
+        self.user_overruns += 1
+        self._consecutive_overruns += 1
+        if self._consecutive_overruns >= self.overrun_limit:
+            self.latch(FAULT_CODES["user_overrun"],
+                       f"on_tick overran its budget of {budget / 1e3:.0f} µs {self._consecutive_overruns} "
+                       f"ticks in a row (last {elapsed_ns / 1e3:.0f} µs)")
+        return False
+
+    # -- information ------------------------------------------------------------------
+    def stats(self) -> dict:
+        """Counters and the latch, as plain Python values."""
+        return dict(ticks=self.ticks, force_clamps=self.force_clamps, torque_clamps=self.torque_clamps,
+                    velocity_trips=self.velocity_trips, workspace_exits=self.workspace_exits,
+                    user_overruns=self.user_overruns, faults_latched=self.faults_latched,
+                    faulted=self.faulted, fault=self.fault, fault_code=self.fault_code,
+                    fault_tick=self.fault_tick)
+
+    def __repr__(self) -> str:
+        return (f"Safety(max_force={self.max_force} N, torque_limits={self.torque_limits} N·m, "
+                f"max_velocity={self.max_velocity} m/s, workspace={self.workspace!r}, fault={self.fault!r})")

@@ -1,0 +1,276 @@
+"""Safety: validation, clamps, guards and the fault latch (no device needed)."""
+import math
+
+import numpy as np
+import pytest
+
+import hapticbridge as hb
+from hapticbridge.errors import CommandError
+from hapticbridge.model import OMNI, TOUCH
+from hapticbridge.safety import (FAULT_CODES, BoxWorkspace, Safety, SphereWorkspace,
+                                 validate_scalar, validate_vector)
+
+
+# -- validation ---------------------------------------------------------------
+@pytest.mark.parametrize("good", [(1, 2, 3), [1.0, -2.5, 0.0], np.array([0.1, 0.2, 0.3]),
+                                  (np.float32(1), np.int64(2), 3)])
+def test_validate_vector_accepts_sequences_and_arrays(good):
+    out = validate_vector(good, "servo_cf force")
+    assert isinstance(out, tuple) and len(out) == 3
+    assert all(type(v) is float for v in out)
+    assert out == tuple(float(v) for v in good)
+
+
+@pytest.mark.parametrize("bad, fragment", [
+    ((1.0, float("nan"), 0.0), "element 1 must be finite"),
+    ((float("inf"), 0.0, 0.0), "element 0 must be finite"),
+    ((0.0, 0.0, -math.inf), "element 2 must be finite"),
+    ((1.0, 2.0), "expected 3 numbers, got 2"),
+    ((1.0, 2.0, 3.0, 4.0), "expected 3 numbers, got 4"),
+    (np.zeros((3, 1)), "expected shape (3,)"),
+    (np.zeros((1, 3)), "expected shape (3,)"),
+    ("abc", "expected 3 numbers"),
+    (None, "expected 3 numbers"),
+    (5.0, "expected 3 numbers"),
+    ((1.0, "x", 3.0), "element 1 is not a number"),
+    ((1.0, None, 3.0), "element 1 is not a number"),
+    ((1.0, True, 3.0), "element 1 is not a number"),
+    ((1.0, [2.0], 3.0), "element 1 is not a number"),
+])
+def test_validate_vector_rejects_bad_input_naming_the_command(bad, fragment):
+    with pytest.raises(CommandError) as info:
+        validate_vector(bad, "servo_cf force")
+    msg = str(info.value)
+    assert msg.startswith("servo_cf force:")
+    assert fragment in msg
+
+
+def test_validate_vector_other_lengths_and_method_form():
+    assert validate_vector([1, 2], "pair", n=2) == (1.0, 2.0)
+    assert Safety().validate_vector((0, 0, 1), "x") == (0.0, 0.0, 1.0)
+    with pytest.raises(hb.CommandError):
+        Safety().validate_vector((0, 0), "x")
+
+
+def test_validate_scalar_range_and_types():
+    assert validate_scalar(3, "k", minimum=0, maximum=5) == 3.0
+    for bad in (float("nan"), float("inf"), "3", None, True):
+        with pytest.raises(CommandError, match="^k:"):
+            validate_scalar(bad, "k")
+    with pytest.raises(CommandError, match="≥ 0"):
+        validate_scalar(-1, "k", minimum=0)
+    with pytest.raises(CommandError, match="≤ 5"):
+        validate_scalar(6, "k", maximum=5)
+
+
+def test_constructor_rejects_bad_limits():
+    with pytest.raises(CommandError):
+        Safety(max_force=float("nan"))
+    with pytest.raises(CommandError):
+        Safety(max_force=-1.0)
+    with pytest.raises(CommandError):
+        Safety(torque_limits=(0.1, -0.1, 0.1))
+    with pytest.raises(CommandError):
+        Safety(torque_limits=(0.1, 0.1))
+    with pytest.raises(CommandError):
+        Safety(workspace="everywhere")
+    with pytest.raises(CommandError):
+        Safety(workspace_action="shout")
+
+
+def test_defaults_come_from_the_model():
+    s = Safety(TOUCH)
+    assert s.max_force == TOUCH.max_force
+    assert s.torque_limits == TOUCH.torque_limits
+    assert s.max_velocity == TOUCH.max_velocity
+    assert Safety(max_force=1.5).max_force == 1.5
+
+
+# -- clamps -------------------------------------------------------------------
+def test_force_under_the_limit_passes_unchanged():
+    s = Safety(max_force=3.0)
+    assert s.clamp_force(1.0, -2.0, 0.5) == (1.0, -2.0, 0.5)
+    assert s.force_clamps == 0
+
+
+@pytest.mark.parametrize("f", [(10.0, 0.0, 0.0), (3.0, -4.0, 12.0), (-0.1, 50.0, -7.0)])
+def test_over_limit_force_is_clamped_to_the_limit_keeping_direction(f):
+    s = Safety(max_force=2.0)
+    out = s.clamp_force(*f)
+    assert math.isclose(math.hypot(*out), 2.0, rel_tol=1e-12)
+    unit_in = np.array(f) / np.linalg.norm(f)
+    assert np.allclose(np.array(out) / 2.0, unit_in, atol=1e-12)
+    assert s.force_clamps == 1
+    assert not s.faulted
+
+
+def test_default_force_limit_is_the_models_max_force():
+    out = Safety(OMNI).clamp_force(0.0, 0.0, -100.0)
+    assert out == pytest.approx((0.0, 0.0, -OMNI.max_force))
+
+
+def test_torques_are_clamped_per_joint():
+    s = Safety(torque_limits=(0.1, 0.2, 0.3))
+    assert s.clamp_torque(0.05, -0.15, 0.25) == (0.05, -0.15, 0.25)
+    assert s.torque_clamps == 0
+    assert s.clamp_torque(1.0, -1.0, 0.29) == (0.1, -0.2, 0.29)
+    assert s.clamp_torque(-5.0, 0.0, 5.0) == (-0.1, 0.0, 0.3)
+    assert s.torque_clamps == 2
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_output_latches_and_gives_zero(bad):
+    s = Safety()
+    assert s.clamp_force(0.1, bad, 0.0) == (0.0, 0.0, 0.0)
+    assert s.faulted and s.fault_code == FAULT_CODES["bad_output"]
+    assert "non-finite force" in s.fault
+    s.clear()
+    assert s.clamp_torque(0.0, 0.0, bad) == (0.0, 0.0, 0.0)
+    assert s.faulted and "non-finite torque" in s.fault
+
+
+def test_clamps_output_zero_while_faulted_and_resume_after_clear():
+    s = Safety()
+    s.latch(FAULT_CODES["internal"], "test fault")
+    assert s.clamp_force(1.0, 0.0, 0.0) == (0.0, 0.0, 0.0)
+    assert s.clamp_torque(0.1, 0.1, 0.1) == (0.0, 0.0, 0.0)
+    assert s.clear() == "test fault"
+    assert s.clamp_force(1.0, 0.0, 0.0) == (1.0, 0.0, 0.0)
+    assert s.clamp_torque(0.1, 0.1, 0.1) == (0.1, 0.1, 0.1)
+
+
+# -- latch ---------------------------------------------------------------------
+def test_first_fault_wins_until_cleared():
+    s = Safety()
+    assert not s.faulted and s.fault is None and s.fault_code == 0 and s.fault_name == "none"
+    s.check_state((0.1, 0, 0), (0, 0, 0))
+    s.check_state((0.1, 0, 0), (0, 0, 0))
+    assert s.latch(FAULT_CODES["velocity"], "first") is True
+    assert s.latch(FAULT_CODES["workspace"], "second") is False
+    assert s.faulted and s.fault == "first" and s.fault_code == FAULT_CODES["velocity"]
+    assert s.fault_name == "velocity"
+    assert s.fault_tick == 2 and s.fault_time is not None
+    assert s.stats()["faults_latched"] == 1
+    s.clear()
+    assert not s.faulted and s.fault is None and s.fault_code == 0 and s.fault_tick is None
+    assert s.latch(FAULT_CODES["workspace"], "third")
+    assert s.fault == "third"
+
+
+# -- guards --------------------------------------------------------------------
+def test_velocity_guard_latches_above_the_limit_only():
+    s = Safety(max_velocity=1.0)
+    assert s.check_state((0.1, 0.0, 0.0), (0.6, 0.0, 0.79))
+    assert not s.faulted
+    assert not s.check_state((0.1, 0.0, 0.0), (0.6, 0.0, 0.81))
+    assert s.faulted and s.fault_code == FAULT_CODES["velocity"]
+    assert "1.008 m/s exceeds 1.000 m/s" in s.fault
+    assert s.velocity_trips == 1
+    # latched: further checks report not-fine without re-latching
+    assert not s.check_state((0.1, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert s.stats()["faults_latched"] == 1
+
+
+def test_velocity_guard_catches_nan_velocity():
+    s = Safety()
+    assert not s.check_state((0.1, 0.0, 0.0), (float("nan"), 0.0, 0.0))
+    assert s.fault_code == FAULT_CODES["velocity"]
+
+
+def test_velocity_guard_can_be_switched_off():
+    s = Safety(max_velocity=0)
+    assert s.check_state((0.1, 0.0, 0.0), (50.0, 0.0, 0.0))
+
+
+def test_sphere_workspace_latches_on_exit():
+    ws = SphereWorkspace((0.1, 0.0, 0.0), 0.05)
+    s = Safety(workspace=ws)
+    assert s.check_state((0.14, 0.0, 0.0), (0, 0, 0))
+    assert not s.check_state((0.16, 0.0, 0.0), (0, 0, 0))
+    assert s.fault_code == FAULT_CODES["workspace"]
+    assert "0.0100 m outside the sphere" in s.fault
+
+
+def test_nominal_workspace_is_the_models_sphere_at_home():
+    s = Safety(OMNI, workspace="nominal")
+    home = OMNI.vendor_origin
+    assert s.check_state(home, (0, 0, 0))
+    assert s.check_state((home[0], home[1], home[2] + 0.099), (0, 0, 0))
+    assert not s.check_state((home[0], home[1], home[2] + 0.101), (0, 0, 0))
+
+
+def test_box_workspace_and_count_mode():
+    ws = BoxWorkspace((0.0, -0.1, -0.1), (0.2, 0.1, 0.1))
+    s = Safety(workspace=ws, workspace_action="count")
+    path = [(0.1, 0, 0), (0.1, 0.2, 0), (0.1, 0.25, 0), (0.1, 0, 0), (-0.01, 0, 0), (0.1, 0, 0)]
+    for p in path:
+        assert s.check_state(p, (0, 0, 0))
+    assert s.workspace_exits == 2 and not s.faulted
+    latching = Safety(workspace=ws)
+    assert not latching.check_state((0.1, 0.0, 0.11), (0, 0, 0))
+    assert "outside the box" in latching.fault
+    with pytest.raises(CommandError):
+        BoxWorkspace((0, 0, 0), (0.1, 0.0, 0.1))
+    with pytest.raises(CommandError):
+        SphereWorkspace((0, 0, 0), 0.0)
+
+
+# -- the user callback guard ----------------------------------------------------
+def test_guard_user_passes_forces_and_none():
+    s = Safety()
+    assert s.guard_user(lambda st: (0.1, 0.2, 0.3), None) == (0.1, 0.2, 0.3)
+    assert s.guard_user(lambda st: np.array([1, 2, 3]), None) == (1.0, 2.0, 3.0)
+    assert s.guard_user(lambda st: None, None) is None
+    assert not s.faulted
+
+
+def test_guard_user_exception_latches_with_type_and_message():
+    s = Safety()
+
+    def boom(state):
+        raise ZeroDivisionError("tick went wrong")
+
+    assert s.guard_user(boom, object()) is None
+    assert s.faulted and s.fault_code == FAULT_CODES["user_callback"]
+    assert s.fault == "on_tick raised ZeroDivisionError: tick went wrong"
+    # latched: the callback is not called again
+    calls = []
+    assert s.guard_user(lambda st: calls.append(1), None) is None
+    assert calls == []
+
+
+@pytest.mark.parametrize("out", [(1.0, 2.0), "abc", (1.0, float("nan"), 0.0), 3.0, (1, 2, "x")])
+def test_guard_user_bad_force_latches(out):
+    s = Safety()
+    assert s.guard_user(lambda st: out, None) is None
+    assert s.fault_code == FAULT_CODES["bad_user_force"]
+
+
+def test_overruns_drop_the_tick_and_latch_after_a_run_of_them():
+    s = Safety(user_budget_s=0.0005, overrun_limit=3)
+    assert s.check_overrun(400_000)
+    assert not s.check_overrun(600_000)
+    assert not s.check_overrun(600_000)
+    assert s.check_overrun(100_000)           # a good tick resets the run
+    assert not s.faulted
+    assert not s.check_overrun(700_000)
+    assert not s.check_overrun(700_000)
+    assert not s.check_overrun(700_000)
+    assert s.faulted and s.fault_code == FAULT_CODES["user_overrun"]
+    assert "budget of 500 µs 3 ticks in a row" in s.fault
+    assert s.user_overruns == 5
+
+
+def test_slow_callback_through_guard_user_is_dropped():
+    import time
+    s = Safety(user_budget_s=0.0, overrun_limit=2)
+
+    def slow(state):
+        time.sleep(0.001)
+        return (1.0, 0.0, 0.0)
+
+    assert s.guard_user(slow, None) is None      # over a zero budget: force dropped
+    assert not s.faulted
+    assert s.guard_user(slow, None) is None
+    assert s.fault_code == FAULT_CODES["user_overrun"]
+

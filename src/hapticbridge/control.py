@@ -273,10 +273,7 @@ class Controller:
         x, y, z = p
         if clamp:
             x, y, z = _project_to_shell(x, y, z, m)
-        try:
-            q = _ik(x, y, z, m, q_hint)
-        except UnreachableError as exc:
-            raise UnreachableError(f"servo_cp target {_fmt((x, y, z))} m: {exc}") from None
+        q = _ik(x, y, z, m, q_hint)   # UnreachableError: where the point is and the reach limits
         msg = joint_limit_violation(q, m)
         if msg:
             if not clamp:
@@ -481,8 +478,9 @@ def _ik(x: float, y: float, z: float, model: DeviceModel, q_hint) -> tuple:
     h = z - l1
     R = math.hypot(r, h)
     if not model.reach_min <= R <= model.reach_max or R == 0.0:
-        raise UnreachableError(f"distance {R:.4f} m from the shoulder is outside the reach "
-                               f"[{model.reach_min:.4f}, {model.reach_max:.4f}] m")
+        raise UnreachableError(f"target {_fmt((x, y, z))} m is {R:.4f} m from the shoulder, outside the "
+                               f"reach [{model.reach_min:.4f}, {model.reach_max:.4f}] m "
+                               f"(pass clamp=True to project onto the reachable set)")
     q1 = math.atan2(y, x) if r > 1e-12 or q_hint is None else q_hint[0]
     c = (l2 * l2 + R * R - l3 * l3) / (2.0 * l2 * R)
     q2 = math.atan2(h, r) + math.acos(min(1.0, max(-1.0, c)))

@@ -1,0 +1,673 @@
+"""The servo clock: run one pipeline ``tick()`` per period and keep timing statistics.
+
+Four clocks (see ``transports/base.py``):
+
+- ``start_thread("host")``: our own clock in a new thread. Absolute deadlines
+  on ``time.perf_counter_ns``; sleep until ``spin_us`` before the deadline,
+  then spin; if a tick ends one period or more past the next deadline, skip
+  ahead to the next future deadline and count the skipped ticks as missed.
+- ``start_thread("device")``: the device owns the clock; the thread calls
+  ``tick()`` back to back and ``tick`` blocks inside the transport read.
+  Periods are measured between ticks, or between ``mark_sample()`` calls when
+  the tick reports when its sample arrived (then compute time excludes the wait).
+- ``run_virtual(n)``: lock-step virtual time in the caller's thread, n ticks
+  back to back, no sleeping; periods are recorded as nominal.
+- ``external()``: a callable for a foreign scheduler (the vendor's servo
+  thread) that times and runs one tick per call.
+
+While a thread or external clock runs, the cyclic garbage collector is
+collected, frozen and disabled, and ``sys.setswitchinterval`` is lowered (so a
+CPU-bound Python thread cannot hold the GIL for 5 ms); both are process-wide
+and restored when the last loop stops. SCHED_FIFO (``rt=True``) and CPU
+pinning (``cpu=N``) are applied to the servo thread when the system permits;
+a refusal is recorded in ``stats()["rt_error"]``, never raised.
+
+Errors: an exception raised by ``tick`` is caught and kept in ``error`` (the
+first one since start) and counted. With ``on_error`` the loop calls
+``on_error(exc)`` and KEEPS TICKING, so a fault-zeroing pipeline keeps writing
+zero torque, unless ``on_error`` returns False (or itself raises), which
+stops the loop. Without ``on_error`` the loop logs the exception and stops:
+nobody is there to make the output safe. Either way the loop never dies
+silently: ``running`` turns False, ``error`` holds the exception.
+
+Nothing allocated in a tick outlives it: the statistics are preallocated
+histograms of plain ints.
+"""
+from __future__ import annotations
+
+import ctypes
+import gc
+import heapq
+import itertools
+import logging
+import math
+import os
+import sys
+import threading
+import time
+from bisect import bisect_left
+from itertools import accumulate
+from typing import Any, Callable, Optional
+
+__all__ = ["TimingStats", "ServoLoop", "CLOCKS", "CONTRACT_KEYS"]
+
+log = logging.getLogger("hapticbridge.servo")
+
+CLOCKS = ("host", "device")
+#: keys every stats dict carries (the public contract of Device.stats())
+CONTRACT_KEYS = ("ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_p999_us",
+                 "period_max_us", "missed", "compute_p50_us", "compute_p99_us")
+_NEVER = 1 << 62
+
+
+def _percentile(hist: list, p: float) -> Optional[float]:
+    """The p-quantile (0..1) of a 1 µs histogram as an integer µs; None if empty."""
+    cum = list(accumulate(hist))
+    n = cum[-1]
+    if n == 0:
+        return None
+    target = max(1, math.ceil(p * n))
+    return float(bisect_left(cum, target))
+
+
+class TimingStats:
+    """Histograms of tick period, |period − nominal| and compute time.
+
+    ``max_us`` bins of 1 µs each (values rounded to the nearest µs) plus an
+    overflow bin; ``period`` the nominal period (s). ``record`` is
+    allocation-free apart from transient ints. Percentiles are read from
+    the histograms (a value in the overflow bin reports the exact maximum).
+    """
+
+    __slots__ = ("max_us", "nominal_ns", "period_hist", "jitter_hist", "compute_hist",
+                 "ticks", "periods", "missed", "overruns", "period_sum_ns", "period_max_ns",
+                 "period_min_ns", "jitter_max_ns", "compute_sum_ns", "compute_max_ns",
+                 "start_ns", "end_ns", "start_time")
+
+    def __init__(self, max_us: int = 20000, period: float = 0.001) -> None:
+        if not isinstance(max_us, int) or max_us < 10:
+            raise ValueError(f"max_us must be an int ≥ 10, got {max_us!r}")
+        if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
+            raise ValueError(f"period must be a finite number of seconds > 0, got {period!r}")
+        self.max_us = max_us
+        self.nominal_ns = int(round(period * 1e9))
+        self.period_hist = [0] * (max_us + 1)
+        self.jitter_hist = [0] * (max_us + 1)
+        self.compute_hist = [0] * (max_us + 1)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything recorded (histograms are zeroed in place)."""
+        for h in (self.period_hist, self.jitter_hist, self.compute_hist):
+            h[:] = itertools.repeat(0, len(h))
+        self.ticks = 0
+        self.periods = 0
+        self.missed = 0
+        self.overruns = 0
+        self.period_sum_ns = 0
+        self.period_max_ns = 0
+        self.period_min_ns = _NEVER
+        self.jitter_max_ns = 0
+        self.compute_sum_ns = 0
+        self.compute_max_ns = 0
+        self.start_ns = -1
+        self.end_ns = -1
+        self.start_time = 0.0
+
+    def record(self, period_ns: int, compute_ns: int) -> None:
+        """One tick: ``period_ns`` since the previous tick's start (negative: none,
+        the first tick) and ``compute_ns`` the tick's own duration (ns, ints)."""
+        top = self.max_us
+        self.ticks += 1
+        if period_ns >= 0:
+            self.periods += 1
+            self.period_sum_ns += period_ns
+            i = (period_ns + 500) // 1000
+            self.period_hist[i if i < top else top] += 1
+            if period_ns > self.period_max_ns:
+                self.period_max_ns = period_ns
+            if period_ns < self.period_min_ns:
+                self.period_min_ns = period_ns
+            j = period_ns - self.nominal_ns
+            if j < 0:
+                j = -j
+            if j > self.jitter_max_ns:
+                self.jitter_max_ns = j
+            i = (j + 500) // 1000
+            self.jitter_hist[i if i < top else top] += 1
+        self.compute_sum_ns += compute_ns
+        if compute_ns > self.compute_max_ns:
+            self.compute_max_ns = compute_ns
+        if compute_ns > self.nominal_ns:
+            self.overruns += 1
+        i = (compute_ns + 500) // 1000
+        self.compute_hist[i if i < top else top] += 1
+
+    def mark_start(self, t_ns: int) -> None:
+        """The clock's start (perf_counter_ns) and wall time, for elapsed/rate."""
+        self.start_ns = t_ns
+        self.end_ns = t_ns
+        self.start_time = time.time()
+
+    def _pct(self, hist: list, p: float, max_ns: int) -> Optional[float]:
+        v = _percentile(hist, p)
+        if v is None:
+            return None
+        top = max_ns / 1000.0
+        return top if v >= self.max_us or v > top else v   # rounding never passes the max
+
+    def as_dict(self) -> dict:
+        """The contract keys plus extras (µs unless named otherwise).
+
+        ticks, rate_hz (1 / mean measured period), period_p50/p99/p999/max_us
+        (measured periods), missed (skipped deadlines), compute_p50/p99_us;
+        extras: period_mean_us, period_min_us, jitter_p50/p99/p999/max_us
+        (|period − nominal|), compute_mean/max_us, overruns (compute longer
+        than a period), period_nominal_us, elapsed_s, start_time (Unix s).
+        """
+        periods = self.periods
+        mean_ns = self.period_sum_ns / periods if periods else None
+        elapsed = (self.end_ns - self.start_ns) * 1e-9 if self.start_ns >= 0 else 0.0
+        if mean_ns:
+            rate = 1e9 / mean_ns
+        else:
+            rate = 0.0
+        pmax = self.period_max_ns / 1000.0 if periods else None
+        return {
+            "ticks": self.ticks,
+            "rate_hz": rate,
+            "period_p50_us": self._pct(self.period_hist, 0.50, self.period_max_ns),
+            "period_p99_us": self._pct(self.period_hist, 0.99, self.period_max_ns),
+            "period_p999_us": self._pct(self.period_hist, 0.999, self.period_max_ns),
+            "period_max_us": pmax,
+            "missed": self.missed,
+            "compute_p50_us": self._pct(self.compute_hist, 0.50, self.compute_max_ns),
+            "compute_p99_us": self._pct(self.compute_hist, 0.99, self.compute_max_ns),
+            "compute_p999_us": self._pct(self.compute_hist, 0.999, self.compute_max_ns),
+            "compute_max_us": self.compute_max_ns / 1000.0 if self.ticks else None,
+            "compute_mean_us": self.compute_sum_ns / self.ticks / 1000.0 if self.ticks else None,
+            "period_mean_us": mean_ns / 1000.0 if mean_ns is not None else None,
+            "period_min_us": self.period_min_ns / 1000.0 if periods else None,
+            "jitter_p50_us": self._pct(self.jitter_hist, 0.50, self.jitter_max_ns),
+            "jitter_p99_us": self._pct(self.jitter_hist, 0.99, self.jitter_max_ns),
+            "jitter_p999_us": self._pct(self.jitter_hist, 0.999, self.jitter_max_ns),
+            "jitter_max_us": self.jitter_max_ns / 1000.0 if periods else None,
+            "overruns": self.overruns,
+            "period_nominal_us": self.nominal_ns / 1000.0,
+            "elapsed_s": elapsed,
+            "start_time": self.start_time,
+        }
+
+
+# -- process-wide settings shared by every running loop ------------------------------------
+
+class _ProcessSettings:
+    """Reference-counted gc freeze and switch interval (process-wide state)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._users = 0
+        self._gc_was_enabled = True
+        self._old_switch = sys.getswitchinterval()
+
+    def enter(self, switch_interval: Optional[float]) -> None:
+        with self._lock:
+            if self._users == 0:
+                self._gc_was_enabled = gc.isenabled()
+                self._old_switch = sys.getswitchinterval()
+                gc.collect()
+                gc.freeze()
+                gc.disable()
+            self._users += 1
+            if switch_interval is not None and switch_interval < sys.getswitchinterval():
+                sys.setswitchinterval(switch_interval)
+
+    def exit(self) -> None:
+        with self._lock:
+            self._users -= 1
+            if self._users == 0:
+                sys.setswitchinterval(self._old_switch)
+                gc.unfreeze()
+                if self._gc_was_enabled:
+                    gc.enable()
+
+    @property
+    def users(self) -> int:
+        return self._users
+
+
+_SETTINGS = _ProcessSettings()
+
+
+def _set_timer_slack(ns: int) -> bool:
+    """Linux: make this thread's sleeps wake within ``ns`` (prctl PR_SET_TIMERSLACK)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
+def _sched_name(policy: int) -> str:
+    for name in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE"):
+        if getattr(os, name, None) == policy:
+            return name
+    return str(policy)
+
+
+class ServoLoop:
+    """Run ``tick()`` (one whole pipeline step) at ``period`` seconds.
+
+    ``rt`` ask for SCHED_FIFO at ``rt_priority`` in the servo thread; ``cpu``
+    pin the servo thread to that CPU; ``spin_us`` how long before a deadline
+    to stop sleeping and spin; ``switch_interval`` the GIL switch interval
+    while running (s; None leaves it); ``on_error(exc)`` fault handler (see
+    the module docstring); ``max_us`` histogram range.
+    """
+
+    def __init__(self, tick: Callable[..., Any], period: float = 0.001, *, rt: bool = False,
+                 cpu: Optional[int] = None, spin_us: float = 200.0,
+                 name: str = "hapticbridge-servo", on_error: Optional[Callable] = None,
+                 rt_priority: int = 50, switch_interval: Optional[float] = 1e-4,
+                 max_us: int = 20000) -> None:
+        if not callable(tick):
+            raise TypeError(f"tick must be callable, got {tick!r}")
+        if not (isinstance(period, (int, float)) and math.isfinite(period) and 1e-5 <= period <= 1.0):
+            raise ValueError(f"period must be between 1e-5 and 1 s, got {period!r}")
+        if not (isinstance(spin_us, (int, float)) and 0 <= spin_us <= period * 1e6):
+            raise ValueError(f"spin_us must be between 0 and the period ({period * 1e6:g} µs), got {spin_us!r}")
+        if cpu is not None and (not isinstance(cpu, int) or cpu < 0):
+            raise ValueError(f"cpu must be a CPU number ≥ 0 or None, got {cpu!r}")
+        if on_error is not None and not callable(on_error):
+            raise TypeError(f"on_error must be callable or None, got {on_error!r}")
+        if switch_interval is not None and not (0 < switch_interval < 1):
+            raise ValueError(f"switch_interval must be in (0, 1) s or None, got {switch_interval!r}")
+        self._tick = tick
+        self.period = float(period)
+        self._period_ns = int(round(period * 1e9))
+        self.rt = bool(rt)
+        self.cpu = cpu
+        self.rt_priority = int(rt_priority)
+        self.spin_us = float(spin_us)
+        self._spin_ns = int(spin_us * 1000)
+        self.name = name
+        self.on_error = on_error
+        self.switch_interval = switch_interval
+        self._stats = TimingStats(max_us=max_us, period=self.period)
+        self._thread: Optional[threading.Thread] = None
+        self._external_active = False
+        self._virtual_active = False
+        self._accepting = False          # wait_ticks may register (guarded by _lock)
+        self._stop_requested = False
+        self._clock: Optional[str] = None
+        self._ticks = 0
+        self._errors = 0
+        self.error: Optional[BaseException] = None
+        self._rt_info: dict = {"sched": _sched_name(os.sched_getscheduler(0))
+                               if hasattr(os, "sched_getscheduler") else "unknown",
+                               "cpu": None, "rt_error": None}
+        self._mark_ns = -1
+        self._last_ns = -1
+        self._lock = threading.Lock()
+        self._waiters: list = []
+        self._wake_at = _NEVER
+        self._started = threading.Event()
+
+    # -- state ---------------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        """True while a thread or external clock is active."""
+        t = self._thread
+        return (t is not None and t.is_alive()) or self._external_active or self._virtual_active
+
+    @property
+    def ticks(self) -> int:
+        """Ticks run since the loop was created (never reset; for wait_ticks)."""
+        return self._ticks
+
+    @property
+    def clock(self) -> Optional[str]:
+        """The clock in use: "host", "device", "virtual", "callback", or None."""
+        return self._clock
+
+    def stats(self) -> dict:
+        """Timing statistics since the last start (see TimingStats.as_dict), plus
+        clock, sched ("SCHED_FIFO"/"SCHED_OTHER"), cpu, rt_error, errors."""
+        d = self._stats.as_dict()
+        d.update(self._rt_info)
+        d["clock"] = self._clock
+        d["errors"] = self._errors
+        d["error"] = repr(self.error) if self.error is not None else None
+        return d
+
+    def reset_stats(self) -> None:
+        """Start the statistics afresh (the tick counter keeps counting)."""
+        self._stats.reset()
+        self._stats.mark_start(time.perf_counter_ns())
+        self._last_ns = -1
+
+    # -- starting and stopping ---------------------------------------------------------------
+    def _begin(self, clock: str) -> None:
+        if self.running:
+            raise RuntimeError(f"servo loop {self.name!r} is already running ({self._clock} clock)")
+        self._clock = clock
+        self._stop_requested = False
+        self.error = None
+        self._errors = 0
+        self._stats.reset()
+        self._last_ns = -1
+        self._mark_ns = -1
+        with self._lock:
+            self._accepting = True
+
+    def start_thread(self, clock: str = "host", timeout: float = 5.0) -> None:
+        """Run the loop in a new thread on the "host" clock (ours) or the
+        "device" clock (tick blocks in the transport read). Returns once the
+        thread has applied its scheduling settings."""
+        if clock not in CLOCKS:
+            raise ValueError(f"unknown clock {clock!r}; start_thread takes one of {', '.join(CLOCKS)} "
+                             f"(use run_virtual() or external() for the others)")
+        self._begin(clock)
+        self._started.clear()
+        target = self._run_host if clock == "host" else self._run_device
+        self._thread = threading.Thread(target=self._thread_main, args=(target,), name=self.name,
+                                        daemon=True)
+        self._thread.start()
+        if not self._started.wait(timeout):
+            raise RuntimeError(f"servo thread {self.name!r} did not start within {timeout} s")
+
+    def stop(self, timeout: float = 1.0) -> bool:
+        """Stop the loop and join its thread; idempotent. True if it has stopped
+        (False if a tick is still blocked after ``timeout`` seconds)."""
+        self._stop_requested = True
+        t = self._thread
+        stopped = True
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout)
+            stopped = not t.is_alive()
+        if self._external_active:
+            self._external_active = False
+            _SETTINGS.exit()
+            self._fire_waiters(final=True)
+        return stopped
+
+    # -- the thread ------------------------------------------------------------------------
+    def _thread_main(self, target: Callable[[], None]) -> None:
+        entered = False
+        try:
+            _SETTINGS.enter(self.switch_interval)
+            entered = True
+            self._apply_scheduling()
+            self._stats.mark_start(time.perf_counter_ns())
+            self._started.set()
+            target()
+        except BaseException as exc:  # the loop machinery itself failed: never silently
+            self._record_error(exc)
+            log.exception("servo loop %r failed", self.name)
+        finally:
+            if entered:
+                _SETTINGS.exit()
+            self._started.set()
+            self._fire_waiters(final=True)
+
+    def _apply_scheduling(self) -> None:
+        info = {"sched": "SCHED_OTHER", "cpu": None, "rt_error": None}
+        problems = []
+        try:
+            info["cpu"] = sorted(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            pass
+        if self.cpu is not None:
+            try:
+                os.sched_setaffinity(0, {self.cpu})
+                info["cpu"] = self.cpu
+            except (AttributeError, OSError, ValueError) as exc:
+                problems.append(f"pinning to CPU {self.cpu} refused: {exc}")
+        if self.rt:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+            except AttributeError:
+                problems.append("SCHED_FIFO is not available on this platform")
+            except (OSError, ValueError) as exc:
+                problems.append(f"SCHED_FIFO refused ({exc}); it needs CAP_SYS_NICE or an rtprio "
+                                f"limit (ulimit -r / limits.conf)")
+        try:
+            info["sched"] = _sched_name(os.sched_getscheduler(0))
+        except (AttributeError, OSError):
+            info["sched"] = "unknown"
+        _set_timer_slack(1000)
+        if problems:
+            info["rt_error"] = "; ".join(problems)
+            log.warning("servo loop %r: %s", self.name, info["rt_error"])
+        self._rt_info = info
+
+    def _run_host(self) -> None:
+        stats = self._stats
+        record = stats.record
+        tick = self._tick
+        pc = time.perf_counter_ns
+        sleep = time.sleep
+        period = self._period_ns
+        spin = self._spin_ns
+        deadline = pc() + period
+        last = -1
+        while not self._stop_requested:
+            remaining = deadline - pc()
+            if remaining > spin:
+                sleep((remaining - spin) * 1e-9)
+            while pc() < deadline:
+                pass
+            t0 = pc()
+            try:
+                tick()
+            except Exception as exc:
+                if not self._handle_error(exc):
+                    break
+            t1 = pc()
+            record(t0 - last if last >= 0 else -1, t1 - t0)
+            stats.end_ns = t1
+            last = t0
+            n = self._ticks + 1
+            self._ticks = n
+            if n >= self._wake_at:
+                self._fire_waiters()
+            deadline += period
+            late = t1 - deadline
+            if late >= period:
+                skipped = late // period + 1
+                stats.missed += skipped
+                deadline += skipped * period
+
+    def _run_device(self) -> None:
+        stats = self._stats
+        tick = self._tick
+        pc = time.perf_counter_ns
+        while not self._stop_requested:
+            t0 = pc()
+            self._mark_ns = -1
+            try:
+                tick()
+            except Exception as exc:
+                if not self._handle_error(exc):
+                    break
+            self._record_external(t0, pc())
+
+    def mark_sample(self) -> None:
+        """Device/callback clocks: call from the tick right after the sample
+        arrived; periods are then measured between samples and compute time
+        runs from the sample to the end of the tick (excluding the wait)."""
+        self._mark_ns = time.perf_counter_ns()
+
+    def _record_external(self, t0: int, t1: int) -> None:
+        """Record a tick of a foreign clock: period between samples, misses from gaps."""
+        mark = self._mark_ns
+        if mark >= 0:
+            t0 = mark
+        last = self._last_ns
+        stats = self._stats
+        if last >= 0:
+            period_ns = t0 - last
+            nominal = self._period_ns
+            if period_ns * 2 > 3 * nominal:      # a gap of ≥ 1.5 periods: frames were missed
+                stats.missed += (period_ns + nominal // 2) // nominal - 1
+        else:
+            period_ns = -1
+        stats.record(period_ns, t1 - t0)
+        stats.end_ns = t1
+        self._last_ns = t0
+        n = self._ticks + 1
+        self._ticks = n
+        if n >= self._wake_at:
+            self._fire_waiters()
+
+    # -- virtual and external clocks ---------------------------------------------------------
+    def run_virtual(self, n_ticks: int) -> int:
+        """Run ``n_ticks`` ticks back to back in the caller's thread (lock-step,
+        virtual time). Periods are recorded as nominal, compute as measured.
+        Returns the number of ticks run (fewer if an error stopped the loop)."""
+        if not isinstance(n_ticks, int) or n_ticks < 0:
+            raise ValueError(f"n_ticks must be an int ≥ 0, got {n_ticks!r}")
+        if self.running:
+            raise RuntimeError(f"servo loop {self.name!r} is already running ({self._clock} clock)")
+        if self._clock != "virtual":
+            self._begin("virtual")
+            self._stats.mark_start(time.perf_counter_ns())
+        self._stop_requested = False
+        with self._lock:
+            self._accepting = True
+        self._virtual_active = True
+        try:
+            return self._virtual_ticks(n_ticks)
+        finally:
+            self._virtual_active = False
+            self._fire_waiters(final=True)
+
+    def _virtual_ticks(self, n_ticks: int) -> int:
+        stats = self._stats
+        record = stats.record
+        tick = self._tick
+        pc = time.perf_counter_ns
+        nominal = self._period_ns
+        first = stats.ticks == 0
+        done = 0
+        for _ in range(n_ticks):
+            t0 = pc()
+            try:
+                tick()
+            except Exception as exc:
+                if not self._handle_error(exc):
+                    break
+            t1 = pc()
+            record(-1 if first else nominal, t1 - t0)
+            first = False
+            stats.end_ns = t1
+            done += 1
+            n = self._ticks + 1
+            self._ticks = n
+            if n >= self._wake_at:
+                self._fire_waiters()
+            if self._stop_requested:
+                break
+        return done
+
+    def external(self) -> Callable[..., bool]:
+        """Start a callback clock: returns ``callback(*args) -> bool`` to be called
+        once per frame from the foreign (vendor) thread. Each call runs
+        ``tick(*args)``, times it and returns True; after ``stop()`` (or an
+        error that stops the loop) it runs nothing and returns False, which the
+        transport maps to the vendor's "done"."""
+        self._begin("callback")
+        _SETTINGS.enter(self.switch_interval)
+        self._external_active = True
+        self._stats.mark_start(time.perf_counter_ns())
+        tick = self._tick
+        pc = time.perf_counter_ns
+        record = self._record_external
+
+        def servo_callback(*args) -> bool:
+            if self._stop_requested or not self._external_active:
+                return False
+            self._mark_ns = -1
+            t0 = pc()
+            try:
+                tick(*args)
+            except Exception as exc:
+                if not self._handle_error(exc):
+                    self.stop()
+                    return False
+            record(t0, pc())
+            return True
+
+        return servo_callback
+
+    # -- errors ------------------------------------------------------------------------------
+    def _record_error(self, exc: BaseException) -> None:
+        self._errors += 1
+        if self.error is None:
+            self.error = exc
+
+    def _handle_error(self, exc: Exception) -> bool:
+        """True to keep ticking."""
+        self._record_error(exc)
+        handler = self.on_error
+        if handler is None:
+            log.error("servo loop %r: tick raised %r; stopping (no on_error handler)", self.name, exc,
+                      exc_info=exc)
+            self._stop_requested = True
+            return False
+        try:
+            keep = handler(exc)
+        except Exception as exc2:
+            self._record_error(exc2)
+            log.exception("servo loop %r: on_error raised while handling %r; stopping", self.name, exc)
+            self._stop_requested = True
+            return False
+        if keep is False:
+            self._stop_requested = True
+            return False
+        return True
+
+    # -- waiting -----------------------------------------------------------------------------
+    def wait_ticks(self, n: int, timeout: Optional[float] = None) -> bool:
+        """Block until the tick counter (``ticks``) reaches ``n``. True when it
+        has; False on timeout or if the loop stopped first."""
+        if self._ticks >= n:
+            return True
+        ev = threading.Event()
+        entry = [n, id(ev), ev]
+        with self._lock:
+            if self._ticks >= n:
+                return True
+            if not self._accepting:
+                return False
+            heapq.heappush(self._waiters, entry)
+            self._wake_at = self._waiters[0][0]
+        ev.wait(timeout)
+        with self._lock:
+            if entry in self._waiters:
+                self._waiters.remove(entry)
+                heapq.heapify(self._waiters)
+                self._wake_at = self._waiters[0][0] if self._waiters else _NEVER
+        return self._ticks >= n
+
+    def _fire_waiters(self, final: bool = False) -> None:
+        with self._lock:
+            if final:
+                self._accepting = False
+            w = self._waiters
+            n = self._ticks
+            while w and (final or w[0][0] <= n):
+                heapq.heappop(w)[2].set()
+            self._wake_at = w[0][0] if w else _NEVER
+
+    def __enter__(self) -> "ServoLoop":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def __repr__(self) -> str:
+        return (f"<ServoLoop {self.name!r} period={self.period * 1e3:g} ms clock={self._clock} "
+                f"running={self.running} ticks={self._ticks}>")

@@ -1,0 +1,429 @@
+"""The servo loop and its timing statistics.
+
+Real-time tests are short and tolerant of a loaded machine: they assert that
+the loop ran and that its statistics are consistent, never how fast it was.
+SCHED_FIFO is never requested here.
+"""
+from __future__ import annotations
+
+import gc
+import queue
+import sys
+import threading
+import time
+import tracemalloc
+
+import pytest
+
+from hapticbridge.servo import CONTRACT_KEYS, ServoLoop, TimingStats
+
+PERIOD = 0.001
+
+
+class Counter:
+    """A tick that counts its calls and records what it saw."""
+
+    def __init__(self, fail_at=None, sleep_at=None, sleep_s=0.0):
+        self.n = 0
+        self.fail_at = fail_at
+        self.sleep_at = sleep_at
+        self.sleep_s = sleep_s
+        self.gc_enabled_seen = None
+        self.args = None
+
+    def __call__(self, *args):
+        self.n += 1
+        if self.n == 1:
+            self.gc_enabled_seen = gc.isenabled()
+        if args:
+            self.args = args
+        if self.sleep_at is not None and self.n == self.sleep_at:
+            time.sleep(self.sleep_s)
+        if self.fail_at is not None and self.n >= self.fail_at:
+            raise RuntimeError(f"tick {self.n} failed")
+
+
+def wait_until(pred, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return pred()
+
+
+def assert_ordered(d, prefix):
+    p50, p99, p999, mx = (d[f"{prefix}_p50_us"], d[f"{prefix}_p99_us"], d[f"{prefix}_p999_us"],
+                          d[f"{prefix}_max_us"])
+    assert p50 <= p99 <= p999 <= mx
+
+
+# -- TimingStats ---------------------------------------------------------------------------
+
+def test_stats_percentiles_from_known_periods():
+    st = TimingStats(max_us=5000, period=0.001)
+    st.record(-1, 2_000)                       # the first tick: no period
+    for _ in range(990):
+        st.record(1_000_000, 2_000)             # exactly nominal
+    for _ in range(9):
+        st.record(1_100_000, 3_000)             # 100 µs late
+    st.record(4_000_000, 1_500_000)             # one long one, compute beyond the period
+    d = st.as_dict()
+    assert set(CONTRACT_KEYS) <= set(d)
+    assert d["ticks"] == 1001
+    assert d["period_p50_us"] == 1000.0
+    assert d["period_p99_us"] == 1000.0         # 990/1000 periods at nominal
+    assert d["period_p999_us"] == 1100.0
+    assert d["period_max_us"] == 4000.0
+    assert d["jitter_p50_us"] == 0.0 and d["jitter_p999_us"] == 100.0 and d["jitter_max_us"] == 3000.0
+    assert d["compute_p50_us"] == 2.0 and d["compute_max_us"] == 1500.0
+    assert d["overruns"] == 1
+    mean = (990 * 1000 + 9 * 1100 + 4000) / 1000
+    assert d["period_mean_us"] == pytest.approx(mean)
+    assert d["rate_hz"] == pytest.approx(1e6 / mean)
+
+
+def test_stats_overflow_bin_reports_the_exact_maximum():
+    st = TimingStats(max_us=100, period=0.00005)
+    for _ in range(10):
+        st.record(250_321, 10)
+    d = st.as_dict()
+    assert d["period_p50_us"] == d["period_max_us"] == pytest.approx(250.321)
+
+
+def test_stats_reset_and_empty():
+    st = TimingStats()
+    st.record(1_000_000, 1_000)
+    st.missed += 3
+    st.reset()
+    d = st.as_dict()
+    assert d["ticks"] == 0 and d["missed"] == 0 and d["period_p50_us"] is None
+    assert d["rate_hz"] == 0.0
+    assert sum(st.period_hist) == sum(st.compute_hist) == 0
+
+
+def test_stats_record_allocates_nothing_that_survives():
+    st = TimingStats()
+    st.record(1_000_000, 1_000)
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for k in range(20_000):
+            st.record(999_000 + k % 3000, 1_000 + k % 700)
+        after = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    assert after - before < 4096
+
+
+@pytest.mark.parametrize("kwargs", [{"max_us": 5}, {"max_us": 1.5}, {"period": 0.0},
+                                    {"period": float("nan")}])
+def test_stats_bad_arguments(kwargs):
+    with pytest.raises(ValueError):
+        TimingStats(**kwargs)
+
+
+# -- host clock (real time) ------------------------------------------------------------------
+
+@pytest.mark.realtime
+def test_host_loop_runs_one_second_with_consistent_stats():
+    tick = Counter()
+    loop = ServoLoop(tick, PERIOD)
+    old_switch = sys.getswitchinterval()
+    gc_was = gc.isenabled()
+    loop.start_thread("host")
+    assert loop.running and loop.clock == "host"
+    time.sleep(1.0)
+    assert loop.stop()
+    assert not loop.running
+    d = loop.stats()
+    print("\nhost loop 1 s:", {k: d[k] for k in CONTRACT_KEYS})
+    assert set(CONTRACT_KEYS) <= set(d)
+    assert d["ticks"] == tick.n == loop.ticks > 100        # it ran
+    assert d["errors"] == 0 and loop.error is None
+    assert_ordered(d, "period")
+    assert_ordered(d, "jitter")
+    assert d["period_min_us"] <= d["period_p50_us"]
+    assert d["compute_p50_us"] <= d["compute_p99_us"] <= d["compute_max_us"]
+    # the periods tile the run: their sum is the time from the first to the last tick
+    assert d["period_mean_us"] * (d["ticks"] - 1) == pytest.approx(
+        d["elapsed_s"] * 1e6, rel=0.05, abs=d["period_max_us"] + 2000)
+    assert d["rate_hz"] == pytest.approx(1e6 / d["period_mean_us"])
+    # every deadline on the grid either ran or was counted missed
+    deadlines = d["period_mean_us"] * (d["ticks"] - 1) / 1000.0
+    assert abs(d["ticks"] - 1 + d["missed"] - deadlines) <= 2 + d["period_max_us"] / 1000.0
+    # the gc was frozen and off during the loop, and everything is restored
+    assert tick.gc_enabled_seen is False
+    assert gc.isenabled() == gc_was and sys.getswitchinterval() == old_switch
+    assert d["sched"] == "SCHED_OTHER" and d["rt_error"] is None
+
+
+@pytest.mark.realtime
+def test_late_tick_skips_ahead_and_counts_misses():
+    tick = Counter(sleep_at=20, sleep_s=0.0045)
+    loop = ServoLoop(tick, PERIOD)
+    loop.start_thread("host")
+    assert loop.wait_ticks(60, timeout=5.0)
+    loop.stop()
+    d = loop.stats()
+    assert d["missed"] >= 3                   # ≥ 3.5 periods lost after the 4.5 ms tick
+    assert d["overruns"] >= 1
+    assert d["compute_max_us"] >= 4500
+    assert d["period_max_us"] >= 4500
+
+
+def test_stop_is_idempotent_and_restart_works():
+    tick = Counter()
+    loop = ServoLoop(tick, PERIOD)
+    loop.start_thread()
+    with pytest.raises(RuntimeError, match="already running"):
+        loop.start_thread()
+    assert loop.wait_ticks(10, timeout=5.0)
+    assert loop.stop() and loop.stop()
+    first = loop.ticks
+    loop.start_thread()
+    assert loop.wait_ticks(first + 10, timeout=5.0)
+    loop.stop()
+    assert loop.ticks >= first + 10
+    assert loop.stats()["ticks"] <= loop.ticks - first   # stats restart with each start
+
+
+def test_gc_and_switch_interval_restored_only_after_the_last_loop():
+    old_switch = sys.getswitchinterval()
+    a, b = ServoLoop(Counter(), PERIOD, name="a"), ServoLoop(Counter(), PERIOD, name="b")
+    a.start_thread()
+    b.start_thread()
+    assert not gc.isenabled() and sys.getswitchinterval() < old_switch
+    a.stop()
+    assert not gc.isenabled()                 # b still runs
+    b.stop()
+    assert gc.isenabled() and sys.getswitchinterval() == old_switch
+
+
+def test_refused_cpu_pinning_is_reported_not_raised():
+    tick = Counter()
+    loop = ServoLoop(tick, PERIOD, cpu=4095)
+    loop.start_thread()
+    assert loop.wait_ticks(5, timeout=5.0)
+    loop.stop()
+    d = loop.stats()
+    assert "CPU 4095" in d["rt_error"]
+    assert tick.n >= 5
+
+
+def test_tick_error_without_handler_stops_the_loop_loudly(caplog):
+    loop = ServoLoop(Counter(fail_at=5), PERIOD)
+    loop.start_thread()
+    assert wait_until(lambda: not loop.running)
+    assert isinstance(loop.error, RuntimeError) and "tick 5" in str(loop.error)
+    d = loop.stats()
+    assert d["errors"] == 1 and "tick 5" in d["error"]
+    assert any("stopping" in r.getMessage() for r in caplog.records)
+    assert loop.wait_ticks(100, timeout=0.1) is False
+
+
+def test_tick_error_with_handler_keeps_ticking():
+    seen = []
+    tick = Counter(fail_at=5)
+    loop = ServoLoop(tick, PERIOD, on_error=seen.append)   # returns None: keep going
+    loop.start_thread()
+    assert loop.wait_ticks(30, timeout=5.0)
+    assert loop.running
+    loop.stop()
+    assert len(seen) >= 25 and loop.stats()["errors"] == len(seen)
+    assert "tick 5" in str(loop.error)        # the first error is kept
+
+
+def test_handler_returning_false_or_raising_stops():
+    loop = ServoLoop(Counter(fail_at=3), PERIOD, on_error=lambda exc: False)
+    loop.start_thread()
+    assert wait_until(lambda: not loop.running)
+    assert loop.ticks == 2
+
+    def bad_handler(exc):
+        raise ValueError("handler broke")
+
+    loop2 = ServoLoop(Counter(fail_at=3), PERIOD, on_error=bad_handler)
+    loop2.start_thread()
+    assert wait_until(lambda: not loop2.running)
+    assert loop2.stats()["errors"] == 2
+
+
+def test_wait_ticks():
+    loop = ServoLoop(Counter(), PERIOD)
+    assert loop.wait_ticks(1, timeout=0.01) is False          # not started
+    loop.start_thread()
+    results = []
+    waiters = [threading.Thread(target=lambda n=n: results.append(loop.wait_ticks(n, 5.0)))
+               for n in (5, 20, 40)]
+    for w in waiters:
+        w.start()
+    for w in waiters:
+        w.join()
+    assert results == [True, True, True] and loop.ticks >= 40
+    assert loop.wait_ticks(3) is True                         # already past
+    late = []
+    w = threading.Thread(target=lambda: late.append(loop.wait_ticks(10 ** 9, 5.0)))
+    w.start()
+    time.sleep(0.02)
+    loop.stop()
+    w.join(2.0)
+    assert late == [False]                                    # woken by stop, not by the timeout
+
+
+def test_stop_from_inside_the_tick():
+    holder = {}
+
+    def tick():
+        if loop.ticks >= 9:
+            holder["stopped"] = loop.stop()
+
+    loop = ServoLoop(tick, PERIOD)
+    loop.start_thread()
+    assert wait_until(lambda: not loop.running)
+    assert loop.ticks == 10 and holder["stopped"] is True
+
+
+def test_tick_allocates_nothing_that_outlives_it():
+    loop = ServoLoop(Counter(), PERIOD)
+    loop.start_thread()
+    assert loop.wait_ticks(20, timeout=5.0)
+    tracemalloc.start()
+    try:
+        n0 = loop.ticks
+        before = tracemalloc.get_traced_memory()[0]
+        assert loop.wait_ticks(n0 + 200, timeout=5.0)
+        after = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+        loop.stop()
+    # the waiter's own Event and bookkeeping are the only survivors
+    assert after - before < 8192
+
+
+# -- device clock -------------------------------------------------------------------------------
+
+def test_device_clock_ticks_on_each_sample():
+    samples: queue.Queue = queue.Queue()
+    got = []
+
+    def tick():
+        try:
+            item = samples.get(timeout=0.05)
+        except queue.Empty:
+            return
+        loop.mark_sample()
+        got.append(item)
+
+    loop = ServoLoop(tick, PERIOD)
+    loop.start_thread("device")
+
+    def device():
+        for k in range(60):
+            samples.put(k)
+            time.sleep(0.003)           # a slow stream: every gap is ≥ 1.5 periods
+
+    dev = threading.Thread(target=device)
+    dev.start()
+    dev.join()
+    assert wait_until(lambda: len(got) == 60)
+    loop.stop()
+    d = loop.stats()
+    assert got == list(range(60))
+    assert d["clock"] == "device"
+    assert d["period_p50_us"] >= 3000          # periods between samples, not between reads
+    assert d["compute_p50_us"] < 1000          # the wait is not compute time
+    assert d["missed"] >= 59 * 2               # 3 ms gaps at a 1 ms period: ≥ 2 frames each
+
+
+# -- virtual clock -------------------------------------------------------------------------------
+
+def test_run_virtual_is_lock_step_in_the_callers_thread():
+    where = []
+    loop = ServoLoop(lambda: where.append(threading.get_ident()), PERIOD)
+    assert loop.run_virtual(500) == 500
+    assert set(where) == {threading.get_ident()}
+    d = loop.stats()
+    assert d["ticks"] == 500 and d["clock"] == "virtual" and d["missed"] == 0
+    assert d["period_p50_us"] == d["period_max_us"] == 1000.0 and d["rate_hz"] == pytest.approx(1000.0)
+    assert d["compute_p50_us"] is not None
+    assert loop.run_virtual(250) == 250 and loop.stats()["ticks"] == 750   # continues
+    assert not loop.running
+
+
+def test_run_virtual_stops_on_error_without_handler():
+    tick = Counter(fail_at=7)
+    loop = ServoLoop(tick, PERIOD)
+    assert loop.run_virtual(100) == 6
+    assert "tick 7" in str(loop.error)
+
+
+def test_run_virtual_allocates_nothing_that_survives():
+    loop = ServoLoop(Counter(), PERIOD)
+    loop.run_virtual(100)
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        loop.run_virtual(20_000)
+        after = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    assert after - before < 4096
+
+
+# -- external (callback) clock ---------------------------------------------------------------------
+
+def test_external_callback_from_a_foreign_thread():
+    tick = Counter()
+    loop = ServoLoop(tick, PERIOD)
+    callback = loop.external()
+    assert loop.running and loop.clock == "callback"
+    returned = []
+
+    def vendor_scheduler():
+        for k in range(100):
+            returned.append(callback("sample", "cmd"))
+        time.sleep(0.0055)               # the vendor stalls: ≥ 4 frames lost
+        returned.append(callback("sample", "cmd"))
+
+    th = threading.Thread(target=vendor_scheduler)
+    th.start()
+    th.join()
+    assert not gc.isenabled()            # frozen while the callback clock is active
+    loop.stop()
+    assert gc.isenabled()
+    assert callback("sample", "cmd") is False      # after stop: nothing runs
+    d = loop.stats()
+    assert returned == [True] * 101 and tick.n == 101 == d["ticks"]
+    assert tick.args == ("sample", "cmd")
+    assert d["missed"] >= 4
+    assert d["period_max_us"] >= 5500
+
+
+def test_external_error_handler_false_ends_the_callbacks():
+    loop = ServoLoop(Counter(fail_at=3), PERIOD, on_error=lambda exc: False)
+    cb = loop.external()
+    assert [cb(), cb(), cb(), cb()] == [True, True, False, False]
+    assert not loop.running and gc.isenabled()
+
+
+# -- configuration errors ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kwargs, exc", [
+    ({"period": 0.0}, ValueError), ({"period": float("inf")}, ValueError),
+    ({"spin_us": 5000}, ValueError), ({"cpu": -1}, ValueError),
+    ({"on_error": 3}, TypeError), ({"switch_interval": 0.0}, ValueError),
+])
+def test_bad_configuration(kwargs, exc):
+    with pytest.raises(exc):
+        ServoLoop(Counter(), **kwargs)
+
+
+def test_bad_tick_and_clock():
+    with pytest.raises(TypeError):
+        ServoLoop(42)
+    loop = ServoLoop(Counter())
+    with pytest.raises(ValueError, match="clock"):
+        loop.start_thread("vendor")
+    with pytest.raises(ValueError):
+        loop.run_virtual(-1)

@@ -1,0 +1,24 @@
+"""Recording stylus trajectories: lossless MCAP at the servo rate.
+
+    import hapticbridge as hb
+    from hapticbridge import record
+    with hb.open("mock://") as dev, dev.record("session.mcap"):
+        dev.run(10.0)
+    rec = record.load("session.mcap")          # arrays, one row per tick
+    record.to_csv(rec, "session.csv")           # or to_npz; columns in EXPORT_COLUMNS
+
+Topics in the file: ``/omni/state`` (hapticbridge.OmniState, protobuf, every
+tick, every field), ``/omni/pose`` (foxglove.PoseInFrame), ``/tf``
+(foxglove.FrameTransform base → stylus), ``/omni/joints``
+(foxglove.JointStates); metadata: device, model, calibration, layout,
+servo_timing, recording. SI units, base frame.
+"""
+from __future__ import annotations
+
+from .recording.layout import FIELDS
+from .recording.reader import Recording, RecordingError, load
+from .recording.recorder import Recorder, device_metadata
+from .recording.writer import McapSink, TOPIC_JOINTS, TOPIC_POSE, TOPIC_STATE, TOPIC_TF
+
+__all__ = ["Recorder", "Recording", "RecordingError", "load", "FIELDS", "McapSink",
+           "device_metadata", "TOPIC_STATE", "TOPIC_POSE", "TOPIC_TF", "TOPIC_JOINTS"]

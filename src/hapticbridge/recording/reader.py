@@ -1,0 +1,156 @@
+"""Read a hapticbridge MCAP recording into numpy arrays.
+
+``load(path)`` walks the file record by record with the mcap library's
+stream reader, so a file whose writer was killed (no summary, a torn last
+chunk) still loads: everything up to the last complete chunk is returned
+and ``Recording.truncated`` is True.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from typing import Union
+
+import numpy as np
+
+from ..errors import HapticBridgeError
+from .layout import FIELDS, PROTO_SIZE, STATE_SCHEMA_NAME, decode_states
+from .writer import TOPIC_STATE
+
+__all__ = ["Recording", "load", "RecordingError"]
+
+
+class RecordingError(HapticBridgeError):
+    """A recording could not be written or read (disk full, corrupt file…)."""
+
+
+@dataclass
+class Recording:
+    """One recording as arrays, one row per servo tick (SI units, base frame).
+
+    Columns (see ``FIELDS`` / ``units``): t (s), tick, seq, raw, raw_gimbal
+    (transport units), q (rad), qd (rad/s), position (m), velocity (m/s),
+    gimbal (rad), orientation (x, y, z, w), buttons, force (N), torque (N·m),
+    fault_code, mode_code, status; log_time (ns since the Unix epoch).
+    ``metadata``: name → dict (device, model, calibration, servo_timing,
+    recording). ``truncated``: the file ended early (killed writer).
+    """
+
+    path: str
+    t: np.ndarray
+    tick: np.ndarray
+    seq: np.ndarray
+    raw: np.ndarray
+    raw_gimbal: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    gimbal: np.ndarray
+    orientation: np.ndarray
+    buttons: np.ndarray
+    force: np.ndarray
+    torque: np.ndarray
+    fault_code: np.ndarray
+    mode_code: np.ndarray
+    status: np.ndarray
+    log_time: np.ndarray
+    sequence: np.ndarray
+    metadata: dict = field(default_factory=dict)
+    truncated: bool = False
+    units: dict = field(default_factory=lambda: {f.name: f.unit for f in FIELDS})
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @property
+    def periods(self) -> np.ndarray:
+        """Device-time differences between consecutive ticks (s)."""
+        return np.diff(self.t)
+
+    @property
+    def gaps(self) -> int:
+        """Ticks missing from the file (0 for a complete recording)."""
+        if len(self.tick) < 2:
+            return 0
+        return int(self.tick[-1] - self.tick[0] + 1 - len(self.tick))
+
+    def columns(self) -> dict:
+        """Field name → array, in layout order."""
+        return {f.name: getattr(self, f.name) for f in FIELDS}
+
+
+def _meta_value(v: str):
+    try:
+        return json.loads(v)
+    except (TypeError, ValueError):
+        return v
+
+
+def load(path: Union[str, os.PathLike]) -> Recording:
+    """Load a recording (``/omni/state`` of a hapticbridge MCAP file) into arrays.
+
+    Robust to a truncated tail: returns every complete chunk before it and
+    sets ``truncated``. Raises RecordingError if the file is not MCAP or
+    holds no ``/omni/state`` channel.
+    """
+    from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    path = os.fspath(path)
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise RecordingError(f"cannot open recording {path}: {exc.strerror or exc}") from exc
+    schemas, chunks, log_times, seqs = {}, [], [], []
+    state_cid = None
+    metadata: dict = {}
+    truncated = True
+    with f:
+        reader = StreamReader(f, validate_crcs=True, record_size_limit=1 << 30)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Message):
+                    if rec.channel_id == state_cid:
+                        chunks.append(rec.data)
+                        log_times.append(rec.log_time)
+                        seqs.append(rec.sequence)
+                elif isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    if rec.topic == TOPIC_STATE:
+                        sch = schemas.get(rec.schema_id)
+                        if sch is None or sch.name != STATE_SCHEMA_NAME:
+                            raise RecordingError(f"{path}: {TOPIC_STATE} has schema "
+                                                 f"{getattr(sch, 'name', None)!r}, expected {STATE_SCHEMA_NAME}")
+                        state_cid = rec.id
+                elif isinstance(rec, Metadata):
+                    metadata[rec.name] = {k: _meta_value(v) for k, v in rec.metadata.items()}
+                elif isinstance(rec, (DataEnd, Footer)):
+                    truncated = False
+                    break
+                elif isinstance(rec, Chunk):
+                    pass
+        except RecordingError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a torn tail: keep what was complete
+            if not schemas and state_cid is None and not metadata:
+                raise RecordingError(f"{path} is not a readable MCAP file: {type(exc).__name__}: {exc}") from exc
+    if state_cid is None and not (truncated and "layout" in metadata):
+        raise RecordingError(f"{path} holds no {TOPIC_STATE} channel: not a hapticbridge recording")
+    bad = [i for i, c in enumerate(chunks) if len(c) != PROTO_SIZE]
+    if bad:
+        raise RecordingError(f"{path}: {len(bad)} {TOPIC_STATE} message(s) of unexpected size "
+                             f"(first at message {bad[0]}: {len(chunks[bad[0]])} bytes, expected {PROTO_SIZE})")
+    try:
+        arr = decode_states(b"".join(chunks), len(chunks))
+    except ValueError as exc:
+        raise RecordingError(f"{path}: {exc}") from exc
+    cols = {fd.name: np.array(arr[fd.name]) for fd in FIELDS}
+    for fd in FIELDS:
+        if fd.kind != "f8":
+            cols[fd.name] = cols[fd.name].astype(np.int64)
+    return Recording(path=path, log_time=np.array(log_times, dtype=np.int64),
+                     sequence=np.array(seqs, dtype=np.int64), metadata=metadata,
+                     truncated=truncated, **cols)

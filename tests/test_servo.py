@@ -400,6 +400,17 @@ def test_external_callback_from_a_foreign_thread():
     assert d["period_max_us"] >= 5500
 
 
+def test_external_wraps_a_given_function():
+    loop = ServoLoop(Counter(), PERIOD)
+    seen = []
+    cb = loop.external(lambda sample, cmd: seen.append((sample, cmd)))
+    assert cb(1, 2) and cb(3, 4)
+    loop.stop()
+    assert seen == [(1, 2), (3, 4)] and loop.stats()["ticks"] == 2
+    with pytest.raises(TypeError):
+        ServoLoop(Counter()).external(5)
+
+
 def test_external_error_handler_false_ends_the_callbacks():
     loop = ServoLoop(Counter(fail_at=3), PERIOD, on_error=lambda exc: False)
     cb = loop.external()

@@ -572,17 +572,20 @@ class ServoLoop:
                 break
         return done
 
-    def external(self) -> Callable[..., bool]:
+    def external(self, fn: Optional[Callable[..., Any]] = None) -> Callable[..., bool]:
         """Start a callback clock: returns ``callback(*args) -> bool`` to be called
         once per frame from the foreign (vendor) thread. Each call runs
-        ``tick(*args)``, times it and returns True; after ``stop()`` (or an
-        error that stops the loop) it runs nothing and returns False, which the
-        transport maps to the vendor's "done"."""
+        ``fn(*args)`` (default: the loop's ``tick``), e.g. ``fn(sample, cmd)``
+        for ``Transport.start_clock``, times it and returns True; after
+        ``stop()`` (or an error that stops the loop) it runs nothing and
+        returns False, which the transport maps to the vendor's "done"."""
+        if fn is not None and not callable(fn):
+            raise TypeError(f"external(fn): fn must be callable, got {fn!r}")
         self._begin("callback")
         _SETTINGS.enter(self.switch_interval)
         self._external_active = True
         self._stats.mark_start(time.perf_counter_ns())
-        tick = self._tick
+        tick = self._tick if fn is None else fn
         pc = time.perf_counter_ns
         record = self._record_external
 

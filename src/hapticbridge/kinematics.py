@@ -1,40 +1,525 @@
-"""Kinematics of the OMNI arm: FK, Jacobian (and more to come), SI units, base frame.
+"""Kinematics of the OMNI arm: FK, transform, Jacobian, IK, limits; SI units, base frame.
 
-Scalar fast paths (plain floats, for the servo tick) take three joint angles
-and return tuples; the public array functions are built on the same formulas.
-θ3 is the ABSOLUTE elbow angle (from the horizontal); see the README.
+Conventions (README "Units and frames"): base frame z up, x forward from the
+waist axis; angles in radians; θ1 waist, θ2 shoulder, θ3 the ABSOLUTE elbow
+angle measured from the horizontal (the parallelogram keeps it so); lengths
+in metres. At q = (0, 0, 0) the tip is at (l2, 0, l1 − l3).
+
+Two layers:
+
+- Scalar fast paths for the servo tick (``fk_fast``, ``jacobian_fast``,
+  ``fk_jacobian_fast``, ``ik_fast``, ``jacobian_transpose_times``): plain
+  floats in, tuples out, nothing allocated beyond the result, no input
+  validation except where it is free (``ik_fast`` rejects NaN through its
+  reach test).
+- Public array functions (``fk``, ``fk_transform``, ``jacobian``, ``ik``,
+  ``det_jacobian``, ``manipulability``, ``singularity_distance``,
+  ``within_limits``, ``clamp_joints``, ``tip_velocity``): accept a list,
+  tuple or array of shape (3,) — answered through the scalar formulas — or
+  (N, 3), answered with vectorised numpy (no Python loop over samples).
+  Non-finite input raises ``ValueError`` naming NaN or inf; unreachable
+  targets raise ``hapticbridge.UnreachableError`` (a ``ValueError``).
+
+Vendor (OpenHaptics) frame and unit conversions live in ``frames`` and are
+re-exported here.
 """
 from __future__ import annotations
 
-from math import cos, sin
+from math import acos, atan2, cos, hypot, isfinite, pi, sin, sqrt
+from typing import Optional, Sequence, Union
 
-from .model import OMNI, DeviceModel
+import numpy as np
 
-__all__ = ["OMNI", "fk_fast", "jacobian_fast", "fk_jacobian_fast"]
+from .errors import UnreachableError
+from .frames import (VENDOR_TO_BASE_ROTATION, base_to_vendor_position_mm,
+                     base_to_vendor_position_mm_fast, model_joints_to_vendor,
+                     model_torque_to_vendor_mNm, vendor_joints_to_model,
+                     vendor_position_mm_to_base, vendor_position_mm_to_base_fast,
+                     vendor_torque_mNm_to_model, vendor_transform_to_base)
+from .model import OMNI, TOUCH, DeviceModel
 
+__all__ = [
+    "OMNI", "TOUCH", "DeviceModel",
+    # scalar fast paths
+    "fk_fast", "jacobian_fast", "fk_jacobian_fast", "ik_fast", "jacobian_transpose_times",
+    # array API
+    "fk", "fk_transform", "jacobian", "det_jacobian", "manipulability", "ik",
+    "singularity_distance", "within_limits", "clamp_joints", "tip_velocity",
+    "BRANCHES", "REACH_TOLERANCE", "AXIS_EPSILON",
+    # vendor frame (from .frames)
+    "VENDOR_TO_BASE_ROTATION", "vendor_joints_to_model", "model_joints_to_vendor",
+    "model_torque_to_vendor_mNm", "vendor_torque_mNm_to_model",
+    "vendor_position_mm_to_base", "base_to_vendor_position_mm",
+    "vendor_position_mm_to_base_fast", "base_to_vendor_position_mm_fast",
+    "vendor_transform_to_base",
+]
+
+ArrayLike = Union[Sequence[float], Sequence[Sequence[float]], np.ndarray]
+
+#: IK branches: elbow_up is the device's own posture (cos(θ3 − θ2) > 0)
+BRANCHES = ("elbow_up", "elbow_down")
+#: a target this close (m) outside the reachable shell counts as on its boundary
+REACH_TOLERANCE = 1e-12
+#: a target this close (m) to the waist axis has no defined θ1 (q_hint or 0 is used)
+AXIS_EPSILON = 1e-12
+
+
+# --------------------------------------------------------------------------
+# scalar fast paths (servo tick): plain floats, no validation
+# --------------------------------------------------------------------------
 
 def fk_fast(q1: float, q2: float, q3: float, model: DeviceModel = OMNI) -> tuple[float, float, float]:
     """Tip (gimbal centre) position (m, base frame) from joint angles (rad); plain floats."""
-    r = model.l2 * cos(q2) + model.l3 * sin(q3)
-    return (cos(q1) * r, sin(q1) * r, model.l1 + model.l2 * sin(q2) - model.l3 * cos(q3))
+    l3 = model.l3
+    r = model.l2 * cos(q2) + l3 * sin(q3)
+    return (cos(q1) * r, sin(q1) * r, model.l1 + model.l2 * sin(q2) - l3 * cos(q3))
 
 
 def jacobian_fast(q1: float, q2: float, q3: float, model: DeviceModel = OMNI) -> tuple:
     """∂(x, y, z)/∂(θ1, θ2, θ3) as a row-major 9-tuple (m/rad); plain floats."""
-    l2, l3 = model.l2, model.l3
-    s1, c1, s2, c2, s3, c3 = sin(q1), cos(q1), sin(q2), cos(q2), sin(q3), cos(q3)
-    r = l2 * c2 + l3 * s3
-    return (-r * s1, -l2 * c1 * s2, l3 * c1 * c3,
-            r * c1, -l2 * s1 * s2, l3 * s1 * c3,
-            0.0, l2 * c2, l3 * s3)
+    l2 = model.l2
+    l3 = model.l3
+    s1 = sin(q1)
+    c1 = cos(q1)
+    l2s2 = l2 * sin(q2)
+    l2c2 = l2 * cos(q2)
+    l3s3 = l3 * sin(q3)
+    l3c3 = l3 * cos(q3)
+    r = l2c2 + l3s3
+    return (-r * s1, -c1 * l2s2, c1 * l3c3,
+            r * c1, -s1 * l2s2, s1 * l3c3,
+            0.0, l2c2, l3s3)
 
 
 def fk_jacobian_fast(q1: float, q2: float, q3: float, model: DeviceModel = OMNI) -> tuple:
-    """(x, y, z, J00, J01, …, J22): position and row-major Jacobian in one pass."""
+    """(x, y, z, J00, J01, …, J22): position (m) and row-major Jacobian (m/rad) in one pass."""
+    l2 = model.l2
+    l3 = model.l3
+    s1 = sin(q1)
+    c1 = cos(q1)
+    l2s2 = l2 * sin(q2)
+    l2c2 = l2 * cos(q2)
+    l3s3 = l3 * sin(q3)
+    l3c3 = l3 * cos(q3)
+    r = l2c2 + l3s3
+    return (c1 * r, s1 * r, model.l1 + l2s2 - l3c3,
+            -r * s1, -c1 * l2s2, c1 * l3c3,
+            r * c1, -s1 * l2s2, s1 * l3c3,
+            0.0, l2c2, l3s3)
+
+
+def jacobian_transpose_times(J9: Sequence[float], fx: float, fy: float, fz: float) -> tuple[float, float, float]:
+    """Joint torques τ = Jᵀ·F (N·m) from a row-major 9-tuple J (m/rad) and a tip force (N).
+
+    ``J9`` is what ``jacobian_fast`` returns (or ``fk_jacobian_fast(...)[3:]``).
+    """
+    return (J9[0] * fx + J9[3] * fy + J9[6] * fz,
+            J9[1] * fx + J9[4] * fy + J9[7] * fz,
+            J9[2] * fx + J9[5] * fy + J9[8] * fz)
+
+
+def _describe_bad(values) -> str:
+    kinds = []
+    for v in values:
+        if v != v:
+            kinds.append("NaN")
+        elif not isfinite(v):
+            kinds.append("inf")
+    return " and ".join(sorted(set(kinds))) or "non-finite values"
+
+
+def _unreachable_message(x: float, y: float, z: float, R: float, model: DeviceModel) -> str:
+    lo, hi = model.reach_min, model.reach_max
+    where = (f"{R - hi:.6g} m beyond the outer limit" if R > hi
+             else f"{lo - R:.6g} m inside the inner limit")
+    return (f"target ({x:.6g}, {y:.6g}, {z:.6g}) m is unreachable for {model.name}: "
+            f"it is {R:.6g} m from the shoulder (0, 0, {model.l1:.6g}) m, {where}; "
+            f"reachable distances from the shoulder are {lo:.6g} to {hi:.6g} m "
+            f"(pass clamp=True to project onto the reachable set)")
+
+
+def ik_fast(x: float, y: float, z: float, model: DeviceModel = OMNI,
+            q_hint: Optional[Sequence[float]] = None, branch: str = "elbow_up",
+            clamp: bool = False) -> tuple[float, float, float]:
+    """Joint angles (rad) putting the tip at (x, y, z) (m, base frame); plain floats.
+
+    Geometric solution with atan2 throughout. ``branch`` "elbow_up" (the
+    device's posture, cos(θ3 − θ2) > 0) or "elbow_down". θ1 stays within
+    90° of ``q_hint[0]`` (default: the waist range's centre), reaching back
+    with a negative horizontal reach for targets behind the waist axis. On
+    the waist axis (x = y = 0) θ1 is undefined: ``q_hint[0]`` is used when
+    given, else 0.
+    Outside the reachable shell (distance from the shoulder (0, 0, l1) not
+    within [reach_min, reach_max]) raises ``UnreachableError`` saying where
+    the point is, or with ``clamp=True`` solves for the nearest reachable
+    point instead. NaN/inf raise ``ValueError``. Joint limits are not
+    applied: check with ``within_limits``.
+    """
+    l1 = model.l1
+    l2 = model.l2
+    l3 = model.l3
+    dz = z - l1
+    r = hypot(x, y)
+    R = hypot(r, dz)
+    hi = l2 + l3
+    if not (R <= hi + REACH_TOLERANCE and R >= abs(l2 - l3) - REACH_TOLERANCE):
+        # also reached by NaN (every comparison is False)
+        if not (isfinite(x) and isfinite(y) and isfinite(z)):
+            raise ValueError(f"ik target must be finite, got ({x}, {y}, {z}): contains "
+                             f"{_describe_bad((x, y, z))}")
+        if not clamp:
+            raise UnreachableError(_unreachable_message(x, y, z, R, model))
+        lo = abs(l2 - l3)
+        target = hi if R > hi else lo
+        if R > 0.0:
+            x, y, dz = x / R * target, y / R * target, dz / R * target
+        else:  # at the shoulder with reach_min > 0: every direction is as near; go forward
+            x, y, dz = target, 0.0, 0.0
+        r = hypot(x, y)
+        R = target
+        z = dz + l1
+    if branch == "elbow_up":
+        sign = 1.0
+    elif branch == "elbow_down":
+        sign = -1.0
+    else:
+        raise ValueError(f"unknown IK branch {branch!r}; expected one of {BRANCHES}")
+    if r < AXIS_EPSILON:
+        q1 = float(q_hint[0]) if q_hint is not None else 0.0
+    else:
+        # face the point, or turn the base 180° and reach back (signed r), whichever
+        # keeps θ1 within 90° of the hint (default: the waist range's centre)
+        ref = float(q_hint[0]) if q_hint is not None else 0.5 * (model.waist_range[0] + model.waist_range[1])
+        if x * cos(ref) + y * sin(ref) >= 0.0:
+            q1 = atan2(y, x)
+        else:
+            q1 = atan2(-y, -x)
+            r = -r
+    if R > 0.0:
+        cb = (l2 * l2 + R * R - l3 * l3) / (2.0 * l2 * R)
+        cb = 1.0 if cb > 1.0 else (-1.0 if cb < -1.0 else cb)
+        q2 = atan2(dz, r) + sign * acos(cb)
+    else:  # l2 == l3 and the tip at the shoulder (folded): θ2 free, keep the hint
+        q2 = float(q_hint[1]) if q_hint is not None else pi / 2.0
+    q3 = atan2(r - l2 * cos(q2), l1 + l2 * sin(q2) - z)
+    return (q1, q2, q3)
+
+
+# --------------------------------------------------------------------------
+# input handling for the array API
+# --------------------------------------------------------------------------
+
+def _scalar3(v) -> Optional[tuple[float, float, float]]:
+    """Three floats when ``v`` is one 3-vector (list, tuple, (3,) array), else None."""
+    if isinstance(v, np.ndarray):
+        if v.shape != (3,):
+            return None
+        a, b, c = v.tolist()
+    elif isinstance(v, (tuple, list)) and len(v) == 3:
+        try:
+            a, b, c = float(v[0]), float(v[1]), float(v[2])
+        except TypeError:  # a sequence of three rows: the batch path
+            return None
+    else:
+        return None
+    try:
+        a, b, c = float(a), float(b), float(c)
+    except (TypeError, ValueError):
+        raise ValueError(f"expected three numbers, got {v!r}") from None
+    return a, b, c
+
+
+def _check_finite3(v: tuple[float, float, float], name: str) -> None:
+    if not (isfinite(v[0]) and isfinite(v[1]) and isfinite(v[2])):
+        raise ValueError(f"{name} must be finite, got {v}: contains {_describe_bad(v)}")
+
+
+def _as_batch(v, name: str) -> np.ndarray:
+    """A finite float (N, 3) array from ``v``; clear ValueError otherwise."""
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numbers of shape (3,) or (N, 3), got {type(v).__name__}") from None
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (3,) or (N, 3), got shape {a.shape}")
+    finite = np.isfinite(a)
+    if not finite.all():
+        bad_rows = np.flatnonzero(~finite.all(axis=1))
+        row = int(bad_rows[0])
+        kinds = "NaN" if np.isnan(a).any() else "inf"
+        if kinds == "NaN" and np.isinf(a).any():
+            kinds = "NaN and inf"
+        raise ValueError(f"{name} contains {kinds} in {bad_rows.size} of {a.shape[0]} rows "
+                         f"(first: row {row} = {a[row].tolist()})")
+    return a
+
+
+def _single(v, name: str) -> Optional[tuple[float, float, float]]:
+    s = _scalar3(v)
+    if s is not None:
+        _check_finite3(s, name)
+    return s
+
+
+# --------------------------------------------------------------------------
+# array API
+# --------------------------------------------------------------------------
+
+def fk(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
+    """Tip position (m, base frame) for joint angles q (rad): (3,) → (3,), (N, 3) → (N, 3)."""
+    s = _single(q, "q")
+    if s is not None:
+        return np.array(fk_fast(s[0], s[1], s[2], model))
+    a = _as_batch(q, "q")
+    q1, q2, q3 = a[:, 0], a[:, 1], a[:, 2]
+    r = model.l2 * np.cos(q2)
+    r += model.l3 * np.sin(q3)
+    out = np.empty_like(a)
+    np.multiply(np.cos(q1), r, out=out[:, 0])
+    np.multiply(np.sin(q1), r, out=out[:, 1])
+    z = model.l2 * np.sin(q2)
+    z -= model.l3 * np.cos(q3)
+    z += model.l1
+    out[:, 2] = z
+    return out
+
+
+def fk_transform(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
+    """Homogeneous transform of DH frame 3 in the base frame: (3,) → (4, 4), (N, 3) → (N, 4, 4).
+
+    Rotation [[c1·s3, c1·c3, s1], [s1·s3, s1·c3, −c1], [−c3, s3, 0]] (x3 along
+    the forearm, z3 along the elbow axis); translation = fk(q) in metres.
+    """
+    s = _single(q, "q")
+    a = np.array([s]) if s is not None else _as_batch(q, "q")
+    q1, q2, q3 = a[:, 0], a[:, 1], a[:, 2]
+    s1, c1, s3, c3 = np.sin(q1), np.cos(q1), np.sin(q3), np.cos(q3)
+    r = model.l2 * np.cos(q2) + model.l3 * s3
+    T = np.zeros((a.shape[0], 4, 4))
+    T[:, 0, 0] = c1 * s3
+    T[:, 0, 1] = c1 * c3
+    T[:, 0, 2] = s1
+    T[:, 1, 0] = s1 * s3
+    T[:, 1, 1] = s1 * c3
+    T[:, 1, 2] = -c1
+    T[:, 2, 0] = -c3
+    T[:, 2, 1] = s3
+    T[:, 0, 3] = c1 * r
+    T[:, 1, 3] = s1 * r
+    T[:, 2, 3] = model.l1 + model.l2 * np.sin(q2) - model.l3 * c3
+    T[:, 3, 3] = 1.0
+    return T[0] if s is not None else T
+
+
+def jacobian(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
+    """Analytic Jacobian ∂p/∂q (m/rad): (3,) → (3, 3), (N, 3) → (N, 3, 3)."""
+    s = _single(q, "q")
+    if s is not None:
+        return np.array(jacobian_fast(s[0], s[1], s[2], model)).reshape(3, 3)
+    a = _as_batch(q, "q")
+    q1, q2, q3 = a[:, 0], a[:, 1], a[:, 2]
+    s1, c1 = np.sin(q1), np.cos(q1)
+    l2s2, l2c2 = model.l2 * np.sin(q2), model.l2 * np.cos(q2)
+    l3s3, l3c3 = model.l3 * np.sin(q3), model.l3 * np.cos(q3)
+    r = l2c2 + l3s3
+    J = np.empty((a.shape[0], 3, 3))
+    J[:, 0, 0] = -r * s1
+    J[:, 0, 1] = -c1 * l2s2
+    J[:, 0, 2] = c1 * l3c3
+    J[:, 1, 0] = r * c1
+    J[:, 1, 1] = -s1 * l2s2
+    J[:, 1, 2] = s1 * l3c3
+    J[:, 2, 0] = 0.0
+    J[:, 2, 1] = l2c2
+    J[:, 2, 2] = l3s3
+    return J
+
+
+def det_jacobian(q: ArrayLike, model: DeviceModel = OMNI) -> Union[float, np.ndarray]:
+    """det J = l2·l3·r·cos(θ3 − θ2) (m³/rad³), r = l2·cos θ2 + l3·sin θ3; float or (N,)."""
+    s = _single(q, "q")
+    if s is not None:
+        _, q2, q3 = s
+        return model.l2 * model.l3 * (model.l2 * cos(q2) + model.l3 * sin(q3)) * cos(q3 - q2)
+    a = _as_batch(q, "q")
+    q2, q3 = a[:, 1], a[:, 2]
+    return model.l2 * model.l3 * (model.l2 * np.cos(q2) + model.l3 * np.sin(q3)) * np.cos(q3 - q2)
+
+
+def manipulability(q: ArrayLike, model: DeviceModel = OMNI) -> Union[float, np.ndarray]:
+    """Yoshikawa's manipulability sqrt(det(J·Jᵀ)) = |det J| (m³/rad³); 0 at a singularity."""
+    d = det_jacobian(q, model)
+    return abs(d) if isinstance(d, float) else np.abs(d)
+
+
+def singularity_distance(q: ArrayLike, model: DeviceModel = OMNI) -> Union[float, np.ndarray]:
+    """Distance (m) of the tip from the nearest singular set; float or (N,).
+
+    The singular sets are the waist axis (r = 0, θ1 undefined), the outer
+    sphere of radius l2 + l3 about the shoulder (stretched arm) and the inner
+    sphere of radius |l2 − l3| (folded arm). The result is
+    min(|r|, (l2 + l3) − ρ, ρ − |l2 − l3|) with ρ the shoulder-to-tip distance,
+    ρ² = l2² + l3² + 2·l2·l3·sin(θ3 − θ2): a Euclidean distance to each set.
+    """
     l2, l3 = model.l2, model.l3
-    s1, c1, s2, c2, s3, c3 = sin(q1), cos(q1), sin(q2), cos(q2), sin(q3), cos(q3)
-    r = l2 * c2 + l3 * s3
-    return (c1 * r, s1 * r, model.l1 + l2 * s2 - l3 * c3,
-            -r * s1, -l2 * c1 * s2, l3 * c1 * c3,
-            r * c1, -l2 * s1 * s2, l3 * s1 * c3,
-            0.0, l2 * c2, l3 * s3)
+    s = _single(q, "q")
+    if s is not None:
+        _, q2, q3 = s
+        r = abs(l2 * cos(q2) + l3 * sin(q3))
+        rho = sqrt(max(0.0, l2 * l2 + l3 * l3 + 2.0 * l2 * l3 * sin(q3 - q2)))
+        return min(r, (l2 + l3) - rho, rho - abs(l2 - l3))
+    a = _as_batch(q, "q")
+    q2, q3 = a[:, 1], a[:, 2]
+    r = np.abs(l2 * np.cos(q2) + l3 * np.sin(q3))
+    rho = np.sqrt(np.maximum(0.0, l2 * l2 + l3 * l3 + 2.0 * l2 * l3 * np.sin(q3 - q2)))
+    return np.minimum(r, np.minimum((l2 + l3) - rho, rho - abs(l2 - l3)))
+
+
+def tip_velocity(q: ArrayLike, qd: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
+    """Tip velocity v = J(q)·q̇ (m/s) for joint rates q̇ (rad/s): (3,) → (3,), (N, 3) → (N, 3)."""
+    s = _single(q, "q")
+    if s is not None:
+        d = _single(qd, "qd")
+        if d is None:
+            raise ValueError(f"qd must have shape (3,) like q, got {np.shape(qd)}")
+        J = jacobian_fast(s[0], s[1], s[2], model)
+        return np.array((J[0] * d[0] + J[1] * d[1] + J[2] * d[2],
+                         J[3] * d[0] + J[4] * d[1] + J[5] * d[2],
+                         J[6] * d[0] + J[7] * d[1] + J[8] * d[2]))
+    a = _as_batch(q, "q")
+    d = _as_batch(qd, "qd")
+    if d.shape != a.shape:
+        raise ValueError(f"qd must have the shape of q {a.shape}, got {d.shape}")
+    return np.einsum("nij,nj->ni", jacobian(a, model), d)
+
+
+def _ranges(model: DeviceModel):
+    return model.waist_range, model.shoulder_range, model.elbow_rel_range
+
+
+def within_limits(q: ArrayLike, model: DeviceModel = OMNI, tol: float = 0.0) -> Union[bool, np.ndarray]:
+    """Whether joint angles lie in the device's mechanical ranges (± ``tol`` rad).
+
+    The check is θ1 ∈ waist_range, θ2 ∈ shoulder_range and the RELATIVE
+    elbow θ3 − θ2 ∈ elbow_rel_range (the parallelogram limits the angle
+    between the links, not the absolute θ3). bool for (3,), (N,) bool array
+    for (N, 3).
+    """
+    (w0, w1), (s0, s1), (e0, e1) = _ranges(model)
+    s = _single(q, "q")
+    if s is not None:
+        q1, q2, q3 = s
+        rel = q3 - q2
+        return (w0 - tol <= q1 <= w1 + tol and s0 - tol <= q2 <= s1 + tol
+                and e0 - tol <= rel <= e1 + tol)
+    a = _as_batch(q, "q")
+    rel = a[:, 2] - a[:, 1]
+    return ((a[:, 0] >= w0 - tol) & (a[:, 0] <= w1 + tol)
+            & (a[:, 1] >= s0 - tol) & (a[:, 1] <= s1 + tol)
+            & (rel >= e0 - tol) & (rel <= e1 + tol))
+
+
+def clamp_joints(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
+    """The nearest angles inside the limits, joint by joint: (3,) → (3,), (N, 3) → (N, 3).
+
+    θ1 and θ2 are clipped to their ranges; then θ3 is clipped so that the
+    relative elbow θ3 − θ2 (with the clipped θ2) lies in elbow_rel_range.
+    """
+    (w0, w1), (s0, s1), (e0, e1) = _ranges(model)
+    s = _single(q, "q")
+    a = np.array([s]) if s is not None else _as_batch(q, "q")
+    out = np.empty_like(a)
+    out[:, 0] = np.clip(a[:, 0], w0, w1)
+    out[:, 1] = np.clip(a[:, 1], s0, s1)
+    out[:, 2] = out[:, 1] + np.clip(a[:, 2] - out[:, 1], e0, e1)
+    return out[0] if s is not None else out
+
+
+def ik(p: ArrayLike, model: DeviceModel = OMNI, branch: str = "elbow_up", *,
+       clamp: bool = False, q_hint: Optional[ArrayLike] = None) -> np.ndarray:
+    """Joint angles (rad) placing the tip at p (m, base frame): (3,) → (3,), (N, 3) → (N, 3).
+
+    Geometric, atan2 everywhere. ``branch``: "elbow_up" (default, the
+    device's own posture) or "elbow_down". A target outside the reachable
+    shell (distance from the shoulder (0, 0, l1) outside [|l2 − l3|, l2 + l3])
+    raises ``UnreachableError`` stating the distance and the limits; with
+    ``clamp=True`` it is projected radially onto the shell instead (the
+    nearest reachable point). θ1 is chosen within 90° of ``q_hint[0]``
+    (default: the centre of the waist range): a target behind the waist
+    axis is reached with the base facing forward and a negative horizontal
+    reach r. On the waist axis θ1 is undefined: it is taken from ``q_hint``
+    (previous angles, (3,) or (N, 3)) when given, else 0.
+    Joint limits are not applied; see ``within_limits`` / ``clamp_joints``.
+    """
+    if branch not in BRANCHES:
+        raise ValueError(f"unknown IK branch {branch!r}; expected one of {BRANCHES}")
+    s = _single(p, "p")
+    if s is not None:
+        hint = None
+        if q_hint is not None:
+            hint = _single(q_hint, "q_hint")
+            if hint is None:
+                raise ValueError(f"q_hint must have shape (3,) for a single target, got {np.shape(q_hint)}")
+        return np.array(ik_fast(s[0], s[1], s[2], model, hint, branch, clamp))
+    a = _as_batch(p, "p")
+    n = a.shape[0]
+    l1, l2, l3 = model.l1, model.l2, model.l3
+    lo, hi = abs(l2 - l3), l2 + l3
+    x, y = a[:, 0], a[:, 1]
+    dz = a[:, 2] - l1
+    r = np.hypot(x, y)
+    R = np.hypot(r, dz)
+    bad = (R > hi + REACH_TOLERANCE) | (R < lo - REACH_TOLERANCE)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        if not clamp:
+            i = int(idx[0])
+            raise UnreachableError(f"{idx.size} of {n} targets are unreachable; first, row {i}: "
+                                   + _unreachable_message(float(x[i]), float(y[i]), float(a[i, 2]),
+                                                          float(R[i]), model))
+        target = np.where(R[idx] > hi, hi, lo)
+        Rb = R[idx]
+        safe = np.where(Rb > 0.0, Rb, 1.0)
+        x, y, dz = x.copy(), y.copy(), dz.copy()
+        x[idx] = x[idx] / safe * target
+        y[idx] = y[idx] / safe * target
+        dz[idx] = dz[idx] / safe * target
+        at_shoulder = idx[Rb == 0.0]
+        x[at_shoulder] = lo
+        r = np.hypot(x, y)
+        R = R.copy()
+        R[idx] = target
+    hint = None
+    if q_hint is not None:
+        hint = np.asarray(q_hint, dtype=float)
+        if hint.shape == (3,):
+            hint = np.broadcast_to(hint, (n, 3))
+        hint = _as_batch(hint, "q_hint")
+        if hint.shape != (n, 3):
+            raise ValueError(f"q_hint must have shape (3,) or ({n}, 3), got {hint.shape}")
+        ref = hint[:, 0]
+    else:
+        ref = 0.5 * (model.waist_range[0] + model.waist_range[1])
+    facing = x * np.cos(ref) + y * np.sin(ref) >= 0.0
+    sgn = np.where(facing, 1.0, -1.0)
+    q1 = np.arctan2(sgn * y, sgn * x)
+    on_axis = r < AXIS_EPSILON
+    r = sgn * r
+    if on_axis.any():
+        q1[on_axis] = hint[on_axis, 0] if hint is not None else 0.0
+    cb = np.divide(l2 * l2 + R * R - l3 * l3, 2.0 * l2 * R, out=np.zeros_like(R), where=R > 0.0)
+    np.clip(cb, -1.0, 1.0, out=cb)
+    sign = 1.0 if branch == "elbow_up" else -1.0
+    q2 = np.arctan2(dz, r) + sign * np.arccos(cb)
+    folded = R == 0.0
+    if folded.any():
+        q2[folded] = hint[folded, 1] if hint is not None else pi / 2.0
+    q3 = np.arctan2(r - l2 * np.cos(q2), -dz + l2 * np.sin(q2))
+    out = np.empty((n, 3))
+    out[:, 0] = q1
+    out[:, 1] = q2
+    out[:, 2] = q3
+    return out
+
+
+from .stylus import stylus_pose  # noqa: E402  (stylus orientation, issue 8; stylus.py imports no kinematics)

@@ -1,0 +1,131 @@
+"""``hapticbridge fk`` and ``hapticbridge ik``: the kinematics from the command line.
+
+    hapticbridge fk 0 15 -36 --deg          tip position of a pose (m, base frame)
+    hapticbridge ik 180 -15 80 --mm --json  joint angles reaching a point
+
+Human-readable output by default, one JSON object with ``--json``. Exit code
+0 on success, 1 for an unreachable target, 2 for bad input (NaN, inf).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from .. import kinematics as kin
+from ..errors import UnreachableError
+from ..model import OMNI, TOUCH, DeviceModel
+
+__all__ = ["register", "MODELS"]
+
+MODELS: dict[str, DeviceModel] = {"omni": OMNI, "touch": TOUCH}
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", choices=sorted(MODELS), default="omni",
+                   help="device model (default: omni, l1 = l2 = l3 = 0.135 m)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (SI units)")
+
+
+def register(subparsers) -> None:
+    """Add the ``fk`` and ``ik`` subcommands to the top-level parser's subparsers."""
+    p = subparsers.add_parser(
+        "fk", help="forward kinematics: joint angles → tip position",
+        description="Tip position (base frame) for joint angles θ1 waist, θ2 shoulder, "
+                    "θ3 absolute elbow (from the horizontal). Radians unless --deg.")
+    for name in ("q1", "q2", "q3"):
+        p.add_argument(name, type=float, help=f"{name} (rad, or deg with --deg)")
+    p.add_argument("--deg", action="store_true", help="angles in degrees")
+    _add_common(p)
+    p.set_defaults(func=run_fk)
+
+    p = subparsers.add_parser(
+        "ik", help="inverse kinematics: tip position → joint angles",
+        description="Joint angles (elbow-up unless --branch) that put the tip at X Y Z "
+                    "in the base frame (z up, x forward). Metres unless --mm.")
+    for name in ("x", "y", "z"):
+        p.add_argument(name, type=float, help=f"{name} (m, or mm with --mm)")
+    p.add_argument("--mm", action="store_true", help="coordinates in millimetres")
+    p.add_argument("--branch", choices=kin.BRANCHES, default="elbow_up")
+    p.add_argument("--clamp", action="store_true",
+                   help="project an unreachable target onto the reachable set instead of failing")
+    _add_common(p)
+    p.set_defaults(func=run_ik)
+
+
+def _bad_input(values, what: str) -> int:
+    print(f"error: {what} must be finite numbers, got {values}", file=sys.stderr)
+    return 2
+
+
+def _pose_report(q, model: DeviceModel) -> dict:
+    p = kin.fk(q, model)
+    return {
+        "model": model.name,
+        "q_rad": [float(v) for v in q],
+        "q_deg": [math.degrees(v) for v in q],
+        "position_m": p.tolist(),
+        "position_mm": (p * 1000.0).tolist(),
+        "vendor_position_mm": kin.base_to_vendor_position_mm(p, model).tolist(),
+        "det_jacobian": float(kin.det_jacobian(q, model)),
+        "singularity_distance_m": float(kin.singularity_distance(q, model)),
+        "within_limits": bool(kin.within_limits(q, model)),
+    }
+
+
+def _print_human(rep: dict) -> None:
+    q, qd = rep["q_rad"], rep["q_deg"]
+    x, y, z = rep["position_m"]
+    print(f"model      {rep['model']}")
+    print("joints     " + "  ".join(f"{n}={a:+.6f} rad ({d:+.3f}°)"
+                                    for n, a, d in zip(("θ1", "θ2", "θ3"), q, qd)))
+    print(f"tip        x={x:+.6f}  y={y:+.6f}  z={z:+.6f} m   (base frame)")
+    hx, hy, hz = rep["vendor_position_mm"]
+    print(f"vendor     x={hx:+.3f}  y={hy:+.3f}  z={hz:+.3f} mm   (OpenHaptics frame)")
+    limits = "yes" if rep["within_limits"] else "NO (θ3 − θ2 is the relative elbow)"
+    print(f"limits     within joint limits: {limits}")
+    print(f"jacobian   det J = {rep['det_jacobian']:.6g} m³/rad³, "
+          f"{rep['singularity_distance_m'] * 1000:.3f} mm from the nearest singularity")
+
+
+def run_fk(args: argparse.Namespace) -> int:
+    q = [args.q1, args.q2, args.q3]
+    if not all(math.isfinite(v) for v in q):
+        return _bad_input(q, "joint angles")
+    if args.deg:
+        q = [math.radians(v) for v in q]
+    rep = _pose_report(q, MODELS[args.model])
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        _print_human(rep)
+    return 0
+
+
+def run_ik(args: argparse.Namespace) -> int:
+    p = [args.x, args.y, args.z]
+    if not all(math.isfinite(v) for v in p):
+        return _bad_input(p, "coordinates")
+    if args.mm:
+        p = [v / 1000.0 for v in p]
+    model = MODELS[args.model]
+    try:
+        q = kin.ik(p, model, args.branch, clamp=args.clamp)
+    except UnreachableError as e:
+        if args.json:
+            print(json.dumps({"error": "unreachable", "message": str(e), "target_m": p}))
+        else:
+            print(f"error: {e}", file=sys.stderr)
+        return 1
+    rep = _pose_report(q.tolist(), model)
+    rep["target_m"] = p
+    rep["branch"] = args.branch
+    rep["clamped"] = bool(max(abs(a - b) for a, b in zip(rep["position_m"], p)) > 1e-9)
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        if rep["clamped"]:
+            print("note       target unreachable: projected onto the reachable set")
+        _print_human(rep)
+    return 0

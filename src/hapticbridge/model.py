@@ -56,6 +56,12 @@ class DeviceModel:
     gimbal_center_count: int = 2048
     #: pen point: distance from the gimbal centre along the stylus axis (m)
     stylus_length: float = 0.039
+    #: vendor gimbal radians → model (URDF) angles: angle = sign·g + offset (stylus.py);
+    #: yaw offset 2π puts vendor zero inside the URDF yaw range; per-device values are calibration
+    gimbal_signs: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    gimbal_offsets: tuple[float, float, float] = (2.0 * math.pi, 0.0, 0.0)
+    #: fixed tilt of the pitch axis in the gimbal chain (rad; the URDF's pitch-joint rpy)
+    gimbal_pitch_tilt: float = 0.5
     #: the dynamics estimates used by the simulated device and gravity feed-forward
     dynamics: "DynamicsParams" = field(default_factory=lambda: DynamicsParams())
 

@@ -1,0 +1,425 @@
+"""The stylus's full pose: gimbal kinematics, orientation quaternions, gimbal unit conversions.
+
+The OMNI senses six degrees of freedom: the three actuated joints place the
+gimbal centre (the point ``kinematics.fk`` computes) and three potentiometers
+measure the stylus's yaw, pitch and roll about axes that meet at that point.
+
+Conventions (used everywhere in hapticbridge)
+---------------------------------------------
+- Quaternions are ``(x, y, z, w)``, **w last**, unit norm, with ``w ≥ 0``.
+- Model gimbal angles ``(yaw, pitch, roll)`` (rad) are the joint values of the
+  public URDF (sawSensablePhantom ``omni.urdf``), whose ranges are
+  ``DeviceModel.gimbal_*_range``.
+- The chain, in DH frame 3 of the arm (x3 along the forearm, elbow → gimbal;
+  z3 the elbow axis; R_03 depends on θ1 and θ3 only)::
+
+      R_stylus = R_03(θ1, θ3) · Rx(yaw) · Rz(pitch + tilt) · Rx(−roll) · E
+
+  yaw turns about the forearm, pitch about the (yawed) elbow-parallel axis,
+  tilted by the fixed ``model.gimbal_pitch_tilt`` (0.5 rad in the URDF), and
+  roll about the stylus axis. ``E`` relabels the axes of the stylus frame:
+- Stylus frame: **z_s points along the stylus from the gimbal centre to the
+  pen point**; y_s is the pitch axis at roll 0; x_s = y_s × z_s. Positive roll
+  turns the pen about −z_s (the URDF's roll axis points from the pen point
+  back to the gimbal). Relative to the URDF's ``stylus`` link frame (xᵤ, yᵤ,
+  zᵤ): z_s = −yᵤ (the direction in which the URDF draws the pen), y_s = −xᵤ,
+  x_s = zᵤ.
+- Pen point = gimbal centre + ``model.stylus_length`` · z_s (39 mm, the tool
+  tip offset sawSensablePhantom applies).
+
+Vendor readings (transport edge)
+--------------------------------
+``HD_CURRENT_GIMBAL_ANGLES`` (g0, g1, g2, rad) map to model angles as
+``angle_i = sign_i·g_i + offset_i`` with ``DeviceModel.gimbal_signs`` /
+``gimbal_offsets`` (defaults (+1, +1, +1) and (2π, 0, 0)): the identity map
+sawSensablePhantom uses between the vendor's angles and its own URDF, with yaw
+shifted by one turn so that it lands inside the URDF's yaw range 3.92..8.83.
+With it every URDF range is centred near vendor zero, and at the inkwell pose
+(0°, 15°, −36°) with vendor zero the pen points straight down (7° from the
+vertical), into the inkwell. A ROS driver's map (yaw = −g0 + π, pitch = −g1 −
+3π/4, roll = −g2 − π) is offered as ``ROS_GIMBAL_SIGNS`` / ``ROS_GIMBAL_OFFSETS``
+for comparison; for this URDF it puts vendor zero outside the pitch range.
+Per-device zero offsets belong in the calibration file.
+
+Firmware and simulated potentiometers report counts:
+``g = (counts − model.gimbal_center_count) · model.gimbal_rad_per_count``.
+
+Two layers, as in ``kinematics``: scalar fast paths (plain floats in, tuples
+out, no validation, nothing allocated beyond the result) for the servo tick,
+and validating array functions with a batch form.
+"""
+from __future__ import annotations
+
+from math import cos, pi, sin, sqrt
+from typing import NamedTuple, Optional, Sequence
+
+import numpy as np
+
+from .model import OMNI, DeviceModel
+
+__all__ = [
+    "QUATERNION_ORDER", "GIMBAL_COUNT_MAX", "ROS_GIMBAL_SIGNS", "ROS_GIMBAL_OFFSETS",
+    # scalar fast paths
+    "stylus_rotation_fast", "stylus_quaternion_fast", "stylus_pose_fast", "quat_from_rotation_fast",
+    "gimbal_counts_to_vendor", "vendor_gimbal_to_counts",
+    "vendor_gimbal_to_model", "model_gimbal_to_vendor",
+    "gimbal_counts_to_model", "model_gimbal_to_counts",
+    # array API
+    "StylusPose", "stylus_pose", "quat_from_matrix", "matrix_from_quat",
+    "gimbal_within_limits", "clamp_gimbal",
+]
+
+#: the component order of every quaternion in hapticbridge (w last)
+QUATERNION_ORDER = "xyzw"
+#: largest potentiometer count (12-bit converter, about 11 useful bits)
+GIMBAL_COUNT_MAX = 4095
+#: a public ROS driver's vendor → URDF map (yaw = −g0 + π, pitch = −g1 − 3π/4, roll = −g2 − π)
+ROS_GIMBAL_SIGNS = (-1.0, -1.0, -1.0)
+ROS_GIMBAL_OFFSETS = (pi, -0.75 * pi, -pi)
+
+_TWO_PI = 2.0 * pi
+
+
+# --------------------------------------------------------------------------
+# scalar fast paths (servo tick): plain floats, no validation
+# --------------------------------------------------------------------------
+def stylus_rotation_fast(q1: float, q2: float, q3: float, yaw: float, pitch: float, roll: float,
+                         model: DeviceModel = OMNI) -> tuple:
+    """Stylus orientation in the base frame as a row-major 9-tuple; plain floats.
+
+    Joint angles (rad, θ3 absolute; θ2 does not enter: the parallelogram keeps
+    the forearm's frame independent of it) and model gimbal angles (rad).
+    Columns are the stylus axes x_s, y_s, z_s (z_s toward the pen point).
+    """
+    s1, c1, s3, c3 = sin(q1), cos(q1), sin(q3), cos(q3)
+    sy, cy = sin(yaw), cos(yaw)
+    t = pitch + model.gimbal_pitch_tilt
+    st, ct = sin(t), cos(t)
+    sr, cr = sin(roll), cos(roll)
+    # A = Rx(yaw)·Rz(t)·Rx(−roll)·E in frame 3; its columns a (x_s), b (y_s), c (z_s)
+    ctcr, ctsr = ct * cr, ct * sr
+    ax, ay, az = -st * cr, cy * ctcr + sy * sr, sy * ctcr - cy * sr
+    bx, by, bz = -st * sr, cy * ctsr - sy * cr, sy * ctsr + cy * cr
+    cx, cyy, cz = ct, cy * st, sy * st
+    # R_03 · v = (c1·u + s1·v3, s1·u − c1·v3, −c3·v1 + s3·v2) with u = s3·v1 + c3·v2
+    ua, ub, uc = s3 * ax + c3 * ay, s3 * bx + c3 * by, s3 * cx + c3 * cyy
+    return (c1 * ua + s1 * az, c1 * ub + s1 * bz, c1 * uc + s1 * cz,
+            s1 * ua - c1 * az, s1 * ub - c1 * bz, s1 * uc - c1 * cz,
+            s3 * ay - c3 * ax, s3 * by - c3 * bx, s3 * cyy - c3 * cx)
+
+
+def quat_from_rotation_fast(r00: float, r01: float, r02: float,
+                            r10: float, r11: float, r12: float,
+                            r20: float, r21: float, r22: float) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w), w ≥ 0, of a rotation matrix given row-major; plain floats.
+
+    Shepperd's method: the largest of w², x², y², z² is taken from the
+    diagonal, so the result stays accurate near 180° turns.
+    """
+    tr = r00 + r11 + r22
+    if tr >= r00 and tr >= r11 and tr >= r22:
+        s = 2.0 * sqrt(1.0 + tr)
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 >= r11 and r00 >= r22:
+        s = 2.0 * sqrt(1.0 + r00 - r11 - r22)
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 >= r22:
+        s = 2.0 * sqrt(1.0 - r00 + r11 - r22)
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    else:
+        s = 2.0 * sqrt(1.0 - r00 - r11 + r22)
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    if w < 0.0:
+        return (-x, -y, -z, -w)
+    return (x, y, z, w + 0.0)  # + 0.0 turns a −0.0 into 0.0
+
+
+def stylus_quaternion_fast(q1: float, q2: float, q3: float, yaw: float, pitch: float, roll: float,
+                           model: DeviceModel = OMNI) -> tuple[float, float, float, float]:
+    """Stylus orientation (x, y, z, w) in the base frame; plain floats (the pipeline's call)."""
+    return quat_from_rotation_fast(*stylus_rotation_fast(q1, q2, q3, yaw, pitch, roll, model))
+
+
+def stylus_pose_fast(q1: float, q2: float, q3: float, yaw: float, pitch: float, roll: float,
+                     model: DeviceModel = OMNI) -> tuple:
+    """(x, y, z, qx, qy, qz, qw, px, py, pz): gimbal centre (m), orientation, pen point (m).
+
+    Base frame, SI; plain floats in and out, no validation (servo tick).
+    """
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = stylus_rotation_fast(q1, q2, q3, yaw, pitch,
+                                                                      roll, model)
+    l3 = model.l3
+    r = model.l2 * cos(q2) + l3 * sin(q3)
+    x, y, z = cos(q1) * r, sin(q1) * r, model.l1 + model.l2 * sin(q2) - l3 * cos(q3)
+    qx, qy, qz, qw = quat_from_rotation_fast(r00, r01, r02, r10, r11, r12, r20, r21, r22)
+    L = model.stylus_length
+    return (x, y, z, qx, qy, qz, qw, x + L * r02, y + L * r12, z + L * r22)
+
+
+# -- gimbal unit conversions (transport edge; floats or numpy arrays) --------
+def _wrap(a):
+    """Angle(s) into [−π, π)."""
+    return (a + pi) % _TWO_PI - pi
+
+
+def gimbal_counts_to_vendor(c0, c1, c2, model: DeviceModel = OMNI) -> tuple:
+    """Potentiometer counts → vendor gimbal angles (rad): (c − centre) · rad_per_count."""
+    k, c = model.gimbal_rad_per_count, model.gimbal_center_count
+    return ((c0 - c) * k, (c1 - c) * k, (c2 - c) * k)
+
+
+def vendor_gimbal_to_counts(g0, g1, g2, model: DeviceModel = OMNI) -> tuple:
+    """Vendor gimbal angles (rad) → potentiometer counts (ints, saturated to 0..GIMBAL_COUNT_MAX).
+
+    Floats give Python ints; numpy arrays give int64 arrays.
+    """
+    k, c = 1.0 / model.gimbal_rad_per_count, model.gimbal_center_count
+    out = []
+    for g in (g0, g1, g2):
+        n = np.clip(np.rint(np.asarray(g, dtype=float) * k + c), 0, GIMBAL_COUNT_MAX).astype(np.int64)
+        out.append(int(n) if n.ndim == 0 else n)
+    return tuple(out)
+
+
+def vendor_gimbal_to_model(g0, g1, g2, model: DeviceModel = OMNI,
+                           signs: Optional[Sequence[float]] = None,
+                           offsets: Optional[Sequence[float]] = None) -> tuple:
+    """Vendor gimbal angles (rad, HD_CURRENT_GIMBAL_ANGLES) → model (yaw, pitch, roll) (rad).
+
+    ``angle_i = sign_i · g_i + offset_i``; signs and offsets default to the
+    model's ``gimbal_signs`` / ``gimbal_offsets`` (a calibration may pass its own).
+    """
+    s0, s1, s2 = model.gimbal_signs if signs is None else signs
+    o0, o1, o2 = model.gimbal_offsets if offsets is None else offsets
+    return (s0 * g0 + o0, s1 * g1 + o1, s2 * g2 + o2)
+
+
+def model_gimbal_to_vendor(yaw, pitch, roll, model: DeviceModel = OMNI,
+                           signs: Optional[Sequence[float]] = None,
+                           offsets: Optional[Sequence[float]] = None) -> tuple:
+    """Model (yaw, pitch, roll) (rad) → vendor gimbal angles (rad), wrapped into [−π, π).
+
+    The inverse of ``vendor_gimbal_to_model`` up to whole turns (a
+    potentiometer reads an angle, not a turn count).
+    """
+    s0, s1, s2 = model.gimbal_signs if signs is None else signs
+    o0, o1, o2 = model.gimbal_offsets if offsets is None else offsets
+    return (_wrap((yaw - o0) / s0), _wrap((pitch - o1) / s1), _wrap((roll - o2) / s2))
+
+
+def gimbal_counts_to_model(c0, c1, c2, model: DeviceModel = OMNI,
+                           signs: Optional[Sequence[float]] = None,
+                           offsets: Optional[Sequence[float]] = None) -> tuple:
+    """Potentiometer counts → model (yaw, pitch, roll) (rad)."""
+    return vendor_gimbal_to_model(*gimbal_counts_to_vendor(c0, c1, c2, model), model,
+                                  signs, offsets)
+
+
+def model_gimbal_to_counts(yaw, pitch, roll, model: DeviceModel = OMNI,
+                           signs: Optional[Sequence[float]] = None,
+                           offsets: Optional[Sequence[float]] = None) -> tuple:
+    """Model (yaw, pitch, roll) (rad) → potentiometer counts (what a simulated pot reports)."""
+    return vendor_gimbal_to_counts(*model_gimbal_to_vendor(yaw, pitch, roll, model, signs, offsets),
+                                   model)
+
+
+# --------------------------------------------------------------------------
+# array API (validating; (3,) or (N, 3))
+# --------------------------------------------------------------------------
+class StylusPose(NamedTuple):
+    """The stylus's pose in the base frame (SI); leading axis N in the batch form.
+
+    position: gimbal centre (m), (3,) or (N, 3); rotation: stylus axes as
+    columns, (3, 3) or (N, 3, 3); quaternion: (x, y, z, w), (4,) or (N, 4);
+    pen: pen point (m), (3,) or (N, 3).
+    """
+
+    position: np.ndarray
+    rotation: np.ndarray
+    quaternion: np.ndarray
+    pen: np.ndarray
+
+    @property
+    def axis(self) -> np.ndarray:
+        """Unit stylus axis z_s (gimbal centre → pen point), (3,) or (N, 3)."""
+        return self.rotation[..., :, 2]
+
+    def transform(self) -> np.ndarray:
+        """Homogeneous transform(s) of the stylus frame at the gimbal centre, (4, 4) or (N, 4, 4)."""
+        lead = self.position.shape[:-1]
+        T = np.zeros(lead + (4, 4))
+        T[..., :3, :3] = self.rotation
+        T[..., :3, 3] = self.position
+        T[..., 3, 3] = 1.0
+        return T
+
+
+def _as_vectors(a, name: str, width: int) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numbers of shape ({width},) or (N, {width})") from None
+    if arr.ndim not in (1, 2) or arr.shape[-1] != width:
+        raise ValueError(f"{name} must have shape ({width},) or (N, {width}), got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        kind = "NaN" if np.isnan(arr).any() else "inf"
+        raise ValueError(f"{name} must be finite: contains {kind}")
+    return arr
+
+
+def stylus_pose(q, gimbal, model: DeviceModel = OMNI) -> StylusPose:
+    """Full stylus pose from joint angles and model gimbal angles (both rad, base frame).
+
+    ``q`` (θ1, θ2, θ3 absolute) and ``gimbal`` (yaw, pitch, roll) each of shape
+    (3,) or (N, 3); a (3,) one is broadcast against an (N, 3) other. Returns a
+    ``StylusPose`` (position, rotation, quaternion (x, y, z, w), pen point).
+    Non-finite input or wrong shapes raise ``ValueError``.
+    """
+    qa = _as_vectors(q, "q", 3)
+    ga = _as_vectors(gimbal, "gimbal", 3)
+    if qa.ndim == 1 and ga.ndim == 1:
+        v = stylus_pose_fast(*qa.tolist(), *ga.tolist(), model)
+        R = np.array(stylus_rotation_fast(*qa.tolist(), *ga.tolist(), model)).reshape(3, 3)
+        return StylusPose(np.array(v[0:3]), R, np.array(v[3:7]), np.array(v[7:10]))
+    if qa.ndim == 2 and ga.ndim == 2 and qa.shape[0] != ga.shape[0]:
+        raise ValueError(f"q and gimbal must have the same number of rows, got {qa.shape[0]} "
+                         f"and {ga.shape[0]}")
+    n = qa.shape[0] if qa.ndim == 2 else ga.shape[0]
+    qa = np.broadcast_to(qa, (n, 3))
+    ga = np.broadcast_to(ga, (n, 3))
+    q1, q2, q3 = qa[:, 0], qa[:, 1], qa[:, 2]
+    s1, c1, s3, c3 = np.sin(q1), np.cos(q1), np.sin(q3), np.cos(q3)
+    sy, cy = np.sin(ga[:, 0]), np.cos(ga[:, 0])
+    t = ga[:, 1] + model.gimbal_pitch_tilt
+    st, ct = np.sin(t), np.cos(t)
+    sr, cr = np.sin(ga[:, 2]), np.cos(ga[:, 2])
+    # A = Rx(yaw)·Rz(t)·Rx(−roll)·E in frame 3, as (N, 3 rows, 3 columns)
+    A = np.empty((n, 3, 3))
+    ctcr, ctsr = ct * cr, ct * sr
+    A[:, 0, 0] = -st * cr
+    A[:, 1, 0] = cy * ctcr + sy * sr
+    A[:, 2, 0] = sy * ctcr - cy * sr
+    A[:, 0, 1] = -st * sr
+    A[:, 1, 1] = cy * ctsr - sy * cr
+    A[:, 2, 1] = sy * ctsr + cy * cr
+    A[:, 0, 2] = ct
+    A[:, 1, 2] = cy * st
+    A[:, 2, 2] = sy * st
+    u = s3[:, None] * A[:, 0, :] + c3[:, None] * A[:, 1, :]
+    R = np.empty((n, 3, 3))
+    R[:, 0, :] = c1[:, None] * u + s1[:, None] * A[:, 2, :]
+    R[:, 1, :] = s1[:, None] * u - c1[:, None] * A[:, 2, :]
+    R[:, 2, :] = s3[:, None] * A[:, 1, :] - c3[:, None] * A[:, 0, :]
+    r = model.l2 * np.cos(q2) + model.l3 * s3
+    p = np.stack((c1 * r, s1 * r, model.l1 + model.l2 * np.sin(q2) - model.l3 * c3), axis=1)
+    pen = p + model.stylus_length * R[:, :, 2]
+    return StylusPose(p, R, _quat_from_matrix_batch(R), pen)
+
+
+def _quat_from_matrix_batch(R: np.ndarray) -> np.ndarray:
+    """Shepperd's method on (N, 3, 3), the same branch choice as the scalar form."""
+    r00, r11, r22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    tr = r00 + r11 + r22
+    d01, s01 = R[:, 0, 1] - R[:, 1, 0], R[:, 0, 1] + R[:, 1, 0]
+    d02, s02 = R[:, 0, 2] - R[:, 2, 0], R[:, 0, 2] + R[:, 2, 0]
+    d12, s12 = R[:, 1, 2] - R[:, 2, 1], R[:, 1, 2] + R[:, 2, 1]
+    case_w = (tr >= r00) & (tr >= r11) & (tr >= r22)
+    case_x = ~case_w & (r00 >= r11) & (r00 >= r22)
+    case_y = ~case_w & ~case_x & (r11 >= r22)
+    big = np.where(case_w, 1.0 + tr,
+                   np.where(case_x, 1.0 + r00 - r11 - r22,
+                            np.where(case_y, 1.0 - r00 + r11 - r22, 1.0 - r00 - r11 + r22)))
+    s = 2.0 * np.sqrt(np.maximum(big, 0.0))
+    s = np.where(s > 0.0, s, 1.0)  # only reached by non-rotations, rejected by the callers
+    # (x, y, z, w) for each case; the diagonal component is s/4, the others pair sums/differences
+    cw = np.stack((-d12 / s, d02 / s, -d01 / s, 0.25 * s), axis=1)
+    cx = np.stack((0.25 * s, s01 / s, s02 / s, -d12 / s), axis=1)
+    cy = np.stack((s01 / s, 0.25 * s, s12 / s, d02 / s), axis=1)
+    cz = np.stack((s02 / s, s12 / s, 0.25 * s, -d01 / s), axis=1)
+    out = np.where(case_w[:, None], cw, np.where(case_x[:, None], cx, np.where(case_y[:, None], cy, cz)))
+    out *= np.where(out[:, 3:4] < 0.0, -1.0, 1.0)
+    out[:, 3] += 0.0  # −0.0 → 0.0, as in the scalar form
+    return out
+
+
+#: how far from orthonormal (max |RᵀR − I|) or from det +1 a matrix may be and still count as a rotation
+ROTATION_TOLERANCE = 1e-6
+
+
+def quat_from_matrix(R) -> np.ndarray:
+    """Rotation matrix (3, 3) or (N, 3, 3) → unit quaternion(s) (x, y, z, w), w ≥ 0.
+
+    Raises ``ValueError`` for NaN/inf, wrong shapes, or a matrix that is not
+    a proper rotation (orthonormal with det +1, within ROTATION_TOLERANCE).
+    """
+    try:
+        a = np.asarray(R, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("R must be numbers of shape (3, 3) or (N, 3, 3)") from None
+    if a.shape[-2:] != (3, 3) or a.ndim not in (2, 3):
+        raise ValueError(f"R must have shape (3, 3) or (N, 3, 3), got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError("R must be finite: contains " + ("NaN" if np.isnan(a).any() else "inf"))
+    b = a.reshape(-1, 3, 3)
+    err = np.abs(np.einsum("nki,nkj->nij", b, b) - np.eye(3)).max(axis=(1, 2)) if len(b) else np.zeros(0)
+    det = np.linalg.det(b) if len(b) else np.zeros(0)
+    if (err > ROTATION_TOLERANCE).any() or (np.abs(det - 1.0) > ROTATION_TOLERANCE).any():
+        i = int(np.argmax((err > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE)))
+        raise ValueError(f"R is not a proper rotation (orthonormality error {err[i]:.3g}, "
+                         f"det {det[i]:.6g}{'' if a.ndim == 2 else f', matrix {i}'})")
+    if a.ndim == 2:
+        return np.array(quat_from_rotation_fast(*a.ravel().tolist()))
+    return _quat_from_matrix_batch(b)
+
+
+def matrix_from_quat(quat) -> np.ndarray:
+    """Quaternion(s) (x, y, z, w), (4,) or (N, 4) → rotation matrix (3, 3) or (N, 3, 3).
+
+    The quaternion is normalised first; a zero (or non-finite) one raises ``ValueError``.
+    """
+    a = _as_vectors(quat, "quaternion", 4)
+    norm = np.linalg.norm(a, axis=-1, keepdims=True)
+    if (norm < 1e-12).any():
+        raise ValueError("quaternion must not be zero (no rotation has a zero quaternion)")
+    x, y, z, w = np.moveaxis(a / norm, -1, 0)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    R = np.stack((1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy),
+                  2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
+                  2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)), axis=-1)
+    return R.reshape(a.shape[:-1] + (3, 3))
+
+
+# -- gimbal ranges ------------------------------------------------------------
+def _yaw_into_range(yaw, lo: float):
+    """Yaw shifted by whole turns into [lo, lo + 2π) (the URDF's yaw range is given past 2π)."""
+    return lo + (yaw - lo) % _TWO_PI
+
+
+def gimbal_within_limits(gimbal, model: DeviceModel = OMNI):
+    """Whether model gimbal angles lie in the model's ranges (yaw compared modulo 2π).
+
+    (3,) → bool; (N, 3) → (N,) bool array. ``ValueError`` for NaN/inf or wrong shapes.
+    """
+    g = _as_vectors(gimbal, "gimbal", 3)
+    (ylo, yhi), (plo, phi), (rlo, rhi) = (model.gimbal_yaw_range, model.gimbal_pitch_range,
+                                          model.gimbal_roll_range)
+    yaw = _yaw_into_range(g[..., 0], ylo)
+    ok = (yaw <= yhi) & (g[..., 1] >= plo) & (g[..., 1] <= phi) & (g[..., 2] >= rlo) & (g[..., 2] <= rhi)
+    return bool(ok) if g.ndim == 1 else ok
+
+
+def clamp_gimbal(gimbal, model: DeviceModel = OMNI) -> np.ndarray:
+    """Model gimbal angles clamped into the model's ranges (yaw into its range, nearest end).
+
+    Same shape as the input: (3,) or (N, 3). The simulated gimbal's hard stops.
+    """
+    g = _as_vectors(gimbal, "gimbal", 3).copy()
+    (ylo, yhi), (plo, phi), (rlo, rhi) = (model.gimbal_yaw_range, model.gimbal_pitch_range,
+                                          model.gimbal_roll_range)
+    yaw = _yaw_into_range(g[..., 0], ylo)
+    gap_mid = yhi + 0.5 * (ylo + _TWO_PI - yhi)  # out-of-range yaw goes to the nearer stop
+    g[..., 0] = np.where(yaw <= yhi, yaw, np.where(yaw < gap_mid, yhi, ylo))
+    g[..., 1] = np.clip(g[..., 1], plo, phi)
+    g[..., 2] = np.clip(g[..., 2], rlo, rhi)
+    return g

@@ -1,0 +1,354 @@
+"""The stylus's full pose (issue 8): gimbal chain, quaternions, gimbal unit conversions."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hapticbridge import kinematics as kin
+from hapticbridge import stylus as sty
+from hapticbridge.model import OMNI
+
+# --------------------------------------------------------------------------
+# An independent chain: sawSensablePhantom models/urdf/omni.urdf, as data.
+# (joint, origin xyz (m), origin rpy (rad), axis); composed generically below.
+# --------------------------------------------------------------------------
+URDF_JOINTS = [
+    ("waist", (0.0, 0.0, 0.09), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+    ("shoulder", (-0.0075, 0.0, 0.035), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)),
+    ("elbow", (0.0075, 0.134, 0.0), (-1.5, 0.0, 0.0), (1.0, 0.0, 0.0)),
+    ("yaw", (0.0, 0.08, 0.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+    ("pitch", (0.0, 0.0525, 0.0), (0.5, 0.0, 0.0), (1.0, 0.0, 0.0)),
+    ("roll", (0.0, -0.029, 0.0), (3.14159, 3.14159, 0.0), (0.0, 1.0, 0.0)),
+]
+URDF_PRINTED_PI = 3.14159  # the URDF writes π to 6 digits: 2.7e-6 rad, inside the tolerance below
+TOL = 1e-5
+
+# Documented fixed offsets between the URDF and the project's model:
+# - URDF base has the home arm along +y; ours along +x: v_ours = Rz(−π/2)·v_urdf.
+# - URDF lengths: l1 = 0.09 + 0.035, l2 = 0.134, l3 = 0.08 + 0.0525 (the ±7.5 mm x offsets cancel).
+# - the URDF's elbow is relative with a −1.5 rad origin tilt; ours is absolute from the horizontal
+#   with the forearm hanging at θ3 = 0, so urdf_elbow = θ3 − θ2 − (π/2 − 1.5).
+# - the gimbal centre is the origin of the pitch joint's child ("tip"); the stylus frame is the
+#   URDF stylus link's with x_s = zᵤ, y_s = −xᵤ, z_s = −yᵤ (z_s toward the pen point).
+URDF_MODEL = OMNI.with_(l1=0.125, l2=0.134, l3=0.1325)
+ELBOW_OFFSET = math.pi / 2 - 1.5
+BASE_FROM_URDF = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # Rz(−π/2)
+STYLUS_FROM_URDF_LINK = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+def _rot_axis(axis, angle):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
+
+
+def _rpy(r, p, y):  # URDF: R = Rz(y)·Ry(p)·Rx(r)
+    return _rot_axis((0, 0, 1), y) @ _rot_axis((0, 1, 0), p) @ _rot_axis((1, 0, 0), r)
+
+
+def _hom(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def urdf_chain(joint_values):
+    """Each link's 4×4 in the URDF base, composed from the joint table."""
+    T, frames = np.eye(4), {}
+    for (name, xyz, rpy, axis), q in zip(URDF_JOINTS, joint_values):
+        T = T @ _hom(_rpy(*rpy), xyz) @ _hom(_rot_axis(axis, q), (0.0, 0.0, 0.0))
+        frames[name] = T
+    return frames
+
+
+def urdf_joint_values(q, g):
+    q1, q2, q3 = q
+    return (q1, q2, q3 - q2 - ELBOW_OFFSET, g[0], g[1], g[2])
+
+
+def rng_poses(n, seed=0, model=OMNI):
+    """Random joint and gimbal angles inside the model's ranges."""
+    rng = np.random.default_rng(seed)
+    q1 = rng.uniform(*model.waist_range, n)
+    q2 = rng.uniform(*model.shoulder_range, n)
+    q3 = q2 + rng.uniform(*model.elbow_rel_range, n)
+    g = np.stack([rng.uniform(*model.gimbal_yaw_range, n), rng.uniform(*model.gimbal_pitch_range, n),
+                  rng.uniform(*model.gimbal_roll_range, n)], axis=1)
+    return np.stack([q1, q2, q3], axis=1), g
+
+
+# --------------------------------------------------------------------------
+# agreement with the URDF chain
+# --------------------------------------------------------------------------
+def test_agrees_with_urdf_chain_within_documented_offsets():
+    Q, G = rng_poses(300, seed=1, model=URDF_MODEL)
+    for q, g in zip(Q, G):
+        frames = urdf_chain(urdf_joint_values(q, g))
+        pose = sty.stylus_pose(q, g, URDF_MODEL)
+        centre = BASE_FROM_URDF @ frames["pitch"][:3, 3]
+        R_urdf = BASE_FROM_URDF @ frames["roll"][:3, :3]
+        np.testing.assert_allclose(pose.position, centre, atol=TOL)
+        np.testing.assert_allclose(pose.rotation, R_urdf @ STYLUS_FROM_URDF_LINK, atol=TOL)
+        pen_urdf = centre + URDF_MODEL.stylus_length * (-R_urdf[:, 1])
+        np.testing.assert_allclose(pose.pen, pen_urdf, atol=TOL)
+
+
+def test_each_gimbal_joint_turns_about_the_urdf_axis():
+    """Moving one gimbal joint rotates the stylus about that URDF joint's axis, in base axes."""
+    q, g = np.array([0.3, 0.6, 0.4]), np.array([6.0, 0.4, 0.7])
+    for k, joint in enumerate(("yaw", "pitch", "roll")):
+        dg = np.zeros(3)
+        dg[k] = 0.2
+        R0 = sty.stylus_pose(q, g, URDF_MODEL).rotation
+        R1 = sty.stylus_pose(q, g + dg, URDF_MODEL).rotation
+        T = urdf_chain(urdf_joint_values(q, g))[joint]
+        axis = BASE_FROM_URDF @ T[:3, :3] @ np.asarray(URDF_JOINTS[3 + k][3])
+        np.testing.assert_allclose(R1 @ R0.T, _rot_axis(axis, 0.2), atol=TOL)
+
+
+def test_stylus_axis_at_urdf_zero_pose_points_where_the_urdf_draws_the_pen():
+    # At the URDF's zero pose the forearm is tilted −1.5 rad from the upper arm and the
+    # pitch joint adds +0.5 rad: the stylus link's y is −(0, cos 1, −sin 1) in URDF axes and
+    # the pen (drawn along −y of the stylus link) points (0, cos 1, −sin 1): in our base
+    # frame (cos 1, 0, −sin 1), toward the user and down.
+    pose = sty.stylus_pose([0.0, 0.0, ELBOW_OFFSET], [0.0, 0.0, 0.0], URDF_MODEL)
+    np.testing.assert_allclose(pose.axis, [math.cos(1.0), 0.0, -math.sin(1.0)], atol=1e-12)
+    chain = urdf_chain([0.0] * 6)
+    np.testing.assert_allclose(pose.axis, BASE_FROM_URDF @ -chain["roll"][:3, 1], atol=TOL)
+    # and y_s is the pitch axis at roll 0: the URDF elbow-parallel x axis, −y in our base
+    np.testing.assert_allclose(pose.rotation[:, 1], [0.0, -1.0, 0.0], atol=1e-12)
+
+
+def test_zero_pose_of_the_model_hand_derived():
+    # q = 0: forearm down (x3 = −z), y3 = +x; vendor-zero gimbal (yaw 2π ≡ 0): the pen is the
+    # forearm direction turned by the 0.5 rad tilt toward +x.
+    pose = sty.stylus_pose([0.0, 0.0, 0.0], [2 * math.pi, 0.0, 0.0])
+    np.testing.assert_allclose(pose.position, [OMNI.l2, 0.0, OMNI.l1 - OMNI.l3], atol=1e-15)
+    np.testing.assert_allclose(pose.axis, [math.sin(0.5), 0.0, -math.cos(0.5)], atol=1e-12)
+    np.testing.assert_allclose(pose.pen, pose.position + 0.039 * pose.axis, atol=1e-15)
+
+
+# --------------------------------------------------------------------------
+# rotation properties
+# --------------------------------------------------------------------------
+def test_rotation_orthonormal_det_plus_one_across_the_ranges_batch():
+    Q, G = rng_poses(20000, seed=2)
+    R = sty.stylus_pose(Q, G).rotation
+    err = np.abs(np.einsum("nki,nkj->nij", R, R) - np.eye(3)).max()
+    assert err < 1e-12
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+
+
+angle = st.floats(-10.0, 10.0, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(angle, angle, angle, angle, angle, angle)
+def test_rotation_orthonormal_det_plus_one_scalar(q1, q2, q3, yaw, pitch, roll):
+    R = np.array(sty.stylus_rotation_fast(q1, q2, q3, yaw, pitch, roll)).reshape(3, 3)
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert abs(np.linalg.det(R) - 1.0) < 1e-12
+    qx, qy, qz, qw = sty.stylus_quaternion_fast(q1, q2, q3, yaw, pitch, roll)
+    assert abs(qx * qx + qy * qy + qz * qz + qw * qw - 1.0) < 1e-12 and qw >= 0.0
+
+
+def test_position_is_the_arm_fk_and_pen_is_stylus_length_away():
+    Q, G = rng_poses(500, seed=3)
+    pose = sty.stylus_pose(Q, G)
+    np.testing.assert_allclose(pose.position, np.array([kin.fk_fast(*q) for q in Q]), atol=1e-15)
+    np.testing.assert_allclose(np.linalg.norm(pose.pen - pose.position, axis=1), OMNI.stylus_length,
+                               atol=1e-15)
+
+
+def test_shoulder_does_not_change_the_orientation():
+    g = [6.0, 0.5, -1.0]
+    R_a = sty.stylus_pose([0.2, 0.1, 0.5], g).rotation
+    R_b = sty.stylus_pose([0.2, 1.4, 0.5], g).rotation
+    np.testing.assert_array_equal(R_a, R_b)
+
+
+# --------------------------------------------------------------------------
+# quaternions
+# --------------------------------------------------------------------------
+def _half_turns():
+    axes = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (0, -1, 1), (1, -2, 3)]
+    return [_rot_axis(a, math.pi) for a in axes] + [_rot_axis(a, math.pi - 1e-9) for a in axes]
+
+
+def test_quaternion_matrix_round_trip_every_branch():
+    rng = np.random.default_rng(4)
+    qs = rng.normal(size=(2000, 4))
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+    R = sty.matrix_from_quat(qs)
+    R = np.concatenate([R, np.array(_half_turns()), np.eye(3)[None]])
+    q_back = sty.quat_from_matrix(R)
+    np.testing.assert_allclose(sty.matrix_from_quat(q_back), R, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(q_back, axis=1), 1.0, atol=1e-12)
+    assert (q_back[:, 3] >= 0.0).all()
+    canon = qs * np.where(qs[:, 3:4] < 0, -1.0, 1.0)
+    np.testing.assert_allclose(q_back[:2000], canon, atol=1e-12)
+    # the scalar form takes the same branches and gives the same numbers
+    for Rk, qk in zip(R, q_back):
+        np.testing.assert_allclose(sty.quat_from_matrix(Rk), qk, atol=1e-15)
+
+
+def test_quaternion_known_values_w_last():
+    np.testing.assert_allclose(sty.quat_from_matrix(np.eye(3)), [0, 0, 0, 1])
+    s = math.sqrt(0.5)
+    np.testing.assert_allclose(sty.quat_from_matrix(_rot_axis((0, 0, 1), math.pi / 2)), [0, 0, s, s],
+                               atol=1e-15)
+    np.testing.assert_allclose(sty.matrix_from_quat([s, 0, 0, s]), _rot_axis((1, 0, 0), math.pi / 2),
+                               atol=1e-15)
+    # not normalised: normalised first
+    np.testing.assert_allclose(sty.matrix_from_quat([0, 0, 2, 2]), _rot_axis((0, 0, 1), math.pi / 2),
+                               atol=1e-15)
+
+
+def test_pose_quaternion_matches_its_rotation():
+    Q, G = rng_poses(1000, seed=5)
+    pose = sty.stylus_pose(Q, G)
+    np.testing.assert_allclose(sty.matrix_from_quat(pose.quaternion), pose.rotation, atol=1e-12)
+
+
+# --------------------------------------------------------------------------
+# batch == scalar
+# --------------------------------------------------------------------------
+def test_batch_equals_scalar():
+    Q, G = rng_poses(300, seed=6)
+    batch = sty.stylus_pose(Q, G)
+    for i, (q, g) in enumerate(zip(Q, G)):
+        one = sty.stylus_pose(q, g)
+        fast = sty.stylus_pose_fast(*q, *g)
+        np.testing.assert_allclose(batch.position[i], one.position, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(batch.rotation[i], one.rotation, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(batch.quaternion[i], one.quaternion, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(batch.pen[i], one.pen, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(fast, np.concatenate([one.position, one.quaternion, one.pen]),
+                                   rtol=0, atol=1e-15)
+        np.testing.assert_allclose(sty.stylus_quaternion_fast(*q, *g), one.quaternion, atol=1e-15)
+
+
+def test_batch_broadcasts_a_single_pose_and_builds_transforms():
+    Q, G = rng_poses(5, seed=7)
+    a = sty.stylus_pose(Q[0], G)
+    b = sty.stylus_pose(np.repeat(Q[:1], 5, axis=0), G)
+    np.testing.assert_array_equal(a.rotation, b.rotation)
+    c = sty.stylus_pose(Q, G[0])
+    np.testing.assert_allclose(c.rotation[3], sty.stylus_pose(Q[3], G[0]).rotation, atol=1e-15)
+    T = a.transform()
+    assert T.shape == (5, 4, 4)
+    np.testing.assert_array_equal(T[:, :3, 3], a.position)
+    np.testing.assert_array_equal(T[:, 3], np.tile([0, 0, 0, 1.0], (5, 1)))
+    assert sty.stylus_pose(Q[0], G[0]).transform().shape == (4, 4)
+
+
+# --------------------------------------------------------------------------
+# bad input
+# --------------------------------------------------------------------------
+@pytest.mark.parametrize("q, g, match", [
+    ([0, 0, float("nan")], [0, 0, 0], "NaN"),
+    ([0, 0, 0], [0, float("inf"), 0], "inf"),
+    ([0, 0], [0, 0, 0], "shape"),
+    ([0, 0, 0], np.zeros((2, 2)), "shape"),
+    (np.zeros((2, 3)), np.zeros((3, 3)), "rows"),
+    (np.zeros((1, 1, 3)), [0, 0, 0], "shape"),
+    ("abc", [0, 0, 0], "numbers"),
+])
+def test_stylus_pose_rejects_bad_input(q, g, match):
+    with pytest.raises(ValueError, match=match):
+        sty.stylus_pose(q, g)
+
+
+def test_quaternion_functions_reject_bad_input():
+    with pytest.raises(ValueError, match="zero"):
+        sty.matrix_from_quat([0, 0, 0, 0])
+    with pytest.raises(ValueError, match="NaN"):
+        sty.matrix_from_quat([0, 0, float("nan"), 1])
+    with pytest.raises(ValueError, match="shape"):
+        sty.matrix_from_quat([0, 0, 1])
+    with pytest.raises(ValueError, match="proper rotation"):
+        sty.quat_from_matrix(np.diag([1.0, 1.0, -1.0]))  # a reflection
+    with pytest.raises(ValueError, match="proper rotation"):
+        sty.quat_from_matrix(2.0 * np.eye(3))
+    with pytest.raises(ValueError, match="matrix 1"):
+        sty.quat_from_matrix(np.stack([np.eye(3), 2.0 * np.eye(3)]))
+    with pytest.raises(ValueError, match="shape"):
+        sty.quat_from_matrix(np.eye(4))
+    with pytest.raises(ValueError, match="inf"):
+        sty.quat_from_matrix(np.full((3, 3), np.inf))
+
+
+# --------------------------------------------------------------------------
+# gimbal unit conversions
+# --------------------------------------------------------------------------
+def test_counts_vendor_model_round_trip():
+    k = OMNI.gimbal_rad_per_count
+    assert sty.gimbal_counts_to_vendor(2048, 2048, 2048) == (0.0, 0.0, 0.0)
+    g = sty.gimbal_counts_to_vendor(2048 + 100, 2048 - 50, 2048)
+    np.testing.assert_allclose(g, (100 * k, -50 * k, 0.0))
+    assert sty.vendor_gimbal_to_counts(*g) == (2148, 1998, 2048)
+    # counts → model → counts is exact; model angles from vendor zero are the offsets
+    for counts in [(2048, 2048, 2048), (100, 4000, 1234), (0, 4095, 2047)]:
+        m = sty.gimbal_counts_to_model(*counts)
+        assert sty.model_gimbal_to_counts(*m) == counts
+    np.testing.assert_allclose(sty.gimbal_counts_to_model(2048, 2048, 2048), OMNI.gimbal_offsets)
+
+
+def test_vendor_counts_saturate_and_arrays_work():
+    assert sty.vendor_gimbal_to_counts(10.0, -10.0, 0.0) == (sty.GIMBAL_COUNT_MAX, 0, 2048)
+    c = sty.vendor_gimbal_to_counts(np.array([0.0, 0.1]), np.array([0.0, -0.1]), np.zeros(2))
+    assert c[0].dtype == np.int64 and c[0].tolist() == [2048, 2048 + round(0.1 / OMNI.gimbal_rad_per_count)]
+    m = sty.vendor_gimbal_to_model(np.array([0.0, 0.5]), np.array([0.1, 0.2]), np.zeros(2))
+    np.testing.assert_allclose(m[0], [2 * math.pi, 2 * math.pi + 0.5])
+
+
+def test_model_to_vendor_inverts_up_to_whole_turns_and_wraps():
+    rng = np.random.default_rng(8)
+    g = rng.uniform(-math.pi, math.pi, size=(3, 200))
+    m = sty.vendor_gimbal_to_model(*g)
+    back = sty.model_gimbal_to_vendor(*m)
+    np.testing.assert_allclose(back, g, atol=1e-12)
+    # a model yaw written without the extra turn reads the same on the potentiometer
+    np.testing.assert_allclose(sty.model_gimbal_to_vendor(0.3, 0.0, 0.0),
+                               sty.model_gimbal_to_vendor(0.3 + 2 * math.pi, 0.0, 0.0), atol=1e-12)
+    y, p, r = sty.model_gimbal_to_vendor(7.0 * math.pi, 0.0, 0.0)
+    assert -math.pi <= y < math.pi
+
+
+def test_ros_preset_is_the_ros_driver_formula():
+    g0, g1, g2 = 0.4, -0.3, 1.1
+    got = sty.vendor_gimbal_to_model(g0, g1, g2, signs=sty.ROS_GIMBAL_SIGNS,
+                                     offsets=sty.ROS_GIMBAL_OFFSETS)
+    np.testing.assert_allclose(got, (-g0 + math.pi, -g1 - 3 * math.pi / 4, -g2 - math.pi))
+
+
+def test_default_vendor_map_justification():
+    """The documented reasons for the default map: vendor zero is mid-range in every URDF range,
+    and at the inkwell pose (0°, 15°, −36°) the pen then points (nearly) straight down."""
+    zero = sty.vendor_gimbal_to_model(0.0, 0.0, 0.0)
+    assert sty.gimbal_within_limits(zero)
+    ros_zero = sty.vendor_gimbal_to_model(0.0, 0.0, 0.0, signs=sty.ROS_GIMBAL_SIGNS,
+                                          offsets=sty.ROS_GIMBAL_OFFSETS)
+    assert not sty.gimbal_within_limits(ros_zero)
+    inkwell = np.radians([0.0, 15.0, -36.0])
+    axis = sty.stylus_pose(inkwell, zero).axis
+    assert math.degrees(math.acos(-axis[2])) < 10.0
+
+
+def test_gimbal_limits_and_clamp():
+    assert sty.gimbal_within_limits([6.0, 0.0, 0.0])
+    assert sty.gimbal_within_limits([6.0 - 2 * math.pi, 0.0, 0.0])  # yaw modulo a turn
+    assert not sty.gimbal_within_limits([3.5, 0.0, 0.0])
+    assert not sty.gimbal_within_limits([6.0, 2.0, 0.0])
+    assert not sty.gimbal_within_limits([6.0, 0.0, -3.0])
+    np.testing.assert_array_equal(sty.gimbal_within_limits([[6.0, 0, 0], [6.0, -1.0, 0]]), [True, False])
+    c = sty.clamp_gimbal([[3.5, 2.0, -3.0], [3.0, -1.0, 3.0], [0.3, 0.1, 0.2]])
+    np.testing.assert_allclose(c, [[3.92, 1.75, -2.58], [8.83, -0.5, 2.58], [0.3 + 2 * math.pi, 0.1, 0.2]])
+    assert sty.gimbal_within_limits(c).all()
+    with pytest.raises(ValueError, match="NaN"):
+        sty.clamp_gimbal([float("nan"), 0, 0])
+

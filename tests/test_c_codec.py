@@ -1,0 +1,88 @@
+"""The portable C codec: compiled with the system compiler, checked against the
+golden vectors and against the Python codec on random messages."""
+from __future__ import annotations
+
+import json
+import random
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from hapticbridge import protocol as P
+
+C_DIR = Path(__file__).resolve().parent.parent / "firmware_protocol" / "c"
+CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler on this machine")
+
+
+@pytest.fixture(scope="module")
+def test_program(tmp_path_factory):
+    exe = tmp_path_factory.mktemp("ccodec") / "test_vectors"
+    r = subprocess.run([CC, "-std=c99", "-O2", "-Wall", "-Wextra", "-Wpedantic", "-Werror",
+                        "-o", str(exe), str(C_DIR / "test_vectors.c"), str(C_DIR / "hb_protocol.c")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return exe
+
+
+def test_c_codec_matches_the_golden_vectors(test_program):
+    r = subprocess.run([str(test_program), str(C_DIR.parent / "vectors")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "0 failures" in r.stdout
+    n_serial = len(json.loads((C_DIR.parent / "vectors" / "serial.json").read_text())["vectors"])
+    assert f"serial: {n_serial} vectors, stream recovered {n_serial}/{n_serial}" in r.stdout
+
+
+def _random_message(rng: random.Random):
+    kind = rng.randrange(7)
+    r32, s32 = lambda: rng.randrange(2**32), lambda: rng.randrange(-2**31, 2**31)
+    if kind == 0:
+        return P.State(r32(), r32(), s32(), s32(), s32(), rng.randrange(65536), rng.randrange(65536),
+                       rng.randrange(65536), rng.randrange(256), rng.randrange(256))
+    if kind == 1:
+        return P.Command(r32(), rng.randrange(-32768, 32768), rng.randrange(-32768, 32768),
+                         rng.randrange(-32768, 32768), rng.randrange(1, 128), rng.random() < 0.5)
+    if kind == 2:
+        return P.Hello(rng.randrange(256), rng.randrange(256), rng.randrange(256), rng.randrange(256),
+                       rng.randrange(1, 2**32), r32())
+    if kind == 3:
+        return P.Heartbeat(r32(), rng.randrange(256))
+    if kind == 4:
+        return P.Fault(rng.randrange(65536), r32())
+    if kind == 5:
+        return P.Config(rng.randrange(1, 65536), r32(), rng.randrange(256))
+    return P.GetInfo()
+
+
+def _fields(msg):
+    return {k: int(v) for k, v in msg._asdict().items()}
+
+
+def test_c_codec_agrees_with_python_on_random_messages(test_program, tmp_path):
+    rng = random.Random(1234)
+    serial, can, bad = [], [], []
+    for i in range(400):
+        msg = _random_message(rng)
+        serial.append({"name": f"r{i}", "message": P.message_name(msg), "fields": _fields(msg),
+                       "frame": P.encode(msg).hex()})
+        if isinstance(msg, P.State):
+            msg = msg._replace(enc1=msg.enc1 >> 8, enc2=msg.enc2 >> 8, enc3=msg.enc3 >> 8)  # int24
+        node, to_dev = rng.randrange(16), rng.random() < 0.5
+        can.append({"name": f"c{i}", "message": P.message_name(msg), "node": node,
+                    "to_device": to_dev, "fields": _fields(msg),
+                    "frames": [{"id": a, "data": d.hex()} for a, d in P.can_encode(msg, node, to_device=to_dev)]})
+        # a corrupted copy: the C decoder must refuse it exactly as Python does
+        frame = bytearray(P.encode(msg))
+        frame[rng.randrange(len(frame) - 1)] ^= 1 << rng.randrange(8)
+        try:
+            P.decode_frame(bytes(frame))
+        except P.FrameError as exc:
+            bad.append({"name": f"b{i}", "frame": bytes(frame).hex(), "error": exc.kind})
+    (tmp_path / "serial.json").write_text(json.dumps({"vectors": serial, "invalid": bad}))
+    (tmp_path / "can.json").write_text(json.dumps({"vectors": can}))
+    r = subprocess.run([str(test_program), str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    assert "serial: 400 vectors, stream recovered 400/400" in r.stdout and "can: 400 vectors" in r.stdout

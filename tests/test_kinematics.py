@@ -273,10 +273,11 @@ def test_clamp_projects_onto_the_nearest_reachable_point(u, v, w, s, model):
     p = c + d * s * model.reach_max
     lo, hi = model.reach_min, model.reach_max
     got = kin.fk(kin.ik(p, model, clamp=True), model)
-    if np.linalg.norm(p - c) == 0.0:  # at the shoulder every direction is as near
+    dist = np.linalg.norm(p - c)  # (p − c) as stored, after rounding
+    if dist == 0.0:  # at the shoulder every direction is as near
         assert math.isclose(np.linalg.norm(got - c), lo, abs_tol=1e-12)
         return
-    expected = c + d * min(max(s * hi, lo), hi)
+    expected = c + (p - c) / dist * min(max(dist, lo), hi)
     assert np.allclose(got, expected, atol=1e-10)
     batch = kin.fk(kin.ik(np.array([p, c + d * 0.5 * (lo + hi)]), model, clamp=True), model)
     assert np.allclose(batch[0], expected, atol=1e-10)

@@ -182,6 +182,19 @@ def test_velocity_guard_can_be_switched_off():
     assert s.check_state((0.1, 0.0, 0.0), (50.0, 0.0, 0.0))
 
 
+def test_limits_can_be_changed_at_run_time():
+    s = Safety()
+    s.max_velocity = 0.5
+    assert not s.check_state((0.1, 0.0, 0.0), (0.0, 0.6, 0.0))
+    s.max_force = 1.0
+    s.clear()
+    assert s.clamp_force(0.0, 3.0, 0.0) == (0.0, 1.0, 0.0)
+    with pytest.raises(CommandError):
+        s.max_force = float("nan")
+    with pytest.raises(CommandError):
+        s.max_velocity = -1.0
+
+
 def test_sphere_workspace_latches_on_exit():
     ws = SphereWorkspace((0.1, 0.0, 0.0), 0.05)
     s = Safety(workspace=ws)

@@ -195,14 +195,14 @@ class Safety:
                  overrun_limit: int = 5) -> None:
         self.model = model
         mf = model.max_force if max_force is None else max_force
-        self.max_force = validate_scalar(mf, "max_force", minimum=0.0)
+        self.max_force = mf
         tl = model.torque_limits if torque_limits is None else torque_limits
         t1, t2, t3 = validate_vector(tl, "torque_limits")
         if min(t1, t2, t3) < 0.0:
             raise CommandError(f"torque_limits must be ≥ 0, got {tl!r}")
         self.torque_limits = (t1, t2, t3)
         mv = model.max_velocity if max_velocity is None else max_velocity
-        self.max_velocity = validate_scalar(mv, "max_velocity", minimum=0.0)
+        self.max_velocity = mv
         if isinstance(workspace, str):
             if workspace != "nominal":
                 raise CommandError(f"workspace must be None, 'nominal', a SphereWorkspace or a "
@@ -236,9 +236,26 @@ class Safety:
         self._consecutive_overruns = 0
         self.faults_latched = 0
         self._outside = False
-        # hot-path constants
-        self._f2 = self.max_force * self.max_force
-        self._v2 = self.max_velocity * self.max_velocity
+
+    @property
+    def max_force(self) -> float:
+        """Tip force norm limit (N); settable."""
+        return self._max_force
+
+    @max_force.setter
+    def max_force(self, value: float) -> None:
+        v = validate_scalar(value, "max_force", minimum=0.0)
+        self._max_force, self._f2 = v, v * v
+
+    @property
+    def max_velocity(self) -> float:
+        """Tip speed guard (m/s), 0 = off; settable."""
+        return self._max_velocity
+
+    @max_velocity.setter
+    def max_velocity(self, value: float) -> None:
+        v = validate_scalar(value, "max_velocity", minimum=0.0)
+        self._max_velocity, self._v2 = v, v * v
 
     # -- validation (application threads) ---------------------------------------
     @staticmethod
@@ -293,7 +310,7 @@ class Safety:
             self.latch(FAULT_CODES["bad_output"], f"non-finite force command ({fx}, {fy}, {fz}) N")
             return (0.0, 0.0, 0.0)
         self.force_clamps += 1
-        s = self.max_force / math.sqrt(n2)
+        s = self._max_force / math.sqrt(n2)
         return (fx * s, fy * s, fz * s)
 
     def clamp_torque(self, t1: float, t2: float, t3: float) -> tuple:

@@ -67,14 +67,12 @@ outside the joint ranges likewise raise UnreachableError unless clamp=True.
 """
 from __future__ import annotations
 
-import math
 from math import sqrt
 from typing import Optional, Sequence, Union
 
-from . import kinematics as _kin
 from .dynamics import gravity_torque
 from .errors import CommandError, UnreachableError
-from .kinematics import fk_fast
+from .kinematics import fk_fast, ik_fast
 from .model import OMNI, DeviceModel
 from .safety import validate_scalar, validate_vector
 
@@ -270,10 +268,9 @@ class Controller:
         which returns the nearest reachable point instead.
         """
         m = self.model
-        x, y, z = p
-        if clamp:
-            x, y, z = _project_to_shell(x, y, z, m)
-        q = _ik(x, y, z, m, q_hint)   # UnreachableError: where the point is and the reach limits
+        # UnreachableError says where the point is and the reach limits; clamp projects radially
+        q = ik_fast(p[0], p[1], p[2], m, q_hint, "elbow_up", clamp)
+        x, y, z = fk_fast(q[0], q[1], q[2], m) if clamp else p
         msg = joint_limit_violation(q, m)
         if msg:
             if not clamp:
@@ -452,37 +449,3 @@ def clamp_to_joint_limits(q: Sequence[float], model: DeviceModel = OMNI) -> tupl
     q2 = min(max(q[1], model.shoulder_range[0]), model.shoulder_range[1])
     rel = min(max(q[2] - q2, model.elbow_rel_range[0]), model.elbow_rel_range[1])
     return (q1, q2, q2 + rel)
-
-
-def _project_to_shell(x: float, y: float, z: float, model: DeviceModel) -> tuple:
-    """The point moved radially (about the shoulder) into the reachable shell."""
-    h = z - model.l1
-    R = sqrt(x * x + y * y + h * h)
-    lo = model.reach_min * (1.0 + 1e-9) + 1e-9
-    hi = model.reach_max * (1.0 - 1e-9)
-    if lo <= R <= hi:
-        return (x, y, z)
-    if R == 0.0:  # on the shoulder: any direction; pick forward, horizontal
-        return (lo, 0.0, model.l1)
-    s = (hi if R > hi else lo) / R
-    return (x * s, y * s, model.l1 + h * s)
-
-
-def _ik(x: float, y: float, z: float, model: DeviceModel, q_hint) -> tuple:
-    """Elbow-up IK (rad): kinematics.ik_fast when available, else the same formulas."""
-    ik_fast = getattr(_kin, "ik_fast", None)
-    if ik_fast is not None:
-        return tuple(ik_fast(x, y, z, model, q_hint=q_hint))
-    l1, l2, l3 = model.l1, model.l2, model.l3
-    r = math.hypot(x, y)
-    h = z - l1
-    R = math.hypot(r, h)
-    if not model.reach_min <= R <= model.reach_max or R == 0.0:
-        raise UnreachableError(f"target {_fmt((x, y, z))} m is {R:.4f} m from the shoulder, outside the "
-                               f"reach [{model.reach_min:.4f}, {model.reach_max:.4f}] m "
-                               f"(pass clamp=True to project onto the reachable set)")
-    q1 = math.atan2(y, x) if r > 1e-12 or q_hint is None else q_hint[0]
-    c = (l2 * l2 + R * R - l3 * l3) / (2.0 * l2 * R)
-    q2 = math.atan2(h, r) + math.acos(min(1.0, max(-1.0, c)))
-    q3 = math.atan2(r - l2 * math.cos(q2), l1 + l2 * math.sin(q2) - z)
-    return (q1, q2, q3)

@@ -1,0 +1,183 @@
+"""``mock://``: the simulated OMNI (sim/omni.py) served as a transport.
+
+URL options (all optional)::
+
+    mock://?realtime=0&seed=3&hand=circle&q0=0,0.35,0.35&substeps=8&tremor=0.02
+
+- ``realtime`` (default 1): 1 = host clock, each ``read`` advances the
+  simulation to the wall-clock time since ``open`` in whole sub-steps (a
+  catch-up longer than 50 ms after a stall is dropped, not replayed);
+  0 = virtual clock (lock-step): each ``read`` advances exactly one servo
+  period; a run is a pure function of the seed and the commands.
+- ``seed`` (default 0): seeds the gimbal potentiometer noise and hand tremor.
+- ``hand`` (default ``still``): ``still`` holds the stylus where it starts
+  (like a user resting a hand on the pen: gravity sags it a few mm), ``circle``
+  (2 cm radius, 0.5 Hz, horizontal) or ``figure8`` (3 cm, 0.25 Hz, horizontal)
+  about the start point, ``none`` releases it (it falls onto its stops).
+- ``q0`` (default 0,0.35,0.35): start joint angles θ1,θ2,θ3 (rad, θ3 absolute).
+- ``substeps`` (default 8) physics sub-steps per servo period.
+- ``tremor`` (default 0.02): RMS of the hand's seeded ~10 Hz tremor (N).
+
+Units at this edge: joints and gimbal in counts (the encoders and
+potentiometers), torques in N·m at the model joints (the simulation
+saturates them at ``model.torque_limits``).
+"""
+from __future__ import annotations
+
+from math import floor, isfinite
+from time import perf_counter
+from typing import Optional
+
+from ..errors import TransportError, URLError
+from ..model import OMNI, DeviceModel
+from ..sim.hand import CircleHand, FigureEightHand, StillHand
+from ..sim.omni import DEFAULT_Q0, SimulatedOmni
+from ..types import DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample, TORQUE_MODEL_NM
+from .base import DeviceURL, Transport
+
+__all__ = ["MockTransport", "HANDS"]
+
+HANDS = ("still", "circle", "figure8", "none")
+_OPTIONS = ("realtime", "seed", "hand", "q0", "substeps", "tremor")
+#: the longest wall-clock gap one read catches up on (s); beyond it time is dropped
+MAX_CATCHUP = 0.05
+
+
+class MockTransport(Transport):
+    """The simulated OMNI behind the Transport interface (``transport.sim`` is the SimulatedOmni)."""
+
+    scheme = "mock"
+    joint_units = JOINT_COUNTS
+    gimbal_units = "counts"
+    torque_units = TORQUE_MODEL_NM
+
+    def __init__(self, url: DeviceURL, model: DeviceModel = OMNI) -> None:
+        super().__init__(url, model)
+        unknown = sorted(set(url.params) - set(_OPTIONS))
+        if unknown:
+            raise URLError(f"{url.text!r}: unknown option(s) {', '.join(unknown)}; "
+                           f"mock:// takes {', '.join(_OPTIONS)}")
+        self.realtime = url.get("realtime", True, bool)
+        self.clock = "host" if self.realtime else "virtual"
+        self.seed = url.get("seed", 0, int)
+        self.hand_name = url.get("hand", "still").strip().lower()
+        if self.hand_name not in HANDS:
+            raise URLError(f"{url.text!r}: hand={self.hand_name!r}; choose one of {', '.join(HANDS)}")
+        substeps = url.get("substeps", 8, int)
+        if substeps < 1:
+            raise URLError(f"{url.text!r}: substeps must be >= 1, got {substeps}")
+        tremor = url.get("tremor", 0.02, float)
+        if not (isfinite(tremor) and tremor >= 0.0):
+            raise URLError(f"{url.text!r}: tremor must be a non-negative RMS force in N, got {tremor}")
+        q0 = DEFAULT_Q0
+        if "q0" in url.params:
+            try:
+                q0 = tuple(float(v) for v in url.params["q0"].split(","))
+                if len(q0) != 3 or not all(isfinite(v) for v in q0):
+                    raise ValueError
+            except ValueError:
+                raise URLError(f"{url.text!r}: q0 must be three finite joint angles in rad, "
+                               f"e.g. q0=0,0.35,0.35") from None
+        try:
+            self.sim = SimulatedOmni(model, seed=self.seed, substeps=substeps, q0=q0)
+        except ValueError as exc:
+            raise URLError(f"{url.text!r}: {exc}") from None
+        self.tremor = tremor
+        self._attach_hand()
+        self._tau = (0.0, 0.0, 0.0)
+        self.last_command_values = (0.0, 0.0, 0.0)
+        self.last_command_enabled = False
+        self._seq = 0
+        self._wall0 = 0.0
+        self._sim_t0 = 0.0
+        self.dropped_time = 0.0   # wall-clock seconds not simulated after stalls (host clock)
+
+    def _attach_hand(self) -> None:
+        sim, name = self.sim, self.hand_name
+        p = sim.tip_position()
+        if name == "still":
+            hand = StillHand(p, tremor=self.tremor)
+        elif name == "circle":
+            hand = CircleHand(p, radius=0.02, freq=0.5, plane="xy", tremor=self.tremor)
+        elif name == "figure8":
+            hand = FigureEightHand(p, size=0.03, freq=0.25, plane="xy", tremor=self.tremor)
+        else:
+            hand = None
+        sim.set_hand(hand)
+
+    # -- life cycle --------------------------------------------------------------
+    def open(self) -> None:
+        self._seq = 0
+        self._sim_t0 = self.sim.t
+        self._wall0 = perf_counter()
+        self.is_open = True
+
+    def close(self) -> None:
+        self._tau = (0.0, 0.0, 0.0)
+        self.last_command_values = (0.0, 0.0, 0.0)
+        self.last_command_enabled = False
+        self.is_open = False
+
+    # -- I/O ------------------------------------------------------------------
+    def read(self, sample: RawSample, timeout: Optional[float] = None) -> bool:
+        """Advance the simulation (one period, or to the wall clock) and fill ``sample``."""
+        if not self.is_open:
+            raise TransportError(f"{self.url.text!r} is not open")
+        sim = self.sim
+        if self.realtime:
+            h = self.period / sim.substeps
+            behind = (perf_counter() - self._wall0) - (sim.t - self._sim_t0)
+            if behind > MAX_CATCHUP:
+                self._wall0 += behind - MAX_CATCHUP
+                self.dropped_time += behind - MAX_CATCHUP
+                behind = MAX_CATCHUP
+            k = floor(behind / h)
+            fresh = k > 0
+            if fresh:
+                sim.step(k * h, self._tau)
+        else:
+            sim.step(self.period, self._tau)
+            fresh = True
+        self._seq += 1
+        sample.t = sim.t
+        sample.seq = self._seq
+        j, g = sample.joints, sample.gimbal
+        j[0], j[1], j[2] = sim.encoder_counts()
+        g[0], g[1], g[2] = sim.gimbal_counts()
+        sample.buttons = sim.buttons
+        sample.status = 0
+        sample.fresh = fresh
+        return fresh
+
+    def write(self, cmd: MotorCommand) -> None:
+        """Hold ``cmd.values`` (N·m at the model joints) over the next period; disabled → zero."""
+        if not self.is_open:
+            raise TransportError(f"{self.url.text!r} is not open")
+        if cmd.enable:
+            v = cmd.values
+            t1, t2, t3 = float(v[0]), float(v[1]), float(v[2])
+            if not (isfinite(t1) and isfinite(t2) and isfinite(t3)):
+                raise TransportError(f"non-finite motor command {list(v)!r} refused")
+            self._tau = (t1, t2, t3)
+        else:
+            self._tau = (0.0, 0.0, 0.0)
+        self.last_command_values = self._tau
+        self.last_command_enabled = bool(cmd.enable)
+
+    # -- identity and calibration ------------------------------------------------
+    def info(self) -> DeviceInfo:
+        sim = self.sim
+        return DeviceInfo(url=self.url.text, transport=self.scheme, model=self.model.name,
+                          serial=f"SIM-{self.seed}", firmware="simulated", vendor="hapticbridge",
+                          clock=self.clock,
+                          extra={"seed": self.seed, "hand": self.hand_name, "substeps": sim.substeps,
+                                 "realtime": self.realtime, "tremor_N": self.tremor})
+
+    def calibration_defaults(self) -> dict:
+        """The simulator's own encoding: encoders zero at q = 0, counts grow with the angle;
+        the gimbal per ``sim.gimbal_map``."""
+        gm = self.sim.gimbal_map
+        cpr = float(self.model.counts_per_rev)
+        return {"joints": {"signs": [1, 1, 1], "offsets": [0, 0, 0], "counts_per_rev": [cpr] * 3,
+                           "angle_offsets": [0.0, 0.0, 0.0]},
+                "gimbal": {k: list(v) for k, v in gm.items()}}

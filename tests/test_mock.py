@@ -1,0 +1,106 @@
+"""mock:// on the simulated OMNI: lock-step determinism, real-time advance, URL options."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from hapticbridge.calibration import Calibration
+from hapticbridge.errors import TransportError, URLError
+from hapticbridge.transports.base import parse_url, transport_class
+from hapticbridge.types import MotorCommand, RawSample
+
+
+def make(url: str):
+    u = parse_url(url)
+    return transport_class(u.scheme)(u)
+
+
+def run_lockstep(url: str, seconds: float, torque=(0.0, 0.0, 0.0)):
+    tr = make(url)
+    tr.open()
+    s, cmd = RawSample(), MotorCommand()
+    cmd.values[:] = torque
+    cmd.enable = True
+    trace = []
+    for _ in range(round(seconds / tr.period)):
+        assert tr.read(s) is True
+        trace.append((s.t, s.seq, tuple(s.joints), tuple(s.gimbal), s.buttons))
+        tr.write(cmd)
+    tr.close()
+    return tr, trace
+
+
+def test_lockstep_ten_seconds_of_device_time():
+    tr, trace = run_lockstep("mock://?realtime=0&seed=1&hand=circle", 10.0)
+    assert tr.clock == "virtual"
+    assert trace[-1][0] == pytest.approx(10.0, abs=1e-9)
+    assert [row[1] for row in trace] == list(range(1, 10001))
+    assert all(isinstance(c, int) for c in trace[-1][2] + trace[-1][3])
+    # the circle hand moved the arm: many distinct encoder readings
+    assert len({row[2] for row in trace}) > 1000
+
+
+def test_lockstep_is_deterministic_for_a_seed_and_differs_between_seeds():
+    _, a = run_lockstep("mock://?realtime=0&seed=5&hand=figure8", 1.0)
+    _, b = run_lockstep("mock://?realtime=0&seed=5&hand=figure8", 1.0)
+    _, c = run_lockstep("mock://?realtime=0&seed=6&hand=figure8", 1.0)
+    assert a == b
+    assert [r[2] for r in a] != [r[2] for r in c]     # tremor differs: joints differ
+    assert [r[3] for r in a] != [r[3] for r in c]     # potentiometer noise differs
+
+
+@pytest.mark.realtime
+def test_realtime_mode_follows_the_wall_clock():
+    tr = make("mock://?seed=2")
+    assert tr.clock == "host"
+    tr.open()
+    s = RawSample()
+    tr.read(s)
+    t_first = s.t
+    time.sleep(0.03)
+    assert tr.read(s) is True
+    assert s.t > t_first + 0.01          # it advanced with the wall clock (timing not asserted)
+    tr.close()
+
+
+def test_calibration_of_the_mock_reads_the_true_angles():
+    tr = make("mock://?realtime=0&hand=none")
+    cal = Calibration.for_transport(tr)
+    tr.open()
+    s = RawSample()
+    for _ in range(50):
+        tr.read(s)
+    q = cal.joints_to_q(s.joints)
+    res = tr.model.rad_per_count
+    assert all(abs(a - b) <= 0.5 * res + 1e-12 for a, b in zip(q, tr.sim.q))
+    g = cal.gimbal_to_angles(s.gimbal)
+    assert all(abs(a - b) < 5 * tr.model.gimbal_rad_per_count for a, b in zip(g, tr.sim.gimbal))
+
+
+def test_commands_reach_the_simulation_and_disable_zeroes_them():
+    tr = make("mock://?realtime=0&hand=none")
+    tr.open()
+    s, cmd = RawSample(), MotorCommand()
+    tr.read(s)
+    cmd.values[:] = [0.1, -2.0, 0.0]
+    cmd.enable = True
+    tr.write(cmd)
+    tr.read(s)
+    assert tr.sim.applied_torque == (0.1, -tr.model.torque_limits[1], 0.0)   # saturated
+    cmd.enable = False
+    tr.write(cmd)
+    tr.read(s)
+    assert tr.sim.applied_torque == (0.0, 0.0, 0.0)
+    tr.close()
+    assert tr.last_command_enabled is False
+    with pytest.raises(TransportError):
+        tr.read(s)
+
+
+@pytest.mark.parametrize("url", ["mock://?hand=banana", "mock://?q0=1,2", "mock://?q0=0,3,0",
+                                 "mock://?realtime=maybe", "mock://?seed=x", "mock://?colour=red",
+                                 "mock://?substeps=0", "mock://?tremor=-1"])
+def test_bad_url_options_are_clear_errors(url):
+    with pytest.raises(URLError):
+        make(url)

@@ -95,22 +95,36 @@ class DeviceModel:
 class DynamicsParams:
     """Rigid-body and friction estimates of the arm (SI). All are estimates.
 
-    Chosen so that the apparent mass at the tip is ≈ 45 g, backdrive friction
-    ≈ 0.26 N at the tip, in line with the vendor's datasheet figures.
+    No public source gives the OMNI's masses, inertias or friction; these
+    values are chosen to meet the vendor's datasheet figures (see
+    dynamics.py for the point-mass model they feed):
+
+    - apparent mass at the tip ≈ 45 g: with these values the Cartesian
+      inertia Λ = (J·M⁻¹·Jᵀ)⁻¹ has eigenvalues 38-51 g over the central
+      workspace (e.g. 37.9, 45.3, 50.8 g at q = (0, 0.35, 0.35));
+    - backdrive friction ≈ 0.26 N at the tip: Coulomb torque = 0.26 N times
+      the joint's lever at the centre of the workspace (waist r ≈ 0.17 m,
+      shoulder and elbow ≈ 0.135 m);
+    - gravity: up to 0.073 N·m on the shoulder and 0.048 N·m on the elbow
+      (≈ 0.5 N and 0.35 N at the tip): the released arm sags, as the real
+      one does, and a held pose needs feed-forward;
+    - a 1 kHz loop rendering a 0.7 N/mm wall on ≈ 40 g is far from its
+      stability limit (ω·T ≈ 0.14 rad).
     """
 
-    #: rotor + capstan reflected inertia per joint (kg·m²)
-    rotor_inertia: tuple[float, float, float] = (4.0e-4, 4.0e-4, 4.0e-4)
-    #: point masses: upper arm and forearm (kg), centres at a fraction of the link
-    m2: float = 0.020
-    m3: float = 0.020
+    #: reflected rotor + capstan inertia per joint (kg·m²); counterweight inertia lumped in
+    rotor_inertia: tuple[float, float, float] = (1.0e-4, 0.6e-4, 1.0e-4)
+    #: point masses (kg): upper arm; forearm + gimbal + stylus lumped
+    m2: float = 0.030
+    m3: float = 0.040
+    #: centre of each point mass as a fraction of its link length (the stylus sits at the far end)
     c2: float = 0.5
-    c3: float = 0.5
+    c3: float = 0.9
     #: counterweight moment on the shoulder (kg·m) that partially balances the arm
     counterbalance: float = 0.0
     #: viscous friction (N·m·s/rad) and Coulomb friction (N·m) per joint
-    viscous: tuple[float, float, float] = (2.0e-4, 2.0e-4, 2.0e-4)
-    coulomb: tuple[float, float, float] = (0.008, 0.008, 0.008)
+    viscous: tuple[float, float, float] = (1.0e-3, 1.0e-3, 1.0e-3)
+    coulomb: tuple[float, float, float] = (0.045, 0.035, 0.035)
     gravity: float = 9.81
 
 

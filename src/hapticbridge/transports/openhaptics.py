@@ -1,0 +1,610 @@
+"""``openhaptics:<device name>?lib=<libHD>``: the vendor's driver through the HD API.
+
+The vendor's scheduler owns the clock (``clock = "callback"``): one
+asynchronous callback per device, at the scheduler rate, makes its device
+current, frames it (hdBeginFrame/hdEndFrame), reads joint angles, gimbal
+angles and buttons into a RawSample, runs the bridge's tick and writes the
+joint torques. Units at this edge are the vendor's: joint and gimbal angles
+in vendor radians (j0..j2, j2 absolute; θ1 = −j0, θ2 = j1, θ3 = j2), torques
+in mN·m with vendor signs (calibration.py converts).
+
+URL options: ``lib=PATH`` (else $HAPTICBRIDGE_LIBHD, else the usual names),
+``rate=HZ`` (scheduler rate; default the servo rate, 1000), ``joints=auto|
+angles|encoders`` (auto: joint angles, falling back to encoder values on a
+frame whose angles are unusable), ``cpr=N`` (encoder counts per revolution for
+that fallback; default the model's), ``calibration_timeout=S`` (seconds to wait
+for the stylus to be docked when the device needs the inkwell; default 0),
+``calibrate=auto|reset`` (``reset`` allows the encoder-reset style, which
+assumes the arm is held in its reset pose), ``priority=N`` (0..65535).
+"""
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from ctypes import c_double, c_int, c_long
+from typing import Callable, Optional
+from urllib.parse import parse_qsl, unquote
+
+from ..errors import CommandError, TransportError, URLError
+from ..model import DeviceModel, OMNI
+from ..openhaptics import hdapi as hd
+from ..openhaptics.hdapi import CalibrationError, HDDeviceError, HDError, HDSafetyError
+from ..types import (DeviceInfo, JOINT_VENDOR_RAD, MotorCommand, RawSample,
+                     TORQUE_VENDOR_MNM)
+from .base import DeviceURL, Transport
+
+__all__ = ["OpenHapticsTransport"]
+
+_OPTIONS = ("lib", "rate", "joints", "cpr", "calibration_timeout", "calibrate", "priority", "model")
+_JOINT_SOURCES = {"auto": 0, "angles": 1, "encoders": 2}
+#: joint angles outside ±this (rad), or NaN, are unusable (some USB units return garbage)
+_ANGLE_SANE = 10.0
+#: a torque command outside ±this (mN·m), or NaN, is never sent
+_TORQUE_SANE = 1.0e5
+
+
+def _split_url(url: DeviceURL) -> tuple[str, dict]:
+    """Device name and options. ``?lib=/a/b`` holds a '/', which the generic
+    parser leaves in the path, so split at the first '?' here."""
+    path, params = url.path, dict(url.params)
+    if "?" in path:
+        path, _, query = path.partition("?")
+        try:
+            params.update(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
+        except ValueError:
+            raise URLError(f"malformed query {query!r} in {url.text!r}: expected key=value&…") from None
+    unknown = sorted(set(params) - set(_OPTIONS))
+    if unknown:
+        raise URLError(f"{url.text!r}: unknown option(s) {', '.join(unknown)} for openhaptics: "
+                       f"(known: {', '.join(_OPTIONS)})")
+    return unquote(path.lstrip("/")) if path.startswith("//") else unquote(path), params
+
+
+class OpenHapticsTransport(Transport):
+    """One OpenHaptics device, driven by the vendor's servo scheduler.
+
+    After an error in the servo callback: ``callback_error`` holds the first
+    unreported one (an HDError, or the exception that escaped the tick),
+    ``error_log`` the recent ones; ``read()`` and :meth:`raise_pending` raise
+    it in the caller's thread. Device errors (0x03xx) and exceptions from the
+    tick stop the callback with the motors at zero; safety errors (0x02xx)
+    keep it running with forces off until :meth:`enable_forces`.
+    """
+
+    scheme = "openhaptics"
+    clock = "callback"
+    joint_units = JOINT_VENDOR_RAD
+    gimbal_units = "vendor_rad"
+    torque_units = TORQUE_VENDOR_MNM
+
+    def __init__(self, url: DeviceURL, model: DeviceModel = OMNI) -> None:
+        super().__init__(url, model)
+        self.device_name, opts = _split_url(url)
+        self.lib_path: Optional[str] = opts.get("lib") or None
+        self._rate_opt = self._num(opts, "rate", int, 100, 10000)
+        src = opts.get("joints", "auto").strip().lower()
+        if src not in _JOINT_SOURCES:
+            raise URLError(f"{url.text!r}: joints={src!r}, expected one of {', '.join(_JOINT_SOURCES)}")
+        self.joint_source = src
+        cpr = self._num(opts, "cpr", float, 1.0, 1e9) or float(model.counts_per_rev)
+        self.encoder_rad_per_count = 2.0 * math.pi / cpr
+        self.calibration_timeout = self._num(opts, "calibration_timeout", float, 0.0, 3600.0) or 0.0
+        self.calibrate = opts.get("calibrate", "auto").strip().lower()
+        if self.calibrate not in ("auto", "reset"):
+            raise URLError(f"{url.text!r}: calibrate={self.calibrate!r}, expected auto or reset")
+        prio = self._num(opts, "priority", int, 0, hd.HD_MAX_SCHEDULER_PRIORITY)
+        self.priority = hd.HD_MAX_SCHEDULER_PRIORITY if prio is None else prio
+
+        self.lib: Optional[hd.HDLibrary] = None
+        self.handle: Optional[int] = None
+        self.identity: dict = {}
+        self.calibration_status: Optional[str] = None
+        self._scheduler_held = False
+        # servo state (preallocated once; the callback allocates nothing lasting)
+        self._ja, self._ga = (c_double * 3)(), (c_double * 3)()
+        self._enc = (c_long * 6)()
+        self._btn = c_int(0)
+        self._tq, self._zero = (c_double * 3)(), (c_double * 3)()
+        self._sample = RawSample()
+        self._cmd = MotorCommand()
+        self._servo_cb = None
+        self._sched_handle: Optional[int] = None
+        self._retired: list = []        # callback objects the scheduler may still hold
+        self._running = False
+        self.forces_on = False
+        self._safety_tripped = False
+        self.callback_error: Optional[BaseException] = None
+        self.error_log: collections.deque = collections.deque(maxlen=64)
+        self.callback_errors = 0
+        self.encoder_frames = 0
+        self.frames = 0
+        self.close_errors: list = []
+        self.stopped = threading.Event()
+        self._last_read_seq = -1
+        self._t0 = 0.0
+
+    def _num(self, opts: dict, key: str, typ, lo, hi):
+        if key not in opts:
+            return None
+        try:
+            v = typ(opts[key])
+        except ValueError:
+            raise URLError(f"{self.url.text!r}: {key}={opts[key]!r} is not a valid {typ.__name__}") from None
+        if not (lo <= v <= hi) or (isinstance(v, float) and not math.isfinite(v)):
+            raise URLError(f"{self.url.text!r}: {key}={v} is out of range [{lo}, {hi}]")
+        return v
+
+    @property
+    def rate_hz(self) -> int:
+        """The scheduler rate requested (Hz): ``?rate=``, else the servo rate."""
+        return self._rate_opt or int(round(1.0 / self.period))
+
+    # -- open / close -----------------------------------------------------------------------
+    def open(self) -> None:
+        """Load libHD, init the device, start (or join) the scheduler, check calibration."""
+        if self.is_open:
+            return
+        lib = self.lib = hd.load_library(self.lib_path)
+        lib.drain()  # stale errors of this thread belong to nobody
+        name = self.device_name.encode("utf-8") if self.device_name else hd.HD_DEFAULT_DEVICE
+        label = f"hdInitDevice({self.device_name or 'HD_DEFAULT_DEVICE'!r})"
+        h = int(lib.hdInitDevice(name))
+        errors = lib.drain()
+        if errors:
+            raise lib.make_error(errors, label)
+        if h == hd.HD_INVALID_HANDLE:
+            raise HDDeviceError(hd.HD_DEVICE_FAULT, call=label,
+                                description="HD_INVALID_HANDLE returned without an error")
+        self.handle = h
+        try:
+            self._read_identity()
+            lib.acquire_scheduler(self.rate_hz)
+            self._scheduler_held = True
+            self._check_calibration()
+            self.is_open = True
+            self._t0 = time.perf_counter()
+            self.read(RawSample())      # one frame, or a clear error now rather than later
+        except BaseException:
+            self._shutdown()
+            raise
+
+    def close(self) -> None:
+        """Unschedule, zero the forces, stop the scheduler (last user), disable the device."""
+        if self.handle is None:
+            return
+        try:
+            self.stop_clock()
+        except Exception as exc:  # noqa: BLE001 - closing goes on whatever happened
+            self.close_errors.append(exc)
+        self._shutdown()
+
+    def _shutdown(self) -> None:
+        lib, h = self.lib, self.handle
+        if lib is None or h is None:
+            return
+        try:
+            if self._scheduler_held:
+                try:
+                    self._sync(self._zero_frame, "zeroing the forces")
+                except Exception as exc:  # noqa: BLE001
+                    self.close_errors.append(exc)
+            lib.hdMakeCurrentDevice(h)
+            lib.hdDisable(hd.HD_FORCE_OUTPUT)
+            self.forces_on = False
+            self._collect(lib.drain(), "hdDisable(HD_FORCE_OUTPUT)")
+        finally:
+            try:
+                if self._scheduler_held:
+                    self._scheduler_held = False
+                    self._collect(lib.release_scheduler(), "hdStopScheduler")
+            finally:
+                lib.hdDisableDevice(h)
+                self._collect(lib.drain(), "hdDisableDevice")
+                self.handle = None
+                self.is_open = False
+
+    def _collect(self, errors: list, call: str) -> None:
+        if errors and self.lib is not None:
+            self.close_errors.append(self.lib.make_error(errors, call))
+
+    # -- identity and calibration -------------------------------------------------------------
+    def _read_identity(self) -> None:
+        lib, h = self.lib, self.handle
+        lib.hdMakeCurrentDevice(h)
+        lib.check("hdMakeCurrentDevice")
+        ident = {}
+        for key, param in (("model", hd.HD_DEVICE_MODEL_TYPE), ("serial", hd.HD_DEVICE_SERIAL_NUMBER),
+                           ("vendor", hd.HD_DEVICE_VENDOR), ("driver_version", hd.HD_DEVICE_DRIVER_VERSION),
+                           ("hd_version", hd.HD_VERSION)):
+            raw = lib.hdGetString(param)
+            ident[key] = raw.decode("utf-8", "replace") if raw else ""
+            if lib.drain():      # optional: older drivers lack some strings
+                ident[key] = ""
+        d = c_double(0.0)
+        for key, param in (("firmware", hd.HD_DEVICE_FIRMWARE_VERSION),
+                           ("nominal_max_force", hd.HD_NOMINAL_MAX_FORCE),
+                           ("nominal_max_continuous_force", hd.HD_NOMINAL_MAX_CONTINUOUS_FORCE)):
+            d.value = math.nan
+            lib.hdGetDoublev(param, d)
+            ident[key] = None if lib.drain() or not math.isfinite(d.value) else float(d.value)
+        i = c_int(0)
+        lib.hdGetIntegerv(hd.HD_CALIBRATION_STYLE, i)
+        ident["calibration_styles"] = 0 if lib.drain() else int(i.value)
+        lib.hdGetIntegerv(hd.HD_INPUT_DOF, i)
+        ident["input_dof"] = None if lib.drain() else int(i.value)
+        self.identity = ident
+
+    def _calibration_step(self, update_style: int) -> Callable[[], int]:
+        lib, h = self.lib, self.handle
+
+        def step() -> int:
+            lib.hdMakeCurrentDevice(h)
+            lib.hdBeginFrame(h)
+            status = int(lib.hdCheckCalibration())
+            lib.hdEndFrame(h)
+            if status == hd.HD_CALIBRATION_NEEDS_UPDATE and update_style:
+                lib.hdUpdateCalibration(update_style)
+                lib.hdBeginFrame(h)
+                status = int(lib.hdCheckCalibration())
+                lib.hdEndFrame(h)
+            return status
+        return step
+
+    def _check_calibration(self) -> None:
+        """hdCheckCalibration; update it in the style the device supports; explain the inkwell."""
+        styles = self.identity.get("calibration_styles", 0)
+        style = 0
+        for candidate in (hd.HD_CALIBRATION_AUTO, hd.HD_CALIBRATION_INKWELL):
+            if styles & candidate:
+                style = candidate
+                break
+        if not style and styles & hd.HD_CALIBRATION_ENCODER_RESET and self.calibrate == "reset":
+            style = hd.HD_CALIBRATION_ENCODER_RESET
+        step = self._calibration_step(style)
+        deadline = time.monotonic() + self.calibration_timeout
+        while True:
+            status = self._sync(step, "hdCheckCalibration")
+            if status == hd.HD_CALIBRATION_OK:
+                self.calibration_status = hd.CALIBRATION_NAMES[status]
+                return
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)
+        self.calibration_status = hd.CALIBRATION_NAMES.get(status, f"0x{status:04X}")
+        dev = self.device_name or "the default device"
+        if status == hd.HD_CALIBRATION_NEEDS_MANUAL_INPUT:
+            raise CalibrationError(
+                f"{dev} needs calibrating: put the stylus in the inkwell (its holder on the base) "
+                f"and open it again, or open with ?calibration_timeout=30 to wait while you dock it",
+                status)
+        if status == hd.HD_CALIBRATION_NEEDS_UPDATE and not style:
+            raise CalibrationError(
+                f"{dev} needs a calibration update in the encoder-reset style: hold the arm in its "
+                f"reset position (see the vendor's manual) and open with ?calibrate=reset", status)
+        raise CalibrationError(f"{dev}: calibration did not complete "
+                               f"(status {self.calibration_status}, styles 0x{styles:X})", status)
+
+    def info(self) -> DeviceInfo:
+        """Model, serial, firmware, vendor, and in ``extra`` the nominal forces (N),
+        driver/HD versions, calibration, library path and scheduler rate."""
+        ident = self.identity
+        fw = ident.get("firmware")
+        extra = {k: ident.get(k) for k in ("nominal_max_force", "nominal_max_continuous_force",
+                                           "driver_version", "hd_version", "calibration_styles",
+                                           "input_dof")}
+        extra.update(device_name=self.device_name or "HD_DEFAULT_DEVICE",
+                     calibration=self.calibration_status, library=self.lib.path if self.lib else None,
+                     rate_hz=self.rate_hz, joint_source=self.joint_source)
+        return DeviceInfo(url=self.url.text, transport=self.scheme,
+                          model=ident.get("model") or self.model.name, serial=ident.get("serial", ""),
+                          firmware="" if fw is None else f"{fw:g}", vendor=ident.get("vendor", ""),
+                          clock=self.clock, extra=extra)
+
+    # -- synchronous one-off calls --------------------------------------------------------------
+    def _sync(self, fn: Callable[[], object], call: str):
+        """Run ``fn`` once in the scheduler thread (hdScheduleSynchronous); its HD
+        errors are drained there and raised here, as is any exception."""
+        lib = self.lib
+        box: list = [None, None, ()]
+
+        def body(_data) -> int:
+            try:
+                box[0] = fn()
+            except BaseException as exc:  # noqa: BLE001 - never into C
+                box[1] = exc
+            box[2] = lib.drain()
+            return hd.HD_CALLBACK_DONE
+
+        cb = hd.CALLBACK(body)
+        lib.hdScheduleSynchronous(cb, None, hd.HD_MAX_SCHEDULER_PRIORITY)
+        errors = lib.drain()
+        if box[1] is not None:
+            raise box[1]
+        if box[2]:
+            raise lib.make_error(box[2], call)
+        if errors:
+            raise lib.make_error(errors, f"hdScheduleSynchronous ({call})")
+        return box[0]
+
+    def _zero_frame(self) -> None:
+        lib, h = self.lib, self.handle
+        lib.hdMakeCurrentDevice(h)
+        lib.hdBeginFrame(h)
+        lib.hdSetDoublev(hd.HD_CURRENT_JOINT_TORQUE, self._zero)
+        lib.hdEndFrame(h)
+
+    def _read_frame(self, sample: RawSample, cmd: Optional[MotorCommand] = None) -> bool:
+        """One frame outside the servo callback: read, optionally write; True if valid."""
+        lib, h = self.lib, self.handle
+        ja, ga, btn = (c_double * 3)(), (c_double * 3)(), c_int(0)
+        lib.hdMakeCurrentDevice(h)
+        lib.hdBeginFrame(h)
+        valid = self._fill(sample, ja, ga, btn, (c_long * 6)())
+        if cmd is not None:
+            tq = (c_double * 3)()
+            if cmd.enable and valid and not self._safety_tripped:
+                if not lib.hdIsEnabled(hd.HD_FORCE_OUTPUT):
+                    lib.hdEnable(hd.HD_FORCE_OUTPUT)
+                self.forces_on = True
+                for k in range(3):
+                    tq[k] = _sane_torque(cmd.values[k])
+            lib.hdSetDoublev(hd.HD_CURRENT_JOINT_TORQUE, tq)
+        lib.hdEndFrame(h)
+        return valid
+
+    def _fill(self, sample: RawSample, ja, ga, btn, enc) -> bool:
+        """Read the latched frame into ``sample`` (off the hot path)."""
+        lib = self.lib
+        lib.hdGetDoublev(hd.HD_CURRENT_GIMBAL_ANGLES, ga)
+        lib.hdGetIntegerv(hd.HD_CURRENT_BUTTONS, btn)
+        valid = True
+        src = self.joint_source
+        if src != "encoders":
+            lib.hdGetDoublev(hd.HD_CURRENT_JOINT_ANGLES, ja)
+            j = list(ja)
+        if src == "encoders" or not all(-_ANGLE_SANE < v < _ANGLE_SANE for v in j):
+            if src == "angles":
+                valid = False
+            else:
+                lib.hdGetLongv(hd.HD_CURRENT_ENCODER_VALUES, enc)
+                j = [enc[k] * self.encoder_rad_per_count for k in range(3)]
+        sample.joints[:] = j
+        sample.gimbal[:] = list(ga)
+        sample.buttons = int(btn.value)
+        sample.t = time.perf_counter() - float(lib.hdGetSchedulerTimeStamp()) - self._t0
+        sample.seq += 1
+        sample.fresh = valid
+        return valid
+
+    # -- Transport I/O ------------------------------------------------------------------------
+    def read(self, sample: RawSample, timeout: Optional[float] = None) -> bool:
+        """The latest frame: the servo callback's when the clock runs, else one
+        read through hdScheduleSynchronous. Raises a pending callback error."""
+        self._require_open()
+        self.raise_pending()
+        if self._running:
+            src = self._sample
+            sample.t, sample.seq, sample.buttons, sample.status = src.t, src.seq, src.buttons, src.status
+            sample.joints[:] = src.joints
+            sample.gimbal[:] = src.gimbal
+            fresh = src.seq != self._last_read_seq
+            self._last_read_seq = src.seq
+            sample.fresh = fresh
+            return fresh
+        return bool(self._sync(lambda: self._read_frame(sample), "reading a frame"))
+
+    def write(self, cmd: MotorCommand) -> None:
+        """While the callback clock runs, ``cmd`` becomes the command of the next
+        frame; otherwise it is applied for ONE frame (the vendor zeroes forces
+        that are not renewed every frame)."""
+        self._require_open()
+        if self._running:
+            c = self._cmd
+            c.values[:] = cmd.values
+            c.enable = cmd.enable
+            return
+        self._sync(lambda: self._read_frame(RawSample(), cmd), "writing a frame")
+
+    def _require_open(self) -> None:
+        if not self.is_open:
+            raise TransportError(f"{self.url.text!r} is not open")
+
+    def enable_forces(self) -> None:
+        """Allow forces again after the vendor's safety cut them (0x02xx errors)."""
+        self._safety_tripped = False
+
+    def raise_pending(self) -> None:
+        """Raise the recorded servo-callback error (once) in the calling thread."""
+        err = self.callback_error
+        if err is not None:
+            self.callback_error = None
+            raise err
+
+    # -- the callback clock ---------------------------------------------------------------------
+    def start_clock(self, tick: Callable[[RawSample, MotorCommand], object]) -> None:
+        """Schedule the servo callback: ``tick(sample, cmd)`` once per frame in the
+        vendor's scheduler thread. ``tick`` returning False stops the clock."""
+        self._require_open()
+        if self._running:
+            raise TransportError("the callback clock is already running")
+        lib = self.lib
+        self.stopped.clear()
+        self.callback_error = None
+        self._cmd.zero()
+        self._cmd.enable = False
+        cb = hd.CALLBACK(self._make_servo(tick))
+        self._servo_cb = cb            # referenced for as long as the scheduler may call it
+        self._retired.append(cb)
+        lib.hdMakeCurrentDevice(self.handle)
+        handle = int(lib.hdScheduleAsynchronous(cb, None, self.priority))
+        lib.check("hdScheduleAsynchronous")
+        self._sched_handle = handle
+        self._running = True
+
+    def stop_clock(self) -> None:
+        """Unschedule the servo callback and zero the forces. Idempotent."""
+        handle, self._sched_handle = self._sched_handle, None
+        was_running, self._running = self._running, False
+        if handle is None:
+            return
+        lib = self.lib
+        if was_running and not self.stopped.is_set():
+            lib.hdUnschedule(handle)
+            errors = lib.drain()
+            # the callback may have returned DONE in the meantime: not an error then
+            if errors and not self.stopped.is_set():
+                self.close_errors.append(lib.make_error(errors, "hdUnschedule"))
+        self.stopped.set()
+        self._servo_cb = None
+        if self.handle is not None and self._scheduler_held:
+            self._sync(self._zero_frame, "zeroing the forces")
+
+    def _servo_finished(self, exc: Optional[BaseException]) -> None:
+        """The callback returned DONE (from the scheduler thread)."""
+        if exc is not None:
+            self._record(exc)
+        self._running = False
+        self.stopped.set()
+
+    def _record(self, exc: BaseException) -> None:
+        self.callback_errors += 1
+        self.error_log.append(exc)
+        if self.callback_error is None:
+            self.callback_error = exc
+
+    def _on_hd_errors(self, first) -> int:
+        """HD errors drained after a frame (scheduler thread). Returns the callback code."""
+        lib = self.lib
+        errors = lib.drain()
+        errors.append((int(first.errorCode), int(first.internalErrorCode), int(first.hHD)))
+        err = lib.make_error(errors, "servo callback")
+        if isinstance(err, HDSafetyError):
+            self._safety_tripped = True
+            self.forces_on = False
+            self._record(err)
+            return hd.HD_CALLBACK_CONTINUE
+        if isinstance(err, (HDDeviceError, hd.HDLicenseError)):
+            self.forces_on = False
+            lib.hdDisable(hd.HD_FORCE_OUTPUT)
+            lib.drain()
+            self._servo_finished(err)
+            return hd.HD_CALLBACK_DONE
+        self._record(err)                 # usage errors: keep going, it is logged
+        return hd.HD_CALLBACK_CONTINUE
+
+    def _make_servo(self, tick: Callable[[RawSample, MotorCommand], object]) -> Callable[[int], int]:
+        """The per-frame callback: plain floats, preallocated ctypes buffers, one
+        hdGetError per frame on the fast path."""
+        lib, h, me = self.lib, self.handle, self
+        make_current, begin, end = lib.hdMakeCurrentDevice, lib.hdBeginFrame, lib.hdEndFrame
+        getd, geti, getl, setd = lib.hdGetDoublev, lib.hdGetIntegerv, lib.hdGetLongv, lib.hdSetDoublev
+        get_error, stamp, enable, disable = (lib.hdGetError, lib.hdGetSchedulerTimeStamp,
+                                             lib.hdEnable, lib.hdDisable)
+        ja, ga, btn, enc, tq, zero = self._ja, self._ga, self._btn, self._enc, self._tq, self._zero
+        sample, cmd = self._sample, self._cmd
+        joints, gimbal, values = sample.joints, sample.gimbal, cmd.values
+        perf, t0 = time.perf_counter, self._t0
+        scale = self.encoder_rad_per_count
+        source = _JOINT_SOURCES[self.joint_source]
+        JA, GA, BT, EN = (hd.HD_CURRENT_JOINT_ANGLES, hd.HD_CURRENT_GIMBAL_ANGLES,
+                          hd.HD_CURRENT_BUTTONS, hd.HD_CURRENT_ENCODER_VALUES)
+        JT, FO = hd.HD_CURRENT_JOINT_TORQUE, hd.HD_FORCE_OUTPUT
+        CONTINUE, DONE = hd.HD_CALLBACK_CONTINUE, hd.HD_CALLBACK_DONE
+        A, T = _ANGLE_SANE, _TORQUE_SANE
+
+        pinned = [False]
+
+        def servo(_data) -> int:
+            in_frame = False
+            try:
+                if not pinned[0]:
+                    lib.pin_thread_state()
+                    pinned[0] = True
+                make_current(h)
+                begin(h)
+                in_frame = True
+                valid = True
+                if source != 2:
+                    getd(JA, ja)
+                    j0, j1, j2 = ja[0], ja[1], ja[2]
+                if source == 2 or not (-A < j0 < A and -A < j1 < A and -A < j2 < A):
+                    if source == 1:
+                        valid = False
+                    else:
+                        getl(EN, enc)
+                        j0, j1, j2 = enc[0] * scale, enc[1] * scale, enc[2] * scale
+                        me.encoder_frames += 1
+                if valid:
+                    joints[0] = j0
+                    joints[1] = j1
+                    joints[2] = j2
+                getd(GA, ga)
+                gimbal[0] = ga[0]
+                gimbal[1] = ga[1]
+                gimbal[2] = ga[2]
+                geti(BT, btn)
+                sample.buttons = btn.value
+                sample.t = perf() - stamp() - t0
+                sample.seq += 1
+                sample.fresh = valid
+                go_on = tick(sample, cmd)
+                if cmd.enable and me.forces_on:
+                    v0, v1, v2 = values[0], values[1], values[2]
+                    if -T < v0 < T and -T < v1 < T and -T < v2 < T:
+                        tq[0] = v0
+                        tq[1] = v1
+                        tq[2] = v2
+                        setd(JT, tq)
+                    else:
+                        setd(JT, zero)
+                        me._record(CommandError(f"non-finite or absurd torque {list(values)} mN·m "
+                                                f"not sent"))
+                else:
+                    setd(JT, zero)
+                end(h)
+                in_frame = False
+                me.frames += 1
+                e = get_error()
+                if e.errorCode:
+                    return me._on_hd_errors(e)
+                if go_on is False:
+                    make_current(h)
+                    disable(FO)
+                    me.forces_on = False
+                    me._servo_finished(None)
+                    return DONE
+                if not me.forces_on and valid and not me._safety_tripped:
+                    enable(FO)              # forces only after a first valid frame
+                    e = get_error()
+                    if e.errorCode:
+                        return me._on_hd_errors(e)
+                    me.forces_on = True
+                return CONTINUE
+            except BaseException as exc:  # noqa: BLE001 - nothing may escape into C
+                try:
+                    if in_frame:
+                        setd(JT, zero)
+                        end(h)
+                    make_current(h)
+                    disable(FO)
+                    me.forces_on = False
+                    lib.drain()
+                except BaseException:  # noqa: BLE001
+                    pass
+                me._servo_finished(exc)
+                return DONE
+
+        return servo
+
+    def __del__(self) -> None:  # a forgotten close() must not leave forces on
+        try:
+            if self.handle is not None:
+                self.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def _sane_torque(v: float) -> float:
+    return v if -_TORQUE_SANE < v < _TORQUE_SANE else 0.0

@@ -21,6 +21,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from .control import MODE_NAMES
 from .errors import DeviceLost, HapticBridgeError
 from .types import DeviceInfo, DeviceState
 
@@ -29,7 +30,6 @@ __all__ = ["ProcessDevice"]
 # seq, t, tick, q3, qd3, p3, v3, gimbal3, quat4, buttons, force3, torque3, raw3, fault_code, mode_code
 _FIELDS = 1 + 1 + 1 + 3 * 5 + 4 + 1 + 3 + 3 + 3 + 1 + 1
 _LAYOUT = struct.Struct(f"<{_FIELDS}d")
-_MODES = ("free", "hold", "cf", "cp", "jp", "jf")
 
 
 def _ro(a) -> np.ndarray:
@@ -195,9 +195,9 @@ class ProcessDevice:
     def state(self) -> DeviceState:
         v = self._snapshot()
         fault = None
-        if v[34]:
+        if v[32]:
             fault = self._call("__getattribute__", "fault")
-        mode = _MODES[int(v[35])] if 0 <= int(v[35]) < len(_MODES) else str(int(v[35]))
+        mode = MODE_NAMES.get(int(v[33]), str(int(v[33])))
         return DeviceState(t=v[1], tick=int(v[2]), q=_ro(v[3:6]), qd=_ro(v[6:9]), position=_ro(v[9:12]),
                            velocity=_ro(v[12:15]), gimbal=_ro(v[15:18]), orientation=_ro(v[18:22]),
                            buttons=int(v[22]), force=_ro(v[23:26]), torque=_ro(v[26:29]),

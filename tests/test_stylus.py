@@ -352,3 +352,20 @@ def test_gimbal_limits_and_clamp():
     with pytest.raises(ValueError, match="NaN"):
         sty.clamp_gimbal([float("nan"), 0, 0])
 
+
+
+def test_calibration_defaults_use_the_documented_gimbal_map():
+    """The pipeline's calibration (counts and vendor radians) agrees with this module's maps."""
+    from hapticbridge.calibration import Calibration
+
+    for counts in [(2048, 2048, 2048), (300, 3000, 1500)]:
+        cal = Calibration("counts", "counts", "model_Nm")
+        np.testing.assert_allclose(cal.gimbal_to_angles(counts), sty.gimbal_counts_to_model(*counts),
+                                   atol=1e-12)
+    g = (0.3, -0.2, 1.0)
+    cal = Calibration("vendor_rad", "vendor_rad", "vendor_mNm")
+    np.testing.assert_allclose(cal.gimbal_to_angles(g), sty.vendor_gimbal_to_model(*g), atol=1e-12)
+    # a model with other signs/offsets (another unit) is honoured by both
+    m = OMNI.with_(gimbal_signs=(-1.0, 1.0, -1.0), gimbal_offsets=(math.pi, 0.1, 0.0))
+    cal = Calibration("vendor_rad", "vendor_rad", "vendor_mNm", m)
+    np.testing.assert_allclose(cal.gimbal_to_angles(g), sty.vendor_gimbal_to_model(*g, m), atol=1e-12)

@@ -12,8 +12,9 @@ Raw joint units (``Transport.joint_units``):
 - ``"vendor_rad"``: OpenHaptics joint angles j0..j2: θ1 = −j0, θ2 = j1, θ3 = j2;
 - ``"model_rad"``: already model angles (identity).
 Gimbal units: ``"counts"`` (potentiometers; ``default_gimbal_count_map``),
-``"vendor_rad"`` (yaw = −g0 + π, pitch = −g1 − 3π/4, roll = −g2 − π: the
-public ROS driver's map), ``"model_rad"``.
+``"vendor_rad"`` (γi = sign_i·g_i + offset_i with the model's ``gimbal_signs``
+and ``gimbal_offsets``: yaw = g0 + 2π, pitch = g1, roll = g2 by default, see
+stylus.py), ``"model_rad"``.
 Torque units: ``"model_Nm"`` (identity), ``"vendor_mNm"`` ((−τ1, τ2, τ3)·1000),
 ``"counts"`` (integer motor units: ``scales`` in counts per N·m, required).
 
@@ -72,15 +73,15 @@ class CalibrationError(HapticBridgeError, ValueError):
 def default_gimbal_count_map(model: DeviceModel = OMNI) -> dict:
     """Potentiometer counts ↔ model gimbal angles when nothing better is known.
 
-    ``model.gimbal_center_count`` reads the middle of each gimbal range; one
-    count is ``model.gimbal_rad_per_count``; counts grow with the angle. The
-    simulated device encodes its gimbal with exactly this map.
+    ``model.gimbal_center_count`` reads vendor zero; one count is
+    ``model.gimbal_rad_per_count``; then the model's vendor map (``gimbal_signs``,
+    ``gimbal_offsets``; stylus.py). The simulated device encodes its gimbal with
+    exactly this map.
     """
-    mids = [0.5 * (lo + hi) for lo, hi in (model.gimbal_yaw_range, model.gimbal_pitch_range,
-                                            model.gimbal_roll_range)]
     c = float(model.gimbal_center_count)
     s = float(model.gimbal_rad_per_count)
-    return {"signs": [1.0, 1.0, 1.0], "offsets": [c, c, c], "scales": [s, s, s], "angle_offsets": mids}
+    return {"signs": [float(v) for v in model.gimbal_signs], "offsets": [c, c, c],
+            "scales": [s, s, s], "angle_offsets": [float(v) for v in model.gimbal_offsets]}
 
 
 def _unit_defaults(model: DeviceModel, joint_units: str, gimbal_units: str, torque_units: str) -> dict:
@@ -96,9 +97,9 @@ def _unit_defaults(model: DeviceModel, joint_units: str, gimbal_units: str, torq
         raise CalibrationError(f"unknown joint units {joint_units!r}; known: {', '.join(JOINT_UNITS)}")
     if gimbal_units == "counts":
         gimbal = default_gimbal_count_map(model)
-    elif gimbal_units == "vendor_rad":          # yaw = −g0 + π, pitch = −g1 − 3π/4, roll = −g2 − π
-        gimbal = {"signs": [-1.0, -1.0, -1.0], "offsets": zero, "scales": one,
-                  "angle_offsets": [pi, -0.75 * pi, -pi]}
+    elif gimbal_units == "vendor_rad":          # γ = sign·g + offset, the model's map (stylus.py)
+        gimbal = {"signs": [float(v) for v in model.gimbal_signs], "offsets": zero, "scales": one,
+                  "angle_offsets": [float(v) for v in model.gimbal_offsets]}
     elif gimbal_units == "model_rad":
         gimbal = {"signs": one, "offsets": zero, "scales": one, "angle_offsets": zero}
     else:

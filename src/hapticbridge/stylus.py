@@ -287,58 +287,105 @@ def stylus_pose(q, gimbal, model: DeviceModel = OMNI) -> StylusPose:
     n = qa.shape[0] if qa.ndim == 2 else ga.shape[0]
     qa = np.broadcast_to(qa, (n, 3))
     ga = np.broadcast_to(ga, (n, 3))
+    R = np.empty((n, 3, 3))
+    p = np.empty((n, 3))
+    quat = np.empty((n, 4))
+    pen = np.empty((n, 3))
+    # chunks keep the temporaries small (in cache, reused by the allocator): ~3× faster than
+    # whole-array temporaries for N in the 10⁵ range
+    for i in range(0, n, _CHUNK):
+        j = min(i + _CHUNK, n)
+        _pose_chunk(qa[i:j], ga[i:j], model, R[i:j], p[i:j], quat[i:j], pen[i:j])
+    return StylusPose(p, R, quat, pen)
+
+
+_CHUNK = 8192
+
+
+def _pose_chunk(qa, ga, model, R, p, quat, pen) -> None:
+    """The scalar form's expressions on 1-D arrays, written into the output slices."""
     q1, q2, q3 = qa[:, 0], qa[:, 1], qa[:, 2]
     s1, c1, s3, c3 = np.sin(q1), np.cos(q1), np.sin(q3), np.cos(q3)
-    sy, cy = np.sin(ga[:, 0]), np.cos(ga[:, 0])
+    yaw = ga[:, 0]
+    sy, cy = np.sin(yaw), np.cos(yaw)
     t = ga[:, 1] + model.gimbal_pitch_tilt
     st, ct = np.sin(t), np.cos(t)
-    sr, cr = np.sin(ga[:, 2]), np.cos(ga[:, 2])
-    # A = Rx(yaw)·Rz(t)·Rx(−roll)·E in frame 3, as (N, 3 rows, 3 columns)
-    A = np.empty((n, 3, 3))
+    roll = ga[:, 2]
+    sr, cr = np.sin(roll), np.cos(roll)
     ctcr, ctsr = ct * cr, ct * sr
-    A[:, 0, 0] = -st * cr
-    A[:, 1, 0] = cy * ctcr + sy * sr
-    A[:, 2, 0] = sy * ctcr - cy * sr
-    A[:, 0, 1] = -st * sr
-    A[:, 1, 1] = cy * ctsr - sy * cr
-    A[:, 2, 1] = sy * ctsr + cy * cr
-    A[:, 0, 2] = ct
-    A[:, 1, 2] = cy * st
-    A[:, 2, 2] = sy * st
-    u = s3[:, None] * A[:, 0, :] + c3[:, None] * A[:, 1, :]
-    R = np.empty((n, 3, 3))
-    R[:, 0, :] = c1[:, None] * u + s1[:, None] * A[:, 2, :]
-    R[:, 1, :] = s1[:, None] * u - c1[:, None] * A[:, 2, :]
-    R[:, 2, :] = s3[:, None] * A[:, 1, :] - c3[:, None] * A[:, 0, :]
+    ax, ay, az = -st * cr, cy * ctcr + sy * sr, sy * ctcr - cy * sr
+    bx, by, bz = -st * sr, cy * ctsr - sy * cr, sy * ctsr + cy * cr
+    cx, cyy, cz = ct, cy * st, sy * st
+    ua, ub, uc = s3 * ax + c3 * ay, s3 * bx + c3 * by, s3 * cx + c3 * cyy
+    rows = (c1 * ua + s1 * az, c1 * ub + s1 * bz, c1 * uc + s1 * cz,
+            s1 * ua - c1 * az, s1 * ub - c1 * bz, s1 * uc - c1 * cz,
+            s3 * ay - c3 * ax, s3 * by - c3 * bx, s3 * cyy - c3 * cx)
+    Rf = R.reshape(-1, 9)
+    for k in range(9):
+        Rf[:, k] = rows[k]
     r = model.l2 * np.cos(q2) + model.l3 * s3
-    p = np.stack((c1 * r, s1 * r, model.l1 + model.l2 * np.sin(q2) - model.l3 * c3), axis=1)
-    pen = p + model.stylus_length * R[:, :, 2]
-    return StylusPose(p, R, _quat_from_matrix_batch(R), pen)
+    x, y, z = c1 * r, s1 * r, model.l1 + model.l2 * np.sin(q2) - model.l3 * c3
+    p[:, 0], p[:, 1], p[:, 2] = x, y, z
+    L = model.stylus_length
+    pen[:, 0], pen[:, 1], pen[:, 2] = x + L * rows[2], y + L * rows[5], z + L * rows[8]
+    _quat_from_rows(*rows, out=quat)
+
+
+def _quat_from_rows(r00, r01, r02, r10, r11, r12, r20, r21, r22,
+                    out: Optional[np.ndarray] = None) -> np.ndarray:
+    """Shepperd's method on 1-D arrays of matrix entries, the same branches as the scalar form.
+
+    Each branch is evaluated only on the rows that take it.
+    """
+    if out is None:
+        out = np.empty((r00.shape[0], 4))
+    tr = r00 + r11 + r22
+    case_w = (tr >= r00) & (tr >= r11) & (tr >= r22)
+    rest = ~case_w
+    case_x = rest & (r00 >= r11) & (r00 >= r22)
+    rest &= ~case_x
+    case_y = rest & (r11 >= r22)
+    case_z = rest & ~case_y
+    if case_w.all():  # the common case: no fancy indexing at all
+        s = 2.0 * np.sqrt(1.0 + tr)
+        out[:, 0] = (r21 - r12) / s
+        out[:, 1] = (r02 - r20) / s
+        out[:, 2] = (r10 - r01) / s
+        out[:, 3] = 0.25 * s
+    else:
+        for mask, k in ((case_w, 3), (case_x, 0), (case_y, 1), (case_z, 2)):
+            i = np.flatnonzero(mask)
+            if not i.size:
+                continue
+            a00, a11, a22 = r00[i], r11[i], r22[i]
+            a01, a02, a10, a12, a20, a21 = r01[i], r02[i], r10[i], r12[i], r20[i], r21[i]
+            if k == 3:
+                s = 2.0 * np.sqrt(1.0 + tr[i])
+                q = ((a21 - a12) / s, (a02 - a20) / s, (a10 - a01) / s, 0.25 * s)
+            elif k == 0:
+                s = 2.0 * np.sqrt(np.maximum(1.0 + a00 - a11 - a22, 0.0))
+                q = (0.25 * s, (a01 + a10) / s, (a02 + a20) / s, (a21 - a12) / s)
+            elif k == 1:
+                s = 2.0 * np.sqrt(np.maximum(1.0 - a00 + a11 - a22, 0.0))
+                q = ((a01 + a10) / s, 0.25 * s, (a12 + a21) / s, (a02 - a20) / s)
+            else:
+                s = 2.0 * np.sqrt(np.maximum(1.0 - a00 - a11 + a22, 0.0))
+                q = ((a02 + a20) / s, (a12 + a21) / s, 0.25 * s, (a10 - a01) / s)
+            out[i, 0], out[i, 1], out[i, 2], out[i, 3] = q
+    neg = out[:, 3] < 0.0
+    if neg.any():
+        out[neg] *= -1.0
+    out[:, 3] += 0.0  # −0.0 → 0.0, as in the scalar form
+    return out
 
 
 def _quat_from_matrix_batch(R: np.ndarray) -> np.ndarray:
-    """Shepperd's method on (N, 3, 3), the same branch choice as the scalar form."""
-    r00, r11, r22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
-    tr = r00 + r11 + r22
-    d01, s01 = R[:, 0, 1] - R[:, 1, 0], R[:, 0, 1] + R[:, 1, 0]
-    d02, s02 = R[:, 0, 2] - R[:, 2, 0], R[:, 0, 2] + R[:, 2, 0]
-    d12, s12 = R[:, 1, 2] - R[:, 2, 1], R[:, 1, 2] + R[:, 2, 1]
-    case_w = (tr >= r00) & (tr >= r11) & (tr >= r22)
-    case_x = ~case_w & (r00 >= r11) & (r00 >= r22)
-    case_y = ~case_w & ~case_x & (r11 >= r22)
-    big = np.where(case_w, 1.0 + tr,
-                   np.where(case_x, 1.0 + r00 - r11 - r22,
-                            np.where(case_y, 1.0 - r00 + r11 - r22, 1.0 - r00 - r11 + r22)))
-    s = 2.0 * np.sqrt(np.maximum(big, 0.0))
-    s = np.where(s > 0.0, s, 1.0)  # only reached by non-rotations, rejected by the callers
-    # (x, y, z, w) for each case; the diagonal component is s/4, the others pair sums/differences
-    cw = np.stack((-d12 / s, d02 / s, -d01 / s, 0.25 * s), axis=1)
-    cx = np.stack((0.25 * s, s01 / s, s02 / s, -d12 / s), axis=1)
-    cy = np.stack((s01 / s, 0.25 * s, s12 / s, d02 / s), axis=1)
-    cz = np.stack((s02 / s, s12 / s, 0.25 * s, -d01 / s), axis=1)
-    out = np.where(case_w[:, None], cw, np.where(case_x[:, None], cx, np.where(case_y[:, None], cy, cz)))
-    out *= np.where(out[:, 3:4] < 0.0, -1.0, 1.0)
-    out[:, 3] += 0.0  # −0.0 → 0.0, as in the scalar form
+    """Shepperd's method on (N, 3, 3), in chunks like ``stylus_pose``."""
+    flat = R.reshape(-1, 9)
+    out = np.empty((flat.shape[0], 4))
+    for i in range(0, flat.shape[0], _CHUNK):
+        f = flat[i:i + _CHUNK]
+        _quat_from_rows(*(f[:, k] for k in range(9)), out=out[i:i + _CHUNK])
     return out
 
 

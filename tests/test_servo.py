@@ -15,7 +15,7 @@ import tracemalloc
 
 import pytest
 
-from hapticbridge.servo import CONTRACT_KEYS, ServoLoop, TimingStats
+from hapticbridge.servo import CONTRACT_KEYS, CpuLatencyRequest, ServoLoop, TimingStats
 
 PERIOD = 0.001
 
@@ -121,6 +121,34 @@ def test_stats_record_allocates_nothing_that_survives():
 def test_stats_bad_arguments(kwargs):
     with pytest.raises(ValueError):
         TimingStats(**kwargs)
+
+
+# -- PM QoS latency request (never the real device in tests: a file stands in) ----------
+
+def test_cpu_latency_request_writes_the_value_and_closes(tmp_path, monkeypatch):
+    target = tmp_path / "cpu_dma_latency"
+    target.write_bytes(b"")
+    monkeypatch.setattr(CpuLatencyRequest, "PATH", str(target))
+    req = CpuLatencyRequest(0)
+    with req:
+        assert req.active and req.error is None
+    assert not req.active
+    assert int.from_bytes(target.read_bytes(), sys.byteorder, signed=True) == 0
+    req.close()                                # idempotent
+
+
+def test_cpu_latency_refusal_is_reported(tmp_path, monkeypatch):
+    monkeypatch.setattr(CpuLatencyRequest, "PATH", str(tmp_path / "missing"))
+    req = CpuLatencyRequest(0)
+    assert req.open() is False and "PM QoS" in req.error and not req.active
+    loop = ServoLoop(Counter(), PERIOD, pm_qos=True)
+    loop.start_thread()
+    assert loop.wait_ticks(5, timeout=5.0)
+    loop.stop()
+    d = loop.stats()
+    assert "PM QoS" in d["rt_error"] and d["pm_qos"] is False
+    with pytest.raises(ValueError):
+        CpuLatencyRequest(-1)
 
 
 # -- host clock (real time) ------------------------------------------------------------------

@@ -49,7 +49,7 @@ from bisect import bisect_left
 from itertools import accumulate
 from typing import Any, Callable, Optional
 
-__all__ = ["TimingStats", "ServoLoop", "CLOCKS", "CONTRACT_KEYS"]
+__all__ = ["TimingStats", "ServoLoop", "CpuLatencyRequest", "CLOCKS", "CONTRACT_KEYS"]
 
 log = logging.getLogger("hapticbridge.servo")
 
@@ -250,6 +250,64 @@ def _set_timer_slack(ns: int) -> bool:
         return False
 
 
+class CpuLatencyRequest:
+    """Hold a Linux PM QoS CPU latency request (``/dev/cpu_dma_latency``) while open.
+
+    With ``max_us=0`` idle CPUs stop entering halt/deep sleep states, which is
+    what makes a sleeping servo thread wake up milliseconds late, notably in
+    virtual machines (the vCPU halts and the hypervisor runs something else).
+    This is what ``cyclictest`` does. It is system-wide and costs power on
+    idle CPUs while held; it needs write access to the device (root). Use as
+    a context manager or ``open()``/``close()``; ``error`` says why a request
+    was refused (it never raises for that).
+    """
+
+    PATH = "/dev/cpu_dma_latency"
+
+    def __init__(self, max_us: int = 0) -> None:
+        if not isinstance(max_us, int) or max_us < 0:
+            raise ValueError(f"max_us must be an int ≥ 0, got {max_us!r}")
+        self.max_us = max_us
+        self._fd: Optional[int] = None
+        self.error: Optional[str] = None
+
+    @property
+    def active(self) -> bool:
+        return self._fd is not None
+
+    def open(self) -> bool:
+        """Place the request; True when it is in force."""
+        if self._fd is not None:
+            return True
+        try:
+            fd = os.open(self.PATH, os.O_WRONLY)
+        except OSError as exc:
+            self.error = f"PM QoS request refused ({self.PATH}: {exc.strerror or exc})"
+            return False
+        try:
+            os.write(fd, int(self.max_us).to_bytes(4, sys.byteorder, signed=True))
+        except OSError as exc:
+            os.close(fd)
+            self.error = f"PM QoS request refused (write: {exc.strerror or exc})"
+            return False
+        self._fd = fd
+        self.error = None
+        return True
+
+    def close(self) -> None:
+        """Withdraw the request (the kernel drops it when the file closes). Idempotent."""
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            os.close(fd)
+
+    def __enter__(self) -> "CpuLatencyRequest":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def _sched_name(policy: int) -> str:
     for name in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE"):
         if getattr(os, name, None) == policy:
@@ -264,14 +322,16 @@ class ServoLoop:
     pin the servo thread to that CPU; ``spin_us`` how long before a deadline
     to stop sleeping and spin; ``switch_interval`` the GIL switch interval
     while running (s; None leaves it); ``on_error(exc)`` fault handler (see
-    the module docstring); ``max_us`` histogram range.
+    the module docstring); ``max_us`` histogram range; ``pm_qos`` hold a
+    ``CpuLatencyRequest(0)`` while a thread clock runs (system-wide: keeps
+    idle CPUs out of halt states; a refusal lands in ``stats()["rt_error"]``).
     """
 
     def __init__(self, tick: Callable[..., Any], period: float = 0.001, *, rt: bool = False,
                  cpu: Optional[int] = None, spin_us: float = 200.0,
                  name: str = "hapticbridge-servo", on_error: Optional[Callable] = None,
                  rt_priority: int = 50, switch_interval: Optional[float] = 1e-4,
-                 max_us: int = 20000) -> None:
+                 max_us: int = 20000, pm_qos: bool = False) -> None:
         if not callable(tick):
             raise TypeError(f"tick must be callable, got {tick!r}")
         if not (isinstance(period, (int, float)) and math.isfinite(period) and 1e-5 <= period <= 1.0):
@@ -295,6 +355,7 @@ class ServoLoop:
         self.name = name
         self.on_error = on_error
         self.switch_interval = switch_interval
+        self.pm_qos = bool(pm_qos)
         self._stats = TimingStats(max_us=max_us, period=self.period)
         self._thread: Optional[threading.Thread] = None
         self._external_active = False
@@ -307,7 +368,7 @@ class ServoLoop:
         self.error: Optional[BaseException] = None
         self._rt_info: dict = {"sched": _sched_name(os.sched_getscheduler(0))
                                if hasattr(os, "sched_getscheduler") else "unknown",
-                               "cpu": None, "rt_error": None}
+                               "cpu": None, "rt_error": None, "pm_qos": False}
         self._mark_ns = -1
         self._last_ns = -1
         self._lock = threading.Lock()
@@ -396,10 +457,13 @@ class ServoLoop:
     # -- the thread ------------------------------------------------------------------------
     def _thread_main(self, target: Callable[[], None]) -> None:
         entered = False
+        qos = CpuLatencyRequest(0) if self.pm_qos else None
         try:
+            if qos is not None:
+                qos.open()
             _SETTINGS.enter(self.switch_interval)
             entered = True
-            self._apply_scheduling()
+            self._apply_scheduling(qos)
             self._stats.mark_start(time.perf_counter_ns())
             self._started.set()
             target()
@@ -407,14 +471,19 @@ class ServoLoop:
             self._record_error(exc)
             log.exception("servo loop %r failed", self.name)
         finally:
+            if qos is not None:
+                qos.close()
             if entered:
                 _SETTINGS.exit()
             self._started.set()
             self._fire_waiters(final=True)
 
-    def _apply_scheduling(self) -> None:
-        info = {"sched": "SCHED_OTHER", "cpu": None, "rt_error": None}
+    def _apply_scheduling(self, qos: Optional[CpuLatencyRequest] = None) -> None:
+        info = {"sched": "SCHED_OTHER", "cpu": None, "rt_error": None,
+                "pm_qos": bool(qos is not None and qos.active)}
         problems = []
+        if qos is not None and not qos.active:
+            problems.append(qos.error or "PM QoS request refused")
         try:
             info["cpu"] = sorted(os.sched_getaffinity(0))
         except (AttributeError, OSError):

@@ -1,0 +1,353 @@
+#!/usr/bin/env python3
+"""Benchmark the 1 kHz servo loop against a naive ``time.sleep(0.001)`` loop.
+
+Cases (each idle and with a CPU-bound pure-Python thread in the application):
+
+- ``naive``          the baseline: tick(); time.sleep(0.001), in a thread
+- ``synthetic-thread``  ServoLoop in a thread, a plain-float tick (estimator + FK + Jacobian + Jᵀ·F)
+- ``synthetic-process`` the same ServoLoop alone in a child process
+- ``mock-thread``    the full pipeline: ``hb.open("mock://")`` in the application process
+- ``mock-process``   the full pipeline in its own process: ``hb.open("mock://", process=True)``
+
+Reports per case: rate, period jitter |period − 1 ms| p50/p99/p99.9/max,
+misses, tick compute p50/p99, and ratios against the naive loop of the same
+run. Prints one JSON document on stdout and a human summary on stderr.
+With --rt the servo thread asks for SCHED_FIFO and the run holds a PM QoS
+CPU-latency request (``/dev/cpu_dma_latency`` = 0; not during the naive
+baseline, which is the loop a user writes without this library).
+Final figures belong to a quiet machine; use --quick while developing.
+
+    python tools/bench_servo.py --seconds 60 --rt        # the full benchmark
+    python tools/bench_servo.py --quick                  # 3 s a case
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import platform
+import sys
+import threading
+import time
+
+from hapticbridge.estimation import JointEstimator
+from hapticbridge.kinematics import fk_jacobian_fast
+from hapticbridge.model import OMNI
+from hapticbridge.servo import CpuLatencyRequest, ServoLoop, TimingStats
+
+PERIOD = 0.001
+CASES = ("naive", "synthetic-thread", "synthetic-process", "mock-thread", "mock-process")
+LOADS = ("idle", "load")
+
+
+# -- the work of one tick -------------------------------------------------------------------
+
+def make_synthetic_tick():
+    """A plain-float stand-in for the pipeline: quantised encoder → estimator →
+    FK + Jacobian → τ = Jᵀ·F of a spring to a point. Allocates nothing lasting."""
+    est = JointEstimator(PERIOD, OMNI)
+    delta = OMNI.rad_per_count
+    state = [0]
+    tau = [0.0, 0.0, 0.0]
+    target = (0.12, 0.0, 0.05)
+    floor, sin = math.floor, math.sin
+
+    def tick() -> None:
+        k = state[0] = state[0] + 1
+        s = 0.2 * sin(k * 0.00628)
+        est.update(floor((0.1 + s) / delta) * delta, floor((0.6 + s) / delta) * delta,
+                   floor((0.3 - s) / delta) * delta)
+        q = est.q
+        r = fk_jacobian_fast(q[0], q[1], q[2], OMNI)
+        fx, fy, fz = 200.0 * (target[0] - r[0]), 200.0 * (target[1] - r[1]), 200.0 * (target[2] - r[2])
+        tau[0] = r[3] * fx + r[6] * fy + r[9] * fz
+        tau[1] = r[4] * fx + r[7] * fy + r[10] * fz
+        tau[2] = r[5] * fx + r[8] * fy + r[11] * fz
+
+    return tick
+
+
+# -- the CPU-bound application thread -----------------------------------------------------------
+
+class BusyThread:
+    """A pure-Python CPU-bound thread (holds the GIL but for the switch interval)."""
+
+    def __init__(self) -> None:
+        self.stop_flag = False
+        self.loops = 0
+        self.thread = threading.Thread(target=self._run, name="bench-busy", daemon=True)
+
+    def _run(self) -> None:
+        while not self.stop_flag:
+            x = 0
+            for i in range(2000):
+                x += i * i
+            self.loops += 1
+
+    def __enter__(self) -> "BusyThread":
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop_flag = True
+        self.thread.join()
+
+
+# -- the cases ------------------------------------------------------------------------------------
+
+def run_naive(seconds: float) -> dict:
+    """``tick(); time.sleep(0.001)`` in a thread, timed with the same histograms."""
+    tick = make_synthetic_tick()
+    stats = TimingStats(period=PERIOD)
+    nominal = stats.nominal_ns
+    pc = time.perf_counter_ns
+
+    def loop() -> None:
+        end = pc() + int(seconds * 1e9)
+        last = -1
+        stats.mark_start(pc())
+        while True:
+            t0 = pc()
+            if t0 >= end:
+                break
+            tick()
+            t1 = pc()
+            if last >= 0:
+                period = t0 - last
+                if period * 2 > 3 * nominal:        # the same rule as the external clocks
+                    stats.missed += (period + nominal // 2) // nominal - 1
+                stats.record(period, t1 - t0)
+            else:
+                stats.record(-1, t1 - t0)
+            stats.end_ns = t1
+            last = t0
+            time.sleep(PERIOD)
+
+    th = threading.Thread(target=loop, name="bench-naive")
+    th.start()
+    th.join()
+    d = stats.as_dict()
+    d.update(sched="SCHED_OTHER", rt_error=None)
+    return d
+
+
+def run_servo_thread(seconds: float, rt: bool, cpu, warmup: float = 0.3) -> dict:
+    loop = ServoLoop(make_synthetic_tick(), PERIOD, rt=rt, cpu=cpu, name="bench-servo")
+    loop.start_thread("host")
+    time.sleep(warmup)
+    loop.reset_stats()
+    time.sleep(seconds)
+    loop.stop()
+    return loop.stats()
+
+
+def _servo_child(seconds: float, rt: bool, cpu, conn) -> None:
+    try:
+        conn.send(("ok", run_servo_thread(seconds, rt, cpu)))
+    except BaseException as exc:  # noqa: BLE001 - report it to the parent
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+def run_servo_process(seconds: float, rt: bool, cpu) -> dict:
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_servo_child, args=(seconds, rt, cpu, child), name="bench-servo-process")
+    proc.start()
+    child.close()
+    try:
+        if not parent.poll(seconds + 60):
+            raise RuntimeError("the servo process did not report")
+        status, value = parent.recv()
+    finally:
+        proc.join(5)
+    if status != "ok":
+        raise RuntimeError(value)
+    value["process"] = True
+    return value
+
+
+def run_mock(seconds: float, rt: bool, cpu, process: bool) -> dict:
+    import hapticbridge as hb
+    dev = hb.open("mock://", rt=rt, cpu=cpu, process=process)
+    try:
+        dev.start()
+        time.sleep(seconds)
+        stats = dev.stats()
+    finally:
+        dev.close()
+    return stats
+
+
+def run_case(case: str, load: str, seconds: float, rt: bool, cpu) -> dict:
+    """One case; the busy thread (if any) is created BEFORE the servo thread,
+    so it never inherits SCHED_FIFO or the pinned CPU."""
+    busy = BusyThread() if load == "load" else None
+    if busy:
+        busy.__enter__()
+    try:
+        if case == "naive":
+            d = run_naive(seconds)
+        elif case == "synthetic-thread":
+            d = run_servo_thread(seconds, rt, cpu)
+        elif case == "synthetic-process":
+            d = run_servo_process(seconds, rt, cpu)
+        elif case == "mock-thread":
+            d = run_mock(seconds, rt, cpu, process=False)
+        elif case == "mock-process":
+            d = run_mock(seconds, rt, cpu, process=True)
+        else:
+            raise ValueError(case)
+    finally:
+        if busy:
+            busy.__exit__()
+    if busy:
+        d["busy_loops"] = busy.loops
+    return d
+
+
+# -- report -----------------------------------------------------------------------------------------
+
+KEYS = ("ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_p999_us", "period_max_us",
+        "jitter_p50_us", "jitter_p99_us", "jitter_p999_us", "jitter_max_us", "missed",
+        "compute_p50_us", "compute_p99_us", "compute_max_us", "overruns", "sched", "cpu", "rt_error",
+        "busy_loops", "process", "error")
+
+
+def evaluate(results: dict) -> dict:
+    """The issue's targets, checked on the full pipeline (mock-*) when it ran,
+    else on the synthetic ServoLoop cases."""
+    out = {}
+    base = "mock" if any(k.startswith("mock-") for k in results) else "synthetic"
+    naive = results.get("naive/idle"), results.get("naive/load")
+    for key, d in results.items():
+        case, load = key.split("/")
+        if not case.startswith(base) or "rate_hz" not in d:
+            continue
+        ticks = max(1, d["ticks"])
+        checks = {
+            "rate_within_0.1%": abs(d["rate_hz"] - 1000.0) <= 1.0,
+            "misses_le_0.01%": d["missed"] <= 1e-4 * ticks,
+            "compute_p50_le_10us": (d["compute_p50_us"] or 0) <= 10.0,
+        }
+        if load == "idle":
+            checks["jitter_p99_le_50us"] = d["jitter_p99_us"] <= 50.0
+        elif case.endswith("process"):
+            checks["jitter_p99_le_150us"] = d["jitter_p99_us"] <= 150.0
+        ref = naive[0] if load == "idle" else naive[1]
+        if ref and "jitter_p99_us" in ref:
+            checks["naive_p99_ge_10x_worse"] = ref["jitter_p99_us"] >= 10.0 * max(d["jitter_p99_us"], 1.0)
+        out[key] = checks
+    return out
+
+
+def ratios(results: dict) -> dict:
+    out = {}
+    for key, d in results.items():
+        case, load = key.split("/")
+        ref = results.get(f"naive/{load}")
+        if case == "naive" or not ref or "jitter_p99_us" not in d:
+            continue
+        out[key] = {
+            "naive_jitter_p99_over_this": ref["jitter_p99_us"] / max(d["jitter_p99_us"], 1.0),
+            "naive_jitter_p999_over_this": ref["jitter_p999_us"] / max(d["jitter_p999_us"], 1.0),
+            "rate_this_over_naive": d["rate_hz"] / ref["rate_hz"] if ref["rate_hz"] else None,
+        }
+    return out
+
+
+def fmt(v, spec=".0f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def summary(doc: dict) -> str:
+    lines = [f"servo benchmark: {doc['config']['seconds']:g} s a case at 1 kHz, rt={doc['config']['rt']}, "
+             f"pm_qos={doc['config']['pm_qos']}, cpu={doc['config']['cpu']}, {doc['machine']['cpus']} CPUs, Python {doc['machine']['python']}",
+             f"{'case':26s} {'rate Hz':>9s} {'jit p50':>7s} {'p99':>6s} {'p99.9':>6s} {'max':>7s} "
+             f"{'missed':>7s} {'cmp p50':>7s} {'p99':>5s}  sched", "-" * 100]
+    for key, d in doc["results"].items():
+        if "rate_hz" not in d:
+            lines.append(f"{key:26s} failed: {d.get('error')}")
+            continue
+        lines.append(f"{key:26s} {d['rate_hz']:9.2f} {fmt(d['jitter_p50_us']):>7s} {fmt(d['jitter_p99_us']):>6s} "
+                     f"{fmt(d['jitter_p999_us']):>6s} {fmt(d['jitter_max_us']):>7s} {d['missed']:7d} "
+                     f"{fmt(d['compute_p50_us']):>7s} {fmt(d['compute_p99_us']):>5s}  {d.get('sched')}"
+                     + (f" ({d['rt_error']})" if d.get("rt_error") else ""))
+    lines.append("jitter = |period − 1000 µs| in µs (1 µs bins); compute = tick duration in µs")
+    for key, r in doc["ratios"].items():
+        lines.append(f"  {key}: naive p99 jitter is {r['naive_jitter_p99_over_this']:.1f}× this; "
+                     f"p99.9 {r['naive_jitter_p999_over_this']:.1f}×")
+    for key, checks in doc["targets"].items():
+        bad = [k for k, ok in checks.items() if not ok]
+        lines.append(f"  targets {key}: " + ("all met" if not bad else "MISSED " + ", ".join(bad)))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="duration of each case (s), default 60")
+    ap.add_argument("--quick", action="store_true", help="3 s a case (development)")
+    ap.add_argument("--rt", action="store_true", help="SCHED_FIFO for the servo thread (when permitted)")
+    ap.add_argument("--pm-qos", dest="pm_qos", action="store_true", default=None,
+                    help="hold /dev/cpu_dma_latency at 0 during the run (default: on with --rt)")
+    ap.add_argument("--no-pm-qos", dest="pm_qos", action="store_false")
+    ap.add_argument("--cpu", type=int, default=None, help="pin the servo thread to this CPU")
+    ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
+    ap.add_argument("--loads", default=",".join(LOADS), help="comma list of idle, load")
+    ap.add_argument("--output", help="also write the JSON to this file")
+    args = ap.parse_args(argv)
+    seconds = 3.0 if args.quick else args.seconds
+    if not (math.isfinite(seconds) and seconds > 0):
+        ap.error("--seconds must be > 0")
+    cases = [c for c in args.cases.split(",") if c]
+    loads = [x for x in args.loads.split(",") if x]
+    for c in cases:
+        if c not in CASES:
+            ap.error(f"unknown case {c!r}; choose from {', '.join(CASES)}")
+    for x in loads:
+        if x not in LOADS:
+            ap.error(f"unknown load {x!r}; choose from idle, load")
+    pm_qos = args.rt if args.pm_qos is None else args.pm_qos
+    qos = CpuLatencyRequest(0)
+    if pm_qos and not qos.open():
+        print(f"note: {qos.error}", file=sys.stderr)
+    qos_active = qos.active
+    results = {}
+    for case in cases:
+        for load in loads:
+            key = f"{case}/{load}"
+            print(f"running {key} for {seconds:g} s …", file=sys.stderr, flush=True)
+            # the naive loop is what a user writes without this library: no PM QoS either
+            if case == "naive":
+                qos.close()
+            elif pm_qos:
+                qos.open()
+            try:
+                d = run_case(case, load, seconds, args.rt, args.cpu)
+                results[key] = {k: d.get(k) for k in KEYS if k in d}
+                results[key]["pm_qos"] = qos.active
+            except Exception as exc:  # noqa: BLE001 - a case that cannot run is reported, not hidden
+                results[key] = {"error": f"{type(exc).__name__}: {exc}"}
+    qos.close()
+    doc = {
+        "benchmark": "servo",
+        "config": {"seconds": seconds, "rt": args.rt, "cpu": args.cpu, "period_us": PERIOD * 1e6,
+                   "pm_qos": qos_active, "pm_qos_error": qos.error if pm_qos else None},
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "platform": platform.platform(), "load_avg": os.getloadavg()},
+        "results": results,
+        "ratios": ratios(results),
+        "targets": evaluate(results),
+    }
+    text = json.dumps(doc, indent=2)
+    print(text)
+    if args.output:
+        with open(args.output, "w") as f:
+            f.write(text + "\n")
+    print(summary(doc), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -87,7 +87,9 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
                 break
             try:
                 result = getattr(dev, name)(*args, **kwargs)
-                if name in ("state", "run"):
+                if name == "start":
+                    result = None  # the child's Device (not picklable); the parent returns itself
+                elif name in ("state", "run"):
                     result = result.as_dict() if result is not None else None
                 elif name in ("measured_js", "measured_cp", "measured_cv"):
                     result = result.tolist()

@@ -49,6 +49,8 @@ def _jsonable(obj):
         obj = dataclasses.asdict(obj)
     elif hasattr(obj, "as_dict"):
         obj = obj.as_dict()
+    elif hasattr(obj, "to_dict"):
+        obj = obj.to_dict()
     try:
         json.dumps(obj, allow_nan=True)
         return obj
@@ -110,6 +112,10 @@ class Recorder:
             raise ValueError(f"flush_interval must be between 0.01 and 1 s, got {flush_interval!r}")
         if max_file_bytes is not None and (not isinstance(max_file_bytes, int) or max_file_bytes < 4096):
             raise ValueError(f"max_file_bytes must be an int >= 4096, got {max_file_bytes!r}")
+        if compression not in ("zstd", "lz4", "none"):
+            raise ValueError(f"compression must be one of zstd, lz4, none, got {compression!r}")
+        if not isinstance(viz_every, int) or viz_every < 0:
+            raise ValueError(f"viz_every must be an int >= 0 (0: no Foxglove topics), got {viz_every!r}")
         self.dev = dev
         self.path = os.fspath(path)
         if os.path.isdir(self.path):

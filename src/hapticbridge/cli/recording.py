@@ -1,0 +1,191 @@
+"""``hapticbridge record | export | plot``: recordings from the command line.
+
+Also helpers for other subcommands (demo, run): ``add_live_options(parser)``
+and ``start_live(dev, args)`` (the ``--live`` Foxglove view), and
+``add_record_options`` / ``start_recording`` (the ``-o/--record`` file).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import Optional
+
+
+def register(sub) -> None:
+    p = sub.add_parser("record", help="record every servo tick of a device to an MCAP file (Ctrl-C stops)",
+                       description="Record every servo tick (state, pose, joints, forces, faults) to an "
+                                   "MCAP file that Foxglove and the mcap tools open. Ctrl-C stops cleanly.")
+    p.add_argument("url", help="device URL, e.g. mock:// or serial:/dev/ttyACM0")
+    p.add_argument("-o", "--output", required=True, help="the .mcap file to write")
+    p.add_argument("--duration", type=float, default=None, help="stop after this much device time (s)")
+    p.add_argument("--hold", action="store_true", help="hold the present pose instead of free")
+    p.add_argument("--plot", metavar="PNG", default=None, help="also write the summary plot here")
+    p.add_argument("--viz-every", type=int, default=10,
+                   help="ticks between Foxglove pose/tf/joint messages (default 10; /omni/state has every tick)")
+    p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    p.add_argument("--rt", action="store_true", help="SCHED_FIFO for the servo thread when permitted")
+    p.add_argument("--cpu", type=int, default=None, help="pin the servo thread to this CPU")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_live_options(p)
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("export", help="export a recording to CSV or NPZ (columns and units in the README)")
+    p.add_argument("file", help="the .mcap recording")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--csv", metavar="OUT", help="write a CSV file")
+    g.add_argument("--npz", metavar="OUT", help="write a compressed NumPy .npz file")
+    p.add_argument("--smooth", action="store_true",
+                   help="add RTS-smoothed joint angles and velocities (filterpy; offline)")
+    p.add_argument("--noise", type=float, default=2e-4, help="smoothing: angle noise σ (rad), default 2e-4")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("plot", help="plot a recording: 3D path, joint angles, force, servo period histogram")
+    p.add_argument("file", help="the .mcap recording")
+    p.add_argument("-o", "--output", default=None, help="image file (default: FILE with .png)")
+    p.set_defaults(func=cmd_plot)
+
+
+# -- helpers other subcommands use ------------------------------------------------
+def add_live_options(p: argparse.ArgumentParser) -> None:
+    """``--live`` and ``--live-port`` (Foxglove WebSocket view on 127.0.0.1)."""
+    from ..live import DEFAULT_PORT
+    p.add_argument("--live", action="store_true",
+                   help="serve a Foxglove WebSocket live view (pose, joints, forces) on 127.0.0.1")
+    p.add_argument("--live-port", type=int, default=DEFAULT_PORT, help=f"live view port (default {DEFAULT_PORT})")
+
+
+def start_live(dev, args):
+    """Start the live view if ``--live`` was given (None otherwise); say where it is."""
+    if not getattr(args, "live", False):
+        return None
+    from ..live import LiveView
+    view = LiveView(dev, port=args.live_port).start()
+    print(f"live view: Foxglove → Open connection → {view.url}", file=sys.stderr)
+    return view
+
+
+def add_record_options(p: argparse.ArgumentParser, default: Optional[str] = None) -> None:
+    """``-o/--record FILE.mcap`` and ``--no-record``."""
+    p.add_argument("-o", "--record", metavar="FILE.mcap", default=default,
+                   help="record the session to this MCAP file" + (f" (default {default})" if default else ""))
+    p.add_argument("--no-record", action="store_true", help="do not record")
+
+
+def start_recording(dev, args, **options):
+    """A started Recorder for ``--record`` (None if not asked for or ``--no-record``)."""
+    path = getattr(args, "record", None)
+    if not path or getattr(args, "no_record", False):
+        return None
+    from ..record import Recorder
+    return Recorder(dev, path, **options).start()
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:6.2f} MB"
+
+
+def _progress(rec, dev) -> str:
+    s = rec.poll()
+    line = (f"recording {s.get('path', '')}: t={dev.pipeline.t:8.2f} s  ticks={s.get('ticks', 0)}  "
+            f"saved={s.get('saved', 0)}  dropped={s.get('dropped', 0)}  {_mb(s.get('bytes', 0))}")
+    if s.get("error"):
+        line += f"  ERROR: {s['error']}"
+    return line
+
+
+def cmd_record(args) -> int:
+    import hapticbridge as hb
+    from ..record import Recorder, RecordingError
+    if args.duration is not None and not (args.duration >= 0):
+        print("record: --duration must be >= 0 seconds", file=sys.stderr)
+        return 2
+    tty = sys.stderr.isatty()
+    status = 0
+    summary = {}
+    with hb.open(args.url, rt=args.rt, cpu=args.cpu) as dev:
+        if args.hold:
+            dev.hold()
+        rec = Recorder(dev, args.output, viz_every=args.viz_every, compression=args.compression)
+        try:
+            rec.start()
+        except RecordingError as exc:
+            print(f"record: {exc}", file=sys.stderr)
+            return 1
+        view = start_live(dev, args)
+        t0 = dev.pipeline.t
+        last = 0.0
+        try:
+            while args.duration is None or dev.pipeline.t - t0 < args.duration - 0.5 * dev.period:
+                step = 0.1 if args.duration is None else min(0.1, args.duration - (dev.pipeline.t - t0))
+                dev.run(max(step, dev.period))
+                now = time.monotonic()
+                if not args.quiet and now - last >= (0.2 if tty else 1.0):
+                    last = now
+                    line = _progress(rec, dev)
+                    sys.stderr.write(("\r\x1b[K" + line) if tty else line + "\n")
+                    sys.stderr.flush()
+                if rec.error:
+                    break
+        except KeyboardInterrupt:
+            pass
+        finally:
+            if view is not None:
+                view.stop()
+            if tty and not args.quiet:
+                sys.stderr.write("\n")
+            try:
+                summary = rec.stop()
+            except RecordingError as exc:
+                summary = dict(rec.summary or {})
+                print(f"record: {exc}", file=sys.stderr)
+                status = 1
+    if args.plot and status == 0:
+        from ..recording.plot import plot_recording
+        from ..record import load
+        plot_recording(load(args.output), args.plot)
+        summary["plot"] = args.plot
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        print(f"wrote {args.output}: {summary.get('saved', 0)} ticks, {summary.get('dropped', 0)} dropped, "
+              f"{_mb(summary.get('bytes', 0)).strip()}" + (f"; plot {args.plot}" if summary.get("plot") else ""))
+    return status
+
+
+def cmd_export(args) -> int:
+    from ..record import RecordingError, load
+    from ..recording.export import to_csv, to_npz
+    try:
+        rec = load(args.file)
+    except RecordingError as exc:
+        print(f"export: {exc}", file=sys.stderr)
+        return 1
+    out = args.csv or args.npz
+    writer = to_csv if args.csv else to_npz
+    opts = {"noise_rad": args.noise} if args.smooth else {}
+    n = writer(rec, out, smooth=args.smooth, **opts)
+    note = "  (the file was truncated: its last chunk was lost)" if rec.truncated else ""
+    print(f"wrote {out}: {n} rows{note}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from ..record import RecordingError, load
+    from ..recording.plot import plot_recording
+    try:
+        rec = load(args.file)
+    except RecordingError as exc:
+        print(f"plot: {exc}", file=sys.stderr)
+        return 1
+    out = args.output or os.path.splitext(args.file)[0] + ".png"
+    try:
+        plot_recording(rec, out)
+    except ValueError as exc:
+        print(f"plot: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {out}")
+    return 0

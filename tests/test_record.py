@@ -1,0 +1,150 @@
+"""Recording end to end on the simulated OMNI: every tick, crash safety, full disk."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import hapticbridge as hb
+from hapticbridge import record
+from hapticbridge.record import RecordingError
+
+
+def test_lockstep_recording_holds_every_tick_equal_to_state(tmp_path):
+    path = tmp_path / "s.mcap"
+    states = []
+    with hb.open("mock://?realtime=0&hand=circle") as dev:
+        dev.run(0.01)
+        dev.servo_cf([0.0, 0.0, 0.3])
+        with dev.record(path) as rec:
+            for _ in range(30_000):                      # 30 s of device time, tick by tick
+                dev.run(0.001)
+                states.append(dev.state())
+        assert rec.summary["saved"] == 30_000 and rec.summary["dropped"] == 0
+    r = record.load(path)
+    assert not r.truncated and len(r) == 30_000
+    assert r.tick.tolist() == [s.tick for s in states]
+    assert np.all(np.diff(r.tick) == 1) and np.all(np.diff(r.sequence) == 1) and r.gaps == 0
+    for name, attr in (("q", "q"), ("qd", "qd"), ("position", "position"), ("velocity", "velocity"),
+                       ("gimbal", "gimbal"), ("orientation", "orientation"), ("force", "force"),
+                       ("torque", "torque"), ("raw", "raw")):
+        np.testing.assert_array_equal(getattr(r, name), np.array([getattr(s, attr) for s in states]), name)
+    np.testing.assert_array_equal(r.t, [s.t for s in states])
+    np.testing.assert_array_equal(r.buttons, [s.buttons for s in states])
+    assert np.all(r.fault_code == 0)
+    assert np.all(np.diff(r.log_time) > 0)
+    meta = r.metadata
+    assert meta["device"]["url"] == "mock://?realtime=0&hand=circle"
+    assert meta["device"]["servo_rate_hz"] == 1000.0 and meta["device"]["joint_units"] == "counts"
+    assert meta["model"]["name"] == "OMNI" and meta["model"]["l1"] == hb.OMNI.l1
+    assert meta["calibration"]["calibration"]["joint_units"] == "counts"
+    assert meta["servo_timing"]["ticks"] >= 30_000
+    assert meta["recording"]["ticks_saved"] == 30_000 and meta["recording"]["ticks_dropped"] == 0
+
+
+def test_foxglove_topics_and_the_standard_reader(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+    path = tmp_path / "s.mcap"
+    with hb.open("mock://?realtime=0") as dev, dev.record(path, viz_every=5):
+        dev.run(1.0)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        counts = {c.topic: summary.statistics.channel_message_counts[c.id] for c in summary.channels.values()}
+        schemas = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        tf = [dm for _, _, _, dm in reader.iter_decoded_messages(topics=["/tf"])]
+    assert counts == {"/omni/state": 1000, "/omni/pose": 200, "/tf": 200, "/omni/joints": 200}
+    assert schemas == {"/omni/state": "hapticbridge.OmniState", "/omni/pose": "foxglove.PoseInFrame",
+                       "/tf": "foxglove.FrameTransform", "/omni/joints": "foxglove.JointStates"}
+    assert (tf[0].parent_frame_id, tf[0].child_frame_id) == ("base", "stylus")
+    r = record.load(path)
+    last = r.position[r.tick % 5 == 0][-1]
+    assert [tf[-1].translation.x, tf[-1].translation.y, tf[-1].translation.z] == last.tolist()
+
+
+def test_sigkill_leaves_a_readable_file_missing_at_most_the_last_second(tmp_path):
+    path = tmp_path / "k.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "record", "mock://", "-o", str(path),
+                             "--duration", "60"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            start_new_session=True, text=True)
+    try:
+        reported, lines = 0, 0
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            if "ticks=" in line:
+                lines += 1
+                reported = int(line.split("ticks=")[1].split()[0])
+                if lines >= 3 and reported > 1500:
+                    break
+        assert reported > 1500, "the recording did not make progress"
+        os.killpg(proc.pid, signal.SIGKILL)          # the CLI process and its writer process
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        proc.stderr.close()
+    r = record.load(path)
+    assert r.truncated
+    assert r.gaps == 0 and r.tick[0] == r.tick.min()
+    assert len(r) >= reported - 1000, f"lost {reported - len(r)} ticks of {reported} (more than 1 s)"
+    # and the mcap library's own reader gets the same complete chunks
+    from mcap.reader import NonSeekingReader
+    got = 0
+    with open(path, "rb") as f:
+        try:
+            for _, ch, _ in NonSeekingReader(f).iter_messages(topics=["/omni/state"], log_time_order=False):
+                got += 1
+        except Exception:  # noqa: BLE001 - the torn last chunk
+            pass
+    assert got == len(r)
+
+
+def test_a_failing_disk_stops_the_recording_not_the_servo_loop(tmp_path):
+    with hb.open("mock://?realtime=0") as dev:
+        rec = dev.record(tmp_path / "f.mcap", max_file_bytes=60_000)
+        rec.start()
+        tap = rec._tap
+        assert tap in dev.pipeline.taps
+        dev.servo_cf([0.0, 0.0, 0.5])
+        while not rec.poll().get("error"):
+            dev.run(0.5)
+            assert dev.pipeline.t < 300, "the size limit was never hit"
+        assert "file size limit" in rec.error
+        before = dev.state()
+        after = dev.run(1.0)                      # the loop goes on, the force stays what was asked
+        assert after.tick == before.tick + 1000 and after.fault is None
+        np.testing.assert_allclose(after.force, [0.0, 0.0, 0.5])
+        assert tap not in dev.pipeline.taps       # detached from the servo loop on the error
+        with pytest.raises(RecordingError, match="file size limit"):
+            rec.stop()
+
+
+def test_no_space_left_is_a_clear_error_at_start():
+    with hb.open("mock://?realtime=0") as dev:
+        with pytest.raises(RecordingError, match="disk full"):
+            with dev.record("/dev/full"):
+                dev.run(1.0)
+        assert dev.run(0.1).fault is None
+
+
+def test_bad_paths_and_options_are_refused(tmp_path):
+    with hb.open("mock://?realtime=0") as dev:
+        with pytest.raises(RecordingError, match="directory"):
+            dev.record(tmp_path)
+        with pytest.raises(RecordingError, match="cannot write|No such file"):
+            dev.record(tmp_path / "no" / "such" / "dir.mcap").start()
+        with pytest.raises(ValueError, match="flush_interval"):
+            dev.record(tmp_path / "a.mcap", flush_interval=5)
+        with pytest.raises(ValueError, match="compression"):
+            dev.record(tmp_path / "a.mcap", compression="gzip")
+        with pytest.raises(ValueError, match="viz_every"):
+            dev.record(tmp_path / "a.mcap", viz_every=-1)

@@ -278,9 +278,12 @@ def stylus_pose(q, gimbal, model: DeviceModel = OMNI) -> StylusPose:
     qa = _as_vectors(q, "q", 3)
     ga = _as_vectors(gimbal, "gimbal", 3)
     if qa.ndim == 1 and ga.ndim == 1:
-        v = stylus_pose_fast(*qa.tolist(), *ga.tolist(), model)
-        R = np.array(stylus_rotation_fast(*qa.tolist(), *ga.tolist(), model)).reshape(3, 3)
-        return StylusPose(np.array(v[0:3]), R, np.array(v[3:7]), np.array(v[7:10]))
+        q1, q2, q3 = qa.tolist()
+        rot = stylus_rotation_fast(q1, q2, q3, *ga.tolist(), model)
+        R = np.array(rot).reshape(3, 3)
+        r = model.l2 * cos(q2) + model.l3 * sin(q3)
+        p = np.array((cos(q1) * r, sin(q1) * r, model.l1 + model.l2 * sin(q2) - model.l3 * cos(q3)))
+        return StylusPose(p, R, np.array(quat_from_rotation_fast(*rot)), p + model.stylus_length * R[:, 2])
     if qa.ndim == 2 and ga.ndim == 2 and qa.shape[0] != ga.shape[0]:
         raise ValueError(f"q and gimbal must have the same number of rows, got {qa.shape[0]} "
                          f"and {ga.shape[0]}")
@@ -379,16 +382,6 @@ def _quat_from_rows(r00, r01, r02, r10, r11, r12, r20, r21, r22,
     return out
 
 
-def _quat_from_matrix_batch(R: np.ndarray) -> np.ndarray:
-    """Shepperd's method on (N, 3, 3), in chunks like ``stylus_pose``."""
-    flat = R.reshape(-1, 9)
-    out = np.empty((flat.shape[0], 4))
-    for i in range(0, flat.shape[0], _CHUNK):
-        f = flat[i:i + _CHUNK]
-        _quat_from_rows(*(f[:, k] for k in range(9)), out=out[i:i + _CHUNK])
-    return out
-
-
 #: how far from orthonormal (max |RᵀR − I|) or from det +1 a matrix may be and still count as a rotation
 ROTATION_TOLERANCE = 1e-6
 
@@ -408,15 +401,36 @@ def quat_from_matrix(R) -> np.ndarray:
     if not np.isfinite(a).all():
         raise ValueError("R must be finite: contains " + ("NaN" if np.isnan(a).any() else "inf"))
     b = a.reshape(-1, 3, 3)
-    err = np.abs(np.einsum("nki,nkj->nij", b, b) - np.eye(3)).max(axis=(1, 2)) if len(b) else np.zeros(0)
-    det = np.linalg.det(b) if len(b) else np.zeros(0)
-    if (err > ROTATION_TOLERANCE).any() or (np.abs(det - 1.0) > ROTATION_TOLERANCE).any():
-        i = int(np.argmax((err > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE)))
-        raise ValueError(f"R is not a proper rotation (orthonormality error {err[i]:.3g}, "
-                         f"det {det[i]:.6g}{'' if a.ndim == 2 else f', matrix {i}'})")
     if a.ndim == 2:
+        _check_rotations(b.reshape(1, 9), 0, single=True)
         return np.array(quat_from_rotation_fast(*a.ravel().tolist()))
-    return _quat_from_matrix_batch(b)
+    flat = b.reshape(-1, 9)
+    out = np.empty((flat.shape[0], 4))
+    for i in range(0, flat.shape[0], _CHUNK):
+        f = flat[i:i + _CHUNK]
+        _check_rotations(f, i)
+        _quat_from_rows(*(f[:, k] for k in range(9)), out=out[i:i + _CHUNK])
+    return out
+
+
+def _check_rotations(f: np.ndarray, first: int, single: bool = False) -> None:
+    """Raise ValueError unless every row of ``f`` (row-major 3×3 entries) is a proper rotation."""
+    c0, c1, c2 = (f[:, 0], f[:, 3], f[:, 6]), (f[:, 1], f[:, 4], f[:, 7]), (f[:, 2], f[:, 5], f[:, 8])
+
+    def dot(u, v):
+        return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+    err = np.maximum.reduce([np.abs(dot(c0, c0) - 1.0), np.abs(dot(c1, c1) - 1.0),
+                             np.abs(dot(c2, c2) - 1.0), np.abs(dot(c0, c1)), np.abs(dot(c0, c2)),
+                             np.abs(dot(c1, c2))])
+    cross = (c1[1] * c2[2] - c1[2] * c2[1], c1[2] * c2[0] - c1[0] * c2[2], c1[0] * c2[1] - c1[1] * c2[0])
+    det = dot(c0, cross)
+    bad = (err > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE)
+    if bad.any():
+        i = int(np.argmax(bad))
+        where = "" if single else f", matrix {first + i}"
+        raise ValueError(f"R is not a proper rotation (orthonormality error {err[i]:.3g}, "
+                         f"det {det[i]:.6g}{where})")
 
 
 def matrix_from_quat(quat) -> np.ndarray:

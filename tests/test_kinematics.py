@@ -409,3 +409,31 @@ def test_singularity_distance_is_a_tip_distance(q, model):
     expected = min(math.hypot(p[0], p[1]), model.reach_max - rho, rho - model.reach_min)
     assert math.isclose(kin.singularity_distance(q, model), expected, abs_tol=1e-9)
     assert kin.singularity_distance(q, model) >= -1e-12
+
+
+def test_batches_across_chunk_boundaries_and_at_special_angles():
+    """The batch kernels work in chunks and take sin/cos from tan(q/2): check both."""
+    n = 2 * kin._CHUNK + 7
+    rng = np.random.default_rng(5)
+    Q = rng.uniform(-4.0, 4.0, (n, 3))
+    special = np.array([k * math.pi / 4 for k in range(-12, 13)] + [1e-300, -0.0, 1e3, -7e2])
+    Q[:special.size * 3].flat = np.resize(special, special.size * 3)
+    Q_before = Q.copy()
+    s, c = np.sin(Q), np.cos(Q)
+    r = OMNI.l2 * c[:, 1] + OMNI.l3 * s[:, 2]
+    ref = np.column_stack([c[:, 0] * r, s[:, 0] * r, OMNI.l1 + OMNI.l2 * s[:, 1] - OMNI.l3 * c[:, 2]])
+    assert np.abs(kin.fk(Q) - ref).max() < 1e-15
+    J = kin.jacobian(Q)
+    assert np.abs(J[:, 2, 1] - OMNI.l2 * c[:, 1]).max() < 1e-15
+    assert np.abs(J[:, 0, 0] + r * s[:, 0]).max() < 1e-15
+    T = kin.fk_transform(Q)
+    assert np.abs(T[:, :3, 3] - ref).max() < 1e-15 and np.all(T[:, 3, 3] == 1.0)
+    assert np.abs(kin.det_jacobian(Q) - OMNI.l2 * OMNI.l3 * r * np.cos(Q[:, 2] - Q[:, 1])).max() < 1e-16
+    assert np.array_equal(Q, Q_before)  # inputs are never written
+    P = kin.fk(Q[:, :])
+    P_before = P.copy()
+    IK = kin.ik(P, clamp=True)
+    assert np.array_equal(P, P_before)
+    assert np.abs(kin.fk(IK) - P).max() < 1e-12
+    for k in (0, kin._CHUNK - 1, kin._CHUNK, n - 1):
+        assert np.allclose(IK[k], kin.ik(P[k], clamp=True), atol=1e-12)

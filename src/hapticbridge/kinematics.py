@@ -234,6 +234,48 @@ def _check_finite3(v: tuple[float, float, float], name: str) -> None:
         raise ValueError(f"{name} must be finite, got {v}: contains {_describe_bad(v)}")
 
 
+# --------------------------------------------------------------------------
+# batch machinery: cache-sized chunks, sin/cos through the half-angle tangent
+# --------------------------------------------------------------------------
+
+#: rows per chunk in the batch kernels (scratch arrays stay in the CPU cache)
+_CHUNK = 4096
+
+
+def _sincos(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sin q, cos q) written into the buffers ``a``, ``b`` (same shape as q); returns views.
+
+    With t = tan(q/2): sin q = 2t/(1+t²), cos q = 2/(1+t²) − 1. numpy's
+    vectorised tan is several times faster than its sin and cos on float64;
+    the result differs from them by at most a few 1e-16 (absolute).
+    """
+    np.multiply(q, 0.5, out=b)
+    np.tan(b, out=b)            # b = t
+    np.multiply(b, b, out=a)
+    a += 1.0
+    np.divide(2.0, a, out=a)    # a = 2/(1+t²)
+    b *= a                      # b = sin q
+    a -= 1.0                    # a = cos q
+    return b, a
+
+
+def _trig_chunks(a: np.ndarray):
+    """Yield (i, j, s, c) for consecutive row chunks of the (N, 3) angles ``a``:
+    s, c are (3, m) arrays of the sines and cosines of rows i..j (reused buffers)."""
+    n = a.shape[0]
+    B = max(1, min(n, _CHUNK))
+    qt = np.empty((3, B))
+    sa = np.empty((3, B))
+    sb = np.empty((3, B))
+    for i in range(0, n, B):
+        j = min(n, i + B)
+        m = j - i
+        q = qt[:, :m]
+        q[...] = a[i:j].T
+        s, c = _sincos(q, sa[:, :m], sb[:, :m])
+        yield i, j, s, c
+
+
 def _as_batch(v, name: str) -> np.ndarray:
     """A finite float (N, 3) array from ``v``; clear ValueError otherwise."""
     try:
@@ -242,6 +284,8 @@ def _as_batch(v, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be numbers of shape (3,) or (N, 3), got {type(v).__name__}") from None
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{name} must have shape (3,) or (N, 3), got shape {a.shape}")
+    if isfinite(float(np.add.reduce(a, axis=None))):  # NaN/inf propagate: a cheap first test
+        return a
     finite = np.isfinite(a)
     if not finite.all():
         bad_rows = np.flatnonzero(~finite.all(axis=1))
@@ -251,7 +295,7 @@ def _as_batch(v, name: str) -> np.ndarray:
             kinds = "NaN and inf"
         raise ValueError(f"{name} contains {kinds} in {bad_rows.size} of {a.shape[0]} rows "
                          f"(first: row {row} = {a[row].tolist()})")
-    return a
+    return a  # finite values whose sum overflowed
 
 
 def _single(v, name: str) -> Optional[tuple[float, float, float]]:
@@ -271,16 +315,21 @@ def fk(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
     if s is not None:
         return np.array(fk_fast(s[0], s[1], s[2], model))
     a = _as_batch(q, "q")
-    q1, q2, q3 = a[:, 0], a[:, 1], a[:, 2]
-    r = model.l2 * np.cos(q2)
-    r += model.l3 * np.sin(q3)
+    l1, l2, l3 = model.l1, model.l2, model.l3
     out = np.empty_like(a)
-    np.multiply(np.cos(q1), r, out=out[:, 0])
-    np.multiply(np.sin(q1), r, out=out[:, 1])
-    z = model.l2 * np.sin(q2)
-    z -= model.l3 * np.cos(q3)
-    z += model.l1
-    out[:, 2] = z
+    w = np.empty(min(len(a), _CHUNK))
+    for i, j, S, C in _trig_chunks(a):
+        o = out[i:j]
+        r = np.multiply(C[1], l2, out=w[:j - i])
+        S[2] *= l3
+        r += S[2]  # r = l2·c2 + l3·s3
+        np.multiply(C[0], r, out=o[:, 0])
+        np.multiply(S[0], r, out=o[:, 1])
+        np.multiply(S[1], l2, out=r)
+        C[2] *= l3
+        r -= C[2]
+        r += l1
+        o[:, 2] = r
     return out
 
 
@@ -291,24 +340,34 @@ def fk_transform(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
     the forearm, z3 along the elbow axis); translation = fk(q) in metres.
     """
     s = _single(q, "q")
-    a = np.array([s]) if s is not None else _as_batch(q, "q")
-    q1, q2, q3 = a[:, 0], a[:, 1], a[:, 2]
-    s1, c1, s3, c3 = np.sin(q1), np.cos(q1), np.sin(q3), np.cos(q3)
-    r = model.l2 * np.cos(q2) + model.l3 * s3
+    if s is not None:
+        q1, q2, q3 = s
+        s1, c1, s3, c3 = sin(q1), cos(q1), sin(q3), cos(q3)
+        r = model.l2 * cos(q2) + model.l3 * s3
+        return np.array(((c1 * s3, c1 * c3, s1, c1 * r),
+                         (s1 * s3, s1 * c3, -c1, s1 * r),
+                         (-c3, s3, 0.0, model.l1 + model.l2 * sin(q2) - model.l3 * c3),
+                         (0.0, 0.0, 0.0, 1.0)))
+    a = _as_batch(q, "q")
     T = np.zeros((a.shape[0], 4, 4))
-    T[:, 0, 0] = c1 * s3
-    T[:, 0, 1] = c1 * c3
-    T[:, 0, 2] = s1
-    T[:, 1, 0] = s1 * s3
-    T[:, 1, 1] = s1 * c3
-    T[:, 1, 2] = -c1
-    T[:, 2, 0] = -c3
-    T[:, 2, 1] = s3
-    T[:, 0, 3] = c1 * r
-    T[:, 1, 3] = s1 * r
-    T[:, 2, 3] = model.l1 + model.l2 * np.sin(q2) - model.l3 * c3
+    for i, j, S, C in _trig_chunks(a):
+        t = T[i:j]
+        s1, s2, s3 = S
+        c1, c2, c3 = C
+        r = model.l2 * c2 + model.l3 * s3
+        np.multiply(c1, s3, out=t[:, 0, 0])
+        np.multiply(c1, c3, out=t[:, 0, 1])
+        t[:, 0, 2] = s1
+        np.multiply(c1, r, out=t[:, 0, 3])
+        np.multiply(s1, s3, out=t[:, 1, 0])
+        np.multiply(s1, c3, out=t[:, 1, 1])
+        np.negative(c1, out=t[:, 1, 2])
+        np.multiply(s1, r, out=t[:, 1, 3])
+        np.negative(c3, out=t[:, 2, 0])
+        t[:, 2, 1] = s3
+        t[:, 2, 3] = model.l1 + model.l2 * s2 - model.l3 * c3
     T[:, 3, 3] = 1.0
-    return T[0] if s is not None else T
+    return T
 
 
 def jacobian(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
@@ -317,33 +376,49 @@ def jacobian(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
     if s is not None:
         return np.array(jacobian_fast(s[0], s[1], s[2], model)).reshape(3, 3)
     a = _as_batch(q, "q")
-    q1, q2, q3 = a[:, 0], a[:, 1], a[:, 2]
-    s1, c1 = np.sin(q1), np.cos(q1)
-    l2s2, l2c2 = model.l2 * np.sin(q2), model.l2 * np.cos(q2)
-    l3s3, l3c3 = model.l3 * np.sin(q3), model.l3 * np.cos(q3)
-    r = l2c2 + l3s3
-    J = np.empty((a.shape[0], 3, 3))
-    J[:, 0, 0] = -r * s1
-    J[:, 0, 1] = -c1 * l2s2
-    J[:, 0, 2] = c1 * l3c3
-    J[:, 1, 0] = r * c1
-    J[:, 1, 1] = -s1 * l2s2
-    J[:, 1, 2] = s1 * l3c3
-    J[:, 2, 0] = 0.0
-    J[:, 2, 1] = l2c2
-    J[:, 2, 2] = l3s3
+    l2, l3 = model.l2, model.l3
+    n = a.shape[0]
+    J = np.empty((n, 3, 3))
+    flat = J.reshape(n, 9)
+    flat[:, 6] = 0.0
+    for i, j, S, C in _trig_chunks(a):
+        f = flat[i:j]
+        s1, s2, s3 = S
+        c1, c2, c3 = C
+        s2 *= l2  # l2·s2, in place in the chunk buffer
+        s3 *= l3
+        c2 *= l2
+        c3 *= l3
+        r = c2 + s3
+        np.multiply(r, s1, out=f[:, 0])
+        np.negative(f[:, 0], out=f[:, 0])
+        np.multiply(c1, s2, out=f[:, 1])
+        np.negative(f[:, 1], out=f[:, 1])
+        np.multiply(c1, c3, out=f[:, 2])
+        np.multiply(r, c1, out=f[:, 3])
+        np.multiply(s1, s2, out=f[:, 4])
+        np.negative(f[:, 4], out=f[:, 4])
+        np.multiply(s1, c3, out=f[:, 5])
+        f[:, 7] = c2
+        f[:, 8] = s3
     return J
 
 
 def det_jacobian(q: ArrayLike, model: DeviceModel = OMNI) -> Union[float, np.ndarray]:
     """det J = l2·l3·r·cos(θ3 − θ2) (m³/rad³), r = l2·cos θ2 + l3·sin θ3; float or (N,)."""
+    l2, l3 = model.l2, model.l3
     s = _single(q, "q")
     if s is not None:
         _, q2, q3 = s
-        return model.l2 * model.l3 * (model.l2 * cos(q2) + model.l3 * sin(q3)) * cos(q3 - q2)
+        return l2 * l3 * (l2 * cos(q2) + l3 * sin(q3)) * cos(q3 - q2)
     a = _as_batch(q, "q")
-    q2, q3 = a[:, 1], a[:, 2]
-    return model.l2 * model.l3 * (model.l2 * np.cos(q2) + model.l3 * np.sin(q3)) * np.cos(q3 - q2)
+    out = np.empty(a.shape[0])
+    for i, j, S, C in _trig_chunks(a):
+        _, s2, s3 = S
+        _, c2, c3 = C
+        # cos(θ3 − θ2) = c3·c2 + s3·s2
+        out[i:j] = (l2 * l3) * (l2 * c2 + l3 * s3) * (c3 * c2 + s3 * s2)
+    return out
 
 
 def manipulability(q: ArrayLike, model: DeviceModel = OMNI) -> Union[float, np.ndarray]:
@@ -369,10 +444,15 @@ def singularity_distance(q: ArrayLike, model: DeviceModel = OMNI) -> Union[float
         rho = sqrt(max(0.0, l2 * l2 + l3 * l3 + 2.0 * l2 * l3 * sin(q3 - q2)))
         return min(r, (l2 + l3) - rho, rho - abs(l2 - l3))
     a = _as_batch(q, "q")
-    q2, q3 = a[:, 1], a[:, 2]
-    r = np.abs(l2 * np.cos(q2) + l3 * np.sin(q3))
-    rho = np.sqrt(np.maximum(0.0, l2 * l2 + l3 * l3 + 2.0 * l2 * l3 * np.sin(q3 - q2)))
-    return np.minimum(r, np.minimum((l2 + l3) - rho, rho - abs(l2 - l3)))
+    out = np.empty(a.shape[0])
+    for i, j, S, C in _trig_chunks(a):
+        _, s2, s3 = S
+        _, c2, c3 = C
+        r = np.abs(l2 * c2 + l3 * s3)
+        # sin(θ3 − θ2) = s3·c2 − c3·s2
+        rho = np.sqrt(np.maximum(0.0, l2 * l2 + l3 * l3 + 2.0 * l2 * l3 * (s3 * c2 - c3 * s2)))
+        out[i:j] = np.minimum(r, np.minimum((l2 + l3) - rho, rho - abs(l2 - l3)))
+    return out
 
 
 def tip_velocity(q: ArrayLike, qd: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
@@ -463,32 +543,6 @@ def ik(p: ArrayLike, model: DeviceModel = OMNI, branch: str = "elbow_up", *,
         return np.array(ik_fast(s[0], s[1], s[2], model, hint, branch, clamp))
     a = _as_batch(p, "p")
     n = a.shape[0]
-    l1, l2, l3 = model.l1, model.l2, model.l3
-    lo, hi = abs(l2 - l3), l2 + l3
-    x, y = a[:, 0], a[:, 1]
-    dz = a[:, 2] - l1
-    r = np.hypot(x, y)
-    R = np.hypot(r, dz)
-    bad = (R > hi + REACH_TOLERANCE) | (R < lo - REACH_TOLERANCE)
-    if bad.any():
-        idx = np.flatnonzero(bad)
-        if not clamp:
-            i = int(idx[0])
-            raise UnreachableError(f"{idx.size} of {n} targets are unreachable; first, row {i}: "
-                                   + _unreachable_message(float(x[i]), float(y[i]), float(a[i, 2]),
-                                                          float(R[i]), model))
-        target = np.where(R[idx] > hi, hi, lo)
-        Rb = R[idx]
-        safe = np.where(Rb > 0.0, Rb, 1.0)
-        x, y, dz = x.copy(), y.copy(), dz.copy()
-        x[idx] = x[idx] / safe * target
-        y[idx] = y[idx] / safe * target
-        dz[idx] = dz[idx] / safe * target
-        at_shoulder = idx[Rb == 0.0]
-        x[at_shoulder] = lo
-        r = np.hypot(x, y)
-        R = R.copy()
-        R[idx] = target
     hint = None
     if q_hint is not None:
         hint = np.asarray(q_hint, dtype=float)
@@ -497,29 +551,83 @@ def ik(p: ArrayLike, model: DeviceModel = OMNI, branch: str = "elbow_up", *,
         hint = _as_batch(hint, "q_hint")
         if hint.shape != (n, 3):
             raise ValueError(f"q_hint must have shape (3,) or ({n}, 3), got {hint.shape}")
-        ref = hint[:, 0]
-    else:
+    sign = 1.0 if branch == "elbow_up" else -1.0
+    out = np.empty((n, 3))
+    for i in range(0, n, _CHUNK):
+        j = min(n, i + _CHUNK)
+        _ik_block(a, i, j, None if hint is None else hint[i:j], model, sign, clamp, out[i:j])
+    return out
+
+
+def _ik_block(a: np.ndarray, i: int, j: int, hint: Optional[np.ndarray], model: DeviceModel,
+              sign: float, clamp: bool, out: np.ndarray) -> None:
+    """Vectorised IK of rows i..j of the targets ``a`` into ``out`` (see ``ik``)."""
+    l1, l2, l3 = model.l1, model.l2, model.l3
+    lo, hi = abs(l2 - l3), l2 + l3
+    x = a[i:j, 0]
+    y = a[i:j, 1]
+    dz = a[i:j, 2] - l1
+    r2 = x * x
+    r2 += y * y
+    r = np.sqrt(r2)
+    R2 = r2
+    R2 += dz * dz
+    R = np.sqrt(R2)
+    bad = (R > hi + REACH_TOLERANCE) | (R < lo - REACH_TOLERANCE)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        if not clamp:
+            allR = np.sqrt(a[:, 0] ** 2 + a[:, 1] ** 2 + (a[:, 2] - l1) ** 2)
+            nbad = int(np.count_nonzero((allR > hi + REACH_TOLERANCE) | (allR < lo - REACH_TOLERANCE)))
+            k = int(idx[0])
+            raise UnreachableError(f"{nbad} of {a.shape[0]} targets are unreachable; first, row {i + k}: "
+                                   + _unreachable_message(float(x[k]), float(y[k]), float(a[i + k, 2]),
+                                                          float(R[k]), model))
+        Rb = R[idx]
+        target = np.where(Rb > hi, hi, lo)
+        scale = target / np.where(Rb > 0.0, Rb, 1.0)
+        x, y = x.copy(), y.copy()
+        x[idx] *= scale
+        y[idx] *= scale
+        dz[idx] *= scale
+        x[idx[Rb == 0.0]] = lo  # at the shoulder every direction is as near: go forward
+        r = np.sqrt(x * x + y * y)
+        R[idx] = target
+    # θ1: face the point, or turn the base 180° and reach back (signed r)
+    if hint is None:
         ref = 0.5 * (model.waist_range[0] + model.waist_range[1])
-    facing = x * np.cos(ref) + y * np.sin(ref) >= 0.0
+        facing = (x * cos(ref) + y * sin(ref)) >= 0.0
+    else:
+        facing = (x * np.cos(hint[:, 0]) + y * np.sin(hint[:, 0])) >= 0.0
     sgn = np.where(facing, 1.0, -1.0)
-    q1 = np.arctan2(sgn * y, sgn * x)
+    q1 = out[:, 0]
+    np.arctan2(sgn * y, sgn * x, out=q1)
     on_axis = r < AXIS_EPSILON
-    r = sgn * r
+    r *= sgn
     if on_axis.any():
         q1[on_axis] = hint[on_axis, 0] if hint is not None else 0.0
-    cb = np.divide(l2 * l2 + R * R - l3 * l3, 2.0 * l2 * R, out=np.zeros_like(R), where=R > 0.0)
+    # θ2 = atan2(dz, r) ± acos(cb); its cosine and sine by the angle-sum formulas
+    positive = R > 0.0
+    Rs = np.where(positive, R, 1.0)
+    cb = (l2 * l2 - l3 * l3 + R * R) / (2.0 * l2 * Rs)
     np.clip(cb, -1.0, 1.0, out=cb)
-    sign = 1.0 if branch == "elbow_up" else -1.0
-    q2 = np.arctan2(dz, r) + sign * np.arccos(cb)
-    folded = R == 0.0
+    q2 = out[:, 1]
+    np.arctan2(dz, r, out=q2)
+    q2 += sign * np.arccos(cb)
+    sb = np.sqrt(1.0 - cb * cb)
+    sb *= sign
+    k = l2 / Rs
+    l2c2 = (r * cb - dz * sb) * k
+    l2s2 = (dz * cb + r * sb) * k
+    folded = ~positive  # l2 == l3 and the tip at the shoulder: θ2 free, keep the hint
     if folded.any():
-        q2[folded] = hint[folded, 1] if hint is not None else pi / 2.0
-    q3 = np.arctan2(r - l2 * np.cos(q2), -dz + l2 * np.sin(q2))
-    out = np.empty((n, 3))
-    out[:, 0] = q1
-    out[:, 1] = q2
-    out[:, 2] = q3
-    return out
+        q2f = hint[folded, 1] if hint is not None else pi / 2.0
+        q2[folded] = q2f
+        l2c2[folded] = l2 * np.cos(q2f)
+        l2s2[folded] = l2 * np.sin(q2f)
+    r -= l2c2
+    l2s2 -= dz
+    np.arctan2(r, l2s2, out=out[:, 2])
 
 
 from .stylus import stylus_pose  # noqa: E402  (stylus orientation, issue 8; stylus.py imports no kinematics)

@@ -1,0 +1,248 @@
+"""Calibration: raw units ↔ model units, files (JSON/TOML) and their errors."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from hapticbridge import frames, stylus
+from hapticbridge.calibration import Calibration, CalibrationError, load_calibration_file
+from hapticbridge.model import OMNI
+from hapticbridge.transports.base import Transport, parse_url
+from hapticbridge.transports.mock import MockTransport
+
+CPR = OMNI.counts_per_rev
+RES = 2 * math.pi / CPR
+
+
+class UnitsOnly(Transport):
+    """A transport that only declares its units and defaults (no I/O needed here)."""
+
+    def __init__(self, joint_units, gimbal_units, torque_units, defaults=None):
+        super().__init__(parse_url("mock://"))
+        self.joint_units, self.gimbal_units, self.torque_units = joint_units, gimbal_units, torque_units
+        self._defaults = defaults or {}
+
+    def calibration_defaults(self):
+        return self._defaults
+
+    def open(self):
+        pass
+
+    def close(self):
+        pass
+
+    def read(self, sample, timeout=None):
+        return False
+
+    def write(self, cmd):
+        pass
+
+
+def random_q(n=20, seed=0):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        q2 = rng.uniform(0.0, 1.75)
+        yield (rng.uniform(-0.98, 0.98), q2, q2 + rng.uniform(-0.81, 1.25))
+
+
+# -- joints -----------------------------------------------------------------------------
+def test_counts_follow_the_documented_formula_with_offsets_and_signs():
+    cal = Calibration("counts", "counts", "model_Nm", params={
+        "joints": {"offsets": [100, -250, 7], "signs": [1, -1, 1], "angle_offsets": [0.0, 0.5, -0.25]}})
+    q = cal.joints_to_q([1100, 750, 7])
+    assert q == pytest.approx((1000 * RES, -(750 + 250) * RES + 0.5, -0.25), abs=1e-15)
+    assert isinstance(q, tuple)
+
+
+def test_counts_round_trip():
+    cal = Calibration("counts", "counts", "model_Nm", params={
+        "joints": {"offsets": [12, -7, 3], "signs": [1, 1, -1], "counts_per_rev": [15000, 20000, 4096]}})
+    for q in random_q():
+        raw = cal.q_to_joints(*q)
+        np.testing.assert_allclose(cal.joints_to_q(raw), q, atol=1e-12)
+        counts = [round(c) for c in raw]              # an encoder reads whole counts
+        err = np.abs(np.array(cal.joints_to_q(counts)) - q)
+        assert np.all(err <= 0.5 * 2 * math.pi / np.array([15000, 20000, 4096]) + 1e-12)
+
+
+def test_vendor_joint_angles_map_as_theta1_minus_j0():
+    cal = Calibration("vendor_rad", "vendor_rad", "vendor_mNm")
+    for q in random_q(seed=1):
+        j = frames.model_joints_to_vendor(*q)        # engineer A's convention helpers agree
+        assert cal.q_to_joints(*q) == pytest.approx(j, abs=1e-15)
+        assert cal.joints_to_q(j) == pytest.approx(frames.vendor_joints_to_model(*j), abs=1e-15)
+        assert cal.joints_to_q(j) == pytest.approx(q, abs=1e-15)
+    assert cal.joints_to_q([0.3, 0.2, 0.1]) == pytest.approx((-0.3, 0.2, 0.1))
+
+
+def test_model_units_are_the_identity():
+    cal = Calibration("model_rad", "model_rad", "model_Nm")
+    assert cal.joints_to_q([0.1, 0.2, 0.3]) == (0.1, 0.2, 0.3)
+    assert cal.gimbal_to_angles([1.0, 2.0, 3.0]) == (1.0, 2.0, 3.0)
+    out = [0.0, 0.0, 0.0]
+    cal.torque_to_motor(0.1, -0.2, 0.3, out)
+    assert out == [0.1, -0.2, 0.3]
+
+
+# -- torques ----------------------------------------------------------------------------
+def test_vendor_torque_is_minus_tau1_in_millinewton_metres():
+    cal = Calibration("vendor_rad", "vendor_rad", "vendor_mNm")
+    out = [0.0, 0.0, 0.0]
+    cal.torque_to_motor(0.1, -0.2, 0.05, out)
+    assert out == pytest.approx([-100.0, -200.0, 50.0])
+    assert tuple(out) == pytest.approx(frames.model_torque_to_vendor_mNm((0.1, -0.2, 0.05)))
+    assert cal.motor_to_torque(out) == pytest.approx((0.1, -0.2, 0.05))
+
+
+def test_motor_counts_are_integers_with_a_scale_and_limits():
+    cal = Calibration("counts", "counts", "counts", params={
+        "torque": {"scales": [1000.0, 2000.0, 500.0], "signs": [1, -1, 1], "limits": [400, 400, 400]}})
+    out = [0, 0, 0]
+    cal.torque_to_motor(0.1234, 0.1, 2.0, out)
+    assert out == [123, -200, 400] and all(isinstance(v, int) for v in out)
+    t = cal.motor_to_torque(out)
+    assert t == pytest.approx((0.123, 0.1, 0.8))
+    for tau in [(0.01, -0.02, 0.03), (-0.15, 0.05, 0.0)]:
+        cal.torque_to_motor(*tau, out)
+        np.testing.assert_allclose(cal.motor_to_torque(out), tau, atol=0.5 / 500)
+
+
+def test_motor_counts_without_a_scale_is_a_clear_error():
+    with pytest.raises(CalibrationError, match="torque.scales"):
+        Calibration("counts", "counts", "counts")
+
+
+def test_transport_defaults_set_the_motor_scale():
+    tr = UnitsOnly("counts", "counts", "counts", {"torque": {"scales": [4000, 4000, 4000]}})
+    cal = Calibration.for_transport(tr)
+    out = [0, 0, 0]
+    cal.torque_to_motor(0.01, 0.02, -0.03, out)
+    assert out == [40, 80, -120]
+
+
+# -- gimbal -----------------------------------------------------------------------------
+def test_gimbal_counts_and_vendor_radians():
+    cal = Calibration("counts", "counts", "model_Nm")
+    c = OMNI.gimbal_center_count
+    zero = tuple(OMNI.gimbal_offsets)                       # the centre count reads vendor zero
+    assert cal.gimbal_to_angles([c, c, c]) == pytest.approx(zero)
+    step = OMNI.gimbal_signs[0] * 100 * OMNI.gimbal_rad_per_count
+    assert cal.gimbal_to_angles([c + 100, c, c])[0] == pytest.approx(zero[0] + step)
+    for g in [(4.5, 0.2, -1.0), (8.0, 1.5, 2.0)]:
+        assert cal.gimbal_to_angles(cal.angles_to_gimbal(*g)) == pytest.approx(g, abs=1e-12)
+        # engineer B's stylus conversions agree with the calibration's map
+        assert cal.angles_to_gimbal(*g) == pytest.approx(stylus.model_gimbal_to_counts(*g), abs=0.5)
+    vend = Calibration("vendor_rad", "vendor_rad", "vendor_mNm")
+    g = (0.4, -0.5, -2.0)
+    assert vend.gimbal_to_angles(g) == pytest.approx(stylus.vendor_gimbal_to_model(*g))
+
+
+def test_simulated_potentiometers_encode_with_the_calibration_map():
+    from hapticbridge.sim import SimulatedOmni
+    sim = SimulatedOmni(gimbal_noise=0.0)
+    cal = Calibration("counts", "counts", "model_Nm")
+    for g in [(4.0, -0.4, -2.5), (6.3, 0.6, 0.0), (8.8, 1.7, 2.5)]:
+        sim.gimbal = g
+        counts = sim.gimbal_counts()
+        assert counts == stylus.model_gimbal_to_counts(*g)
+        assert cal.gimbal_to_angles(counts) == pytest.approx(g, abs=0.5 * OMNI.gimbal_rad_per_count + 1e-12)
+
+
+def test_the_mock_transport_calibration_matches_its_simulator():
+    tr = MockTransport(parse_url("mock://?realtime=0&hand=none"))
+    cal = Calibration.for_transport(tr)
+    sim = tr.sim
+    for q in random_q(seed=3):
+        sim.reset(q)
+        assert np.all(np.abs(np.array(cal.joints_to_q(sim.encoder_counts())) - q) <= 0.5 * RES + 1e-12)
+
+
+# -- files ----------------------------------------------------------------------------------
+TOML = """
+device = "lab omni 3"
+[joints]
+offsets = [12, -7, 3]
+signs = [1, 1, -1]
+angle_offsets = [0.0, 0.01, 0.0]
+[gimbal]
+offsets = [2000, 2100, 2048]
+[torque]
+scales = [1500, 1500, 1500]
+limits = [900, 900, 900]
+"""
+
+
+def test_json_and_toml_files_give_the_same_calibration(tmp_path):
+    t = tmp_path / "omni.toml"
+    t.write_text(TOML)
+    data = load_calibration_file(t)
+    j = tmp_path / "omni.json"
+    j.write_text(json.dumps(data))
+    tr = UnitsOnly("counts", "counts", "counts")
+    a, b = Calibration.for_transport(tr, t), Calibration.for_transport(tr, j)
+    assert a.params == b.params
+    assert a.joints_to_q([12, -7, 3]) == pytest.approx((0.0, 0.01, 0.0))
+    assert a.joints_to_q([13, -6, 4]) == pytest.approx((RES, 0.01 + RES, -RES))
+    out = [0, 0, 0]
+    a.torque_to_motor(1.0, 0.0, -0.01, out)
+    assert out == [900, 0, -15]
+    # the effective parameters save and load back unchanged
+    saved = tmp_path / "saved.json"
+    a.save(saved)
+    c = Calibration.for_transport(tr, saved)
+    assert c.params == a.params
+
+
+def test_file_overrides_transport_defaults_which_override_unit_defaults(tmp_path):
+    f = tmp_path / "cal.json"
+    f.write_text(json.dumps({"joints": {"signs": [1, -1, 1]}}))
+    tr = UnitsOnly("counts", "counts", "model_Nm", {"joints": {"signs": [-1, -1, -1], "offsets": [5, 5, 5]}})
+    cal = Calibration.for_transport(tr, f)
+    assert cal.params["joints"]["signs"] == [1.0, -1.0, 1.0]       # file
+    assert cal.params["joints"]["offsets"] == [5.0, 5.0, 5.0]      # transport defaults
+    assert cal.params["joints"]["scales"] == pytest.approx([RES] * 3)  # unit defaults
+
+
+@pytest.mark.parametrize("content, key", [
+    ('{"joints": {"sign": [1, 1, 1]}}', "joints.sign"),
+    ('{"joints": {"signs": [1, 2, 1]}}', "joints.signs"),
+    ('{"joints": {"offsets": [1, 2]}}', "joints.offsets"),
+    ('{"joints": {"offsets": [1, "a", 2]}}', "joints.offsets"),
+    ('{"torque": {"scales": [1, 0, 1]}}', "torque.scales"),
+    ('{"gimbal": {"scales": [1, -1, 1]}}', "gimbal.scales"),
+    ('{"joints": {"counts_per_rev": [15000, 15000, 0]}}', "joints.counts_per_rev"),
+    ('{"joint": {}}', "joint"),
+    ('{"joints": [1, 2, 3]}', "joints"),
+    ('{"joint_units": "vendor_rad"}', "joint_units"),
+])
+def test_bad_files_name_the_file_and_the_key(tmp_path, content, key):
+    f = tmp_path / "bad.json"
+    f.write_text(content)
+    with pytest.raises(CalibrationError) as err:
+        Calibration.for_transport(UnitsOnly("counts", "counts", "model_Nm"), f)
+    msg = str(err.value)
+    assert str(f) in msg and key in msg
+
+
+def test_unreadable_and_malformed_files_are_clear_errors(tmp_path):
+    tr = UnitsOnly("counts", "counts", "model_Nm")
+    with pytest.raises(CalibrationError, match="cannot read"):
+        Calibration.for_transport(tr, tmp_path / "missing.toml")
+    bad_json = tmp_path / "x.json"
+    bad_json.write_text("{not json")
+    with pytest.raises(CalibrationError, match="not valid JSON"):
+        Calibration.for_transport(tr, bad_json)
+    bad_toml = tmp_path / "x.toml"
+    bad_toml.write_text("[joints\nsigns = [1, 1, 1]")
+    with pytest.raises(CalibrationError, match="not valid TOML"):
+        Calibration.for_transport(tr, bad_toml)
+
+
+def test_unknown_units_are_clear_errors():
+    with pytest.raises(CalibrationError, match="joint units"):
+        Calibration("degrees", "counts", "model_Nm")
+    with pytest.raises(CalibrationError, match="torque units"):
+        Calibration("counts", "counts", "amps")

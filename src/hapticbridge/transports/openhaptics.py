@@ -460,6 +460,10 @@ class OpenHapticsTransport(Transport):
         self._servo_cb = None
         if self.handle is not None and self._scheduler_held:
             self._sync(self._zero_frame, "zeroing the forces")
+            lib.hdMakeCurrentDevice(self.handle)
+            lib.hdDisable(hd.HD_FORCE_OUTPUT)      # re-enabled after the next valid frame
+            self.forces_on = False
+            lib.check("hdDisable(HD_FORCE_OUTPUT)")
 
     def _servo_finished(self, exc: Optional[BaseException]) -> None:
         """The callback returned DONE (from the scheduler thread)."""

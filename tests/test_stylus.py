@@ -369,3 +369,24 @@ def test_calibration_defaults_use_the_documented_gimbal_map():
     m = OMNI.with_(gimbal_signs=(-1.0, 1.0, -1.0), gimbal_offsets=(math.pi, 0.1, 0.0))
     cal = Calibration("vendor_rad", "vendor_rad", "vendor_mNm", m)
     np.testing.assert_allclose(cal.gimbal_to_angles(g), sty.vendor_gimbal_to_model(*g, m), atol=1e-12)
+
+
+def test_device_state_carries_the_stylus_orientation_end_to_end():
+    """Simulated pots → counts → calibration → model angles → quaternion in DeviceState."""
+    import hapticbridge as hb
+
+    with hb.open("mock://?realtime=0&seed=5") as dev:
+        sim = dev.transport.sim
+        twist = (6.6, 1.2, -1.5)
+        sim.gimbal = twist
+        st = dev.run(0.05)
+        # the pots quantise at 0.0735° with ~0.5 count of noise
+        np.testing.assert_allclose(st.gimbal, twist, atol=4 * OMNI.gimbal_rad_per_count)
+        expected = sty.stylus_pose(st.q, st.gimbal).quaternion
+        np.testing.assert_allclose(st.orientation, expected, atol=1e-12)
+        true = sty.stylus_pose(sim.q, sim.gimbal).rotation
+        got = sty.matrix_from_quat(st.orientation)
+        angle = math.acos(min(1.0, (np.trace(got.T @ true) - 1.0) / 2.0))
+        assert angle < math.radians(1.0)
+        pos, quat = dev.measured_pose()
+        np.testing.assert_allclose(quat, st.orientation)

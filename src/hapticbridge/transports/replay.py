@@ -158,6 +158,7 @@ class ReplayTransport(Transport):
                 self.finished = True
         else:
             i = self.index
+            laps = self._laps
             fresh = not self.finished
             if i + 1 < n:
                 self.index = i + 1
@@ -166,7 +167,9 @@ class ReplayTransport(Transport):
                 self._laps += 1
             else:
                 self.finished = True
-        sample.t = self._t[i] + self._laps * self._span
+        if self.realtime:
+            laps = self._laps
+        sample.t = self._t[i] + laps * self._span
         sample.seq = self._seq[i]
         j, g, rj, rg = sample.joints, sample.gimbal, self._raw[i], self._gim[i]
         j[0], j[1], j[2] = rj[0], rj[1], rj[2]

@@ -144,36 +144,61 @@ def test_cp_defaults_are_within_the_nominal_rendering_limits():
         assert c.jp_kp / l2 == pytest.approx(model.nominal_stiffness)
 
 
-def test_cp_approach_moves_the_setpoint_at_max_speed_along_the_line():
-    c = Controller(max_speed=0.1, gravity_compensation=False)
+def test_cp_far_target_is_approached_with_bounded_speed_and_acceleration_along_the_line():
+    c = Controller(max_speed=0.1, max_accel=2.0, gravity_compensation=False)
     p0 = np.array(fk_fast(*Q0))
     goal = p0 + [0.0, 0.02, -0.01]
     c.set_cp(*goal, q_hint=Q0)
-    length = np.linalg.norm(goal - p0)
-    positions = []
+    positions = [p0]
     for _ in range(400):
         tick(c, Q0)
         positions.append(np.array(c.setpoint[0]))
-    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
-    n_moving = int(length / (0.1 * 0.001))
-    assert np.allclose(steps[:n_moving - 2], 0.1 * 0.001, rtol=1e-9)   # 0.1 m/s
-    assert np.allclose(positions[-1], goal, atol=1e-15)                # arrives exactly
-    assert n_moving < 400
-    # every setpoint lies on the segment p0 → goal
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)     # m per tick
+    dt = 0.001
+    assert steps.max() == pytest.approx(0.1 * dt, rel=1e-9)         # cruises at 0.1 m/s
+    accel = np.abs(np.diff(steps)) / dt ** 2
+    assert accel.max() <= 1.25 * 2.0          # |a| ≤ 2 m/s², up to rounding the last tick
+    assert np.median(accel[accel > 0]) == pytest.approx(2.0, rel=1e-6)
+    assert steps[0] == pytest.approx(2.0 * dt * dt)                 # starts from rest
+    assert np.allclose(positions[-1], goal, atol=1e-15)             # arrives exactly
+    assert steps[-1] == 0.0
+    length = np.linalg.norm(goal - p0)
     u = (goal - p0) / length
     off_line = [np.linalg.norm((x - p0) - np.dot(x - p0, u) * u) for x in positions]
     assert max(off_line) < 1e-12
-    # and the joint setpoint arrives at the IK solution of the goal
+    # the joint setpoint arrives at the IK solution of the goal with it
     assert np.allclose(fk_fast(*c.setpoint[1]), goal, atol=1e-12)
 
 
 def test_cp_velocity_feed_forward_while_approaching():
-    c = Controller(max_speed=0.2, gravity_compensation=False)
+    c = Controller(max_speed=0.2, max_accel=2.0, gravity_compensation=False)
     p0 = np.array(fk_fast(*Q0))
-    goal = p0 + [0.03, 0.0, 0.0]
-    c.set_cp(*goal, damping=3.0, stiffness=0.0, joint_stiffness=0.0, joint_damping=0.0, q_hint=Q0)
-    F, _ = tick(c, Q0)                        # still arm, setpoint moving at 0.2 m/s along x
-    assert F == pytest.approx([3.0 * 0.2, 0.0, 0.0], abs=1e-12)
+    c.set_cp(*(p0 + [0.03, 0.0, 0.0]), damping=3.0, stiffness=0.0, joint_stiffness=0.0,
+             joint_damping=0.0, q_hint=Q0)
+    for k in range(1, 51):                   # still arm, setpoint accelerating along x
+        F, _ = tick(c, Q0)
+        assert F == pytest.approx([3.0 * 2.0 * k * 0.001, 0.0, 0.0], abs=1e-12)
+
+
+def test_cp_near_target_is_taken_at_once_with_its_velocity_fed_forward():
+    c = Controller(gravity_compensation=False)
+    p0 = np.array(fk_fast(*Q0))
+    goal = p0 + [0.004, 0.0, 0.0]            # inside approach_distance (5 mm)
+    c.set_cp(*goal, velocity=(0.0, 0.1, 0.0), stiffness=100.0, damping=2.0, joint_stiffness=0.0,
+             joint_damping=0.0, q_hint=Q0)
+    F, _ = tick(c, Q0)
+    assert c.setpoint[0] == pytest.approx(tuple(goal), abs=1e-15)
+    assert F == pytest.approx([100.0 * 0.004, 2.0 * 0.1, 0.0], abs=1e-12)
+
+
+def test_cp_velocity_feed_forward_reaches_the_joint_part_through_the_inverse_jacobian():
+    c = Controller(gravity_compensation=False)
+    v = (0.02, -0.05, 0.03)
+    c.set_cp(*fk_fast(*Q0), velocity=v, stiffness=0.0, damping=0.0, joint_stiffness=0.0,
+             joint_damping=0.2, q_hint=Q0)
+    _, tau = tick(c, Q0)
+    J = np.array(fk_jacobian_fast(*Q0)[3:]).reshape(3, 3)
+    np.testing.assert_allclose(J @ np.array(tau) / 0.2, v, rtol=1e-9)   # τ = Dq·q̇_s, J·q̇_s = v
 
 
 def test_streamed_cp_targets_continue_from_the_setpoint():
@@ -197,19 +222,30 @@ def test_hold_captures_the_pose_at_the_next_tick():
 
 
 def test_jp_approach_limits_the_fastest_joint():
-    c = Controller(max_joint_speed=1.0, gravity_compensation=False)
+    c = Controller(max_joint_speed=1.0, max_joint_accel=10.0, gravity_compensation=False)
     tick(c, Q0)
     goal = (Q0[0] + 0.1, Q0[1] - 0.05, Q0[2])
     c.set_jp(*goal)
-    prev = np.array(Q0)
-    for k in range(150):
+    prev, fastest = np.array(Q0), 0.0
+    for k in range(300):
         tick(c, Q0)
         sq = np.array(c.setpoint[1])
-        assert np.max(np.abs(sq - prev)) <= 1.0 * 0.001 + 1e-12
+        step = np.max(np.abs(sq - prev))
+        assert step <= 1.0 * 0.001 * (1 + 1e-9)
+        fastest = max(fastest, step)
         prev = sq
+    assert fastest == pytest.approx(0.001, rel=1e-9)
     assert np.allclose(prev, goal, atol=1e-15)
     F, tau = tick(c, Q0)
     assert tau == pytest.approx([c.jp_kp * 0.1, c.jp_kp * -0.05, 0.0], rel=1e-9)
+
+
+def test_jp_small_step_is_taken_at_once():
+    c = Controller(gravity_compensation=False)
+    tick(c, Q0)
+    c.set_jp(Q0[0] + 0.01, Q0[1], Q0[2], kp=2.0, kd=0.0)
+    _, tau = tick(c, Q0)
+    assert tau == pytest.approx([0.02, 0.0, 0.0], rel=1e-9)
 
 
 # -- validation --------------------------------------------------------------------
@@ -312,3 +348,164 @@ def test_mode_switches_are_atomic_under_a_concurrent_servo_thread():
         th.join()
     allowed = {((1.0, 2.0, 3.0), (0.0, 0.0, 0.0)), ((0.0, 0.0, 0.0), (0.01, 0.02, 0.03))}
     assert seen <= allowed
+
+
+# -- closed loop on the simulated OMNI ---------------------------------------------
+# The tick of the pipeline, written out: encoders → estimator → FK/J → guards →
+# controller (+ user force) → clamps → Jᵀ·F + τ → the simulated motors.
+from hapticbridge.estimation import JointEstimator  # noqa: E402
+from hapticbridge.safety import Safety  # noqa: E402
+from hapticbridge.sim.hand import StillHand, press  # noqa: E402
+from hapticbridge.sim.omni import SimulatedOmni  # noqa: E402
+
+
+class Loop:
+    def __init__(self, q0=None, model=OMNI, user=None, **controller_options):
+        self.model, self.dt = model, 0.001
+        self.sim = SimulatedOmni(model, seed=1, q0=q0)
+        self.ctrl = Controller(model, self.dt, **controller_options)
+        self.safety = Safety(model)
+        self.est = JointEstimator(dt=self.dt, model=model)
+        self.est.reset(self._measured())
+        self.user = user
+        self.F, self.tau = [0.0] * 3, [0.0] * 3
+        self.position, self.velocity = [0.0] * 3, [0.0] * 3
+        self.peak_speed = 0.0
+
+    def _measured(self):
+        r = self.model.rad_per_count
+        return tuple(c * r for c in self.sim.encoder_counts())
+
+    def run(self, seconds):
+        for _ in range(int(round(seconds / self.dt))):
+            self.est.update(*self._measured())
+            q, qd = self.est.q, self.est.qd
+            r = fk_jacobian_fast(q[0], q[1], q[2], self.model)
+            J = r[3:]
+            p, v, F, s = self.position, self.velocity, self.F, self.safety
+            p[0], p[1], p[2] = r[0], r[1], r[2]
+            for i in range(3):
+                v[i] = J[3 * i] * qd[0] + J[3 * i + 1] * qd[1] + J[3 * i + 2] * qd[2]
+            s.check_state(p, v)
+            self.ctrl.compute(q, qd, p, v, J, F, self.tau)
+            if self.user is not None:
+                extra = s.guard_user(self.user, self)
+                if extra is not None:
+                    F[0], F[1], F[2] = F[0] + extra[0], F[1] + extra[1], F[2] + extra[2]
+            fx, fy, fz = s.clamp_force(*F)
+            t = s.clamp_torque(J[0] * fx + J[3] * fy + J[6] * fz + self.tau[0],
+                               J[1] * fx + J[4] * fy + J[7] * fz + self.tau[1],
+                               J[2] * fx + J[5] * fy + J[8] * fz + self.tau[2])
+            self.sim.step(self.dt, t)
+            self.peak_speed = max(self.peak_speed, math.sqrt(sum(x * x for x in self.sim.tip_velocity())))
+        return np.array(self.sim.tip_position())
+
+
+OFFSETS = [(0.03, 0.04, -0.02), (0.0, -0.05, 0.03), (-0.04, 0.0, 0.0), (0.02, 0.06, 0.04)]
+
+
+@pytest.mark.parametrize("offset", OFFSETS)
+def test_closed_loop_cp_settles_within_1mm_in_1s(offset):
+    loop = Loop()
+    goal = np.array(loop.sim.tip_position()) + offset
+    loop.ctrl.set_cp(*goal, q_hint=loop.sim.q)
+    tip = loop.run(1.0)
+    assert np.linalg.norm(tip - goal) < 1e-3
+    assert not loop.safety.faulted
+
+
+def test_closed_loop_far_target_approaches_at_the_speed_limit_without_tripping_anything():
+    loop = Loop(max_speed=0.2)
+    start = np.array(loop.sim.tip_position())
+    goal = start + (-0.05, 0.07, 0.03)
+    loop.ctrl.set_cp(*goal, q_hint=loop.sim.q)
+    half = loop.run(0.5 * np.linalg.norm(goal - start) / 0.2)   # half-way in time
+    assert 0.25 < np.linalg.norm(half - start) / np.linalg.norm(goal - start) < 0.75
+    tip = loop.run(1.0)
+    assert np.linalg.norm(tip - goal) < 1e-3
+    assert loop.peak_speed < 1.5 * 0.2
+    assert not loop.safety.faulted and loop.safety.force_clamps == 0
+
+
+def test_closed_loop_pure_cartesian_impedance_with_gravity_ff_still_settles():
+    """Coulomb friction stalls a soft spring early; gravity ff plus the nominal
+    stiffness keep the stall error far below 1 mm even without the joint part."""
+    loop = Loop()
+    goal = np.array(loop.sim.tip_position()) + (0.03, 0.03, 0.02)
+    loop.ctrl.set_cp(*goal, stiffness=OMNI.nominal_stiffness, damping=OMNI.nominal_damping,
+                     joint_stiffness=0.0, joint_damping=0.0, q_hint=loop.sim.q)
+    assert np.linalg.norm(loop.run(1.0) - goal) < 1e-3
+
+
+def test_closed_loop_jp_settles():
+    loop = Loop()
+    goal = np.array(loop.sim.q) + (0.2, 0.15, -0.1)
+    loop.ctrl.set_jp(*goal)
+    loop.run(1.0)
+    stall = np.array(OMNI.dynamics.coulomb) / loop.ctrl.jp_kp    # friction / stiffness (rad)
+    assert np.all(np.abs(np.array(loop.sim.q) - goal) < 1.2 * stall)
+
+
+def test_closed_loop_gravity_feed_forward_holds_a_released_pose():
+    for q0 in [(0.0, 0.35, 0.35), (0.5, 1.0, 0.4), (-0.6, 0.2, 1.2)]:
+        held = Loop(q0=q0, gravity_compensation=True)       # free mode, weightless
+        start = np.array(held.sim.tip_position())
+        assert np.linalg.norm(held.run(2.0) - start) < 3e-4
+        dropped = Loop(q0=q0)                                # free mode, plain
+        assert np.linalg.norm(dropped.run(2.0) - start) > 5e-3
+
+
+#: backdrive friction at the tip the simulated arm is built to (≈ 0.26 N), with margin (N)
+TIP_FRICTION = 0.35
+
+
+def test_closed_loop_hold_resists_a_push_by_its_stiffness():
+    """Default hold stiffness is the nominal one: a 1 N push deflects it F / K, ± friction / K."""
+    loop = Loop()
+    loop.ctrl.hold(loop.sim.q)
+    start = np.array(loop.sim.tip_position())
+    loop.sim.set_hand(press(1.0, (1.0, 0.0, 0.0)))
+    dx = loop.run(1.0)[0] - start[0]
+    k = OMNI.nominal_stiffness
+    assert (1.0 - TIP_FRICTION) / k < dx < (1.0 + TIP_FRICTION) / k
+
+
+def test_closed_loop_wall_from_a_user_tick_keeps_the_stylus_out():
+    """A 700 N/m floor under the resting tip; a hand leans on it with 1 N. The
+    tip sinks F / k (± friction / k), never more than the 2·F / k of an
+    undamped step, and comes to rest there."""
+    k_wall, b_wall, push = 700.0, 2.0, 1.0
+    z_wall = Loop().sim.tip_position()[2]
+    depth = []
+
+    def wall(state):
+        pen = z_wall - state.position[2]
+        depth.append(pen)
+        if pen <= 0.0:
+            return None
+        return (0.0, 0.0, k_wall * pen - b_wall * state.velocity[2])
+
+    loop = Loop(user=wall, gravity_compensation=True)    # the hand's push is the only load
+    loop.sim.set_hand(press(push, (0.0, 0.0, -1.0)))
+    tip = loop.run(1.5)
+    expected, friction = push / k_wall, TIP_FRICTION / k_wall
+    assert max(depth) < 2.0 * expected
+    assert expected - friction < z_wall - tip[2] < expected + friction
+    assert not loop.safety.faulted
+
+
+def test_closed_loop_exception_in_user_tick_zeroes_the_motors():
+    calls = []
+
+    def flaky(state):
+        calls.append(1)
+        if len(calls) == 50:
+            raise ValueError("bad wall")
+        return (0.0, 0.0, 0.5)
+
+    loop = Loop(user=flaky)
+    loop.ctrl.hold(loop.sim.q)
+    loop.run(0.2)
+    assert loop.safety.fault == "on_tick raised ValueError: bad wall"
+    assert len(calls) == 50
+    assert loop.sim.applied_torque == (0.0, 0.0, 0.0)

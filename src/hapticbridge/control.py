@@ -12,26 +12,33 @@ cp     2    Cartesian impedance to p*: F = K·(p_s − p) + D·(v_s − v), plus
             joint PD to the IK solution q* of p*: τ = Kq·(q_s − q) + Dq·(q̇_s − q̇)
 jp     3    joint PD to q*: τ = Kp·(q_s − q) + Kd·(q̇_s − q̇)
 jf     4    τ = τ* (direct joint torque)
-hold   5    cp at the pose where the hold began (both parts, no approach motion)
+hold   5    cp at the pose where the hold began (both parts, default gains)
 ====== ==== =================================================================
 
 plus gravity feed-forward ``τ += dynamics.gravity_torque(q)`` where enabled.
 ``F`` goes to ``force_out`` (N), ``τ`` to ``torque_out`` (N·m); the pipeline
 then adds the user's on_tick force, clamps (safety) and sends Jᵀ·F + τ.
 
-Approach: a new cp/jp target is not a step. The setpoint (p_s, q_s) moves
-from where it was (or, entering the mode, from the measured pose) to the
-target on a straight line at ``max_speed`` (Cartesian) / ``max_joint_speed``
-(joint space, fastest joint), with its velocity (v_s, q̇_s) fed forward to
-the damping. So a far target never slams the arm into the force clamp or the
-velocity guard, and a stream of small targets (teleoperation, trajectories)
-is followed without lag: each new target continues from the last setpoint.
+Approach: a far target is not a step. A new cp target within
+``approach_distance`` (5 mm) of the present setpoint is taken at once: that
+is a stream (teleoperation, trajectories), followed without added lag; pass
+its ``velocity`` to feed it forward to the damping. A farther one is reached
+by moving the setpoint (p_s, q_s) from where it is (or, entering the mode,
+from the measured pose) along a straight line with a trapezoidal speed
+profile (``max_speed``, ``max_accel``), its velocity fed forward; the joint
+setpoint moves in proportion, arriving at the IK solution with it. So a far
+target never slams the arm into the force clamp or the velocity guard. jp
+does the same in joint space (``approach_angle``, ``max_joint_speed``,
+``max_joint_accel``, measured on the joint that moves most).
 
 Why both parts in cp: the Cartesian spring gives the feel users expect
 (isotropic stiffness in the base frame); the joint PD to the IK solution
 keeps stiffness where Jᵀ·K·J is weak (near the stretched-arm singularity).
-With gravity feed-forward the remaining error is Coulomb friction over the
-total stiffness, ≈ 0.1 mm on the OMNI at the defaults: no integral term.
+With gravity feed-forward the remaining error is the arm's Coulomb friction
+over the total stiffness: ≈ 0.26 N / 700 N/m ≈ 0.4-0.7 mm on the simulated
+OMNI at the defaults, the same over the whole workspace (see the tests).
+There is deliberately no integral term (it would hunt on stiction and wind
+up against a hand); pass a higher ``stiffness`` for a tighter hold.
 
 Defaults (``model`` = OMNI values shown; l = (l2 + l3)/2 = 0.135 m):
 
@@ -44,8 +51,10 @@ cp joint stiffness Kq       0.5 · nominal_stiffness · l² 6.38        N·m/rad
 cp joint damping Dq         0.5 · nominal_damping · l²   0.0456      N·m·s/rad
 jp kp                       nominal_stiffness · l²       12.76       N·m/rad
 jp kd                       nominal_damping · l²         0.0911      N·m·s/rad
-max_speed (cp approach)     0.25                         0.25        m/s
-max_joint_speed (jp)        2.0                          2.0         rad/s
+approach_distance (cp)      0.005                        0.005       m
+max_speed, max_accel (cp)   0.25, 2.0                    0.25, 2.0   m/s, m/s²
+approach_angle (jp)         0.04                         0.04        rad
+max_joint_speed, _accel     2.0, 15.0                    2.0, 15.0   rad/s, rad/s²
 largest K accepted          4 · nominal_stiffness        2800        N/m
 largest D accepted          4 · nominal_damping          20          N·s/m
 =========================== ============================ =========== ======
@@ -72,7 +81,7 @@ from typing import Optional, Sequence, Union
 
 from .dynamics import gravity_torque
 from .errors import CommandError, UnreachableError
-from .kinematics import fk_fast, ik_fast
+from .kinematics import fk_fast, ik_fast, jacobian_fast
 from .model import OMNI, DeviceModel
 from .safety import validate_scalar, validate_vector
 
@@ -94,7 +103,7 @@ class _Target:
 
     __slots__ = ("code", "name", "fx", "fy", "fz", "px", "py", "pz", "q1", "q2", "q3",
                  "kx", "ky", "kz", "dx", "dy", "dz", "k1", "k2", "k3", "d1", "d2", "d3",
-                 "speed", "capture")
+                 "vx", "vy", "vz", "w1", "w2", "w3", "speed", "accel", "capture")
 
     def __init__(self, code: int, **values: float) -> None:
         self.code = code
@@ -117,12 +126,17 @@ class Controller:
     """
 
     def __init__(self, model: DeviceModel = OMNI, dt: float = 0.001, *,
-                 max_speed: float = 0.25, max_joint_speed: float = 2.0,
-                 gravity_compensation: Optional[bool] = None) -> None:
+                 max_speed: float = 0.25, max_accel: float = 2.0, approach_distance: float = 0.005,
+                 max_joint_speed: float = 2.0, max_joint_accel: float = 15.0,
+                 approach_angle: float = 0.04, gravity_compensation: Optional[bool] = None) -> None:
         self.model = model
         self.dt = validate_scalar(dt, "dt", minimum=1e-6, maximum=1.0)
         self.max_speed = validate_scalar(max_speed, "max_speed", minimum=1e-6)
+        self.max_accel = validate_scalar(max_accel, "max_accel", minimum=1e-6)
+        self.approach_distance = validate_scalar(approach_distance, "approach_distance", minimum=0.0)
         self.max_joint_speed = validate_scalar(max_joint_speed, "max_joint_speed", minimum=1e-6)
+        self.max_joint_accel = validate_scalar(max_joint_accel, "max_joint_accel", minimum=1e-6)
+        self.approach_angle = validate_scalar(approach_angle, "approach_angle", minimum=0.0)
         self.gravity_compensation = gravity_compensation
         lever = 0.5 * (model.l2 + model.l3)
         self.lever2 = lever * lever
@@ -137,15 +151,17 @@ class Controller:
         self.max_stiffness = 4.0 * k0
         self.max_damping = 4.0 * d0
         self._target = _Target(_FREE)
-        # servo-thread state: the moving setpoint of the active target
+        # servo-thread state: the setpoint of the active target and its motion
         self._active: Optional[_Target] = None
         self._sp = [0.0, 0.0, 0.0]      # Cartesian setpoint (m)
         self._sq = [0.0, 0.0, 0.0]      # joint setpoint (rad)
-        self._p0 = [0.0, 0.0, 0.0]      # segment start, Cartesian
-        self._q0 = [0.0, 0.0, 0.0]      # segment start, joints
-        self._seg_len = 0.0             # segment length (m for cp, rad for jp)
+        self._spv = [0.0, 0.0, 0.0]     # its velocity (m/s)
+        self._sqv = [0.0, 0.0, 0.0]     # joint setpoint velocity (rad/s)
+        self._p0 = [0.0, 0.0, 0.0]      # approach segment start, Cartesian
+        self._q0 = [0.0, 0.0, 0.0]      # approach segment start, joints
+        self._seg_len = 0.0             # segment length (m for cp, rad for jp); 0 = no approach
         self._seg_s = 0.0               # distance travelled along it
-        self._seg_rate = 0.0            # speed along it (per second)
+        self._seg_v = 0.0               # speed along it now
         self._has_cart_sp = False
         self._has_joint_sp = False
 
@@ -195,20 +211,24 @@ class Controller:
     def set_cp(self, x: float, y: float, z: float, stiffness: Gains = None, damping: Gains = None,
                q_hint: Optional[Sequence[float]] = None, clamp: bool = False, *,
                joint_stiffness: Gains = None, joint_damping: Gains = None,
-               speed: Optional[float] = None) -> tuple:
+               velocity: Optional[Sequence[float]] = None, speed: Optional[float] = None,
+               accel: Optional[float] = None) -> tuple:
         """Go to and hold the tip position (x, y, z) (m, base frame) by impedance.
 
         ``stiffness`` N/m and ``damping`` N·s/m: a number or three (diagonal,
         base-frame axes); ``joint_stiffness`` N·m/rad and ``joint_damping``
-        N·m·s/rad for the joint PD to the IK solution (0 turns it off);
-        ``speed`` the approach speed (m/s). ``q_hint``: present joint angles,
-        to pick θ1 on the base axis. Unreachable: UnreachableError, or with
-        ``clamp=True`` the nearest reachable point. Returns the target used
-        (x, y, z) (m).
+        N·m·s/rad for the joint PD to the IK solution (0 turns it off).
+        ``velocity`` (m/s): the target's own velocity, fed forward to the
+        damping (streams, trajectories; default 0). ``speed`` (m/s) and
+        ``accel`` (m/s²) bound the approach to a far target. ``q_hint``:
+        present joint angles, to pick θ1 on the base axis. Unreachable:
+        UnreachableError, or with ``clamp=True`` the nearest reachable point.
+        Returns the target used (x, y, z) (m).
         """
         p = validate_vector((x, y, z), "servo_cp position")
         if q_hint is not None:
             q_hint = validate_vector(q_hint, "servo_cp q_hint")
+        vel = (0.0, 0.0, 0.0) if velocity is None else validate_vector(velocity, "servo_cp velocity")
         kx, ky, kz = self._gains(stiffness, self.cp_stiffness, self.max_stiffness, "servo_cp stiffness (N/m)")
         dx, dy, dz = self._gains(damping, self.cp_damping, self.max_damping, "servo_cp damping (N·s/m)")
         k1, k2, k3 = self._gains(joint_stiffness, self.cp_joint_stiffness, self.max_stiffness * self.lever2,
@@ -216,33 +236,43 @@ class Controller:
         d1, d2, d3 = self._gains(joint_damping, self.cp_joint_damping, self.max_damping * self.lever2,
                                  "servo_cp joint_damping (N·m·s/rad)")
         sp = self.max_speed if speed is None else validate_scalar(speed, "servo_cp speed (m/s)", minimum=1e-6)
+        ac = self.max_accel if accel is None else validate_scalar(accel, "servo_cp accel (m/s²)", minimum=1e-6)
         p, q = self.solve_target(p, q_hint=q_hint, clamp=clamp)
+        w = _joint_velocity(q, vel, self.model)
         self._target = _Target(_CP, px=p[0], py=p[1], pz=p[2], q1=q[0], q2=q[1], q3=q[2],
                                kx=kx, ky=ky, kz=kz, dx=dx, dy=dy, dz=dz,
-                               k1=k1, k2=k2, k3=k3, d1=d1, d2=d2, d3=d3, speed=sp)
+                               k1=k1, k2=k2, k3=k3, d1=d1, d2=d2, d3=d3,
+                               vx=vel[0], vy=vel[1], vz=vel[2], w1=w[0], w2=w[1], w3=w[2],
+                               speed=sp, accel=ac)
         return p
 
     def set_jp(self, q1: float, q2: float, q3: float, kp: Gains = None, kd: Gains = None,
-               clamp: bool = False, *, speed: Optional[float] = None) -> tuple:
+               clamp: bool = False, *, velocity: Optional[Sequence[float]] = None,
+               speed: Optional[float] = None, accel: Optional[float] = None) -> tuple:
         """Go to and hold joint angles (rad; θ3 absolute) by joint PD.
 
-        ``kp`` N·m/rad, ``kd`` N·m·s/rad: a number or one per joint; ``speed``
-        the approach speed of the fastest joint (rad/s). Angles outside the
-        joint ranges: UnreachableError, or clamped with ``clamp=True``.
-        Returns the target used (rad).
+        ``kp`` N·m/rad, ``kd`` N·m·s/rad: a number or one per joint;
+        ``velocity`` (rad/s) the target's own velocity, fed forward (default
+        0); ``speed`` (rad/s) and ``accel`` (rad/s²) bound the approach to a
+        far target, on the joint that moves most. Angles outside the joint
+        ranges: UnreachableError, or clamped with ``clamp=True``. Returns the
+        target used (rad).
         """
         q = validate_vector((q1, q2, q3), "servo_jp angles")
+        w = (0.0, 0.0, 0.0) if velocity is None else validate_vector(velocity, "servo_jp velocity")
         k1, k2, k3 = self._gains(kp, self.jp_kp, self.max_stiffness * self.lever2, "servo_jp kp (N·m/rad)")
         d1, d2, d3 = self._gains(kd, self.jp_kd, self.max_damping * self.lever2, "servo_jp kd (N·m·s/rad)")
         sp = (self.max_joint_speed if speed is None
               else validate_scalar(speed, "servo_jp speed (rad/s)", minimum=1e-6))
+        ac = (self.max_joint_accel if accel is None
+              else validate_scalar(accel, "servo_jp accel (rad/s²)", minimum=1e-6))
         msg = joint_limit_violation(q, self.model)
         if msg:
             if not clamp:
-                raise UnreachableError(f"servo_jp target {_fmt(q)} rad: {msg}")
+                raise UnreachableError(f"servo_jp target {_fmt(q)} rad: {msg} (pass clamp=True to clamp it)")
             q = clamp_to_joint_limits(q, self.model)
         self._target = _Target(_JP, q1=q[0], q2=q[1], q3=q[2], k1=k1, k2=k2, k3=k3,
-                               d1=d1, d2=d2, d3=d3, speed=sp)
+                               d1=d1, d2=d2, d3=d3, w1=w[0], w2=w[1], w3=w[2], speed=sp, accel=ac)
         return q
 
     def hold(self, q_now: Optional[Sequence[float]] = None) -> None:
@@ -251,7 +281,7 @@ class Controller:
         k, d = self.cp_stiffness, self.cp_damping
         kq, dq = self.cp_joint_stiffness, self.cp_joint_damping
         gains = dict(kx=k, ky=k, kz=k, dx=d, dy=d, dz=d, k1=kq, k2=kq, k3=kq, d1=dq, d2=dq, d3=dq,
-                     speed=self.max_speed)
+                     speed=self.max_speed, accel=self.max_accel)
         if q_now is None:
             self._target = _Target(_HOLD, capture=True, **gains)
             return
@@ -307,60 +337,27 @@ class Controller:
             self._begin(t, q, p)
         t1 = t2 = t3 = 0.0
         if code == _CP or code == _HOLD:
-            sp, sq = self._sp, self._sq
-            vsx = vsy = vsz = w1 = w2 = w3 = 0.0
-            L = self._seg_len
-            if self._seg_s < L:
-                s = self._seg_s + self._seg_rate * self.dt
-                p0, q0 = self._p0, self._q0
-                if s >= L:
-                    s = L
-                    sp[0], sp[1], sp[2] = t.px, t.py, t.pz
-                    sq[0], sq[1], sq[2] = t.q1, t.q2, t.q3
-                else:
-                    f = s / L
-                    sp[0] = p0[0] + f * (t.px - p0[0])
-                    sp[1] = p0[1] + f * (t.py - p0[1])
-                    sp[2] = p0[2] + f * (t.pz - p0[2])
-                    sq[0] = q0[0] + f * (t.q1 - q0[0])
-                    sq[1] = q0[1] + f * (t.q2 - q0[1])
-                    sq[2] = q0[2] + f * (t.q3 - q0[2])
-                    r = self._seg_rate / L
-                    vsx, vsy, vsz = r * (t.px - p0[0]), r * (t.py - p0[1]), r * (t.pz - p0[2])
-                    w1, w2, w3 = r * (t.q1 - q0[0]), r * (t.q2 - q0[1]), r * (t.q3 - q0[2])
-                self._seg_s = s
-            force_out[0] = t.kx * (sp[0] - p[0]) + t.dx * (vsx - v[0])
-            force_out[1] = t.ky * (sp[1] - p[1]) + t.dy * (vsy - v[1])
-            force_out[2] = t.kz * (sp[2] - p[2]) + t.dz * (vsz - v[2])
-            t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (w1 - qd[0])
-            t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (w2 - qd[1])
-            t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (w3 - qd[2])
+            sp, sq, spv, sqv = self._sp, self._sq, self._spv, self._sqv
+            if self._seg_len > 0.0:
+                self._advance(t)
+            force_out[0] = t.kx * (sp[0] - p[0]) + t.dx * (spv[0] - v[0])
+            force_out[1] = t.ky * (sp[1] - p[1]) + t.dy * (spv[1] - v[1])
+            force_out[2] = t.kz * (sp[2] - p[2]) + t.dz * (spv[2] - v[2])
+            t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (sqv[0] - qd[0])
+            t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (sqv[1] - qd[1])
+            t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (sqv[2] - qd[2])
         else:
             if code == _CF:
                 force_out[0], force_out[1], force_out[2] = t.fx, t.fy, t.fz
             else:
                 force_out[0] = force_out[1] = force_out[2] = 0.0
             if code == _JP:
-                sq = self._sq
-                w1 = w2 = w3 = 0.0
-                L = self._seg_len
-                if self._seg_s < L:
-                    s = self._seg_s + self._seg_rate * self.dt
-                    q0 = self._q0
-                    if s >= L:
-                        s = L
-                        sq[0], sq[1], sq[2] = t.q1, t.q2, t.q3
-                    else:
-                        f = s / L
-                        sq[0] = q0[0] + f * (t.q1 - q0[0])
-                        sq[1] = q0[1] + f * (t.q2 - q0[1])
-                        sq[2] = q0[2] + f * (t.q3 - q0[2])
-                        r = self._seg_rate / L
-                        w1, w2, w3 = r * (t.q1 - q0[0]), r * (t.q2 - q0[1]), r * (t.q3 - q0[2])
-                    self._seg_s = s
-                t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (w1 - qd[0])
-                t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (w2 - qd[1])
-                t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (w3 - qd[2])
+                sq, sqv = self._sq, self._sqv
+                if self._seg_len > 0.0:
+                    self._advance(t)
+                t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (sqv[0] - qd[0])
+                t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (sqv[1] - qd[1])
+                t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (sqv[2] - qd[2])
             elif code == _JF:
                 t1, t2, t3 = t.q1, t.q2, t.q3
         g = self.gravity_compensation
@@ -371,51 +368,105 @@ class Controller:
             t3 += g3
         torque_out[0], torque_out[1], torque_out[2] = t1, t2, t3
 
+    def _advance(self, t: _Target) -> None:
+        """Move the setpoint one tick along the approach segment (trapezoidal speed)."""
+        L, s, dt, a = self._seg_len, self._seg_s, self.dt, t.accel
+        v = self._seg_v + a * dt
+        if v > t.speed:
+            v = t.speed
+        rem = L - s
+        h = 0.5 * a * dt                     # the speed that still stops in ``rem`` at ``a``, per tick
+        v_stop = sqrt(h * h + 2.0 * a * rem) - h
+        if v > v_stop:
+            v = v_stop
+        s += v * dt
+        sp, sq, spv, sqv, p0, q0 = self._sp, self._sq, self._spv, self._sqv, self._p0, self._q0
+        if s >= L:                           # arrived: the target's own values from now on
+            self._seg_len = self._seg_s = self._seg_v = 0.0
+            sp[0], sp[1], sp[2] = t.px, t.py, t.pz
+            sq[0], sq[1], sq[2] = t.q1, t.q2, t.q3
+            spv[0], spv[1], spv[2] = t.vx, t.vy, t.vz
+            sqv[0], sqv[1], sqv[2] = t.w1, t.w2, t.w3
+            return
+        self._seg_s, self._seg_v = s, v
+        f, r = s / L, v / L
+        if t.code == _JP:
+            d1, d2, d3 = t.q1 - q0[0], t.q2 - q0[1], t.q3 - q0[2]
+        else:
+            dx, dy, dz = t.px - p0[0], t.py - p0[1], t.pz - p0[2]
+            sp[0], sp[1], sp[2] = p0[0] + f * dx, p0[1] + f * dy, p0[2] + f * dz
+            spv[0], spv[1], spv[2] = r * dx, r * dy, r * dz
+            d1, d2, d3 = t.q1 - q0[0], t.q2 - q0[1], t.q3 - q0[2]
+        sq[0], sq[1], sq[2] = q0[0] + f * d1, q0[1] + f * d2, q0[2] + f * d3
+        sqv[0], sqv[1], sqv[2] = r * d1, r * d2, r * d3
+
     def _begin(self, t: _Target, q: Sequence[float], p: Sequence[float]) -> None:
-        """Start following a new target: set the segment from the present setpoint."""
+        """Start following a new target: a stream step is taken at once, a far
+        target gets an approach segment from the present setpoint."""
         prev = self._active
         self._active = t
         code = t.code
-        sp, sq, p0, q0 = self._sp, self._sq, self._p0, self._q0
-        if code == _HOLD:
-            if t.capture:  # hold where the arm is now
+        sp, sq, spv, sqv, p0, q0 = self._sp, self._sq, self._spv, self._sqv, self._p0, self._q0
+        if code == _CP or code == _HOLD:
+            if code == _HOLD and t.capture:  # hold where the arm is now
                 t.px, t.py, t.pz = p[0], p[1], p[2]
                 t.q1, t.q2, t.q3 = q[0], q[1], q[2]
                 t.capture = False
-            sp[0], sp[1], sp[2] = t.px, t.py, t.pz
-            sq[0], sq[1], sq[2] = t.q1, t.q2, t.q3
-            self._seg_len = self._seg_s = 0.0
-            self._has_cart_sp = self._has_joint_sp = True
-            return
-        if code == _CP:
             if not (self._has_cart_sp and prev is not None and prev.code in (_CP, _HOLD)):
                 sp[0], sp[1], sp[2] = p[0], p[1], p[2]
                 sq[0], sq[1], sq[2] = q[0], q[1], q[2]
-            p0[0], p0[1], p0[2] = sp[0], sp[1], sp[2]
-            q0[0], q0[1], q0[2] = sq[0], sq[1], sq[2]
+                spv[0] = spv[1] = spv[2] = sqv[0] = sqv[1] = sqv[2] = 0.0
             dx, dy, dz = t.px - sp[0], t.py - sp[1], t.pz - sp[2]
-            self._seg_len = sqrt(dx * dx + dy * dy + dz * dz)
-            self._seg_s = 0.0
-            self._seg_rate = t.speed
+            L = sqrt(dx * dx + dy * dy + dz * dz)
             self._has_cart_sp = self._has_joint_sp = True
-            return
-        if code == _JP:
+            if L <= self.approach_distance:
+                self._seg_len = self._seg_s = self._seg_v = 0.0
+                sp[0], sp[1], sp[2] = t.px, t.py, t.pz
+                sq[0], sq[1], sq[2] = t.q1, t.q2, t.q3
+                spv[0], spv[1], spv[2] = t.vx, t.vy, t.vz
+                sqv[0], sqv[1], sqv[2] = t.w1, t.w2, t.w3
+                return
+            v0 = (spv[0] * dx + spv[1] * dy + spv[2] * dz) / L   # keep the speed along the new line
+            p0[0], p0[1], p0[2] = sp[0], sp[1], sp[2]
+        elif code == _JP:
             if not (self._has_joint_sp and prev is not None and prev.code in (_JP, _CP, _HOLD)):
                 sq[0], sq[1], sq[2] = q[0], q[1], q[2]
-            q0[0], q0[1], q0[2] = sq[0], sq[1], sq[2]
-            self._seg_len = max(abs(t.q1 - sq[0]), abs(t.q2 - sq[1]), abs(t.q3 - sq[2]))
-            self._seg_s = 0.0
-            self._seg_rate = t.speed
-            self._has_cart_sp = False
-            self._has_joint_sp = True
+                sqv[0] = sqv[1] = sqv[2] = 0.0
+            d1, d2, d3 = t.q1 - sq[0], t.q2 - sq[1], t.q3 - sq[2]
+            L = max(abs(d1), abs(d2), abs(d3))
+            self._has_cart_sp, self._has_joint_sp = False, True
+            if L <= self.approach_angle:
+                self._seg_len = self._seg_s = self._seg_v = 0.0
+                sq[0], sq[1], sq[2] = t.q1, t.q2, t.q3
+                sqv[0], sqv[1], sqv[2] = t.w1, t.w2, t.w3
+                return
+            v0 = (sqv[0] * d1 + sqv[1] * d2 + sqv[2] * d3) / L
+        else:
+            self._seg_len = self._seg_s = self._seg_v = 0.0
+            self._has_cart_sp = self._has_joint_sp = False
             return
-        self._has_cart_sp = self._has_joint_sp = False
+        q0[0], q0[1], q0[2] = sq[0], sq[1], sq[2]
+        self._seg_len, self._seg_s = L, 0.0
+        self._seg_v = 0.0 if v0 < 0.0 else (t.speed if v0 > t.speed else v0)
 
     def __repr__(self) -> str:
         return f"Controller(model={self.model.name}, mode={self.mode!r})"
 
 
 # -- helpers (off the hot path) -------------------------------------------------------
+def _joint_velocity(q: Sequence[float], v: Sequence[float], model: DeviceModel) -> tuple:
+    """q̇ = J(q)⁻¹·v (rad/s) for a tip velocity v (m/s); zero for v = 0 or at a singularity."""
+    if v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0:
+        return (0.0, 0.0, 0.0)
+    import numpy as np
+
+    J = np.array(jacobian_fast(q[0], q[1], q[2], model)).reshape(3, 3)
+    if abs(np.linalg.det(J)) < 1e-9:
+        return (0.0, 0.0, 0.0)
+    w = np.linalg.solve(J, np.asarray(v, dtype=float))
+    return (float(w[0]), float(w[1]), float(w[2]))
+
+
 def _mode_code(mode: str) -> int:
     try:
         return MODE_CODES[mode]

@@ -390,3 +390,30 @@ def test_device_state_carries_the_stylus_orientation_end_to_end():
         assert angle < math.radians(1.0)
         pos, quat = dev.measured_pose()
         np.testing.assert_allclose(quat, st.orientation)
+
+
+def test_kinematics_reexports_stylus_pose():
+    assert kin.stylus_pose is sty.stylus_pose
+
+
+def test_cli_fk_prints_the_full_pose_with_gimbal(capsys):
+    import json
+
+    from hapticbridge.cli import main
+
+    assert main(["fk", "0.1", "0.5", "0.3", "--gimbal", "6.0", "0.4", "0.2", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    pose = sty.stylus_pose([0.1, 0.5, 0.3], [6.0, 0.4, 0.2])
+    np.testing.assert_allclose(rep["quaternion_xyzw"], pose.quaternion, atol=1e-15)
+    np.testing.assert_allclose(rep["pen_m"], pose.pen, atol=1e-15)
+    np.testing.assert_allclose(rep["position_m"], pose.position, atol=1e-15)
+    assert rep["gimbal_within_limits"] is True
+    # degrees, human output
+    assert main(["fk", "0", "15", "-36", "--deg", "--gimbal", "360", "0", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "stylus     q = (x, y, z, w)" in out and "pen " in out
+    # without --gimbal: no stylus lines; bad gimbal input: exit code 2
+    assert main(["fk", "0", "0", "0"]) == 0
+    assert "stylus" not in capsys.readouterr().out
+    assert main(["fk", "0", "0", "0", "--gimbal", "nan", "0", "0"]) == 2
+    assert "gimbal angles must be finite" in capsys.readouterr().err

@@ -37,6 +37,8 @@ def register(subparsers) -> None:
     for name in ("q1", "q2", "q3"):
         p.add_argument(name, type=float, help=f"{name} (rad, or deg with --deg)")
     p.add_argument("--deg", action="store_true", help="angles in degrees")
+    p.add_argument("--gimbal", nargs=3, type=float, metavar=("YAW", "PITCH", "ROLL"),
+                   help="model gimbal angles (rad, or deg with --deg): also print the full stylus pose")
     _add_common(p)
     p.set_defaults(func=run_fk)
 
@@ -96,11 +98,37 @@ def run_fk(args: argparse.Namespace) -> int:
     if args.deg:
         q = [math.radians(v) for v in q]
     rep = _pose_report(q, MODELS[args.model])
+    g = args.gimbal
+    if g is not None:
+        if not all(math.isfinite(v) for v in g):
+            return _bad_input(g, "gimbal angles")
+        rep.update(_stylus_report(q, [math.radians(v) for v in g] if args.deg else g, MODELS[args.model]))
     if args.json:
         print(json.dumps(rep))
     else:
         _print_human(rep)
+        if g is not None:
+            _print_stylus(rep)
     return 0
+
+
+def _stylus_report(q, g, model: DeviceModel) -> dict:
+    """The stylus pose (issue 8): orientation (x, y, z, w), stylus axis, pen point."""
+    from ..stylus import gimbal_within_limits, stylus_pose
+    pose = stylus_pose(q, g, model)
+    return {"gimbal_rad": [float(v) for v in g], "quaternion_xyzw": pose.quaternion.tolist(),
+            "rotation": pose.rotation.tolist(), "stylus_axis": pose.axis.tolist(),
+            "pen_m": pose.pen.tolist(), "gimbal_within_limits": bool(gimbal_within_limits(g, model))}
+
+
+def _print_stylus(rep: dict) -> None:
+    print("gimbal     " + "  ".join(f"{n}={a:+.6f} rad ({math.degrees(a):+.3f}°)"
+                                    for n, a in zip(("yaw", "pitch", "roll"), rep["gimbal_rad"]))
+          + ("" if rep["gimbal_within_limits"] else "   (outside the gimbal ranges)"))
+    print("stylus     q = (x, y, z, w) = (" + ", ".join(f"{v:+.6f}" for v in rep["quaternion_xyzw"]) + ")")
+    print("axis       z_s = (" + ", ".join(f"{v:+.6f}" for v in rep["stylus_axis"]) + ")   (toward the pen point)")
+    px, py, pz = rep["pen_m"]
+    print(f"pen        x={px:+.6f}  y={py:+.6f}  z={pz:+.6f} m   (base frame)")
 
 
 def run_ik(args: argparse.Namespace) -> int:

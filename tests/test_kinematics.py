@@ -243,6 +243,16 @@ def test_stretched_and_folded_arm():
     assert np.allclose(q[:2], [0.1, 0.8]) and np.allclose(kin.fk(q), [0, 0, OMNI.l1], atol=1e-15)
 
 
+@pytest.mark.parametrize("delta", [1e-3, 1e-4, 1e-5, 1e-6])
+def test_ik_stays_accurate_next_to_the_stretched_arm(delta):
+    """β comes from atan2 and Heron's product, not acos: no sqrt(eps) loss near β = 0."""
+    for model in MODELS:
+        q = [0.2, 0.4, 0.4 + math.pi / 2 - delta]
+        p = kin.fk(q, model)
+        assert np.allclose(kin.ik(p, model), q, atol=1e-10)
+        assert np.allclose(kin.ik(np.array([p]), model)[0], q, atol=1e-10)
+
+
 @pytest.mark.parametrize("model", MODELS, ids=lambda m: m.name)
 def test_just_inside_and_just_outside_the_reach(model):
     c = np.array([0.0, 0.0, model.l1])

@@ -25,7 +25,7 @@ re-exported here.
 """
 from __future__ import annotations
 
-from math import acos, atan2, cos, hypot, isfinite, pi, sin, sqrt
+from math import atan2, cos, hypot, isfinite, pi, sin, sqrt
 from typing import Optional, Sequence, Union
 
 import numpy as np
@@ -196,9 +196,10 @@ def ik_fast(x: float, y: float, z: float, model: DeviceModel = OMNI,
             q1 = atan2(-y, -x)
             r = -r
     if R > 0.0:
-        cb = (l2 * l2 + R * R - l3 * l3) / (2.0 * l2 * R)
-        cb = 1.0 if cb > 1.0 else (-1.0 if cb < -1.0 else cb)
-        q2 = atan2(dz, r) + sign * acos(cb)
+        # the shoulder's angle β in the triangle (l2, l3, R), by atan2: 2·l2·R·cos β and,
+        # from Heron's product, 2·l2·R·sin β (no acos: no domain error, exact near β = 0)
+        h = (R + l2 + l3) * (R + l2 - l3) * (l2 + l3 - R) * (R - l2 + l3)
+        q2 = atan2(dz, r) + sign * atan2(sqrt(h) if h > 0.0 else 0.0, l2 * l2 - l3 * l3 + R * R)
     else:  # l2 == l3 and the tip at the shoulder (folded): θ2 free, keep the hint
         q2 = float(q_hint[1]) if q_hint is not None else pi / 2.0
     q3 = atan2(r - l2 * cos(q2), l1 + l2 * sin(q2) - z)
@@ -606,19 +607,23 @@ def _ik_block(a: np.ndarray, i: int, j: int, hint: Optional[np.ndarray], model: 
     r *= sgn
     if on_axis.any():
         q1[on_axis] = hint[on_axis, 0] if hint is not None else 0.0
-    # θ2 = atan2(dz, r) ± acos(cb); its cosine and sine by the angle-sum formulas
+    # θ2 = atan2(dz, r) ± β, β the shoulder's angle in the triangle (l2, l3, R):
+    # 2·l2·R·cos β = l2² − l3² + R², 2·l2·R·sin β = sqrt(Heron's product); then
+    # cos θ2 and sin θ2 by the angle-sum formulas (no further trigonometry)
     positive = R > 0.0
     Rs = np.where(positive, R, 1.0)
-    cb = (l2 * l2 - l3 * l3 + R * R) / (2.0 * l2 * Rs)
-    np.clip(cb, -1.0, 1.0, out=cb)
+    num = R * R
+    num += l2 * l2 - l3 * l3
+    heron = (R + (l2 + l3)) * (R + (l2 - l3)) * ((l2 + l3) - R) * (R - (l2 - l3))
+    np.maximum(heron, 0.0, out=heron)
+    np.sqrt(heron, out=heron)
     q2 = out[:, 1]
     np.arctan2(dz, r, out=q2)
-    q2 += sign * np.arccos(cb)
-    sb = np.sqrt(1.0 - cb * cb)
-    sb *= sign
-    k = l2 / Rs
-    l2c2 = (r * cb - dz * sb) * k
-    l2s2 = (dz * cb + r * sb) * k
+    q2 += sign * np.arctan2(heron, num)
+    heron *= sign
+    k = 1.0 / (2.0 * Rs * Rs)  # (l2/R)·(1/(2·l2·R))
+    l2c2 = (r * num - dz * heron) * k
+    l2s2 = (dz * num + r * heron) * k
     folded = ~positive  # l2 == l3 and the tip at the shoulder: θ2 free, keep the hint
     if folded.any():
         q2f = hint[folded, 1] if hint is not None else pi / 2.0

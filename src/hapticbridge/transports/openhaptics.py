@@ -459,11 +459,15 @@ class OpenHapticsTransport(Transport):
         self.stopped.set()
         self._servo_cb = None
         if self.handle is not None and self._scheduler_held:
-            self._sync(self._zero_frame, "zeroing the forces")
+            # a lost device cannot be zeroed: record it, never raise on the way out
+            try:
+                self._sync(self._zero_frame, "zeroing the forces")
+            except HDError as exc:
+                self.close_errors.append(exc)
             lib.hdMakeCurrentDevice(self.handle)
             lib.hdDisable(hd.HD_FORCE_OUTPUT)      # re-enabled after the next valid frame
             self.forces_on = False
-            lib.check("hdDisable(HD_FORCE_OUTPUT)")
+            self._collect(lib.drain(), "hdDisable(HD_FORCE_OUTPUT)")
 
     def _servo_finished(self, exc: Optional[BaseException]) -> None:
         """The callback returned DONE (from the scheduler thread)."""

@@ -172,6 +172,7 @@ def test_host_loop_runs_one_second_with_consistent_stats():
     assert_ordered(d, "period")
     assert_ordered(d, "jitter")
     assert d["period_min_us"] <= d["period_p50_us"]
+    assert 0 <= d["late_wakes"] <= d["ticks"] and 0 <= d["overruns"] <= d["ticks"]
     assert d["compute_p50_us"] <= d["compute_p99_us"] <= d["compute_max_us"]
     # the periods tile the run: their sum is the time from the first to the last tick
     assert d["period_mean_us"] * (d["ticks"] - 1) == pytest.approx(
@@ -198,6 +199,16 @@ def test_late_tick_skips_ahead_and_counts_misses():
     assert d["overruns"] >= 1
     assert d["compute_max_us"] >= 4500
     assert d["period_max_us"] >= 4500
+
+
+@pytest.mark.realtime
+def test_no_spin_means_every_sleep_ends_past_the_deadline():
+    loop = ServoLoop(Counter(), PERIOD, spin_us=0)
+    loop.start_thread()
+    assert loop.wait_ticks(50, timeout=5.0)
+    loop.stop()
+    d = loop.stats()
+    assert d["ticks"] // 2 <= d["late_wakes"] <= d["ticks"]
 
 
 def test_stop_is_idempotent_and_restart_works():

@@ -168,15 +168,40 @@ def run_servo_process(seconds: float, rt: bool, cpu) -> dict:
     return value
 
 
+def _timed(fn, stats: TimingStats):
+    """Wrap ``fn`` so each call's duration lands in ``stats`` (compute only)."""
+    pc = time.perf_counter_ns
+    record = stats.record
+
+    def wrapper(*args):
+        t0 = pc()
+        try:
+            return fn(*args)
+        finally:
+            record(-1, pc() - t0)
+
+    return wrapper
+
+
 def run_mock(seconds: float, rt: bool, cpu, process: bool) -> dict:
+    """The full pipeline on mock://. A tick's compute includes the simulated
+    device's physics (inside transport.read); in thread mode the bridge's own
+    part (Pipeline.process: calibration → estimator → kinematics → control →
+    safety) is also timed separately as pipeline_compute_*."""
     import hapticbridge as hb
     dev = hb.open("mock://", rt=rt, cpu=cpu, process=process)
+    part = TimingStats(period=PERIOD)
     try:
+        if not process:
+            dev.pipeline.process = _timed(dev.pipeline.process, part)
         dev.start()
         time.sleep(seconds)
         stats = dev.stats()
     finally:
         dev.close()
+    if not process:
+        p = part.as_dict()
+        stats.update(pipeline_compute_p50_us=p["compute_p50_us"], pipeline_compute_p99_us=p["compute_p99_us"])
     return stats
 
 
@@ -211,7 +236,8 @@ def run_case(case: str, load: str, seconds: float, rt: bool, cpu) -> dict:
 
 KEYS = ("ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_p999_us", "period_max_us",
         "jitter_p50_us", "jitter_p99_us", "jitter_p999_us", "jitter_max_us", "missed",
-        "compute_p50_us", "compute_p99_us", "compute_max_us", "overruns", "sched", "cpu", "rt_error",
+        "compute_p50_us", "compute_p99_us", "compute_max_us", "overruns", "late_wakes",
+        "pipeline_compute_p50_us", "pipeline_compute_p99_us", "sched", "cpu", "rt_error",
         "busy_loops", "process", "error")
 
 
@@ -231,6 +257,8 @@ def evaluate(results: dict) -> dict:
             "misses_le_0.01%": d["missed"] <= 1e-4 * ticks,
             "compute_p50_le_10us": (d["compute_p50_us"] or 0) <= 10.0,
         }
+        if d.get("pipeline_compute_p50_us") is not None:
+            checks["pipeline_compute_p50_le_10us"] = d["pipeline_compute_p50_us"] <= 10.0
         if load == "idle":
             checks["jitter_p99_le_50us"] = d["jitter_p99_us"] <= 50.0
         elif case.endswith("process"):
@@ -273,8 +301,11 @@ def summary(doc: dict) -> str:
         lines.append(f"{key:26s} {d['rate_hz']:9.2f} {fmt(d['jitter_p50_us']):>7s} {fmt(d['jitter_p99_us']):>6s} "
                      f"{fmt(d['jitter_p999_us']):>6s} {fmt(d['jitter_max_us']):>7s} {d['missed']:7d} "
                      f"{fmt(d['compute_p50_us']):>7s} {fmt(d['compute_p99_us']):>5s}  {d.get('sched')}"
-                     + (f" ({d['rt_error']})" if d.get("rt_error") else ""))
-    lines.append("jitter = |period − 1000 µs| in µs (1 µs bins); compute = tick duration in µs")
+                     + (f" ({d['rt_error']})" if d.get("rt_error") else "")
+                     + (f"; bridge part p50 {fmt(d['pipeline_compute_p50_us'])} p99 "
+                        f"{fmt(d['pipeline_compute_p99_us'])}" if d.get("pipeline_compute_p50_us") is not None else ""))
+    lines.append("jitter = |period − 1000 µs| in µs (1 µs bins); compute = tick duration in µs "
+                 "(mock-*: includes the simulated device's physics; 'bridge part' = Pipeline.process)")
     for key, r in doc["ratios"].items():
         lines.append(f"  {key}: naive p99 jitter is {r['naive_jitter_p99_over_this']:.1f}× this; "
                      f"p99.9 {r['naive_jitter_p999_over_this']:.1f}×")

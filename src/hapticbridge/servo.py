@@ -80,7 +80,7 @@ class TimingStats:
     """
 
     __slots__ = ("max_us", "nominal_ns", "period_hist", "jitter_hist", "compute_hist",
-                 "ticks", "periods", "missed", "overruns", "period_sum_ns", "period_max_ns",
+                 "ticks", "periods", "missed", "overruns", "late_wakes", "period_sum_ns", "period_max_ns",
                  "period_min_ns", "jitter_max_ns", "compute_sum_ns", "compute_max_ns",
                  "start_ns", "end_ns", "start_time")
 
@@ -104,6 +104,7 @@ class TimingStats:
         self.periods = 0
         self.missed = 0
         self.overruns = 0
+        self.late_wakes = 0
         self.period_sum_ns = 0
         self.period_max_ns = 0
         self.period_min_ns = _NEVER
@@ -163,7 +164,9 @@ class TimingStats:
         (measured periods), missed (skipped deadlines), compute_p50/p99_us;
         extras: period_mean_us, period_min_us, jitter_p50/p99/p999/max_us
         (|period − nominal|), compute_mean/max_us, overruns (compute longer
-        than a period), period_nominal_us, elapsed_s, start_time (Unix s).
+        than a period), late_wakes (host clock: the sleep ended after the
+        deadline, so ``spin_us`` was too short), period_nominal_us,
+        elapsed_s, start_time (Unix s).
         """
         periods = self.periods
         mean_ns = self.period_sum_ns / periods if periods else None
@@ -193,6 +196,7 @@ class TimingStats:
             "jitter_p999_us": self._pct(self.jitter_hist, 0.999, self.jitter_max_ns),
             "jitter_max_us": self.jitter_max_ns / 1000.0 if periods else None,
             "overruns": self.overruns,
+            "late_wakes": self.late_wakes,
             "period_nominal_us": self.nominal_ns / 1000.0,
             "elapsed_s": elapsed,
             "start_time": self.start_time,
@@ -526,6 +530,8 @@ class ServoLoop:
             remaining = deadline - pc()
             if remaining > spin:
                 sleep((remaining - spin) * 1e-9)
+                if pc() > deadline:          # woke past the deadline: spin_us too short here
+                    stats.late_wakes += 1
             while pc() < deadline:
                 pass
             t0 = pc()

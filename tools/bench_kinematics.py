@@ -33,6 +33,7 @@ import numpy as np
 
 from hapticbridge import kinematics as kin
 from hapticbridge.model import OMNI
+from hapticbridge.stylus import stylus_pose_fast  # stylus section (issue 8; tools/bench_stylus.py has more)
 
 TARGET_FK_JAC_US = 1.5
 TARGET_BATCH_FK_MPS = 10.0
@@ -159,6 +160,8 @@ def main(argv=None) -> int:
         "jacobian (array API, (3,))": per_call_us(lambda: kin.jacobian(qa), sec),
         "ik (array API, (3,))": per_call_us(lambda: kin.ik(pa), sec),
         "baseline numpy-3vec fk+J+JtF": per_call_us(lambda: numpy3_fk_jac_tau(qa, Fa), sec),
+        "stylus_pose_fast (6-DOF pose)": per_call_us(
+            lambda: stylus_pose_fast(0.1, 0.3, 0.5, 6.0, 0.4, 0.2, OMNI), sec),
     }
 
     batch = {}
@@ -169,6 +172,9 @@ def main(argv=None) -> int:
         batch[f"fk n={n}"] = batch_rate(kin.fk, Q, sec)
         batch[f"jacobian n={n}"] = batch_rate(kin.jacobian, Q, sec)
         batch[f"ik n={n}"] = batch_rate(kin.ik, P, sec)
+        QG = np.column_stack([Q, rng.uniform(*OMNI.gimbal_yaw_range, n),
+                              rng.uniform(*OMNI.gimbal_pitch_range, n), rng.uniform(*OMNI.gimbal_roll_range, n)])
+        batch[f"stylus_pose n={n}"] = batch_rate(lambda a: kin.stylus_pose(a[:, :3], a[:, 3:]), QG, sec)
     nloop = min(sizes[0], 20000)
     Qloop = rng.uniform(0.0, 1.0, (nloop, 3))
     batch[f"baseline python loop of fk_fast n={nloop}"] = batch_rate(numpy_loop_fk, Qloop, sec)
@@ -191,8 +197,8 @@ def main(argv=None) -> int:
         q0_rtb = to_rtb(np.array([0.0, 0.6, 0.9]))  # a start near the workspace centre, not the answer
         mask = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
         sol = ets.ik_LM(Tep, q0=q0_rtb, mask=mask)
-        check["ik_LM_success"] = bool(sol[1])
-        check["ik_LM_position_error_m"] = float(np.abs(ets.eval(sol[0])[:3, 3] - pa).max())
+        check["ik_LM_success"] = bool(sol.success)
+        check["ik_LM_position_error_m"] = float(np.abs(ets.eval(sol.q)[:3, 3] - pa).max())
         fast_calls = {
             "ets.eval (fk)": per_call_us(lambda: ets.eval(qr), sec),
             "ets.jacob0": per_call_us(lambda: ets.jacob0(qr), sec),
@@ -230,6 +236,8 @@ def main(argv=None) -> int:
     targets = {
         "fk_jacobian_fast <= 1.5 us": med["fk_jacobian_fast"] <= TARGET_FK_JAC_US,
         f"batch fk n={big} >= 10 M/s": batch[f"fk n={big}"]["mconf_per_s"] >= TARGET_BATCH_FK_MPS,
+        "stylus_pose_fast <= 3 us": med["stylus_pose_fast (6-DOF pose)"] <= 3.0,
+        f"batch stylus_pose n={big} >= 2 M/s": batch[f"stylus_pose n={big}"]["mconf_per_s"] >= 2.0,
     }
     if rtb_info["installed"]:
         targets[">= 10x faster per call than rtb's fastest form (fk)"] = (

@@ -35,7 +35,7 @@ __all__ = [
     "MAX_FRAME", "crc16", "encode_payload", "decode_payload", "encode_frame", "decode_frame",
     "encode", "encode_state", "encode_command", "FrameError", "ProtocolVersionError",
     "check_version", "FrameDecoder",
-    "CAN_BASE", "CAN_NODE_MASK", "can_encode", "CanDecoder", "unwrap",
+    "CAN_BASE", "CAN_NODE_MASK", "CAN_COMMAND", "can_encode", "CanDecoder", "unwrap",
 ]
 
 PROTOCOL_MAJOR = 1
@@ -397,7 +397,8 @@ CAN_BASE = {
 }
 _CAN_NAME = {v: k for k, v in CAN_BASE.items()}
 _U8 = struct.Struct("<B")
-_S_CMD = struct.Struct("<BBhhh")
+#: the CAN COMMAND frame layout (seq mod 256, ctl, motor1..3), for fast packing
+CAN_COMMAND = _S_CMD = struct.Struct("<BBhhh")
 _S_HELLO_A = struct.Struct("<BBBBI")
 _S_HELLO_B = struct.Struct("<I")
 

@@ -1,0 +1,33 @@
+"""``hapticbridge emulate URL``: serve the simulated OMNI behind the firmware protocol."""
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["register"]
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "emulate", help="serve a simulated OMNI behind the firmware protocol (pty, tcp, CAN)",
+        description="Run the firmware emulator. The first line of output is the URL to "
+                    "connect to: pty → serial:/dev/pts/N; tcp:127.0.0.1:0 → "
+                    "serial:socket://127.0.0.1:PORT; can:<interface>:<channel>?node=N.")
+    p.add_argument("url", help="pty | tcp:HOST:PORT | can:<interface>:<channel>?node=N")
+    p.add_argument("--rate", type=int, default=1000, help="state stream rate at boot (Hz)")
+    p.add_argument("--watchdog-ms", type=float, default=10.0, help="command watchdog at boot (ms)")
+    p.add_argument("--model", default="omni", choices=("omni", "touch"))
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated arm")
+    p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: never)")
+    p.add_argument("--spin-us", type=int, default=100,
+                   help="busy-wait this long before each frame for timing precision (µs)")
+    p.add_argument("--control", action="store_true",
+                   help="read JSON commands on stdin ({\"inject\": \"drop\", \"n\": 5}, {\"status\": true}); "
+                        "end when stdin closes")
+    p.set_defaults(func=_emulate)
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    from ..sim.emulator import serve_forever
+    return serve_forever(args.url, control=args.control, seconds=args.seconds, model=args.model,
+                         seed=args.seed, rate_hz=args.rate, watchdog_ms=args.watchdog_ms,
+                         spin_us=args.spin_us)

@@ -1,0 +1,115 @@
+"""``can:`` — custom OMNI firmware over CAN (python-can), the CAN mapping of
+firmware_protocol/PROTOCOL.md (section 6; the database is firmware_protocol/omni.dbc).
+
+    can:virtual:omni0?node=1         python-can's in-process virtual bus (tests, emulator)
+    can:socketcan:can0?node=1        Linux SocketCAN
+    can:slcan:/dev/ttyACM0?bitrate=1000000   serial-line CAN adapters
+
+``node`` (0..15, default 1) is added to every base arbitration ID; ``bitrate``
+is passed to python-can when given. The other options, the device clock,
+link-loss and fault behaviour are those of the ``serial:`` transport (see
+transports/serial.py): STATE arrives as three frames and is assembled on
+the last; seq (8 bits) and t_us (24 bits) are unwrapped here.
+"""
+from __future__ import annotations
+
+from .. import protocol as P
+from ..errors import CommandError, DeviceLost
+from ..types import DeviceInfo
+from .serial import FirmwareTransport
+
+__all__ = ["CanTransport"]
+
+#: frames a host sends; the host ignores them if it hears another host's
+_HOST_FRAMES = ("COMMAND", "CONFIG", "HEARTBEAT_HOST", "GET_INFO")
+
+
+class CanTransport(FirmwareTransport):
+    """The firmware protocol over a python-can bus, one device node."""
+
+    scheme = "can"
+    seq_bits = 8
+    time_bits = 24
+
+    def __init__(self, url, model=None) -> None:
+        super().__init__(url, model)
+        iface, _, channel = url.path.partition(":")
+        if not iface or not channel:
+            raise CommandError(f"{url.text!r}: expected can:<interface>:<channel>?node=N, "
+                               f"e.g. can:virtual:omni0 or can:socketcan:can0")
+        self.interface, self.channel = iface, channel
+        self.node = url.get("node", 1, int)
+        if not 0 <= self.node <= P.CAN_NODE_MASK:
+            raise CommandError(f"{url.text!r}: node must be 0..15, got {self.node}")
+        self.bitrate = url.get("bitrate", None, int)
+        self._bus = None
+        self._decoder = P.CanDecoder(self.node)
+        self._cmd_id = P.CAN_BASE["COMMAND"] + self.node
+        self._Message = None
+
+    def _open_link(self) -> None:
+        import can
+        kw = {"interface": self.interface, "channel": self.channel}
+        if self.bitrate:
+            kw["bitrate"] = self.bitrate
+        if self.interface == "virtual":
+            kw["receive_own_messages"] = False
+        try:
+            self._bus = can.Bus(**kw)
+        except Exception as exc:  # noqa: BLE001 - python-can raises many types
+            raise DeviceLost(f"cannot open CAN bus {self.interface}:{self.channel}: {exc}") from exc
+        self._Message = can.Message
+        self._decoder = P.CanDecoder(self.node)
+
+    def _close_link(self) -> None:
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def _send_frame(self, arb: int, data: bytes) -> None:
+        bus = self._bus
+        if bus is None:
+            raise DeviceLost(f"CAN bus {self.interface}:{self.channel} is closed")
+        try:
+            bus.send(self._Message(arbitration_id=arb, data=data, is_extended_id=False))
+        except Exception as exc:  # noqa: BLE001 - CanError, OSError: bus off, adapter gone
+            raise DeviceLost(f"CAN send on {self.interface}:{self.channel} failed: {exc}") from exc
+
+    def _send(self, msg) -> None:
+        for arb, data in P.can_encode(msg, self.node, to_device=True):
+            self._send_frame(arb, data)
+
+    def _send_command(self, seq, m1, m2, m3, enable) -> None:
+        data = P.CAN_COMMAND.pack(seq & 0xFF, (0x80 if enable else 0) | self.scale, m1, m2, m3)
+        self._send_frame(self._cmd_id, data)
+
+    def _poll(self, timeout: float) -> list:
+        bus = self._bus
+        if bus is None:
+            raise DeviceLost(f"CAN bus {self.interface}:{self.channel} is closed")
+        dec = self._decoder
+        out = []
+        try:
+            m = bus.recv(max(timeout, 0.0))
+            while m is not None:
+                if not (m.is_error_frame or m.is_remote_frame):
+                    msg = dec.feed(m.arbitration_id, bytes(m.data))
+                    if msg is not None and dec.last not in _HOST_FRAMES:
+                        out.append(msg)
+                m = bus.recv(0.0)
+        except Exception as exc:  # noqa: BLE001
+            raise DeviceLost(f"CAN receive on {self.interface}:{self.channel} failed: {exc}") from exc
+        return out
+
+    def _decoder_counters(self) -> dict:
+        return self._decoder.counters()
+
+    def info(self) -> DeviceInfo:
+        base = super().info()
+        base.extra.update(interface=self.interface, channel=self.channel, node=self.node,
+                          bitrate=self.bitrate)
+        return base
+

@@ -194,9 +194,9 @@ def main(argv=None) -> int:
                  "dh_fk_max_abs_diff_m": float(np.abs(dh.fkine(qr).t - pa).max()),
                  "jacobian_max_abs_diff": float(np.abs(J_abs - kin.jacobian(qa)).max())}
         Tep = ets.eval(qr)
-        q0_rtb = to_rtb(np.array([0.0, 0.6, 0.9]))  # a start near the workspace centre, not the answer
+        q0_rtb = to_rtb(np.array([0.0, 0.6, 0.9]))  # a start near the workspace centre, not the answer; tol to reach ~1e-11 m like ours
         mask = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
-        sol = ets.ik_LM(Tep, q0=q0_rtb, mask=mask)
+        sol = ets.ik_LM(Tep, q0=q0_rtb, mask=mask, tol=1e-20)
         check["ik_LM_success"] = bool(sol.success)
         check["ik_LM_position_error_m"] = float(np.abs(ets.eval(sol.q)[:3, 3] - pa).max())
         fast_calls = {
@@ -204,7 +204,7 @@ def main(argv=None) -> int:
             "ets.jacob0": per_call_us(lambda: ets.jacob0(qr), sec),
             "ets fk+J+JtF": per_call_us(lambda: (ets.eval(qr), ets.jacob0(qr)[:3].T @ Fa), sec),
             "ets.fkine (SE3)": per_call_us(lambda: ets.fkine(qr), sec),
-            "ets.ik_LM (position)": per_call_us(lambda: ets.ik_LM(Tep, q0=q0_rtb, mask=mask), sec, block=20),
+            "ets.ik_LM (position)": per_call_us(lambda: ets.ik_LM(Tep, q0=q0_rtb, mask=mask, tol=1e-20), sec, block=20),
             "DHRobot.fkine": per_call_us(lambda: dh.fkine(qr), sec, block=50),
             "DHRobot.jacob0": per_call_us(lambda: dh.jacob0(qr), sec, block=20),
         }

@@ -244,6 +244,23 @@ class _PeriodicHand(Hand):
         out[j] = s * dv
         return (out[0], out[1], out[2])
 
+    def force(self, t: float, p: Sequence[float], v: Sequence[float]) -> Vec3:
+        # the same spring-damper as Hand.force, the path evaluated once (it runs every tick)
+        u, w, du, dw = self._uv(t)
+        s = self._scale(t)
+        i, j = self.axes
+        tgt = list(self.center)
+        tvel = [0.0, 0.0, 0.0]
+        tgt[i] += s * u
+        tgt[j] += s * w
+        tvel[i] = s * du
+        tvel[j] = s * dw
+        k, b = self.stiffness, self.damping
+        fx, fy, fz = self.push
+        return (fx + k * (tgt[0] - p[0]) + b * (tvel[0] - v[0]),
+                fy + k * (tgt[1] - p[1]) + b * (tvel[1] - v[1]),
+                fz + k * (tgt[2] - p[2]) + b * (tvel[2] - v[2]))
+
 
 class CircleHand(_PeriodicHand):
     """Moves the tip around a circle of ``radius`` (m) about ``center`` at ``freq`` (Hz)

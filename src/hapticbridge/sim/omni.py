@@ -74,7 +74,11 @@ class SimulatedOmni:
         self.gimbal_noise = float(gimbal_noise)
         self._rng = random.Random(seed)
         self._gauss = self._rng.gauss
-        self.gimbal_map = default_gimbal_count_map(model)
+        self.gimbal_map = gm = default_gimbal_count_map(model)
+        # counts = a·angle + b with a = sign/scale, b = offset − a·angle_offset
+        ga = [s / k for s, k in zip(gm["signs"], gm["scales"])]
+        gb = [o - a * ao for a, o, ao in zip(ga, gm["offsets"], gm["angle_offsets"])]
+        self._gimbal_affine = (ga[0], ga[1], ga[2], gb[0], gb[1], gb[2])
         self.external_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.applied_torque: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.buttons = 0
@@ -210,17 +214,16 @@ class SimulatedOmni:
     def gimbal_counts(self) -> tuple[int, int, int]:
         """Gimbal potentiometer readings (counts) with seeded noise, per ``gimbal_map``
         (angle = sign·(count − center)·rad_per_count + angle_offset)."""
-        gm = self.gimbal_map
-        signs, centers, scale, offs = gm["signs"], gm["offsets"], gm["scales"], gm["angle_offsets"]
+        a1, a2, a3, b1, b2, b3 = self._gimbal_affine
+        y, p, r = self._gimbal
+        x1, x2, x3 = a1 * y + b1 + 0.5, a2 * p + b2 + 0.5, a3 * r + b3 + 0.5
         n = self.gimbal_noise
-        g = self._gauss
-        out = []
-        for i in range(3):
-            x = centers[i] + signs[i] * (self._gimbal[i] - offs[i]) / scale[i]
-            if n > 0.0:
-                x += g(0.0, n)
-            out.append(floor(x + 0.5))
-        return (out[0], out[1], out[2])
+        if n > 0.0:
+            g = self._gauss
+            x1 += g(0.0, n)
+            x2 += g(0.0, n)
+            x3 += g(0.0, n)
+        return (floor(x1), floor(x2), floor(x3))
 
     # -- physics ---------------------------------------------------------------
     def step(self, dt: float, tau_motor: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
@@ -315,10 +318,10 @@ class SimulatedOmni:
             f1 = e1 - (d12 * v2 + d13 * v3) * v1 - b1 * v1
             f2 = e2 - k * v3 * v3 + 0.5 * d12 * v1 * v1 - g2c * c2 - b2 * v2
             f3 = e3 + k * v2 * v2 + 0.5 * d13 * v1 * v1 - g3c * s3 - b3 * v3
-            det = M22 * M33 - m23 * m23
-            i22 = M33 / det
-            i33 = M22 / det
-            i23 = -m23 / det
+            idet = 1.0 / (M22 * M33 - m23 * m23)
+            i22 = M33 * idet
+            i33 = M22 * idet
+            i23 = -m23 * idet
             v1 += h * f1 / m11
             v2 += h * (i22 * f2 + i23 * f3)
             v3 += h * (i23 * f2 + i33 * f3)
@@ -350,21 +353,30 @@ class SimulatedOmni:
                 if -h2 <= p2 <= h2 and -h3 <= p3 <= h3:
                     v2 = v3 = 0.0
                 else:
-                    # ... else projected Gauss-Seidel on the accumulated impulses
-                    P2 = P3 = 0.0
-                    for _sweep in range(3):
-                        n2 = P2 - v2 / i22
-                        n2 = h2 if n2 > h2 else (-h2 if n2 < -h2 else n2)
-                        d = n2 - P2
-                        P2 = n2
-                        v2 += i22 * d
-                        v3 += i23 * d
-                        n3 = P3 - v3 / i33
-                        n3 = h3 if n3 > h3 else (-h3 if n3 < -h3 else n3)
-                        d = n3 - P3
-                        P3 = n3
-                        v2 += i23 * d
-                        v3 += i33 * d
+                    # ... else try both sliding: full Coulomb impulses against the motion,
+                    # the exact solution when neither velocity reverses ...
+                    P2 = -h2 if v2 > 0.0 else h2
+                    P3 = -h3 if v3 > 0.0 else h3
+                    n2 = v2 + i22 * P2 + i23 * P3
+                    n3 = v3 + i23 * P2 + i33 * P3
+                    if (n2 > 0.0) == (v2 > 0.0) and (n3 > 0.0) == (v3 > 0.0) and n2 != 0.0 and n3 != 0.0:
+                        v2, v3 = n2, n3
+                    else:
+                        # ... else projected Gauss-Seidel on the accumulated impulses
+                        P2 = P3 = 0.0
+                        for _sweep in range(3):
+                            n2 = P2 - v2 / i22
+                            n2 = h2 if n2 > h2 else (-h2 if n2 < -h2 else n2)
+                            d = n2 - P2
+                            P2 = n2
+                            v2 += i22 * d
+                            v3 += i23 * d
+                            n3 = P3 - v3 / i33
+                            n3 = h3 if n3 > h3 else (-h3 if n3 < -h3 else n3)
+                            d = n3 - P3
+                            P3 = n3
+                            v2 += i23 * d
+                            v3 += i33 * d
             q1 += h * v1
             q2 += h * v2
             q3 += h * v3

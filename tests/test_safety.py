@@ -287,3 +287,8 @@ def test_slow_callback_through_guard_user_is_dropped():
     assert s.guard_user(slow, None) is None
     assert s.fault_code == FAULT_CODES["user_overrun"]
 
+
+
+def test_fault_codes_agree_with_the_pipeline():
+    from hapticbridge.pipeline import FAULT_CODES as PIPELINE_CODES
+    assert PIPELINE_CODES == FAULT_CODES

@@ -42,6 +42,7 @@ FAULT_CODES = {
     "workspace": 7,
     "internal": 8,
     "device": 9,
+    "bad_output": 10,   # safety.py: a non-finite force/torque reached the clamps
 }
 
 

@@ -300,6 +300,10 @@ def test_counts_vendor_model_round_trip():
 
 def test_vendor_counts_saturate_and_arrays_work():
     assert sty.vendor_gimbal_to_counts(10.0, -10.0, 0.0) == (sty.GIMBAL_COUNT_MAX, 0, 2048)
+    assert all(type(v) is int for v in sty.vendor_gimbal_to_counts(0.1, 0, np.float64(0.2)))
+    half = 0.5 * OMNI.gimbal_rad_per_count  # half a count rounds up, in both forms
+    assert sty.vendor_gimbal_to_counts(half * 1.000001, 0.0, 0.0)[0] == 2049
+    assert sty.vendor_gimbal_to_counts(np.array([half * 1.000001]), np.zeros(1), np.zeros(1))[0][0] == 2049
     c = sty.vendor_gimbal_to_counts(np.array([0.0, 0.1]), np.array([0.0, -0.1]), np.zeros(2))
     assert c[0].dtype == np.int64 and c[0].tolist() == [2048, 2048 + round(0.1 / OMNI.gimbal_rad_per_count)]
     m = sty.vendor_gimbal_to_model(np.array([0.0, 0.5]), np.array([0.1, 0.2]), np.zeros(2))

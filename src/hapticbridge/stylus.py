@@ -50,7 +50,7 @@ and validating array functions with a batch form.
 """
 from __future__ import annotations
 
-from math import cos, pi, sin, sqrt
+from math import cos, floor, pi, sin, sqrt
 from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
@@ -66,7 +66,7 @@ __all__ = [
     "gimbal_counts_to_model", "model_gimbal_to_counts",
     # array API
     "StylusPose", "stylus_pose", "quat_from_matrix", "matrix_from_quat",
-    "gimbal_within_limits", "clamp_gimbal",
+    "gimbal_within_limits", "clamp_gimbal", "ROTATION_TOLERANCE",
 ]
 
 #: the component order of every quaternion in hapticbridge (w last)
@@ -171,14 +171,17 @@ def gimbal_counts_to_vendor(c0, c1, c2, model: DeviceModel = OMNI) -> tuple:
 def vendor_gimbal_to_counts(g0, g1, g2, model: DeviceModel = OMNI) -> tuple:
     """Vendor gimbal angles (rad) → potentiometer counts (ints, saturated to 0..GIMBAL_COUNT_MAX).
 
-    Floats give Python ints; numpy arrays give int64 arrays.
+    Rounds half up. Floats give Python ints (plain math, for emulators' ticks);
+    numpy arrays give int64 arrays.
     """
-    k, c = 1.0 / model.gimbal_rad_per_count, model.gimbal_center_count
-    out = []
-    for g in (g0, g1, g2):
-        n = np.clip(np.rint(np.asarray(g, dtype=float) * k + c), 0, GIMBAL_COUNT_MAX).astype(np.int64)
-        out.append(int(n) if n.ndim == 0 else n)
-    return tuple(out)
+    k, c = 1.0 / model.gimbal_rad_per_count, model.gimbal_center_count + 0.5
+    if type(g0) is float and type(g1) is float and type(g2) is float or \
+            np.ndim(g0) == np.ndim(g1) == np.ndim(g2) == 0:
+        g0, g1, g2, top = float(g0), float(g1), float(g2), GIMBAL_COUNT_MAX
+        return (min(max(floor(g0 * k + c), 0), top), min(max(floor(g1 * k + c), 0), top),
+                min(max(floor(g2 * k + c), 0), top))
+    return tuple(np.clip(np.floor(np.asarray(g, dtype=float) * k + c), 0, GIMBAL_COUNT_MAX)
+                 .astype(np.int64) for g in (g0, g1, g2))
 
 
 def vendor_gimbal_to_model(g0, g1, g2, model: DeviceModel = OMNI,

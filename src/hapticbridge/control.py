@@ -99,7 +99,11 @@ Gains = Union[float, Sequence[float], None]
 
 
 class _Target:
-    """One immutable command, built whole off the hot path and swapped in atomically."""
+    """One command, built whole off the hot path and swapped in with one assignment.
+
+    Never changed afterwards, except that the servo thread fills in the pose
+    of a ``hold()`` without one (``capture``) the first time it sees it.
+    """
 
     __slots__ = ("code", "name", "fx", "fy", "fz", "px", "py", "pz", "q1", "q2", "q3",
                  "kx", "ky", "kz", "dx", "dy", "dz", "k1", "k2", "k3", "d1", "d2", "d3",
@@ -119,8 +123,10 @@ class Controller:
     """Turns the active command into a tip force and joint torques each tick.
 
     ``model``: the DeviceModel (gains, limits, gravity); ``dt``: servo period
-    (s). ``max_speed`` (m/s) and ``max_joint_speed`` (rad/s) bound the
-    approach to new targets; ``gravity_compensation`` see the module doc.
+    (s). ``approach_distance`` (m), ``max_speed`` (m/s), ``max_accel``
+    (m/s²) and their joint-space twins shape the approach to far targets;
+    ``gravity_compensation`` None (per mode), True or False: see the module
+    doc. The default gains are attributes (``cp_stiffness``, ``jp_kp``, …).
     Setters validate (CommandError, UnreachableError) and may be called from
     any thread; ``compute`` runs on the servo thread.
     """
@@ -313,7 +319,7 @@ class Controller:
     def _gains(self, value: Gains, default: float, maximum: float, name: str) -> tuple:
         if value is None:
             return (default, default, default)
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if not hasattr(value, "__len__"):
             v = validate_scalar(value, name, minimum=0.0, maximum=maximum)
             return (v, v, v)
         vals = validate_vector(value, name)

@@ -151,6 +151,12 @@ def test_cpu_latency_refusal_is_reported(tmp_path, monkeypatch):
         CpuLatencyRequest(-1)
 
 
+def test_pm_qos_follows_rt_unless_given():
+    assert ServoLoop(Counter(), rt=True).pm_qos is True       # not started: no FIFO here
+    assert ServoLoop(Counter()).pm_qos is False
+    assert ServoLoop(Counter(), rt=True, pm_qos=False).pm_qos is False
+
+
 # -- host clock (real time) ------------------------------------------------------------------
 
 @pytest.mark.realtime

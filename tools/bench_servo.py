@@ -133,8 +133,8 @@ def run_naive(seconds: float) -> dict:
     return d
 
 
-def run_servo_thread(seconds: float, rt: bool, cpu, warmup: float = 0.3) -> dict:
-    loop = ServoLoop(make_synthetic_tick(), PERIOD, rt=rt, cpu=cpu, name="bench-servo")
+def run_servo_thread(seconds: float, rt: bool, cpu, warmup: float = 0.3, pm_qos: bool = False) -> dict:
+    loop = ServoLoop(make_synthetic_tick(), PERIOD, rt=rt, cpu=cpu, name="bench-servo", pm_qos=pm_qos)
     loop.start_thread("host")
     time.sleep(warmup)
     loop.reset_stats()
@@ -236,7 +236,7 @@ def run_case(case: str, load: str, seconds: float, rt: bool, cpu) -> dict:
 
 KEYS = ("ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_p999_us", "period_max_us",
         "jitter_p50_us", "jitter_p99_us", "jitter_p999_us", "jitter_max_us", "missed",
-        "compute_p50_us", "compute_p99_us", "compute_max_us", "overruns", "late_wakes",
+        "compute_p50_us", "compute_p99_us", "compute_max_us", "overruns", "late_wakes", "pm_qos",
         "pipeline_compute_p50_us", "pipeline_compute_p99_us", "sched", "cpu", "rt_error",
         "busy_loops", "process", "error")
 
@@ -322,7 +322,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rt", action="store_true", help="SCHED_FIFO for the servo thread (when permitted)")
     ap.add_argument("--pm-qos", dest="pm_qos", action="store_true", default=None,
                     help="hold /dev/cpu_dma_latency at 0 during the run (default: on with --rt)")
-    ap.add_argument("--no-pm-qos", dest="pm_qos", action="store_false")
+    ap.add_argument("--no-pm-qos", dest="pm_qos", action="store_false",
+                    help="the benchmark places no request (an rt device still does, as in a user's program)")
     ap.add_argument("--cpu", type=int, default=None, help="pin the servo thread to this CPU")
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
     ap.add_argument("--loads", default=",".join(LOADS), help="comma list of idle, load")
@@ -357,7 +358,7 @@ def main(argv=None) -> int:
             try:
                 d = run_case(case, load, seconds, args.rt, args.cpu)
                 results[key] = {k: d.get(k) for k in KEYS if k in d}
-                results[key]["pm_qos"] = qos.active
+                results[key]["bench_pm_qos"] = qos.active
             except Exception as exc:  # noqa: BLE001 - a case that cannot run is reported, not hidden
                 results[key] = {"error": f"{type(exc).__name__}: {exc}"}
     qos.close()

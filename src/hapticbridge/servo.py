@@ -328,14 +328,15 @@ class ServoLoop:
     while running (s; None leaves it); ``on_error(exc)`` fault handler (see
     the module docstring); ``max_us`` histogram range; ``pm_qos`` hold a
     ``CpuLatencyRequest(0)`` while a thread clock runs (system-wide: keeps
-    idle CPUs out of halt states; a refusal lands in ``stats()["rt_error"]``).
+    idle CPUs out of halt states; a refusal lands in ``stats()["rt_error"]``);
+    None (default) means the same as ``rt``: part of the real-time recipe.
     """
 
     def __init__(self, tick: Callable[..., Any], period: float = 0.001, *, rt: bool = False,
                  cpu: Optional[int] = None, spin_us: float = 200.0,
                  name: str = "hapticbridge-servo", on_error: Optional[Callable] = None,
                  rt_priority: int = 50, switch_interval: Optional[float] = 1e-4,
-                 max_us: int = 20000, pm_qos: bool = False) -> None:
+                 max_us: int = 20000, pm_qos: Optional[bool] = None) -> None:
         if not callable(tick):
             raise TypeError(f"tick must be callable, got {tick!r}")
         if not (isinstance(period, (int, float)) and math.isfinite(period) and 1e-5 <= period <= 1.0):
@@ -359,7 +360,7 @@ class ServoLoop:
         self.name = name
         self.on_error = on_error
         self.switch_interval = switch_interval
-        self.pm_qos = bool(pm_qos)
+        self.pm_qos = self.rt if pm_qos is None else bool(pm_qos)
         self._stats = TimingStats(max_us=max_us, period=self.period)
         self._thread: Optional[threading.Thread] = None
         self._external_active = False

@@ -1,7 +1,8 @@
 """Conversions between the base frame (SI) and the vendor's OpenHaptics frame and units.
 
-Base frame: z up, x forward along the home arm, y to the left; metres, rad,
-N·m. Vendor frame (HD API): x to the user's right, y up, z toward the user;
+Base frame: z up along the waist axis, x from the waist axis toward the
+user (along the home arm), y to the user's right; metres, rad, N·m.
+Vendor frame (HD API): x to the user's right, y up, z toward the user;
 millimetres, mN·m, its origin at the home tip (l2, 0, l1 − l3) plus the
 model's ``vendor_offset``. Both frames are right-handed, so the map is the
 proper rotation (x, y, z)_base = (z_hd, x_hd, y_hd) plus the origin:

@@ -387,6 +387,13 @@ class HDLibrary:
         self.hdScheduleSynchronous(cb, None, HD_MAX_SCHEDULER_PRIORITY)
         self.drain()
 
+    def exact(self, name: str, restype, *argtypes):
+        """A second binding of ``name`` with exact argument types (e.g. a
+        ``c_double * 3`` array instead of ``POINTER(c_double)``): ctypes then
+        checks the type instead of converting it, ≈ 0.1-0.3 µs less a call on
+        the servo path. The C signature must stay compatible."""
+        return _FUNCTYPE(restype, *argtypes)((name, self.dll))
+
     # -- errors ----------------------------------------------------------------
     def drain(self, limit: int = 64) -> list[tuple[int, int, int]]:
         """Pop every pending error (calling thread's); (code, internal, handle), oldest first."""

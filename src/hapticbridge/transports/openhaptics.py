@@ -105,7 +105,7 @@ class OpenHapticsTransport(Transport):
         # servo state (preallocated once; the callback allocates nothing lasting)
         self._ja, self._ga = (c_double * 3)(), (c_double * 3)()
         self._enc = (c_long * 6)()
-        self._btn = c_int(0)
+        self._btn = (c_int * 1)()
         self._tq, self._zero = (c_double * 3)(), (c_double * 3)()
         self._sample = RawSample()
         self._cmd = MotorCommand()
@@ -507,7 +507,11 @@ class OpenHapticsTransport(Transport):
         hdGetError per frame on the fast path."""
         lib, h, me = self.lib, self.handle, self
         make_current, begin, end = lib.hdMakeCurrentDevice, lib.hdBeginFrame, lib.hdEndFrame
-        getd, geti, getl, setd = lib.hdGetDoublev, lib.hdGetIntegerv, lib.hdGetLongv, lib.hdSetDoublev
+        d3, l6 = type(self._ja), type(self._enc)
+        getd = lib.exact("hdGetDoublev", None, hd.HDenum, d3)
+        setd = lib.exact("hdSetDoublev", None, hd.HDenum, d3)
+        geti = lib.exact("hdGetIntegerv", None, hd.HDenum, type(self._btn))
+        getl = lib.exact("hdGetLongv", None, hd.HDenum, l6)
         get_error, stamp, enable, disable = (lib.hdGetError, lib.hdGetSchedulerTimeStamp,
                                              lib.hdEnable, lib.hdDisable)
         ja, ga, btn, enc, tq, zero = self._ja, self._ga, self._btn, self._enc, self._tq, self._zero
@@ -553,7 +557,7 @@ class OpenHapticsTransport(Transport):
                 gimbal[1] = ga[1]
                 gimbal[2] = ga[2]
                 geti(BT, btn)
-                sample.buttons = btn.value
+                sample.buttons = btn[0]
                 sample.t = perf() - stamp() - t0
                 sample.seq += 1
                 sample.fresh = valid

@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hapticbridge.dynamics import (apparent_mass_matrix, coriolis, forward_dynamics, gravity_torque,
-                                   kinetic_energy, mass_matrix, potential_energy)
+from hapticbridge.dynamics import (apparent_mass_matrix, coriolis, fit_gravity, forward_dynamics,
+                                   gravity_torque, kinetic_energy, mass_matrix, potential_energy)
 from hapticbridge.kinematics import fk_fast, jacobian_fast
 from hapticbridge.model import OMNI
 from hapticbridge.sim import (CircleHand, FigureEightHand, Hand, NoHand, PressHand, RecordedHand,
@@ -76,6 +76,28 @@ def test_default_parameters_meet_the_datasheet_targets():
     levers = np.linalg.norm(J, axis=0)
     tip_friction = np.array(OMNI.dynamics.coulomb) / levers
     assert np.all(np.abs(tip_friction - 0.26) < 0.03)
+
+
+def test_fit_gravity_recovers_the_gravity_model_from_holding_torques():
+    truth = model_with(counterbalance=0.002, c3=0.7)
+    rng = np.random.default_rng(2)
+    q = np.column_stack([rng.uniform(-0.9, 0.9, 40), rng.uniform(0.0, 1.6, 40), np.zeros(40)])
+    q[:, 2] = q[:, 1] + rng.uniform(-0.8, 1.2, 40)
+    tau = np.array([gravity_torque(*qi, truth) for qi in q])
+    stiction = rng.uniform(-1, 1, tau.shape) * 0.3 * np.array(OMNI.dynamics.coulomb)
+    fitted, info = fit_gravity(q, tau + stiction, OMNI)
+    probe = [(0.1, 0.3, 0.9), (0.0, 1.2, 1.5)]
+    for p in probe:
+        np.testing.assert_allclose(gravity_torque(*p, fitted), gravity_torque(*p, truth), atol=3e-3)
+    assert info["n"] == 40 and info["rms_residual"] < 0.3 * max(OMNI.dynamics.coulomb)
+    exact, _ = fit_gravity(q, tau, OMNI)
+    assert exact.dynamics.c3 == pytest.approx(0.7) and exact.dynamics.counterbalance == pytest.approx(0.002)
+    with pytest.raises(ValueError):
+        fit_gravity(q[:, :2], tau[:, :2])
+    with pytest.raises(ValueError):
+        fit_gravity(np.full((3, 3), np.nan), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="cannot identify"):
+        fit_gravity([[0.0, 0.5, 0.0]] * 3, [[0.0, 0.1, 0.0]] * 3)
 
 
 # -- physics sanity -------------------------------------------------------------------

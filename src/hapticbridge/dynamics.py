@@ -28,7 +28,7 @@ from math import cos, sin
 from .model import OMNI, DeviceModel
 
 __all__ = ["gravity_torque", "potential_energy", "mass_matrix", "coriolis",
-           "kinetic_energy", "forward_dynamics", "apparent_mass_matrix"]
+           "kinetic_energy", "forward_dynamics", "apparent_mass_matrix", "fit_gravity"]
 
 
 def gravity_torque(q1: float, q2: float, q3: float, model: DeviceModel = OMNI) -> tuple[float, float, float]:
@@ -114,3 +114,44 @@ def apparent_mass_matrix(q1: float, q2: float, q3: float, model: DeviceModel = O
     J = np.array(jacobian_fast(q1, q2, q3, model)).reshape(3, 3)
     M = np.array(mass_matrix(q1, q2, q3, model)).reshape(3, 3)
     return np.linalg.inv(J @ np.linalg.solve(M, J.T))
+
+
+def fit_gravity(q, tau, model: DeviceModel = OMNI):
+    """Identify the gravity model from torques that held the arm still.
+
+    ``q``: (N, 3) poses (rad); ``tau``: (N, 3) joint torques (N·m) that held
+    each pose (e.g. the integral of a stiff joint PD at rest). Gravity is
+    linear in two numbers, τ2 = A·cos θ2 and τ3 = B·sin θ3; least squares
+    gives A and B (stiction adds ± the Coulomb torque to each sample: use
+    many poses, approached from both sides). Returns ``(model, info)``: a copy
+    of ``model`` whose ``counterbalance`` and ``c3`` reproduce A and B (masses
+    kept), and ``info`` = {"A": N·m, "B": N·m, "rms_residual": N·m, "n": N}.
+    Raises ValueError for NaN/inf, wrong shapes or poses that cannot separate A
+    and B (every cos θ2 or every sin θ3 zero).
+    """
+    from dataclasses import replace
+
+    import numpy as np
+
+    qa = np.asarray(q, dtype=float)
+    ta = np.asarray(tau, dtype=float)
+    if qa.ndim != 2 or qa.shape[1] != 3 or ta.shape != qa.shape or len(qa) < 1:
+        raise ValueError(f"q and tau must both have shape (N, 3), got {qa.shape} and {ta.shape}")
+    if not (np.all(np.isfinite(qa)) and np.all(np.isfinite(ta))):
+        raise ValueError("q and tau must be finite (NaN/inf found)")
+    c2 = np.cos(qa[:, 1])
+    s3 = np.sin(qa[:, 2])
+    if float(c2 @ c2) < 1e-9 or float(s3 @ s3) < 1e-9:
+        raise ValueError("the poses cannot identify gravity: vary the shoulder below vertical "
+                         "and the forearm away from hanging straight down")
+    A = float(c2 @ ta[:, 1] / (c2 @ c2))
+    B = float(s3 @ ta[:, 2] / (s3 @ s3))
+    res = np.concatenate([ta[:, 1] - A * c2, ta[:, 2] - B * s3])
+    d = model.dynamics
+    g = d.gravity
+    if g <= 0.0 or d.m3 <= 0.0:
+        raise ValueError("fit_gravity needs a model with gravity > 0 and a forearm mass m3 > 0")
+    fitted = replace(d, counterbalance=(d.m2 * d.c2 + d.m3) * model.l2 - A / g,
+                     c3=B / (g * d.m3 * model.l3))
+    info = {"A": A, "B": B, "rms_residual": float(np.sqrt(np.mean(res * res))), "n": int(len(qa))}
+    return model.with_(dynamics=fitted), info

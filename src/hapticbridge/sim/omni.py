@@ -107,9 +107,14 @@ class SimulatedOmni:
         # gravity_torque(q) = (0, g2c·cos θ2, g3c·sin θ3); checked against it below
         self._g2c = d.gravity * ((d.m2 * d.c2 + d.m3) * l2 - d.counterbalance)
         self._g3c = d.gravity * d.m3 * d.c3 * m.l3
-        gt = gravity_torque(0.0, 0.0, 0.5 * pi, m)
-        if abs(gt[1] - self._g2c) > 1e-12 * (1 + abs(gt[1])) or abs(gt[2] - self._g3c) > 1e-12 * (1 + abs(gt[2])):
-            raise AssertionError("simulator gravity differs from dynamics.gravity_torque")
+        for qq in ((0.0, 0.0, 0.5 * pi), (0.4, 0.7, 0.2), (-0.3, 1.2, 1.9)):
+            gt = gravity_torque(*qq, m)
+            mine = (0.0, self._g2c * cos(qq[1]), self._g3c * sin(qq[2]))
+            if any(abs(a - b) > 1e-12 * (1.0 + abs(a)) for a, b in zip(gt, mine)):
+                raise AssertionError("the simulator's gravity differs from dynamics.gravity_torque")
+        if min(d.rotor_inertia) <= 0.0 or min(d.m2, d.m3) < 0.0:
+            raise ValueError(f"the dynamics need positive rotor inertias and non-negative masses, "
+                             f"got rotor_inertia={d.rotor_inertia}, m2={d.m2}, m3={d.m3}")
         self._visc = tuple(float(v) for v in d.viscous)
         self._coul = tuple(float(v) for v in d.coulomb)
         self._tlim = tuple(float(v) for v in m.torque_limits)

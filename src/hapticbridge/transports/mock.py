@@ -139,7 +139,8 @@ class MockTransport(Transport):
         else:
             sim.step(self.period, self._tau)
             fresh = True
-        self._seq += 1
+        if fresh:
+            self._seq += 1
         sample.t = sim.t
         sample.seq = self._seq
         j, g = sample.joints, sample.gimbal

@@ -469,10 +469,24 @@ def test_external_error_handler_false_ends_the_callbacks():
     ({"period": 0.0}, ValueError), ({"period": float("inf")}, ValueError),
     ({"spin_us": 5000}, ValueError), ({"cpu": -1}, ValueError),
     ({"on_error": 3}, TypeError), ({"switch_interval": 0.0}, ValueError),
+    ({"rt_priority": 0}, ValueError), ({"rt_priority": 120}, ValueError),
 ])
 def test_bad_configuration(kwargs, exc):
     with pytest.raises(exc):
         ServoLoop(Counter(), **kwargs)
+
+
+def test_thread_setup_failure_raises_in_start_thread(monkeypatch):
+    import hapticbridge.servo as servo
+
+    def refuse(switch_interval):
+        raise OSError("no settings today")
+
+    monkeypatch.setattr(servo._SETTINGS, "enter", refuse)
+    loop = ServoLoop(Counter(), PERIOD)
+    with pytest.raises(RuntimeError, match="failed to start"):
+        loop.start_thread()
+    assert not loop.running and isinstance(loop.error, OSError)
 
 
 def test_bad_tick_and_clock():

@@ -347,6 +347,8 @@ class ServoLoop:
             raise ValueError(f"cpu must be a CPU number ≥ 0 or None, got {cpu!r}")
         if on_error is not None and not callable(on_error):
             raise TypeError(f"on_error must be callable or None, got {on_error!r}")
+        if not isinstance(rt_priority, int) or not 1 <= rt_priority <= 99:
+            raise ValueError(f"rt_priority must be an int in 1..99, got {rt_priority!r}")
         if switch_interval is not None and not (0 < switch_interval < 1):
             raise ValueError(f"switch_interval must be in (0, 1) s or None, got {switch_interval!r}")
         self._tick = tick
@@ -380,6 +382,7 @@ class ServoLoop:
         self._waiters: list = []
         self._wake_at = _NEVER
         self._started = threading.Event()
+        self._setup_error: Optional[BaseException] = None
 
     # -- state ---------------------------------------------------------------------------
     @property
@@ -440,9 +443,14 @@ class ServoLoop:
         target = self._run_host if clock == "host" else self._run_device
         self._thread = threading.Thread(target=self._thread_main, args=(target,), name=self.name,
                                         daemon=True)
+        self._setup_error = None
         self._thread.start()
         if not self._started.wait(timeout):
             raise RuntimeError(f"servo thread {self.name!r} did not start within {timeout} s")
+        if self._setup_error is not None:
+            self._thread.join(timeout)
+            raise RuntimeError(f"servo thread {self.name!r} failed to start: "
+                               f"{self._setup_error!r}") from self._setup_error
 
     def stop(self, timeout: float = 1.0) -> bool:
         """Stop the loop and join its thread; idempotent. True if it has stopped
@@ -453,8 +461,9 @@ class ServoLoop:
         if t is not None and t is not threading.current_thread():
             t.join(timeout)
             stopped = not t.is_alive()
-        if self._external_active:
-            self._external_active = False
+        with self._lock:
+            was_external, self._external_active = self._external_active, False
+        if was_external:
             _SETTINGS.exit()
             self._fire_waiters(final=True)
         return stopped
@@ -473,6 +482,8 @@ class ServoLoop:
             self._started.set()
             target()
         except BaseException as exc:  # the loop machinery itself failed: never silently
+            if not self._started.is_set():
+                self._setup_error = exc
             self._record_error(exc)
             log.exception("servo loop %r failed", self.name)
         finally:

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hapticbridge import frames, stylus
 from hapticbridge.calibration import Calibration, CalibrationError, load_calibration_file
@@ -158,6 +160,32 @@ def test_the_mock_transport_calibration_matches_its_simulator():
     for q in random_q(seed=3):
         sim.reset(q)
         assert np.all(np.abs(np.array(cal.joints_to_q(sim.encoder_counts())) - q) <= 0.5 * RES + 1e-12)
+
+
+def test_mock_calibration_follows_the_simulators_encoder_offsets_and_signs():
+    from hapticbridge.sim import SimulatedOmni
+    tr = MockTransport(parse_url("mock://?realtime=0&hand=none"))
+    tr.sim = SimulatedOmni(encoder_offsets=(1000, -500, 77), encoder_signs=(-1, 1, -1))
+    cal = Calibration.for_transport(tr)
+    for q in random_q(seed=4):
+        tr.sim.reset(q)
+        counts = tr.sim.encoder_counts()
+        assert np.all(np.abs(np.array(cal.joints_to_q(counts)) - q) <= 0.5 * RES + 1e-12)
+    tr.sim.reset((0.0, 0.5, 0.5))
+    assert tr.sim.encoder_counts()[0] == 1000
+
+
+@settings(max_examples=200, deadline=None)
+@given(signs=st.lists(st.sampled_from([1, -1]), min_size=3, max_size=3),
+       offsets=st.lists(st.integers(-100000, 100000), min_size=3, max_size=3),
+       cpr=st.lists(st.integers(1000, 1 << 20), min_size=3, max_size=3),
+       angle_offsets=st.lists(st.floats(-10, 10), min_size=3, max_size=3),
+       q=st.lists(st.floats(-4, 4), min_size=3, max_size=3))
+def test_any_valid_counts_calibration_round_trips(signs, offsets, cpr, angle_offsets, q):
+    cal = Calibration("counts", "counts", "model_Nm", params={"joints": {
+        "signs": signs, "offsets": offsets, "counts_per_rev": cpr, "angle_offsets": angle_offsets}})
+    back = cal.joints_to_q(cal.q_to_joints(*q))
+    np.testing.assert_allclose(back, q, atol=1e-9)
 
 
 # -- files ----------------------------------------------------------------------------------

@@ -64,6 +64,21 @@ def test_realtime_mode_follows_the_wall_clock():
     tr.close()
 
 
+@pytest.mark.realtime
+def test_realtime_mode_drops_a_long_stall_instead_of_replaying_it():
+    from hapticbridge.transports.mock import MAX_CATCHUP
+    tr = make("mock://?hand=none")
+    tr.open()
+    s = RawSample()
+    tr.read(s)
+    t_before = s.t
+    time.sleep(MAX_CATCHUP + 0.1)
+    tr.read(s)
+    assert 0.5 * MAX_CATCHUP < s.t - t_before <= MAX_CATCHUP + 1e-9   # capped, whole sub-steps
+    assert tr.dropped_time > 0.05
+    tr.close()
+
+
 def test_calibration_of_the_mock_reads_the_true_angles():
     tr = make("mock://?realtime=0&hand=none")
     cal = Calibration.for_transport(tr)

@@ -58,7 +58,8 @@ class SimulatedOmni:
 
     def __init__(self, model: DeviceModel = OMNI, seed: int = 0, substeps: int = 8,
                  q0: Optional[Sequence[float]] = None, *, gimbal0: Optional[Sequence[float]] = None,
-                 tick: float = 0.001, encoder_noise: float = 0.0, gimbal_noise: float = 0.5) -> None:
+                 tick: float = 0.001, encoder_noise: float = 0.0, gimbal_noise: float = 0.5,
+                 encoder_offsets: Sequence[int] = (0, 0, 0), encoder_signs: Sequence[int] = (1, 1, 1)) -> None:
         if int(substeps) != substeps or substeps < 1:
             raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
         if not (isfinite(tick) and tick > 0.0):
@@ -66,6 +67,16 @@ class SimulatedOmni:
         for name, val in (("encoder_noise", encoder_noise), ("gimbal_noise", gimbal_noise)):
             if not (isfinite(val) and val >= 0.0):
                 raise ValueError(f"{name} must be a non-negative RMS in counts, got {val!r}")
+        try:
+            offs = tuple(int(o) for o in encoder_offsets)
+            signs = tuple(int(v) for v in encoder_signs)
+        except (TypeError, ValueError):
+            raise ValueError(f"encoder_offsets and encoder_signs must be three integers each, "
+                             f"got {encoder_offsets!r}, {encoder_signs!r}") from None
+        if len(offs) != 3 or len(signs) != 3 or any(v not in (1, -1) for v in signs):
+            raise ValueError(f"encoder_offsets: three integers; encoder_signs: three of +1/-1; "
+                             f"got {encoder_offsets!r}, {encoder_signs!r}")
+        self.encoder_offsets, self.encoder_signs = offs, signs
         self.model = model
         self.seed = seed
         self.substeps = int(substeps)
@@ -202,12 +213,15 @@ class SimulatedOmni:
                 r[9] * v1 + r[10] * v2 + r[11] * v3)
 
     def encoder_counts(self) -> tuple[int, int, int]:
-        """Encoder readings (counts) of the three joints: q / (2π/counts_per_rev), rounded,
-        zero at q = 0 (plus seeded noise if ``encoder_noise`` > 0)."""
+        """Encoder readings (counts) of the three joints:
+        ``offset + round(sign · q / (2π/counts_per_rev))`` (by default zero at q = 0,
+        counting up with the angle), plus seeded noise if ``encoder_noise`` > 0."""
         rpc = self._rpc
-        c1 = floor(self._q1 / rpc + 0.5)
-        c2 = floor(self._q2 / rpc + 0.5)
-        c3 = floor(self._q3 / rpc + 0.5)
+        s1, s2, s3 = self.encoder_signs
+        o1, o2, o3 = self.encoder_offsets
+        c1 = floor(s1 * self._q1 / rpc + 0.5) + o1
+        c2 = floor(s2 * self._q2 / rpc + 0.5) + o2
+        c3 = floor(s3 * self._q3 / rpc + 0.5) + o3
         n = self.encoder_noise
         if n > 0.0:
             g = self._gauss

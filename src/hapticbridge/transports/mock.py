@@ -176,10 +176,11 @@ class MockTransport(Transport):
                                  "realtime": self.realtime, "tremor_N": self.tremor})
 
     def calibration_defaults(self) -> dict:
-        """The simulator's own encoding: encoders zero at q = 0, counts grow with the angle;
-        the gimbal per ``sim.gimbal_map``."""
-        gm = self.sim.gimbal_map
+        """The simulator's own encoding (``sim.encoder_offsets``/``encoder_signs``: by default
+        zero at q = 0, counting up with the angle); the gimbal per ``sim.gimbal_map``."""
+        sim = self.sim
+        gm = sim.gimbal_map
         cpr = float(self.model.counts_per_rev)
-        return {"joints": {"signs": [1, 1, 1], "offsets": [0, 0, 0], "counts_per_rev": [cpr] * 3,
-                           "angle_offsets": [0.0, 0.0, 0.0]},
+        return {"joints": {"signs": list(sim.encoder_signs), "offsets": list(sim.encoder_offsets),
+                           "counts_per_rev": [cpr] * 3, "angle_offsets": [0.0, 0.0, 0.0]},
                 "gimbal": {k: list(v) for k, v in gm.items()}}

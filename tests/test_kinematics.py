@@ -447,3 +447,25 @@ def test_batches_across_chunk_boundaries_and_at_special_angles():
     assert np.abs(kin.fk(IK) - P).max() < 1e-12
     for k in (0, kin._CHUNK - 1, kin._CHUNK, n - 1):
         assert np.allclose(IK[k], kin.ik(P[k], clamp=True), atol=1e-12)
+
+
+# ------------------------------------------------------------- the model
+@pytest.mark.parametrize("change,field", [
+    (dict(l2=0.0), "l2"), (dict(l3=-0.1), "l3"), (dict(l1=math.nan), "l1"),
+    (dict(waist_range=(1.0, -1.0)), "waist_range"), (dict(elbow_rel_range=(0.0, math.inf)), "elbow_rel_range"),
+    (dict(counts_per_rev=0), "counts_per_rev"), (dict(counts_per_rev=1.5), "counts_per_rev"),
+    (dict(torque_limits=(0.6, 0.6)), "torque_limits"), (dict(torque_limits=(0.6, 0.0, 0.6)), "torque_limits"),
+    (dict(vendor_offset=(0.0, "x", 0.0)), "vendor_offset"), (dict(max_force=-1.0), "max_force"),
+])
+def test_device_model_rejects_impossible_values(change, field):
+    with pytest.raises(ValueError, match=f"DeviceModel.{field}"):
+        OMNI.with_(**change)
+
+
+def test_device_model_derived_figures():
+    m = OMNI.with_(l2=0.15, l3=0.12, vendor_offset=[0.001, -0.002, 0.003])
+    assert m.vendor_offset == (0.001, -0.002, 0.003)  # a list (e.g. from JSON) becomes a tuple
+    assert math.isclose(m.reach_max, 0.27) and math.isclose(m.reach_min, 0.03)
+    assert np.allclose(m.vendor_origin, (0.151, -0.002, 0.135 - 0.12 + 0.003))
+    assert math.isclose(OMNI.rad_per_count, 2 * math.pi / 15000)
+    assert hash(m) == hash(OMNI.with_(l2=0.15, l3=0.12, vendor_offset=(0.001, -0.002, 0.003)))

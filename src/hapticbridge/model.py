@@ -65,6 +65,47 @@ class DeviceModel:
     #: the dynamics estimates used by the simulated device and gravity feed-forward
     dynamics: "DynamicsParams" = field(default_factory=lambda: DynamicsParams())
 
+    def __post_init__(self) -> None:
+        """Reject a model that cannot describe an arm, with a message naming the field."""
+        def number(name: str, positive: bool = False, nonnegative: bool = False) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"DeviceModel.{name} must be a finite number, got {v!r}")
+            if (positive and not v > 0) or (nonnegative and not v >= 0):
+                raise ValueError(f"DeviceModel.{name} must be {'> 0' if positive else '>= 0'}, got {v!r}")
+
+        def vector(name: str, n: int, positive: bool = False, ordered: bool = False) -> None:
+            v = getattr(self, name)
+            try:
+                t = tuple(float(x) for x in v)
+            except (TypeError, ValueError):
+                raise ValueError(f"DeviceModel.{name} must be {n} numbers, got {v!r}") from None
+            if len(t) != n or not all(math.isfinite(x) for x in t):
+                raise ValueError(f"DeviceModel.{name} must be {n} finite numbers, got {v!r}")
+            if positive and not all(x > 0 for x in t):
+                raise ValueError(f"DeviceModel.{name} must be positive, got {v!r}")
+            if ordered and not t[0] <= t[1]:
+                raise ValueError(f"DeviceModel.{name} must be (low, high) with low <= high, got {v!r}")
+            object.__setattr__(self, name, t)  # lists (e.g. from JSON) become tuples
+
+        number("l1", nonnegative=True)
+        number("l2", positive=True)
+        number("l3", positive=True)
+        for name in ("waist_range", "shoulder_range", "elbow_rel_range",
+                     "gimbal_yaw_range", "gimbal_pitch_range", "gimbal_roll_range"):
+            vector(name, 2, ordered=True)
+        if isinstance(self.counts_per_rev, bool) or not isinstance(self.counts_per_rev, int) \
+                or self.counts_per_rev <= 0:
+            raise ValueError(f"DeviceModel.counts_per_rev must be a positive integer, got {self.counts_per_rev!r}")
+        for name in ("max_force", "max_continuous_force", "max_velocity", "workspace_radius"):
+            number(name, positive=True)
+        for name in ("nominal_stiffness", "nominal_damping", "stylus_length"):
+            number(name, nonnegative=True)
+        vector("torque_limits", 3, positive=True)
+        vector("vendor_offset", 3)
+        vector("gimbal_signs", 3)
+        vector("gimbal_offsets", 3)
+
     @property
     def rad_per_count(self) -> float:
         """Encoder resolution of the actuated joints (rad/count)."""

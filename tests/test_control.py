@@ -248,6 +248,32 @@ def test_jp_small_step_is_taken_at_once():
     assert tau == pytest.approx([0.02, 0.0, 0.0], rel=1e-9)
 
 
+def test_friction_compensation_ramps_on_the_joint_error_and_is_bounded_by_coulomb():
+    c = Controller(gravity_compensation=False, friction_compensation=True, friction_gain=100.0)
+    c.hold(Q0)
+    stuck = (Q0[0] + 0.001, Q0[1] - 0.002, Q0[2])       # a hand holds the arm off the target
+    tick(c, stuck)
+    assert c.friction_torque == pytest.approx((100.0 * -0.001 * 0.001, 100.0 * 0.002 * 0.001, 0.0))
+    for _ in range(2000):
+        tick(c, stuck)
+    lim = OMNI.dynamics.coulomb
+    assert c.friction_torque == pytest.approx((-lim[0], lim[1], 0.0))   # saturated: no more than friction
+    F, tau = tick(c, stuck)
+    pd = np.array([c.cp_joint_stiffness * -0.001, c.cp_joint_stiffness * 0.002, 0.0])
+    np.testing.assert_allclose(tau, pd + [-lim[0], lim[1], 0.0], atol=1e-12)
+    c.set_jp(*Q0)                                       # a change of mode starts afresh
+    tick(c, Q0)
+    assert c.friction_torque == (0.0, 0.0, 0.0)
+
+
+def test_friction_compensation_is_off_by_default():
+    c = Controller()
+    c.hold(Q0)
+    for _ in range(100):
+        tick(c, (Q0[0] + 0.01, Q0[1], Q0[2]))
+    assert c.friction_torque == (0.0, 0.0, 0.0)
+
+
 # -- validation --------------------------------------------------------------------
 @pytest.mark.parametrize("call", [
     lambda c: c.set_cf(float("nan"), 0, 0),
@@ -425,6 +451,18 @@ def test_closed_loop_far_target_approaches_at_the_speed_limit_without_tripping_a
     assert np.linalg.norm(tip - goal) < 1e-3
     assert loop.peak_speed < 1.5 * 0.2
     assert not loop.safety.faulted and loop.safety.force_clamps == 0
+
+
+@pytest.mark.parametrize("offset", OFFSETS[:2])
+def test_closed_loop_friction_compensation_settles_to_the_encoder_resolution(offset):
+    loop = Loop(friction_compensation=True)
+    goal = np.array(loop.sim.tip_position()) + offset
+    loop.ctrl.set_cp(*goal, q_hint=loop.sim.q)
+    tip = loop.run(2.0)
+    assert np.linalg.norm(tip - goal) < 0.15e-3        # vs ≈ 0.6 mm without it
+    lim = np.array(OMNI.dynamics.coulomb)
+    assert np.all(np.abs(loop.ctrl.friction_torque) <= lim)
+    assert not loop.safety.faulted
 
 
 def test_closed_loop_pure_cartesian_impedance_with_gravity_ff_still_settles():

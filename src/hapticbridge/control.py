@@ -37,8 +37,14 @@ keeps stiffness where Jᵀ·K·J is weak (near the stretched-arm singularity).
 With gravity feed-forward the remaining error is the arm's Coulomb friction
 over the total stiffness: ≈ 0.26 N / 700 N/m ≈ 0.4-0.7 mm on the simulated
 OMNI at the defaults, the same over the whole workspace (see the tests).
-There is deliberately no integral term (it would hunt on stiction and wind
-up against a hand); pass a higher ``stiffness`` for a tighter hold.
+There is no integral term by default (an unbounded one hunts on stiction
+and winds up against a hand). ``friction_compensation=True`` adds a
+bounded one: once the setpoint has arrived, a joint-space integrator
+(``friction_gain`` N·m/(rad·s), default 300) whose output per joint never
+exceeds the model's Coulomb torque (``model.dynamics.coulomb``), so it can
+cancel friction and no more (≈ 0.3 N at the tip at most); on the simulated
+arm it brings the error to ≈ 0.05 mm, the encoder's resolution. It
+restarts with each far target and each change of mode.
 
 Defaults (``model`` = OMNI values shown; l = (l2 + l3)/2 = 0.135 m):
 
@@ -134,7 +140,8 @@ class Controller:
     def __init__(self, model: DeviceModel = OMNI, dt: float = 0.001, *,
                  max_speed: float = 0.25, max_accel: float = 2.0, approach_distance: float = 0.005,
                  max_joint_speed: float = 2.0, max_joint_accel: float = 15.0,
-                 approach_angle: float = 0.04, gravity_compensation: Optional[bool] = None) -> None:
+                 approach_angle: float = 0.04, gravity_compensation: Optional[bool] = None,
+                 friction_compensation: bool = False, friction_gain: float = 300.0) -> None:
         self.model = model
         self.dt = validate_scalar(dt, "dt", minimum=1e-6, maximum=1.0)
         self.max_speed = validate_scalar(max_speed, "max_speed", minimum=1e-6)
@@ -144,6 +151,9 @@ class Controller:
         self.max_joint_accel = validate_scalar(max_joint_accel, "max_joint_accel", minimum=1e-6)
         self.approach_angle = validate_scalar(approach_angle, "approach_angle", minimum=0.0)
         self.gravity_compensation = gravity_compensation
+        #: opt-in stiction integrator in cp/jp/hold (see the module doc)
+        self.friction_compensation = bool(friction_compensation)
+        self.friction_gain = validate_scalar(friction_gain, "friction_gain", minimum=0.0)
         lever = 0.5 * (model.l2 + model.l3)
         self.lever2 = lever * lever
         k0, d0 = model.nominal_stiffness, model.nominal_damping
@@ -170,6 +180,7 @@ class Controller:
         self._seg_v = 0.0               # speed along it now
         self._has_cart_sp = False
         self._has_joint_sp = False
+        self._integ = [0.0, 0.0, 0.0]   # stiction integrator (N·m), bounded by the Coulomb torques
 
     # -- reading ----------------------------------------------------------------
     @property
@@ -193,6 +204,11 @@ class Controller:
         code = self._target.code if mode is None else _mode_code(mode)
         g = self.gravity_compensation
         return _GRAVITY_DEFAULT[code] if g is None else bool(g)
+
+    @property
+    def friction_torque(self) -> tuple:
+        """The stiction integrator's present output per joint (N·m); zeros when off."""
+        return tuple(self._integ)
 
     @property
     def setpoint(self) -> tuple:
@@ -352,6 +368,11 @@ class Controller:
             t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (sqv[0] - qd[0])
             t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (sqv[1] - qd[1])
             t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (sqv[2] - qd[2])
+            if self.friction_compensation and self._seg_len == 0.0:
+                i1, i2, i3 = self._integrate(sq, q)
+                t1 += i1
+                t2 += i2
+                t3 += i3
         else:
             if code == _CF:
                 force_out[0], force_out[1], force_out[2] = t.fx, t.fy, t.fz
@@ -364,6 +385,11 @@ class Controller:
                 t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (sqv[0] - qd[0])
                 t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (sqv[1] - qd[1])
                 t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (sqv[2] - qd[2])
+                if self.friction_compensation and self._seg_len == 0.0:
+                    i1, i2, i3 = self._integrate(sq, q)
+                    t1 += i1
+                    t2 += i2
+                    t3 += i3
             elif code == _JF:
                 t1, t2, t3 = t.q1, t.q2, t.q3
         g = self.gravity_compensation
@@ -373,6 +399,16 @@ class Controller:
             t2 += g2
             t3 += g3
         torque_out[0], torque_out[1], torque_out[2] = t1, t2, t3
+
+    def _integrate(self, sq: list, q: Sequence[float]) -> tuple:
+        """One step of the stiction integrator on the joint error; each joint's
+        output stays within ± its Coulomb torque (model.dynamics.coulomb)."""
+        i, k, lim = self._integ, self.friction_gain * self.dt, self.model.dynamics.coulomb
+        for j in 0, 1, 2:
+            x = i[j] + k * (sq[j] - q[j])
+            c = lim[j]
+            i[j] = c if x > c else (-c if x < -c else x)
+        return i[0], i[1], i[2]
 
     def _advance(self, t: _Target) -> None:
         """Move the setpoint one tick along the approach segment (trapezoidal speed)."""
@@ -413,6 +449,9 @@ class Controller:
         self._active = t
         code = t.code
         sp, sq, spv, sqv, p0, q0 = self._sp, self._sq, self._spv, self._sqv, self._p0, self._q0
+        ig = self._integ
+        if prev is None or not (prev.code == code or (prev.code in (_CP, _HOLD) and code in (_CP, _HOLD))):
+            ig[0] = ig[1] = ig[2] = 0.0                      # a change of mode: start afresh
         if code == _CP or code == _HOLD:
             if code == _HOLD and t.capture:  # hold where the arm is now
                 t.px, t.py, t.pz = p[0], p[1], p[2]
@@ -452,6 +491,7 @@ class Controller:
             self._has_cart_sp = self._has_joint_sp = False
             return
         q0[0], q0[1], q0[2] = sq[0], sq[1], sq[2]
+        ig[0] = ig[1] = ig[2] = 0.0                          # a far target: start afresh
         self._seg_len, self._seg_s = L, 0.0
         self._seg_v = 0.0 if v0 < 0.0 else (t.speed if v0 > t.speed else v0)
 

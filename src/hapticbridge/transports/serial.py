@@ -66,6 +66,8 @@ class FirmwareTransport(Transport):
             raise CommandError(f"{url.text!r}: link_timeout must be positive seconds")
         if self.watchdog_us < 0:
             raise CommandError(f"{url.text!r}: watchdog_ms must be ≥ 0")
+        self._t_us = 0                          # newest device time (µs), unwrapped
+        self._t_origin: Optional[int] = None    # device µs that reads as t = 0 (first frame)
         self.hello: Optional[P.Hello] = None
         self.config_ack: Optional[P.Config] = None
         self.last_fault: Optional[P.Fault] = None
@@ -108,7 +110,6 @@ class FirmwareTransport(Transport):
     def _reset_stream(self) -> None:
         self._newest: Optional[P.State] = None
         self._seq: Optional[int] = None
-        self._t_us = 0
         self._last_rx = time.perf_counter()
         self._tripped = False
 
@@ -219,7 +220,13 @@ class FirmwareTransport(Transport):
         prev = self._seq
         if prev is None:
             seq = st.seq
-            self._t_us = st.t_us
+            if self._t_origin is None:       # the very first frame: device time 0
+                self._t_origin = self._t_us = st.t_us
+            else:
+                t_us = P.unwrap(self._t_us, st.t_us, self.time_bits)
+                if t_us <= self._t_us:       # the device rebooted: keep time monotonic
+                    self._t_origin += t_us - self._t_us - int(1e6 / self.rate_hz)
+                self._t_us = t_us
         else:
             seq = P.unwrap(prev, st.seq, self.seq_bits)
             gap = seq - prev - 1
@@ -249,6 +256,7 @@ class FirmwareTransport(Transport):
         perf = time.perf_counter
         now = perf()
         deadline = now + (self.link_timeout if timeout is None else timeout)
+        polled_late = False
         while True:
             exc = self._raise_once
             if exc is not None:
@@ -259,7 +267,7 @@ class FirmwareTransport(Transport):
             if st is not None:
                 self._newest = None
                 self._lost_since = None
-                sample.t = self._t_us * 1e-6
+                sample.t = (self._t_us - self._t_origin) * 1e-6
                 sample.seq = self._seq
                 j, g = sample.joints, sample.gimbal
                 j[0], j[1], j[2] = st.enc1, st.enc2, st.enc3
@@ -274,6 +282,11 @@ class FirmwareTransport(Transport):
                 lost_at = now + (deadline - now)      # already lost: wait the whole timeout
             wait_until = min(deadline, lost_at)
             if now >= wait_until:
+                if not polled_late:        # look at what is already waiting before giving up
+                    polled_late = True
+                    for m in self._poll_or_lost(0.0, deadline):
+                        self._handle(m)
+                    continue
                 if now >= lost_at:
                     if self._lost_since is None:
                         self._lost_since = now
@@ -283,18 +296,20 @@ class FirmwareTransport(Transport):
                                      f"{self.link_timeout:g} s): unplugged or stalled?")
                 sample.fresh = False
                 return False
-            try:
-                msgs = self._poll(wait_until - now)
-            except DeviceLost:
-                self._try_reopen()
-                if self._lost_since is None:
-                    self._lost_since = perf()
-                rest = deadline - perf()
-                if rest > 0:
-                    time.sleep(min(rest, 0.2))
-                raise
-            for m in msgs:
+            for m in self._poll_or_lost(wait_until - now, deadline):
                 self._handle(m)
+
+    def _poll_or_lost(self, timeout: float, deadline: float) -> list:
+        try:
+            return self._poll(timeout)
+        except DeviceLost:
+            self._try_reopen()
+            if self._lost_since is None:
+                self._lost_since = time.perf_counter()
+            rest = deadline - time.perf_counter()
+            if rest > 0:
+                time.sleep(min(rest, 0.2))
+            raise
 
     def _try_reopen(self) -> None:
         now = time.perf_counter()

@@ -1,0 +1,221 @@
+"""End to end over a real pseudo-terminal: the firmware emulator in a separate
+process, the serial transport (and the device facade) in this one."""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+
+import pytest
+
+import hapticbridge as hb
+from hapticbridge import protocol as P
+from hapticbridge.errors import DeviceLost, TransportError
+from hapticbridge.transports.base import parse_url, transport_class
+from hapticbridge.types import MotorCommand, RawSample
+
+SCALE = P.DEFAULT_TORQUE_SCALE * 1e-6   # N·m per motor count
+
+
+@pytest.fixture(scope="module")
+def emu():
+    with hb.emulate("pty", seed=3) as e:
+        yield e
+
+
+def connect(url: str, **opts):
+    query = "&".join(f"{k}={v}" for k, v in {"watchdog_ms": 100, "link_timeout": 0.25, **opts}.items())
+    t = transport_class("serial")(parse_url(f"{url}?{query}"))
+    t.open()
+    return t
+
+
+def pump(t, n, values=(0, 0, 0), enable=False, write=True):
+    """Tick on n fresh state frames, answering each with one command (a tiny servo loop).
+    Returns the samples and the transport errors raised on the way."""
+    s, c = RawSample(), MotorCommand()
+    out, errors = [], []
+    guard = time.monotonic() + 20.0 + 0.01 * n      # a hang guard, not a timing assertion
+    while len(out) < n:
+        assert time.monotonic() < guard, f"no progress after {len(out)} frames, errors {errors}"
+        try:
+            fresh = t.read(s, 0.05)
+        except TransportError as exc:                # DeviceLost is a TransportError
+            errors.append(exc)
+            continue
+        if fresh:
+            out.append(s.copy())
+            if write:
+                c.values[:] = list(values)
+                c.enable, c.seq = enable, s.seq
+                t.write(c)
+    return out, errors
+
+
+def test_cli_prints_the_url_first(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "emulate", "pty", "--seconds", "1"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        first = proc.stdout.readline().strip()
+    finally:
+        proc.wait(20)
+        proc.stdout.close()
+    assert re.fullmatch(r"serial:/dev/pts/\d+", first), first
+    assert proc.returncode == 0
+
+
+def test_streams_at_1khz_of_device_time_for_two_seconds(emu):
+    t = connect(emu.url)
+    try:
+        assert t.hello.major == P.PROTOCOL_MAJOR and t.hello.counts_per_rev == 15000
+        assert t.info().serial == "00C0FFEE" and t.clock == "device"
+        samples, errors = pump(t, 2000)
+        assert errors == []
+        assert samples[-1].t - samples[0].t >= 1.999 - 1e-9
+        for s in samples:       # the device clock: one frame per millisecond, exactly
+            assert s.t - samples[0].t == pytest.approx(0.001 * (s.seq - samples[0].seq), abs=2e-6)
+        stats = t.link_stats()
+        assert stats["lost"] == 0 and stats["decoder"]["errors"] == 0
+        assert stats["frames"] >= 2000
+    finally:
+        t.close()
+
+
+def test_commanded_torques_are_applied_and_move_the_arm(emu):
+    t = connect(emu.url)
+    try:
+        before, _ = pump(t, 20)
+        samples, errors = pump(t, 150, values=(4000, -700, 250), enable=True)
+        assert errors == []
+        st = emu.status()
+        assert st["motors_on"]
+        assert st["applied_torque"] == pytest.approx([4000 * SCALE, -700 * SCALE, 250 * SCALE])
+        assert samples[-1].joints[0] > before[-1].joints[0] + 20   # +0.08 N·m beats the waist's stiction
+        pump(t, 5)                                                # enable = 0: motors off
+        assert emu.status()["applied_torque"] == [0.0, 0.0, 0.0]
+    finally:
+        t.close()
+
+
+def test_watchdog_trips_and_rearms_only_deliberately(emu):
+    t = connect(emu.url, watchdog_ms=30)
+    try:
+        pump(t, 30, values=(1000, 0, 0), enable=True)
+        trips = emu.status()["watchdog_trips"]
+        _, errors = pump(t, 300, write=False)            # the host goes quiet for 0.3 s
+        assert any("watchdog of" in str(e) for e in errors)
+        assert t.last_fault is not None and t.last_fault.code == P.FAULT_WATCHDOG
+        assert t.last_fault.detail > 30_000                  # µs without a command
+        st = emu.status()
+        assert st["tripped"] and st["watchdog_trips"] == trips + 1
+        assert st["applied_torque"] == [0.0, 0.0, 0.0]
+        pump(t, 30, values=(1000, 0, 0), enable=True)     # commands alone do not re-enable
+        assert emu.status()["tripped"] and emu.status()["applied_torque"] == [0.0, 0.0, 0.0]
+        pump(t, 3, enable=False)                           # enable = 0 re-arms
+        assert not emu.status()["tripped"]
+        pump(t, 30, values=(1000, 0, 0), enable=True)
+        assert emu.status()["applied_torque"] == pytest.approx([1000 * SCALE, 0.0, 0.0])
+    finally:
+        t.close()
+
+
+def test_survives_corrupted_byte_bursts_both_ways(emu):
+    t = connect(emu.url)
+    try:
+        pump(t, 20, values=(800, 0, 0), enable=True)
+        rx_before = emu.status()["rx"]
+        lost_before = t.lost
+        emu.inject("garbage", n=3000)
+        emu.inject("corrupt", n=25)
+        t._write(bytes(range(1, 256)) * 8)                # host → device garbage, no delimiter
+        t._write(b"\x00" + bytes([7, 1, 2, 3, 4, 5, 6]) + b"\x00")   # a frame with a bad CRC
+        samples, errors = pump(t, 300, values=(800, 0, 0), enable=True)
+        assert errors == []
+        dec = t.link_stats()["decoder"]
+        assert dec["errors"] >= 25 and t.lost - lost_before >= 25   # corrupted states: lost, counted
+        rx = emu.status()["rx"]
+        assert rx["errors"] > rx_before["errors"]
+        assert emu.status()["applied_torque"] == pytest.approx([800 * SCALE, 0.0, 0.0])
+        assert samples[-1].seq > samples[0].seq
+    finally:
+        t.close()
+
+
+def test_dropped_frames_are_counted_by_sequence_gaps(emu):
+    t = connect(emu.url)
+    try:
+        pump(t, 10)
+        before = t.lost
+        emu.inject("drop", n=7)
+        pump(t, 100)
+        assert t.lost - before == 7
+    finally:
+        t.close()
+
+
+def test_unplug_raises_device_lost_then_recovers(emu):
+    t = connect(emu.url, link_timeout=0.1)
+    try:
+        pump(t, 20, values=(600, 0, 0), enable=True)
+        emu.inject("unplug", seconds=0.6)
+        samples, errors = pump(t, 40, values=(600, 0, 0), enable=True)
+        kinds = [type(e) for e in errors]
+        assert DeviceLost in kinds                                # silence → lost
+        assert any("watchdog of" in str(e) for e in errors)          # and the firmware cut the motors
+        assert kinds.index(DeviceLost) < [i for i, e in enumerate(errors) if "watchdog of" in str(e)][0]
+        pump(t, 3, enable=False)                                   # the host re-arms
+        pump(t, 20, values=(600, 0, 0), enable=True)
+        assert emu.status()["applied_torque"] == pytest.approx([600 * SCALE, 0.0, 0.0])
+        times = [s.t for s in samples]
+        assert times == sorted(times)
+    finally:
+        t.close()
+
+
+def test_stall_then_reconnect(emu):
+    t = connect(emu.url, link_timeout=0.1)
+    try:
+        pump(t, 10)
+        emu.inject("stall", seconds=0.3)
+        _, errors = pump(t, 10)
+        assert any(isinstance(e, DeviceLost) for e in errors)
+        t.reconnect()                                              # a fresh handshake
+        assert t.reconnects == 1 and t.is_open
+        _, errors = pump(t, 50)
+        assert errors == []
+    finally:
+        t.close()
+
+
+def test_reboot_is_reported_once_and_time_stays_monotonic(emu):
+    t = connect(emu.url)
+    try:
+        before, _ = pump(t, 20)
+        emu.inject("reboot")
+        after, errors = pump(t, 50)
+        assert [str(e) for e in errors if "rebooted" in str(e)] and t.reboots == 1
+        assert after[0].t > before[-1].t and all(b.t > a.t for a, b in zip(after, after[1:]))
+        st = emu.status()
+        assert st["reboots"] >= 1 and not st["booting"]          # the host reconfigured it
+    finally:
+        t.close()
+
+
+def test_the_device_facade_runs_on_the_emulator(emu):
+    with hb.open(emu.url + "?watchdog_ms=100&link_timeout=0.25") as dev:
+        assert dev.clock == "device"
+        s0 = dev.run(0.2)
+        assert s0.t >= 0.2 - 1e-6 and s0.fault is None
+        dev.servo_jf([0.08, 0.0, 0.0])
+        dev.run(0.2)
+        st = dev.state()
+        applied = emu.status()["applied_torque"]
+        assert applied[0] == pytest.approx(st.torque[0], abs=0.005)
+        assert applied[0] > 0.05 and st.q[0] > s0.q[0]
+        emu.inject("unplug", seconds=0.5)                        # the facade latches a fault
+        guard = time.monotonic() + 10
+        while dev.state().fault is None:
+            assert time.monotonic() < guard
+            time.sleep(0.02)
+        assert emu.status()["applied_torque"][0] == 0.0 or emu.status()["tripped"]

@@ -380,8 +380,12 @@ def test_other_bad_arguments():
         kin.ik([0.2, 0, 0.1], branch="sideways")
     with pytest.raises(ValueError, match="branch"):
         kin.ik([[0.2, 0, 0.1]], branch="up")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="three numbers"):
         kin.fk(["a", "b", "c"])
+    with pytest.raises(ValueError, match="three numbers"):
+        kin.ik(["0.1", "0", "0.1"])
+    with pytest.raises(ValueError, match="shape"):
+        kin.fk(0.5)
     with pytest.raises(ValueError, match="q_hint"):
         kin.ik([0.0, 0.0, 0.3], q_hint=[[0, 0, 0], [0, 0, 0]])
     with pytest.raises(ValueError, match="NaN"):

@@ -219,6 +219,8 @@ def _scalar3(v) -> Optional[tuple[float, float, float]]:
             return None
         a, b, c = v.tolist()
     elif isinstance(v, (tuple, list)) and len(v) == 3:
+        if any(isinstance(e, (str, bytes)) for e in v):
+            raise ValueError(f"expected three numbers, got {v!r}")
         try:
             a, b, c = float(v[0]), float(v[1]), float(v[2])
         except TypeError:  # a sequence of three rows: the batch path

@@ -226,6 +226,17 @@ def test_velocity_guard_latches_when_the_stylus_is_flung():
         assert st.torque.tolist() == [0.0, 0.0, 0.0]
 
 
+def test_workspace_guard_latches_when_the_hand_carries_the_stylus_out():
+    from hapticbridge.safety import SphereWorkspace
+    with hb.open("mock://?realtime=0&seed=7&hand=circle") as dev:   # 2 cm circle about the start
+        start = dev.run(0.01).position
+        dev.safety.workspace = SphereWorkspace(start, 0.01)
+        st = dev.run(2.0)
+        assert st.fault is not None and st.fault.startswith("workspace guard: tip")
+        assert dev.safety.fault_name == "workspace"
+        assert st.torque.tolist() == [0.0, 0.0, 0.0]
+
+
 def spy_on_writes(dev):
     """Record every motor command the device sends (the real write still runs)."""
     written = []

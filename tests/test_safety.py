@@ -292,3 +292,22 @@ def test_slow_callback_through_guard_user_is_dropped():
 def test_fault_codes_agree_with_the_pipeline():
     from hapticbridge.pipeline import FAULT_CODES as PIPELINE_CODES
     assert PIPELINE_CODES == FAULT_CODES
+
+
+def test_workspace_can_be_set_at_run_time():
+    s = Safety()
+    far = (1.0, 1.0, 1.0)
+    assert s.check_state(far, (0, 0, 0))                 # no guard by default
+    s.workspace = "nominal"
+    assert isinstance(s.workspace, SphereWorkspace)
+    assert not s.check_state(far, (0, 0, 0))
+    assert s.fault_code == FAULT_CODES["workspace"]
+    with pytest.raises(CommandError):
+        s.workspace = 0.1
+    with pytest.raises(CommandError):
+        s.workspace = "everywhere"
+    with pytest.raises(CommandError):
+        s.workspace_action = "warn"
+    s.clear()
+    s.workspace = None
+    assert s.check_state(far, (0, 0, 0))

@@ -203,17 +203,7 @@ class Safety:
         self.torque_limits = (t1, t2, t3)
         mv = model.max_velocity if max_velocity is None else max_velocity
         self.max_velocity = mv
-        if isinstance(workspace, str):
-            if workspace != "nominal":
-                raise CommandError(f"workspace must be None, 'nominal', a SphereWorkspace or a "
-                                   f"BoxWorkspace, got {workspace!r}")
-            workspace = SphereWorkspace.nominal(model)
-        if workspace is not None and not hasattr(workspace, "contains"):
-            raise CommandError(f"workspace must be None, 'nominal', a SphereWorkspace or a "
-                               f"BoxWorkspace, got {workspace!r}")
         self.workspace = workspace
-        if workspace_action not in ("latch", "count"):
-            raise CommandError(f"workspace_action must be 'latch' or 'count', got {workspace_action!r}")
         self.workspace_action = workspace_action
         self.user_budget_ns = int(validate_scalar(user_budget_s, "user_budget_s", minimum=0.0) * 1e9)
         if not isinstance(overrun_limit, int) or overrun_limit < 1:
@@ -256,6 +246,32 @@ class Safety:
     def max_velocity(self, value: float) -> None:
         v = validate_scalar(value, "max_velocity", minimum=0.0)
         self._max_velocity, self._v2 = v, v * v
+
+    @property
+    def workspace(self) -> Optional[Workspace]:
+        """The workspace guard: None (off) or a Sphere/BoxWorkspace; settable, also to "nominal"."""
+        return self._workspace
+
+    @workspace.setter
+    def workspace(self, value: Union[None, str, Workspace]) -> None:
+        if isinstance(value, str) and value == "nominal":
+            value = SphereWorkspace.nominal(self.model)
+        if value is not None and not isinstance(value, (SphereWorkspace, BoxWorkspace)):
+            raise CommandError(f"workspace must be None, 'nominal', a SphereWorkspace or a "
+                               f"BoxWorkspace, got {value!r}")
+        self._outside = False
+        self._workspace = value
+
+    @property
+    def workspace_action(self) -> str:
+        """What leaving the workspace does: "latch" a fault or only "count" it; settable."""
+        return self._workspace_action
+
+    @workspace_action.setter
+    def workspace_action(self, value: str) -> None:
+        if value not in ("latch", "count"):
+            raise CommandError(f"workspace_action must be 'latch' or 'count', got {value!r}")
+        self._workspace_action = value
 
     # -- validation (application threads) ---------------------------------------
     @staticmethod
@@ -348,7 +364,7 @@ class Safety:
             self.latch(FAULT_CODES["velocity"], f"velocity guard: tip speed {speed:.3f} m/s exceeds "
                                                 f"{self.max_velocity:.3f} m/s")
             return False
-        ws = self.workspace
+        ws = self._workspace
         if ws is not None:
             x, y, z = p[0], p[1], p[2]
             if ws.contains(x, y, z):
@@ -357,7 +373,7 @@ class Safety:
                 if not self._outside:
                     self.workspace_exits += 1
                     self._outside = True
-                if self.workspace_action == "latch":
+                if self._workspace_action == "latch":
                     self.latch(FAULT_CODES["workspace"], f"workspace guard: {ws.describe(x, y, z)}")
                     return False
         return True

@@ -140,6 +140,8 @@ def test_jacobian_times_qdot_is_the_time_derivative_of_fk(seed, model):
     v = kin.tip_velocity(Q, Qd, model)[1:-1]
     scale = np.abs(v).max()
     assert np.abs(v - v_num).max() < 1e-4 * scale + 1e-9
+    assert np.allclose(kin.tip_velocity(Q, Qd, model), np.einsum("nij,nj->ni", kin.jacobian(Q, model), Qd),
+                       rtol=0, atol=1e-15)
     # single-sample form agrees
     assert np.allclose(kin.tip_velocity(Q[7], Qd[7], model), kin.tip_velocity(Q, Qd, model)[7], atol=1e-15)
 

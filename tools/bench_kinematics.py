@@ -172,6 +172,8 @@ def main(argv=None) -> int:
         batch[f"fk n={n}"] = batch_rate(kin.fk, Q, sec)
         batch[f"jacobian n={n}"] = batch_rate(kin.jacobian, Q, sec)
         batch[f"ik n={n}"] = batch_rate(kin.ik, P, sec)
+        QD = rng.uniform(-1.0, 1.0, (n, 3))
+        batch[f"tip_velocity n={n}"] = batch_rate(lambda a: kin.tip_velocity(a, QD), Q, sec)
         QG = np.column_stack([Q, rng.uniform(*OMNI.gimbal_yaw_range, n),
                               rng.uniform(*OMNI.gimbal_pitch_range, n), rng.uniform(*OMNI.gimbal_roll_range, n)])
         batch[f"stylus_pose n={n}"] = batch_rate(lambda a: kin.stylus_pose(a[:, :3], a[:, 3:]), QG, sec)

@@ -475,7 +475,18 @@ def tip_velocity(q: ArrayLike, qd: ArrayLike, model: DeviceModel = OMNI) -> np.n
     d = _as_batch(qd, "qd")
     if d.shape != a.shape:
         raise ValueError(f"qd must have the shape of q {a.shape}, got {d.shape}")
-    return np.einsum("nij,nj->ni", jacobian(a, model), d)
+    l2, l3 = model.l2, model.l3
+    out = np.empty_like(a)
+    for i, j, S, C in _trig_chunks(a):
+        s1, s2, s3 = S
+        c1, c2, c3 = C
+        d1, d2, d3 = d[i:j, 0], d[i:j, 1], d[i:j, 2]
+        w = (l2 * c2 + l3 * s3) * d1          # r·θ̇1: tangential speed
+        u = l3 * c3 * d3 - l2 * s2 * d2       # ṙ: radial speed in the arm's plane
+        out[i:j, 0] = c1 * u - s1 * w
+        out[i:j, 1] = s1 * u + c1 * w
+        out[i:j, 2] = l2 * c2 * d2 + l3 * s3 * d3
+    return out
 
 
 def _ranges(model: DeviceModel):

@@ -18,9 +18,17 @@ Four clocks (see ``transports/base.py``):
 While a thread or external clock runs, the cyclic garbage collector is
 collected, frozen and disabled, and ``sys.setswitchinterval`` is lowered (so a
 CPU-bound Python thread cannot hold the GIL for 5 ms); both are process-wide
-and restored when the last loop stops. SCHED_FIFO (``rt=True``) and CPU
+and restored when the last loop stops (an application that makes reference
+cycles while the loop runs can call ``gc.collect()`` itself at a quiet
+moment; it pauses every thread, the servo's included). SCHED_FIFO (``rt=True``) and CPU
 pinning (``cpu=N``) are applied to the servo thread when the system permits;
 a refusal is recorded in ``stats()["rt_error"]``, never raised.
+
+In thread mode a CPU-bound Python thread of the application shares the GIL
+with the servo: the lowered switch interval keeps the rate, but a GIL holder
+preempted by the OS stalls the servo too. ``hb.open(url, process=True)``
+(the servo alone in a child process) is the remedy; the benchmark
+(tools/bench_servo.py) measures both.
 
 Errors: an exception raised by ``tick`` is caught and kept in ``error`` (the
 first one since start) and counted. With ``on_error`` the loop calls

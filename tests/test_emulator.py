@@ -54,7 +54,7 @@ def pump(t, n, values=(0, 0, 0), enable=False, write=True):
 
 
 def test_cli_prints_the_url_first(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "emulate", "pty", "--seconds", "1"],
+    proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "emulate", "pty", "--seconds", "0.2"],
                             stdout=subprocess.PIPE, text=True)
     try:
         first = proc.stdout.readline().strip()
@@ -213,7 +213,7 @@ def test_the_device_facade_runs_on_the_emulator(emu):
         applied = emu.status()["applied_torque"]
         assert applied[0] == pytest.approx(st.torque[0], abs=0.005)
         assert applied[0] > 0.05 and st.q[0] > s0.q[0]
-        emu.inject("unplug", seconds=0.5)                        # the facade latches a fault
+        emu.inject("unplug", seconds=0.3)                        # the facade latches a fault
         guard = time.monotonic() + 10
         while dev.state().fault is None:
             assert time.monotonic() < guard

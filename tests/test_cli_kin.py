@@ -87,3 +87,17 @@ def test_the_module_entry_point_runs():
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     assert np.allclose(kin.fk(json.loads(res.stdout)["q_rad"]), [0.15, 0.02, 0.05], atol=1e-9)
+
+
+def test_vendor_inputs(capsys):
+    """--vendor: OpenHaptics joint angles for fk, an HD position (mm) for ik."""
+    code, out, _ = run(capsys, "fk", "0.1", "0.2", "0.3", "--vendor", "--json")
+    rep = json.loads(out)
+    assert code == 0 and np.allclose(rep["q_rad"], [-0.1, 0.2, 0.3])
+    assert np.allclose(rep["vendor_joints_rad"], [0.1, 0.2, 0.3])
+    assert np.allclose(rep["position_m"], kin.fk(kin.vendor_joints_to_model(0.1, 0.2, 0.3)))
+    code, out, _ = run(capsys, "ik", *(f"{v:.9f}" for v in rep["vendor_position_mm"]), "--vendor", "--json")
+    back = json.loads(out)
+    assert code == 0 and np.allclose(back["vendor_joints_rad"], [0.1, 0.2, 0.3], atol=1e-9)
+    code, out, _ = run(capsys, "ik", "0", "0", "0", "--vendor", "--json")  # the vendor origin: home
+    assert np.allclose(json.loads(out)["q_rad"], [0.0, 0.0, 0.0], atol=1e-12)

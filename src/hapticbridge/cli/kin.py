@@ -2,6 +2,7 @@
 
     hapticbridge fk 0 15 -36 --deg          tip position of a pose (m, base frame)
     hapticbridge ik 180 -15 80 --mm --json  joint angles reaching a point
+    hapticbridge ik 10 20 -30 --vendor      the same from an OpenHaptics position (mm)
 
 Human-readable output by default, one JSON object with ``--json``. Exit code
 0 on success, 1 for an unreachable target, 2 for bad input (NaN, inf).
@@ -33,10 +34,12 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "fk", help="forward kinematics: joint angles → tip position",
         description="Tip position (base frame) for joint angles θ1 waist, θ2 shoulder, "
-                    "θ3 absolute elbow (from the horizontal). Radians unless --deg.")
+                    "θ3 absolute elbow (0 = forearm hanging straight down). Radians unless --deg.")
     for name in ("q1", "q2", "q3"):
         p.add_argument(name, type=float, help=f"{name} (rad, or deg with --deg)")
     p.add_argument("--deg", action="store_true", help="angles in degrees")
+    p.add_argument("--vendor", action="store_true",
+                   help="Q1 Q2 Q3 are OpenHaptics joint angles j0 j1 j2 (θ1 = −j0, θ2 = j1, θ3 = j2)")
     p.add_argument("--gimbal", nargs=3, type=float, metavar=("YAW", "PITCH", "ROLL"),
                    help="model gimbal angles (rad, or deg with --deg): also print the full stylus pose")
     _add_common(p)
@@ -45,10 +48,13 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "ik", help="inverse kinematics: tip position → joint angles",
         description="Joint angles (elbow-up unless --branch) that put the tip at X Y Z "
-                    "in the base frame (z up, x forward). Metres unless --mm.")
+                    "in the base frame (z up, x toward the user, y to the user's right). "
+                    "Metres unless --mm.")
     for name in ("x", "y", "z"):
         p.add_argument(name, type=float, help=f"{name} (m, or mm with --mm)")
     p.add_argument("--mm", action="store_true", help="coordinates in millimetres")
+    p.add_argument("--vendor", action="store_true",
+                   help="X Y Z is an OpenHaptics position (HD frame: x right, y up, z toward the user; mm)")
     p.add_argument("--branch", choices=kin.BRANCHES, default="elbow_up")
     p.add_argument("--clamp", action="store_true",
                    help="project an unreachable target onto the reachable set instead of failing")
@@ -70,6 +76,7 @@ def _pose_report(q, model: DeviceModel) -> dict:
         "position_m": p.tolist(),
         "position_mm": (p * 1000.0).tolist(),
         "vendor_position_mm": kin.base_to_vendor_position_mm(p, model).tolist(),
+        "vendor_joints_rad": [float(v) for v in kin.model_joints_to_vendor(*q)],
         "det_jacobian": float(kin.det_jacobian(q, model)),
         "singularity_distance_m": float(kin.singularity_distance(q, model)),
         "within_limits": bool(kin.within_limits(q, model)),
@@ -84,7 +91,9 @@ def _print_human(rep: dict) -> None:
                                     for n, a, d in zip(("θ1", "θ2", "θ3"), q, qd)))
     print(f"tip        x={x:+.6f}  y={y:+.6f}  z={z:+.6f} m   (base frame)")
     hx, hy, hz = rep["vendor_position_mm"]
-    print(f"vendor     x={hx:+.3f}  y={hy:+.3f}  z={hz:+.3f} mm   (OpenHaptics frame)")
+    j0, j1, j2 = rep["vendor_joints_rad"]
+    print(f"vendor     x={hx:+.3f}  y={hy:+.3f}  z={hz:+.3f} mm   (OpenHaptics frame); "
+          f"joints j0={j0:+.6f} j1={j1:+.6f} j2={j2:+.6f} rad")
     limits = "yes" if rep["within_limits"] else "NO (θ3 − θ2 is the relative elbow)"
     print(f"limits     within joint limits: {limits}")
     print(f"jacobian   det J = {rep['det_jacobian']:.6g} m³/rad³, "
@@ -97,6 +106,8 @@ def run_fk(args: argparse.Namespace) -> int:
         return _bad_input(q, "joint angles")
     if args.deg:
         q = [math.radians(v) for v in q]
+    if args.vendor:
+        q = list(kin.vendor_joints_to_model(*q))
     rep = _pose_report(q, MODELS[args.model])
     g = args.gimbal
     if g is not None:
@@ -135,9 +146,11 @@ def run_ik(args: argparse.Namespace) -> int:
     p = [args.x, args.y, args.z]
     if not all(math.isfinite(v) for v in p):
         return _bad_input(p, "coordinates")
-    if args.mm:
-        p = [v / 1000.0 for v in p]
     model = MODELS[args.model]
+    if args.vendor:
+        p = kin.vendor_position_mm_to_base(p, model).tolist()
+    elif args.mm:
+        p = [v / 1000.0 for v in p]
     try:
         q = kin.ik(p, model, args.branch, clamp=args.clamp)
     except UnreachableError as e:

@@ -39,7 +39,9 @@ With it every URDF range is centred near vendor zero, and at the inkwell pose
 vertical), into the inkwell. A ROS driver's map (yaw = −g0 + π, pitch = −g1 −
 3π/4, roll = −g2 − π) is offered as ``ROS_GIMBAL_SIGNS`` / ``ROS_GIMBAL_OFFSETS``
 for comparison; for this URDF it puts vendor zero outside the pitch range.
-Per-device zero offsets belong in the calibration file.
+Per-device zero offsets belong in the calibration file; ``fit_gimbal_map``
+identifies a unit's signs and yaw/pitch offsets from the vendor's own stylus
+transform (HD_CURRENT_TRANSFORM) recorded at a few dozen poses.
 
 Firmware and simulated potentiometers report counts:
 ``g = (counts − model.gimbal_center_count) · model.gimbal_rad_per_count``.
@@ -67,6 +69,8 @@ __all__ = [
     # array API
     "StylusPose", "stylus_pose", "quat_from_matrix", "matrix_from_quat",
     "gimbal_within_limits", "clamp_gimbal", "ROTATION_TOLERANCE",
+    # identification of a unit's map
+    "GimbalFit", "fit_gimbal_map",
 ]
 
 #: the component order of every quaternion in hapticbridge (w last)

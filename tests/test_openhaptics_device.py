@@ -39,15 +39,18 @@ def test_state_follows_the_arm_in_si_units(libpath, si):
     with hb.open(f"openhaptics:?lib={libpath}") as dev:
         assert dev.clock == "callback"
         st = dev.run(0.3)
+        for _ in range(50):                      # a loaded machine may tick less: let the
+            if st.tick >= 300:                   # estimator see enough frames to settle
+                break
+            st = dev.run(0.1)
         q = (-pose[0], pose[1], pose[2])          # θ1 = −j0, θ2 = j1, θ3 = j2
         assert st.q == pytest.approx(q, abs=1e-6)
         assert st.position == pytest.approx(kin.fk_fast(*q), abs=1e-6)   # metres, base frame
         assert np.linalg.norm(st.position) < 0.5
         assert st.raw == pytest.approx(pose)
-        assert st.tick > 100
         info = dev.info()
         assert info.model == "PHANTOM Omni" and info.extra["nominal_max_force"] == pytest.approx(3.3)
-        assert dev.stats()["ticks"] > 100
+        assert dev.stats()["ticks"] >= 300
     assert not si.is_initialized(0)
 
 

@@ -372,6 +372,10 @@ class HDLibrary:
         if ident not in self._pinned:
             self._pinned[ident] = _gilstate_ensure()
 
+    def in_scheduler_thread(self) -> bool:
+        """True in a scheduler thread that has run one of our servo callbacks."""
+        return threading.get_ident() in self._pinned
+
     def _unpin_thread_states(self) -> None:
         if not self._pinned:
             return

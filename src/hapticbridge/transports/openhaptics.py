@@ -43,6 +43,8 @@ _JOINT_SOURCES = {"auto": 0, "angles": 1, "encoders": 2}
 _ANGLE_SANE = 10.0
 #: a torque command outside ±this (mN·m), or NaN, is never sent
 _TORQUE_SANE = 1.0e5
+#: callbacks the vendor's scheduler holds, kept alive here (never collected while scheduled)
+_SCHEDULED: dict[int, object] = {}
 
 
 def _split_url(url: DeviceURL) -> tuple[str, dict]:
@@ -174,6 +176,7 @@ class OpenHapticsTransport(Transport):
         """Unschedule, zero the forces, stop the scheduler (last user), disable the device."""
         if self.handle is None:
             return
+        self._not_in_scheduler("close()")
         try:
             self.stop_clock()
         except Exception as exc:  # noqa: BLE001 - closing goes on whatever happened
@@ -307,6 +310,7 @@ class OpenHapticsTransport(Transport):
         """Run ``fn`` once in the scheduler thread (hdScheduleSynchronous); its HD
         errors are drained there and raised here, as is any exception."""
         lib = self.lib
+        self._not_in_scheduler(call)
         box: list = [None, None, ()]
 
         def body(_data) -> int:
@@ -437,6 +441,7 @@ class OpenHapticsTransport(Transport):
         cb = hd.CALLBACK(self._make_servo(tick))
         self._servo_cb = cb            # referenced for as long as the scheduler may call it
         self._retired.append(cb)
+        _SCHEDULED[id(cb)] = cb
         lib.hdMakeCurrentDevice(self.handle)
         handle = int(lib.hdScheduleAsynchronous(cb, None, self.priority))
         lib.check("hdScheduleAsynchronous")
@@ -457,6 +462,8 @@ class OpenHapticsTransport(Transport):
             if errors and not self.stopped.is_set():
                 self.close_errors.append(lib.make_error(errors, "hdUnschedule"))
         self.stopped.set()
+        if self._servo_cb is not None:
+            _SCHEDULED.pop(id(self._servo_cb), None)
         self._servo_cb = None
         if self.handle is not None and self._scheduler_held:
             # a lost device cannot be zeroed: record it, never raise on the way out
@@ -610,9 +617,15 @@ class OpenHapticsTransport(Transport):
 
         return servo
 
+    def _not_in_scheduler(self, what: str) -> None:
+        lib = self.lib
+        if lib is not None and lib.in_scheduler_thread():
+            raise TransportError(f"{what} cannot run inside the servo callback (the vendor's "
+                                 f"scheduler thread would wait for itself)")
+
     def __del__(self) -> None:  # a forgotten close() must not leave forces on
         try:
-            if self.handle is not None:
+            if self.handle is not None and not (self.lib and self.lib.in_scheduler_thread()):
                 self.close()
         except Exception:  # noqa: BLE001
             pass

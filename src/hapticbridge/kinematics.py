@@ -18,7 +18,8 @@ Two layers:
   ``det_jacobian``, ``manipulability``, ``singularity_distance``,
   ``within_limits``, ``clamp_joints``, ``tip_velocity``): accept a list,
   tuple or array of shape (3,) — answered through the scalar formulas — or
-  (N, 3), answered with vectorised numpy (no Python loop over samples).
+  (N, 3), answered with vectorised numpy over cache-sized chunks of rows
+  (no Python loop over samples).
   Non-finite input raises ``ValueError`` naming NaN or inf; unreachable
   targets raise ``hapticbridge.UnreachableError`` (a ``ValueError``).
 
@@ -54,6 +55,8 @@ __all__ = [
     "vendor_position_mm_to_base", "base_to_vendor_position_mm",
     "vendor_position_mm_to_base_fast", "base_to_vendor_position_mm_fast",
     "vendor_transform_to_base",
+    # stylus orientation (from .stylus, issue 8)
+    "stylus_pose",
 ]
 
 ArrayLike = Union[Sequence[float], Sequence[Sequence[float]], np.ndarray]

@@ -465,3 +465,16 @@ def test_fit_gimbal_map_rejects_bad_input():
     bad[0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         sty.fit_gimbal_map(Q, G, bad)
+
+
+def test_cli_fk_vendor_gimbal_readings(capsys):
+    import json
+
+    from hapticbridge.cli import main
+
+    assert main(["fk", "--vendor", "0", "0.2618", "-0.6283", "--gimbal", "0.1", "0.2", "0.3", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    g = sty.vendor_gimbal_to_model(0.1, 0.2, 0.3)
+    np.testing.assert_allclose(rep["gimbal_rad"], g)
+    np.testing.assert_allclose(rep["quaternion_xyzw"],
+                               sty.stylus_pose([0.0, 0.2618, -0.6283], g).quaternion, atol=1e-15)

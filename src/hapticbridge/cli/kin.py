@@ -41,7 +41,8 @@ def register(subparsers) -> None:
     p.add_argument("--vendor", action="store_true",
                    help="Q1 Q2 Q3 are OpenHaptics joint angles j0 j1 j2 (θ1 = −j0, θ2 = j1, θ3 = j2)")
     p.add_argument("--gimbal", nargs=3, type=float, metavar=("YAW", "PITCH", "ROLL"),
-                   help="model gimbal angles (rad, or deg with --deg): also print the full stylus pose")
+                   help="gimbal angles (rad, or deg with --deg; with --vendor the OpenHaptics "
+                        "gimbal angles g0 g1 g2): also print the full stylus pose")
     _add_common(p)
     p.set_defaults(func=run_fk)
 
@@ -113,7 +114,12 @@ def run_fk(args: argparse.Namespace) -> int:
     if g is not None:
         if not all(math.isfinite(v) for v in g):
             return _bad_input(g, "gimbal angles")
-        rep.update(_stylus_report(q, [math.radians(v) for v in g] if args.deg else g, MODELS[args.model]))
+        g = [math.radians(v) for v in g] if args.deg else list(g)
+        if args.vendor:
+            from ..stylus import vendor_gimbal_to_model
+            rep["vendor_gimbal_rad"] = g
+            g = list(vendor_gimbal_to_model(*g, MODELS[args.model]))
+        rep.update(_stylus_report(q, g, MODELS[args.model]))
     if args.json:
         print(json.dumps(rep))
     else:

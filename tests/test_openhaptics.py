@@ -516,3 +516,33 @@ def test_read_and_write_outside_the_callback_clock(open_t, si):
     cmd.enable = True
     t.write(cmd)
     assert si.last_torque(0) == (7.0, -8.0, 9.0)
+
+
+def test_a_dropped_transport_keeps_its_scheduled_callback_alive(open_t, si):
+    import gc
+    import weakref
+    t = open_t()
+    rec = Recorder()
+    t.start_clock(rec)
+    ref = weakref.ref(t)
+    del t
+    gc.collect()                                  # the vendor holds a raw pointer only
+    n = rec.n
+    assert wait_until(lambda: rec.n > n + 20)     # still called, no crash
+    assert ref() is not None
+    ref().close()
+    assert not si.scheduler_running()
+
+
+def test_blocking_calls_from_inside_the_tick_are_refused(open_t, si):
+    from hapticbridge.types import RawSample
+    t = open_t()
+
+    def tick(sample, cmd):
+        t.read(RawSample())                       # fine: the latest frame, no waiting
+        t.close()                                 # would make the scheduler wait for itself
+
+    t.start_clock(tick)
+    assert wait_until(t.stopped.is_set)
+    assert isinstance(t.callback_error, TransportError)
+    assert "inside the servo callback" in str(t.callback_error)

@@ -289,11 +289,6 @@ def test_slow_callback_through_guard_user_is_dropped():
 
 
 
-def test_fault_codes_agree_with_the_pipeline():
-    from hapticbridge.pipeline import FAULT_CODES as PIPELINE_CODES
-    assert PIPELINE_CODES == FAULT_CODES
-
-
 def test_workspace_can_be_set_at_run_time():
     s = Safety()
     far = (1.0, 1.0, 1.0)

@@ -85,14 +85,13 @@ class Device:
         transport.open()
         try:
             self.calibration = calibration or Calibration.for_transport(transport)
-            self.safety = Safety(model, max_force=max_force)
+            self.safety = Safety(model, max_force=max_force, user_budget_s=user_budget_s)
             self.controller = Controller(model, dt=self.period)
             self.estimator = JointEstimator(dt=self.period, model=model, mode=estimator)
             if read_timeout is None:
                 read_timeout = max(0.05, 50 * self.period)
             self.pipeline = Pipeline(transport, model, self.calibration, self.estimator,
-                                     self.controller, self.safety, read_timeout=read_timeout,
-                                     user_budget_s=user_budget_s)
+                                     self.controller, self.safety, read_timeout=read_timeout)
             self.loop = ServoLoop(self.pipeline.step, period=self.period, rt=rt, cpu=cpu,
                                   on_error=self._on_loop_error)
         except BaseException:
@@ -199,7 +198,8 @@ class Device:
                     last_tick, last_progress = p.tick, now
                 elif now - last_progress > 1.0:
                     raise DeviceLost(f"no servo tick for 1 s while running {self.transport.url.text!r}"
-                                     f" (fault: {self.safety.fault})")
+                                     f" (fault: {self.safety.fault})"
+                                     ) from getattr(self.transport, "callback_error", None)
                 p.tick_event.wait(0.05)
         return self.state()
 
@@ -279,22 +279,28 @@ class Device:
         self.controller.set_cf(*f)
 
     def servo_cp(self, position: Sequence[float], stiffness: Optional[float] = None,
-                 damping: Optional[float] = None, clamp: bool = False) -> None:
-        """Move the tip to ``position`` (m, base frame) with a Cartesian impedance.
+                 damping: Optional[float] = None, clamp: bool = False, **options) -> None:
+        """Move the tip to ``position`` (m, base frame) with a Cartesian impedance
+        (``stiffness`` N/m, ``damping`` N·s/m; defaults within the nominal limits).
 
         Unreachable targets raise hb.UnreachableError (or, with ``clamp=True``,
-        are projected onto the reachable set)."""
+        are projected onto the reachable set). Further ``options`` go to
+        ``Controller.set_cp``: ``velocity`` (m/s feed-forward), ``speed`` and
+        ``accel`` (approach limits), ``joint_stiffness``, ``joint_damping``."""
         self._command()
         p = self.safety.validate_vector(position, "servo_cp position")
         with self.pipeline.lock:
             hint = tuple(self.pipeline.q)
-        self.controller.set_cp(*p, stiffness=stiffness, damping=damping, q_hint=hint, clamp=clamp)
+        self.controller.set_cp(*p, stiffness=stiffness, damping=damping, q_hint=hint, clamp=clamp,
+                               **options)
 
-    def servo_jp(self, q: Sequence[float], kp: Optional[float] = None, kd: Optional[float] = None) -> None:
-        """Joint PD to the angles ``q`` (rad; θ3 absolute)."""
+    def servo_jp(self, q: Sequence[float], kp: Optional[float] = None, kd: Optional[float] = None,
+                 **options) -> None:
+        """Joint PD to the angles ``q`` (rad; θ3 absolute); ``kp`` N·m/rad, ``kd`` N·m·s/rad.
+        Further ``options`` go to ``Controller.set_jp`` (``clamp``, ``velocity``, ``speed``, ``accel``)."""
         self._command()
         v = self.safety.validate_vector(q, "servo_jp angles")
-        self.controller.set_jp(*v, kp=kp, kd=kd)
+        self.controller.set_jp(*v, kp=kp, kd=kd, **options)
 
     def servo_jf(self, torque: Sequence[float]) -> None:
         """Command joint torques directly (N·m), clamped to the motor limits."""
@@ -338,7 +344,7 @@ class Device:
         """Servo timing statistics (see the README for the keys)."""
         s = self.loop.stats()
         p = self.pipeline
-        s.update(read_timeouts=p.read_timeouts, user_overruns=p.user_overruns,
+        s.update(read_timeouts=p.read_timeouts, user_overruns=self.safety.user_overruns,
                  errors=p.errors, fault=self.safety.fault, clock=self.transport.clock)
         return s
 
@@ -351,7 +357,7 @@ class Device:
         return Recorder(self, path, **options)
 
     def _on_loop_error(self, exc: BaseException) -> bool:
-        from .pipeline import FAULT_CODES
+        from .safety import FAULT_CODES
         self.safety.latch(FAULT_CODES["internal"], f"servo loop error: {type(exc).__name__}: {exc}")
         try:
             self.pipeline.zero_output()

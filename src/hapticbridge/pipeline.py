@@ -8,9 +8,7 @@ that taps (the recorder, the live view) can read them without copies.
 """
 from __future__ import annotations
 
-import math
 import threading
-from time import perf_counter_ns
 from typing import Callable, Optional
 
 from .calibration import Calibration
@@ -19,32 +17,16 @@ from .errors import DeviceLost
 from .estimation import JointEstimator
 from .kinematics import fk_jacobian_fast
 from .model import DeviceModel
-from .safety import Safety
+from .safety import FAULT_CODES, Safety
 from .transports.base import Transport
 from .types import MotorCommand, RawSample
 
-__all__ = ["Pipeline", "TickView", "FAULT_CODES"]
+__all__ = ["Pipeline", "TickView"]
 
 try:  # the stylus orientation (issue 8); the pipeline works without it
     from .stylus import stylus_quaternion_fast as _stylus_quat
 except ImportError:  # pragma: no cover - depends on build order
     _stylus_quat = None
-
-#: fault codes written into the state and recordings (0 = no fault)
-FAULT_CODES = {
-    "none": 0,
-    "user_callback": 1,
-    "user_overrun": 2,
-    "bad_user_force": 3,
-    "transport": 4,
-    "link_lost": 5,
-    "velocity": 6,
-    "workspace": 7,
-    "internal": 8,
-    "device": 9,
-    "bad_output": 10,   # safety.py: a non-finite force/torque reached the clamps
-}
-
 
 class TickView:
     """What ``on_tick`` callbacks receive: the live per-tick values (SI, base frame).
@@ -77,8 +59,7 @@ class Pipeline:
 
     def __init__(self, transport: Transport, model: DeviceModel, calibration: Calibration,
                  estimator: JointEstimator, controller: Controller, safety: Safety,
-                 *, read_timeout: float = 0.05, user_budget_s: float = 0.0005,
-                 overrun_limit: int = 5) -> None:
+                 *, read_timeout: float = 0.05) -> None:
         self.transport = transport
         self.model = model
         self.calibration = calibration
@@ -86,8 +67,6 @@ class Pipeline:
         self.controller = controller
         self.safety = safety
         self.read_timeout = read_timeout
-        self.user_budget_ns = int(user_budget_s * 1e9)
-        self.overrun_limit = overrun_limit
         self.lock = threading.RLock()
         self.tick_event = threading.Condition(self.lock)
         # per-tick values, updated in place
@@ -116,8 +95,6 @@ class Pipeline:
         self.view = TickView(self)
         self.initialised = False
         self.read_timeouts = 0
-        self.user_overruns = 0
-        self._consecutive_overruns = 0
         self.errors = 0
         self.last_error: Optional[BaseException] = None
 
@@ -203,8 +180,12 @@ class Pipeline:
         safety.check_state(p, v)
         self.controller.compute(q, qd, p, v, J, force, extra)
         self.mode_code = self.controller.mode_code
-        if self.user_fn is not None and not safety.faulted:
-            self._run_user(force)
+        if self.user_fn is not None:
+            user = safety.guard_user(self.user_fn, self.view)
+            if user is not None:   # None: no force, an overrun (dropped) or a fault (latched)
+                force[0] += user[0]
+                force[1] += user[1]
+                force[2] += user[2]
 
         torque = self.torque
         if safety.faulted:
@@ -224,44 +205,6 @@ class Pipeline:
             cmd.enable = True
         cmd.seq = sample.seq
         self.fault_code = safety.fault_code
-
-    def _run_user(self, force: list) -> None:
-        """Call the user's on_tick, guarded: an exception, a bad force or a
-        run of overruns latches a fault (zero output); one overrun zeroes this tick."""
-        safety = self.safety
-        start = perf_counter_ns()
-        try:
-            out = self.user_fn(self.view)
-        except Exception as exc:  # noqa: BLE001 - user code must never kill the loop
-            self.last_error = exc
-            safety.latch(FAULT_CODES["user_callback"], f"on_tick raised {type(exc).__name__}: {exc}")
-            return
-        elapsed = perf_counter_ns() - start
-        if elapsed > self.user_budget_ns:
-            self.user_overruns += 1
-            self._consecutive_overruns += 1
-            if self._consecutive_overruns >= self.overrun_limit:
-                safety.latch(FAULT_CODES["user_overrun"],
-                             f"on_tick overran its budget of {self.user_budget_ns / 1e3:.0f} µs "
-                             f"{self._consecutive_overruns} ticks in a row (last {elapsed / 1e3:.0f} µs)")
-            force[0] = force[1] = force[2] = 0.0
-            return
-        self._consecutive_overruns = 0
-        if out is None:
-            return
-        try:
-            fx, fy, fz = out
-            fx, fy, fz = float(fx), float(fy), float(fz)
-        except (TypeError, ValueError):
-            safety.latch(FAULT_CODES["bad_user_force"],
-                         f"on_tick must return a force of 3 numbers (N) or None, got {out!r}")
-            return
-        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
-            safety.latch(FAULT_CODES["bad_user_force"], f"on_tick returned a non-finite force {out!r}")
-            return
-        force[0] += fx
-        force[1] += fy
-        force[2] += fz
 
     def _fault_io(self, kind: str, exc: BaseException) -> None:
         with self.lock:

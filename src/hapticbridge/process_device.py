@@ -238,11 +238,13 @@ class ProcessDevice:
         self._call("servo_cf", _plain(force))
 
     def servo_cp(self, position: Sequence[float], stiffness: Optional[float] = None,
-                 damping: Optional[float] = None, clamp: bool = False) -> None:
-        self._call("servo_cp", _plain(position), stiffness=stiffness, damping=damping, clamp=clamp)
+                 damping: Optional[float] = None, clamp: bool = False, **options) -> None:
+        self._call("servo_cp", _plain(position), stiffness=stiffness, damping=damping, clamp=clamp,
+                   **options)
 
-    def servo_jp(self, q: Sequence[float], kp: Optional[float] = None, kd: Optional[float] = None) -> None:
-        self._call("servo_jp", _plain(q), kp=kp, kd=kd)
+    def servo_jp(self, q: Sequence[float], kp: Optional[float] = None, kd: Optional[float] = None,
+                 **options) -> None:
+        self._call("servo_jp", _plain(q), kp=kp, kd=kd, **options)
 
     def servo_jf(self, torque: Sequence[float]) -> None:
         self._call("servo_jf", _plain(torque))

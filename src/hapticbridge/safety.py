@@ -46,7 +46,7 @@ __all__ = ["FAULT_CODES", "FAULT_NAMES", "Safety", "SphereWorkspace", "BoxWorksp
            "validate_vector", "validate_scalar"]
 
 #: fault codes written into the state and recordings (0 = no fault); the
-#: same numbers as ``hapticbridge.pipeline.FAULT_CODES``
+#: single table the pipeline, the state and the recorder use
 FAULT_CODES = {
     "none": 0,
     "user_callback": 1,

@@ -388,27 +388,28 @@ def jacobian(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
     n = a.shape[0]
     J = np.empty((n, 3, 3))
     flat = J.reshape(n, 9)
-    flat[:, 6] = 0.0
+    blk = np.empty((9, max(1, min(n, _CHUNK))))  # one chunk's J, row-major entries as rows
+    blk[6] = 0.0
     for i, j, S, C in _trig_chunks(a):
-        f = flat[i:j]
+        b = blk[:, :j - i]
         s1, s2, s3 = S
         c1, c2, c3 = C
-        s2 *= l2  # l2·s2, in place in the chunk buffer
+        s2 *= l2  # l2·s2, in place in the chunk buffers
         s3 *= l3
         c2 *= l2
         c3 *= l3
-        r = c2 + s3
-        np.multiply(r, s1, out=f[:, 0])
-        np.negative(f[:, 0], out=f[:, 0])
-        np.multiply(c1, s2, out=f[:, 1])
-        np.negative(f[:, 1], out=f[:, 1])
-        np.multiply(c1, c3, out=f[:, 2])
-        np.multiply(r, c1, out=f[:, 3])
-        np.multiply(s1, s2, out=f[:, 4])
-        np.negative(f[:, 4], out=f[:, 4])
-        np.multiply(s1, c3, out=f[:, 5])
-        f[:, 7] = c2
-        f[:, 8] = s3
+        r = np.add(c2, s3, out=b[3])        # r = l2·c2 + l3·s3
+        ns1 = np.negative(s1, out=b[4])     # −s1
+        np.multiply(r, ns1, out=b[0])       # −r·s1
+        np.multiply(c1, s2, out=b[1])
+        np.negative(b[1], out=b[1])         # −c1·l2·s2
+        np.multiply(c1, c3, out=b[2])       # c1·l3·c3
+        np.multiply(s2, ns1, out=b[4])      # −s1·l2·s2
+        np.multiply(r, c1, out=b[3])        # r·c1
+        np.multiply(s1, c3, out=b[5])       # s1·l3·c3
+        b[7] = c2
+        b[8] = s3
+        flat[i:j] = b.T
     return J
 
 

@@ -478,3 +478,35 @@ def test_cli_fk_vendor_gimbal_readings(capsys):
     np.testing.assert_allclose(rep["gimbal_rad"], g)
     np.testing.assert_allclose(rep["quaternion_xyzw"],
                                sty.stylus_pose([0.0, 0.2618, -0.6283], g).quaternion, atol=1e-15)
+
+
+def test_quaternion_algebra_matches_matrices():
+    rng = np.random.default_rng(21)
+    a, b = rng.normal(size=(2, 500, 4))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    Ra, Rb = sty.matrix_from_quat(a), sty.matrix_from_quat(b)
+    np.testing.assert_allclose(sty.matrix_from_quat(sty.quat_multiply(a, b)), Ra @ Rb, atol=1e-12)
+    np.testing.assert_allclose(sty.matrix_from_quat(sty.quat_conjugate(a)), np.transpose(Ra, (0, 2, 1)),
+                               atol=1e-12)
+    rel = np.einsum("nji,njk->nik", Ra, Rb)
+    expected = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    np.testing.assert_allclose(sty.quat_angle(a, b), expected, atol=1e-6)
+    assert sty.quat_angle(a[0], -a[0]) == pytest.approx(0.0, abs=1e-7)  # q and −q: one rotation
+    s = math.sqrt(0.5)
+    assert sty.quat_angle([0, 0, 0, 1], [0, 0, s, s]) == pytest.approx(math.pi / 2)
+    with pytest.raises(ValueError, match="zero"):
+        sty.quat_angle([0, 0, 0, 0], [0, 0, 0, 1])
+
+
+def test_quat_make_continuous_removes_hemisphere_jumps():
+    # the stylus rolled through a half turn: canonical w ≥ 0 quaternions jump sign at w = 0
+    roll = np.linspace(0.0, 2.0 * math.pi, 200)
+    q = np.stack([np.sin(roll / 2), np.zeros_like(roll), np.zeros_like(roll), np.cos(roll / 2)], axis=1)
+    canon = sty.quat_from_matrix(sty.matrix_from_quat(q))
+    assert (np.sum(canon[1:] * canon[:-1], axis=1) < 0).any()
+    cont = sty.quat_make_continuous(canon)
+    assert (np.sum(cont[1:] * cont[:-1], axis=1) > 0).all()
+    np.testing.assert_allclose(sty.matrix_from_quat(cont), sty.matrix_from_quat(canon), atol=1e-12)
+    with pytest.raises(ValueError, match=r"\(N, 4\)"):
+        sty.quat_make_continuous([0, 0, 0, 1])

@@ -68,6 +68,7 @@ __all__ = [
     "gimbal_counts_to_model", "model_gimbal_to_counts",
     # array API
     "StylusPose", "stylus_pose", "quat_from_matrix", "matrix_from_quat",
+    "quat_multiply", "quat_conjugate", "quat_angle", "quat_make_continuous",
     "gimbal_within_limits", "clamp_gimbal", "ROTATION_TOLERANCE",
     # identification of a unit's map
     "GimbalFit", "fit_gimbal_map",
@@ -456,6 +457,52 @@ def matrix_from_quat(quat) -> np.ndarray:
                   2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
                   2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)), axis=-1)
     return R.reshape(a.shape[:-1] + (3, 3))
+
+
+def quat_multiply(a, b) -> np.ndarray:
+    """Hamilton product a ⊗ b of quaternions (x, y, z, w): the rotation b, then a (R_a · R_b).
+
+    (4,) or (N, 4) each, broadcast; not renormalised.
+    """
+    qa, qb = _as_vectors(a, "a", 4), _as_vectors(b, "b", 4)
+    ax, ay, az, aw = np.moveaxis(qa, -1, 0)
+    bx, by, bz, bw = np.moveaxis(qb, -1, 0)
+    return np.stack((aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz), axis=-1)
+
+
+def quat_conjugate(q) -> np.ndarray:
+    """(−x, −y, −z, w): the inverse rotation of a unit quaternion; (4,) or (N, 4)."""
+    out = _as_vectors(q, "q", 4).copy()
+    out[..., :3] *= -1.0
+    return out
+
+
+def quat_angle(a, b) -> np.ndarray:
+    """Angle (rad, 0..π) of the rotation between orientations a and b (x, y, z, w); (4,) or (N, 4)."""
+    qa, qb = _as_vectors(a, "a", 4), _as_vectors(b, "b", 4)
+    na, nb = np.linalg.norm(qa, axis=-1), np.linalg.norm(qb, axis=-1)
+    if (na < 1e-12).any() or (nb < 1e-12).any():
+        raise ValueError("quaternion must not be zero")
+    d = np.abs(np.sum(qa * qb, axis=-1)) / (na * nb)
+    ang = 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+    return float(ang) if ang.ndim == 0 else ang
+
+
+def quat_make_continuous(quats) -> np.ndarray:
+    """A sequence (N, 4) with signs flipped so neighbours never jump to the opposite
+    hemisphere (q and −q are the same rotation; w ≥ 0 canonical form can jump near w = 0).
+    For plotting, filtering or interpolating recorded orientations."""
+    q = _as_vectors(quats, "quats", 4)
+    if q.ndim != 2:
+        raise ValueError(f"quats must have shape (N, 4), got shape {q.shape}")
+    if len(q) < 2:
+        return q.copy()
+    flips = np.concatenate(([False], np.sum(q[1:] * q[:-1], axis=1) < 0.0))
+    sign = np.where(np.cumsum(flips) % 2 == 1, -1.0, 1.0)
+    return q * sign[:, None]
 
 
 # -- gimbal ranges ------------------------------------------------------------

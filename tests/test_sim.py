@@ -1,6 +1,7 @@
 """The simulated OMNI: physics sanity, stops, friction, encoders, gimbal, hands, determinism."""
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -214,6 +215,23 @@ def test_hard_stops_hold_against_full_torque(tau, joint, limit):
     assert value == pytest.approx(limit, abs=1e-9)
     qd = sim.qd
     assert max(abs(v) for v in qd) < 1e-9
+
+
+def test_stops_and_corners_hold_under_every_full_torque_combination():
+    """Full motor torque, each joint −, 0 or + (27 cases): the arm never leaves its
+    ranges (beyond rounding) and ends at rest on its stops or held by stiction."""
+    lim = OMNI.torque_limits[0]
+    for tau in itertools.product((-lim, 0.0, lim), repeat=3):
+        sim = SimulatedOmni(q0=(0.0, 0.6, 0.7))
+        worst = 0.0
+        for _ in range(800):
+            sim.step(DT, tau)
+            q1, q2, q3 = sim.q
+            worst = max(worst, abs(q1) - OMNI.waist_range[1], OMNI.shoulder_range[0] - q2,
+                        q2 - OMNI.shoulder_range[1], OMNI.elbow_rel_range[0] - (q3 - q2),
+                        (q3 - q2) - OMNI.elbow_rel_range[1])
+        assert worst < 1e-12, tau
+        assert max(abs(v) for v in sim.qd) < 1e-9, tau
 
 
 def test_a_700_N_per_m_wall_at_1kHz_is_stable_on_the_simulated_arm():

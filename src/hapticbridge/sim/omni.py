@@ -45,6 +45,7 @@ DEFAULT_Q0 = (0.0, 0.35, 0.35)
 _TREMOR_HZ = 10.0   # centre of physiological tremor (Hz)
 _INF = float("inf")
 _EPS = 1e-12        # rad: a stop counts as engaged this close to it
+_TOUCH = 1e-6       # rad: moving into a stop this close is contact (far below a count, 4e-4 rad)
 
 
 class SimulatedOmni:
@@ -347,17 +348,19 @@ class SimulatedOmni:
             # stops already engaged absorb the outward velocity (inelastic) before friction acts
             if (q1 >= w1 and v1 > 0.0) or (q1 <= w0 and v1 < 0.0):
                 v1 = 0.0
-            if (q2 <= s0 and v2 < 0.0) or (q2 >= s1 and v2 > 0.0):
-                v3 -= v2 * i23 / i22
-                v2 = 0.0
-            rel = q3 - q2
+            # (a stop within _TOUCH that the arm moves into is in contact: snap onto it)
+            ns = ne = 0.0
+            if v2 < 0.0 and q2 - s0 < _TOUCH:
+                ns, q2 = 1.0, s0
+            elif v2 > 0.0 and s1 - q2 < _TOUCH:
+                ns, q2 = -1.0, s1
             vrel = v3 - v2
-            if (rel <= r0 + _EPS and vrel < 0.0) or (rel >= r1 - _EPS and vrel > 0.0):
-                den = i22 - 2.0 * i23 + i33
-                v2 -= (i23 - i22) / den * vrel
-                v3 -= (i33 - i23) / den * vrel
-                if (q2 <= s0 and v2 < 0.0) or (q2 >= s1 and v2 > 0.0):   # corner
-                    v2 = v3 = 0.0
+            if vrel < 0.0 and q3 - q2 - r0 < _TOUCH:
+                ne, q3 = 1.0, q2 + r0
+            elif vrel > 0.0 and r1 - (q3 - q2) < _TOUCH:
+                ne, q3 = -1.0, q2 + r1
+            if ns != 0.0 or ne != 0.0:
+                v2, v3 = _stop_impulse(v2, v3, ns, ne, i22, i23, i33)
             if coulomb:
                 # waist: decoupled; stop dead if the impulse to do so is within the bound
                 p = -v1 * m11
@@ -410,32 +413,57 @@ class SimulatedOmni:
                     v1 = 0.0
             if q2 < s0 or q2 > s1:
                 lim = s0 if q2 < s0 else s1
-                ratio = i23 / i22
-                q3 += (lim - q2) * ratio
+                q3 += (lim - q2) * i23 / i22           # along M⁻¹·e2: the forearm follows
                 q2 = lim
-                if (v2 < 0.0) if lim == s0 else (v2 > 0.0):
-                    v3 -= v2 * ratio
-                    v2 = 0.0
             rel = q3 - q2
             if rel < r0 or rel > r1:
                 lim = r0 if rel < r0 else r1
-                den = i22 - 2.0 * i23 + i33
-                a2 = (i23 - i22) / den
-                a3 = (i33 - i23) / den
-                delta = lim - rel
-                q2 += a2 * delta
-                q3 += a3 * delta
-                vrel = v3 - v2
-                if (vrel < 0.0) if lim == r0 else (vrel > 0.0):
-                    v2 -= a2 * vrel
-                    v3 -= a3 * vrel
-                if q2 < s0 or q2 > s1:     # a corner: both stops engaged
-                    q2 = s0 if q2 < s0 else s1
-                    q3 = q2 + lim
-                    v2 = v3 = 0.0
+                if q2 <= s0 + _EPS or q2 >= s1 - _EPS:
+                    q3 = q2 + lim                      # shoulder on its stop: only the forearm moves
+                else:
+                    den = i22 - 2.0 * i23 + i33        # along M⁻¹·(0, −1, 1)
+                    delta = lim - rel
+                    q2 += (i23 - i22) / den * delta
+                    q3 += (i33 - i23) / den * delta
+                    if q2 < s0 or q2 > s1:             # a corner: both stops engaged
+                        q2 = s0 if q2 < s0 else s1
+                        q3 = q2 + lim
+            ns = 1.0 if q2 <= s0 + _EPS else (-1.0 if q2 >= s1 - _EPS else 0.0)
+            rel = q3 - q2
+            ne = 1.0 if rel <= r0 + _EPS else (-1.0 if rel >= r1 - _EPS else 0.0)
+            if ns != 0.0 or ne != 0.0:
+                v2, v3 = _stop_impulse(v2, v3, ns, ne, i22, i23, i33)
         self._q1, self._q2, self._q3 = q1, q2, q3
         self._v1, self._v2, self._v3 = v1, v2, v3
 
     def __repr__(self) -> str:
         q = ", ".join(f"{x:.4f}" for x in self.q)
         return f"<SimulatedOmni t={self.t:.4f} s q=({q}) seed={self.seed}>"
+
+
+def _stop_impulse(v2: float, v3: float, ns: float, ne: float,
+                  i22: float, i23: float, i33: float) -> tuple[float, float]:
+    """Inelastic contact of the shoulder and elbow stops on (θ̇2, θ̇3).
+
+    ``ns``/``ne``: +1 at the lower stop, −1 at the upper, 0 when clear; the
+    constraint normals are ns·(1, 0) and ne·(−1, 1) in (θ2, θ3), allowed
+    motion n·v ≥ 0. Solves the two-contact LCP exactly (no contact, either one,
+    or both: then v = 0) with impulses along M⁻¹·n (i.. = entries of M⁻¹).
+    """
+    a_s = ns * v2
+    a_e = ne * (v3 - v2)
+    if a_s >= 0.0 and a_e >= 0.0:
+        return v2, v3
+    if a_s < 0.0:                        # the shoulder stop alone
+        w2, w3 = i22 * ns, i23 * ns
+        lam = -a_s / (ns * w2)
+        u2, u3 = v2 + lam * w2, v3 + lam * w3
+        if ne * (u3 - u2) >= -1e-15:
+            return u2, u3
+    if a_e < 0.0:                        # the elbow stop alone
+        w2, w3 = (i23 - i22) * ne, (i33 - i23) * ne
+        lam = -a_e / (ne * (w3 - w2))
+        u2, u3 = v2 + lam * w2, v3 + lam * w3
+        if ns * u2 >= -1e-15:
+            return u2, u3
+    return 0.0, 0.0                      # both: the corner holds the arm

@@ -139,3 +139,27 @@ def test_bad_input(bad, word):
         kin.vendor_position_mm_to_base([1.0, 2.0])
     with pytest.raises(ValueError, match="shape"):
         kin.vendor_transform_to_base(np.eye(3))
+
+
+@given(st.tuples(*[st.floats(-3, 3)] * 3), st.tuples(*[angles] * 3), st.tuples(*[st.floats(-5, 5)] * 3))
+def test_force_and_velocity_maps_agree_with_positions_and_power(f_hd, j, jdot):
+    """Velocities are derivatives of the position map; forces do the same work in both frames."""
+    F = kin.vendor_force_to_base(f_hd)
+    assert np.allclose(kin.base_force_to_vendor(F), f_hd, atol=1e-15)
+    q = np.array(kin.vendor_joints_to_model(*j))
+    qd = np.array(kin.vendor_joints_to_model(*jdot))
+    v = kin.tip_velocity(q, qd)                     # m/s, base
+    h = 1e-6
+    p_hd = [kin.base_to_vendor_position_mm(kin.fk(q + s * h * qd)) for s in (1, -1)]
+    v_hd = (p_hd[0] - p_hd[1]) / (2 * h)            # mm/s, vendor
+    assert np.allclose(kin.vendor_velocity_mm_s_to_base(v_hd), v, atol=1e-6)
+    assert np.allclose(kin.base_velocity_to_vendor_mm_s(v), v_hd, atol=1e-3)
+    # power: F·v (W) is frame-independent (mm/s → m/s)
+    assert math.isclose(float(np.dot(f_hd, v_hd)) / 1000.0, float(np.dot(F, v)), rel_tol=1e-6, abs_tol=1e-9)
+
+
+def test_force_map_batches_and_rejects_nan():
+    Fs = np.array([[1.0, 2.0, 3.0], [0.0, -1.0, 0.5]])
+    assert np.allclose(kin.vendor_force_to_base(Fs), [[3.0, 1.0, 2.0], [0.5, 0.0, -1.0]])
+    with pytest.raises(ValueError, match="NaN"):
+        kin.vendor_force_to_base([0.0, math.nan, 0.0])

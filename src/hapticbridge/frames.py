@@ -28,7 +28,8 @@ __all__ = ["VENDOR_TO_BASE_ROTATION", "vendor_joints_to_model", "model_joints_to
            "model_torque_to_vendor_mNm", "vendor_torque_mNm_to_model",
            "vendor_position_mm_to_base", "base_to_vendor_position_mm",
            "vendor_position_mm_to_base_fast", "base_to_vendor_position_mm_fast",
-           "vendor_transform_to_base"]
+           "vendor_transform_to_base", "vendor_force_to_base", "base_force_to_vendor",
+           "vendor_velocity_mm_s_to_base", "base_velocity_to_vendor_mm_s"]
 
 Number = Union[float, np.ndarray]
 
@@ -110,6 +111,26 @@ def base_to_vendor_position_mm(p: Sequence[float], model: DeviceModel = OMNI) ->
     """Base position(s) (m) → vendor position(s) (mm, HD frame): (3,) → (3,), (N, 3) → (N, 3)."""
     a = _points(p, "p") - np.asarray(model.vendor_origin)
     return 1000.0 * a[..., [1, 2, 0]]
+
+
+def vendor_force_to_base(f_hd: Sequence[float]) -> np.ndarray:
+    """A force (N) in vendor axes (HD_CURRENT_FORCE) → base axes: (3,) → (3,), (N, 3) → (N, 3)."""
+    return _points(f_hd, "f_hd")[..., [2, 0, 1]]
+
+
+def base_force_to_vendor(f: Sequence[float]) -> np.ndarray:
+    """A force (N) in base axes → vendor axes (for HD_CURRENT_FORCE): (3,) or (N, 3)."""
+    return _points(f, "f")[..., [1, 2, 0]]
+
+
+def vendor_velocity_mm_s_to_base(v_hd: Sequence[float]) -> np.ndarray:
+    """A tip velocity in vendor axes, mm/s (HD_CURRENT_VELOCITY) → base axes, m/s."""
+    return 0.001 * _points(v_hd, "v_hd")[..., [2, 0, 1]]
+
+
+def base_velocity_to_vendor_mm_s(v: Sequence[float]) -> np.ndarray:
+    """A tip velocity in base axes, m/s → vendor axes, mm/s."""
+    return 1000.0 * _points(v, "v")[..., [1, 2, 0]]
 
 
 def vendor_transform_to_base(m, model: DeviceModel = OMNI) -> np.ndarray:

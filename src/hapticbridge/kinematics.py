@@ -38,7 +38,9 @@ from .frames import (VENDOR_TO_BASE_ROTATION, base_to_vendor_position_mm,
                      base_to_vendor_position_mm_fast, model_joints_to_vendor,
                      model_torque_to_vendor_mNm, vendor_joints_to_model,
                      vendor_position_mm_to_base, vendor_position_mm_to_base_fast,
-                     vendor_torque_mNm_to_model, vendor_transform_to_base)
+                     vendor_torque_mNm_to_model, vendor_transform_to_base,
+                     vendor_force_to_base, base_force_to_vendor,
+                     vendor_velocity_mm_s_to_base, base_velocity_to_vendor_mm_s)
 from .model import OMNI, TOUCH, DeviceModel
 
 __all__ = [
@@ -54,7 +56,8 @@ __all__ = [
     "model_torque_to_vendor_mNm", "vendor_torque_mNm_to_model",
     "vendor_position_mm_to_base", "base_to_vendor_position_mm",
     "vendor_position_mm_to_base_fast", "base_to_vendor_position_mm_fast",
-    "vendor_transform_to_base",
+    "vendor_transform_to_base", "vendor_force_to_base", "base_force_to_vendor",
+    "vendor_velocity_mm_s_to_base", "base_velocity_to_vendor_mm_s",
     # stylus orientation (from .stylus, issue 8)
     "stylus_pose",
 ]

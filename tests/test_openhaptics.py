@@ -237,6 +237,7 @@ def test_info_reports_identity_and_nominal_forces(open_t, libpath):
     assert info.extra["nominal_max_force"] == pytest.approx(3.3)
     assert info.extra["nominal_max_continuous_force"] == pytest.approx(0.88)
     assert info.extra["calibration"] == "HD_CALIBRATION_OK"
+    assert info.extra["max_force_clamping"] is True
     assert info.extra["library"] == libpath
 
 
@@ -546,3 +547,34 @@ def test_blocking_calls_from_inside_the_tick_are_refused(open_t, si):
     assert wait_until(t.stopped.is_set)
     assert isinstance(t.callback_error, TransportError)
     assert "inside the servo callback" in str(t.callback_error)
+
+
+def test_an_exception_at_top_level_still_closes_the_device(libpath):
+    """Interpreter exit (here: an uncaught exception) zeroes forces, stops the
+    scheduler and disables the device."""
+    import subprocess
+    import textwrap
+    script = textwrap.dedent(f"""
+        import atexit
+        from hapticbridge.openhaptics.standin import StandIn
+        si = StandIn({libpath!r})
+        atexit.register(lambda: print("AFTER", si.scheduler_running(), si.is_initialized(0),
+                                      si.applied_torque(0), flush=True))
+        import time
+        from hapticbridge.transports.base import parse_url
+        from hapticbridge.transports.openhaptics import OpenHapticsTransport
+        t = OpenHapticsTransport(parse_url("openhaptics:?lib={libpath}"))
+        t.open()
+        def tick(s, c):
+            c.values[0] = 5.0
+            c.enable = True
+        t.start_clock(tick)
+        while si.applied_torque(0)[0] != 5.0:
+            time.sleep(0.01)
+        print("RUNNING", flush=True)
+        raise RuntimeError("the user's script died")
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "the user's script died" in proc.stderr
+    assert "RUNNING" in proc.stdout
+    assert "AFTER False False (0.0, 0.0, 0.0)" in proc.stdout

@@ -19,10 +19,12 @@ assumes the arm is held in its reset pose), ``priority=N`` (0..65535).
 """
 from __future__ import annotations
 
+import atexit
 import collections
 import math
 import threading
 import time
+import weakref
 from ctypes import c_double, c_int, c_long
 from typing import Callable, Optional
 from urllib.parse import parse_qsl, unquote
@@ -45,6 +47,17 @@ _ANGLE_SANE = 10.0
 _TORQUE_SANE = 1.0e5
 #: callbacks the vendor's scheduler holds, kept alive here (never collected while scheduled)
 _SCHEDULED: dict[int, object] = {}
+#: open transports, closed at interpreter exit (forces off, scheduler stopped, device disabled)
+_OPEN: "weakref.WeakSet[OpenHapticsTransport]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:
+    for t in list(_OPEN):
+        try:
+            t.close()
+        except Exception:  # noqa: BLE001 - exiting anyway
+            pass
 
 
 def _split_url(url: DeviceURL) -> tuple[str, dict]:
@@ -166,6 +179,7 @@ class OpenHapticsTransport(Transport):
             self._scheduler_held = True
             self._check_calibration()
             self.is_open = True
+            _OPEN.add(self)
             self._t0 = time.perf_counter()
             self.read(RawSample())      # one frame, or a clear error now rather than later
         except BaseException:
@@ -207,6 +221,7 @@ class OpenHapticsTransport(Transport):
                 self._collect(lib.drain(), "hdDisableDevice")
                 self.handle = None
                 self.is_open = False
+                _OPEN.discard(self)
 
     def _collect(self, errors: list, call: str) -> None:
         if errors and self.lib is not None:
@@ -237,6 +252,9 @@ class OpenHapticsTransport(Transport):
         ident["calibration_styles"] = 0 if lib.drain() else int(i.value)
         lib.hdGetIntegerv(hd.HD_INPUT_DOF, i)
         ident["input_dof"] = None if lib.drain() else int(i.value)
+        # the vendor's max-force clamping is left as the driver set it (on by default)
+        ident["max_force_clamping"] = bool(lib.hdIsEnabled(hd.HD_MAX_FORCE_CLAMPING))
+        lib.drain()
         self.identity = ident
 
     def _calibration_step(self, update_style: int) -> Callable[[], int]:
@@ -296,7 +314,7 @@ class OpenHapticsTransport(Transport):
         fw = ident.get("firmware")
         extra = {k: ident.get(k) for k in ("nominal_max_force", "nominal_max_continuous_force",
                                            "driver_version", "hd_version", "calibration_styles",
-                                           "input_dof")}
+                                           "input_dof", "max_force_clamping")}
         extra.update(device_name=self.device_name or "HD_DEFAULT_DEVICE",
                      calibration=self.calibration_status, library=self.lib.path if self.lib else None,
                      rate_hz=self.rate_hz, joint_source=self.joint_source)

@@ -198,14 +198,14 @@ def ik_fast(x: float, y: float, z: float, model: DeviceModel = OMNI,
         # face the point, or turn the base 180° and reach back (signed r), whichever
         # keeps θ1 within 90° of the hint (default: the waist range's centre)
         ref = float(q_hint[0]) if q_hint is not None else 0.5 * (model.waist_range[0] + model.waist_range[1])
-        if x * cos(ref) + y * sin(ref) >= 0.0:
+        if (x >= 0.0) if ref == 0.0 else (x * cos(ref) + y * sin(ref) >= 0.0):
             q1 = atan2(y, x)
         else:
             q1 = atan2(-y, -x)
             r = -r
     if R > 0.0:
         # the shoulder's angle β in the triangle (l2, l3, R), by atan2: 2·l2·R·cos β and,
-        # from Heron's product, 2·l2·R·sin β (no acos: no domain error, exact near β = 0)
+        # from Heron's product, 2·l2·R·sin β (no acos: no domain error, no precision lost near β = 0)
         h = (R + l2 + l3) * (R + l2 - l3) * (l2 + l3 - R) * (R - l2 + l3)
         q2 = atan2(dz, r) + sign * atan2(sqrt(h) if h > 0.0 else 0.0, l2 * l2 - l3 * l3 + R * R)
     else:  # l2 == l3 and the tip at the shoulder (folded): θ2 free, keep the hint

@@ -12,18 +12,23 @@ The three Foxglove topics are written every ``viz_every`` ticks (default 10:
 every tick. Log times are wall-clock nanoseconds at the recording's start
 plus device time elapsed since then.
 
-Chunks are closed every ``flush_interval`` seconds (default 0.5 s) and
-written through to the OS, so a killed process loses at most that much.
+Written with the foxglove-sdk's MCAP writer (zstd chunks, message indexes,
+statistics, summary). Chunks are closed every ``flush_interval`` seconds
+(default 0.5 s) and written through to the OS, so a killed process loses at
+most that much.
 """
 from __future__ import annotations
 
 import json
+import logging
 import os
+import re
 import time
-from typing import IO, Optional, Union
+from typing import Optional, Union
 
 import numpy as np
 
+from .foxglove_pb import JOINT_NAMES, frame_transform, joint_states, pose_in_frame, timestamp
 from .layout import FIELDS, PROTO_SIZE, STATE_PROTO_TEXT, STATE_SCHEMA_NAME, encode_states, state_schema
 
 __all__ = ["McapSink", "writer_main", "TOPIC_STATE", "TOPIC_POSE", "TOPIC_TF", "TOPIC_JOINTS",
@@ -33,38 +38,67 @@ TOPIC_STATE = "/omni/state"
 TOPIC_POSE = "/omni/pose"
 TOPIC_TF = "/tf"
 TOPIC_JOINTS = "/omni/joints"
-JOINT_NAMES = ("waist", "shoulder", "elbow", "yaw", "pitch", "roll")
 
 
-def _compression(name: str):
-    from mcap.writer import CompressionType
-    table = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-    try:
-        return table[name.lower()]
-    except (KeyError, AttributeError):
-        raise ValueError(f"compression must be one of {', '.join(table)}, got {name!r}") from None
+_COMPRESSION = ("zstd", "lz4", "none")
+
+
+class _WriteErrors(logging.Handler):
+    """Catches the write errors the foxglove-sdk writer reports through logging
+    (``Channel.log`` does not raise) so the sink can raise them."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.first: Optional[str] = None
+
+    def emit(self, record: logging.LogRecord) -> None:
+        msg = record.getMessage()
+        if self.first is None and "error" in msg.lower():
+            self.first = msg
+
+
+def _as_oserror(message: str, path: Optional[str] = None) -> OSError:
+    """An OSError with the errno of a foxglove-sdk error text (``code: 28``);
+    when the text has none, the errno of a one-byte probe write to ``path``."""
+    import errno as _errno
+    m = re.search(r"code: (\d+)", message)
+    if m:
+        code = int(m.group(1))
+        return OSError(code, os.strerror(code))
+    if "StorageFull" in message or "No space" in message:
+        return OSError(_errno.ENOSPC, os.strerror(_errno.ENOSPC))
+    if path is not None:
+        try:  # the file is broken already; the probe byte lands after its torn tail
+            with open(path, "ab", buffering=0) as f:
+                f.write(b"\0")
+        except OSError as exc:
+            return OSError(exc.errno, exc.strerror)
+    return OSError(_errno.EIO, message)
 
 
 class McapSink:
-    """Write tick records (ring slots, see layout.SLOT_DTYPE) to an MCAP file.
+    """Write tick records (ring slots, see layout.SLOT_DTYPE) to an MCAP file
+    with the foxglove-sdk MCAP writer.
 
-    ``metadata``: name → {str: str} records written first (device, model,
-    calibration…). ``epoch_ns`` and ``t0`` map device time to log time:
-    ``log_time = epoch_ns + (t - t0)·1e9``.
+    ``metadata``: name → {str: JSON-able} records written first (device,
+    model, calibration…; the field layout is added). ``epoch_ns`` and ``t0``
+    map device time to log time: ``log_time = epoch_ns + (t - t0)·1e9``.
+    Write errors (disk full…) raise OSError from ``write_batch``/``flush``.
     """
 
-    def __init__(self, output: Union[str, os.PathLike, IO[bytes]], *, metadata: Optional[dict] = None,
+    def __init__(self, output: Union[str, os.PathLike], *, metadata: Optional[dict] = None,
                  epoch_ns: Optional[int] = None, t0: float = 0.0, viz_every: int = 10,
                  compression: str = "zstd", chunk_size: int = 4 << 20) -> None:
-        from mcap.writer import Writer
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
         from foxglove.messages import FrameTransform, JointStates, PoseInFrame
 
         from .. import __version__
         if not isinstance(viz_every, int) or viz_every < 0:
             raise ValueError(f"viz_every must be an int >= 0 (0: no Foxglove topics), got {viz_every!r}")
-        self._own = not hasattr(output, "write")
-        self.stream = open(output, "wb") if self._own else output
-        self.path = str(output) if self._own else getattr(output, "name", "<stream>")
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression must be one of {', '.join(_COMPRESSION)}, got {compression!r}")
+        self.path = os.fspath(output)
         self.viz_every = viz_every
         self.epoch_ns = time.time_ns() if epoch_ns is None else int(epoch_ns)
         self.t0 = float(t0)
@@ -73,29 +107,55 @@ class McapSink:
         self.flushes = 0
         self.first_tick: Optional[int] = None
         self.last_tick: Optional[int] = None
-        w = self.writer = Writer(self.stream, chunk_size=chunk_size, compression=_compression(compression))
-        w.start(profile="", library=f"hapticbridge {__version__}")
-        sid = w.register_schema(STATE_SCHEMA_NAME, "protobuf", state_schema())
+        self._errors = _WriteErrors()
+        log = logging.getLogger("foxglove")
+        log.addHandler(self._errors)
+        self._propagate = log.propagate
+        log.propagate = False   # reported as OSError here, not printed once per message
+        comp = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}[compression]
+        self._ctx = ctx = foxglove.Context()
+        # a directory that does not exist, or a path we may not write: a clear OSError now
+        with open(self.path, "wb"):
+            pass
+        self._writer = foxglove.open_mcap(self.path, allow_overwrite=True, context=ctx,
+                                          writer_options=MCAPWriteOptions(
+                                              compression=comp, chunk_size=chunk_size,
+                                              compression_threads=0, profile="",
+                                              compression_level=1 if compression == "zstd" else 0))
         units = {f.name: f.unit for f in FIELDS if f.unit}
-        self.cid_state = w.register_channel(TOPIC_STATE, "protobuf", sid,
-                                            metadata={"units": json.dumps(units, ensure_ascii=False),
-                                                      "frame": "base", "proto": STATE_PROTO_TEXT})
-        self.cids = {}
-        for topic, cls in ((TOPIC_POSE, PoseInFrame), (TOPIC_TF, FrameTransform), (TOPIC_JOINTS, JointStates)):
-            sch = cls.get_schema()
-            self.cids[topic] = w.register_channel(
-                topic, sch.encoding, w.register_schema(sch.name, sch.encoding, bytes(sch.data)))
+        self._state = foxglove.Channel(
+            TOPIC_STATE, schema=foxglove.Schema(name=STATE_SCHEMA_NAME, encoding="protobuf", data=state_schema()),
+            message_encoding="protobuf", context=ctx,
+            metadata={"units": json.dumps(units, ensure_ascii=False), "frame": "base",
+                      "writer": f"hapticbridge {__version__}"})
+        self._pose, self._tf, self._joints = (
+            foxglove.Channel(topic, schema=foxglove.Schema(name=sch.name, encoding=sch.encoding, data=bytes(sch.data)),
+                             message_encoding="protobuf", context=ctx)
+            for topic, sch in ((TOPIC_POSE, PoseInFrame.get_schema()), (TOPIC_TF, FrameTransform.get_schema()),
+                               (TOPIC_JOINTS, JointStates.get_schema())))
         layout = {"fields": [{"name": f.name, "n": f.n, "unit": f.unit, "doc": f.doc} for f in FIELDS],
                   "frame": "base (z up; see the device model)", "proto": STATE_PROTO_TEXT}
         for name, data in dict(metadata or {}, layout=layout).items():
-            w.add_metadata(name, {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
+            self._native(self._writer.write_metadata, name, _strings(data))
         self.flush()
+
+    def _check(self) -> None:
+        if self._errors.first is not None:
+            raise _as_oserror(self._errors.first, self.path)
+
+    def _native(self, fn, *args):
+        """Call the native writer; its RuntimeError becomes the OSError behind it."""
+        try:
+            return fn(*args)
+        except RuntimeError as exc:
+            self._check()
+            raise _as_oserror(str(exc), self.path) from None
 
     @property
     def bytes_written(self) -> int:
         try:
-            return self.stream.tell()
-        except (OSError, ValueError):
+            return os.path.getsize(self.path)
+        except OSError:
             return 0
 
     def write_batch(self, slots: np.ndarray) -> None:
@@ -107,55 +167,64 @@ class McapSink:
         log = self.epoch_ns + np.rint((slots["t"] - self.t0) * 1e9).astype(np.int64)
         np.maximum(log, 0, out=log)
         log_l = log.tolist()
-        idx = (slots["index"] & 0xFFFFFFFF).tolist()
-        add = self.writer.add_message
-        cid = self.cid_state
+        put = self._state.base.log   # the sdk's native log, without its Python type dispatch
         S = PROTO_SIZE
         for i in range(n):
-            lt = log_l[i]
-            add(cid, lt, blob[i * S:(i + 1) * S], lt, idx[i])
+            put(blob[i * S:(i + 1) * S], log_l[i])
         if self.viz_every:
-            ticks = slots["tick"]
-            for i in np.flatnonzero(ticks % self.viz_every == 0).tolist():
-                self._write_viz(slots[i], log_l[i])
+            sel = np.flatnonzero(slots["tick"] % self.viz_every == 0)
+            if len(sel):
+                self._write_viz(slots[sel], log[sel].tolist())
         if self.first_tick is None:
             self.first_tick = int(slots["tick"][0])
         self.last_tick = int(slots["tick"][-1])
         self.count += n
+        self._check()
 
-    def _write_viz(self, rec, log_time: int) -> None:
-        from foxglove.messages import (FrameTransform, JointState, JointStates, Pose, PoseInFrame,
-                                       Quaternion, Timestamp, Vector3)
-        ts = Timestamp(sec=log_time // 1_000_000_000, nsec=log_time % 1_000_000_000)
-        p, o = rec["position"].tolist(), rec["orientation"].tolist()
-        pos = Vector3(x=p[0], y=p[1], z=p[2])
-        rot = Quaternion(x=o[0], y=o[1], z=o[2], w=o[3])
-        add = self.writer.add_message
-        add(self.cids[TOPIC_POSE], log_time, PoseInFrame(
-            timestamp=ts, frame_id="base", pose=Pose(position=pos, orientation=rot)).encode(), log_time)
-        add(self.cids[TOPIC_TF], log_time, FrameTransform(
-            timestamp=ts, parent_frame_id="base", child_frame_id="stylus",
-            translation=pos, rotation=rot).encode(), log_time)
-        q, qd, g, tau = rec["q"].tolist(), rec["qd"].tolist(), rec["gimbal"].tolist(), rec["torque"].tolist()
-        joints = [JointState(name=JOINT_NAMES[i], position=q[i], velocity=qd[i], effort=tau[i]) for i in range(3)]
-        joints += [JointState(name=JOINT_NAMES[3 + i], position=g[i]) for i in range(3)]
-        add(self.cids[TOPIC_JOINTS], log_time, JointStates(timestamp=ts, joints=joints).encode(), log_time)
-        self.viz_count += 1
+    def _write_viz(self, rows: np.ndarray, log_times: list) -> None:
+        """The Foxglove pose, transform and joint messages of the selected ticks."""
+        P, O = rows["position"].tolist(), rows["orientation"].tolist()
+        Q, QD, TAU, G = rows["q"].tolist(), rows["qd"].tolist(), rows["torque"].tolist(), rows["gimbal"].tolist()
+        pose, tf, joints = self._pose.base.log, self._tf.base.log, self._joints.base.log
+        for k, lt in enumerate(log_times):
+            p, o, ts = P[k], O[k], timestamp(lt)
+            pose(pose_in_frame(ts, p, o), lt)
+            tf(frame_transform(ts, p, o), lt)
+            joints(joint_states(ts, Q[k], QD[k], TAU[k], G[k]), lt)
+        self.viz_count += len(log_times)
 
     def flush(self) -> None:
         """Close the open chunk and push everything to the OS (no fsync)."""
-        self.writer.flush()
+        self._native(self._writer.flush)
+        self._check()
         self.flushes += 1
 
     def close(self, metadata: Optional[dict] = None) -> None:
         """Write closing metadata (timing statistics…), the summary, and close the file."""
-        w = self.writer
-        for name, data in (metadata or {}).items():
-            w.add_metadata(name, {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
-        w.finish()
-        self.stream.flush()
-        if self._own:
-            self.stream.close()
+        try:
+            for name, data in (metadata or {}).items():
+                self._native(self._writer.write_metadata, name, _strings(data))
+            self._native(self._writer.close)
+        finally:
+            self._release_logging()
+        self._check()
+
+    def _release_logging(self) -> None:
+        log = logging.getLogger("foxglove")
+        log.removeHandler(self._errors)
+        log.propagate = self._propagate
+
+    def abandon(self) -> None:
+        """After an error: close what can be closed, raise nothing."""
+        try:
+            self._writer.close()
+        except Exception:  # noqa: BLE001
+            pass
+        self._release_logging()
+
+
+def _strings(data: dict) -> dict:
+    return {str(k): v if isinstance(v, str) else json.dumps(v, default=str) for k, v in data.items()}
 
 
 def _describe(exc: BaseException, path: str) -> str:
@@ -226,10 +295,7 @@ def writer_main(ring_name: str, capacity: int, path: str, sink_options: dict, fi
         ring.set_progress(saved, dropped, sink.flushes if sink else 0, sink.bytes_written if sink else 0)
         ring.set_error(_describe(exc, path))
         if sink is not None:
-            try:
-                sink.stream.close()
-            except OSError:
-                pass
+            sink.abandon()
     finally:
         ring.close()
 
@@ -253,6 +319,8 @@ def _process_main() -> None:
     writer_main(cfg["ring"], cfg["capacity"], cfg["path"], cfg["sink_options"], final_source,
                 cfg["flush_interval"], cfg.get("poll_interval", 0.01), cfg.get("max_file_bytes"),
                 cfg["owner_pid"])
+    sys.stdout.flush()
+    os._exit(0)  # no interpreter finalisation: the native writer is closed already
 
 
 if __name__ == "__main__":

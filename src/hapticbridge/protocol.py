@@ -306,7 +306,12 @@ class FrameDecoder:
 
     def feed(self, data: bytes) -> list:
         """Decode every complete frame in ``self._buf + data``; keep the partial tail."""
-        buf = self._buf + data if self._buf else bytes(data)
+        buf = self._buf + data if self._buf else (data if type(data) is bytes else bytes(data))
+        n = len(buf)
+        if n > 1 and buf[-1] == 0 and buf.find(b"\x00") == n - 1:   # exactly one frame: the usual case
+            self._buf = b""
+            msg = self._decode(buf[:-1])
+            return [msg] if msg is not None else []
         out = []
         start = 0
         find = buf.find

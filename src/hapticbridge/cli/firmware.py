@@ -20,6 +20,8 @@ def register(subparsers) -> None:
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: never)")
     p.add_argument("--spin-us", type=int, default=100,
                    help="busy-wait this long before each frame for timing precision (µs)")
+    p.add_argument("--rt", action="store_true",
+                   help="run the firmware thread SCHED_FIFO if permitted (opt-in; for benchmarks)")
     p.add_argument("--control", action="store_true",
                    help="read JSON commands on stdin ({\"inject\": \"drop\", \"n\": 5}, {\"status\": true}); "
                         "end when stdin closes")
@@ -30,4 +32,4 @@ def _emulate(args: argparse.Namespace) -> int:
     from ..sim.emulator import serve_forever
     return serve_forever(args.url, control=args.control, seconds=args.seconds, model=args.model,
                          seed=args.seed, rate_hz=args.rate, watchdog_ms=args.watchdog_ms,
-                         spin_us=args.spin_us)
+                         spin_us=args.spin_us, rt=args.rt)

@@ -382,7 +382,7 @@ class Emulator:
 
     def __init__(self, url: str = "pty", *, model: str | DeviceModel = "omni", seed: int = 0,
                  rate_hz: int = P.DEFAULT_RATE_HZ, watchdog_ms: float = P.DEFAULT_WATCHDOG_US / 1000,
-                 spin_us: int = 100, serial_number: int = 0x00C0FFEE) -> None:
+                 spin_us: int = 100, serial_number: int = 0x00C0FFEE, rt: bool = False) -> None:
         if isinstance(model, str):
             try:
                 model = _MODELS[model.lower()]
@@ -403,6 +403,9 @@ class Emulator:
                            f"can:<interface>:<channel>?node=N")
         self.url = self.link.url
         self.spin_ns = int(spin_us) * 1000
+        self.rt = bool(rt)              # opt-in SCHED_FIFO for the firmware thread (benchmarks)
+        self.rt_active = False
+        self.rt_error: Optional[str] = None
         self.decoder = P.FrameDecoder()
         self._lock = threading.Lock()
         self._faults = {"drop": 0, "corrupt": 0, "delay_n": 0}
@@ -453,6 +456,7 @@ class Emulator:
         with self._lock:
             s = self.core.status()
         s.update(url=self.url, frames_sent=self.frames_sent, frames_dropped=self.frames_dropped,
+                 rt_active=self.rt_active, rt_error=self.rt_error,
                  rx=self.decoder.counters() if self.kind == "serial" else self.link.decoder.counters())
         return s
 
@@ -538,6 +542,8 @@ class Emulator:
         core = self.core
         out: list = []
         perf = time.perf_counter_ns
+        if self.rt:
+            self._enter_rt()
         with self._lock:
             self._send([core.hello()], perf())
         next_ns = perf() + core.period_ns
@@ -582,6 +588,15 @@ class Emulator:
             elif remaining > 0:
                 time.sleep(0)   # yield the GIL while spinning
 
+    def _enter_rt(self) -> None:
+        """SCHED_FIFO for this thread if permitted (root, CAP_SYS_NICE or rtprio); else say why.
+        The loop sleeps every period, so a FIFO firmware thread never hogs a CPU."""
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))
+            self.rt_active = True
+        except (AttributeError, OSError) as exc:
+            self.rt_error = f"SCHED_FIFO not available: {exc}"
+
     def _inject_garbage(self) -> None:
         n, self._garbage = self._garbage, 0
         rng = self._rng
@@ -603,10 +618,10 @@ class EmulatorProcess:
 
     def __init__(self, url: str = "pty", *, model: str = "omni", seed: int = 0,
                  rate_hz: int = P.DEFAULT_RATE_HZ, watchdog_ms: float = P.DEFAULT_WATCHDOG_US / 1000,
-                 spin_us: int = 100, start_timeout: float = 20.0) -> None:
+                 spin_us: int = 100, rt: bool = False, start_timeout: float = 20.0) -> None:
         cmd = [sys.executable, "-m", "hapticbridge", "emulate", url, "--control",
                "--model", str(model), "--seed", str(seed), "--rate", str(rate_hz),
-               "--watchdog-ms", str(watchdog_ms), "--spin-us", str(spin_us)]
+               "--watchdog-ms", str(watchdog_ms), "--spin-us", str(spin_us)] + (["--rt"] if rt else [])
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, bufsize=1)
         self._lock = threading.Lock()
@@ -681,7 +696,8 @@ def emulate(url: str = "pty", *, process: Optional[bool] = None, **options):
     firmware in a child process (default for pty and tcp, so that it does not
     share the GIL with your servo loop) or in a thread (default for CAN).
     Options: ``model`` ("omni"/"touch"), ``seed``, ``rate_hz`` (default 1000),
-    ``watchdog_ms`` (default 10), ``spin_us``.
+    ``watchdog_ms`` (default 10), ``spin_us``, ``rt`` (opt-in SCHED_FIFO for the
+    firmware thread when permitted; never needed for correctness).
     """
     if not isinstance(url, str) or not url:
         raise URLError(f"emulator URL must be a non-empty string, got {url!r}")

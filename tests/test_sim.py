@@ -372,6 +372,35 @@ def test_recorded_hand_drives_the_simulation():
     np.testing.assert_allclose(sim.tip_position(), path[-1], atol=1e-4)
 
 
+def test_a_recorded_session_replays_on_the_simulator(tmp_path):
+    """Record a session on mock:// (circle, pen twist, a button press), replay it as a hand."""
+    import hapticbridge as hb
+    path = tmp_path / "session.mcap"
+    with hb.open("mock://?realtime=0&seed=2&hand=circle") as dev, dev.record(str(path)):
+        dev.transport.sim.hand.set_gimbal_path(lambda t: (6.0, 0.3, -0.5 + t))
+        dev.run(0.4)
+        dev.transport.sim.buttons = 1
+        dev.run(0.4)
+    from hapticbridge import record
+    rec = record.load(path)
+    hand = RecordedHand.from_recording(path, start=0.1)
+    assert hand.times[0] == pytest.approx(0.0, abs=2e-3) and hand.duration == pytest.approx(0.7, abs=2e-3)
+    i_start = int(np.searchsorted(rec.t, rec.t[0] + 0.1))
+    sim = SimulatedOmni(q0=tuple(rec.q[i_start]), gimbal_noise=0.0)
+    sim.set_hand(hand)
+    errs, pressed = [], []
+    for k in range(700):
+        sim.step(DT)
+        j = min(i_start + k + 1, len(rec.t) - 1)
+        errs.append(np.linalg.norm(np.array(sim.tip_position()) - rec.position[j]))
+        pressed.append(sim.buttons)
+    assert max(errs) < 5e-3                       # follows the recorded path (spring + friction lag)
+    assert pressed[100] == 0 and pressed[-1] == 1
+    assert sim.gimbal[2] == pytest.approx(rec.gimbal[-1][2], abs=5e-3)
+    with pytest.raises(ValueError):
+        RecordedHand.from_recording(rec, start=5.0)
+
+
 def test_press_and_external_force_act_through_the_jacobian_transpose():
     f = (0.2, -0.1, 0.3)
     assert press(2.0, (0.0, 3.0, 4.0)).push == pytest.approx((0.0, 1.2, 1.6))

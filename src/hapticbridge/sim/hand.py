@@ -297,11 +297,15 @@ class FigureEightHand(_PeriodicHand):
 class RecordedHand(Hand):
     """Follows a recorded path: ``times`` (s, increasing) and ``positions`` ((N, 3) m,
     base frame), linearly interpolated; holds the last point after the end (or
-    repeats the path with ``loop=True``)."""
+    repeats the path with ``loop=True``). Optional ``gimbals`` ((N, 3) model
+    gimbal angles, rad) twist the pen along, and ``buttons`` ((N,) bitmasks)
+    press the buttons as recorded. ``RecordedHand.from_recording`` replays a
+    hapticbridge recording (a human's motion) on the simulated device."""
 
     def __init__(self, times: Sequence[float], positions: Sequence[Sequence[float]],
                  stiffness: float = DEFAULT_STIFFNESS, damping: float = DEFAULT_DAMPING,
-                 loop: bool = False, **kw) -> None:
+                 loop: bool = False, *, gimbals: Optional[Sequence[Sequence[float]]] = None,
+                 buttons: Optional[Sequence[int]] = None, **kw) -> None:
         super().__init__(stiffness, damping, **kw)
         ts = [float(t) for t in times]
         ps = [_vec3(p, f"positions[{i}]") for i, p in enumerate(positions)]
@@ -315,6 +319,61 @@ class RecordedHand(Hand):
                 raise ValueError(f"times must increase strictly: times[{i}]={t} after {ts[i - 1]}")
         self.times, self.positions, self.loop = ts, ps, bool(loop)
         self.duration = ts[-1] - ts[0]
+        self.gimbals = None
+        if gimbals is not None:
+            gs = [_vec3(g, f"gimbals[{i}]") for i, g in enumerate(gimbals)]
+            if len(gs) != len(ts):
+                raise ValueError(f"gimbals must have one row per time, got {len(gs)} for {len(ts)}")
+            self.gimbals = gs
+            self.set_gimbal_path(self._recorded_gimbal)
+        self.button_values = None
+        if buttons is not None:
+            bs = [int(b) for b in buttons]
+            if len(bs) != len(ts) or any(b < 0 for b in bs):
+                raise ValueError(f"buttons must be one bitmask >= 0 per time, got {len(bs)} for {len(ts)}")
+            self.button_values = bs
+
+    @classmethod
+    def from_recording(cls, recording, *, start: float = 0.0, stop: Optional[float] = None,
+                       gimbal: bool = True, buttons: bool = True, **kw) -> "RecordedHand":
+        """A hand replaying a recording: a path to a hapticbridge MCAP file or a loaded
+        ``hapticbridge.record.Recording`` (anything with ``t``, ``position`` and
+        optionally ``gimbal``, ``buttons`` arrays). ``start``/``stop``: the window
+        (s, device time of the recording); time 0 of the hand is ``start``."""
+        if not hasattr(recording, "position"):
+            from ..recording.reader import load
+            recording = load(recording)
+        t = [float(x) for x in recording.t]
+        if not t:
+            raise ValueError("the recording holds no samples")
+        t0 = t[0] + float(start)
+        t1 = t[-1] if stop is None else t[0] + float(stop)
+        keep = [i for i, x in enumerate(t) if t0 <= x <= t1]
+        if not keep:
+            raise ValueError(f"no samples between start={start} s and stop={stop} s of the recording")
+        times = [t[i] - t0 for i in keep]
+        pos = [recording.position[i] for i in keep]
+        gims = [recording.gimbal[i] for i in keep] if gimbal and hasattr(recording, "gimbal") else None
+        btns = [int(recording.buttons[i]) for i in keep] if buttons and hasattr(recording, "buttons") else None
+        return cls(times, pos, gimbals=gims, buttons=btns, **kw)
+
+    def _recorded_gimbal(self, t: float) -> Vec3:
+        t = self._local(t)
+        gs, ts = self.gimbals, self.times
+        i = self._segment(t)
+        if i < 0:
+            return gs[0]
+        if i >= len(ts) - 1:
+            return gs[-1]
+        a, b = gs[i], gs[i + 1]
+        s = (t - ts[i]) / (ts[i + 1] - ts[i])
+        return (a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1]), a[2] + s * (b[2] - a[2]))
+
+    def buttons(self, t: float) -> Optional[int]:
+        if self.button_values is None:
+            return super().buttons(t)
+        i = self._segment(self._local(t))
+        return self.button_values[max(i, 0)]
 
     def _local(self, t: float) -> float:
         t0 = self.times[0]

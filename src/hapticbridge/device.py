@@ -94,6 +94,8 @@ class Device:
                                      self.controller, self.safety, read_timeout=read_timeout)
             self.loop = ServoLoop(self.pipeline.step, period=self.period, rt=rt, cpu=cpu,
                                   on_error=self._on_loop_error)
+            if transport.clock == "device":   # periods between frames, compute without the wait
+                self.pipeline.on_sample = self.loop.mark_sample
         except BaseException:
             transport.close()
             raise
@@ -344,6 +346,7 @@ class Device:
         """Servo timing statistics (see the README for the keys)."""
         s = self.loop.stats()
         p = self.pipeline
+        s.update(p.compute_stats())
         s.update(read_timeouts=p.read_timeouts, user_overruns=self.safety.user_overruns,
                  errors=p.errors, fault=self.safety.fault, clock=self.transport.clock)
         return s

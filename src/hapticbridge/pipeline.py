@@ -9,6 +9,7 @@ that taps (the recorder, the live view) can read them without copies.
 from __future__ import annotations
 
 import threading
+from time import perf_counter_ns
 from typing import Callable, Optional
 
 from .calibration import Calibration
@@ -18,10 +19,15 @@ from .estimation import JointEstimator
 from .kinematics import fk_jacobian_fast
 from .model import DeviceModel
 from .safety import FAULT_CODES, Safety
+from .servo import histogram_percentile
 from .transports.base import Transport
 from .types import MotorCommand, RawSample
 
 __all__ = ["Pipeline", "TickView"]
+
+#: the bridge's own per-tick work is histogrammed in 0.1 µs bins up to 1 ms
+_BIN_NS = 100
+_BINS = 10000
 
 try:  # the stylus orientation (issue 8); the pipeline works without it
     from .stylus import stylus_quaternion_fast as _stylus_quat
@@ -97,6 +103,9 @@ class Pipeline:
         self.read_timeouts = 0
         self.errors = 0
         self.last_error: Optional[BaseException] = None
+        #: histogram of process() durations: the bridge's compute, without transport I/O
+        self.compute_hist = [0] * (_BINS + 1)
+        self.on_sample: Optional[Callable[[], None]] = None   # device clocks: the servo's mark_sample
 
     # -- the tick -------------------------------------------------------------
     def step(self) -> bool:
@@ -118,6 +127,8 @@ class Pipeline:
             self.read_timeouts += 1
             if self.transport.clock == "device":
                 return False
+        if self.on_sample is not None:
+            self.on_sample()
         self.process(sample, cmd)
         try:
             self.transport.write(cmd)
@@ -127,6 +138,7 @@ class Pipeline:
 
     def process(self, sample: RawSample, cmd: MotorCommand) -> None:
         """Turn one RawSample into one MotorCommand (vendor units both)."""
+        start = perf_counter_ns()
         with self.lock:
             try:
                 self._process(sample, cmd)
@@ -138,6 +150,8 @@ class Pipeline:
                 cmd.zero()
                 cmd.enable = False
             self.tick += 1
+            i = (perf_counter_ns() - start) // _BIN_NS
+            self.compute_hist[i if i < _BINS else _BINS] += 1
             self.tick_event.notify_all()
         for tap in self.taps:
             try:
@@ -221,6 +235,16 @@ class Pipeline:
             self.transport.write(self.cmd)
         except Exception:  # noqa: BLE001 - the link is gone; the firmware watchdog takes over
             pass
+
+    def compute_stats(self) -> dict:
+        """Percentiles of the bridge's own work per tick (µs): calibration to motor
+        command, without the transport's I/O (nor a simulated device's physics)."""
+        h = self.compute_hist
+        out = {}
+        for key, p in (("p50", 0.5), ("p99", 0.99), ("p999", 0.999)):
+            v = histogram_percentile(h, p)
+            out[f"pipeline_{key}_us"] = None if v is None else v * _BIN_NS / 1000.0
+        return out
 
     def zero_output(self) -> None:
         """Write one zero, motors-off command (used on stop and close)."""

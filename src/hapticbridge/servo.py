@@ -68,8 +68,8 @@ CONTRACT_KEYS = ("ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_p
 _NEVER = 1 << 62
 
 
-def _percentile(hist: list, p: float) -> Optional[float]:
-    """The p-quantile (0..1) of a 1 µs histogram as an integer µs; None if empty."""
+def histogram_percentile(hist: list, p: float) -> Optional[float]:
+    """The p-quantile (0..1) of a histogram as a bin index (1 µs bins: µs); None if empty."""
     cum = list(accumulate(hist))
     n = cum[-1]
     if n == 0:
@@ -159,7 +159,7 @@ class TimingStats:
         self.start_time = time.time()
 
     def _pct(self, hist: list, p: float, max_ns: int) -> Optional[float]:
-        v = _percentile(hist, p)
+        v = histogram_percentile(hist, p)
         if v is None:
             return None
         top = max_ns / 1000.0

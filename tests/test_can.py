@@ -147,20 +147,24 @@ def test_every_frame_on_the_bus_decodes_with_the_dbc(channel):
         sniffer.shutdown()
     names = set()
     ours = P.CanDecoder(1)
-    parts: dict = {}
+    latest: dict = {}                     # frame name → its DBC-decoded signals
+    groups = {"STATE_C": ("STATE_A", "STATE_B", "STATE_C"), "HELLO_B": ("HELLO_A", "HELLO_B")}
+    checked = 0
     for m in frames:
         msg_def = DBC.get_message_by_frame_id(m.arbitration_id)    # KeyError if not in the DBC
-        decoded = DBC.decode_message(m.arbitration_id, m.data)
+        latest[msg_def.name] = DBC.decode_message(m.arbitration_id, m.data)
         names.add(msg_def.name)
-        parts.update(decoded)
         mine = ours.feed(m.arbitration_id, bytes(m.data))
         if mine is not None:       # a complete message: the DBC's view of its frames agrees
+            merged = {}
+            for part in groups.get(msg_def.name, (msg_def.name,)):
+                merged.update(latest[part])
             for field, value in mine._asdict().items():
-                assert parts[field] == int(value), (msg_def.name, field)
-            parts = {}
+                assert merged[field] == int(value), (msg_def.name, field)
+            checked += 1
     assert {"STATE_A", "STATE_B", "STATE_C", "COMMAND", "CONFIG", "CONFIG_ACK", "HELLO_A", "HELLO_B",
             "GET_INFO", "FAULT", "HEARTBEAT", "HEARTBEAT_HOST"} <= names
-    assert ours.errors == 0
+    assert ours.errors == 0 and checked > 100
 
 
 def test_bad_can_urls_are_refused():

@@ -475,3 +475,18 @@ def test_device_model_derived_figures():
     assert np.allclose(m.vendor_origin, (0.151, -0.002, 0.135 - 0.12 + 0.003))
     assert math.isclose(OMNI.rad_per_count, 2 * math.pi / 15000)
     assert hash(m) == hash(OMNI.with_(l2=0.15, l3=0.12, vendor_offset=(0.001, -0.002, 0.003)))
+
+
+def test_ik_with_limits_rejects_solutions_outside_the_joint_ranges():
+    inside = kin.fk([0.2, 0.5, 0.9])
+    assert np.allclose(kin.ik(inside, limits=True), [0.2, 0.5, 0.9])
+    wide = kin.fk([1.3, 0.5, 0.9])          # waist beyond 0.98 rad, geometrically reachable
+    assert np.allclose(kin.ik(wide), [1.3, 0.5, 0.9])
+    with pytest.raises(hb.UnreachableError, match=r"θ1 \(waist\) = 1.3000 rad outside \[-0.9800, 0.9800\]"):
+        kin.ik(wide, limits=True)
+    folded = kin.fk([0.0, 1.0, 1.0 - 1.2])  # relative elbow −1.2 < −0.81
+    with pytest.raises(hb.UnreachableError, match="relative elbow"):
+        kin.ik(folded, limits=True)
+    with pytest.raises(hb.UnreachableError, match=r"1 of 3 targets; first, row 2"):
+        kin.ik(np.array([inside, inside, wide]), limits=True)
+    assert kin.ik(np.array([inside, inside]), limits=True).shape == (2, 3)

@@ -539,7 +539,7 @@ def clamp_joints(q: ArrayLike, model: DeviceModel = OMNI) -> np.ndarray:
 
 
 def ik(p: ArrayLike, model: DeviceModel = OMNI, branch: str = "elbow_up", *,
-       clamp: bool = False, q_hint: Optional[ArrayLike] = None) -> np.ndarray:
+       clamp: bool = False, q_hint: Optional[ArrayLike] = None, limits: bool = False) -> np.ndarray:
     """Joint angles (rad) placing the tip at p (m, base frame): (3,) → (3,), (N, 3) → (N, 3).
 
     Geometric, atan2 everywhere. ``branch``: "elbow_up" (default, the
@@ -552,7 +552,9 @@ def ik(p: ArrayLike, model: DeviceModel = OMNI, branch: str = "elbow_up", *,
     axis is reached with the base facing forward and a negative horizontal
     reach r. On the waist axis θ1 is undefined: it is taken from ``q_hint``
     (previous angles, (3,) or (N, 3)) when given, else 0.
-    Joint limits are not applied; see ``within_limits`` / ``clamp_joints``.
+    Joint limits are not applied unless ``limits=True``: then a solution
+    outside them (``within_limits``) raises ``UnreachableError`` naming the
+    joint and its range; see also ``clamp_joints``.
     """
     if branch not in BRANCHES:
         raise ValueError(f"unknown IK branch {branch!r}; expected one of {BRANCHES}")
@@ -563,7 +565,10 @@ def ik(p: ArrayLike, model: DeviceModel = OMNI, branch: str = "elbow_up", *,
             hint = _single(q_hint, "q_hint")
             if hint is None:
                 raise ValueError(f"q_hint must have shape (3,) for a single target, got {np.shape(q_hint)}")
-        return np.array(ik_fast(s[0], s[1], s[2], model, hint, branch, clamp))
+        q = np.array(ik_fast(s[0], s[1], s[2], model, hint, branch, clamp))
+        if limits:
+            _require_limits(q[None, :], model)
+        return q
     a = _as_batch(p, "p")
     n = a.shape[0]
     hint = None
@@ -579,7 +584,26 @@ def ik(p: ArrayLike, model: DeviceModel = OMNI, branch: str = "elbow_up", *,
     for i in range(0, n, _CHUNK):
         j = min(n, i + _CHUNK)
         _ik_block(a, i, j, None if hint is None else hint[i:j], model, sign, clamp, out[i:j])
+    if limits:
+        _require_limits(out, model)
     return out
+
+
+def _require_limits(q: np.ndarray, model: DeviceModel) -> None:
+    """UnreachableError for the first row of IK solutions outside the joint limits."""
+    ok = within_limits(q, model)
+    if np.all(ok):
+        return
+    bad = np.flatnonzero(~np.asarray(ok, dtype=bool))
+    k = int(bad[0])
+    q1, q2, q3 = (float(v) for v in q[k])
+    names = (("θ1 (waist)", q1, model.waist_range), ("θ2 (shoulder)", q2, model.shoulder_range),
+             ("θ3 − θ2 (relative elbow)", q3 - q2, model.elbow_rel_range))
+    why = "; ".join(f"{n} = {v:.4f} rad outside [{lo:.4f}, {hi:.4f}]"
+                    for n, v, (lo, hi) in names if not lo <= v <= hi)
+    where = f"{bad.size} of {q.shape[0]} targets; first, row {k}: " if q.shape[0] > 1 else ""
+    raise UnreachableError(f"{where}the target is within reach but the solution violates the "
+                           f"{model.name} joint limits: {why}")
 
 
 def _ik_block(a: np.ndarray, i: int, j: int, hint: Optional[np.ndarray], model: DeviceModel,

@@ -224,7 +224,7 @@ def test_batch_equals_scalar():
         one = sty.stylus_pose(q, g)
         fast = sty.stylus_pose_fast(*q, *g)
         np.testing.assert_allclose(batch.position[i], one.position, rtol=0, atol=1e-15)
-        np.testing.assert_allclose(batch.rotation[i], one.rotation, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(batch.rotation[i], one.rotation, rtol=0, atol=2e-15)  # a few ulp
         np.testing.assert_allclose(batch.quaternion[i], one.quaternion, rtol=0, atol=1e-14)
         np.testing.assert_allclose(batch.pen[i], one.pen, rtol=0, atol=1e-15)
         np.testing.assert_allclose(fast, np.concatenate([one.position, one.quaternion, one.pen]),

@@ -101,3 +101,11 @@ def test_vendor_inputs(capsys):
     assert code == 0 and np.allclose(back["vendor_joints_rad"], [0.1, 0.2, 0.3], atol=1e-9)
     code, out, _ = run(capsys, "ik", "0", "0", "0", "--vendor", "--json")  # the vendor origin: home
     assert np.allclose(json.loads(out)["q_rad"], [0.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_ik_limits_flag(capsys):
+    p = kin.fk([1.3, 0.5, 0.9])  # reachable, but the waist is beyond its range
+    code, out, _ = run(capsys, "ik", *(f"{v:.12f}" for v in p), "--json")
+    assert code == 0 and json.loads(out)["within_limits"] is False
+    code, _, err = run(capsys, "ik", *(f"{v:.12f}" for v in p), "--limits")
+    assert code == 1 and "joint limits" in err and "waist" in err

@@ -59,6 +59,8 @@ def register(subparsers) -> None:
     p.add_argument("--branch", choices=kin.BRANCHES, default="elbow_up")
     p.add_argument("--clamp", action="store_true",
                    help="project an unreachable target onto the reachable set instead of failing")
+    p.add_argument("--limits", action="store_true",
+                   help="also fail (exit 1) when the solution lies outside the joint limits")
     _add_common(p)
     p.set_defaults(func=run_ik)
 
@@ -158,7 +160,7 @@ def run_ik(args: argparse.Namespace) -> int:
     elif args.mm:
         p = [v / 1000.0 for v in p]
     try:
-        q = kin.ik(p, model, args.branch, clamp=args.clamp)
+        q = kin.ik(p, model, args.branch, clamp=args.clamp, limits=args.limits)
     except UnreachableError as e:
         if args.json:
             print(json.dumps({"error": "unreachable", "message": str(e), "target_m": p}))

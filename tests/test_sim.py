@@ -182,6 +182,15 @@ def test_constant_torque_gives_the_initial_acceleration_m_inverse_tau():
         np.testing.assert_allclose(forward_dynamics(*q, 0, 0, 0, *tau, model), expected, rtol=1e-9)
 
 
+def test_stiction_holds_a_released_pose_where_gravity_is_weaker_than_friction():
+    q = (0.3, 1.2, 0.5)                          # upper arm steep, forearm near hanging
+    g = gravity_torque(*q)
+    assert 0.0 < g[1] < OMNI.dynamics.coulomb[1] and 0.0 < g[2] < OMNI.dynamics.coulomb[2]
+    sim = SimulatedOmni(q0=q)
+    run(sim, 1.0)
+    assert sim.q == q and sim.qd == (0.0, 0.0, 0.0)
+
+
 def test_torque_below_static_friction_does_not_move_the_arm():
     sim = SimulatedOmni(model_with(gravity=0.0), q0=CENTRAL)
     run(sim, 0.3, (0.9 * OMNI.dynamics.coulomb[0], 0.0, -0.9 * OMNI.dynamics.coulomb[2]))

@@ -54,7 +54,16 @@ class SimulatedOmni:
     ``seed`` seeds every random element (gimbal potentiometer noise, encoder
     noise if enabled, hand tremor): a run is a pure function of the seed and
     the inputs. ``substeps`` fixed sub-steps per ``tick`` seconds (≥ 4
-    recommended). ``encoder_noise`` and ``gimbal_noise`` are RMS noise in counts.
+    recommended). ``encoder_noise`` and ``gimbal_noise`` are RMS noise in counts;
+    ``encoder_offsets``/``encoder_signs`` make the encoders read
+    ``offset + sign·q/resolution``.
+
+    Attributes: ``q``, ``qd`` (true state), ``t`` (s), ``gimbal`` (yaw, pitch,
+    roll, rad; settable), ``buttons`` (bitmask; settable), ``hand`` (see
+    ``set_hand``), ``external_force`` (N at the tip, base frame; settable),
+    ``applied_torque`` (N·m the motors produced in the last step, after
+    saturation). Readings: ``encoder_counts()``, ``gimbal_counts()``,
+    ``tip_position()``, ``tip_velocity()``.
     """
 
     def __init__(self, model: DeviceModel = OMNI, seed: int = 0, substeps: int = 8,
@@ -123,7 +132,7 @@ class SimulatedOmni:
             gt = gravity_torque(*qq, m)
             mine = (0.0, self._g2c * cos(qq[1]), self._g3c * sin(qq[2]))
             if any(abs(a - b) > 1e-12 * (1.0 + abs(a)) for a, b in zip(gt, mine)):
-                raise AssertionError("the simulator's gravity differs from dynamics.gravity_torque")
+                raise RuntimeError("the simulator's gravity differs from dynamics.gravity_torque")
         if min(d.rotor_inertia) <= 0.0 or min(d.m2, d.m3) < 0.0:
             raise ValueError(f"the dynamics need positive rotor inertias and non-negative masses, "
                              f"got rotor_inertia={d.rotor_inertia}, m2={d.m2}, m3={d.m3}")

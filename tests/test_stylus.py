@@ -24,8 +24,7 @@ URDF_JOINTS = [
     ("pitch", (0.0, 0.0525, 0.0), (0.5, 0.0, 0.0), (1.0, 0.0, 0.0)),
     ("roll", (0.0, -0.029, 0.0), (3.14159, 3.14159, 0.0), (0.0, 1.0, 0.0)),
 ]
-URDF_PRINTED_PI = 3.14159  # the URDF writes π to 6 digits: 2.7e-6 rad, inside the tolerance below
-TOL = 1e-5
+TOL = 1e-5  # the URDF writes π as 3.14159 (2.7e-6 rad short)
 
 # Documented fixed offsets between the URDF and the project's model:
 # - URDF base has the home arm along +y; ours along +x: v_ours = Rz(−π/2)·v_urdf.

@@ -88,3 +88,15 @@ def test_cli_reports_bad_files(tmp_path, capsys):
     assert "cannot open" in capsys.readouterr().err
     assert main(["record", "mock://?realtime=0", "-o", "/dev/full", "--duration", "0.1", "--quiet"]) == 1
     assert "disk full" in capsys.readouterr().err
+
+
+def test_demo_records_by_default_and_names_its_files(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo", "--lockstep", "--seconds", "0.3", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "recorded hapticbridge-demo.mcap" in out and "plot hapticbridge-demo.png" in out
+    r = record.load(tmp_path / "hapticbridge-demo.mcap")
+    assert len(r) == 300 and r.gaps == 0
+    assert (tmp_path / "hapticbridge-demo.png").stat().st_size > 20_000
+    assert main(["demo", "--lockstep", "--seconds", "0.1", "--quiet", "--no-record", "--json"]) == 0
+    assert '"recording": null' in capsys.readouterr().out

@@ -10,6 +10,9 @@ from typing import Optional
 
 DEMO_URL = "mock://"
 
+from .recording import (add_live_options, add_record_options, finish_session,  # noqa: E402
+                        start_live, start_recording)
+
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="the main job on the simulated OMNI: a hand tracing a path "
@@ -23,6 +26,7 @@ def register(sub) -> None:
     p.add_argument("--stiffness", type=float, default=700.0, help="wall stiffness (N/m), default 700")
     p.add_argument("--seed", type=int, default=0, help="simulation seed")
     _common(p)
+    add_record_options(p, default="hapticbridge-demo.mcap")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("info", help="open a device and print what it is and where the stylus is")
@@ -44,6 +48,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--process", action="store_true", help="run the servo loop in its own process")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    add_live_options(p)
 
 
 def _vec(v, scale=1.0, fmt="{:+7.1f}") -> str:
@@ -135,6 +140,7 @@ def cmd_demo(args) -> int:
         sim.set_hand(CircleHand(center=center, radius=radius, freq=0.5, plane="xz"))
         dev.on_tick(wall)
         dev.free()
+        view, rec = start_live(dev, args), start_recording(dev, args)
         t0 = dev.state().t
         max_force = 0.0
         step = 0.05
@@ -147,6 +153,7 @@ def cmd_demo(args) -> int:
             pass
         live.show(_status(dev), force=True)
         live.done()
+        files = finish_session(rec, view, prog="demo")
         st, stats = dev.state(), dev.stats()
         summary = {
             "url": url, "device_time_s": round(st.t - t0, 6), "ticks": stats["ticks"],
@@ -158,6 +165,7 @@ def cmd_demo(args) -> int:
             "max_penetration_mm": round(wall.max_penetration * 1000, 3),
             "contact_fraction": round(wall.contact_ticks / max(1, stats["ticks"]), 4),
             "max_force_N": round(max_force, 4), "fault": st.fault,
+            "recording": files[0] if files else None, "plot": files[1] if files else None,
         }
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -169,6 +177,8 @@ def cmd_demo(args) -> int:
               f"{summary['contact_fraction'] * 100:.0f}% of ticks, deepest penetration "
               f"{summary['max_penetration_mm']:.2f} mm, peak force {summary['max_force_N']:.2f} N"
               + (f"; FAULT: {st.fault}" if st.fault else "; no fault"))
+        if files:
+            print(f"      recorded {files[0]} (every tick; open it in Foxglove), plot {files[1]}")
     return 1 if st.fault else 0
 
 
@@ -205,6 +215,7 @@ def cmd_run(args) -> int:
         if args.hold:
             dev.run(0.01)
             dev.hold()
+        view = start_live(dev, args)
         t0 = dev.state().t
         try:
             while args.seconds is None or dev.state().t - t0 < args.seconds - 1e-9:
@@ -213,6 +224,7 @@ def cmd_run(args) -> int:
                 live.show(_status(dev))
         except KeyboardInterrupt:
             pass
+        finish_session(None, view)
         live.show(_status(dev), force=True)
         live.done()
         stats, st = dev.stats(), dev.state()

@@ -189,3 +189,23 @@ def cmd_plot(args) -> int:
         return 1
     print(f"wrote {out}")
     return 0
+
+
+def finish_session(rec, view=None, *, plot: bool = True, prog: str = "hapticbridge"):
+    """Stop the live view and the recorder; plot the recording next to it.
+    Returns (mcap path, png path or None), or None when nothing was recorded."""
+    if view is not None:
+        view.stop()
+    if rec is None:
+        return None
+    from ..record import RecordingError, load
+    try:
+        rec.stop()
+    except RecordingError as exc:
+        print(f"{prog}: the recording failed: {exc}", file=sys.stderr)
+        return None
+    png = None
+    if plot:
+        from ..recording.plot import plot_recording
+        png = plot_recording(load(rec.path), os.path.splitext(rec.path)[0] + ".png")
+    return rec.path, png

@@ -110,6 +110,29 @@ def run_shim(path, si, rate, seconds) -> dict:
         t.close()
 
 
+def run_body_hot(path, n: int = 20000) -> dict:
+    """The shim's per-frame Python body called back to back in this thread (warm
+    caches, no GIL hand-over): what the callback costs minus the cold-cache and
+    scheduling effects of running once a millisecond."""
+    t = OpenHapticsTransport(parse_url(f"openhaptics:?lib={path}"))
+    t.open()
+    try:
+        def tick(sample, cmd):
+            cmd.enable = True
+        servo = t._make_servo(tick)
+        pc = time.perf_counter_ns
+        for _ in range(1000):
+            servo(None)
+        times = []
+        for _ in range(n):
+            a = pc()
+            servo(None)
+            times.append(pc() - a)
+        return {"body_p50_us": pct(times, 50) / 1000.0, "body_p99_us": pct(times, 99) / 1000.0}
+    finally:
+        t.close()
+
+
 def run_pipeline(path, si, rate, seconds) -> dict:
     si.set_path(0, (0.0, 0.5, 0.8), (0.1, 0.1, 0.1), (0.5, 0.5, 0.5))
     with hb.open(f"openhaptics:?lib={path}&rate={rate}", rate_hz=rate) as dev:
@@ -155,6 +178,7 @@ def main(argv=None) -> int:
             v["jitter_p99_ratio_vs_c"] = (v["jitter_p99_us"] / base["jitter_p99_us"]
                                           if base["jitter_p99_us"] else float("nan"))
         results["rates"][str(rate)] = r
+    results["shim_body_hot"] = run_body_hot(path, 2000 if args.quick else 20000)
 
     print(f"OpenHaptics shim on the stand-in libHD, {seconds:g} s per scenario "
           f"(callback time measured in C around each call, GIL included)")
@@ -174,6 +198,10 @@ def main(argv=None) -> int:
         print(f"\nshim at 1 kHz: {shim['callback_p50_us']:.1f} µs median per callback "
               f"({verdict} the ≤ 15 µs target); naive ctypes callback {naive:.1f} µs "
               f"({naive / shim['callback_p50_us']:.1f}× the shim)")
+    hot = results["shim_body_hot"]
+    print(f"shim body called back to back (warm caches): {hot['body_p50_us']:.1f} µs median, "
+          f"{hot['body_p99_us']:.1f} µs p99 — the gap to the in-scheduler figure is cache "
+          f"coldness and scheduling after each 1 ms sleep, largest on a loaded machine")
     text = json.dumps(results, indent=2)
     print(text)
     if args.json:

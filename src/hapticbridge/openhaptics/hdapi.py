@@ -369,7 +369,7 @@ class HDLibrary:
         balances it from the same thread before the scheduler stops.
         """
         ident = threading.get_ident()
-        if ident not in self._pinned:
+        if ident not in self._pinned and ident != threading.main_thread().ident:
             self._pinned[ident] = _gilstate_ensure()
 
     def in_scheduler_thread(self) -> bool:

@@ -113,7 +113,17 @@ def test_commands_reach_the_simulation_and_disable_zeroes_them():
         tr.read(s)
 
 
-@pytest.mark.parametrize("url", ["mock://?hand=banana", "mock://?q0=1,2", "mock://?q0=0,3,0",
+def test_noise_options_reach_the_simulator_and_the_model_comes_from_open():
+    import hapticbridge as hb
+    tr = make("mock://?realtime=0&encoder_noise=2&gimbal_noise=0")
+    assert tr.sim.encoder_noise == 2.0 and tr.sim.gimbal_noise == 0.0
+    assert len({tr.sim.encoder_counts() for _ in range(20)}) > 1       # noisy encoders
+    assert len({tr.sim.gimbal_counts() for _ in range(20)}) == 1       # quiet potentiometers
+    with hb.open("mock://?realtime=0&model=touch") as dev:
+        assert dev.transport.sim.model.name == "TOUCH"
+
+
+@pytest.mark.parametrize("url", ["mock://?encoder_noise=-1", "mock://?hand=banana", "mock://?q0=1,2", "mock://?q0=0,3,0",
                                  "mock://?realtime=maybe", "mock://?seed=x", "mock://?colour=red",
                                  "mock://?substeps=0", "mock://?tremor=-1"])
 def test_bad_url_options_are_clear_errors(url):

@@ -2,7 +2,7 @@
 
 URL options (all optional)::
 
-    mock://?realtime=0&seed=3&hand=circle&q0=0,0.35,0.35&substeps=8&tremor=0.02
+    mock://?realtime=0&seed=3&hand=circle&q0=0,0.35,0.35&substeps=8&tremor=0.02&encoder_noise=0.5
 
 - ``realtime`` (default 1): 1 = host clock, each ``read`` advances the
   simulation to the wall-clock time since ``open`` in whole sub-steps (a
@@ -17,6 +17,9 @@ URL options (all optional)::
 - ``q0`` (default 0,0.35,0.35): start joint angles θ1,θ2,θ3 (rad, θ3 absolute).
 - ``substeps`` (default 8) physics sub-steps per servo period.
 - ``tremor`` (default 0.02): RMS of the hand's seeded ~10 Hz tremor (N).
+- ``encoder_noise`` (default 0) and ``gimbal_noise`` (default 0.5): seeded RMS
+  noise of the encoders and potentiometers (counts).
+- ``model`` (e.g. ``touch``): the device model preset, resolved by ``hb.open``.
 
 Units at this edge: joints and gimbal in counts (the encoders and
 potentiometers), torques in N·m at the model joints (the simulation
@@ -38,7 +41,8 @@ from .base import DeviceURL, Transport
 __all__ = ["MockTransport", "HANDS"]
 
 HANDS = ("still", "circle", "figure8", "none")
-_OPTIONS = ("realtime", "seed", "hand", "q0", "substeps", "tremor")
+_OPTIONS = ("realtime", "seed", "hand", "q0", "substeps", "tremor", "encoder_noise", "gimbal_noise",
+            "model")   # model: resolved by hb.open (the DeviceModel preset), passed in as ``model``
 #: the longest wall-clock gap one read catches up on (s); beyond it time is dropped
 MAX_CATCHUP = 0.05
 
@@ -78,8 +82,14 @@ class MockTransport(Transport):
             except ValueError:
                 raise URLError(f"{url.text!r}: q0 must be three finite joint angles in rad, "
                                f"e.g. q0=0,0.35,0.35") from None
+        noise = {}
+        for key, default in (("encoder_noise", 0.0), ("gimbal_noise", 0.5)):
+            v = url.get(key, default, float)
+            if not (isfinite(v) and v >= 0.0):
+                raise URLError(f"{url.text!r}: {key} must be a non-negative RMS in counts, got {v}")
+            noise[key] = v
         try:
-            self.sim = SimulatedOmni(model, seed=self.seed, substeps=substeps, q0=q0)
+            self.sim = SimulatedOmni(model, seed=self.seed, substeps=substeps, q0=q0, **noise)
         except ValueError as exc:
             raise URLError(f"{url.text!r}: {exc}") from None
         self.tremor = tremor

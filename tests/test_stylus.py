@@ -509,3 +509,29 @@ def test_quat_make_continuous_removes_hemisphere_jumps():
     np.testing.assert_allclose(sty.matrix_from_quat(cont), sty.matrix_from_quat(canon), atol=1e-12)
     with pytest.raises(ValueError, match=r"\(N, 4\)"):
         sty.quat_make_continuous([0, 0, 0, 1])
+
+
+def _angular_velocity_fd(q, g, qd, gd, h=1e-6):
+    """ω from finite differences of the orientation: [ω]× ≈ (R(x + h·ẋ) − R(x − h·ẋ))/(2h) · Rᵀ."""
+    Rp = sty.stylus_pose(q + h * qd, g + h * gd).rotation
+    Rm = sty.stylus_pose(q - h * qd, g - h * gd).rotation
+    R = sty.stylus_pose(q, g).rotation
+    W = (Rp - Rm) / (2 * h) @ R.T
+    return np.array([W[2, 1], W[0, 2], W[1, 0]])
+
+
+def test_stylus_angular_velocity_matches_finite_differences():
+    Q, G = rng_poses(50, seed=30)
+    rng = np.random.default_rng(31)
+    QD, GD = rng.normal(size=(2, 50, 3))
+    batch = sty.stylus_angular_velocity(Q, QD, G, GD)
+    for i in range(50):
+        w = sty.stylus_angular_velocity(Q[i], QD[i], G[i], GD[i])
+        np.testing.assert_allclose(w, _angular_velocity_fd(Q[i], G[i], QD[i], GD[i]), atol=1e-7)
+        np.testing.assert_allclose(batch[i], w, atol=1e-14)
+    J = sty.stylus_angular_jacobian(Q[0], G[0])
+    assert J.shape == (3, 6) and np.all(J[:, 1] == 0.0)       # the shoulder never turns the stylus
+    np.testing.assert_allclose(np.linalg.norm(J, axis=0)[[0, 2, 3, 4, 5]], 1.0, atol=1e-12)  # unit axes
+    assert sty.stylus_angular_jacobian(Q, G).shape == (50, 3, 6)
+    with pytest.raises(ValueError, match="NaN"):
+        sty.stylus_angular_velocity(Q[0], [0, float("nan"), 0], G[0], GD[0])

@@ -69,6 +69,7 @@ __all__ = [
     # array API
     "StylusPose", "stylus_pose", "quat_from_matrix", "matrix_from_quat",
     "quat_multiply", "quat_conjugate", "quat_angle", "quat_make_continuous",
+    "stylus_angular_jacobian", "stylus_angular_velocity",
     "gimbal_within_limits", "clamp_gimbal", "ROTATION_TOLERANCE",
     # identification of a unit's map
     "GimbalFit", "fit_gimbal_map",
@@ -464,6 +465,43 @@ def matrix_from_quat(quat) -> np.ndarray:
                   2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
                   2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)), axis=-1)
     return R.reshape(a.shape[:-1] + (3, 3))
+
+
+def stylus_angular_jacobian(q, gimbal, model: DeviceModel = OMNI) -> np.ndarray:
+    """∂ω/∂(θ̇1, θ̇2, θ̇3, yaẘ, pitch̊, roll̊): the stylus's angular velocity Jacobian (base frame).
+
+    Columns are the joint axes in the base frame: the waist axis z, zero for
+    the shoulder (the parallelogram keeps the forearm's frame), the elbow
+    axis, the forearm (yaw), the yawed pitch axis and −z_s (roll).
+    (3,) inputs → (3, 6); (N, 3) → (N, 3, 6).
+    """
+    pose = stylus_pose(q, gimbal, model)
+    qa, ga = _as_vectors(q, "q", 3), _as_vectors(gimbal, "gimbal", 3)
+    lead = pose.position.shape[:-1]
+    q1 = np.broadcast_to(qa, lead + (3,))[..., 0]
+    q3 = np.broadcast_to(qa, lead + (3,))[..., 2]
+    yaw = np.broadcast_to(ga, lead + (3,))[..., 0]
+    s1, c1, s3, c3, sy, cy = np.sin(q1), np.cos(q1), np.sin(q3), np.cos(q3), np.sin(yaw), np.cos(yaw)
+    J = np.zeros(lead + (3, 6))
+    J[..., 2, 0] = 1.0
+    J[..., 0, 2], J[..., 1, 2] = s1, -c1
+    J[..., 0, 3], J[..., 1, 3], J[..., 2, 3] = c1 * s3, s1 * s3, -c3
+    J[..., 0, 4] = s1 * cy - c1 * c3 * sy
+    J[..., 1, 4] = -c1 * cy - s1 * c3 * sy
+    J[..., 2, 4] = -s3 * sy
+    J[..., :, 5] = -pose.rotation[..., :, 2]
+    return J
+
+
+def stylus_angular_velocity(q, qd, gimbal, gimbal_rate, model: DeviceModel = OMNI) -> np.ndarray:
+    """Angular velocity ω (rad/s, base frame) of the stylus from joint and gimbal rates (rad/s).
+
+    Shapes (3,) → (3,); (N, 3) → (N, 3) (a (3,) argument broadcasts).
+    """
+    J = stylus_angular_jacobian(q, gimbal, model)
+    rates = np.concatenate(np.broadcast_arrays(_as_vectors(qd, "qd", 3), _as_vectors(gimbal_rate, "gimbal_rate", 3)),
+                           axis=-1)
+    return np.einsum("...ij,...j->...i", J, np.broadcast_to(rates, J.shape[:-2] + (6,)))
 
 
 def quat_multiply(a, b) -> np.ndarray:

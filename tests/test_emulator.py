@@ -219,3 +219,14 @@ def test_the_device_facade_runs_on_the_emulator(emu):
             assert time.monotonic() < guard
             time.sleep(0.02)
         assert emu.status()["applied_torque"][0] == 0.0 or emu.status()["tripped"]
+
+
+def test_bad_emulator_urls_and_faults_are_refused(emu):
+    from hapticbridge.errors import URLError
+    for url in ("", "usb:0", "tcp:127.0.0.1:notaport", "can:virtual"):
+        with pytest.raises(URLError):
+            hb.emulate(url, process=False)
+    with pytest.raises(URLError, match="virtual"):
+        hb.emulate("can:virtual:x", process=True)
+    with pytest.raises(ValueError, match="unknown fault"):
+        emu.inject("explode")

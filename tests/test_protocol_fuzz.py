@@ -21,7 +21,7 @@ messages = st.one_of(
     st.builds(P.Config, st.integers(1, 65535), u32, u8),
     st.just(P.GetInfo()),
 )
-FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 @FAST

@@ -188,3 +188,23 @@ def test_tcp_unplug_is_lost_then_reconnected_automatically(tcp_emu):
         assert errors == []
     finally:
         t.close()
+
+
+def test_delayed_frames_arrive_in_order_and_are_not_lost(tcp_emu):
+    t = _open(tcp_emu.url)
+    try:
+        _pump(t, 10)
+        lost = t.lost
+        tcp_emu.inject("delay", seconds=0.03, n=20)
+        s, c = RawSample(), MotorCommand()
+        seqs, guard = [], time.monotonic() + 20
+        while len(seqs) < 150:
+            assert time.monotonic() < guard
+            if t.read(s, 0.05):
+                seqs.append(s.seq)
+                c.seq = s.seq
+                t.write(c)
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        assert t.lost == lost            # late is not lost: the line is a FIFO
+    finally:
+        t.close()

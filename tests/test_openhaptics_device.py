@@ -87,3 +87,13 @@ def test_two_devices_through_open(libpath, si):
         assert sa.q == pytest.approx((-0.1, 0.3, 0.6), abs=1e-6)
         assert sb.q == pytest.approx((0.2, 0.7, 1.0), abs=1e-6)
         assert b.info().model == "Touch"
+
+
+def test_scheduler_rate_is_the_servo_rate(libpath, si):
+    with pytest.raises(hb.URLError, match="rate_hz=500"):
+        hb.open(f"openhaptics:?lib={libpath}&rate=500")      # the servo would assume 1 kHz
+    assert not si.is_initialized(0)
+    with hb.open(f"openhaptics:?lib={libpath}", rate_hz=500) as dev:
+        dev.run(0.05)
+        assert si.dll.standin_scheduler_rate() == 500.0
+        assert dev.info().extra["rate_hz"] == 500

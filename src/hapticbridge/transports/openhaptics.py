@@ -156,6 +156,14 @@ class OpenHapticsTransport(Transport):
         """The scheduler rate requested (Hz): ``?rate=``, else the servo rate."""
         return self._rate_opt or int(round(1.0 / self.period))
 
+    def configure(self, rate_hz: float) -> None:
+        """The servo rate IS the vendor scheduler's rate: ``?rate=`` must agree."""
+        if self._rate_opt is not None and abs(self._rate_opt - float(rate_hz)) > 1e-9:
+            raise URLError(f"{self.url.text!r}: ?rate={self._rate_opt} differs from the servo rate "
+                           f"{float(rate_hz):g} Hz; the vendor's scheduler clocks the servo loop, "
+                           f"so open with rate_hz={self._rate_opt} (or drop ?rate=)")
+        super().configure(rate_hz)
+
     # -- open / close -----------------------------------------------------------------------
     def open(self) -> None:
         """Load libHD, init the device, start (or join) the scheduler, check calibration."""

@@ -106,6 +106,17 @@ def test_sigkill_leaves_a_readable_file_missing_at_most_the_last_second(tmp_path
         except Exception:  # noqa: BLE001 - the torn last chunk
             pass
     assert got == len(r)
+    # recover() turns it into a complete file that the seeking reader indexes
+    from mcap.reader import make_reader
+    info = record.recover(path, tmp_path / "k-fixed.mcap")
+    assert info["truncated"] and info["channels"] == 4
+    with open(tmp_path / "k-fixed.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    state_id = next(c.id for c in summary.channels.values() if c.topic == "/omni/state")
+    assert summary.statistics.channel_message_counts[state_id] == len(r)
+    fixed = record.load(tmp_path / "k-fixed.mcap")
+    assert not fixed.truncated and np.array_equal(fixed.position, r.position)
+    assert fixed.metadata["device"] == r.metadata["device"]
 
 
 def test_a_failing_disk_stops_the_recording_not_the_servo_loop(tmp_path):
@@ -148,3 +159,20 @@ def test_bad_paths_and_options_are_refused(tmp_path):
             dev.record(tmp_path / "a.mcap", compression="gzip")
         with pytest.raises(ValueError, match="viz_every"):
             dev.record(tmp_path / "a.mcap", viz_every=-1)
+
+
+def test_ring_overflow_is_counted_warned_and_written_down(tmp_path):
+    path = tmp_path / "o.mcap"
+    with hb.open("mock://?realtime=0") as dev:
+        rec = dev.record(path, capacity=64)       # 64 ms of slack; lock-step runs far faster than 1 kHz
+        rec.start()
+        dev.run(3.0)
+        with pytest.warns(RuntimeWarning, match="lost to ring overflow"):
+            summary = rec.stop()
+    assert summary["dropped"] > 0
+    assert summary["saved"] + summary["dropped"] == summary["ticks"] == 3000
+    r = record.load(path)
+    assert len(r) == summary["saved"]
+    assert r.gaps + (r.tick[0] - 1) + (3000 - r.tick[-1]) == summary["dropped"]   # every lost tick accounted for
+    assert r.metadata["recording"]["ticks_dropped"] == summary["dropped"]
+    assert np.all(np.diff(r.tick) >= 1)

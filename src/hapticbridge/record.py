@@ -6,6 +6,7 @@
         dev.run(10.0)
     rec = record.load("session.mcap")          # arrays, one row per tick
     record.to_csv(rec, "session.csv")           # or to_npz; columns in EXPORT_COLUMNS
+    record.recover("killed.mcap")               # a killed writer's file → complete, indexed MCAP
 
 Topics in the file: ``/omni/state`` (hapticbridge.OmniState, protobuf, every
 tick, every field), ``/omni/pose`` (foxglove.PoseInFrame), ``/tf``
@@ -17,8 +18,11 @@ from __future__ import annotations
 
 from .recording.layout import FIELDS
 from .recording.reader import Recording, RecordingError, load
+from .recording.recover import recover
 from .recording.recorder import Recorder, device_metadata
+from .recording.export import EXPORT_COLUMNS, read_csv, rts_smooth, to_csv, to_npz
 from .recording.writer import McapSink, TOPIC_JOINTS, TOPIC_POSE, TOPIC_STATE, TOPIC_TF
 
-__all__ = ["Recorder", "Recording", "RecordingError", "load", "FIELDS", "McapSink",
-           "device_metadata", "TOPIC_STATE", "TOPIC_POSE", "TOPIC_TF", "TOPIC_JOINTS"]
+__all__ = ["Recorder", "Recording", "RecordingError", "load", "recover", "FIELDS", "McapSink",
+           "device_metadata", "to_csv", "to_npz", "read_csv", "rts_smooth", "EXPORT_COLUMNS",
+           "TOPIC_STATE", "TOPIC_POSE", "TOPIC_TF", "TOPIC_JOINTS"]

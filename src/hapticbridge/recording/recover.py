@@ -1,0 +1,65 @@
+"""Rewrite a truncated recording (killed writer: no summary, torn last chunk)
+as a complete, indexed MCAP file, keeping every complete record."""
+from __future__ import annotations
+
+import os
+from typing import Optional, Union
+
+from .reader import RecordingError
+
+__all__ = ["recover"]
+
+
+def recover(src: Union[str, os.PathLike], dst: Optional[Union[str, os.PathLike]] = None) -> dict:
+    """Copy every schema, channel, message and metadata record of ``src``
+    that is complete into ``dst`` (default: ``src`` with ``-recovered.mcap``),
+    then write the summary and indexes. Returns counts and whether ``src``
+    was truncated. Message times and sequence numbers are kept."""
+    from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import Writer
+
+    src = os.fspath(src)
+    dst = os.fspath(dst) if dst is not None else os.path.splitext(src)[0] + "-recovered.mcap"
+    if os.path.abspath(src) == os.path.abspath(dst):
+        raise RecordingError("recover: write to a different file than the one being read")
+    schema_ids, channel_ids, buffered = {}, {}, []
+    counts = {"messages": 0, "channels": 0, "metadata": 0}
+    truncated = True
+    try:
+        fin = open(src, "rb")
+    except OSError as exc:
+        raise RecordingError(f"cannot open recording {src}: {exc.strerror or exc}") from exc
+    with fin, open(dst, "wb") as fout:
+        w = Writer(fout)
+        w.start(profile="", library="hapticbridge recover")
+        try:
+            for rec in StreamReader(fin, validate_crcs=True, record_size_limit=1 << 30).records:
+                if isinstance(rec, Message):
+                    cid = channel_ids.get(rec.channel_id)
+                    if cid is not None:
+                        w.add_message(cid, rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                        counts["messages"] += 1
+                elif isinstance(rec, Schema):
+                    if rec.id not in schema_ids:
+                        schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                elif isinstance(rec, Channel):
+                    if rec.id not in channel_ids:
+                        channel_ids[rec.id] = w.register_channel(
+                            rec.topic, rec.message_encoding, schema_ids.get(rec.schema_id, 0), rec.metadata)
+                        counts["channels"] += 1
+                elif isinstance(rec, Metadata):
+                    buffered.append(rec)
+                elif isinstance(rec, (DataEnd, Footer)):
+                    truncated = False
+                    break
+        except Exception as exc:  # noqa: BLE001 - the torn tail ends the copy
+            if not schema_ids and not buffered:
+                fout.close()
+                os.unlink(dst)
+                raise RecordingError(f"{src} is not a readable MCAP file: {type(exc).__name__}: {exc}") from exc
+        for md in buffered:
+            w.add_metadata(md.name, md.metadata)
+            counts["metadata"] += 1
+        w.finish()
+    return dict(counts, source=src, output=dst, truncated=truncated)

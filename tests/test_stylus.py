@@ -535,3 +535,30 @@ def test_stylus_angular_velocity_matches_finite_differences():
     assert sty.stylus_angular_jacobian(Q, G).shape == (50, 3, 6)
     with pytest.raises(ValueError, match="NaN"):
         sty.stylus_angular_velocity(Q[0], [0, float("nan"), 0], G[0], GD[0])
+
+
+@pytest.mark.skipif(__import__("sys").platform == "win32", reason="the stand-in builds with a POSIX cc")
+def test_vendor_gimbal_angles_from_the_standin_libhd_reach_the_state(tmp_path):
+    """Stand-in libHD reports HD_CURRENT_GIMBAL_ANGLES in vendor radians; the state carries model
+    angles and the matching orientation."""
+    import hapticbridge as hb
+    from hapticbridge.openhaptics.standin import StandIn, build_standin
+
+    lib = build_standin(tmp_path)
+    si = StandIn(lib)
+    si.reset()
+    try:
+        si.set_path(0, centre=(0.1, 0.4, 0.6), amp=(0.0, 0.0, 0.0), freq_hz=(0.0, 0.0, 0.0))
+        g_vendor = (0.4, -0.2, 1.1)
+        si.set_gimbal(0, g_vendor)
+        with hb.open(f"openhaptics:?lib={lib}") as dev:
+            st = dev.run(0.1)
+            for _ in range(50):  # a loaded machine may tick less
+                if st.tick >= 20:
+                    break
+                st = dev.run(0.1)
+            np.testing.assert_allclose(st.gimbal, sty.vendor_gimbal_to_model(*g_vendor), atol=1e-12)
+            np.testing.assert_allclose(st.orientation, sty.stylus_pose(st.q, st.gimbal).quaternion,
+                                       atol=1e-12)
+    finally:
+        si.reset()

@@ -426,9 +426,10 @@ class OpenHapticsTransport(Transport):
         return bool(self._sync(lambda: self._read_frame(sample), "reading a frame"))
 
     def write(self, cmd: MotorCommand) -> None:
-        """While the callback clock runs, ``cmd`` becomes the command of the next
-        frame; otherwise it is applied for ONE frame (the vendor zeroes forces
-        that are not renewed every frame)."""
+        """Outside the callback clock: apply ``cmd`` for ONE frame (the vendor
+        zeroes forces that are not renewed every frame). While the clock runs
+        the tick writes every frame's command; ``cmd`` only seeds the command
+        object the tick receives next."""
         self._require_open()
         if self._running:
             c = self._cmd

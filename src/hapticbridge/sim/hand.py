@@ -199,6 +199,13 @@ class StillHand(Hand):
     def target(self, t: float) -> Vec3:
         return self.p
 
+    def force(self, t: float, p: Sequence[float], v: Sequence[float]) -> Vec3:
+        # Hand.force for a fixed target, inlined (it runs every tick)
+        k, b = self.stiffness, self.damping
+        x, y, z = self.p
+        fx, fy, fz = self.push
+        return (fx + k * (x - p[0]) - b * v[0], fy + k * (y - p[1]) - b * v[1], fz + k * (z - p[2]) - b * v[2])
+
 
 class _PeriodicHand(Hand):
     """A closed path in a plane through ``center``, ramped in over ``ramp`` seconds

@@ -332,6 +332,8 @@ class SimulatedOmni:
         w0, w1 = self._waist
         s0, s1 = self._shoulder
         r0, r1 = self._elbow
+        s0e, s1e, r0e, r1e = s0 + _EPS, s1 - _EPS, r0 + _EPS, r1 - _EPS          # engaged
+        s0t, s1t, r0t, r1t = s0 + _TOUCH, s1 - _TOUCH, r0 + _TOUCH, r1 - _TOUCH  # touching
         _sin, _cos = sin, cos
         for _ in range(n):
             s2 = _sin(q2)
@@ -358,18 +360,19 @@ class SimulatedOmni:
             if (q1 >= w1 and v1 > 0.0) or (q1 <= w0 and v1 < 0.0):
                 v1 = 0.0
             # (a stop within _TOUCH that the arm moves into is in contact: snap onto it)
-            ns = ne = 0.0
-            if v2 < 0.0 and q2 - s0 < _TOUCH:
-                ns, q2 = 1.0, s0
-            elif v2 > 0.0 and s1 - q2 < _TOUCH:
-                ns, q2 = -1.0, s1
-            vrel = v3 - v2
-            if vrel < 0.0 and q3 - q2 - r0 < _TOUCH:
-                ne, q3 = 1.0, q2 + r0
-            elif vrel > 0.0 and r1 - (q3 - q2) < _TOUCH:
-                ne, q3 = -1.0, q2 + r1
-            if ns != 0.0 or ne != 0.0:
-                v2, v3 = _stop_impulse(v2, v3, ns, ne, i22, i23, i33)
+            if not (s0t < q2 < s1t and r0t < q3 - q2 < r1t):
+                ns = ne = 0.0
+                if v2 < 0.0 and q2 < s0t:
+                    ns, q2 = 1.0, s0
+                elif v2 > 0.0 and q2 > s1t:
+                    ns, q2 = -1.0, s1
+                vrel = v3 - v2
+                if vrel < 0.0 and q3 - q2 < r0t:
+                    ne, q3 = 1.0, q2 + r0
+                elif vrel > 0.0 and q3 - q2 > r1t:
+                    ne, q3 = -1.0, q2 + r1
+                if ns != 0.0 or ne != 0.0:
+                    v2, v3 = _stop_impulse(v2, v3, ns, ne, i22, i23, i33)
             if coulomb:
                 # waist: decoupled; stop dead if the impulse to do so is within the bound
                 p = -v1 * m11
@@ -420,28 +423,29 @@ class SimulatedOmni:
                 q1 = w0
                 if v1 < 0.0:
                     v1 = 0.0
-            if q2 < s0 or q2 > s1:
-                lim = s0 if q2 < s0 else s1
-                q3 += (lim - q2) * i23 / i22           # along M⁻¹·e2: the forearm follows
-                q2 = lim
-            rel = q3 - q2
-            if rel < r0 or rel > r1:
-                lim = r0 if rel < r0 else r1
-                if q2 <= s0 + _EPS or q2 >= s1 - _EPS:
-                    q3 = q2 + lim                      # shoulder on its stop: only the forearm moves
-                else:
-                    den = i22 - 2.0 * i23 + i33        # along M⁻¹·(0, −1, 1)
-                    delta = lim - rel
-                    q2 += (i23 - i22) / den * delta
-                    q3 += (i33 - i23) / den * delta
-                    if q2 < s0 or q2 > s1:             # a corner: both stops engaged
-                        q2 = s0 if q2 < s0 else s1
-                        q3 = q2 + lim
-            ns = 1.0 if q2 <= s0 + _EPS else (-1.0 if q2 >= s1 - _EPS else 0.0)
-            rel = q3 - q2
-            ne = 1.0 if rel <= r0 + _EPS else (-1.0 if rel >= r1 - _EPS else 0.0)
-            if ns != 0.0 or ne != 0.0:
-                v2, v3 = _stop_impulse(v2, v3, ns, ne, i22, i23, i33)
+            if not (s0e < q2 < s1e and r0e < q3 - q2 < r1e):
+                if not (s0 <= q2 <= s1):
+                    lim = s0 if q2 < s0 else s1
+                    q3 += (lim - q2) * i23 / i22           # along M⁻¹·e2: the forearm follows
+                    q2 = lim
+                rel = q3 - q2
+                if not (r0 <= rel <= r1):
+                    lim = r0 if rel < r0 else r1
+                    if q2 <= s0e or q2 >= s1e:
+                        q3 = q2 + lim                      # shoulder on its stop: only the forearm moves
+                    else:
+                        den = i22 - 2.0 * i23 + i33        # along M⁻¹·(0, −1, 1)
+                        delta = lim - rel
+                        q2 += (i23 - i22) / den * delta
+                        q3 += (i33 - i23) / den * delta
+                        if not (s0 <= q2 <= s1):           # a corner: both stops engaged
+                            q2 = s0 if q2 < s0 else s1
+                            q3 = q2 + lim
+                ns = 1.0 if q2 <= s0e else (-1.0 if q2 >= s1e else 0.0)
+                rel = q3 - q2
+                ne = 1.0 if rel <= r0e else (-1.0 if rel >= r1e else 0.0)
+                if ns != 0.0 or ne != 0.0:
+                    v2, v3 = _stop_impulse(v2, v3, ns, ne, i22, i23, i33)
         self._q1, self._q2, self._q3 = q1, q2, q3
         self._v1, self._v2, self._v3 = v1, v2, v3
 

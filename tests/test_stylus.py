@@ -562,3 +562,17 @@ def test_vendor_gimbal_angles_from_the_standin_libhd_reach_the_state(tmp_path):
                                        atol=1e-12)
     finally:
         si.reset()
+
+
+def test_firmware_emulator_gimbal_counts_reach_the_state():
+    """The emulated firmware reports potentiometer counts; the state carries the model angles."""
+    import hapticbridge as hb
+
+    with hb.emulate("can:virtual:stylus_e2e?node=1", process=False) as emu:
+        twist = (6.6, 1.2, -1.5)
+        emu.core.sim.gimbal = twist
+        with hb.open(emu.url) as dev:
+            st = dev.run(0.1)
+            np.testing.assert_allclose(st.gimbal, twist, atol=4 * OMNI.gimbal_rad_per_count)
+            np.testing.assert_allclose(st.orientation, sty.stylus_pose(st.q, st.gimbal).quaternion,
+                                       atol=1e-12)

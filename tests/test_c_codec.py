@@ -81,6 +81,12 @@ def test_c_codec_agrees_with_python_on_random_messages(test_program, tmp_path):
             P.decode_frame(bytes(frame))
         except P.FrameError as exc:
             bad.append({"name": f"b{i}", "frame": bytes(frame).hex(), "error": exc.kind})
+    for i in range(300):       # random garbage frames: both decoders refuse them the same way
+        junk = bytes(rng.randrange(1, 256) for _ in range(rng.randrange(1, 40))) + b"\x00"
+        try:
+            P.decode_frame(junk)
+        except P.FrameError as exc:
+            bad.append({"name": f"g{i}", "frame": junk.hex(), "error": exc.kind})
     (tmp_path / "serial.json").write_text(json.dumps({"vectors": serial, "invalid": bad}))
     (tmp_path / "can.json").write_text(json.dumps({"vectors": can}))
     r = subprocess.run([str(test_program), str(tmp_path)], capture_output=True, text=True, timeout=60)

@@ -61,6 +61,9 @@ def _invalid_cases() -> list[dict]:
     zero_scale = b"\x03" + bytes(4) + bytes(6) + b"\x80"
     out.append(("command_scale_zero", P.encode_frame(zero_scale), "value", "enable with scale 0"))
     out.append(("too_short", P.encode_frame(b"")[:-1] + b"\x00", "length", "CRC only, no ID"))
+    out.append(("empty_after_cobs", b"\x01\x00", "length", "a valid COBS block of nothing"))
+    out.append(("zero_code_inside", bytes.fromhex("0302") + b"\x00" + good[3:], "cobs",
+                "a COBS block that runs past a delimiter: the first part is cut short"))
     return [{"name": n, "frame": f.hex(), "error": e, "note": note} for n, f, e, note in out]
 
 

@@ -49,13 +49,13 @@ size_t hb_cobs_decode(const uint8_t *in, size_t len, uint8_t *out, size_t cap)
     while (i < len) {
         uint8_t code = in[i++];
         uint8_t k;
-        if (code == 0) return 0;
+        if (code == 0) return HB_COBS_ERROR;
         for (k = 1; k < code; k++) {
-            if (i >= len || in[i] == 0 || o >= cap) return 0;
+            if (i >= len || in[i] == 0 || o >= cap) return HB_COBS_ERROR;
             out[o++] = in[i++];
         }
         if (code != 0xFF && i < len) {
-            if (o >= cap) return 0;
+            if (o >= cap) return HB_COBS_ERROR;
             out[o++] = 0;
         }
     }
@@ -199,7 +199,7 @@ int hb_decode_frame(const uint8_t *frame, size_t len, hb_message_t *m)
     if (len > 0 && frame[len - 1] == 0) len--;
     if (len == 0 || len > HB_MAX_FRAME) return HB_ERR_LENGTH;
     n = hb_cobs_decode(frame, len, raw, sizeof raw);
-    if (n == 0) return HB_ERR_COBS;
+    if (n == HB_COBS_ERROR) return HB_ERR_COBS;
     if (n < 3) return HB_ERR_LENGTH;
     if (hb_crc16(raw, n - 2u) != r16(raw + n - 2u)) return HB_ERR_CRC;
     return hb_unpack(raw, n - 2u, m);

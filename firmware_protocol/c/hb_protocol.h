@@ -104,7 +104,9 @@ typedef struct {
 /* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor */
 uint16_t hb_crc16(const uint8_t *data, size_t len);
 
-/* COBS; return the output length, or 0 if it does not fit / is malformed */
+/* COBS. encode: the output length, or 0 if it does not fit. decode: the output
+   length (0 is a valid, empty result), or HB_COBS_ERROR if malformed / too long */
+#define HB_COBS_ERROR ((size_t)-1)
 size_t hb_cobs_encode(const uint8_t *in, size_t len, uint8_t *out, size_t cap);
 size_t hb_cobs_decode(const uint8_t *in, size_t len, uint8_t *out, size_t cap);
 

@@ -98,6 +98,8 @@ DEFAULT_TORQUE_SCALE = 20     # µN·m per count: ±32767 counts = ±0.655 N·m
 #: longest encoded frame (COBS of the largest payload + CRC, plus delimiter) is 33 bytes;
 #: anything longer between delimiters is garbage.
 MAX_FRAME = 64
+#: the longest valid frame without its delimiter: 1 + 28 + 2 bytes, +1 COBS code (C: HB_MAX_FRAME)
+_MAX_ENCODED = 33
 
 _STRUCTS = {
     HELLO: struct.Struct("<BBBBII"),
@@ -257,6 +259,8 @@ def decode_frame(frame: bytes) -> Message:
     data = bytes(frame)
     if data.endswith(b"\x00"):
         data = data[:-1]
+    if len(data) > _MAX_ENCODED:
+        raise FrameError("length", f"frame of {len(data)} bytes is longer than any message")
     if b"\x00" in data:
         raise FrameError("cobs", "a zero byte inside a COBS frame")
     try:

@@ -123,8 +123,8 @@ def test_noise_options_reach_the_simulator_and_the_model_comes_from_open():
         assert dev.transport.sim.model.name == "TOUCH"
 
 
-@pytest.mark.parametrize("url", ["mock://?encoder_noise=-1", "mock://?hand=banana", "mock://?q0=1,2", "mock://?q0=0,3,0",
-                                 "mock://?realtime=maybe", "mock://?seed=x", "mock://?colour=red",
+@pytest.mark.parametrize("url", ["mock://?encoder_noise=-1", "mock://?hand=banana", "mock://?q0=1,2",
+                                 "mock://?q0=0,3,0", "mock://?realtime=maybe", "mock://?seed=x", "mock://?colour=red",
                                  "mock://?substeps=0", "mock://?tremor=-1"])
 def test_bad_url_options_are_clear_errors(url):
     with pytest.raises(URLError):

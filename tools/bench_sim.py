@@ -5,7 +5,8 @@
 
 Measures, in the same run:
 - ``SimulatedOmni.step`` for one 1 ms servo tick (8 sub-steps), a still hand
-  (the arm at rest, stiction) and a circling hand (the arm moving): median and p99 µs, against a baseline that integrates the same equations with
+  (the arm at rest, stiction) and a circling hand (the arm moving): median and
+  p99 µs, against a baseline that integrates the same equations with
   numpy (``np.linalg.solve`` per sub-step), the way a straightforward
   implementation would;
 - the mock transport in lock-step: wall time for 10 s of device time

@@ -6,6 +6,7 @@ loads it through ctypes exactly as it would load the vendor's libHD.
 from __future__ import annotations
 
 import ctypes
+import ctypes.util
 import math
 import os
 import re
@@ -180,7 +181,7 @@ def test_missing_library_says_what_was_tried_and_how_to_install(tmp_path, monkey
     assert "libHD_not_installed_here.so" in tried and f"${hd.ENV_VAR}" in tried
 
 
-def test_not_an_hd_library_is_refused(tmp_path):
+def test_not_an_hd_library_is_refused():
     with pytest.raises(hd.LibraryNotFoundError, match="missing hdInitDevice"):
         hd.load_library(ctypes.util.find_library("m") or "libm.so.6")
 

@@ -579,3 +579,39 @@ def test_an_exception_at_top_level_still_closes_the_device(libpath):
     assert proc.returncode == 1 and "the user's script died" in proc.stderr
     assert "RUNNING" in proc.stdout
     assert "AFTER False False (0.0, 0.0, 0.0)" in proc.stdout
+
+
+def test_stand_in_follows_the_vendor_conventions(libpath, si):
+    """The stand-in itself: vendor frame in mm, column-major transform, encoder
+    counts, frames latch state, and state access only inside a frame."""
+    lib = hd.load_library(libpath)
+    lib.drain()
+    j = (0.3, 0.7, 0.4)
+    si.set_joint_angles(0, j)
+    si.set_gimbal(0, (0.1, -0.2, 0.3))
+    h = lib.hdInitDevice(None)
+    try:
+        d3, d16, l6 = (ctypes.c_double * 3)(), (ctypes.c_double * 16)(), (ctypes.c_long * 6)()
+        lib.hdGetDoublev(hd.HD_CURRENT_POSITION, d3)             # outside a frame
+        assert [e[0] for e in lib.drain()] == [hd.HD_INVALID_OPERATION]
+        lib.hdBeginFrame(h)
+        lib.hdGetDoublev(hd.HD_CURRENT_POSITION, d3)
+        x_hd, y_hd, z_hd = d3
+        lib.hdGetDoublev(hd.HD_CURRENT_TRANSFORM, d16)
+        lib.hdGetLongv(hd.HD_CURRENT_ENCODER_VALUES, l6)
+        last = (ctypes.c_double * 3)()
+        lib.hdGetDoublev(hd.HD_LAST_JOINT_ANGLES, last)
+        si.set_joint_angles(0, (0.0, 0.5, 0.5))                  # not seen until the next frame
+        lib.hdGetDoublev(hd.HD_CURRENT_JOINT_ANGLES, d3)
+        assert tuple(d3) == j and tuple(last) == j
+        lib.hdEndFrame(h)
+        lib.check("frame")
+        x, y, z = kin.fk_fast(-j[0], j[1], j[2])                 # θ1 = −j0
+        assert (x_hd, y_hd, z_hd) == pytest.approx((y * 1e3, (z - L + L) * 1e3, (x - L) * 1e3))
+        assert tuple(d16[12:15]) == pytest.approx((x_hd, y_hd, z_hd)) and d16[15] == 1.0
+        assert list(l6[:3]) == [round(v * 15000 / (2 * math.pi)) for v in j]
+        assert l6[4] == round(2048 - 0.2 / math.radians(0.0735))
+        lib.hdSetDoublev(hd.HD_CURRENT_JOINT_TORQUE, d3)         # outside a frame
+        assert [e[0] for e in lib.drain()] == [hd.HD_INVALID_OPERATION]
+    finally:
+        lib.hdDisableDevice(h)

@@ -154,8 +154,12 @@ class Recorder:
                    "max_file_bytes": self.max_file_bytes, "owner_pid": os.getpid()}
             # a fresh interpreter (not fork: the servo thread; not multiprocessing
             # spawn: it would re-run the user's __main__ script)
+            env = dict(os.environ)  # find this very package even when it is not installed
+            pkg_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            env["PYTHONPATH"] = os.pathsep.join(x for x in (pkg_root, env.get("PYTHONPATH", "")) if x)
             proc = subprocess.Popen([sys.executable, "-m", "hapticbridge.recording.writer"],
-                                    stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, close_fds=True)
+                                    stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, close_fds=True,
+                                    env=env)
             try:
                 proc.stdin.write((json.dumps(cfg, allow_nan=True) + "\n").encode())
                 proc.stdin.flush()

@@ -305,12 +305,16 @@ def _process_main() -> None:
 
     Reads one JSON line of configuration from stdin, then (after the stop
     request) one JSON line of closing metadata. Ignores Ctrl-C: the owner
-    stops it cleanly.
+    stops it cleanly. Runs at nice +10 (``nice`` in the configuration).
     """
     import signal
     import sys
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cfg = json.loads(sys.stdin.readline())
+    try:  # yield the CPU to the servo loop: the ring gives the writer seconds of slack
+        os.nice(int(cfg.get("nice", 10)))
+    except (OSError, AttributeError):
+        pass
 
     def final_source():
         line = sys.stdin.readline()

@@ -136,6 +136,12 @@ def test_zero_pose_of_the_model_hand_derived():
 # --------------------------------------------------------------------------
 def test_rotation_orthonormal_det_plus_one_across_the_ranges_batch():
     Q, G = rng_poses(20000, seed=2)
+    # and every corner of the joint and gimbal ranges
+    m = OMNI
+    corners = np.array(np.meshgrid(m.waist_range, m.shoulder_range, m.elbow_rel_range, m.gimbal_yaw_range,
+                                   m.gimbal_pitch_range, m.gimbal_roll_range, indexing="ij")).reshape(6, -1).T
+    corners[:, 2] += corners[:, 1]  # the elbow range is relative to the shoulder
+    Q, G = np.concatenate([Q, corners[:, :3]]), np.concatenate([G, corners[:, 3:]])
     R = sty.stylus_pose(Q, G).rotation
     err = np.abs(np.einsum("nki,nkj->nij", R, R) - np.eye(3)).max()
     assert err < 1e-12

@@ -615,3 +615,18 @@ def test_stand_in_follows_the_vendor_conventions(libpath, si):
         assert [e[0] for e in lib.drain()] == [hd.HD_INVALID_OPERATION]
     finally:
         lib.hdDisableDevice(h)
+
+
+def test_driver_initialises_under_the_c_numeric_locale(open_t, si):
+    import locale
+    previous = locale.setlocale(locale.LC_NUMERIC)
+    try:
+        locale.setlocale(locale.LC_NUMERIC, "C.UTF-8")
+    except locale.Error:
+        pytest.skip("no C.UTF-8 locale on this machine to switch from")
+    try:
+        open_t()
+        assert si.init_locale() == "C"
+        assert locale.setlocale(locale.LC_NUMERIC) == "C.UTF-8"     # restored after init
+    finally:
+        locale.setlocale(locale.LC_NUMERIC, previous)

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import atexit
 import collections
+import contextlib
+import locale
 import math
 import threading
 import time
@@ -173,7 +175,8 @@ class OpenHapticsTransport(Transport):
         lib.drain()  # stale errors of this thread belong to nobody
         name = self.device_name.encode("utf-8") if self.device_name else hd.HD_DEFAULT_DEVICE
         label = f"hdInitDevice({self.device_name or 'HD_DEFAULT_DEVICE'!r})"
-        h = int(lib.hdInitDevice(name))
+        with _c_numeric_locale():
+            h = int(lib.hdInitDevice(name))
         errors = lib.drain()
         if errors:
             raise lib.make_error(errors, label)
@@ -656,6 +659,24 @@ class OpenHapticsTransport(Transport):
                 self.close()
         except Exception:  # noqa: BLE001
             pass
+
+
+@contextlib.contextmanager
+def _c_numeric_locale():
+    """LC_NUMERIC = "C" while the driver initialises: a decimal-comma locale has
+    been reported to make the vendor driver return constant arm positions."""
+    try:
+        previous = locale.setlocale(locale.LC_NUMERIC)
+    except locale.Error:
+        previous = None
+    if previous in (None, "C", "POSIX"):
+        yield
+        return
+    locale.setlocale(locale.LC_NUMERIC, "C")
+    try:
+        yield
+    finally:
+        locale.setlocale(locale.LC_NUMERIC, previous)
 
 
 def _sane_torque(v: float) -> float:

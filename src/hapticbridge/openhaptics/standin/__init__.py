@@ -98,6 +98,7 @@ class StandIn:
         "standin_get_timing": (c_int, [POINTER(c_double), POINTER(c_double), c_int]),
         "standin_clear_timing": (None, []),
         "standin_late_ticks": (c_ulong, []),
+        "standin_init_locale": (c_char_p, []),
     }
 
     def __init__(self, path: str) -> None:
@@ -188,6 +189,10 @@ class StandIn:
 
     def clear_timing(self) -> None:
         self.dll.standin_clear_timing()
+
+    def init_locale(self) -> str:
+        """The LC_NUMERIC locale the last hdInitDevice ran under."""
+        return (self.dll.standin_init_locale() or b"").decode()
 
     def late_ticks(self) -> int:
         return int(self.dll.standin_late_ticks())

@@ -25,6 +25,7 @@
 #define _GNU_SOURCE
 #include <errno.h>
 #include <limits.h>
+#include <locale.h>
 #include <math.h>
 #include <pthread.h>
 #include <stdlib.h>
@@ -175,6 +176,7 @@ static const char *DEVICE_SERIALS[NDEV] = {"STANDIN-00001", "STANDIN-00002"};
 static int last_initialized = -1;
 static __thread int current_device = -1;
 static HDerror fail_init_code = 0; static int fail_init_internal = 0;
+static char init_locale[64] = "";   /* LC_NUMERIC seen by the last hdInitDevice */
 
 /* ---- per-thread error stack -------------------------------------------- */
 #define ERR_STACK 32
@@ -275,6 +277,10 @@ EXPORT HHD hdInitDevice(HDstring name)
     int i;
     pthread_mutex_lock(&dev_lock);
     ensure_defaults();
+    {
+        const char *loc = setlocale(LC_NUMERIC, NULL);
+        strncpy(init_locale, loc ? loc : "", sizeof(init_locale) - 1);
+    }
     if (fail_init_code) {
         HDerror c = fail_init_code; int internal = fail_init_internal;
         fail_init_code = 0;
@@ -955,6 +961,10 @@ EXPORT int standin_inject_error(int i, unsigned code, int internal)
 
 /* The next hdInitDevice fails with this error (one shot). */
 EXPORT void standin_fail_init(unsigned code, int internal) { fail_init_code = code; fail_init_internal = internal; }
+
+/* The LC_NUMERIC locale the last hdInitDevice ran under (the vendor driver
+ * misreads its configuration under decimal-comma locales). */
+EXPORT const char *standin_init_locale(void) { return init_locale; }
 
 EXPORT int standin_get_last_torque(int i, double *out)
 {

@@ -176,3 +176,29 @@ def test_ring_overflow_is_counted_warned_and_written_down(tmp_path):
     assert r.gaps + (r.tick[0] - 1) + (3000 - r.tick[-1]) == summary["dropped"]   # every lost tick accounted for
     assert r.metadata["recording"]["ticks_dropped"] == summary["dropped"]
     assert np.all(np.diff(r.tick) >= 1)
+
+
+def test_the_writer_finishes_the_file_when_its_owner_dies(tmp_path):
+    path = tmp_path / "orphan.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "record", "mock://", "-o", str(path)],
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, start_new_session=True, text=True)
+    try:
+        for line in proc.stderr:
+            if "ticks=" in line and int(line.split("ticks=")[1].split()[0]) > 500:
+                break
+        os.kill(proc.pid, signal.SIGKILL)            # the owner only: its writer process lives on
+        proc.wait()
+        deadline = time.monotonic() + 30
+        rec = record.load(path)
+        while rec.truncated and time.monotonic() < deadline:
+            time.sleep(0.2)
+            rec = record.load(path)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.stderr.close()
+    assert not rec.truncated and rec.gaps == 0 and len(rec) > 500
+    assert rec.metadata["recording"]["ended"] == "owner process died"
+    assert rec.metadata["recording"]["ticks_saved"] == len(rec)

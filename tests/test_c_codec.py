@@ -92,3 +92,67 @@ def test_c_codec_agrees_with_python_on_random_messages(test_program, tmp_path):
     r = subprocess.run([str(test_program), str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
     assert "serial: 400 vectors, stream recovered 400/400" in r.stdout and "can: 400 vectors" in r.stdout
+
+
+def _build(tmp_path, name, *sources):
+    exe = tmp_path / name
+    r = subprocess.run([CC, "-std=c99", "-O2", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-o", str(exe),
+                        *[str(C_DIR / s) for s in sources]], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return exe
+
+
+def test_c_reference_firmware_logic(tmp_path):
+    exe = _build(tmp_path, "test_firmware", "test_firmware.c", "hb_firmware.c", "hb_protocol.c")
+    r = subprocess.run([str(exe)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "firmware: 0 checks failed" in r.stdout
+
+
+def test_the_serial_transport_drives_the_c_reference_firmware_on_a_pty(tmp_path):
+    """Interoperability: the Python host and the C firmware, over a real pty."""
+    import time
+
+    from hapticbridge.errors import TransportError
+    from hapticbridge.transports.base import parse_url
+    from hapticbridge.transports.serial import SerialTransport
+    from hapticbridge.types import MotorCommand, RawSample
+
+    exe = _build(tmp_path, "pty_firmware", "pty_firmware.c", "hb_firmware.c", "hb_protocol.c")
+    proc = subprocess.Popen([str(exe), "30"], stdout=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().strip()
+        assert url.startswith("serial:/dev/")
+        t = SerialTransport(parse_url(url + "?watchdog_ms=40&link_timeout=0.25"))
+        t.open()
+        assert t.hello.serial == 0xC0DE and t.hello.major == P.PROTOCOL_MAJOR
+        s, c = RawSample(), MotorCommand()
+
+        def pump(n, m1, enable, write=True):
+            got, errors, guard = [], [], time.monotonic() + 20
+            while len(got) < n:
+                assert time.monotonic() < guard
+                try:
+                    if t.read(s, 0.05):
+                        got.append(s.copy())
+                        if write:
+                            c.values[:] = [m1, 0, 0]
+                            c.enable, c.seq = enable, s.seq
+                            t.write(c)
+                except TransportError as exc:
+                    errors.append(exc)
+            return got, errors
+
+        samples, errors = pump(100, 2560, True)       # the toy arm moves 10 counts per tick
+        assert errors == [] and samples[-1].joints[0] - samples[0].joints[0] >= 500
+        _, errors = pump(100, 0, False, write=False)  # silence: the C watchdog trips
+        assert any("watchdog of" in str(e) for e in errors) and t.last_fault.code == P.FAULT_WATCHDOG
+        pump(3, 0, False)                              # re-arm
+        samples, errors = pump(50, 2560, True)
+        assert errors == [] and samples[-1].joints[0] > samples[0].joints[0]
+        assert t.lost == 0 and t.link_stats()["decoder"]["errors"] == 0
+        t.close()
+    finally:
+        proc.kill()
+        proc.wait(5)
+        proc.stdout.close()

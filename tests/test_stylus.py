@@ -380,6 +380,12 @@ def test_calibration_defaults_use_the_documented_gimbal_map():
     np.testing.assert_allclose(cal.gimbal_to_angles(g), sty.vendor_gimbal_to_model(*g, m), atol=1e-12)
 
 
+def _assert_same_rotation(a, b, atol=1e-12):
+    """a and b are the same rotation (q and −q are): equal up to the sign."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    np.testing.assert_allclose(a * (1.0 if a @ b >= 0 else -1.0), b, atol=atol)
+
+
 def test_device_state_carries_the_stylus_orientation_end_to_end():
     """Simulated pots → counts → calibration → model angles → quaternion in DeviceState."""
     import hapticbridge as hb
@@ -392,7 +398,7 @@ def test_device_state_carries_the_stylus_orientation_end_to_end():
         # the pots quantise at 0.0735° with ~0.5 count of noise
         np.testing.assert_allclose(st.gimbal, twist, atol=4 * OMNI.gimbal_rad_per_count)
         expected = sty.stylus_pose(st.q, st.gimbal).quaternion
-        np.testing.assert_allclose(st.orientation, expected, atol=1e-12)
+        _assert_same_rotation(st.orientation, expected)
         true = sty.stylus_pose(sim.q, sim.gimbal).rotation
         got = sty.matrix_from_quat(st.orientation)
         angle = math.acos(min(1.0, (np.trace(got.T @ true) - 1.0) / 2.0))
@@ -564,8 +570,7 @@ def test_vendor_gimbal_angles_from_the_standin_libhd_reach_the_state(tmp_path):
                     break
                 st = dev.run(0.1)
             np.testing.assert_allclose(st.gimbal, sty.vendor_gimbal_to_model(*g_vendor), atol=1e-12)
-            np.testing.assert_allclose(st.orientation, sty.stylus_pose(st.q, st.gimbal).quaternion,
-                                       atol=1e-12)
+            _assert_same_rotation(st.orientation, sty.stylus_pose(st.q, st.gimbal).quaternion)
     finally:
         si.reset()
 
@@ -580,5 +585,22 @@ def test_firmware_emulator_gimbal_counts_reach_the_state():
         with hb.open(emu.url) as dev:
             st = dev.run(0.1)
             np.testing.assert_allclose(st.gimbal, twist, atol=4 * OMNI.gimbal_rad_per_count)
-            np.testing.assert_allclose(st.orientation, sty.stylus_pose(st.q, st.gimbal).quaternion,
-                                       atol=1e-12)
+            _assert_same_rotation(st.orientation, sty.stylus_pose(st.q, st.gimbal).quaternion)
+
+
+def test_device_orientation_stream_is_continuous_through_w_zero():
+    """The held pen points down, a half turn from the base frame (w ≈ 0): canonical w ≥ 0
+    quaternions flip sign there; the state's stream keeps the sign from tick to tick."""
+    import hapticbridge as hb
+
+    stream, canon = [], []
+    with hb.open("mock://?realtime=0&seed=2") as dev:
+        for roll in np.linspace(-2.5, 2.5, 60):
+            dev.transport.sim.gimbal = (2 * math.pi, 0.0, float(roll))
+            st = dev.run(0.003)
+            stream.append(st.orientation)
+            canon.append(sty.stylus_pose(st.q, st.gimbal).quaternion)
+            _assert_same_rotation(st.orientation, canon[-1])
+    stream, canon = np.array(stream), np.array(canon)
+    assert (np.sum(canon[1:] * canon[:-1], axis=1) < 0).any()       # w ≥ 0 form jumps
+    assert (np.sum(stream[1:] * stream[:-1], axis=1) > 0).all()     # the state does not

@@ -187,7 +187,10 @@ class Pipeline:
         g[0], g[1], g[2] = cal.gimbal_to_angles(sample.gimbal)
         if _stylus_quat is not None:
             qt = self.quat
-            qt[0], qt[1], qt[2], qt[3] = _stylus_quat(q[0], q[1], q[2], g[0], g[1], g[2], self.model)
+            x, y, z, w = _stylus_quat(q[0], q[1], q[2], g[0], g[1], g[2], self.model)
+            if x * qt[0] + y * qt[1] + z * qt[2] + w * qt[3] < 0.0:  # q ≡ −q: keep the stream
+                x, y, z, w = -x, -y, -z, -w                         # continuous (the held pen is
+            qt[0], qt[1], qt[2], qt[3] = x, y, z, w                 # a half turn from w = 1)
         self.buttons = sample.buttons
 
         force, extra = self.force, self.extra_torque

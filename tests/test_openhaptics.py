@@ -630,3 +630,28 @@ def test_driver_initialises_under_the_c_numeric_locale(open_t, si):
         assert locale.setlocale(locale.LC_NUMERIC) == "C.UTF-8"     # restored after init
     finally:
         locale.setlocale(locale.LC_NUMERIC, previous)
+
+
+def test_frozen_joint_angles_switch_to_encoders(open_t, si):
+    si.set_path(0, centre=(0.0, 0.6, 0.9), amp=(0.3, 0.2, 0.2), freq_hz=(2.0, 2.0, 2.0))
+    t = open_t()
+    seen = []
+
+    def tick(sample, cmd):                       # what we read and the arm's true angles
+        seen.append((list(sample.joints), si.joint_angles(0)))
+
+    t.start_clock(tick)
+    assert wait_until(lambda: len(seen) >= 100)
+    assert t.joint_source_active == "angles"
+    si.set_frozen_joint_angles(0, True)
+    assert wait_until(lambda: t.joint_source_active == "encoders")
+    n = len(seen)
+    assert wait_until(lambda: len(seen) > n + 50)
+    t.stop_clock()
+    step = 2 * math.pi / 15000
+    for got, truth in seen[n + 1:]:
+        assert got == pytest.approx(truth, abs=step)            # following the arm again
+    assert max(g[0] for g, _ in seen[n:]) - min(g[0] for g, _ in seen[n:]) > 0.01
+    assert t.info().extra["joint_source_active"] == "encoders"
+    assert any("froze" in str(e) for e in t.error_log)
+    assert t.callback_error is None                              # a notice, not a failure

@@ -105,6 +105,7 @@ class OpenHapticsTransport(Transport):
         if src not in _JOINT_SOURCES:
             raise URLError(f"{url.text!r}: joints={src!r}, expected one of {', '.join(_JOINT_SOURCES)}")
         self.joint_source = src
+        self.joint_source_active = "encoders" if src == "encoders" else "angles"
         cpr = self._num(opts, "cpr", float, 1.0, 1e9) or float(model.counts_per_rev)
         self.encoder_rad_per_count = 2.0 * math.pi / cpr
         self.calibration_timeout = self._num(opts, "calibration_timeout", float, 0.0, 3600.0) or 0.0
@@ -328,7 +329,8 @@ class OpenHapticsTransport(Transport):
                                            "input_dof", "max_force_clamping")}
         extra.update(device_name=self.device_name or "HD_DEFAULT_DEVICE",
                      calibration=self.calibration_status, library=self.lib.path if self.lib else None,
-                     rate_hz=self.rate_hz, joint_source=self.joint_source)
+                     rate_hz=self.rate_hz, joint_source=self.joint_source,
+                     joint_source_active=self.joint_source_active)
         return DeviceInfo(url=self.url.text, transport=self.scheme,
                           model=ident.get("model") or self.model.name, serial=ident.get("serial", ""),
                           firmware="" if fw is None else f"{fw:g}", vendor=ident.get("vendor", ""),
@@ -539,6 +541,31 @@ class OpenHapticsTransport(Transport):
         self._record(err)                 # usage errors: keep going, it is logged
         return hd.HD_CALLBACK_CONTINUE
 
+    def _watch_frozen(self, j0: float, j1: float, j2: float, getl) -> int:
+        """Every 64th frame in ``joints=auto``: joint angles bit-identical while the
+        encoders moved ≥ 3 counts, twice running, means the driver froze them
+        (reported under decimal-comma locales): switch to encoder values.
+        Returns the joint source for this frame (0 angles, 2 encoders)."""
+        enc = self._enc
+        getl(hd.HD_CURRENT_ENCODER_VALUES, enc)
+        ref, now = self._frozen_ref, (j0, j1, j2, enc[0], enc[1], enc[2])
+        self._frozen_ref = now
+        if ref is None:
+            return 0
+        moved = max(abs(now[3] - ref[3]), abs(now[4] - ref[4]), abs(now[5] - ref[5])) >= 3
+        if moved and now[:3] == ref[:3]:
+            self._frozen_hits += 1
+            if self._frozen_hits >= 2:
+                self._source = 2
+                self.joint_source_active = "encoders"
+                self.error_log.append(TransportError(
+                    "joint angles froze while the encoders moved: switched to encoder values "
+                    "(check the locale and the driver; force joints=encoders to skip this check)"))
+                return 2
+        else:
+            self._frozen_hits = 0
+        return 0
+
     def _make_servo(self, tick: Callable[[RawSample, MotorCommand], object]) -> Callable[[int], int]:
         """The per-frame callback: plain floats, preallocated ctypes buffers, one
         hdGetError per frame on the fast path."""
@@ -556,7 +583,9 @@ class OpenHapticsTransport(Transport):
         joints, gimbal, values = sample.joints, sample.gimbal, cmd.values
         perf, t0 = time.perf_counter, self._t0
         scale = self.encoder_rad_per_count
-        source = _JOINT_SOURCES[self.joint_source]
+        self._source = _JOINT_SOURCES[self.joint_source]
+        self._frozen_ref = None
+        self._frozen_hits = 0
         JA, GA, BT, EN = (hd.HD_CURRENT_JOINT_ANGLES, hd.HD_CURRENT_GIMBAL_ANGLES,
                           hd.HD_CURRENT_BUTTONS, hd.HD_CURRENT_ENCODER_VALUES)
         JT, FO = hd.HD_CURRENT_JOINT_TORQUE, hd.HD_FORCE_OUTPUT
@@ -575,9 +604,12 @@ class OpenHapticsTransport(Transport):
                 begin(h)
                 in_frame = True
                 valid = True
+                source = me._source
                 if source != 2:
                     getd(JA, ja)
                     j0, j1, j2 = ja[0], ja[1], ja[2]
+                    if source == 0 and not (me.frames & 63):
+                        source = me._watch_frozen(j0, j1, j2, getl)
                 if source == 2 or not (-A < j0 < A and -A < j1 < A and -A < j2 < A):
                     if source == 1:
                         valid = False

@@ -85,6 +85,7 @@ class StandIn:
         "standin_set_buttons": (c_int, [c_int, c_int]),
         "standin_set_inkwell": (c_int, [c_int, c_int]),
         "standin_set_garbage_joint_angles": (c_int, [c_int, c_int]),
+        "standin_set_frozen_joint_angles": (c_int, [c_int, c_int]),
         "standin_set_calibration": (c_int, [c_int, c_uint, c_int]),
         "standin_inject_error": (c_int, [c_int, c_uint, c_int]),
         "standin_fail_init": (None, [c_uint, c_int]),
@@ -144,6 +145,10 @@ class StandIn:
 
     def set_garbage_joint_angles(self, dev: int, on: bool) -> None:
         self.dll.standin_set_garbage_joint_angles(dev, int(on))
+
+    def set_frozen_joint_angles(self, dev: int, on: bool) -> None:
+        """Joint angles stuck at their present value while encoders keep moving."""
+        self.dll.standin_set_frozen_joint_angles(dev, int(on))
 
     def set_calibration(self, dev: int, status: int, styles: int = 0) -> None:
         self.dll.standin_set_calibration(dev, status, styles)

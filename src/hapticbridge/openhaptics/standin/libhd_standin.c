@@ -165,6 +165,7 @@ typedef struct {
     double centre[3], amp[3], freq[3], t;
     /* fault injection */
     int garbage_angles;
+    int frozen_angles; double frozen[3];   /* the locale bug: constant joint angles */
     HDerror pending_error; int pending_internal;
     HDerror persistent_error;     /* comm error / device fault: every frame */
 } Device;
@@ -495,6 +496,7 @@ static int get_param(Device *d, HDenum p, double *out)
     }
     case HD_CURRENT_JOINT_ANGLES:
         if (d->garbage_angles) { out[0] = 1.0e300; out[1] = NAN; out[2] = -1.0e300; return 3; }
+        if (d->frozen_angles) { memcpy(out, d->frozen, 3 * sizeof(double)); return 3; }
         memcpy(out, d->fj, 3 * sizeof(double)); return 3;
     case HD_CURRENT_GIMBAL_ANGLES: memcpy(out, d->fg, 3 * sizeof(double)); return 3;
     case HD_DEVICE_FIRMWARE_VERSION: out[0] = 192.0; return 1;
@@ -938,6 +940,18 @@ EXPORT int standin_set_gimbal(int i, const double *g)
 EXPORT int standin_set_buttons(int i, int mask) { Device *d = hook_dev(i); if (!d) return -1; d->buttons = mask; return 0; }
 EXPORT int standin_set_inkwell(int i, int in) { Device *d = hook_dev(i); if (!d) return -1; d->inkwell = in; return 0; }
 EXPORT int standin_set_garbage_joint_angles(int i, int on) { Device *d = hook_dev(i); if (!d) return -1; d->garbage_angles = on; return 0; }
+
+/* HD_CURRENT_JOINT_ANGLES stays at the present angles while the arm (and its
+ * encoder values) keep moving, as reported under decimal-comma locales. */
+EXPORT int standin_set_frozen_joint_angles(int i, int on)
+{
+    Device *d = hook_dev(i); if (!d) return -1;
+    pthread_mutex_lock(&dev_lock);
+    memcpy(d->frozen, d->j, sizeof(d->j));
+    d->frozen_angles = on;
+    pthread_mutex_unlock(&dev_lock);
+    return 0;
+}
 
 /* status: HD_CALIBRATION_*; styles: bitmask of supported styles (0 keeps it) */
 EXPORT int standin_set_calibration(int i, unsigned status, int styles)

@@ -37,7 +37,7 @@ def test_lockstep_recording_holds_every_tick_equal_to_state(tmp_path):
     np.testing.assert_array_equal(r.t, [s.t for s in states])
     np.testing.assert_array_equal(r.buttons, [s.buttons for s in states])
     assert np.all(r.fault_code == 0)
-    assert np.all(np.diff(r.log_time) > 0)
+    assert np.all(np.diff(r.log_time) > 0) and np.all(np.diff(r.host_t) > 0)
     meta = r.metadata
     assert meta["device"]["url"] == "mock://?realtime=0&hand=circle"
     assert meta["device"]["servo_rate_hz"] == 1000.0 and meta["device"]["joint_units"] == "counts"

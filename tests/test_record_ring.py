@@ -57,7 +57,7 @@ class TickSource:
                 "position": list(self.p), "velocity": list(self.v), "gimbal": list(self.gimbal),
                 "orientation": list(self.quat), "buttons": self.buttons, "force": list(self.force),
                 "torque": list(self.torque), "fault_code": self.fault_code, "mode_code": self.mode_code,
-                "status": self.sample.status}
+                "status": self.sample.status, "host_t": 1000.0 + self.t}
 
 
 @pytest.fixture
@@ -79,7 +79,9 @@ def test_tap_packs_every_field_of_the_tick(ring):
     assert recs["index"].tolist() == list(range(10))
     for rec, exp in zip(recs, want):
         for f in FIELDS:
-            assert np.array(rec[f.name]).tolist() == exp[f.name], f.name
+            if f.name != "host_t":
+                assert np.array(rec[f.name]).tolist() == exp[f.name], f.name
+    assert np.all(np.diff(recs["host_t"]) > 0)   # the host clock at each tick
 
 
 def test_wraps_around_in_order_and_counts_overflow_exactly(ring):

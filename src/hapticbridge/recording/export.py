@@ -16,6 +16,8 @@ CSV columns (one row per servo tick; SI units, base frame), in this order:
     fx_N, fy_N, fz_N         commanded tip force after safety (N)
     tau1_Nm..tau3_Nm         joint torques sent (N·m)
     fault_code, mode_code, status
+    host_t_s                 host monotonic clock when the tick was recorded (s; its differences
+                             are the real servo periods)
     log_time_ns              MCAP log time (ns since the Unix epoch)
     [q1s_rad..q3s_rad, qd1s_rad_s..qd3s_rad_s]   with smoothing: RTS-smoothed angles, velocities
 
@@ -42,6 +44,7 @@ _NAMES = {
     "gimbal": ["yaw_rad", "pitch_rad", "roll_rad"], "orientation": ["qx", "qy", "qz", "qw"],
     "buttons": ["buttons"], "force": ["fx_N", "fy_N", "fz_N"], "torque": ["tau1_Nm", "tau2_Nm", "tau3_Nm"],
     "fault_code": ["fault_code"], "mode_code": ["mode_code"], "status": ["status"],
+    "host_t": ["host_t_s"],
 }
 assert list(_NAMES) == [f.name for f in FIELDS]
 #: (column, source field, index or None) in CSV order (without the smoothed columns)

@@ -1,6 +1,6 @@
 """The layout of one recorded tick: ring slot, protobuf message, schema.
 
-One tick is 38 numbers. In the shared-memory ring they sit as a packed
+One tick is 39 numbers. In the shared-memory ring they sit as a packed
 little-endian C struct (``SLOT_STRUCT``, one ``pack_into`` per tick). In the
 MCAP file each tick is one ``hapticbridge.OmniState`` protobuf message. Every
 field is fixed width (double, sfixed64, fixed32, packed repeated double), so
@@ -54,6 +54,7 @@ FIELDS: tuple[Field, ...] = (
     Field("fault_code", 15, 1, "u4", "", "latched fault code (0: none)"),
     Field("mode_code", 16, 1, "u4", "", "controller mode code"),
     Field("status", 17, 1, "u4", "", "transport/firmware status flags of the sample (0: fine)"),
+    Field("host_t", 18, 1, "f8", "s", "host monotonic clock (perf_counter) when the tick was recorded"),
 )
 
 # -- the ring slot: index + every field, native 8-byte little-endian ---------

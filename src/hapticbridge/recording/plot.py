@@ -67,10 +67,12 @@ def plot_recording(rec: Recording, out: Union[str, os.PathLike], *, title: str =
     ax.legend(fontsize=8, ncol=2)
 
     ax = fig.add_subplot(2, 2, 4)
-    per = np.diff(rec.t) * 1e6
+    lockstep = dev.get("clock") == "virtual"
+    # host clock periods are the servo loop's real ones; lock-step runs as fast as the CPU
+    per = np.diff(rec.t if lockstep else rec.host_t) * 1e6
     timing = rec.metadata.get("servo_timing", {})
     if len(per):
-        lo, hi = np.percentile(per, [0.1, 99.9])
+        lo, hi = np.percentile(per, [0.0, 99.9])
         span = max(hi - lo, 20.0)
         ax.hist(per, bins=np.linspace(lo - 0.1 * span, hi + 0.1 * span, 80), color="steelblue", log=True)
         ax.axvline(np.median(per), color="k", lw=1, label=f"median {np.median(per):.1f} µs")
@@ -81,7 +83,7 @@ def plot_recording(rec: Recording, out: Union[str, os.PathLike], *, title: str =
         ax.text(0.98, 0.97, "servo loop\n" + "\n".join(lines), transform=ax.transAxes, ha="right", va="top",
                 fontsize=8, family="monospace", bbox=dict(facecolor="white", alpha=0.8, lw=0))
     ax.ticklabel_format(axis="x", useOffset=False)
-    ax.set_xlabel("tick-to-tick device time (µs)")
+    ax.set_xlabel("tick-to-tick device time (µs; lock-step)" if lockstep else "tick-to-tick host time (µs)")
     ax.set_ylabel("ticks")
     ax.set_title("servo period histogram")
     ax.legend(fontsize=8, loc="upper left")

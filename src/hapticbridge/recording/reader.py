@@ -32,7 +32,9 @@ class Recording:
     Columns (see ``FIELDS`` / ``units``): t (s), tick, seq, raw, raw_gimbal
     (transport units), q (rad), qd (rad/s), position (m), velocity (m/s),
     gimbal (rad), orientation (x, y, z, w), buttons, force (N), torque (N·m),
-    fault_code, mode_code, status; log_time (ns since the Unix epoch).
+    fault_code, mode_code, status; host_t (s, host monotonic clock at the
+    tick: its differences are the real servo periods); log_time (ns since
+    the Unix epoch).
     ``metadata``: name → dict (device, model, calibration, servo_timing,
     recording). ``truncated``: the file ended early (killed writer).
     """
@@ -55,6 +57,7 @@ class Recording:
     fault_code: np.ndarray
     mode_code: np.ndarray
     status: np.ndarray
+    host_t: np.ndarray
     log_time: np.ndarray
     sequence: np.ndarray
     metadata: dict = field(default_factory=dict)

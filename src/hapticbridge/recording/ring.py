@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import struct
 from multiprocessing import shared_memory
+from time import perf_counter
 from typing import Callable, Optional
 
 import numpy as np
@@ -125,6 +126,7 @@ class SharedRing:
         (see layout.FIELDS) into the next slot and publishes the head.
         One pack_into, no allocation that outlives the call."""
         pack = SLOT_STRUCT.pack_into
+        clock = perf_counter
         pack_head = _U64.pack_into
         buf = self.buf
         mask_cap = self.capacity
@@ -135,7 +137,7 @@ class SharedRing:
             s = p.sample
             pack(buf, HEADER_SIZE + (n % mask_cap) * SLOT_SIZE, n,
                  p.t, p.tick, p.seq, *p.raw, *s.gimbal, *p.q, *p.qd, *p.p, *p.v, *p.gimbal,
-                 *p.quat, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, s.status)
+                 *p.quat, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, s.status, clock())
             n += 1
             pack_head(buf, 0, n)
 

@@ -357,6 +357,7 @@ class HDLibrary:
         self.scheduler_users = 0
         self.scheduler_rate: Optional[int] = None
         self._pinned: dict[int, int] = {}   # scheduler thread id → PyGILState_Ensure's state
+        self._pydll = None                   # the same library, calls holding the GIL (exact())
 
     # -- the scheduler thread's Python thread state ---------------------------------
     def pin_thread_state(self) -> None:
@@ -392,11 +393,22 @@ class HDLibrary:
         self.drain()
 
     def exact(self, name: str, restype, *argtypes):
-        """A second binding of ``name`` with exact argument types (e.g. a
-        ``c_double * 3`` array instead of ``POINTER(c_double)``): ctypes then
-        checks the type instead of converting it, ≈ 0.1-0.3 µs less a call on
-        the servo path. The C signature must stay compatible."""
-        return _FUNCTYPE(restype, *argtypes)((name, self.dll))
+        """A second binding of ``name`` for the servo path: exact argument types
+        (e.g. ``c_double * 3`` instead of ``POINTER(c_double)``, so ctypes checks
+        the type instead of converting it) and, where the calling convention
+        allows (cdecl: everywhere but 32-bit Windows), without releasing the GIL
+        around the call: a frame's nine short, non-blocking calls then cost no
+        GIL hand-over to other Python threads in mid-frame. Never use it for a
+        call that can block (scheduling, stopping, waiting)."""
+        if IS_WIN32_STDCALL:  # pragma: no cover - no GIL-holding stdcall loader
+            return _FUNCTYPE(restype, *argtypes)((name, self.dll))
+        if self._pydll is None:
+            self._pydll = ctypes.PyDLL(self.path, handle=self.dll._handle)
+        fn = getattr(self._pydll, name)
+        fn = type(fn)((name, self._pydll))     # a fresh object: its own argtypes
+        fn.restype = restype
+        fn.argtypes = list(argtypes)
+        return fn
 
     # -- errors ----------------------------------------------------------------
     def drain(self, limit: int = 64) -> list[tuple[int, int, int]]:

@@ -570,14 +570,18 @@ class OpenHapticsTransport(Transport):
         """The per-frame callback: plain floats, preallocated ctypes buffers, one
         hdGetError per frame on the fast path."""
         lib, h, me = self.lib, self.handle, self
-        make_current, begin, end = lib.hdMakeCurrentDevice, lib.hdBeginFrame, lib.hdEndFrame
+        make_current = lib.exact("hdMakeCurrentDevice", None, hd.HHD)
+        begin = lib.exact("hdBeginFrame", None, hd.HHD)
+        end = lib.exact("hdEndFrame", None, hd.HHD)
         d3, l6 = type(self._ja), type(self._enc)
         getd = lib.exact("hdGetDoublev", None, hd.HDenum, d3)
         setd = lib.exact("hdSetDoublev", None, hd.HDenum, d3)
         geti = lib.exact("hdGetIntegerv", None, hd.HDenum, type(self._btn))
         getl = lib.exact("hdGetLongv", None, hd.HDenum, l6)
-        get_error, stamp, enable, disable = (lib.hdGetError, lib.hdGetSchedulerTimeStamp,
-                                             lib.hdEnable, lib.hdDisable)
+        get_error = lib.exact("hdGetError", hd.HDErrorInfo)
+        stamp = lib.exact("hdGetSchedulerTimeStamp", hd.HDdouble)
+        enable = lib.exact("hdEnable", None, hd.HDenum)
+        disable = lib.exact("hdDisable", None, hd.HDenum)
         ja, ga, btn, enc, tq, zero = self._ja, self._ga, self._btn, self._enc, self._tq, self._zero
         sample, cmd = self._sample, self._cmd
         joints, gimbal, values = sample.joints, sample.gimbal, cmd.values

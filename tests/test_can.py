@@ -171,3 +171,15 @@ def test_bad_can_urls_are_refused():
     for url in ("can:virtual", "can:virtual:x?node=16", "can:virtual:x?scale=0"):
         with pytest.raises(CommandError):
             CanTransport(parse_url(url))
+
+
+def test_the_device_facade_runs_over_can(channel):
+    with hb.emulate(f"can:virtual:{channel}?node=4") as emu:
+        with hb.open(emu.url + "&watchdog_ms=200&link_timeout=0.3") as dev:
+            assert dev.clock == "device" and dev.info().extra["node"] == 4
+            s0 = dev.run(0.2)
+            assert s0.t >= 0.2 - 0.001 and s0.fault is None    # run() allows half a period
+            dev.servo_jf([0.0, 0.0, 0.06])
+            dev.run(0.2)
+            assert emu.status()["applied_torque"][2] == pytest.approx(dev.state().torque[2], abs=0.005)
+            assert emu.status()["applied_torque"][2] > 0.04

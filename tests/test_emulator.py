@@ -206,7 +206,7 @@ def test_the_device_facade_runs_on_the_emulator(emu):
     with hb.open(emu.url + "?watchdog_ms=100&link_timeout=0.25") as dev:
         assert dev.clock == "device"
         s0 = dev.run(0.2)
-        assert s0.t >= 0.2 - 1e-6 and s0.fault is None
+        assert s0.t >= 0.2 - 0.001 and s0.fault is None    # run() allows half a period
         dev.servo_jf([0.08, 0.0, 0.0])
         dev.run(0.2)
         st = dev.state()

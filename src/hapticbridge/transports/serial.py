@@ -51,7 +51,7 @@ class FirmwareTransport(Transport):
     seq_bits = 32
     time_bits = 32
 
-    def __init__(self, url, model=None, **kw) -> None:
+    def __init__(self, url, model=None) -> None:
         from ..model import OMNI
         super().__init__(url, model or OMNI)
         g = url.get
@@ -84,7 +84,8 @@ class FirmwareTransport(Transport):
         self._last_reopen = 0.0
         self._raise_once: Optional[Exception] = None
         self._hb_counter = 0
-        self.heartbeat_rtts: list = []
+        self._hb_sent = 0.0
+        self.heartbeat_rtts: list = []        # HEARTBEAT round trips (s), see send_heartbeat()
 
     # -- subclass hooks ------------------------------------------------------------
     def _open_link(self) -> None:
@@ -198,8 +199,6 @@ class FirmwareTransport(Transport):
             self.hello = msg
         elif t is P.Config:
             self.config_ack = msg
-
-    _hb_sent = 0.0
 
     def _on_reboot(self) -> None:
         if self._seq is None:

@@ -63,18 +63,34 @@ def test_live_view_serves_pose_joints_and_force():
                     msg = json.loads(payload)
                     if msg.get("op") == "advertise":
                         topics.update({c["topic"]: c["schemaName"] for c in msg["channels"]})
-                if {"/omni/pose", "/tf", "/omni/joints", "/omni/force", "/omni/status"} <= set(topics):
+                if {"/omni/pose", "/tf", "/omni/joints", "/omni/force", "/omni/status",
+                        "/omni/force_arrow"} <= set(topics):
                     break
         finally:
             s.close()
         assert topics["/omni/pose"] == "foxglove.PoseInFrame"
         assert topics["/tf"] == "foxglove.FrameTransform"
         assert topics["/omni/joints"] == "foxglove.JointStates"
+        assert topics["/omni/force_arrow"] == "foxglove.SceneUpdate"
         deadline = time.monotonic() + 5
         while view.published < 3 and time.monotonic() < deadline:
             dev.run(0.01)
             time.sleep(0.01)
         assert view.published >= 3 and view.error is None
+
+
+def test_force_arrow_points_along_the_force():
+    from foxglove.messages import Timestamp, Vector3
+    from hapticbridge.live import _force_arrow, arrow_rotation
+    for f in ([0.0, 0.0, 1.0], [0.0, -2.0, 0.0], [-1.0, 0.0, 0.0], [0.3, 0.4, -1.2], [2.0, 0.0, 0.0]):
+        qx, qy, qz, qw = arrow_rotation(f)
+        assert abs(qx * qx + qy * qy + qz * qz + qw * qw - 1.0) < 1e-12
+        # +x turned by q: the first column of its rotation matrix
+        x = (1 - 2 * (qy ** 2 + qz ** 2), 2 * (qx * qy + qz * qw), 2 * (qx * qz - qy * qw))
+        n = sum(c * c for c in f) ** 0.5
+        assert all(abs(x[i] - f[i] / n) < 1e-9 for i in range(3)), (f, x)
+        assert len(_force_arrow(Timestamp(sec=0, nsec=0), Vector3(x=0.1, y=0.0, z=0.05), f).encode()) > 40
+    assert arrow_rotation([0.0, 0.0, 0.0]) == (0.0, 0.0, 0.0, 1.0)
 
 
 def test_live_view_refuses_bad_options_and_a_busy_port():

@@ -6,7 +6,9 @@
 Topics: ``/omni/pose`` (foxglove.PoseInFrame, frame "base"), ``/tf``
 (foxglove.FrameTransform base → stylus), ``/omni/joints``
 (foxglove.JointStates), ``/omni/force`` (JSON: x, y, z, norm in N, base
-frame) and ``/omni/status`` (JSON: t, tick, buttons, fault). A background
+frame), ``/omni/force_arrow`` (foxglove.SceneUpdate: the commanded force
+as an arrow at the tip, 5 cm per N, in the 3D panel) and ``/omni/status``
+(JSON: t, tick, buttons, fault). A background
 thread samples ``dev.state()`` at ``rate_hz`` (default 60 Hz): nothing runs
 on the servo thread. The server binds 127.0.0.1 unless told otherwise.
 """
@@ -25,6 +27,35 @@ _FORCE_SCHEMA = {"type": "object", "properties": {k: {"type": "number"} for k in
 _STATUS_SCHEMA = {"type": "object", "properties": {
     "t": {"type": "number"}, "tick": {"type": "integer"}, "buttons": {"type": "integer"},
     "fault": {"type": ["string", "null"]}}}
+
+
+ARROW_M_PER_N = 0.05
+
+
+def arrow_rotation(f) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w) turning +x onto the direction of ``f``
+    (identity for a zero force): axis x × d, w = 1 + d·x, normalised."""
+    n = math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2)
+    if n <= 1e-9:
+        return (0.0, 0.0, 0.0, 1.0)
+    dx, dy, dz = f[0] / n, f[1] / n, f[2] / n
+    qx, qy, qz, qw = 0.0, -dz, dy, 1.0 + dx
+    if qw < 1e-9:           # f along −x: half a revolution about z
+        return (0.0, 0.0, 1.0, 0.0)
+    qn = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    return (qx / qn, qy / qn, qz / qn, qw / qn)
+
+
+def _force_arrow(ts, tail, f):
+    """A SceneUpdate with the force ``f`` (N, base frame) as an arrow from ``tail``."""
+    from foxglove.messages import ArrowPrimitive, Color, Pose, Quaternion, SceneEntity, SceneUpdate
+    n = math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2)
+    qx, qy, qz, qw = arrow_rotation(f)
+    length = n * ARROW_M_PER_N
+    arrow = ArrowPrimitive(pose=Pose(position=tail, orientation=Quaternion(x=qx, y=qy, z=qz, w=qw)),
+                           shaft_length=0.8 * length, shaft_diameter=0.003, head_length=0.2 * length,
+                           head_diameter=0.008, color=Color(r=1.0, g=0.3, b=0.1, a=1.0 if n > 1e-9 else 0.0))
+    return SceneUpdate(entities=[SceneEntity(timestamp=ts, frame_id="base", id="force", arrows=[arrow])])
 
 
 class LiveView:
@@ -59,7 +90,8 @@ class LiveView:
 
     def start(self) -> "LiveView":
         import foxglove
-        from foxglove.channels import FrameTransformChannel, JointStatesChannel, PoseInFrameChannel
+        from foxglove.channels import (FrameTransformChannel, JointStatesChannel, PoseInFrameChannel,
+                                       SceneUpdateChannel)
         if self.server is not None:
             return self
         ctx = self._ctx = foxglove.Context()
@@ -73,6 +105,7 @@ class LiveView:
         self._joints = JointStatesChannel("/omni/joints", context=ctx)
         self._force = foxglove.Channel("/omni/force", schema=_FORCE_SCHEMA, context=ctx)
         self._status = foxglove.Channel("/omni/status", schema=_STATUS_SCHEMA, context=ctx)
+        self._arrow = SceneUpdateChannel("/omni/force_arrow", context=ctx)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="hapticbridge-live", daemon=True)
         self._thread.start()
@@ -99,6 +132,7 @@ class LiveView:
                         log_time=now)
         self._status.log({"t": float(st.t), "tick": int(st.tick), "buttons": int(st.buttons), "fault": st.fault},
                          log_time=now)
+        self._arrow.log(_force_arrow(ts, pos, f), log_time=now)
         self.published += 1
 
     def _run(self) -> None:

@@ -1,0 +1,121 @@
+"""The leader side: send the stylus state every tick, render the returned force.
+
+``Leader(dev, link)`` puts the device in ``servo_cf`` at zero force (gravity
+compensated) and adds, every servo tick (``dev.on_tick``), the follower's
+feedback force: already mapped into this frame and scaled by the follower
+(mapping.py), faded in and out with the link and the clutch, clamped to
+``max_force`` and passed through the passivity controller (passivity.py).
+Link loss: after ``timeout`` s of silence the force ramps to zero over
+``fade`` s; when packets return it ramps back the same way (no jump).
+"""
+from __future__ import annotations
+
+from math import sqrt
+from typing import Optional
+
+from .link import Link
+from .packet import FLAG_ENGAGED, FLAG_PASSIVITY, KIND_LEADER
+from .passivity import LeaderPassivity
+
+__all__ = ["Leader"]
+
+
+class Leader:
+    """Drive a follower from ``dev``'s stylus over ``link`` (a leader-kind Link).
+
+    ``passivity`` (default on): the TDPA controller on the force port;
+    ``timeout`` (s, default 0.05): silence after which the link counts as lost;
+    ``fade`` (s): force ramp time on loss and on return; ``max_force`` (N):
+    clamp on the rendered force (default: the device's limit);
+    ``max_damping`` (N·s/m): the passivity damper's bound.
+    """
+
+    def __init__(self, dev, link: Link, *, passivity: bool = True, timeout: float = 0.05,
+                 fade: float = 0.05, max_force: Optional[float] = None, max_damping: float = 10.0) -> None:
+        if link.kind != KIND_LEADER:
+            raise ValueError("the leader needs a leader-kind Link")
+        for name, v in (("timeout", timeout), ("fade", fade)):
+            if not (v > 0.0 and v < float("inf")):
+                raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
+        self.dev = dev
+        self.link = link
+        self.timeout = float(timeout)
+        self.fade = float(fade)
+        self.dt = dev.period
+        self.max_force = float(dev.safety.max_force if max_force is None else max_force)
+        if not self.max_force >= 0.0:
+            raise ValueError(f"max_force must be >= 0 N, got {max_force!r}")
+        self.passivity = LeaderPassivity(passivity, max_damping=max_damping)
+        self.level = 0.0                      # fade level 0..1
+        self.network_force = [0.0, 0.0, 0.0]  # N, the follower's feedback as received
+        self.rendered = [0.0, 0.0, 0.0]       # N, what this tick added
+        self.follower_position = [0.0, 0.0, 0.0]
+        self.engaged = False
+        self.link_up = False
+        self.link_losses = 0
+        self.ticks = 0
+        self._session = None
+        self._attached = False
+
+    def attach(self) -> "Leader":
+        """Zero force with gravity compensation, and the per-tick callback."""
+        self.dev.servo_cf((0.0, 0.0, 0.0))
+        self.dev.on_tick(self.tick)
+        self._attached = True
+        return self
+
+    def detach(self) -> None:
+        """Remove the callback and leave the stylus free of teleop forces."""
+        self.dev.on_tick(None)
+        self._attached = False
+
+    def tick(self, view) -> tuple:
+        """The on_tick callback (servo thread): returns the force to add (N)."""
+        link, pc = self.link, self.passivity
+        pkt = link.poll()
+        if pkt is not None:
+            if link.remote_session != self._session:
+                if self._session is not None:
+                    pc.reset_remote()
+                self._session = link.remote_session
+            pc.update_remote(pkt.energy_in)
+            nf, f = self.network_force, pkt.force
+            nf[0], nf[1], nf[2] = f[0], f[1], f[2]
+            fp = self.follower_position
+            fp[0], fp[1], fp[2] = pkt.position
+            self.engaged = bool(pkt.flags & FLAG_ENGAGED)
+        up = link.silence() <= self.timeout
+        if self.link_up and not up:
+            self.link_losses += 1
+        self.link_up = up
+        target = 1.0 if (up and self.engaged) else 0.0
+        lvl, step = self.level, self.dt / self.fade
+        if lvl < target:
+            lvl = min(target, lvl + step)
+        elif lvl > target:
+            lvl = max(target, lvl - step)
+        self.level = lvl
+        nf = self.network_force
+        fx, fy, fz = lvl * nf[0], lvl * nf[1], lvl * nf[2]
+        n2 = fx * fx + fy * fy + fz * fz
+        m = self.max_force
+        if n2 > m * m:
+            k = m / sqrt(n2)
+            fx, fy, fz = fx * k, fy * k, fz * k
+        v = view.velocity
+        fx, fy, fz = pc.step(fx, fy, fz, v[0], v[1], v[2], self.dt)
+        r = self.rendered
+        r[0], r[1], r[2] = fx, fy, fz
+        link.send(view.t, view.position, v, r, orientation=view.orientation, energy_in=pc.energy_in,
+                  buttons=view.buttons, flags=FLAG_PASSIVITY if pc.enabled else 0)
+        self.ticks += 1
+        return fx, fy, fz
+
+    def status(self) -> dict:
+        """Counters and energies for display (any thread)."""
+        pc = self.passivity
+        return {"link_up": self.link_up, "engaged": self.engaged, "level": self.level,
+                "rendered_N": list(self.rendered), "rtt_s": self.link.last_rtt,
+                "energy_in_J": pc.energy_in, "energy_out_J": pc.energy_out,
+                "remote_in_J": pc.remote_in, "dissipated_J": pc.dissipated,
+                "link_losses": self.link_losses, **self.link.counters}

@@ -70,10 +70,11 @@ def test_comm_error_surfaces_as_device_lost(libpath, si):
     with hb.open(f"openhaptics:?lib={libpath}") as dev:
         dev.run(0.05)
         si.inject_error(0, hd.HD_COMM_ERROR, 5)
-        with pytest.raises(hb.DeviceLost):
+        with pytest.raises(hb.DeviceLost) as ei:
             dev.run(3.0)
         err = dev.transport.callback_error
         assert isinstance(err, hd.HDDeviceError) and err.name == "HD_COMM_ERROR"
+        assert ei.value.__cause__ is err                         # the root cause travels with it
     assert not si.is_initialized(0) and si.applied_torque(0) == (0.0, 0.0, 0.0)
 
 

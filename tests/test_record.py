@@ -202,3 +202,19 @@ def test_the_writer_finishes_the_file_when_its_owner_dies(tmp_path):
     assert not rec.truncated and rec.gaps == 0 and len(rec) > 500
     assert rec.metadata["recording"]["ended"] == "owner process died"
     assert rec.metadata["recording"]["ticks_saved"] == len(rec)
+
+
+def test_recording_does_not_change_what_the_loop_computes(tmp_path):
+    def session(record_to=None):
+        with hb.open("mock://?realtime=0&hand=circle&seed=2") as dev:
+            rec = dev.record(record_to).start() if record_to else None
+            dev.servo_cf([0.1, -0.2, 0.4])
+            dev.run(1.0)
+            st = dev.state()
+            if rec:
+                rec.stop()
+            return st
+    plain, recorded = session(), session(tmp_path / "same.mcap")
+    for name in ("q", "qd", "position", "velocity", "force", "torque", "raw"):
+        np.testing.assert_array_equal(getattr(plain, name), getattr(recorded, name), name)
+    assert plain.tick == recorded.tick == record.load(tmp_path / "same.mcap").tick[-1]

@@ -142,7 +142,6 @@ class Recorder:
         with self._lock:
             if self.ring is not None:
                 return self
-            from ..transports.base import REGISTRY  # noqa: F401 - make sure the package imports
             meta = device_metadata(self.dev)
             p = self.dev.pipeline
             ring = SharedRing(self.capacity)

@@ -330,6 +330,11 @@ PROTOTYPES: dict[str, tuple] = {
 }
 
 
+#: bound when the library has them; the shim itself never calls them
+OPTIONAL = frozenset({"hdGetCurrentDevice", "hdGetBooleanv", "hdGetFloatv", "hdSetBooleanv",
+                      "hdSetIntegerv", "hdSetFloatv", "hdSetLongv", "hdWaitForCompletion"})
+
+
 class HDLibrary:
     """One loaded libHD: bound prototypes, error draining, the shared scheduler.
 
@@ -341,12 +346,12 @@ class HDLibrary:
     def __init__(self, dll, path: str) -> None:
         self.dll = dll
         self.path = path
-        missing = []
+        missing, self.missing_optional = [], []
         for name, (restype, argtypes) in PROTOTYPES.items():
             try:
                 fn = getattr(dll, name)
             except AttributeError:
-                missing.append(name)
+                (self.missing_optional if name in OPTIONAL else missing).append(name)
                 continue
             fn.restype = restype
             fn.argtypes = argtypes

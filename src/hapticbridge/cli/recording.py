@@ -39,7 +39,8 @@ def register(sub) -> None:
     g.add_argument("--csv", metavar="OUT", help="write a CSV file")
     g.add_argument("--npz", metavar="OUT", help="write a compressed NumPy .npz file")
     p.add_argument("--smooth", action="store_true",
-                   help="add RTS-smoothed joint angles and velocities (filterpy; offline)")
+                   help="add RTS-smoothed joint angles and velocities (filterpy's RTS smoother; "
+                        "offline, roughly 0.3 ms a tick)")
     p.add_argument("--noise", type=float, default=2e-4, help="smoothing: angle noise σ (rad), default 2e-4")
     p.set_defaults(func=cmd_export)
 

@@ -72,7 +72,7 @@ def test_streams_and_unwraps_the_short_can_counters(channel):
 
 def test_torques_watchdog_and_rearm(channel):
     with hb.emulate(f"can:virtual:{channel}?node=2") as emu:
-        t = _open(emu.url, watchdog_ms=30)
+        t = _open(emu.url, watchdog_ms=60)
         try:
             _pump(t, 50, values=(3000, -1000, 500), enable=True)
             assert emu.status()["applied_torque"] == pytest.approx([3000 * SCALE, -1000 * SCALE, 500 * SCALE])

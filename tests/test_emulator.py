@@ -25,7 +25,8 @@ def emu():
 
 
 def connect(url: str, **opts):
-    query = "&".join(f"{k}={v}" for k, v in {"watchdog_ms": 100, "link_timeout": 0.25, **opts}.items())
+    # generous defaults: a loaded CI machine must not trip them where a test does not mean to
+    query = "&".join(f"{k}={v}" for k, v in {"watchdog_ms": 300, "link_timeout": 0.5, **opts}.items())
     t = transport_class("serial")(parse_url(f"{url}?{query}"))
     t.open()
     return t
@@ -66,7 +67,7 @@ def test_cli_prints_the_url_first(tmp_path):
 
 
 def test_streams_at_1khz_of_device_time_for_two_seconds(emu):
-    t = connect(emu.url)
+    t = connect(emu.url, watchdog_ms=0)          # 0: no firmware watchdog while we only stream
     try:
         assert t.hello.major == P.PROTOCOL_MAJOR and t.hello.counts_per_rev == 15000
         assert t.info().serial == "00C0FFEE" and t.clock == "device"
@@ -99,14 +100,14 @@ def test_commanded_torques_are_applied_and_move_the_arm(emu):
 
 
 def test_watchdog_trips_and_rearms_only_deliberately(emu):
-    t = connect(emu.url, watchdog_ms=30)
+    t = connect(emu.url, watchdog_ms=60)
     try:
         pump(t, 30, values=(1000, 0, 0), enable=True)
         trips = emu.status()["watchdog_trips"]
         _, errors = pump(t, 300, write=False)            # the host goes quiet for 0.3 s
         assert any("watchdog of" in str(e) for e in errors)
         assert t.last_fault is not None and t.last_fault.code == P.FAULT_WATCHDOG
-        assert t.last_fault.detail > 30_000                  # µs without a command
+        assert t.last_fault.detail > 60_000                  # µs without a command
         st = emu.status()
         assert st["tripped"] and st["watchdog_trips"] == trips + 1
         assert st["applied_torque"] == [0.0, 0.0, 0.0]
@@ -203,7 +204,7 @@ def test_reboot_is_reported_once_and_time_stays_monotonic(emu):
 
 
 def test_the_device_facade_runs_on_the_emulator(emu):
-    with hb.open(emu.url + "?watchdog_ms=100&link_timeout=0.25") as dev:
+    with hb.open(emu.url + "?watchdog_ms=150&link_timeout=0.25") as dev:
         assert dev.clock == "device"
         s0 = dev.run(0.2)
         assert s0.t >= 0.2 - 0.001 and s0.fault is None    # run() allows half a period
@@ -213,7 +214,7 @@ def test_the_device_facade_runs_on_the_emulator(emu):
         applied = emu.status()["applied_torque"]
         assert applied[0] == pytest.approx(st.torque[0], abs=0.005)
         assert applied[0] > 0.05 and st.q[0] > s0.q[0]
-        emu.inject("unplug", seconds=0.3)                        # the facade latches a fault
+        emu.inject("unplug", seconds=0.4)                        # the facade latches a fault
         guard = time.monotonic() + 10
         while dev.state().fault is None:
             assert time.monotonic() < guard

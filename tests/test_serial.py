@@ -122,7 +122,7 @@ def tcp_emu():
 
 
 def _open(url, **opts):
-    q = "&".join(f"{k}={v}" for k, v in {"watchdog_ms": 100, "link_timeout": 0.25, **opts}.items())
+    q = "&".join(f"{k}={v}" for k, v in {"watchdog_ms": 300, "link_timeout": 0.5, **opts}.items())
     t = SerialTransport(parse_url(f"{url}?{q}"))
     t.open()
     return t

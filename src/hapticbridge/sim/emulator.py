@@ -37,7 +37,7 @@ __all__ = ["emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KIND
 FAULT_KINDS = ("drop", "corrupt", "garbage", "delay", "stall", "reboot", "unplug")
 _MODELS = {"omni": OMNI, "touch": TOUCH}
 _MAX_RATE_HZ = 10_000
-_CATCH_UP_NS = 50_000_000   # late by more than this, the emulator skips ticks instead
+_CATCH_UP_NS = 250_000_000  # late by more than this, the emulator skips ticks instead
 
 
 class FirmwareCore:

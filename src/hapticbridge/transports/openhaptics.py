@@ -481,7 +481,10 @@ class OpenHapticsTransport(Transport):
         self._running = True
 
     def stop_clock(self) -> None:
-        """Unschedule the servo callback and zero the forces. Idempotent."""
+        """Unschedule the servo callback and zero the forces. Idempotent. From
+        inside the tick, return False instead (that stops the clock cleanly)."""
+        if self._sched_handle is not None:
+            self._not_in_scheduler("stop_clock()")
         handle, self._sched_handle = self._sched_handle, None
         was_running, self._running = self._running, False
         if handle is None:

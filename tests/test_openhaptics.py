@@ -26,7 +26,7 @@ from hapticbridge.transports.openhaptics import OpenHapticsTransport
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the stand-in builds with a POSIX cc")
 
-L = kin.OMNI.l1  # the stand-in uses l1 = l2 = l3 = 135 mm
+L1, L2, L3 = kin.OMNI.l1, kin.OMNI.l2, kin.OMNI.l3  # the stand-in's lengths (135 mm each)
 
 
 @pytest.fixture(scope="module")
@@ -327,7 +327,8 @@ def test_callback_runs_at_the_scheduler_rate_and_follows_the_arm(open_t, si, lib
     assert max(j0s) - min(j0s) > 0.4                           # the scripted arm moved, we followed
     for s, p_hd in zip(rec.samples, rec.positions):
         q = (-s.joints[0], s.joints[1], s.joints[2])           # θ1 = −j0, θ2 = j1, θ3 = j2
-        base = (L + p_hd[2] / 1000.0, p_hd[0] / 1000.0, L - L + p_hd[1] / 1000.0)
+        # p_base = (l2 + z_hd, x_hd, l1 − l3 + y_hd), hd in mm
+        base = (L2 + p_hd[2] / 1000.0, p_hd[0] / 1000.0, L1 - L3 + p_hd[1] / 1000.0)
         assert base == pytest.approx(kin.fk_fast(*q), abs=1e-9)   # vendor mm ↔ base m
         assert s.gimbal == [0.4, -0.2, 1.1]
         assert s.buttons == 3
@@ -607,7 +608,7 @@ def test_stand_in_follows_the_vendor_conventions(libpath, si):
         lib.hdEndFrame(h)
         lib.check("frame")
         x, y, z = kin.fk_fast(-j[0], j[1], j[2])                 # θ1 = −j0
-        assert (x_hd, y_hd, z_hd) == pytest.approx((y * 1e3, (z - L + L) * 1e3, (x - L) * 1e3))
+        assert (x_hd, y_hd, z_hd) == pytest.approx((y * 1e3, (z - L1 + L3) * 1e3, (x - L2) * 1e3))
         assert tuple(d16[12:15]) == pytest.approx((x_hd, y_hd, z_hd)) and d16[15] == 1.0
         assert list(l6[:3]) == [round(v * 15000 / (2 * math.pi)) for v in j]
         assert l6[4] == round(2048 - 0.2 / math.radians(0.0735))

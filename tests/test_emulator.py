@@ -231,3 +231,17 @@ def test_bad_emulator_urls_and_faults_are_refused(emu):
         hb.emulate("can:virtual:x", process=True)
     with pytest.raises(ValueError, match="unknown fault"):
         emu.inject("explode")
+
+
+def test_a_simulated_hand_moves_the_stylus_in_a_child_process():
+    with hb.emulate("pty", hand="circle", seed=1) as e:
+        t = connect(e.url)
+        try:
+            samples, errors = pump(t, 600)                 # 0.6 s of a 0.5 Hz, 2 cm circle
+            assert errors == []
+            waist = [s.joints[0] for s in samples]
+            assert max(waist) - min(waist) > 20            # the hand swings the waist
+        finally:
+            t.close()
+    with pytest.raises(TransportError, match="did not start"):
+        hb.emulate("pty", hand="octopus")

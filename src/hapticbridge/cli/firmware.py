@@ -17,6 +17,8 @@ def register(subparsers) -> None:
     p.add_argument("--watchdog-ms", type=float, default=10.0, help="command watchdog at boot (ms)")
     p.add_argument("--model", default="omni", choices=("omni", "touch"))
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated arm")
+    p.add_argument("--hand", default="none", choices=("none", "still", "circle", "figure8"),
+                   help="a simulated hand on the stylus (default none: the arm alone on a bench)")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: never)")
     p.add_argument("--spin-us", type=int, default=100,
                    help="busy-wait this long before each frame for timing precision (µs)")
@@ -32,4 +34,4 @@ def _emulate(args: argparse.Namespace) -> int:
     from ..sim.emulator import serve_forever
     return serve_forever(args.url, control=args.control, seconds=args.seconds, model=args.model,
                          seed=args.seed, rate_hz=args.rate, watchdog_ms=args.watchdog_ms,
-                         spin_us=args.spin_us, rt=args.rt)
+                         spin_us=args.spin_us, rt=args.rt, hand=args.hand)

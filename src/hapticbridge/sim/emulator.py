@@ -32,9 +32,11 @@ from .. import protocol as P
 from ..errors import TransportError, URLError
 from ..model import OMNI, TOUCH, DeviceModel
 
-__all__ = ["emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KINDS", "serve_forever"]
+__all__ = ["emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KINDS", "HANDS", "serve_forever"]
 
 FAULT_KINDS = ("drop", "corrupt", "garbage", "delay", "stall", "reboot", "unplug")
+#: the simulated user's hand (as mock://?hand=); "none": the arm on a bench, nobody holding it
+HANDS = ("none", "still", "circle", "figure8")
 _MODELS = {"omni": OMNI, "touch": TOUCH}
 _MAX_RATE_HZ = 10_000
 _CATCH_UP_NS = 250_000_000  # late by more than this, the emulator skips ticks instead
@@ -50,8 +52,12 @@ class FirmwareCore:
 
     def __init__(self, model: DeviceModel = OMNI, seed: int = 0, rate_hz: int = P.DEFAULT_RATE_HZ,
                  watchdog_us: int = P.DEFAULT_WATCHDOG_US, serial_number: int = 0x00C0FFEE,
-                 substeps: int = 8) -> None:
+                 substeps: int = 8, hand: str = "none", tremor: float = 0.02) -> None:
         from .omni import SimulatedOmni  # imported here: the protocol side must not need the sim
+        if hand not in HANDS:
+            raise URLError(f"unknown hand {hand!r}; choose one of {', '.join(HANDS)}")
+        self.hand_name = hand
+        self.tremor = float(tremor)
         self.model = model
         self.seed = seed
         self.serial_number = serial_number
@@ -67,6 +73,7 @@ class FirmwareCore:
     def boot(self, now_ns: int, first: bool = False) -> None:
         """Power-on state: seq 0, clock 0, motors off, STATUS_BOOT, default config."""
         self.sim = self._make_sim()
+        self._attach_hand()
         self.boot_ns = now_ns
         self.last_step_ns = now_ns
         self.seq = 0
@@ -81,6 +88,20 @@ class FirmwareCore:
         self.overrun = False
         if not first:
             self.reboots += 1
+
+    def _attach_hand(self) -> None:
+        """The simulated user's hand on the stylus (as ``mock://?hand=``): none, still, circle, figure8."""
+        from .hand import CircleHand, FigureEightHand, StillHand
+        name, p = self.hand_name, self.sim.tip_position()
+        if name == "still":
+            hand = StillHand(p, tremor=self.tremor)
+        elif name == "circle":
+            hand = CircleHand(p, radius=0.02, freq=0.5, plane="xy", tremor=self.tremor)
+        elif name == "figure8":
+            hand = FigureEightHand(p, size=0.03, freq=0.25, plane="xy", tremor=self.tremor)
+        else:
+            hand = None
+        self.sim.set_hand(hand)
 
     @property
     def period_ns(self) -> int:
@@ -382,7 +403,8 @@ class Emulator:
 
     def __init__(self, url: str = "pty", *, model: str | DeviceModel = "omni", seed: int = 0,
                  rate_hz: int = P.DEFAULT_RATE_HZ, watchdog_ms: float = P.DEFAULT_WATCHDOG_US / 1000,
-                 spin_us: int = 100, serial_number: int = 0x00C0FFEE, rt: bool = False) -> None:
+                 spin_us: int = 100, serial_number: int = 0x00C0FFEE, rt: bool = False,
+                 hand: str = "none") -> None:
         if isinstance(model, str):
             try:
                 model = _MODELS[model.lower()]
@@ -391,7 +413,7 @@ class Emulator:
         if not 1 <= int(rate_hz) <= _MAX_RATE_HZ:
             raise URLError(f"emulator rate must be 1..{_MAX_RATE_HZ} Hz, got {rate_hz!r}")
         self.core = FirmwareCore(model, seed, int(rate_hz), int(round(watchdog_ms * 1000)),
-                                 serial_number)
+                                 serial_number, hand=hand)
         if url == "pty" or url.startswith("tcp:"):
             self.link = _ByteLink(url)
             self.kind = "serial"
@@ -618,10 +640,12 @@ class EmulatorProcess:
 
     def __init__(self, url: str = "pty", *, model: str = "omni", seed: int = 0,
                  rate_hz: int = P.DEFAULT_RATE_HZ, watchdog_ms: float = P.DEFAULT_WATCHDOG_US / 1000,
-                 spin_us: int = 100, rt: bool = False, start_timeout: float = 20.0) -> None:
+                 spin_us: int = 100, rt: bool = False, hand: str = "none",
+                 start_timeout: float = 20.0) -> None:
         cmd = [sys.executable, "-m", "hapticbridge", "emulate", url, "--control",
                "--model", str(model), "--seed", str(seed), "--rate", str(rate_hz),
-               "--watchdog-ms", str(watchdog_ms), "--spin-us", str(spin_us)] + (["--rt"] if rt else [])
+               "--watchdog-ms", str(watchdog_ms), "--spin-us", str(spin_us),
+               "--hand", str(hand)] + (["--rt"] if rt else [])
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, bufsize=1)
         self._lock = threading.Lock()
@@ -696,7 +720,8 @@ def emulate(url: str = "pty", *, process: Optional[bool] = None, **options):
     firmware in a child process (default for pty and tcp, so that it does not
     share the GIL with your servo loop) or in a thread (default for CAN).
     Options: ``model`` ("omni"/"touch"), ``seed``, ``rate_hz`` (default 1000),
-    ``watchdog_ms`` (default 10), ``spin_us``, ``rt`` (opt-in SCHED_FIFO for the
+    ``watchdog_ms`` (default 10), ``hand`` ("none" — nobody holds the stylus —,
+    "still", "circle", "figure8"), ``spin_us``, ``rt`` (opt-in SCHED_FIFO for the
     firmware thread when permitted; never needed for correctness).
     """
     if not isinstance(url, str) or not url:

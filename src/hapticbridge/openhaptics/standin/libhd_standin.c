@@ -703,6 +703,25 @@ static void dispatch(void)
     pthread_mutex_unlock(&sched_lock);
 }
 
+/* Absolute-time sleep on CLOCK_MONOTONIC (macOS lacks clock_nanosleep). */
+static void sleep_until(const struct timespec *deadline)
+{
+#if defined(__APPLE__)
+    for (;;) {
+        struct timespec now, rel;
+        clock_gettime(CLOCK_MONOTONIC, &now);
+        long long ns = (long long)(deadline->tv_sec - now.tv_sec) * 1000000000LL
+                       + (deadline->tv_nsec - now.tv_nsec);
+        if (ns <= 0) return;
+        rel.tv_sec = (time_t)(ns / 1000000000LL);
+        rel.tv_nsec = (long)(ns % 1000000000LL);
+        if (nanosleep(&rel, NULL) == 0) return;
+    }
+#else
+    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, deadline, NULL) == EINTR) {}
+#endif
+}
+
 static void *scheduler_main(void *arg)
 {
     (void)arg;
@@ -713,7 +732,7 @@ static void *scheduler_main(void *arg)
         long period_ns = (long)(1e9 / sched_rate + 0.5);
         next.tv_nsec += period_ns;
         while (next.tv_nsec >= 1000000000L) { next.tv_nsec -= 1000000000L; next.tv_sec++; }
-        while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL) == EINTR) {}
+        sleep_until(&next);
         double t = now_s();
         /* more than two periods late: skip ahead instead of bursting */
         double behind = t - ((double)next.tv_sec + 1e-9 * (double)next.tv_nsec);

@@ -136,7 +136,10 @@ class Device:
             clock = self.transport.clock
             try:
                 if clock == "callback":
-                    self.transport.stop_clock()
+                    try:
+                        self.transport.stop_clock()
+                    finally:
+                        self.loop.stop()      # restores gc and the switch interval
                 elif clock in ("host", "device"):
                     self.loop.stop()
             finally:

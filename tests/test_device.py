@@ -207,3 +207,34 @@ def test_process_mode_serves_the_same_api():
         st = dev.run(0.01)
         assert st.force[2] == pytest.approx(0.4)
         assert dev.stats()["process"] is True
+
+
+def test_process_mode_records_in_the_servo_process(tmp_path):
+    from hapticbridge.record import load
+    out = tmp_path / "proc.mcap"
+    with hb.open(LOCKSTEP, process=True) as dev:
+        dev.run(0.1)
+        with dev.record(out) as rec:
+            dev.run(0.5)
+            last = dev.state()
+    assert rec.summary["ticks"] == 500 and rec.summary["dropped"] == 0
+    data = load(out)
+    assert len(data.t) == 500
+    np.testing.assert_array_equal(np.diff(data.tick), 1)
+    np.testing.assert_allclose(data.position[-1], last.position, atol=0)
+
+
+def test_query_values_may_hold_slashes():
+    u = parse_url("openhaptics:Device2?lib=/opt/OpenHaptics/lib/libHD.so&rate=1000")
+    assert u.path == "Device2" and u.params == {"lib": "/opt/OpenHaptics/lib/libHD.so", "rate": "1000"}
+    assert parse_url("serial:rfc2217://host:7000?x").path == "rfc2217://host:7000?x"
+
+
+def test_device_faults_found_by_the_transport_latch():
+    with hb.open(LOCKSTEP) as dev:
+        dev.servo_cf([0.0, 0.0, 1.0])
+        dev.run(0.01)
+        dev.transport.report_fault(RuntimeError("amplifier over temperature"))
+        st = dev.run(0.01)
+        assert "amplifier over temperature" in st.fault
+        np.testing.assert_array_equal(st.torque, 0.0)

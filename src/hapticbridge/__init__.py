@@ -9,7 +9,7 @@ SI units in the base frame everywhere (see the README, "Units and frames").
 """
 from __future__ import annotations
 
-from .errors import (CommandError, DeviceLost, FaultError, HapticBridgeError,
+from .errors import (CommandError, DeviceLost, FaultError, HapticBridgeError, RecordingError,
                      TransportError, UnreachableError, URLError)
 from .model import OMNI, TOUCH, DeviceModel
 from .types import DeviceInfo, DeviceState
@@ -18,7 +18,7 @@ __version__ = "0.1.0"
 
 __all__ = ["open", "emulate", "DeviceModel", "OMNI", "TOUCH", "DeviceState", "DeviceInfo",
            "HapticBridgeError", "UnreachableError", "URLError", "TransportError",
-           "DeviceLost", "FaultError", "CommandError", "__version__"]
+           "DeviceLost", "FaultError", "CommandError", "RecordingError", "__version__"]
 
 
 def open(url: str = "mock://", **options):

@@ -96,6 +96,7 @@ class Device:
                                   on_error=self._on_loop_error)
             if transport.clock == "device":   # periods between frames, compute without the wait
                 self.pipeline.on_sample = self.loop.mark_sample
+            transport.on_fault = self._on_transport_fault
         except BaseException:
             transport.close()
             raise
@@ -361,6 +362,10 @@ class Device:
         """Record every tick to an MCAP file (a context manager); see hapticbridge.record."""
         from .record import Recorder
         return Recorder(self, path, **options)
+
+    def _on_transport_fault(self, exc: BaseException) -> None:
+        from .safety import FAULT_CODES
+        self.safety.latch(FAULT_CODES["device"], f"device fault: {type(exc).__name__}: {exc}")
 
     def _on_loop_error(self, exc: BaseException) -> bool:
         from .safety import FAULT_CODES

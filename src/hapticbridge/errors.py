@@ -9,6 +9,7 @@ __all__ = [
     "DeviceLost",
     "FaultError",
     "CommandError",
+    "RecordingError",
 ]
 
 
@@ -38,3 +39,7 @@ class FaultError(HapticBridgeError, RuntimeError):
 
 class CommandError(HapticBridgeError, ValueError):
     """A command is malformed: NaN/inf, wrong shape, unknown mode."""
+
+
+class RecordingError(HapticBridgeError):
+    """A recording could not be written or read (disk full, corrupt file…)."""

@@ -75,6 +75,7 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
         dev.add_tap(pub)
         pub(dev.pipeline)
         conn.send(("ok", dev.info()))
+        recorders: dict = {}
         while True:
             try:
                 msg = conn.recv()
@@ -86,7 +87,16 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
                 conn.send(("ok", None))
                 break
             try:
-                result = getattr(dev, name)(*args, **kwargs)
+                if name == "record_start":          # the Recorder lives beside the pipeline
+                    rec = dev.record(*args, **kwargs).start()
+                    recorders[id(rec)] = rec
+                    result = id(rec)
+                elif name == "record_stop":
+                    result = recorders.pop(args[0]).stop(**kwargs)
+                elif name == "record_poll":
+                    result = recorders[args[0]].poll()
+                else:
+                    result = getattr(dev, name)(*args, **kwargs)
                 if name == "start":
                     result = None  # the child's Device (not picklable); the parent returns itself
                 elif name in ("state", "run"):
@@ -267,6 +277,11 @@ class ProcessDevice:
     def info(self) -> DeviceInfo:
         return self._info
 
+    def record(self, path, **options) -> "_RemoteRecording":
+        """Record every tick to an MCAP file; the recorder runs in the servo process."""
+        import os
+        return _RemoteRecording(self, os.path.abspath(os.fspath(path)), options)
+
     def __repr__(self) -> str:
         return f"<ProcessDevice {self.url!r} pid={self._proc.pid}>"
 
@@ -278,3 +293,31 @@ def _plain(values) -> object:
         return [float(x) for x in values]
     except (TypeError, ValueError):
         return values
+
+
+class _RemoteRecording:
+    """``ProcessDevice.record``: a Recorder started and stopped in the servo process."""
+
+    def __init__(self, dev: ProcessDevice, path: str, options: dict) -> None:
+        self.dev, self.path, self.options = dev, path, options
+        self.key: Optional[int] = None
+        self.summary: Optional[dict] = None
+
+    def start(self) -> "_RemoteRecording":
+        self.key = self.dev._call("record_start", self.path, **self.options)
+        return self
+
+    def poll(self) -> dict:
+        return self.dev._call("record_poll", self.key)
+
+    def stop(self, **options) -> dict:
+        if self.key is not None:
+            key, self.key = self.key, None
+            self.summary = self.dev._call("record_stop", key, **options)
+        return self.summary
+
+    def __enter__(self) -> "_RemoteRecording":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -14,15 +14,13 @@ from typing import Union
 
 import numpy as np
 
-from ..errors import HapticBridgeError
+from ..errors import HapticBridgeError, RecordingError  # noqa: F401 - re-exported
 from .layout import FIELDS, PROTO_SIZE, STATE_SCHEMA_NAME, decode_states
 from .writer import TOPIC_STATE
 
 __all__ = ["Recording", "load", "RecordingError"]
 
 
-class RecordingError(HapticBridgeError):
-    """A recording could not be written or read (disk full, corrupt file…)."""
 
 
 @dataclass

@@ -18,6 +18,7 @@ Clocks (``Transport.clock``):
 from __future__ import annotations
 
 import importlib
+import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Callable, ClassVar, Optional
@@ -32,6 +33,7 @@ __all__ = ["Transport", "DeviceURL", "parse_url", "REGISTRY", "register",
            "transport_class", "known_schemes", "CLOCKS"]
 
 CLOCKS = ("host", "virtual", "device", "callback")
+_QUERY = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]*=[^&]*(&[A-Za-z_][A-Za-z0-9_.-]*=[^&]*)*$|^$")
 
 
 @dataclass(frozen=True)
@@ -69,7 +71,8 @@ class DeviceURL:
 def parse_url(url: str) -> DeviceURL:
     """Split a device URL into scheme, path and query parameters.
 
-    The query is the part after the LAST '?' that has no '/' after it, so
+    The query is the part after the LAST '?' when it reads ``key=value&…``
+    with name-like keys (values may hold '/', e.g. ``?lib=/opt/libHD.so``);
     pyserial URLs such as ``serial:socket://host:4000`` keep their own form.
     """
     if not isinstance(url, str) or not url.strip():
@@ -86,7 +89,7 @@ def parse_url(url: str) -> DeviceURL:
                        f"{', '.join(known_schemes())}")
     path, params = rest, {}
     q = rest.rfind("?")
-    if q >= 0 and "/" not in rest[q:]:
+    if q >= 0 and _QUERY.match(rest[q + 1:]):
         path, query = rest[:q], rest[q + 1:]
         try:
             params = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
@@ -148,6 +151,15 @@ class Transport(ABC):
         self.model = model
         self.period = 0.001
         self.is_open = False
+        #: set by the device: called with an exception when the transport detects a
+        #: device-side fault on its own (e.g. in a vendor callback); latches a fault
+        self.on_fault: Optional[Callable[[BaseException], None]] = None
+
+    def report_fault(self, exc: BaseException) -> None:
+        """Tell the device about a fault found outside ``read``/``write`` (any thread)."""
+        hook = self.on_fault
+        if hook is not None:
+            hook(exc)
 
     def configure(self, rate_hz: float) -> None:
         """Tell the transport the servo rate before ``open`` (default 1000 Hz)."""

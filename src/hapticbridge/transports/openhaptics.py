@@ -523,6 +523,7 @@ class OpenHapticsTransport(Transport):
         self.error_log.append(exc)
         if self.callback_error is None:
             self.callback_error = exc
+        self.report_fault(exc)
 
     def _on_hd_errors(self, first) -> int:
         """HD errors drained after a frame (scheduler thread). Returns the callback code."""

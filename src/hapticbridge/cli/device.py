@@ -153,8 +153,8 @@ def cmd_demo(args) -> int:
             pass
         live.show(_status(dev), force=True)
         live.done()
+        st, stats = dev.state(), dev.stats()      # before the recording is closed and plotted
         files = finish_session(rec, view, prog="demo")
-        st, stats = dev.state(), dev.stats()
         summary = {
             "url": url, "device_time_s": round(st.t - t0, 6), "ticks": stats["ticks"],
             "rate_hz": stats["rate_hz"], "period_p50_us": stats["period_p50_us"],

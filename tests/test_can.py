@@ -138,7 +138,8 @@ def test_every_frame_on_the_bus_decodes_with_the_dbc(channel):
                 _pump(t, 80, write=False)                   # a watchdog FAULT on the bus
                 t.send_heartbeat()
                 emu.inject("reboot")                         # HELLO and FAULT(REBOOT)
-                _pump(t, 30)
+                _, errors = _pump(t, 60)
+                assert t.reboots == 1 and sum("rebooted" in str(e) for e in errors) == 1
             finally:
                 t.close()
         while (m := sniffer.recv(0.0)) is not None:
@@ -174,7 +175,8 @@ def test_bad_can_urls_are_refused():
 
 
 def test_the_device_facade_runs_over_can(channel):
-    with hb.emulate(f"can:virtual:{channel}?node=4") as emu:
+    # a hand holds the stylus, as a user would: the arm does not drop onto its stops at boot
+    with hb.emulate(f"can:virtual:{channel}?node=4", hand="still") as emu:
         with hb.open(emu.url + "&watchdog_ms=200&link_timeout=0.3") as dev:
             assert dev.clock == "device" and dev.info().extra["node"] == 4
             s0 = dev.run(0.2)

@@ -195,7 +195,7 @@ def test_reboot_is_reported_once_and_time_stays_monotonic(emu):
         before, _ = pump(t, 20)
         emu.inject("reboot")
         after, errors = pump(t, 50)
-        assert [str(e) for e in errors if "rebooted" in str(e)] and t.reboots == 1
+        assert sum("rebooted" in str(e) for e in errors) == 1 and t.reboots == 1
         assert after[0].t > before[-1].t and all(b.t > a.t for a, b in zip(after, after[1:]))
         st = emu.status()
         assert st["reboots"] >= 1 and not st["booting"]          # the host reconfigured it

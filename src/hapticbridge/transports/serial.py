@@ -113,6 +113,9 @@ class FirmwareTransport(Transport):
         self._seq: Optional[int] = None
         self._last_rx = time.perf_counter()
         self._tripped = False
+        # until the device shows a STATE without STATUS_BOOT (it applied our CONFIG), BOOT
+        # flags are the old news of frames already on the wire, not a new reboot
+        self._booting = True
 
     def open(self) -> None:
         if self.is_open:
@@ -201,8 +204,9 @@ class FirmwareTransport(Transport):
             self.config_ack = msg
 
     def _on_reboot(self) -> None:
-        if self._seq is None:
+        if self._seq is None or self._booting:
             return
+        self._booting = True
         self.reboots += 1
         self._seq = None
         self._raise_once = TransportError(
@@ -214,8 +218,11 @@ class FirmwareTransport(Transport):
 
     def _on_state(self, st: P.State) -> None:
         self._last_rx = time.perf_counter()
-        if st.status & P.STATUS_BOOT and self._seq is not None and self.config_ack is not None:
-            self._on_reboot()
+        if st.status & P.STATUS_BOOT:
+            if self.config_ack is not None:
+                self._on_reboot()
+        else:
+            self._booting = False
         prev = self._seq
         if prev is None:
             seq = st.seq

@@ -55,7 +55,8 @@ class TeleopRig:
                  reorder: float = 0.0, duplicate: float = 0.0, passivity: bool = True,
                  seed: int = 0, udp: bool = False, key: Optional[bytes] = None, clutch=0,
                  mapping: Optional[WorkspaceMapping] = None, stiffness: Optional[float] = None,
-                 timeout: float = 0.05, wall: Optional[float] = 2000.0) -> None:
+                 timeout: float = 0.05, wall: Optional[float] = 2000.0,
+                 leader_options: Optional[dict] = None, follower_options: Optional[dict] = None) -> None:
         """``delay``: ROUND-TRIP delay (s), half each way; ``jitter``: per direction (s);
         ``wall``: the follower's wall stiffness (N/m) or None for free space."""
         self.leader_dev = _open(f"mock://?realtime=0&seed={seed}&hand=none&tremor=0")
@@ -79,9 +80,11 @@ class TeleopRig:
             self.leader_link = Link(ep_l, kind=KIND_LEADER, peer=ep_f.address, key=key,
                                     clock=clock_l, impairment=imp_l)
             self.follower_link = Link(ep_f, kind=KIND_FOLLOWER, key=key, clock=clock_f, impairment=imp_f)
-        self.leader = Leader(self.leader_dev, self.leader_link, passivity=passivity, timeout=timeout)
+        self.leader = Leader(self.leader_dev, self.leader_link, passivity=passivity, timeout=timeout,
+                             **(leader_options or {}))
         self.follower = Follower(self.follower_dev, self.follower_link, mapping=mapping, clutch=clutch,
-                                 passivity=passivity, stiffness=stiffness, timeout=timeout)
+                                 passivity=passivity, stiffness=stiffness, timeout=timeout,
+                                 **(follower_options or {}))
         self.leader_p0 = tuple(self.leader_dev.transport.sim.tip_position())
         self.follower_p0 = tuple(self.follower_dev.transport.sim.tip_position())
         self.wall = None

@@ -25,7 +25,11 @@ from .mapping import Clutch, WorkspaceMapping
 from .packet import FLAG_ENGAGED, FLAG_HOLDING, FLAG_PASSIVITY, KIND_FOLLOWER
 from .passivity import FollowerPassivity
 
-__all__ = ["Follower"]
+__all__ = ["Follower", "DEFAULT_DAMPING"]
+
+#: N·s/m: the follower's Cartesian damping by default; more damps the follower but is felt
+#: as drag through the feedback and, with the 2-3 tick loop delay, couples worse
+DEFAULT_DAMPING = 2.0
 
 
 class Follower:
@@ -34,15 +38,20 @@ class Follower:
     ``mapping``: a WorkspaceMapping (default identity, re-anchored at the
     first engagement); ``clutch``: a Clutch or a button mask (0: always
     engaged); ``stiffness``/``damping``: the Cartesian servo_cp gains (N/m,
-    N·s/m; default the model's nominal rendering figures, 700 and 5 on the
-    OMNI) with the joint-space part off, so that the controller's Cartesian
-    force IS the force the follower exerts (what is fed back); ``passivity``
-    (default on); ``timeout`` (s).
+    N·s/m; default the model's nominal stiffness, 700 on the OMNI, and
+    ``DEFAULT_DAMPING``) with the joint-space part off, so that the
+    controller's Cartesian force IS the force the follower exerts;
+    ``feedback``: what goes back, "controller" (that force, damping included)
+    or "spring" (its spring part only); ``passivity`` (default on);
+    ``timeout`` (s).
     """
 
     def __init__(self, dev, link: Link, *, mapping: Optional[WorkspaceMapping] = None,
                  clutch=1, stiffness: Optional[float] = None, damping: Optional[float] = None,
-                 passivity: bool = True, timeout: float = 0.05) -> None:
+                 passivity: bool = True, timeout: float = 0.05, feedback: str = "controller") -> None:
+        if feedback not in ("spring", "controller"):
+            raise ValueError(f"feedback must be 'spring' or 'controller', got {feedback!r}")
+        self.feedback_mode = feedback
         if link.kind != KIND_FOLLOWER:
             raise ValueError("the follower needs a follower-kind Link")
         if not (timeout > 0.0 and timeout < float("inf")):
@@ -53,7 +62,7 @@ class Follower:
         self.clutch = clutch if isinstance(clutch, Clutch) else Clutch(clutch)
         ctl = dev.controller
         self.stiffness = dev.model.nominal_stiffness if stiffness is None else float(stiffness)
-        self.damping = dev.model.nominal_damping if damping is None else float(damping)
+        self.damping = DEFAULT_DAMPING if damping is None else float(damping)
         for name, v, hi in (("stiffness (N/m)", self.stiffness, ctl.max_stiffness),
                             ("damping (N·s/m)", self.damping, ctl.max_damping)):
             if not (0.0 <= v <= hi):
@@ -109,8 +118,12 @@ class Follower:
             ref[0], ref[1], ref[2] = p[0], p[1], p[2]
             self._ref_set = True
         engaged, edge = self.clutch.update(self.leader_buttons, allowed=up)
-        f = view.force                        # the impedance force of this tick (N) ...
-        fx, fy, fz = f[0], f[1], f[2]
+        if self.feedback_mode == "spring":    # the spring part of the impedance force (N) ...
+            k = self.stiffness
+            fx, fy, fz = k * (ref[0] - p[0]), k * (ref[1] - p[1]), k * (ref[2] - p[2])
+        else:                                 # or all of it, damping included
+            f = view.force
+            fx, fy, fz = f[0], f[1], f[2]
         n2, m = fx * fx + fy * fy + fz * fz, self.max_force
         if n2 > m * m:                        # ... as the safety clamp will apply it
             k = m / sqrt(n2)

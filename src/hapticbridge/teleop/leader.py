@@ -31,7 +31,8 @@ class Leader:
     """
 
     def __init__(self, dev, link: Link, *, passivity: bool = True, timeout: float = 0.05,
-                 fade: float = 0.05, max_force: Optional[float] = None, max_damping: float = 10.0) -> None:
+                 fade: float = 0.05, max_force: Optional[float] = None, max_damping: float = 10.0,
+                 damping: float = 0.0, filter_hz: Optional[float] = None) -> None:
         if link.kind != KIND_LEADER:
             raise ValueError("the leader needs a leader-kind Link")
         for name, v in (("timeout", timeout), ("fade", fade)):
@@ -46,6 +47,19 @@ class Leader:
         if not self.max_force >= 0.0:
             raise ValueError(f"max_force must be >= 0 N, got {max_force!r}")
         self.passivity = LeaderPassivity(passivity, max_damping=max_damping)
+        if not (damping >= 0.0 and damping < float("inf")):
+            raise ValueError(f"damping must be a finite N·s/m >= 0, got {damping!r}")
+        self.damping = float(damping)
+        if filter_hz is None:
+            self._a = 1.0
+        else:
+            if not (filter_hz > 0.0 and filter_hz < float("inf")):
+                raise ValueError(f"filter_hz must be a positive frequency (Hz), got {filter_hz!r}")
+            from math import exp, pi
+            self._a = 1.0 - exp(-2.0 * pi * filter_hz * self.dt)
+        self._filt = [0.0, 0.0, 0.0]
+        self._prev = [0.0, 0.0, 0.0]
+        self._have_prev = False
         self.level = 0.0                      # fade level 0..1
         self.network_force = [0.0, 0.0, 0.0]  # N, the follower's feedback as received
         self.rendered = [0.0, 0.0, 0.0]       # N, what this tick added
@@ -95,15 +109,28 @@ class Leader:
         elif lvl > target:
             lvl = max(target, lvl - step)
         self.level = lvl
-        nf = self.network_force
-        fx, fy, fz = lvl * nf[0], lvl * nf[1], lvl * nf[2]
+        nf, fl, a = self.network_force, self._filt, self._a
+        fl[0] += a * (nf[0] - fl[0])
+        fl[1] += a * (nf[1] - fl[1])
+        fl[2] += a * (nf[2] - fl[2])
+        v = view.velocity
+        b = self.damping
+        fx, fy, fz = lvl * fl[0] - b * v[0], lvl * fl[1] - b * v[1], lvl * fl[2] - b * v[2]
         n2 = fx * fx + fy * fy + fz * fz
         m = self.max_force
         if n2 > m * m:
             k = m / sqrt(n2)
             fx, fy, fz = fx * k, fy * k, fz * k
-        v = view.velocity
-        fx, fy, fz = pc.step(fx, fy, fz, v[0], v[1], v[2], self.dt)
+        # the port's velocity: this tick's position increment, the same quantity the
+        # follower's reference moves by, so that an ideal link is lossless tick by tick
+        pos, pp, dt = view.position, self._prev, self.dt
+        if self._have_prev:
+            ux, uy, uz = (pos[0] - pp[0]) / dt, (pos[1] - pp[1]) / dt, (pos[2] - pp[2]) / dt
+        else:
+            ux = uy = uz = 0.0
+            self._have_prev = True
+        pp[0], pp[1], pp[2] = pos[0], pos[1], pos[2]
+        fx, fy, fz = pc.step(fx, fy, fz, ux, uy, uz, dt)
         r = self.rendered
         r[0], r[1], r[2] = fx, fy, fz
         link.send(view.t, view.position, v, r, orientation=view.orientation, energy_in=pc.energy_in,

@@ -109,8 +109,8 @@ class FollowerPassivity(_Port):
 
     def __init__(self, enabled: bool = True, gain: float = 1.0) -> None:
         super().__init__(enabled)
-        if not (isfinite(gain) and gain > 0.0):
-            raise ValueError(f"gain must be a positive finite number, got {gain!r}")
+        if not (isfinite(gain) and gain >= 0.0):   # 0: no force goes back (unilateral)
+            raise ValueError(f"gain must be a finite number >= 0, got {gain!r}")
         self.gain = float(gain)
 
     def step(self, dx: float, dy: float, dz: float, fx: float, fy: float, fz: float) -> tuple:

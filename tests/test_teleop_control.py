@@ -1,0 +1,216 @@
+"""Bilateral teleoperation on two lock-step simulated OMNIs: tracking, force feedback,
+passivity under 0-200 ms round-trip delay (and the instability without it), link
+loss and recovery, the clutch, the mapping."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hapticbridge.sim.hand import CircleHand, RecordedHand
+from hapticbridge.teleop import FollowerPassivity, LeaderPassivity, WorkspaceMapping
+from hapticbridge.teleop.demo import TeleopRig, run_demo
+
+SECONDS = 4.0
+
+
+@pytest.fixture(scope="module")
+def press_runs():
+    """The press-into-a-wall demo at 0, 50, 200 ms round trip (passivity on) and 200 ms off."""
+    out = {}
+    for key, delay, pas in (("0", 0.0, True), ("50", 0.05, True), ("200", 0.2, True), ("200off", 0.2, False)):
+        out[key] = run_demo(seconds=SECONDS, delay=delay, passivity=pas, series=True)
+    return out
+
+
+def _late(run, t_from=2.5):
+    s = run["series"]
+    t = s["t"] - s["t"][0]
+    return s, t >= t_from
+
+
+def _vz_rms(run, t_from=2.5):
+    s, late = _late(run, t_from)
+    vz = np.gradient(s["leader"][:, 2], 1e-3)
+    return float(np.sqrt(np.mean(vz[late] ** 2)))
+
+
+@pytest.mark.parametrize("key", ["0", "50", "200"])
+def test_passivity_keeps_the_network_passive_and_the_contact_steady(press_runs, key):
+    r = press_runs[key]
+    assert r["faults"] == [None, None]
+    # the network never puts out more energy than was put in (within rounding)
+    assert r["network_energy_min_J"] >= -1e-6
+    # the hand rests on the wall: most ticks are in contact, no bouncing off
+    assert r["contact_fraction"] > 0.85
+    # no growing oscillation: the leader's vertical speed late in the run stays small
+    assert _vz_rms(r) < 0.1
+    s, late = _late(r)
+    assert np.max(np.abs(s["leader"][late, 2] - s["leader"][late, 2].mean())) < 0.01
+
+
+@pytest.mark.parametrize("key, tol", [("0", 0.1), ("50", 0.2), ("200", 0.3)])
+def test_the_wall_force_comes_back_to_the_hand(press_runs, key, tol):
+    s, late = _late(press_runs[key])
+    felt = s["rendered"][late, 2].mean()
+    wall = s["wall"][late, 2].mean()
+    assert wall > 1.0                                   # the follower really presses the wall
+    assert felt > 0.5                                   # pushed back out of the wall (+z)
+    assert abs(felt - wall) < tol * wall
+
+
+def test_tracking_in_free_motion_degrades_with_delay_only_by_the_delay(press_runs):
+    assert press_runs["0"]["tracking_rms_mm"] < 2.0
+    for key in ("50", "200"):
+        # against the leader as it was one one-way delay earlier, the error stays small
+        assert press_runs[key]["tracking_rms_delay_compensated_mm"] < 2.0
+    assert press_runs["200"]["tracking_rms_mm"] > press_runs["0"]["tracking_rms_mm"]
+
+
+def test_without_passivity_200ms_delay_is_unstable(press_runs):
+    off, on = press_runs["200off"], press_runs["200"]
+    # the delayed channel generates energy ...
+    assert off["network_energy_min_J"] < -0.5
+    # ... that shows as violent motion: far worse tracking and a shaking hand (or a tripped guard)
+    assert off["tracking_rms_mm"] > 5 * on["tracking_rms_mm"]
+    assert _vz_rms(off) > 2 * _vz_rms(on) or off["faults"] != [None, None]
+    assert off["contact_fraction"] < on["contact_fraction"]
+
+
+def test_free_space_circle_tracking_at_zero_delay():
+    r = run_demo(seconds=2.0, path="circle", radius=0.03, freq=1.0)
+    assert r["tracking_rms_mm"] < 2.0
+    assert r["faults"] == [None, None]
+
+
+def test_link_loss_holds_the_follower_fades_the_force_and_resumes_without_a_jump():
+    with TeleopRig(delay=0.0, seed=3) as rig:
+        p0 = rig.leader_p0
+        # press into the wall, stay there
+        rig.leader_sim.set_hand(RecordedHand([0.0, 0.2, 1.0], [p0, p0, (p0[0], p0[1], p0[2] - 0.02)]))
+        rig.run(1.5)
+        assert rig.leader.rendered[2] > 0.8 and rig.leader.link_up
+        ref_before = list(rig.follower.reference)
+        # cut both directions
+        rig.leader_link.impairment.loss = rig.follower_link.impairment.loss = 1.0
+        rig.run(0.045)
+        assert rig.follower.link_up and rig.leader.link_up         # not yet: 50 ms silence by default
+        rig.run(0.01)
+        assert not rig.follower.link_up and not rig.leader.link_up
+        forces = []
+        refs = []
+        for _ in range(150):
+            rig.step()
+            forces.append(math.dist(rig.leader.rendered, (0, 0, 0)))
+            refs.append(list(rig.follower.reference))
+        # the leader's force fades to zero (no step: at most dt/fade of it per tick)
+        assert forces[-1] == 0.0
+        steps = np.abs(np.diff([forces[0]] + forces))
+        assert steps.max() < 0.1
+        # the follower holds its reference while the link is down
+        assert np.max(np.linalg.norm(np.asarray(refs) - ref_before, axis=1)) < 0.002
+        assert rig.follower.link_losses == 1 and rig.leader.link_losses == 1
+        # the hand moves on while the link is down; then packets return
+        rig.leader_link.impairment.loss = rig.follower_link.impairment.loss = 0.0
+        hold = list(rig.follower.reference)
+        refs, forces = [], []
+        for _ in range(400):
+            rig.step()
+            refs.append(list(rig.follower.reference))
+            forces.append(math.dist(rig.leader.rendered, (0, 0, 0)))
+        assert rig.follower.link_up and rig.leader.link_up
+        jumps = np.linalg.norm(np.diff(np.asarray([hold] + refs), axis=0), axis=1)
+        assert jumps.max() < 0.0005                                 # < 0.5 mm per tick: no jump
+        assert np.abs(np.diff(forces)).max() < 0.15                 # the force ramps back in
+        # the hand went on pressing into nothing while the link was down; after re-anchoring
+        # the same hand rests against the wall again, with some force
+        assert forces[-1] > 0.3
+        assert rig.leader_dev.fault is None and rig.follower_dev.fault is None
+
+
+def test_clutch_release_repositions_and_reengages_without_a_jump():
+    with TeleopRig(wall=None, clutch=1, seed=5) as rig:
+        x, y, z = rig.leader_p0
+        f0 = rig.follower_p0
+        path = [(0.0, (x, y, z)), (0.5, (x, y, z)), (1.0, (x + 0.02, y, z)),     # engaged: +20 mm
+                (1.3, (x + 0.02, y, z)), (1.8, (x - 0.01, y, z)),               # open: back 30 mm
+                (2.1, (x - 0.01, y, z)), (2.6, (x + 0.01, y, z)), (3.0, (x + 0.01, y, z))]  # engaged: +20 mm
+        hand = RecordedHand([t for t, _ in path], [p for _, p in path])
+        hand.script_buttons([(0.0, 1.15, 1), (1.95, 10.0, 1)])
+        rig.leader_sim.set_hand(hand)
+        refs, engaged_dx = [], 0.0
+        prev_lx = rig.leader_sim.tip_position()[0]
+        for i in range(3500):
+            rig.step()
+            refs.append(list(rig.follower.reference))
+            lx = rig.leader_sim.tip_position()[0]
+            if rig.follower.clutch.engaged:
+                engaged_dx += lx - prev_lx
+            prev_lx = lx
+            if i == 1100:
+                at_release = rig.follower_sim.tip_position()
+                assert rig.follower.clutch.engaged
+            if i == 1900:
+                assert not rig.follower.clutch.engaged
+                # the follower held while the leader went back 30 mm
+                assert math.dist(rig.follower_sim.tip_position(), at_release) < 0.002
+        refs = np.asarray(refs)
+        jumps = np.linalg.norm(np.diff(refs, axis=0), axis=1)
+        assert jumps[1940:2000].max() < 0.0002                      # re-engaging moves nothing
+        assert jumps.max() < 0.002
+        assert rig.follower.clutch.engagements == 2
+        # the follower moved by the leader's motion while engaged (about +40 mm), not by its
+        # net motion (+10 mm): the 30 mm back while open were a reposition
+        dx = rig.follower_sim.tip_position()[0] - f0[0]
+        assert engaged_dx > 0.03
+        assert dx == pytest.approx(engaged_dx, abs=0.002)
+        lx = rig.leader_sim.tip_position()[0] - x
+        assert lx == pytest.approx(0.01, abs=0.004)
+
+
+def test_mapping_scales_and_rotates_leader_motion():
+    yaw = math.pi / 2
+    m = WorkspaceMapping(scale=0.5, rotation=(0.0, 0.0, yaw))
+    with TeleopRig(wall=None, mapping=m, seed=7) as rig:
+        x, y, z = rig.leader_p0
+        rig.leader_sim.set_hand(RecordedHand([0.0, 0.3, 1.0, 1.8], [(x, y, z), (x, y, z), (x + 0.03, y, z),
+                                                                     (x + 0.03, y, z)]))
+        rig.run(1.8)
+        d = np.subtract(rig.follower_sim.tip_position(), rig.follower_p0)
+        # +30 mm in leader x → +15 mm along the follower's y (rotated 90° about z)
+        assert d[1] == pytest.approx(0.015, abs=0.002)
+        assert abs(d[0]) < 0.002 and abs(d[2]) < 0.002
+    # forces go back through Rᵀ and force_scale
+    m = WorkspaceMapping(scale=2.0, rotation=(0.0, 0.0, yaw), force_scale=0.5)
+    assert np.allclose(m.force(0.0, 1.0, 0.0), (0.5, 0.0, 0.0))
+    assert m.power_gain == pytest.approx(0.25)
+    for bad in (dict(scale=0), dict(scale=float("nan")), dict(offset=(0, 0)), dict(force_scale=-1),
+                dict(rotation=[[1, 0, 0], [0, 1, 0], [0, 0, -1]]), dict(rotation=[[2, 0, 0], [0, 1, 0], [0, 0, 1]])):
+        with pytest.raises(ValueError):
+            WorkspaceMapping(**bad)
+
+
+def test_passivity_controllers_on_their_own():
+    # leader: the network wants to push the hand along its motion with nothing paid in
+    pc = LeaderPassivity(True, max_damping=5.0)
+    f = pc.step(1.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.001)
+    assert f[0] <= 0.0 + 1e-12 and pc.energy_out <= 1e-15          # its own output cancelled
+    pc.update_remote(1e-3)                                          # the follower reports 1 mJ in
+    for _ in range(5):
+        assert pc.step(1.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.001)[0] == pytest.approx(1.0)
+    assert pc.energy_out == pytest.approx(5e-4)
+    off = LeaderPassivity(False)
+    assert off.step(1.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.001) == (1.0, 0.0, 0.0) and off.energy_out > 0
+    # follower: a step into a force is shortened to what the leader has paid for
+    fp = FollowerPassivity(True, gain=1.0)
+    d = fp.step(0.001, 0.0, 0.0, 2.0, 0.0, 0.0)                    # would put out 2 mJ
+    assert d[0] == pytest.approx(0.0) and fp.energy_out == 0.0
+    fp.update_remote(1e-3)
+    d = fp.step(0.001, 0.0, 0.0, 2.0, 0.0, 0.0)
+    assert d[0] == pytest.approx(0.0005) and fp.energy_out == pytest.approx(1e-3)
+    d = fp.step(-0.001, 0.002, 0.0, 2.0, 0.0, 0.0)                 # backing off and sideways: free
+    assert d == (-0.001, 0.002, 0.0) and fp.energy_in == pytest.approx(2e-3)
+    fp.update_remote(float("nan"))
+    fp.update_remote(0.0)                                           # sums never go back
+    assert fp.remote_in == pytest.approx(1e-3)

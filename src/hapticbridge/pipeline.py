@@ -162,6 +162,7 @@ class Pipeline:
 
     def _process(self, sample: RawSample, cmd: MotorCommand) -> None:
         cal, est, safety = self.calibration, self.estimator, self.safety
+        t_prev = self.t
         self.t = sample.t
         self.seq = sample.seq
         raw = self.raw
@@ -172,7 +173,9 @@ class Pipeline:
             est.reset((q1, q2, q3))
             self.initialised = True
         else:
-            est.update(q1, q2, q3)
+            # the true interval: a device-clocked link hands over the newest frame after a late tick
+            dt = sample.t - t_prev
+            est.update(q1, q2, q3, dt if 0.0 < dt < 0.1 else None)
         q, qd = est.q, est.qd
         r = fk_jacobian_fast(q[0], q[1], q[2], self.model)
         p, v = self.p, self.v

@@ -31,7 +31,12 @@ def register(subparsers) -> None:
 
 
 def _emulate(args: argparse.Namespace) -> int:
+    import sys
+
     from ..sim.emulator import serve_forever
+    if args.url.startswith("can:virtual"):
+        print("note: a python-can virtual bus exists only inside this process; from Python use "
+              "hb.emulate('can:virtual:…') next to your host code", file=sys.stderr)
     return serve_forever(args.url, control=args.control, seconds=args.seconds, model=args.model,
                          seed=args.seed, rate_hz=args.rate, watchdog_ms=args.watchdog_ms,
                          spin_us=args.spin_us, rt=args.rt, hand=args.hand)

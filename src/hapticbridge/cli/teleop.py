@@ -1,0 +1,185 @@
+"""``hapticbridge teleop leader | follower | demo``: bilateral teleoperation from the shell."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+KEY_HELP = ("pre-shared key file (hex or text, >= 16 bytes); default $HAPTICBRIDGE_TELEOP_KEY; "
+            "required for any non-loopback address")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("teleop", help="bilateral teleoperation: leader, follower, or a two-OMNI demo",
+                       description="A leader stylus drives a follower device over UDP; the follower's "
+                                   "contact force comes back, kept stable under delay by time-domain "
+                                   "passivity. Packets are HMAC-authenticated and replay-checked.")
+    tsub = p.add_subparsers(dest="teleop_command", metavar="ROLE")
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+    lp = tsub.add_parser("leader", help="send this device's stylus to a follower, render its force")
+    lp.add_argument("url", help="device URL, e.g. mock://?hand=circle or openhaptics:Default Device")
+    lp.add_argument("--peer", required=True, metavar="HOST:PORT", help="the follower's address")
+    lp.add_argument("--listen", default="127.0.0.1:0", metavar="HOST:PORT",
+                    help="local address (default 127.0.0.1, any port)")
+    lp.add_argument("--max-force", type=float, default=None, help="clamp on the rendered force (N)")
+    _side_options(lp)
+    lp.set_defaults(func=cmd_leader)
+
+    fp = tsub.add_parser("follower", help="track a leader with this device, send the force back")
+    fp.add_argument("url", help="device URL")
+    fp.add_argument("--listen", default="127.0.0.1:47000", metavar="HOST:PORT",
+                    help="address to listen on (default 127.0.0.1:47000)")
+    fp.add_argument("--peer", default=None, metavar="HOST:PORT",
+                    help="accept only this leader (default: lock onto the first authenticated one)")
+    fp.add_argument("--scale", type=float, default=1.0, help="position scale, follower m per leader m")
+    fp.add_argument("--force-scale", type=float, default=1.0, help="force scale, leader N per follower N")
+    fp.add_argument("--rotate", default="0,0,0", metavar="R,P,Y",
+                    help="rotation leader → follower frame, roll,pitch,yaw in degrees")
+    fp.add_argument("--clutch-button", type=int, default=1,
+                    help="leader button mask that engages (hold to track; 0 = always engaged)")
+    fp.add_argument("--stiffness", type=float, default=None, help="tracking stiffness (N/m)")
+    fp.add_argument("--damping", type=float, default=None, help="tracking damping (N·s/m)")
+    _side_options(fp)
+    fp.set_defaults(func=cmd_follower)
+
+    dp = tsub.add_parser("demo", help="two simulated OMNIs: the leader's hand presses the follower "
+                                      "into a wall (lock-step, prints tracking, force error, latency)")
+    dp.add_argument("--seconds", type=float, default=6.0, help="device time (default 6 s)")
+    dp.add_argument("--delay", type=float, default=0.0, metavar="MS", help="round-trip delay (ms), half each way")
+    dp.add_argument("--jitter", type=float, default=0.0, metavar="MS", help="extra random delay per packet (ms)")
+    dp.add_argument("--loss", type=float, default=0.0, help="packet loss probability (0..1)")
+    dp.add_argument("--no-passivity", action="store_true", help="turn the passivity controllers off")
+    dp.add_argument("--path", choices=("press", "circle"), default="press",
+                    help="press: into a wall and slide along it; circle: 30 mm, 1 Hz in free space")
+    dp.add_argument("--udp", action="store_true", help="over real UDP sockets on 127.0.0.1 (keyed)")
+    dp.add_argument("--seed", type=int, default=0)
+    dp.add_argument("--json", action="store_true", help="print the summary as JSON")
+    dp.set_defaults(func=cmd_demo)
+
+
+def _side_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--key-file", default=None, help=KEY_HELP)
+    p.add_argument("--no-passivity", action="store_true", help="turn the passivity controller off")
+    p.add_argument("--timeout", type=float, default=50.0, metavar="MS",
+                   help="silence after which the link counts as lost (default 50 ms)")
+    p.add_argument("--delay", type=float, default=0.0, metavar="MS", help="impair what this side sends: delay (ms)")
+    p.add_argument("--jitter", type=float, default=0.0, metavar="MS", help="... jitter (ms)")
+    p.add_argument("--loss", type=float, default=0.0, help="... loss probability (0..1)")
+    p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: Ctrl-C)")
+    p.add_argument("--rt", action="store_true", help="SCHED_FIFO for the servo thread when permitted")
+    p.add_argument("--json", action="store_true", help="print the final status as JSON")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def _impairment(args):
+    from ..teleop import Impairment
+    if not (args.delay or args.jitter or args.loss):
+        return None
+    return Impairment(delay=args.delay / 1e3, jitter=args.jitter / 1e3, loss=args.loss)
+
+
+def _run_side(args, role: str) -> int:
+    import hapticbridge as hb
+    from ..teleop import Follower, Leader, TeleopSecurityError, WorkspaceMapping, open_link
+    try:
+        link = open_link(role, listen=args.listen, peer=args.peer, key_file=args.key_file,
+                         impairment=_impairment(args))
+    except (TeleopSecurityError, ValueError, OSError) as exc:
+        print(f"hapticbridge teleop {role}: {exc}", file=sys.stderr)
+        return 2
+    if not link.authenticated:
+        print("note: no key given; loopback only, packets are checked for integrity, not authenticity",
+              file=sys.stderr)
+    try:
+        with hb.open(args.url, rt=args.rt) as dev:
+            dev.run(0.01)
+            if role == "leader":
+                side = Leader(dev, link, passivity=not args.no_passivity, timeout=args.timeout / 1e3,
+                              max_force=args.max_force)
+            else:
+                rpy = [math.radians(float(v)) for v in args.rotate.split(",")]
+                mapping = WorkspaceMapping(scale=args.scale, rotation=rpy, force_scale=args.force_scale)
+                side = Follower(dev, link, mapping=mapping, clutch=args.clutch_button,
+                                stiffness=args.stiffness, damping=args.damping,
+                                passivity=not args.no_passivity, timeout=args.timeout / 1e3)
+            side.attach()
+            print(f"teleop {role} on {link.address[0]}:{link.address[1]}"
+                  + (f" → {link.peer[0]}:{link.peer[1]}" if link.peer else " (waiting for a leader)"),
+                  file=sys.stderr)
+            t_end = None if args.seconds is None else time.monotonic() + args.seconds
+            try:
+                while t_end is None or time.monotonic() < t_end:
+                    dev.run(0.25)
+                    if not args.quiet:
+                        print("\r" + _status_line(side), end="", file=sys.stderr, flush=True)
+            except KeyboardInterrupt:
+                pass
+            side.detach()
+            st = side.status()
+            st.update(fault=dev.fault)
+    finally:
+        link.close()
+    if not args.quiet:
+        print(file=sys.stderr)
+    if args.json:
+        print(json.dumps(st))
+    else:
+        drops = {k: st[k] for k in ("malformed", "bad_version", "unauthenticated", "foreign_peer",
+                                     "wrong_kind", "foreign_session", "replayed", "stale") if st[k]}
+        print(f"sent {st['sent']}, accepted {st['accepted']}, dropped {drops or 'none'}, "
+              f"link losses {st['link_losses']}, passivity dissipated {st['dissipated_J']:.4f} J"
+              + (f", FAULT: {st['fault']}" if st["fault"] else ""))
+    return 1 if st["fault"] else 0
+
+
+def _status_line(side) -> str:
+    st = side.status()
+    rtt = st.get("rtt_s")
+    rtt_s = f"{rtt * 1e3:6.1f} ms" if rtt is not None else "   -   "
+    f = st.get("rendered_N") or st.get("feedback_N")
+    return (f"link {'up  ' if st['link_up'] else 'DOWN'}  {'engaged' if st['engaged'] else 'holding'}  "
+            f"rtt {rtt_s}  |F| {math.sqrt(sum(x * x for x in f)):4.2f} N  accepted {st['accepted']}"
+            f"  E_in {st['energy_in_J']:.3f} J  E_out {st['energy_out_J']:.3f} J")
+
+
+def cmd_leader(args) -> int:
+    return _run_side(args, "leader")
+
+
+def cmd_follower(args) -> int:
+    return _run_side(args, "follower")
+
+
+def cmd_demo(args) -> int:
+    from ..teleop.demo import run_demo
+    if args.seconds <= 0 or not math.isfinite(args.seconds):
+        print("--seconds must be a positive number", file=sys.stderr)
+        return 2
+    if args.delay < 0 or args.jitter < 0 or not (0.0 <= args.loss <= 1.0):
+        print("--delay and --jitter must be >= 0 ms, --loss in 0..1", file=sys.stderr)
+        return 2
+    r = run_demo(seconds=args.seconds, delay=args.delay / 1e3, jitter=args.jitter / 1e3, loss=args.loss,
+                 passivity=not args.no_passivity, path=args.path, udp=args.udp, seed=args.seed)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    pas = "off" if args.no_passivity else "on"
+    print(f"teleop demo: two simulated OMNIs, {args.path}, {r['seconds']:.1f} s device time "
+          f"in {r['wall_seconds']:.1f} s, passivity {pas}, round trip {args.delay:g} ms"
+          f"{f', jitter {args.jitter:g} ms' if args.jitter else ''}{f', loss {args.loss:g}' if args.loss else ''}")
+    print(f"  tracking error (free motion)  RMS {r['tracking_rms_mm']:6.2f} mm, max {r['tracking_max_mm']:.2f} mm;"
+          f" vs the leader one delay ago {r['tracking_rms_delay_compensated_mm']:.2f} mm")
+    if args.path == "press":
+        print(f"  force error (in contact)      RMS {r['force_rms_error_N']:6.2f} N, normal {r['normal_force_rms_error_N']:.2f} N"
+              f" (wall force {r['contact_force_mean_N']:.2f} N, in contact {100 * r['contact_fraction']:.0f} % of the time)")
+    print(f"  link latency                  one way {r['link_age_ms_p50']:.1f} ms (device time), "
+          f"round trip {r['rtt_ms'] if r['rtt_ms'] is not None else float('nan'):.1f} ms")
+    print(f"  network energy                min {r['network_energy_min_J']:+.4f} J (passive if >= 0), "
+          f"dissipated by the leader {r['leader_dissipated_J']:.4f} J")
+    faults = [f for f in r["faults"] if f]
+    if faults:
+        print(f"  FAULT: {'; '.join(faults)}")
+    return 0

@@ -1,0 +1,54 @@
+"""The ``hapticbridge teleop`` commands: demo output, the key refusal, a real leader/follower pair."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from hapticbridge.cli import main
+
+
+def test_demo_json_reports_tracking_force_and_latency(capsys):
+    assert main(["teleop", "demo", "--seconds", "1.5", "--delay", "40", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["round_trip_delay_ms"] == 40.0 and r["passivity"] is True
+    assert abs(r["link_age_ms_p50"] - 20.0) < 1.5        # half the round trip, in device time
+    assert r["rtt_ms"] >= 40.0
+    assert r["tracking_rms_mm"] < 10.0 and r["contact_fraction"] > 0.3
+    assert r["network_energy_min_J"] >= -1e-6
+
+
+def test_demo_human_summary(capsys):
+    assert main(["teleop", "demo", "--seconds", "1", "--path", "circle"]) == 0
+    out = capsys.readouterr().out
+    assert "tracking error" in out and "link latency" in out
+
+
+def test_a_public_address_without_a_key_is_refused(capsys, monkeypatch):
+    monkeypatch.delenv("HAPTICBRIDGE_TELEOP_KEY", raising=False)
+    assert main(["teleop", "follower", "mock://?realtime=0", "--listen", "0.0.0.0:0", "--seconds", "0.1"]) == 2
+    assert "without a key" in capsys.readouterr().err
+    assert main(["teleop", "demo", "--loss", "2"]) == 2
+
+
+def test_leader_and_follower_processes_over_udp(tmp_path):
+    key = tmp_path / "teleop.key"
+    key.write_text("5f" * 32)
+    fol = subprocess.Popen([sys.executable, "-m", "hapticbridge", "teleop", "follower", "mock://?hand=none",
+                            "--listen", "127.0.0.1:0", "--key-file", str(key), "--clutch-button", "0",
+                            "--seconds", "2.5", "--quiet", "--json"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = fol.stderr.readline()                  # "teleop follower on 127.0.0.1:PORT ..."
+        port = line.split("127.0.0.1:")[1].split()[0]
+        lead = subprocess.run([sys.executable, "-m", "hapticbridge", "teleop", "leader", "mock://?hand=circle",
+                               "--peer", f"127.0.0.1:{port}", "--key-file", str(key), "--seconds", "1.0",
+                               "--quiet", "--json"], capture_output=True, text=True, timeout=30)
+        out, err = fol.communicate(timeout=30)
+    finally:
+        fol.kill()
+    assert lead.returncode == 0, lead.stderr
+    ls, fs = json.loads(lead.stdout), json.loads(out)
+    assert fs["accepted"] > 300 and ls["accepted"] > 300   # both ways, at the servo rate
+    assert sum(fs[k] for k in ("malformed", "unauthenticated", "replayed", "foreign_peer")) == 0
+    assert fs["fault"] is None and ls["fault"] is None

@@ -1,6 +1,7 @@
 """Fuzzing the decoders: bad bytes are counted and dropped, never raised, never a command."""
 from __future__ import annotations
 
+import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from hapticbridge import protocol as P
@@ -120,3 +121,20 @@ def test_can_state_round_trips(state, node):
     out = [dec.feed(i, d) for i, d in P.can_encode(state, node)]
     assert out[:2] == [None, None]
     assert out[2] == state._replace(seq=state.seq & 0xFF, t_us=state.t_us & 0xFFFFFF)
+
+
+@FAST
+@given(st.lists(st.tuples(st.binary(max_size=60), st.integers(-32768, 32767)), min_size=1, max_size=6))
+def test_firmware_drives_motors_only_from_valid_commands(chunks):
+    """Garbage between command frames, as the firmware emulator's receive path sees it:
+    the motors end up at the last valid command, whatever the garbage was."""
+    from hapticbridge.sim.emulator import FirmwareCore
+    core = FirmwareCore(seed=0)
+    dec = P.FrameDecoder()
+    out = []
+    for seq, (garbage, m1) in enumerate(chunks):
+        stream = garbage + b"\x00" + P.encode(P.Command(seq, m1, 0, 0, 20, True))
+        for msg in dec.feed(stream):
+            core.handle(msg, 0, out)
+    assert core.torque == pytest.approx((chunks[-1][1] * 20e-6, 0.0, 0.0), abs=1e-12)
+    assert core.commands >= len(chunks)

@@ -208,3 +208,9 @@ def test_delayed_frames_arrive_in_order_and_are_not_lost(tcp_emu):
         assert t.lost == lost            # late is not lost: the line is a FIFO
     finally:
         t.close()
+
+
+def test_a_loopback_url_is_not_mistaken_for_a_device():
+    t = SerialTransport(parse_url("serial:loop://?connect_timeout=0.2"))
+    with pytest.raises(TransportError, match="no HELLO"):
+        t.open()                      # it hears only its own GET_INFO echoed back

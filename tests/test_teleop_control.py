@@ -214,3 +214,19 @@ def test_passivity_controllers_on_their_own():
     fp.update_remote(float("nan"))
     fp.update_remote(0.0)                                           # sums never go back
     assert fp.remote_in == pytest.approx(1e-3)
+
+
+def test_jitter_loss_reordering_and_duplicates_keep_it_passive():
+    r = run_demo(seconds=3.0, delay=0.2, jitter=0.02, loss=0.1, seed=4)
+    assert r["faults"] == [None, None]
+    assert r["network_energy_min_J"] >= -1e-6
+    assert r["contact_fraction"] > 0.8
+    # reordered datagrams were dropped as stale, not acted on
+    assert r["drops"]["stale"] > 100 and r["drops"]["follower_stale"] > 100
+    with TeleopRig(delay=0.1, jitter=0.01, reorder=0.1, duplicate=0.2, seed=5) as rig:
+        p0 = rig.leader_p0
+        rig.leader_sim.set_hand(RecordedHand([0.0, 0.2, 1.0], [p0, p0, (p0[0], p0[1], p0[2] - 0.02)]))
+        rig.run(2.0)
+        assert rig.follower_link.drops["replayed"] > 100            # the duplicates
+        assert rig.leader_dev.fault is None and rig.follower_dev.fault is None
+        assert rig.leader.rendered[2] > 0.5                           # pressing, force felt

@@ -141,6 +141,11 @@ def test_a_window_older_packet_is_stale_and_a_restarted_peer_is_taken_after_sile
     t[0] = 1.0                                                     # the old session went silent
     restarted.send(0.0, (0.3, 0, 0), (0, 0, 0), (0, 0, 0))
     assert follower.poll().position == (0.3, 0.0, 0.0)
+    # a recording of the ended session, replayed after the new one goes silent, is refused
+    t[0] = 3.0
+    b.inject(old, a.address)
+    assert follower.poll() is None and follower.drops["foreign_session"] == 2
+    assert follower.latest.position == (0.3, 0.0, 0.0)
 
 
 def test_round_trip_time_from_echoes_without_shared_clocks():

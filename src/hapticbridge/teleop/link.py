@@ -12,7 +12,8 @@ datagram goes through, in order:
    ``bad_version``, ``unauthenticated``);
 3. the kind: a leader accepts follower packets and vice versa (``wrong_kind``);
 4. the session: the first accepted session id locks; another one is taken
-   only after ``session_timeout`` of silence (a restarted peer) (``foreign_session``);
+   only after ``session_timeout`` of silence (a restarted peer), and an
+   ended session is never taken back (a replay of it) (``foreign_session``);
 5. the sequence window: a seq already seen is ``replayed``; one older than
    the newest accepted is ``stale`` (reordered: the newer state already
    won). Only the newest packet of a poll is acted on.
@@ -217,6 +218,7 @@ class Link:
         self.last_error: dict = {}
         # receive state
         self.remote_session: Optional[int] = None
+        self._retired: collections.deque = collections.deque(maxlen=64)   # ended sessions, never again
         self.top = 0                    # newest accepted seq
         self.bitmap = 0                 # bit i: seq top - i was accepted
         self.last_rx: float = -float("inf")
@@ -293,6 +295,11 @@ class Link:
                 if self.remote_session is not None and now - self.last_rx < self.session_timeout:
                     self._drop("foreign_session", f"session {pkt.session:#x} while {self.remote_session:#x} is live")
                     continue
+                if pkt.session in self._retired:
+                    self._drop("foreign_session", f"session {pkt.session:#x} has ended (a replay?)")
+                    continue
+                if self.remote_session is not None:
+                    self._retired.append(self.remote_session)
                 self.remote_session = pkt.session        # first contact or a restarted peer
                 self.top, self.bitmap = 0, 0
             if not self._window(pkt.seq):

@@ -141,6 +141,31 @@ def codec_cost(n: int) -> dict:
     return {"encode_us": enc, "verify_decode_us": dec}
 
 
+def tick_cost(ticks: int) -> dict:
+    """Median time of one servo tick (µs) of each side with teleop, against the same device alone."""
+    import hapticbridge as hb
+    from hapticbridge.teleop.demo import TeleopRig
+
+    def per_tick(dev, n):
+        ts = []
+        for _ in range(n):
+            t = time.perf_counter_ns()
+            dev.run(dev.period)
+            ts.append((time.perf_counter_ns() - t) / 1e3)
+        return _pct(ts, 0.5)
+
+    with hb.open("mock://?realtime=0&hand=none&tremor=0") as d:
+        d.run(0.01)
+        d.hold()
+        alone = per_tick(d, ticks)
+    with TeleopRig(wall=None) as rig:
+        rig.run(0.05)
+        leader = per_tick(rig.leader_dev, ticks // 2)
+        follower = per_tick(rig.follower_dev, ticks // 2)
+    return {"device_alone_us": alone, "leader_us": leader, "follower_us": follower,
+            "leader_ratio": leader / alone, "follower_ratio": follower / alone}
+
+
 def tracking(seconds: float) -> dict:
     from hapticbridge.teleop.demo import run_demo
     out = {}
@@ -165,6 +190,7 @@ def main(argv=None) -> int:
     res["latency_ratio_p50"] = res["latency_link"]["p50_us"] / res["latency_raw_socket"]["p50_us"]
     res["throughput"] = throughput(secs)
     res["codec"] = codec_cost(20000 if not a.quick else 5000)
+    res["tick_cost"] = tick_cost(4000 if not a.quick else 1000)
     res["tracking_circle_30mm_1Hz"] = tracking(3.0 if a.quick else 6.0)
     print(json.dumps(res))
     if not a.json_only:
@@ -177,6 +203,10 @@ def main(argv=None) -> int:
         print(f"sustained: {res['throughput']['accepted_per_s']:.0f} packets/s accepted "
               f"({res['throughput']['sent_per_s']:.0f}/s sent); encode {res['codec']['encode_us']:.1f} µs, "
               f"verify+decode {res['codec']['verify_decode_us']:.1f} µs a packet", file=sys.stderr)
+        tc = res["tick_cost"]
+        print(f"servo tick (lock-step, median): device alone {tc['device_alone_us']:.0f} µs, leader "
+              f"{tc['leader_us']:.0f} µs (×{tc['leader_ratio']:.2f}), follower {tc['follower_us']:.0f} µs "
+              f"(×{tc['follower_ratio']:.2f})", file=sys.stderr)
         print(f"tracking RMS, 30 mm 1 Hz circle: {tr['0ms']['tracking_rms_mm']:.2f} mm at 0 ms (target <= 2 mm), "
               f"{tr['100ms']['tracking_rms_mm']:.2f} mm at 100 ms round trip "
               f"({tr['100ms']['tracking_rms_delay_compensated_mm']:.2f} mm against the leader 50 ms earlier)",

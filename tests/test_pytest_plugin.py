@@ -70,6 +70,11 @@ def test_emulator(omni_emulator):
     st = dev.run(0.2)
     assert st.tick > 50 and st.fault is None
     assert omni_emulator.url.startswith("serial:")
+    lost = dev.transport.lost
+    omni_emulator.emulator.inject("drop", n=5)
+    dev.run(0.1)
+    assert dev.transport.lost - lost >= 5          # the fault-injection handle reaches the firmware
+    assert omni_emulator.emulator.status()["commands"] > 0
 '''
 
 

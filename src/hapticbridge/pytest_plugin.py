@@ -22,6 +22,8 @@ import pytest
 
 from .testing import SimulatedOmniHarness, assert_zero_output
 
+EMULATOR_WATCHDOG_MS = 100
+EMULATOR_LINK_TIMEOUT = 0.25
 LOCKSTEP_REASON = "needs the lock-step simulated OMNI; --omni-url={url} is a real device"
 
 
@@ -112,8 +114,8 @@ def omni_emulator(request):
     """The firmware emulator on a real pseudo-terminal, and a device connected to it.
 
     Yields an object with ``.device`` (the opened Device over ``serial:``),
-    ``.emulator`` (the running emulator: fault injection, its simulated arm)
-    and ``.url``."""
+    ``.emulator`` (the running emulator: ``inject("drop"|"corrupt"|"delay"|"stall"|
+    "reboot"|"unplug", ...)``, ``status()``) and ``.url``."""
     import hapticbridge as hb
     from .sim.emulator import emulate
 
@@ -121,11 +123,13 @@ def omni_emulator(request):
         pass
 
     seed = request.config.getoption("--omni-seed")
-    with emulate("pty", seed=seed) as em:
+    # the firmware runs in its own process; watchdog and link timeout are relaxed from the
+    # hardware defaults (10 ms, 20 ms) so that a loaded CI machine does not trip them
+    with emulate("pty", seed=seed, watchdog_ms=EMULATOR_WATCHDOG_MS) as em:
         pair = _Pair()
         pair.emulator = em
-        pair.url = em.url
-        pair.device = hb.open(em.url)
+        pair.url = f"{em.url}?watchdog_ms={EMULATOR_WATCHDOG_MS}&link_timeout={EMULATOR_LINK_TIMEOUT}"
+        pair.device = hb.open(pair.url)
         try:
             yield pair
         finally:

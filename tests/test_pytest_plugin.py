@@ -180,3 +180,12 @@ def test_uses_omni(omni):
     result = pytester.runpytest_subprocess("-q", "-p", "no:hapticbridge", "-p", "no:cacheprovider")
     result.assert_outcomes(errors=1)
     result.stdout.fnmatch_lines(["*fixture 'omni' not found*"])
+
+
+def test_the_readme_example_passes(pytester):
+    from pathlib import Path
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = readme.split("<!-- example: user test -->", 1)[1].split("<!-- end example -->", 1)[0]
+    code = block.split("```python", 1)[1].split("```", 1)[0]
+    pytester.makepyfile(test_my_wall=code)
+    pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider").assert_outcomes(passed=1)

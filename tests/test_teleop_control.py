@@ -98,12 +98,14 @@ def test_link_loss_holds_the_follower_fades_the_force_and_resumes_without_a_jump
         assert rig.follower.link_up and rig.leader.link_up         # not yet: 50 ms silence by default
         rig.run(0.01)
         assert not rig.follower.link_up and not rig.leader.link_up
-        forces = []
-        refs = []
+        forces, refs, tips = [], [], []
         for _ in range(150):
             rig.step()
             forces.append(math.dist(rig.leader.rendered, (0, 0, 0)))
             refs.append(list(rig.follower.reference))
+            tips.append(rig.follower_sim.tip_position())
+        # the follower's tip stays put (nothing fed forward while holding)
+        assert np.max(np.linalg.norm(np.asarray(tips) - tips[0], axis=1)) < 0.001
         # the leader's force fades to zero (no step: at most dt/fade of it per tick)
         assert forces[-1] == 0.0
         steps = np.abs(np.diff([forces[0]] + forces))

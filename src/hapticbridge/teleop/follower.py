@@ -82,6 +82,7 @@ class Follower:
         self.ticks = 0
         self._session = None
         self._ref_set = False
+        self._streaming = False
 
     def attach(self) -> "Follower":
         """Hold the present pose and install the per-tick callback."""
@@ -145,6 +146,12 @@ class Follower:
                                               q_hint=(view.q[0], view.q[1], view.q[2]),
                                               clamp=True, velocity=vel)
             ref[0], ref[1], ref[2] = used
+            self._streaming = True
+        elif self._streaming:                 # holding: the reference stays, nothing fed forward
+            self.dev.controller.set_cp(ref[0], ref[1], ref[2], stiffness=self.stiffness, damping=self.damping,
+                                       joint_stiffness=0.0, joint_damping=0.0,
+                                       q_hint=(view.q[0], view.q[1], view.q[2]), clamp=True)
+            self._streaming = False
         bx, by, bz = mp.force(fx, fy, fz)
         fb = self.feedback
         fb[0], fb[1], fb[2] = -bx, -by, -bz

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hapticbridge.sim.hand import CircleHand, RecordedHand
+from hapticbridge.sim.hand import RecordedHand
 from hapticbridge.teleop import FollowerPassivity, LeaderPassivity, WorkspaceMapping
 from hapticbridge.teleop.demo import TeleopRig, run_demo
 

@@ -232,3 +232,24 @@ def test_jitter_loss_reordering_and_duplicates_keep_it_passive():
         assert rig.follower_link.drops["replayed"] > 100            # the duplicates
         assert rig.leader_dev.fault is None and rig.follower_dev.fault is None
         assert rig.leader.rendered[2] > 0.5                           # pressing, force felt
+
+
+def test_sides_refuse_bad_configuration():
+    import hapticbridge as hb
+    from hapticbridge.teleop import KIND_FOLLOWER, KIND_LEADER, Follower, Leader, Link, memory_pair
+    a, b = memory_pair()
+    with hb.open("mock://?realtime=0") as dev:
+        dev.run(0.002)
+        lead_link, fol_link = Link(a, kind=KIND_LEADER, peer=b.address), Link(b, kind=KIND_FOLLOWER)
+        with pytest.raises(ValueError, match="leader-kind"):
+            Leader(dev, fol_link)
+        with pytest.raises(ValueError, match="follower-kind"):
+            Follower(dev, lead_link)
+        with pytest.raises(ValueError, match="timeout"):
+            Leader(dev, lead_link, timeout=0.0)
+        with pytest.raises(ValueError, match="feedback"):
+            Follower(dev, fol_link, feedback="sensor")
+        with pytest.raises(ValueError, match="stiffness"):
+            Follower(dev, fol_link, stiffness=1e6)
+        with pytest.raises(ValueError, match="filter_hz"):
+            Leader(dev, lead_link, filter_hz=float("nan"))

@@ -9,14 +9,16 @@ the network stays passive (Ryu, Artigas, Preusche 2010).
 
 Position-force architecture (leader.py, follower.py):
 
-- leader port, impedance causality: in goes the leader's velocity v_l, out
-  comes the rendered force F_l; power in ``P_l = −F_l·v_l``. The controller
+- leader port, impedance causality: in goes the leader's velocity v_l (its
+  position increment over the tick, the quantity the follower's reference
+  moves by), out comes the rendered force F_l; power in ``P_l = −F_l·v_l``. The controller
   adds a variable damper: ``F_l −= α·v_l`` with α bounded by ``max_damping``
   except that it may always cancel the tick's own output (the part of F_l
   along v_l, never more than |F_l|), so the port never puts out more than
   it has been paid for.
 - follower port, admittance causality: in goes the follower's controller
-  force F_c (what the follower pushes on the world with), out comes the
+  force F_c (what the follower pushes on the world with, as clamped, and
+  what is fed back), out comes the
   reference motion Δ (the step of its position target this tick); power in
   ``P_s = −g·F_c·Δ/dt`` with g = force_scale/position_scale (leader-equivalent
   units, so that an ideal link with scaling is lossless). The controller

@@ -80,7 +80,7 @@ class PacketError(ValueError):
         self.reason = reason
 
 
-@dataclass
+@dataclass(slots=True)
 class Packet:
     """One decoded packet (SI units; see the module doc for each field)."""
 

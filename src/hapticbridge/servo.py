@@ -214,41 +214,71 @@ class TimingStats:
 # -- process-wide settings shared by every running loop ------------------------------------
 
 class _ProcessSettings:
-    """Reference-counted gc freeze and switch interval (process-wide state)."""
+    """Reference-counted gc freeze and switch interval (process-wide state).
+
+    Servo loops take both; other real-time threads (the in-process firmware
+    emulator) take only the switch interval, through ``fast_switching``."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._users = 0
+        self._gc_users = 0
+        self._switch_users = 0
         self._gc_was_enabled = True
         self._old_switch = sys.getswitchinterval()
 
-    def enter(self, switch_interval: Optional[float]) -> None:
+    def enter(self, switch_interval: Optional[float], freeze_gc: bool = True) -> None:
         with self._lock:
-            if self._users == 0:
-                self._gc_was_enabled = gc.isenabled()
+            if freeze_gc:
+                if self._gc_users == 0:
+                    self._gc_was_enabled = gc.isenabled()
+                    gc.collect()
+                    gc.freeze()
+                    gc.disable()
+                self._gc_users += 1
+            if self._switch_users == 0:
                 self._old_switch = sys.getswitchinterval()
-                gc.collect()
-                gc.freeze()
-                gc.disable()
-            self._users += 1
+            self._switch_users += 1
             if switch_interval is not None and switch_interval < sys.getswitchinterval():
                 sys.setswitchinterval(switch_interval)
 
-    def exit(self) -> None:
+    def exit(self, freeze_gc: bool = True) -> None:
         with self._lock:
-            self._users -= 1
-            if self._users == 0:
+            self._switch_users -= 1
+            if self._switch_users == 0:
                 sys.setswitchinterval(self._old_switch)
-                gc.unfreeze()
-                if self._gc_was_enabled:
-                    gc.enable()
+            if freeze_gc:
+                self._gc_users -= 1
+                if self._gc_users == 0:
+                    gc.unfreeze()
+                    if self._gc_was_enabled:
+                        gc.enable()
 
     @property
     def users(self) -> int:
-        return self._users
+        return self._gc_users
 
 
 _SETTINGS = _ProcessSettings()
+
+
+class fast_switching:
+    """While active, the GIL switch interval is at most ``interval`` (s), shared
+    and reference-counted with the servo loops (restored when the last one ends)."""
+
+    def __init__(self, interval: float = 1e-4) -> None:
+        self.interval = interval
+        self._active = False
+
+    def __enter__(self) -> "fast_switching":
+        if not self._active:
+            _SETTINGS.enter(self.interval, freeze_gc=False)
+            self._active = True
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._active:
+            self._active = False
+            _SETTINGS.exit(freeze_gc=False)
 
 
 def _set_timer_slack(ns: int) -> bool:

@@ -31,6 +31,7 @@ from typing import Callable, Optional
 from .. import protocol as P
 from ..errors import TransportError, URLError
 from ..model import OMNI, TOUCH, DeviceModel
+from ..servo import fast_switching
 
 __all__ = ["emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KINDS", "HANDS", "serve_forever"]
 
@@ -442,9 +443,7 @@ class Emulator:
         self.frames_dropped = 0
         self._stop = threading.Event()
         # a firmware thread next to a servo thread: hand the GIL over every 0.1 ms, not 5 ms
-        self._old_switch = sys.getswitchinterval()
-        if self._old_switch > 1e-4:
-            sys.setswitchinterval(1e-4)
+        self._switching = fast_switching(1e-4).__enter__()
         self._thread = threading.Thread(target=self._run, name="hb-emulator", daemon=True)
         self._thread.start()
 
@@ -493,8 +492,7 @@ class Emulator:
         self._stop.set()
         self._thread.join(2.0)
         self.link.close()
-        if sys.getswitchinterval() == 1e-4 and self._old_switch > 1e-4:
-            sys.setswitchinterval(self._old_switch)
+        self._switching.__exit__(None, None, None)
 
     def __enter__(self) -> "Emulator":
         return self

@@ -238,3 +238,46 @@ def test_device_faults_found_by_the_transport_latch():
         st = dev.run(0.01)
         assert "amplifier over temperature" in st.fault
         np.testing.assert_array_equal(st.torque, 0.0)
+
+
+def _exit_now(view):
+    raise SystemExit(3)
+
+
+def test_system_exit_in_on_tick_zeroes_the_motors_in_lockstep():
+    with hb.open(LOCKSTEP) as dev:
+        dev.run(0.02)
+        dev.servo_cf([0.0, 0.0, 1.0])
+        dev.run(0.02)
+        assert dev.transport.last_command_enabled
+        dev.on_tick(_exit_now)
+        with pytest.raises(SystemExit):
+            dev.run(0.1)
+        assert dev.fault and "SystemExit" in dev.fault
+        assert dev.transport.last_command_enabled is False
+        assert all(v == 0.0 for v in dev.transport.last_command_values)
+
+
+@pytest.mark.realtime
+def test_system_exit_in_on_tick_on_the_servo_thread_is_never_silent():
+    with hb.open("mock://") as dev:
+        dev.run(0.05)
+        dev.servo_cf([0.0, 0.0, 1.0])
+        dev.run(0.05)
+        dev.on_tick(_exit_now)
+        with pytest.raises(hb.DeviceLost):
+            dev.run(2.0)                   # the servo thread ended: no more ticks
+        assert dev.fault and "SystemExit" in dev.fault
+        assert dev.transport.last_command_enabled is False
+        assert all(v == 0.0 for v in dev.transport.last_command_values)
+
+
+def test_readme_api_snippet_runs_and_settles(capsys):
+    from pathlib import Path
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    start = readme.index("    import hapticbridge as hb\n")
+    end = readme.index("- `hb.open(url", start)
+    code = "\n".join(line[4:] for line in readme[start:end].splitlines())
+    exec(compile(code, "README.md", "exec"), {})
+    lines = capsys.readouterr().out.splitlines()
+    assert float(lines[1]) < 0.001

@@ -95,6 +95,13 @@ def test_too_much_force(omni):
         omni.run(0.1)
     assert_force_below(tr, 1.0)
 
+def test_asks_for_more_than_the_device_gives(omni):
+    omni.run(0.02)
+    omni.servo_cf([0.0, 0.0, 10.0])       # clamped to 3.3 N on the way out
+    with omni.trace() as tr:
+        omni.run(0.05)
+    assert_force_below(tr, 3.3)
+
 def test_goes_through_the_floor(omni):
     omni.press(2.0, (0, 0, -1))
     with omni.trace() as tr:
@@ -102,8 +109,10 @@ def test_goes_through_the_floor(omni):
     assert_outside(tr, plane((0, 0, omni.measured_cp()[2] + 0.01), (0, 0, 1)))
 ''')
     result = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
-    result.assert_outcomes(failed=2)
-    result.stdout.fnmatch_lines(["*the force reached 2.500 N > 1.000 N at t = *", "*mm into plane through*"])
+    result.assert_outcomes(failed=3)
+    result.stdout.fnmatch_lines(["*the force requested reached 2.500 N > 1.000 N at t = *",
+                                 "*the force requested reached 10.000 N > 3.300 N*",
+                                 "*mm into plane through*"])
 
 
 def test_teardown_after_a_failing_test_leaves_zero_force(pytester):
@@ -189,3 +198,17 @@ def test_the_readme_example_passes(pytester):
     code = block.split("```python", 1)[1].split("```", 1)[0]
     pytester.makepyfile(test_my_wall=code)
     pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider").assert_outcomes(passed=1)
+
+
+def test_teardown_fails_when_the_device_leaves_force_on(pytester):
+    pytester.makepyfile(test_leak='''
+def test_forgets_to_zero(omni):
+    omni.run(0.02)
+    omni.servo_cf([0.0, 0.0, 1.0])
+    omni.run(0.02)
+    omni.device.pipeline.zero_output = lambda: None     # a broken close path
+    omni.device.stop = lambda: None
+''')
+    result = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    result.assert_outcomes(passed=1, errors=1)
+    result.stdout.fnmatch_lines(["*the motors were left at*"])

@@ -70,6 +70,7 @@ def test_foxglove_topics_and_the_standard_reader(tmp_path):
 
 def test_sigkill_leaves_a_readable_file_missing_at_most_the_last_second(tmp_path):
     path = tmp_path / "k.mcap"
+    shm_before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
     proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "record", "mock://", "-o", str(path),
                              "--duration", "60"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                             start_new_session=True, text=True)
@@ -92,6 +93,10 @@ def test_sigkill_leaves_a_readable_file_missing_at_most_the_last_second(tmp_path
             os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
         proc.stderr.close()
+        # SIGKILL to every process involved leaves nobody to free the ring: the test does
+        for name in set(os.listdir("/dev/shm")) - shm_before if shm_before is not None else ():
+            if name.startswith("psm_"):
+                os.unlink(os.path.join("/dev/shm", name))
     r = record.load(path)
     assert r.truncated
     assert r.gaps == 0 and r.tick[0] == r.tick.min()

@@ -501,16 +501,20 @@ class Controller:
 
 # -- helpers (off the hot path) -------------------------------------------------------
 def _joint_velocity(q: Sequence[float], v: Sequence[float], model: DeviceModel) -> tuple:
-    """q̇ = J(q)⁻¹·v (rad/s) for a tip velocity v (m/s); zero for v = 0 or at a singularity."""
-    if v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0:
-        return (0.0, 0.0, 0.0)
-    import numpy as np
+    """q̇ = J(q)⁻¹·v (rad/s) for a tip velocity v (m/s); zero for v = 0 or at a singularity.
 
-    J = np.array(jacobian_fast(q[0], q[1], q[2], model)).reshape(3, 3)
-    if abs(np.linalg.det(J)) < 1e-9:
+    Plain floats (Cramer's rule): streaming ``set_cp`` calls may come every tick."""
+    vx, vy, vz = v[0], v[1], v[2]
+    if vx == 0.0 and vy == 0.0 and vz == 0.0:
         return (0.0, 0.0, 0.0)
-    w = np.linalg.solve(J, np.asarray(v, dtype=float))
-    return (float(w[0]), float(w[1]), float(w[2]))
+    a, b, c, d, e, f, g, h, i = jacobian_fast(q[0], q[1], q[2], model)
+    co0, co1, co2 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * co0 + b * co1 + c * co2
+    if abs(det) < 1e-9:
+        return (0.0, 0.0, 0.0)
+    return ((vx * co0 + b * (f * vz - vy * i) + c * (vy * h - e * vz)) / det,
+            (a * (vy * i - f * vz) + vx * co1 + c * (d * vz - vy * g)) / det,
+            (a * (e * vz - vy * h) + b * (vy * g - d * vz) + vx * co2) / det)
 
 
 def _mode_code(mode: str) -> int:

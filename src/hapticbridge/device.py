@@ -73,7 +73,7 @@ class Device:
                  calibration: Optional[Calibration] = None, rate_hz: float = 1000.0,
                  estimator: str = "steady", rt: bool = False, cpu: Optional[int] = None,
                  max_force: Optional[float] = None, read_timeout: Optional[float] = None,
-                 user_budget_s: float = 0.0005) -> None:
+                 user_budget_s: Optional[float] = None) -> None:
         if not (math.isfinite(rate_hz) and 10.0 <= rate_hz <= 10000.0):
             raise CommandError(f"rate_hz must be between 10 and 10000 Hz, got {rate_hz!r}")
         self.transport = transport
@@ -85,6 +85,8 @@ class Device:
         transport.open()
         try:
             self.calibration = calibration or Calibration.for_transport(transport)
+            if user_budget_s is None:   # 0.5 ms; none in lock-step, where a wall-clock budget
+                user_budget_s = 1e6 if transport.clock == "virtual" else 0.0005   # breaks determinism
             self.safety = Safety(model, max_force=max_force, user_budget_s=user_budget_s)
             self.controller = Controller(model, dt=self.period)
             self.estimator = JointEstimator(dt=self.period, model=model, mode=estimator)
@@ -125,7 +127,12 @@ class Device:
             if clock in ("host", "device"):
                 self.loop.start_thread(clock)
             elif clock == "callback":
-                self.transport.start_clock(self.loop.external(self.pipeline.process))
+                tick = self.loop.external(self.pipeline.process)
+                try:
+                    self.transport.start_clock(tick)
+                except BaseException:
+                    self.loop.stop()     # undo the loop's process-wide settings
+                    raise
             self._started = True
             return self
 
@@ -213,47 +220,56 @@ class Device:
     def state(self) -> DeviceState:
         """A consistent snapshot of the latest tick (SI units, base frame)."""
         p = self.pipeline
-        with p.lock:
-            return DeviceState(
-                t=p.t, tick=p.tick, q=_ro(p.q), qd=_ro(p.qd), position=_ro(p.p),
-                velocity=_ro(p.v), gimbal=_ro(p.gimbal), buttons=int(p.buttons),
-                force=_ro(p.force), torque=_ro(p.torque), fault=self.safety.fault,
-                orientation=_ro(p.quat), raw=_ro(p.raw), mode=self.controller.mode)
+        with p.lock:   # copy plain floats under the lock; build arrays after releasing it
+            t, tick, buttons, fault, mode = p.t, p.tick, p.buttons, self.safety.fault, self.controller.mode
+            q, qd, pos, vel, g, f, tq, quat, raw = (tuple(p.q), tuple(p.qd), tuple(p.p), tuple(p.v),
+                                                    tuple(p.gimbal), tuple(p.force), tuple(p.torque),
+                                                    tuple(p.quat), tuple(p.raw))
+        return DeviceState(t=t, tick=tick, q=_ro(q), qd=_ro(qd), position=_ro(pos), velocity=_ro(vel),
+                           gimbal=_ro(g), buttons=int(buttons), force=_ro(f), torque=_ro(tq),
+                           fault=fault, orientation=_ro(quat), raw=_ro(raw), mode=mode)
 
     def measured_js(self) -> np.ndarray:
         """Joint angles θ1, θ2, θ3 (rad; θ3 absolute from the horizontal)."""
         with self.pipeline.lock:
-            return _ro(self.pipeline.q)
+            values = tuple(self.pipeline.q)
+        return _ro(values)
 
     def measured_jv(self) -> np.ndarray:
         """Joint velocities (rad/s)."""
         with self.pipeline.lock:
-            return _ro(self.pipeline.qd)
+            values = tuple(self.pipeline.qd)
+        return _ro(values)
 
     def measured_jf(self) -> np.ndarray:
         """Joint torques sent to the motors at the last tick (N·m)."""
         with self.pipeline.lock:
-            return _ro(self.pipeline.torque)
+            values = tuple(self.pipeline.torque)
+        return _ro(values)
 
     def measured_cp(self) -> np.ndarray:
         """Tip (gimbal centre) position (m, base frame)."""
         with self.pipeline.lock:
-            return _ro(self.pipeline.p)
+            values = tuple(self.pipeline.p)
+        return _ro(values)
 
     def measured_cv(self) -> np.ndarray:
         """Tip velocity (m/s, base frame)."""
         with self.pipeline.lock:
-            return _ro(self.pipeline.v)
+            values = tuple(self.pipeline.v)
+        return _ro(values)
 
     def measured_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Full stylus pose: (position (3,) m, orientation quaternion (x, y, z, w)), base frame."""
         with self.pipeline.lock:
-            return _ro(self.pipeline.p), _ro(self.pipeline.quat)
+            pos, quat = tuple(self.pipeline.p), tuple(self.pipeline.quat)
+        return _ro(pos), _ro(quat)
 
     def measured_cf(self) -> np.ndarray:
         """The tip force commanded at the last tick, after safety (N, base frame)."""
         with self.pipeline.lock:
-            return _ro(self.pipeline.force)
+            values = tuple(self.pipeline.force)
+        return _ro(values)
 
     @property
     def buttons(self) -> int:
@@ -268,8 +284,10 @@ class Device:
         """Clear a latched fault; the device comes back in ``free`` mode (zero force)."""
         with self.pipeline.lock:
             self.controller.free()
+            self.transport.clear_fault()
             self.safety.clear()
             self.pipeline.fault_code = 0
+            self.pipeline.stale = 0
 
     # -- commanding -----------------------------------------------------------
     def _command(self) -> None:
@@ -322,8 +340,8 @@ class Device:
     def hold(self) -> None:
         """Hold the present pose."""
         self._check_open()
-        with self.pipeline.lock:
-            q = tuple(self.pipeline.q)
+        with self.pipeline.lock:   # before the first tick: wherever that tick finds the arm
+            q = tuple(self.pipeline.q) if self.pipeline.tick else None
         self.controller.hold(q)
 
     def on_tick(self, fn: Optional[Callable]) -> None:
@@ -337,13 +355,10 @@ class Device:
 
     def add_tap(self, fn: Callable[[Pipeline], None]) -> None:
         """Observe every tick (after the output is written): ``fn(pipeline)``."""
-        self.pipeline.taps.append(fn)
+        self.pipeline.add_tap(fn)
 
     def remove_tap(self, fn: Callable[[Pipeline], None]) -> None:
-        try:
-            self.pipeline.taps.remove(fn)
-        except ValueError:
-            pass
+        self.pipeline.remove_tap(fn)
 
     # -- information ----------------------------------------------------------
     def stats(self) -> dict:

@@ -56,6 +56,9 @@ class TickView:
     orientation = property(lambda self: self._p.quat, doc="stylus quaternion (x, y, z, w)")
     buttons = property(lambda self: self._p.buttons, doc="button bitmask")
     force = property(lambda self: self._p.force, doc="force commanded by the controller so far (N)")
+    torque = property(lambda self: self._p.torque, doc="joint torques sent at the previous tick (N·m)")
+    raw = property(lambda self: self._p.raw, doc="raw joint readings (transport units)")
+    mode = property(lambda self: self._p.controller.mode, doc="active command mode")
     fault = property(lambda self: self._p.safety.fault, doc="latched fault or None")
 
 
@@ -65,7 +68,7 @@ class Pipeline:
 
     def __init__(self, transport: Transport, model: DeviceModel, calibration: Calibration,
                  estimator: JointEstimator, controller: Controller, safety: Safety,
-                 *, read_timeout: float = 0.05) -> None:
+                 *, read_timeout: float = 0.05, stale_limit: int = 20) -> None:
         self.transport = transport
         self.model = model
         self.calibration = calibration
@@ -73,6 +76,9 @@ class Pipeline:
         self.controller = controller
         self.safety = safety
         self.read_timeout = read_timeout
+        #: consecutive ticks without a fresh sample before the link is declared lost
+        self.stale_limit = stale_limit
+        self.stale = 0
         self.lock = threading.RLock()
         self.tick_event = threading.Condition(self.lock)
         # per-tick values, updated in place
@@ -89,6 +95,7 @@ class Pipeline:
         self.quat = [0.0, 0.0, 0.0, 1.0]
         self.buttons = 0
         self.force = [0.0, 0.0, 0.0]
+        self.force_requested = [0.0, 0.0, 0.0]   # controller + on_tick, before the safety clamp
         self.torque = [0.0, 0.0, 0.0]
         self.extra_torque = [0.0, 0.0, 0.0]
         self.fault_code = 0
@@ -96,7 +103,7 @@ class Pipeline:
         # bookkeeping
         self.sample = RawSample()
         self.cmd = MotorCommand()
-        self.taps: list[Callable[["Pipeline"], None]] = []
+        self.taps: tuple = ()   # replaced whole by add_tap/remove_tap: safe to iterate
         self.user_fn: Optional[Callable] = None
         self.view = TickView(self)
         self.initialised = False
@@ -129,11 +136,13 @@ class Pipeline:
                 return False
         if self.on_sample is not None:
             self.on_sample()
-        self.process(sample, cmd)
         try:
-            self.transport.write(cmd)
-        except Exception as exc:  # noqa: BLE001
-            self._fault_io("transport", exc)
+            self.process(sample, cmd)
+        finally:   # also when process re-raises SystemExit/KeyboardInterrupt: cmd is zero then
+            try:
+                self.transport.write(cmd)
+            except Exception as exc:  # noqa: BLE001
+                self._fault_io("transport", exc)
         return True
 
     def process(self, sample: RawSample, cmd: MotorCommand) -> None:
@@ -142,18 +151,22 @@ class Pipeline:
         with self.lock:
             try:
                 self._process(sample, cmd)
-            except Exception as exc:  # noqa: BLE001 - a bug must zero the output, not kill the loop
+            except BaseException as exc:  # noqa: BLE001 - a bug must zero the output, not kill the loop
                 self.errors += 1
                 self.last_error = exc
                 self.safety.latch(FAULT_CODES["internal"], f"internal error in the tick: {type(exc).__name__}: {exc}")
                 self.fault_code = self.safety.fault_code
                 cmd.zero()
                 cmd.enable = False
+                if not isinstance(exc, Exception):   # SystemExit, KeyboardInterrupt: zeroed, then honoured
+                    self.tick += 1
+                    self.tick_event.notify_all()
+                    raise
             self.tick += 1
             i = (perf_counter_ns() - start) // _BIN_NS
             self.compute_hist[i if i < _BINS else _BINS] += 1
             self.tick_event.notify_all()
-        for tap in self.taps:
+        for tap in self.taps:   # a tuple, replaced (never mutated) by add/remove_tap
             try:
                 tap(self)
             except Exception as exc:  # noqa: BLE001 - a tap never stops the servo
@@ -162,6 +175,12 @@ class Pipeline:
 
     def _process(self, sample: RawSample, cmd: MotorCommand) -> None:
         cal, est, safety = self.calibration, self.estimator, self.safety
+        if sample.fresh:
+            self.stale = 0
+        else:
+            self.stale += 1
+            if self.stale >= self.stale_limit and not safety.faulted:
+                safety.latch(FAULT_CODES["link_lost"], f"link lost: no fresh sample for {self.stale} ticks")
         t_prev = self.t
         self.t = sample.t
         self.seq = sample.seq
@@ -207,6 +226,8 @@ class Pipeline:
                 force[1] += user[1]
                 force[2] += user[2]
 
+        fr = self.force_requested
+        fr[0], fr[1], fr[2] = force[0], force[1], force[2]
         torque = self.torque
         if safety.faulted:
             force[0] = force[1] = force[2] = 0.0
@@ -251,6 +272,15 @@ class Pipeline:
             v = histogram_percentile(h, p)
             out[f"pipeline_{key}_us"] = None if v is None else v * _BIN_NS / 1000.0
         return out
+
+    def add_tap(self, fn: Callable[["Pipeline"], None]) -> None:
+        """Call ``fn(pipeline)`` after every tick (copy-on-write: safe from any thread)."""
+        with self.lock:
+            self.taps = self.taps + (fn,)
+
+    def remove_tap(self, fn: Callable[["Pipeline"], None]) -> None:
+        with self.lock:
+            self.taps = tuple(t for t in self.taps if t is not fn)
 
     def zero_output(self) -> None:
         """Write one zero, motors-off command (used on stop and close)."""

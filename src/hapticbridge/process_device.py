@@ -11,18 +11,22 @@ the caller. ``on_tick`` callbacks run in the child: they must be picklable
 """
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
+import pickle
+import signal
 import struct
+import sys
 import threading
 import time
-import traceback
+import weakref
 from multiprocessing import shared_memory
 from typing import Callable, Optional, Sequence
 
 import numpy as np
 
 from .control import MODE_NAMES
-from .errors import DeviceLost, HapticBridgeError
+from .errors import CommandError, DeviceLost, HapticBridgeError
 from .types import DeviceInfo, DeviceState
 
 __all__ = ["ProcessDevice"]
@@ -59,9 +63,24 @@ class _Publisher:
         self.counter(self.buf, 0, float(s + 1))      # even: consistent
 
 
+def _portable(exc: BaseException) -> BaseException:
+    """The exception itself when it survives pickling, else a HapticBridgeError naming it."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:  # noqa: BLE001 - e.g. exceptions whose __init__ takes other arguments
+        return HapticBridgeError(f"{type(exc).__name__}: {exc}")
+
+
 def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
-    """Entry point of the servo process: open, serve commands until told to close."""
+    """Entry point of the servo process: open, serve commands until told to close.
+
+    Messages are (request id, name, args, kwargs); replies (request id, status, value)."""
     from .device import open_device
+    # SIGTERM (the parent's multiprocessing at exit, a kill): leave through ``finally``,
+    # which zeroes the force and closes the device
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the application's to handle
     shm = shared_memory.SharedMemory(name=shm_name)
     dev = None
     pub = None
@@ -69,22 +88,21 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
         try:
             dev = open_device(url, **options)
         except BaseException as exc:  # report the open error to the parent
-            conn.send(("error", exc))
+            conn.send((0, "error", _portable(exc)))
             return
         pub = _Publisher(shm.buf)
         dev.add_tap(pub)
         pub(dev.pipeline)
-        conn.send(("ok", dev.info()))
+        conn.send((0, "ok", dev.info()))
         recorders: dict = {}
         while True:
             try:
-                msg = conn.recv()
+                rid, name, args, kwargs = conn.recv()
             except EOFError:  # the parent died: zero and leave
                 break
-            name, args, kwargs = msg
             if name == "close":
                 dev.close()
-                conn.send(("ok", None))
+                conn.send((rid, "ok", None))
                 break
             try:
                 if name == "record_start":          # the Recorder lives beside the pipeline
@@ -95,6 +113,8 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
                     result = recorders.pop(args[0]).stop(**kwargs)
                 elif name == "record_poll":
                     result = recorders[args[0]].poll()
+                elif name == "attribute":
+                    result = getattr(dev, args[0])
                 else:
                     result = getattr(dev, name)(*args, **kwargs)
                 if name == "start":
@@ -103,18 +123,26 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
                     result = result.as_dict() if result is not None else None
                 elif name in ("measured_js", "measured_cp", "measured_cv"):
                     result = result.tolist()
-                conn.send(("ok", result))
+                conn.send((rid, "ok", result))
             except BaseException as exc:  # noqa: BLE001 - every error goes back to the caller
-                try:
-                    conn.send(("error", exc))
-                except Exception:
-                    conn.send(("error", HapticBridgeError(f"{type(exc).__name__}: {exc}\n"
-                                                          f"{traceback.format_exc()}")))
+                conn.send((rid, "error", _portable(exc)))
     finally:
         if dev is not None:
             dev.close()
         pub = None  # release the buffer view before closing
         shm.close()
+
+
+_live_devices: "weakref.WeakSet[ProcessDevice]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all_at_exit() -> None:  # pragma: no cover - runs at interpreter exit
+    for dev in list(_live_devices):
+        try:
+            dev.close()
+        except Exception:  # noqa: BLE001
+            pass
 
 
 class ProcessDevice:
@@ -127,29 +155,41 @@ class ProcessDevice:
         self._conn, child_conn = ctx.Pipe()
         self._lock = threading.Lock()
         self._closed = False
+        self._next_id = 0
         self.url = url
         self._proc = ctx.Process(target=_child_main, args=(url, options, self._shm.name, child_conn),
                                  name="hapticbridge-servo-process", daemon=True)
-        self._proc.start()
-        child_conn.close()
-        if not self._conn.poll(start_timeout):
+        try:
+            self._proc.start()
+            child_conn.close()
+            if not self._conn.poll(start_timeout):
+                raise DeviceLost(f"the servo process did not start within {start_timeout} s")
+            _, status, value = self._conn.recv()
+        except BaseException:
             self._kill()
-            raise DeviceLost(f"the servo process did not start within {start_timeout} s")
-        status, value = self._conn.recv()
+            raise
         if status == "error":
             self._kill()
             raise value
         self._info: DeviceInfo = value
         self.model = options.get("model")
+        _live_devices.add(self)
 
     # -- plumbing -------------------------------------------------------------
     def _call(self, name: str, *args, **kwargs):
+        """One acknowledged request. Replies carry the request's id, so a reply left
+        over from an interrupted call (Ctrl-C in ``recv``) is recognised and dropped."""
         with self._lock:
             if self._closed:
                 raise HapticBridgeError("the device is closed")
+            self._next_id += 1
+            rid = self._next_id
             try:
-                self._conn.send((name, args, kwargs))
-                status, value = self._conn.recv()
+                self._conn.send((rid, name, args, kwargs))
+                while True:
+                    got, status, value = self._conn.recv()
+                    if got == rid:
+                        break
             except (EOFError, OSError, BrokenPipeError) as exc:
                 raise DeviceLost(f"the servo process is gone ({exc})") from None
         if status == "error":
@@ -170,7 +210,10 @@ class ProcessDevice:
             self._proc.terminate()
             self._proc.join(2)
         self._shm.close()
-        self._shm.unlink()
+        try:
+            self._shm.unlink()
+        except FileNotFoundError:
+            pass
 
     # -- the Device API -------------------------------------------------------
     def start(self) -> "ProcessDevice":
@@ -185,10 +228,13 @@ class ProcessDevice:
             if self._closed:
                 return
             self._closed = True
+            _live_devices.discard(self)
             try:
-                self._conn.send(("close", (), {}))
-                if self._conn.poll(10):
-                    self._conn.recv()
+                self._conn.send((-1, "close", (), {}))
+                deadline = time.monotonic() + 10
+                while self._conn.poll(max(0.0, deadline - time.monotonic())):
+                    if self._conn.recv()[0] == -1:
+                        break
             except (EOFError, OSError, BrokenPipeError):
                 pass
         self._proc.join(10)
@@ -200,15 +246,49 @@ class ProcessDevice:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    @property
+    def clock(self) -> str:
+        return self._info.clock
+
+    @property
+    def lockstep(self) -> bool:
+        return self._info.clock == "virtual"
+
+    @property
+    def buttons(self) -> int:
+        return int(self._snapshot()[22])
+
     def run(self, seconds: float) -> DeviceState:
-        self._call("run", seconds)
+        """Lock-step: the child runs the ticks. Otherwise the parent watches device time in
+        shared memory, so other threads' commands are not held up meanwhile."""
+        if self.lockstep:
+            self._call("run", seconds)
+            return self.state()
+        if not (isinstance(seconds, (int, float)) and seconds >= 0 and seconds == seconds):
+            raise CommandError(f"run() takes a finite, non-negative number of seconds, got {seconds!r}")
+        self.start()
+        t_end = self._snapshot()[1] + seconds
+        deadline = time.monotonic() + 2.0 * seconds + 2.0
+        last_tick, last_progress = -1, time.monotonic()
+        while True:
+            v = self._snapshot()
+            now = time.monotonic()
+            if v[1] >= t_end - 0.0005 or now > deadline:
+                break
+            if v[2] != last_tick:
+                last_tick, last_progress = v[2], now
+            elif now - last_progress > 1.0:
+                raise DeviceLost(f"no servo tick for 1 s while running {self.url!r} (fault: {self.fault})")
+            if not self._proc.is_alive():
+                raise DeviceLost("the servo process is gone")
+            time.sleep(0.002)
         return self.state()
 
     def state(self) -> DeviceState:
         v = self._snapshot()
         fault = None
         if v[32]:
-            fault = self._call("__getattribute__", "fault")
+            fault = self._call("attribute", "fault")
         mode = MODE_NAMES.get(int(v[33]), str(int(v[33])))
         return DeviceState(t=v[1], tick=int(v[2]), q=_ro(v[3:6]), qd=_ro(v[6:9]), position=_ro(v[9:12]),
                            velocity=_ro(v[12:15]), gimbal=_ro(v[15:18]), orientation=_ro(v[18:22]),
@@ -239,7 +319,7 @@ class ProcessDevice:
 
     @property
     def fault(self) -> Optional[str]:
-        return self._call("__getattribute__", "fault")
+        return self._call("attribute", "fault")
 
     def clear_fault(self) -> None:
         self._call("clear_fault")

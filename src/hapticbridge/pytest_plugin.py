@@ -134,3 +134,6 @@ def omni_emulator(request):
             yield pair
         finally:
             pair.device.close()
+            torque = em.status()["applied_torque"]
+            if any(t != 0.0 for t in torque):
+                raise AssertionError(f"the emulated motors were left at {torque} N·m, not zero")

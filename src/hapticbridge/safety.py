@@ -392,8 +392,10 @@ class Safety:
         start = perf_counter_ns()
         try:
             out = fn(state)
-        except Exception as exc:  # noqa: BLE001 - user code must never kill the loop
+        except BaseException as exc:  # noqa: BLE001 - user code must never kill the loop
             self.latch(FAULT_CODES["user_callback"], f"on_tick raised {type(exc).__name__}: {exc}")
+            if not isinstance(exc, Exception):
+                raise   # SystemExit/KeyboardInterrupt: latched here, output zeroed by the pipeline
             return None
         if not self.check_overrun(perf_counter_ns() - start):
             return None

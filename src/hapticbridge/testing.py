@@ -41,7 +41,9 @@ class Trace:
 
     Use as a context manager from ``harness.trace()``; afterwards the
     attributes ``t`` (N,), ``tick`` (N,), ``position``, ``velocity``,
-    ``force``, ``torque`` (N, 3) and ``fault`` (N,) are numpy arrays.
+    ``force`` (sent, after the safety clamp), ``requested`` (what the
+    controller and ``on_tick`` asked for, before the clamp), ``torque`` (N, 3)
+    and ``fault`` (N,) are numpy arrays.
     """
 
     def __init__(self, device) -> None:
@@ -52,9 +54,9 @@ class Trace:
         self.missed = 0
 
     def _tap(self, p) -> None:
-        pp, v, f, tq = p.p, p.v, p.force, p.torque
+        pp, v, f, tq, r = p.p, p.v, p.force, p.torque, p.force_requested
         self._rows.append((p.t, p.tick, pp[0], pp[1], pp[2], v[0], v[1], v[2],
-                           f[0], f[1], f[2], tq[0], tq[1], tq[2]))
+                           f[0], f[1], f[2], tq[0], tq[1], tq[2], r[0], r[1], r[2]))
         self._faults.append(p.fault_code)
 
     def __enter__(self) -> "Trace":
@@ -65,13 +67,14 @@ class Trace:
     def __exit__(self, *exc) -> None:
         self._device.remove_tap(self._tap)
         self.missed = self._device.stats()["missed"] - self._ticks_missed_at_start
-        a = np.array(self._rows, dtype=float).reshape(-1, 14)
+        a = np.array(self._rows, dtype=float).reshape(-1, 17)
         self.t = a[:, 0]
         self.tick = a[:, 1].astype(np.int64)
         self.position = a[:, 2:5]
         self.velocity = a[:, 5:8]
         self.force = a[:, 8:11]
         self.torque = a[:, 11:14]
+        self.requested = a[:, 14:17]
         self.fault = np.array(self._faults, dtype=np.int64)
 
     def __len__(self) -> int:
@@ -124,17 +127,21 @@ def assert_outside(trace: Trace, surface: Surface, tolerance: float = 0.0) -> No
             f"{inside} of {len(trace)} ticks inside")
 
 
-def assert_force_below(trace: Trace, newtons: float) -> None:
-    """The commanded tip force never exceeded ``newtons`` (N, vector norm)."""
+def assert_force_below(trace: Trace, newtons: float, requested: bool = True) -> None:
+    """The tip force never exceeded ``newtons`` (N, vector norm): by default the force the
+    application ASKED for (controller + on_tick, before the device's clamp, so a request
+    the clamp cut down still fails); ``requested=False`` checks the force sent."""
     if len(trace) == 0:
         raise AssertionError("the trace is empty: run the device inside `with omni.trace():`")
-    mag = np.linalg.norm(trace.force, axis=1)
+    forces = trace.requested if requested else trace.force
+    mag = np.linalg.norm(forces, axis=1)
     i = int(np.argmax(mag))
     if mag[i] > newtons:
         over = int(np.count_nonzero(mag > newtons))
+        what = "requested" if requested else "sent"
         raise AssertionError(
-            f"the force reached {mag[i]:.3f} N > {newtons:.3f} N at {_at(trace, i)}, force "
-            f"{tuple(np.round(trace.force[i], 3))} N; {over} of {len(trace)} ticks over the limit")
+            f"the force {what} reached {mag[i]:.3f} N > {newtons:.3f} N at {_at(trace, i)}, force "
+            f"{tuple(np.round(forces[i], 3))} N; {over} of {len(trace)} ticks over the limit")
 
 
 def assert_force_follows(trace: Trace, profile: Callable[[float], Sequence[float]],

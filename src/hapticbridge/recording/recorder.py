@@ -181,23 +181,14 @@ class Recorder:
             self.ring, self.proc, self._conn = ring, proc, parent_conn
             self._tap = ring.make_tap()
             self.started_at_tick = int(p.tick)
-            if hasattr(self.dev, "add_tap"):
-                self.dev.add_tap(self._tap)
-            else:
-                p.taps.append(self._tap)
+            self.dev.add_tap(self._tap)
             _active.add(self)
             return self
 
     def _remove_tap(self) -> None:
         if self._tap is None:
             return
-        if hasattr(self.dev, "remove_tap"):
-            self.dev.remove_tap(self._tap)
-        else:
-            try:
-                self.dev.pipeline.taps.remove(self._tap)
-            except ValueError:
-                pass
+        self.dev.remove_tap(self._tap)
         self._tap = None
 
     def poll(self) -> dict:

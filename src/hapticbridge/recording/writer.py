@@ -254,6 +254,7 @@ def writer_main(ring_name: str, capacity: int, path: str, sink_options: dict, fi
     ring = SharedRing.attach(ring_name, capacity)
     sink = None
     saved = dropped = 0
+    orphan = False
     try:
         if max_file_bytes:
             import resource
@@ -297,6 +298,11 @@ def writer_main(ring_name: str, capacity: int, path: str, sink_options: dict, fi
         if sink is not None:
             sink.abandon()
     finally:
+        if orphan:   # nobody is left to free the shared memory: the writer does
+            try:
+                ring.shm.unlink()
+            except (FileNotFoundError, AttributeError):
+                pass
         ring.close()
 
 

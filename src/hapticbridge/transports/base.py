@@ -185,6 +185,10 @@ class Transport(ABC):
     def write(self, cmd: MotorCommand) -> None:
         """Send one motor command (vendor units, already clamped by safety)."""
 
+    def clear_fault(self) -> None:
+        """The application cleared a latched fault (``Device.clear_fault``): re-arm
+        whatever the transport or its device switched off. Default: nothing."""
+
     def info(self) -> DeviceInfo:
         """What the transport knows of the device's identity."""
         return DeviceInfo(url=self.url.text, transport=self.scheme, model=self.model.name,

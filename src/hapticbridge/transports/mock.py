@@ -125,8 +125,7 @@ class MockTransport(Transport):
     def close(self) -> None:
         self._tau = (0.0, 0.0, 0.0)
         self.sim.applied_torque = (0.0, 0.0, 0.0)      # the motors are off
-        self.last_command_values = (0.0, 0.0, 0.0)
-        self.last_command_enabled = False
+        # last_command_* keep what the host last wrote: tests check that it was a zero
         self.is_open = False
 
     # -- I/O ------------------------------------------------------------------

@@ -451,6 +451,10 @@ class OpenHapticsTransport(Transport):
         """Allow forces again after the vendor's safety cut them (0x02xx errors)."""
         self._safety_tripped = False
 
+    def clear_fault(self) -> None:
+        """The device's fault was cleared: forces may come back (after the next valid frame)."""
+        self.enable_forces()
+
     def raise_pending(self) -> None:
         """Raise the recorded servo-callback error (once) in the calling thread."""
         err = self.callback_error
@@ -639,7 +643,7 @@ class OpenHapticsTransport(Transport):
                 sample.seq += 1
                 sample.fresh = valid
                 go_on = tick(sample, cmd)
-                if cmd.enable and me.forces_on:
+                if valid and cmd.enable and me.forces_on:   # never drive torque from a stale pose
                     v0, v1, v2 = values[0], values[1], values[2]
                     if -T < v0 < T and -T < v1 < T and -T < v2 < T:
                         tq[0] = v0

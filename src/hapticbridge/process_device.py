@@ -12,21 +12,24 @@ the caller. ``on_tick`` callbacks run in the child: they must be picklable
 from __future__ import annotations
 
 import atexit
-import multiprocessing as mp
 import pickle
 import signal
+import socket
 import struct
+import subprocess
 import sys
 import threading
 import time
 import weakref
 from multiprocessing import shared_memory
+from multiprocessing.connection import Connection
 from typing import Callable, Optional, Sequence
 
 import numpy as np
 
 from .control import MODE_NAMES
 from .errors import CommandError, DeviceLost, HapticBridgeError
+from .recording.ring import untrack_shared_memory
 from .types import DeviceInfo, DeviceState
 
 __all__ = ["ProcessDevice"]
@@ -82,6 +85,7 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the application's to handle
     shm = shared_memory.SharedMemory(name=shm_name)
+    untrack_shared_memory(shm)       # the parent owns (and unlinks) the block
     dev = None
     pub = None
     try:
@@ -97,9 +101,16 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
         recorders: dict = {}
         while True:
             try:
-                rid, name, args, kwargs = conn.recv()
+                rid, name, payload = conn.recv()
             except EOFError:  # the parent died: zero and leave
                 break
+            try:
+                args, kwargs = pickle.loads(payload)   # e.g. an on_tick function from a test module
+            except BaseException as exc:  # noqa: BLE001
+                conn.send((rid, "error", HapticBridgeError(
+                    f"{name}: the servo process could not unpickle the arguments: "
+                    f"{type(exc).__name__}: {exc}")))
+                continue
             if name == "close":
                 dev.close()
                 conn.send((rid, "ok", None))
@@ -151,17 +162,27 @@ class ProcessDevice:
     def __init__(self, url: str, start_timeout: float = 30.0, **options) -> None:
         self._shm = shared_memory.SharedMemory(create=True, size=_LAYOUT.size)
         self._shm.buf[:_LAYOUT.size] = bytes(_LAYOUT.size)
-        ctx = mp.get_context("spawn")
-        self._conn, child_conn = ctx.Pipe()
+        parent_sock, child_sock = socket.socketpair()
+        self._conn = Connection(parent_sock.detach())
         self._lock = threading.Lock()
         self._closed = False
         self._next_id = 0
         self.url = url
-        self._proc = ctx.Process(target=_child_main, args=(url, options, self._shm.name, child_conn),
-                                 name="hapticbridge-servo-process", daemon=True)
+        # a fresh interpreter running this module (not multiprocessing's spawn, which would
+        # re-run the application's own script in the child when it lacks a __main__ guard)
+        fd = child_sock.fileno()
         try:
-            self._proc.start()
-            child_conn.close()
+            self._proc = subprocess.Popen([sys.executable, "-m", "hapticbridge.process_device",
+                                           self._shm.name, str(fd)], pass_fds=[fd])
+        except BaseException:
+            child_sock.close()
+            self._shm.close()
+            self._shm.unlink()
+            raise
+        child_sock.close()
+        try:
+            self._conn.send(list(sys.path))      # the child imports what the parent can
+            self._conn.send((url, options))
             if not self._conn.poll(start_timeout):
                 raise DeviceLost(f"the servo process did not start within {start_timeout} s")
             _, status, value = self._conn.recv()
@@ -185,7 +206,13 @@ class ProcessDevice:
             self._next_id += 1
             rid = self._next_id
             try:
-                self._conn.send((rid, name, args, kwargs))
+                payload = pickle.dumps((args, kwargs))
+            except (pickle.PicklingError, AttributeError, TypeError) as exc:
+                raise CommandError(f"{name}: in process mode the arguments go to the servo process and "
+                                   f"must be picklable (define on_tick functions at module level): "
+                                   f"{exc}") from None
+            try:
+                self._conn.send((rid, name, payload))
                 while True:
                     got, status, value = self._conn.recv()
                     if got == rid:
@@ -206,9 +233,13 @@ class ProcessDevice:
         raise DeviceLost("the servo process holds its state block mid-write (stuck?)")
 
     def _kill(self) -> None:
-        if self._proc.is_alive():
+        if self._proc.poll() is None:
             self._proc.terminate()
-            self._proc.join(2)
+            try:
+                self._proc.wait(2)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
         self._shm.close()
         try:
             self._shm.unlink()
@@ -230,14 +261,17 @@ class ProcessDevice:
             self._closed = True
             _live_devices.discard(self)
             try:
-                self._conn.send((-1, "close", (), {}))
+                self._conn.send((-1, "close", pickle.dumps(((), {}))))
                 deadline = time.monotonic() + 10
                 while self._conn.poll(max(0.0, deadline - time.monotonic())):
                     if self._conn.recv()[0] == -1:
                         break
             except (EOFError, OSError, BrokenPipeError):
                 pass
-        self._proc.join(10)
+        try:
+            self._proc.wait(10)
+        except subprocess.TimeoutExpired:
+            pass
         self._kill()
 
     def __enter__(self) -> "ProcessDevice":
@@ -279,7 +313,7 @@ class ProcessDevice:
                 last_tick, last_progress = v[2], now
             elif now - last_progress > 1.0:
                 raise DeviceLost(f"no servo tick for 1 s while running {self.url!r} (fault: {self.fault})")
-            if not self._proc.is_alive():
+            if self._proc.poll() is not None:
                 raise DeviceLost("the servo process is gone")
             time.sleep(0.002)
         return self.state()
@@ -401,3 +435,15 @@ class _RemoteRecording:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _main(argv: list) -> None:
+    """``python -m hapticbridge.process_device SHM_NAME FD``: the servo process."""
+    conn = Connection(int(argv[1]))
+    sys.path[:] = conn.recv()
+    url, options = conn.recv()
+    _child_main(url, options, argv[0], conn)
+
+
+if __name__ == "__main__":
+    _main(sys.argv[1:])

@@ -38,7 +38,7 @@ _ERROR_LEN = HEADER_SIZE - _ERROR
 STATUS = {"starting": 0, "running": 1, "finished": 2, "error": 3}
 
 
-def _untrack(shm: shared_memory.SharedMemory) -> None:
+def untrack_shared_memory(shm: shared_memory.SharedMemory) -> None:
     """Keep an attaching process's resource tracker from unlinking the block
     when that process exits (Python < 3.13 registers attachers too)."""
     try:
@@ -67,7 +67,7 @@ class SharedRing:
         else:
             self.shm = shared_memory.SharedMemory(name=name)
             self.owner = False
-            _untrack(self.shm)
+            untrack_shared_memory(self.shm)
             if self.shm.size < size:
                 raise ValueError(f"shared memory {name!r} is {self.shm.size} bytes, expected {size}")
         self.name = self.shm.name

@@ -196,8 +196,13 @@ def test_the_readme_example_passes(pytester):
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     block = readme.split("<!-- example: user test -->", 1)[1].split("<!-- end example -->", 1)[0]
     code = block.split("```python", 1)[1].split("```", 1)[0]
-    pytester.makepyfile(test_my_wall=code)
+    pytester.makepyfile(test_my_floor=code)
     pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider").assert_outcomes(passed=1)
+    # and it can fail: without the application's floor the pen goes through
+    pytester.makepyfile(test_my_floor=code.replace("omni.on_tick(floor)", "pass"))
+    result = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    result.assert_outcomes(failed=1)
+    result.stdout.fnmatch_lines(["*mm into plane through (0.0, 0.0, 0.05) with normal (0.0, 0.0, 1.0)*"])
 
 
 def test_teardown_fails_when_the_device_leaves_force_on(pytester):

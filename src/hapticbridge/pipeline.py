@@ -76,8 +76,9 @@ class Pipeline:
         self.controller = controller
         self.safety = safety
         self.read_timeout = read_timeout
-        #: consecutive ticks without a fresh sample before the link is declared lost
-        self.stale_limit = stale_limit
+        #: callback clocks (the vendor scheduler calls us whatever the device did): consecutive
+        #: ticks without a fresh sample before the link is declared lost; 0 = no check
+        self.stale_limit = stale_limit if transport.clock == "callback" else 0
         self.stale = 0
         self.lock = threading.RLock()
         self.tick_event = threading.Condition(self.lock)
@@ -177,7 +178,7 @@ class Pipeline:
         cal, est, safety = self.calibration, self.estimator, self.safety
         if sample.fresh:
             self.stale = 0
-        else:
+        elif self.stale_limit:
             self.stale += 1
             if self.stale >= self.stale_limit and not safety.faulted:
                 safety.latch(FAULT_CODES["link_lost"], f"link lost: no fresh sample for {self.stale} ticks")

@@ -93,7 +93,7 @@ def plane(point: Sequence[float], normal: Sequence[float]) -> Surface:
 
     def distance(p: np.ndarray) -> np.ndarray:
         return (np.asarray(p) - p0) @ n
-    distance.description = f"plane through {tuple(p0)} with normal {tuple(np.round(n, 4))}"
+    distance.description = f"plane through {_v(p0)} with normal {_v(n)}"
     return distance
 
 
@@ -103,11 +103,16 @@ def sphere(center: Sequence[float], radius: float) -> Surface:
 
     def distance(p: np.ndarray) -> np.ndarray:
         return np.linalg.norm(np.asarray(p) - c, axis=-1) - radius
-    distance.description = f"sphere at {tuple(c)} of radius {radius} m"
+    distance.description = f"sphere at {_v(c)} of radius {radius} m"
     return distance
 
 
 # -- assertions ----------------------------------------------------------------
+def _v(values, digits: int = 4) -> tuple:
+    """Plain floats for messages (numpy 2 would print np.float64(...))."""
+    return tuple(round(float(x), digits) for x in values)
+
+
 def _at(trace: Trace, i: int) -> str:
     return f"t = {trace.t[i]:.3f} s (tick {int(trace.tick[i])})"
 
@@ -123,7 +128,7 @@ def assert_outside(trace: Trace, surface: Surface, tolerance: float = 0.0) -> No
         desc = getattr(surface, "description", "the surface")
         raise AssertionError(
             f"the tip went {-d[i] * 1000:.2f} mm into {desc} at {_at(trace, i)}, position "
-            f"{tuple(np.round(trace.position[i] * 1000, 2))} mm; tolerance {tolerance * 1000:.2f} mm; "
+            f"{_v(trace.position[i] * 1000, 2)} mm; tolerance {tolerance * 1000:.2f} mm; "
             f"{inside} of {len(trace)} ticks inside")
 
 
@@ -141,7 +146,7 @@ def assert_force_below(trace: Trace, newtons: float, requested: bool = True) -> 
         what = "requested" if requested else "sent"
         raise AssertionError(
             f"the force {what} reached {mag[i]:.3f} N > {newtons:.3f} N at {_at(trace, i)}, force "
-            f"{tuple(np.round(forces[i], 3))} N; {over} of {len(trace)} ticks over the limit")
+            f"{_v(forces[i], 3)} N; {over} of {len(trace)} ticks over the limit")
 
 
 def assert_force_follows(trace: Trace, profile: Callable[[float], Sequence[float]],
@@ -156,7 +161,7 @@ def assert_force_follows(trace: Trace, profile: Callable[[float], Sequence[float
     if err[i] > tolerance:
         raise AssertionError(
             f"the force departed {err[i]:.3f} N from the profile at {_at(trace, i)}: commanded "
-            f"{tuple(np.round(trace.force[i], 3))} N, expected {tuple(np.round(want[i], 3))} N; "
+            f"{_v(trace.force[i], 3)} N, expected {_v(want[i], 3)} N; "
             f"tolerance {tolerance:.3f} N")
 
 

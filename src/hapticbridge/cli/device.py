@@ -55,13 +55,28 @@ def _vec(v, scale=1.0, fmt="{:+7.1f}") -> str:
     return "(" + ", ".join(fmt.format(x * scale) for x in v) + ")"
 
 
+def _num(value, fmt: str) -> str:
+    """A statistic, or "-" while there is none yet (no period measured)."""
+    return "-" if value is None else format(value, fmt)
+
+
 def _status(dev, extra: str = "") -> str:
     st = dev.state()
     s = dev.stats()
     fault = f"  FAULT: {st.fault}" if st.fault else ""
-    return (f"t={st.t:7.2f} s  rate={s['rate_hz']:7.1f} Hz  jitter p99={s.get('jitter_p99_us', s['period_p99_us']):6.1f} µs"
-            f"  missed={s['missed']}  p={_vec(st.position, 1000)} mm  |F|={math.sqrt(sum(f * f for f in st.force)):4.2f} N"
-            f"{extra}{fault}")
+    return (f"t={st.t:7.2f} s  rate={_num(s['rate_hz'], '7.1f')} Hz  |period-1ms| p99="
+            f"{_num(s.get('jitter_p99_us'), '6.1f')} µs  missed={s['missed']}  p={_vec(st.position, 1000)} mm"
+            f"  |F|={math.sqrt(sum(f * f for f in st.force)):4.2f} N{extra}{fault}")
+
+
+def _advance(dev, step: float, t_before: float) -> bool:
+    """Run ``step`` seconds; False when device time did not move (end of a replay, a lost link)."""
+    from ..errors import DeviceLost
+    try:
+        st = dev.run(step)
+    except DeviceLost:            # no tick for a second: reported by the caller from the fault
+        return False
+    return st.t > t_before
 
 
 class _Live:
@@ -132,23 +147,21 @@ def cmd_demo(args) -> int:
         if sim is None:
             print(f"demo: {url} is not a simulated device; the demo needs mock://", file=sys.stderr)
             return 2
-        dev.run(0.02)
-        home = dev.measured_cp()
-        center = (float(home[0]), float(home[1]), float(home[2]))
+        center = sim.tip_position()          # the start pose: the same for a seed, every run
         radius = 0.03
         wall = Wall(height=center[2] - 0.5 * radius, stiffness=args.stiffness)
         sim.set_hand(CircleHand(center=center, radius=radius, freq=0.5, plane="xz"))
         dev.on_tick(wall)
         dev.free()
-        view, rec = start_live(dev, args), start_recording(dev, args)
-        t0 = dev.state().t
+        view, rec = start_live(dev, args), start_recording(dev, args)   # before the first tick
+        t0, tick0 = dev.state().t, dev.state().tick
         max_force = 0.0
         step = 0.05
         try:
             while dev.state().t - t0 < args.seconds - 1e-9:
                 st = dev.run(min(step, args.seconds - (dev.state().t - t0)))
                 max_force = max(max_force, math.sqrt(sum(f * f for f in st.force)))
-                live.show(_status(dev, f"  wall pen={wall.max_penetration * 1000:4.1f} mm"))
+                live.show(_status(dev, f"  deepest in wall={wall.max_penetration * 1000:4.1f} mm"))
         except KeyboardInterrupt:
             pass
         live.show(_status(dev), force=True)
@@ -156,14 +169,14 @@ def cmd_demo(args) -> int:
         st, stats = dev.state(), dev.stats()      # before the recording is closed and plotted
         files = finish_session(rec, view, prog="demo")
         summary = {
-            "url": url, "device_time_s": round(st.t - t0, 6), "ticks": stats["ticks"],
+            "url": url, "device_time_s": round(st.t - t0, 6), "ticks": st.tick - tick0,
             "rate_hz": stats["rate_hz"], "period_p50_us": stats["period_p50_us"],
             "period_p99_us": stats["period_p99_us"], "period_max_us": stats["period_max_us"],
             "missed": stats["missed"], "compute_p50_us": stats["compute_p50_us"],
             "compute_p99_us": stats["compute_p99_us"],
             "wall_height_m": wall.height, "wall_stiffness_N_per_m": wall.k,
             "max_penetration_mm": round(wall.max_penetration * 1000, 3),
-            "contact_fraction": round(wall.contact_ticks / max(1, stats["ticks"]), 4),
+            "contact_fraction": round(wall.contact_ticks / max(1, st.tick - tick0), 4),
             "max_force_N": round(max_force, 4), "fault": st.fault,
             "recording": files[0] if files else None, "plot": files[1] if files else None,
         }
@@ -179,6 +192,9 @@ def cmd_demo(args) -> int:
               + (f"; FAULT: {st.fault}" if st.fault else "; no fault"))
         if files:
             print(f"      recorded {files[0]} (every tick; open it in Foxglove), plot {files[1]}")
+        if summary["missed"] > 0.001 * max(1, summary["ticks"]) and not args.rt and not args.lockstep:
+            print("      note: missed ticks mean the OS woke the servo thread late (busy or virtual "
+                  "machine); --rt asks for SCHED_FIFO, see the README's Benchmarks")
     return 1 if st.fault else 0
 
 
@@ -217,10 +233,14 @@ def cmd_run(args) -> int:
             dev.hold()
         view = start_live(dev, args)
         t0 = dev.state().t
+        stalled = None
         try:
             while args.seconds is None or dev.state().t - t0 < args.seconds - 1e-9:
-                step = 0.1 if args.seconds is None else min(0.1, args.seconds - (dev.state().t - t0))
-                dev.run(step)
+                t_now = dev.state().t
+                step = 0.1 if args.seconds is None else min(0.1, args.seconds - (t_now - t0))
+                if not _advance(dev, step, t_now):
+                    stalled = None if dev.fault else "device time stopped advancing"
+                    break
                 live.show(_status(dev))
         except KeyboardInterrupt:
             pass
@@ -231,7 +251,8 @@ def cmd_run(args) -> int:
     if args.json:
         print(json.dumps({"stats": stats, "state": st.as_dict()}, indent=2, default=str))
     else:
-        print(f"run: {stats['ticks']} ticks at {stats['rate_hz']:.1f} Hz, period p99 "
-              f"{stats['period_p99_us']:.1f} µs, max {stats['period_max_us']:.1f} µs, "
-              f"{stats['missed']} missed" + (f"; FAULT: {st.fault}" if st.fault else ""))
+        print(f"run: {stats['ticks']} ticks at {_num(stats['rate_hz'], '.1f')} Hz, period p99 "
+              f"{_num(stats['period_p99_us'], '.1f')} µs, max {_num(stats['period_max_us'], '.1f')} µs, "
+              f"{stats['missed']} missed" + (f"; FAULT: {st.fault}" if st.fault else "")
+              + (f"; stopped at t = {st.t:.3f} s: {stalled}" if stalled else ""))
     return 1 if st.fault else 0

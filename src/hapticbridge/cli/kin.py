@@ -1,6 +1,6 @@
 """``hapticbridge fk`` and ``hapticbridge ik``: the kinematics from the command line.
 
-    hapticbridge fk 0 15 -36 --deg          tip position of a pose (m, base frame)
+    hapticbridge fk 0 15 20 --deg           tip position of a pose (m, base frame)
     hapticbridge ik 180 -15 80 --mm --json  joint angles reaching a point
     hapticbridge ik 10 20 -30 --vendor      the same from an OpenHaptics position (mm)
 
@@ -162,10 +162,11 @@ def run_ik(args: argparse.Namespace) -> int:
     try:
         q = kin.ik(p, model, args.branch, clamp=args.clamp, limits=args.limits)
     except UnreachableError as e:
+        msg = str(e).replace("clamp=True", "--clamp")      # the CLI's spelling of the option
         if args.json:
-            print(json.dumps({"error": "unreachable", "message": str(e), "target_m": p}))
+            print(json.dumps({"error": "unreachable", "message": msg, "target_m": p}))
         else:
-            print(f"error: {e}", file=sys.stderr)
+            print(f"error: {msg}", file=sys.stderr)
         return 1
     rep = _pose_report(q.tolist(), model)
     rep["target_m"] = p

@@ -240,7 +240,8 @@ def _describe(exc: BaseException, path: str) -> str:
 
 def writer_main(ring_name: str, capacity: int, path: str, sink_options: dict, final_source=None,
                 flush_interval: float = 0.5, poll_interval: float = 0.01,
-                max_file_bytes: Optional[int] = None, owner_pid: Optional[int] = None) -> None:
+                max_file_bytes: Optional[int] = None, owner_pid: Optional[int] = None,
+                flush_ticks: int = 1000) -> None:
     """Drain the ring ``ring_name`` into the MCAP file ``path`` (the writer process's job).
 
     Stops when the owner requests it (after the ring is empty), or when the
@@ -264,20 +265,25 @@ def writer_main(ring_name: str, capacity: int, path: str, sink_options: dict, fi
         sink = McapSink(path, **sink_options)
         ring.set_status("running")
         last_flush = time.monotonic()
+        unflushed = 0
         orphan = False
         while True:
             stop = ring.stop_requested
             if not orphan and owner_pid is not None and os.getppid() != owner_pid:
                 orphan = True
-            recs, lost = ring.read_available(max_count=capacity // 2)
+            recs, lost = ring.read_available(max_count=min(capacity // 2, flush_ticks))
             dropped += lost
             if len(recs):
                 sink.write_batch(recs)
                 saved += len(recs)
+                unflushed += len(recs)
             now = time.monotonic()
-            if now - last_flush >= flush_interval:
+            # a chunk closes every flush_interval of wall time AND every flush_ticks ticks (1 s of
+            # device time at 1 kHz), so a lock-step run, faster than real time, is chunked too
+            if now - last_flush >= flush_interval or unflushed >= flush_ticks:
                 sink.flush()
                 last_flush = now
+                unflushed = 0
             ring.set_progress(saved, dropped, sink.flushes, sink.bytes_written)
             if (stop or orphan) and ring.tail >= ring.head:
                 break
@@ -328,7 +334,7 @@ def _process_main() -> None:
 
     writer_main(cfg["ring"], cfg["capacity"], cfg["path"], cfg["sink_options"], final_source,
                 cfg["flush_interval"], cfg.get("poll_interval", 0.01), cfg.get("max_file_bytes"),
-                cfg["owner_pid"])
+                cfg["owner_pid"], cfg.get("flush_ticks", 1000))
     sys.stdout.flush()
     os._exit(0)  # no interpreter finalisation: the native writer is closed already
 

@@ -28,7 +28,7 @@ import os
 from time import perf_counter
 from typing import Optional
 
-from ..errors import TransportError, URLError
+from ..errors import DeviceLost, TransportError, URLError
 from ..model import OMNI, DeviceModel
 from ..types import DeviceInfo, MotorCommand, RawSample
 from .base import DeviceURL, Transport
@@ -149,6 +149,8 @@ class ReplayTransport(Transport):
         if not self.is_open:
             raise TransportError(f"{self.url.text!r} is not open")
         n = len(self._t)
+        if self.finished and not self.loop:   # the last sample was delivered: the device is gone
+            raise DeviceLost(f"end of the recording {self.path} (t = {self._t[-1]:.3f} s)")
         if self.realtime:
             prev = self.index
             i = self._target_index()

@@ -177,32 +177,37 @@ class TimingStats:
         elapsed_s, start_time (Unix s).
         """
         periods = self.periods
+        # one reading of each maximum, so percentiles (capped at it) never exceed the max
+        # reported beside them while the servo thread keeps recording
+        period_max_ns = self.period_max_ns
+        compute_max_ns = self.compute_max_ns
+        jitter_max_ns = self.jitter_max_ns
         mean_ns = self.period_sum_ns / periods if periods else None
         elapsed = (self.end_ns - self.start_ns) * 1e-9 if self.start_ns >= 0 else 0.0
         if mean_ns:
             rate = 1e9 / mean_ns
         else:
             rate = 0.0
-        pmax = self.period_max_ns / 1000.0 if periods else None
+        pmax = period_max_ns / 1000.0 if periods else None
         return {
             "ticks": self.ticks,
             "rate_hz": rate,
-            "period_p50_us": self._pct(self.period_hist, 0.50, self.period_max_ns),
-            "period_p99_us": self._pct(self.period_hist, 0.99, self.period_max_ns),
-            "period_p999_us": self._pct(self.period_hist, 0.999, self.period_max_ns),
+            "period_p50_us": self._pct(self.period_hist, 0.50, period_max_ns),
+            "period_p99_us": self._pct(self.period_hist, 0.99, period_max_ns),
+            "period_p999_us": self._pct(self.period_hist, 0.999, period_max_ns),
             "period_max_us": pmax,
             "missed": self.missed,
-            "compute_p50_us": self._pct(self.compute_hist, 0.50, self.compute_max_ns),
-            "compute_p99_us": self._pct(self.compute_hist, 0.99, self.compute_max_ns),
-            "compute_p999_us": self._pct(self.compute_hist, 0.999, self.compute_max_ns),
-            "compute_max_us": self.compute_max_ns / 1000.0 if self.ticks else None,
+            "compute_p50_us": self._pct(self.compute_hist, 0.50, compute_max_ns),
+            "compute_p99_us": self._pct(self.compute_hist, 0.99, compute_max_ns),
+            "compute_p999_us": self._pct(self.compute_hist, 0.999, compute_max_ns),
+            "compute_max_us": compute_max_ns / 1000.0 if self.ticks else None,
             "compute_mean_us": self.compute_sum_ns / self.ticks / 1000.0 if self.ticks else None,
             "period_mean_us": mean_ns / 1000.0 if mean_ns is not None else None,
             "period_min_us": self.period_min_ns / 1000.0 if periods else None,
-            "jitter_p50_us": self._pct(self.jitter_hist, 0.50, self.jitter_max_ns),
-            "jitter_p99_us": self._pct(self.jitter_hist, 0.99, self.jitter_max_ns),
-            "jitter_p999_us": self._pct(self.jitter_hist, 0.999, self.jitter_max_ns),
-            "jitter_max_us": self.jitter_max_ns / 1000.0 if periods else None,
+            "jitter_p50_us": self._pct(self.jitter_hist, 0.50, jitter_max_ns),
+            "jitter_p99_us": self._pct(self.jitter_hist, 0.99, jitter_max_ns),
+            "jitter_p999_us": self._pct(self.jitter_hist, 0.999, jitter_max_ns),
+            "jitter_max_us": jitter_max_ns / 1000.0 if periods else None,
             "overruns": self.overruns,
             "late_wakes": self.late_wakes,
             "period_nominal_us": self.nominal_ns / 1000.0,

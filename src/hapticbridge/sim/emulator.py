@@ -32,12 +32,12 @@ from .. import protocol as P
 from ..errors import TransportError, URLError
 from ..model import OMNI, TOUCH, DeviceModel
 from ..servo import fast_switching
+from .hand import HAND_NAMES as HANDS
 
 __all__ = ["emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KINDS", "HANDS", "serve_forever"]
 
 FAULT_KINDS = ("drop", "corrupt", "garbage", "delay", "stall", "reboot", "unplug")
-#: the simulated user's hand (as mock://?hand=); "none": the arm on a bench, nobody holding it
-HANDS = ("none", "still", "circle", "figure8")
+#: the simulated user's hand (as mock://?hand=): HANDS; "none": the arm on a bench, nobody holding it
 _MODELS = {"omni": OMNI, "touch": TOUCH}
 _MAX_RATE_HZ = 10_000
 _CATCH_UP_NS = 250_000_000  # late by more than this, the emulator skips ticks instead
@@ -92,17 +92,8 @@ class FirmwareCore:
 
     def _attach_hand(self) -> None:
         """The simulated user's hand on the stylus (as ``mock://?hand=``): none, still, circle, figure8."""
-        from .hand import CircleHand, FigureEightHand, StillHand
-        name, p = self.hand_name, self.sim.tip_position()
-        if name == "still":
-            hand = StillHand(p, tremor=self.tremor)
-        elif name == "circle":
-            hand = CircleHand(p, radius=0.02, freq=0.5, plane="xy", tremor=self.tremor)
-        elif name == "figure8":
-            hand = FigureEightHand(p, size=0.03, freq=0.25, plane="xy", tremor=self.tremor)
-        else:
-            hand = None
-        self.sim.set_hand(hand)
+        from .hand import hand_by_name
+        self.sim.set_hand(hand_by_name(self.hand_name, self.sim.tip_position(), self.tremor))
 
     @property
     def period_ns(self) -> int:

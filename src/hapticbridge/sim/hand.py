@@ -17,7 +17,8 @@ from math import cos, isfinite, pi, sin, sqrt
 from typing import Callable, Optional, Sequence, Union
 
 __all__ = ["Hand", "StillHand", "CircleHand", "FigureEightHand", "RecordedHand",
-           "PressHand", "NoHand", "press", "DEFAULT_STIFFNESS", "DEFAULT_DAMPING"]
+           "PressHand", "NoHand", "press", "hand_by_name", "HAND_NAMES",
+           "DEFAULT_STIFFNESS", "DEFAULT_DAMPING"]
 
 #: relaxed human pen grip (N/m, N·s/m)
 DEFAULT_STIFFNESS = 200.0
@@ -412,3 +413,22 @@ class RecordedHand(Hand):
         a, b = ps[i], ps[i + 1]
         dt = ts[i + 1] - ts[i]
         return ((b[0] - a[0]) / dt, (b[1] - a[1]) / dt, (b[2] - a[2]) / dt)
+
+
+#: the hands a URL can name (``mock://?hand=…``, the emulator's ``hand=`` option)
+HAND_NAMES = ("still", "circle", "figure8", "none")
+
+
+def hand_by_name(name: str, p: Sequence[float], tremor: float = 0.0) -> Optional[Hand]:
+    """The hand a URL names, around the tip position ``p`` (m): "still" holds it there,
+    "circle" (20 mm, 0.5 Hz) and "figure8" (30 mm, 0.25 Hz) trace the xy plane, "none"
+    lets go (None)."""
+    if name == "still":
+        return StillHand(p, tremor=tremor)
+    if name == "circle":
+        return CircleHand(p, radius=0.02, freq=0.5, plane="xy", tremor=tremor)
+    if name == "figure8":
+        return FigureEightHand(p, size=0.03, freq=0.25, plane="xy", tremor=tremor)
+    if name == "none":
+        return None
+    raise ValueError(f"hand must be one of {', '.join(HAND_NAMES)}, got {name!r}")

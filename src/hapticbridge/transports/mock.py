@@ -33,14 +33,13 @@ from typing import Optional
 
 from ..errors import TransportError, URLError
 from ..model import OMNI, DeviceModel
-from ..sim.hand import CircleHand, FigureEightHand, StillHand
+from ..sim.hand import HAND_NAMES as HANDS, hand_by_name
 from ..sim.omni import DEFAULT_Q0, SimulatedOmni
 from ..types import DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample, TORQUE_MODEL_NM
 from .base import DeviceURL, Transport
 
 __all__ = ["MockTransport", "HANDS"]
 
-HANDS = ("still", "circle", "figure8", "none")
 _OPTIONS = ("realtime", "seed", "hand", "q0", "substeps", "tremor", "encoder_noise", "gimbal_noise",
             "model")   # model: resolved by hb.open (the DeviceModel preset), passed in as ``model``
 #: the longest wall-clock gap one read catches up on (s); beyond it time is dropped
@@ -103,17 +102,7 @@ class MockTransport(Transport):
         self.dropped_time = 0.0   # wall-clock seconds not simulated after stalls (host clock)
 
     def _attach_hand(self) -> None:
-        sim, name = self.sim, self.hand_name
-        p = sim.tip_position()
-        if name == "still":
-            hand = StillHand(p, tremor=self.tremor)
-        elif name == "circle":
-            hand = CircleHand(p, radius=0.02, freq=0.5, plane="xy", tremor=self.tremor)
-        elif name == "figure8":
-            hand = FigureEightHand(p, size=0.03, freq=0.25, plane="xy", tremor=self.tremor)
-        else:
-            hand = None
-        sim.set_hand(hand)
+        self.sim.set_hand(hand_by_name(self.hand_name, self.sim.tip_position(), self.tremor))
 
     # -- life cycle --------------------------------------------------------------
     def open(self) -> None:

@@ -200,20 +200,24 @@ class Device:
         self.start()
         p = self.pipeline
         with p.tick_event:
-            t_end = p.t + seconds
-            wall_deadline = time.monotonic() + 2.0 * seconds + 2.0
-            last_tick, last_progress = p.tick, time.monotonic()
-            while p.t < t_end - 0.5 * self.period:
-                now = time.monotonic()
-                if now > wall_deadline:
-                    break
-                if p.tick != last_tick:
-                    last_tick, last_progress = p.tick, now
-                elif now - last_progress > 1.0:
-                    raise DeviceLost(f"no servo tick for 1 s while running {self.transport.url.text!r}"
-                                     f" (fault: {self.safety.fault})"
-                                     ) from getattr(self.transport, "callback_error", None)
-                p.tick_event.wait(0.05)
+            p.waiting += 1          # the servo thread notifies only while someone waits
+            try:
+                t_end = p.t + seconds
+                wall_deadline = time.monotonic() + 2.0 * seconds + 2.0
+                last_tick, last_progress = p.tick, time.monotonic()
+                while p.t < t_end - 0.5 * self.period:
+                    now = time.monotonic()
+                    if now > wall_deadline:
+                        break
+                    if p.tick != last_tick:
+                        last_tick, last_progress = p.tick, now
+                    elif now - last_progress > 1.0:
+                        raise DeviceLost(f"no servo tick for 1 s while running {self.transport.url.text!r}"
+                                         f" (fault: {self.safety.fault})"
+                                         ) from getattr(self.transport, "callback_error", None)
+                    p.tick_event.wait(0.05)
+            finally:
+                p.waiting -= 1
         return self.state()
 
     # -- reading --------------------------------------------------------------

@@ -82,6 +82,7 @@ class Pipeline:
         self.stale = 0
         self.lock = threading.RLock()
         self.tick_event = threading.Condition(self.lock)
+        self.waiting = 0        # threads waiting on tick_event (Device.run)
         # per-tick values, updated in place
         self.t = 0.0
         self.tick = 0
@@ -166,7 +167,8 @@ class Pipeline:
             self.tick += 1
             i = (perf_counter_ns() - start) // _BIN_NS
             self.compute_hist[i if i < _BINS else _BINS] += 1
-            self.tick_event.notify_all()
+            if self.waiting:
+                self.tick_event.notify_all()
         for tap in self.taps:   # a tuple, replaced (never mutated) by add/remove_tap
             try:
                 tap(self)

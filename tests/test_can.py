@@ -4,7 +4,6 @@ decoded with cantools against firmware_protocol/omni.dbc."""
 from __future__ import annotations
 
 import itertools
-import time
 from pathlib import Path
 
 import can
@@ -13,10 +12,10 @@ import pytest
 
 import hapticbridge as hb
 from hapticbridge import protocol as P
-from hapticbridge.errors import CommandError, DeviceLost, TransportError
+from hapticbridge.errors import CommandError, DeviceLost
 from hapticbridge.transports.base import parse_url
 from hapticbridge.transports.can import CanTransport
-from hapticbridge.types import MotorCommand, RawSample
+from link_helpers import pump
 
 DBC = cantools.database.load_file(str(Path(__file__).resolve().parent.parent / "firmware_protocol" / "omni.dbc"))
 SCALE = P.DEFAULT_TORQUE_SCALE * 1e-6
@@ -35,32 +34,12 @@ def _open(url, **opts):
     return t
 
 
-def _pump(t, n, values=(0, 0, 0), enable=False, write=True):
-    s, c = RawSample(), MotorCommand()
-    out, errors = [], []
-    guard = time.monotonic() + 20 + 0.01 * n
-    while len(out) < n:
-        assert time.monotonic() < guard, f"no progress: {errors[-3:]}"
-        try:
-            fresh = t.read(s, 0.05)
-        except TransportError as exc:
-            errors.append(exc)
-            continue
-        if fresh:
-            out.append(s.copy())
-            if write:
-                c.values[:] = list(values)
-                c.enable, c.seq = enable, s.seq
-                t.write(c)
-    return out, errors
-
-
 def test_streams_and_unwraps_the_short_can_counters(channel):
     with hb.emulate(f"can:virtual:{channel}?node=1") as emu:
         t = _open(emu.url)
         try:
             assert t.hello.major == P.PROTOCOL_MAJOR and t.info().extra["node"] == 1
-            samples, errors = _pump(t, 600)                 # seq wraps at 256 twice on the wire
+            samples, errors = pump(t, 600)                 # seq wraps at 256 twice on the wire
             assert errors == []
             assert samples[-1].seq - samples[0].seq >= 599
             for s in samples:
@@ -74,15 +53,15 @@ def test_torques_watchdog_and_rearm(channel):
     with hb.emulate(f"can:virtual:{channel}?node=2") as emu:
         t = _open(emu.url, watchdog_ms=60)
         try:
-            _pump(t, 50, values=(3000, -1000, 500), enable=True)
+            pump(t, 50, values=(3000, -1000, 500), enable=True)
             assert emu.status()["applied_torque"] == pytest.approx([3000 * SCALE, -1000 * SCALE, 500 * SCALE])
-            _, errors = _pump(t, 200, write=False)
+            _, errors = pump(t, 200, write=False)
             assert any("watchdog of" in str(e) for e in errors)
             assert t.last_fault.code == P.FAULT_WATCHDOG and emu.status()["tripped"]
-            _pump(t, 20, values=(3000, 0, 0), enable=True)
+            pump(t, 20, values=(3000, 0, 0), enable=True)
             assert emu.status()["applied_torque"] == [0.0, 0.0, 0.0]
-            _pump(t, 3)
-            _pump(t, 20, values=(3000, 0, 0), enable=True)
+            pump(t, 3)
+            pump(t, 20, values=(3000, 0, 0), enable=True)
             assert emu.status()["applied_torque"] == pytest.approx([3000 * SCALE, 0.0, 0.0])
         finally:
             t.close()
@@ -92,7 +71,7 @@ def test_survives_garbage_frames_and_unplug(channel):
     with hb.emulate(f"can:virtual:{channel}?node=3") as emu:
         t = _open(emu.url, link_timeout=0.1)
         try:
-            _pump(t, 20)
+            pump(t, 20)
             emu.inject("garbage", n=400)
             emu.inject("corrupt", n=10)
             junk = can.Bus(interface="virtual", channel=channel)
@@ -100,13 +79,13 @@ def test_survives_garbage_frames_and_unplug(channel):
                 junk.send(can.Message(arbitration_id=0x100 + 3 if i % 2 else 0x7F3, data=bytes(i % 8),
                                       is_extended_id=False))
             junk.shutdown()
-            samples, errors = _pump(t, 200)
+            samples, errors = pump(t, 200)
             assert errors == []
             assert t.link_stats()["decoder"]["errors"] >= 10 and t.lost >= 10
             assert emu.status()["rx"]["errors"] >= 25          # the junk COMMANDs were refused
             assert emu.status()["applied_torque"] == [0.0, 0.0, 0.0]
             emu.inject("unplug", seconds=0.4)
-            _, errors = _pump(t, 30)
+            _, errors = pump(t, 30)
             assert any(isinstance(e, DeviceLost) for e in errors)
         finally:
             t.close()
@@ -117,8 +96,8 @@ def test_nodes_share_a_bus_without_crosstalk(channel):
         t1, t2 = _open(e1.url), _open(e2.url)
         try:
             for _ in range(40):
-                _pump(t1, 1, values=(2000, 0, 0), enable=True)
-                _pump(t2, 1, values=(0, 0, -2000), enable=True)
+                pump(t1, 1, values=(2000, 0, 0), enable=True)
+                pump(t2, 1, values=(0, 0, -2000), enable=True)
             assert e1.status()["applied_torque"] == pytest.approx([2000 * SCALE, 0.0, 0.0])
             assert e2.status()["applied_torque"] == pytest.approx([0.0, 0.0, -2000 * SCALE])
             assert t1.link_stats()["decoder"]["other_nodes"] > 0      # it heard node 2 and ignored it
@@ -134,11 +113,11 @@ def test_every_frame_on_the_bus_decodes_with_the_dbc(channel):
         with hb.emulate(f"can:virtual:{channel}?node=1") as emu:
             t = _open(emu.url, watchdog_ms=30)
             try:
-                _pump(t, 30, values=(1234, -567, 89), enable=True)
-                _pump(t, 80, write=False)                   # a watchdog FAULT on the bus
+                pump(t, 30, values=(1234, -567, 89), enable=True)
+                pump(t, 80, write=False)                   # a watchdog FAULT on the bus
                 t.send_heartbeat()
                 emu.inject("reboot")                         # HELLO and FAULT(REBOOT)
-                _, errors = _pump(t, 60)
+                _, errors = pump(t, 60)
                 assert t.reboots == 1 and sum("rebooted" in str(e) for e in errors) == 1
             finally:
                 t.close()

@@ -13,7 +13,7 @@ import hapticbridge as hb
 from hapticbridge import protocol as P
 from hapticbridge.errors import DeviceLost, TransportError
 from hapticbridge.transports.base import parse_url, transport_class
-from hapticbridge.types import MotorCommand, RawSample
+from link_helpers import pump
 
 SCALE = P.DEFAULT_TORQUE_SCALE * 1e-6   # N·m per motor count
 
@@ -30,28 +30,6 @@ def connect(url: str, **opts):
     t = transport_class("serial")(parse_url(f"{url}?{query}"))
     t.open()
     return t
-
-
-def pump(t, n, values=(0, 0, 0), enable=False, write=True):
-    """Tick on n fresh state frames, answering each with one command (a tiny servo loop).
-    Returns the samples and the transport errors raised on the way."""
-    s, c = RawSample(), MotorCommand()
-    out, errors = [], []
-    guard = time.monotonic() + 20.0 + 0.01 * n      # a hang guard, not a timing assertion
-    while len(out) < n:
-        assert time.monotonic() < guard, f"no progress after {len(out)} frames, errors {errors}"
-        try:
-            fresh = t.read(s, 0.05)
-        except TransportError as exc:                # DeviceLost is a TransportError
-            errors.append(exc)
-            continue
-        if fresh:
-            out.append(s.copy())
-            if write:
-                c.values[:] = list(values)
-                c.enable, c.seq = enable, s.seq
-                t.write(c)
-    return out, errors
 
 
 def test_cli_prints_the_url_first(tmp_path):

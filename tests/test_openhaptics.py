@@ -20,7 +20,7 @@ import pytest
 from hapticbridge import kinematics as kin
 from hapticbridge.errors import DeviceLost, TransportError, URLError
 from hapticbridge.openhaptics import hdapi as hd
-from hapticbridge.openhaptics.standin import SOURCE, StandIn, build_standin
+from hapticbridge.openhaptics.standin import SOURCE, StandIn
 from hapticbridge.transports.base import parse_url
 from hapticbridge.transports.openhaptics import OpenHapticsTransport
 
@@ -29,9 +29,9 @@ pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the stand-in bu
 L1, L2, L3 = kin.OMNI.l1, kin.OMNI.l2, kin.OMNI.l3  # the stand-in's lengths (135 mm each)
 
 
-@pytest.fixture(scope="module")
-def libpath(tmp_path_factory):
-    return build_standin(tmp_path_factory.mktemp("libhd"))
+@pytest.fixture
+def libpath(standin_libpath):
+    return standin_libpath
 
 
 @pytest.fixture
@@ -621,14 +621,19 @@ def test_stand_in_follows_the_vendor_conventions(libpath, si):
 def test_driver_initialises_under_the_c_numeric_locale(open_t, si):
     import locale
     previous = locale.setlocale(locale.LC_NUMERIC)
-    try:
-        locale.setlocale(locale.LC_NUMERIC, "C.UTF-8")
-    except locale.Error:
-        pytest.skip("no C.UTF-8 locale on this machine to switch from")
+    # a numeric locale other than "C" to switch away from; glibc always has C.UTF-8,
+    # and without any, the application's own "C" must still be the one restored
+    app_locale = "C"
+    for name in ("C.UTF-8", "C.utf8", "en_US.UTF-8", "de_DE.UTF-8"):
+        try:
+            app_locale = locale.setlocale(locale.LC_NUMERIC, name)
+            break
+        except locale.Error:
+            continue
     try:
         open_t()
-        assert si.init_locale() == "C"
-        assert locale.setlocale(locale.LC_NUMERIC) == "C.UTF-8"     # restored after init
+        assert si.init_locale() == "C"                               # the driver saw "C"
+        assert locale.setlocale(locale.LC_NUMERIC) == app_locale     # restored after init
     finally:
         locale.setlocale(locale.LC_NUMERIC, previous)
 

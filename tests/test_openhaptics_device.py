@@ -9,14 +9,14 @@ import pytest
 import hapticbridge as hb
 from hapticbridge import kinematics as kin
 from hapticbridge.openhaptics import hdapi as hd
-from hapticbridge.openhaptics.standin import StandIn, build_standin
+from hapticbridge.openhaptics.standin import StandIn
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the stand-in builds with a POSIX cc")
 
 
-@pytest.fixture(scope="module")
-def libpath(tmp_path_factory):
-    return build_standin(tmp_path_factory.mktemp("libhd_e2e"))
+@pytest.fixture
+def libpath(standin_libpath):
+    return standin_libpath
 
 
 @pytest.fixture

@@ -16,6 +16,7 @@ from hapticbridge.errors import CommandError, DeviceLost, TransportError, URLErr
 from hapticbridge.transports.base import parse_url
 from hapticbridge.transports.serial import SerialTransport
 from hapticbridge.types import MotorCommand, RawSample
+from link_helpers import pump
 
 
 class FakeDevice:
@@ -128,28 +129,12 @@ def _open(url, **opts):
     return t
 
 
-def _pump(t, n, values=(0, 0, 0), enable=False):
-    s, c = RawSample(), MotorCommand()
-    got, errors = 0, []
-    guard = time.monotonic() + 20
-    while got < n:
-        assert time.monotonic() < guard
-        try:
-            if t.read(s, 0.05):
-                got += 1
-                c.values[:] = list(values)
-                c.enable, c.seq = enable, s.seq
-                t.write(c)
-        except TransportError as exc:
-            errors.append(exc)
-    return s, errors
-
-
 def test_socket_url_streams_and_applies_commands(tcp_emu):
     assert tcp_emu.url.startswith("serial:socket://127.0.0.1:")
     t = _open(tcp_emu.url)
     try:
-        s, errors = _pump(t, 100, values=(-1000, 500, 0), enable=True)
+        frames, errors = pump(t, 100, values=(-1000, 500, 0), enable=True)
+        s = frames[-1]
         assert errors == [] and s.seq >= 99
         assert tcp_emu.status()["applied_torque"] == pytest.approx([-0.02, 0.01, 0.0])
     finally:
@@ -161,7 +146,7 @@ def test_socket_url_streams_and_applies_commands(tcp_emu):
 def test_bad_commands_are_refused_and_big_ones_clamped(tcp_emu):
     t = _open(tcp_emu.url)
     try:
-        _pump(t, 5)
+        pump(t, 5)
         c = MotorCommand()
         c.values[:] = [float("nan"), 0.0, 0.0]
         c.enable = True
@@ -179,12 +164,12 @@ def test_bad_commands_are_refused_and_big_ones_clamped(tcp_emu):
 def test_tcp_unplug_is_lost_then_reconnected_automatically(tcp_emu):
     t = _open(tcp_emu.url, link_timeout=0.1)
     try:
-        _pump(t, 20)
+        pump(t, 20)
         tcp_emu.inject("unplug", seconds=0.3)       # the emulator drops the connection
-        _, errors = _pump(t, 30)
+        _, errors = pump(t, 30)
         assert any(isinstance(e, DeviceLost) for e in errors)
         assert t.reconnects >= 1                    # read() reopened the socket by itself
-        _, errors = _pump(t, 30)
+        _, errors = pump(t, 30)
         assert errors == []
     finally:
         t.close()
@@ -193,7 +178,7 @@ def test_tcp_unplug_is_lost_then_reconnected_automatically(tcp_emu):
 def test_delayed_frames_arrive_in_order_and_are_not_lost(tcp_emu):
     t = _open(tcp_emu.url)
     try:
-        _pump(t, 10)
+        pump(t, 10)
         lost = t.lost
         tcp_emu.inject("delay", seconds=0.03, n=20)
         s, c = RawSample(), MotorCommand()

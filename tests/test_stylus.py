@@ -550,13 +550,13 @@ def test_stylus_angular_velocity_matches_finite_differences():
 
 
 @pytest.mark.skipif(__import__("sys").platform == "win32", reason="the stand-in builds with a POSIX cc")
-def test_vendor_gimbal_angles_from_the_standin_libhd_reach_the_state(tmp_path):
+def test_vendor_gimbal_angles_from_the_standin_libhd_reach_the_state(standin_libpath):
     """Stand-in libHD reports HD_CURRENT_GIMBAL_ANGLES in vendor radians; the state carries model
     angles and the matching orientation."""
     import hapticbridge as hb
-    from hapticbridge.openhaptics.standin import StandIn, build_standin
+    from hapticbridge.openhaptics.standin import StandIn
 
-    lib = build_standin(tmp_path)
+    lib = standin_libpath
     si = StandIn(lib)
     si.reset()
     try:

@@ -185,6 +185,9 @@ def test_realtime_loop_runs_for_a_second_and_stats_are_consistent():
     assert 0 < s["period_p50_us"] <= s["period_p99_us"] <= s["period_p999_us"] <= s["period_max_us"]
     assert 0 < s["compute_p50_us"] <= s["compute_p99_us"]
     assert s["rate_hz"] > 0
+    # the simulated device's physics ran between ticks (its own figures), the bridge's part inside
+    assert s["idle_work_p50_us"] is not None and s["idle_work_p50_us"] <= s["idle_work_max_us"]
+    assert s["pipeline_p50_us"] is not None
     for key in ("ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_p999_us",
                 "period_max_us", "missed", "compute_p50_us", "compute_p99_us"):
         assert key in s
@@ -207,6 +210,31 @@ def test_process_mode_serves_the_same_api():
         st = dev.run(0.01)
         assert st.force[2] == pytest.approx(0.4)
         assert dev.stats()["process"] is True
+
+
+def test_process_mode_state_matches_thread_mode_field_by_field():
+    """Lock-step is deterministic: the same ticks in the servo process and in this one
+    give the same state, every field (the shared-memory layout and the orientation,
+    computed by the reader in process mode)."""
+    url = "mock://?realtime=0&seed=4&hand=circle"
+    states, extras = [], []
+    for process in (False, True):
+        with hb.open(url, process=process) as dev:
+            dev.servo_cf([0.1, -0.2, 0.3])
+            st = dev.run(0.25)
+            states.append(st)
+            extras.append((dev.measured_cf(), dev.measured_jf(), dev.measured_pose()[1], dev.buttons))
+    a, b = states
+    for field in ("t", "tick", "buttons", "mode"):
+        assert getattr(a, field) == getattr(b, field), field
+    for field in ("q", "qd", "position", "velocity", "gimbal", "force", "torque", "raw", "orientation"):
+        np.testing.assert_allclose(getattr(b, field), getattr(a, field), rtol=0, atol=1e-12, err_msg=field)
+    (fa, ja, oa, ba), (fb, jb, ob, bb) = extras
+    np.testing.assert_allclose(fb, fa, atol=1e-12)
+    np.testing.assert_allclose(jb, ja, atol=1e-12)
+    np.testing.assert_allclose(ob, oa, atol=1e-12)
+    assert ba == bb
+    assert np.linalg.norm(a.force) > 0.3 and np.linalg.norm(a.torque) > 0.0
 
 
 def test_process_mode_records_in_the_servo_process(tmp_path):

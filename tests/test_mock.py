@@ -65,6 +65,32 @@ def test_realtime_mode_follows_the_wall_clock():
 
 
 @pytest.mark.realtime
+def test_between_ticks_simulates_the_next_period_so_the_read_only_hands_it_over():
+    tr = make("mock://?seed=2&hand=circle")
+    assert tr.works_between_ticks()
+    tr.open()
+    s, cmd = RawSample(), MotorCommand()
+    cmd.values[:] = [0.0, 0.05, 0.0]
+    cmd.enable = True
+    tr.read(s)
+    tr.write(cmd)
+    t_read, seq0 = s.t, s.seq
+    tr.between_ticks()
+    t_ahead = tr.sim.t
+    period, h = tr.period, tr.period / tr.sim.substeps
+    assert t_ahead == pytest.approx(t_read + period - 0.5 * h, abs=h + 1e-3)  # ~ the next deadline
+    assert tr.sim.applied_torque == (0.0, 0.05, 0.0)      # with the torque just written
+    tr.between_ticks()
+    assert tr.sim.t == t_ahead                             # once per read, never further ahead
+    # at the next deadline the read hands the sample over (catching up only the loop's lateness)
+    time.sleep(max(0.0, t_ahead - t_read))
+    assert tr.read(s) is True and s.t >= t_ahead and s.seq == seq0 + 1
+    assert tuple(s.joints) == tuple(tr.sim.encoder_counts())
+    assert not make("mock://?realtime=0").works_between_ticks()   # lock-step: the read steps
+    tr.close()
+
+
+@pytest.mark.realtime
 def test_realtime_mode_drops_a_long_stall_instead_of_replaying_it():
     from hapticbridge.transports.mock import MAX_CATCHUP
     tr = make("mock://?hand=none")

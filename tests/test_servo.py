@@ -194,6 +194,71 @@ def test_host_loop_runs_one_second_with_consistent_stats():
 
 
 @pytest.mark.realtime
+def test_idle_hook_runs_between_ticks_outside_the_timed_tick():
+    order = []
+    tick_n = [0]
+
+    def tick():
+        tick_n[0] += 1
+        order.append("tick")
+
+    def idle():
+        order.append("idle")
+        time.sleep(0.0002)          # 200 µs of "physics": in idle_work, not in compute
+
+    loop = ServoLoop(tick, PERIOD, idle=idle)
+    loop.start_thread("host")
+    assert loop.wait_ticks(50, timeout=5.0)
+    loop.stop()
+    d = loop.stats()
+    n = len(order) // 2 * 2
+    assert order[:n] == ["tick", "idle"] * (n // 2)        # strictly alternating, tick first
+    assert d["idle_work_p50_us"] >= 150 and d["compute_p50_us"] < d["idle_work_p50_us"]
+    assert d["idle_work_p50_us"] <= d["idle_work_p99_us"] <= d["idle_work_max_us"]
+    plain = ServoLoop(Counter(), PERIOD)
+    plain.run_virtual(3)
+    assert plain.stats()["idle_work_p50_us"] is None       # no hook: no figures
+
+
+@pytest.mark.realtime
+def test_idle_hook_errors_are_handled_like_tick_errors():
+    seen = []
+
+    def idle():
+        raise RuntimeError("physics blew up")
+
+    loop = ServoLoop(Counter(), PERIOD, idle=idle, on_error=lambda exc: seen.append(exc) or len(seen) < 3)
+    loop.start_thread("host")
+    assert wait_until(lambda: not loop.running)
+    assert len(seen) == 3 and isinstance(loop.error, RuntimeError)
+    with pytest.raises(TypeError):
+        ServoLoop(Counter(), PERIOD, idle=5)
+
+
+def test_callback_clock_holds_the_pm_qos_request_until_stop(tmp_path, monkeypatch):
+    target = tmp_path / "cpu_dma_latency"
+    target.write_bytes(b"")
+    monkeypatch.setattr(CpuLatencyRequest, "PATH", str(target))
+    loop = ServoLoop(Counter(), PERIOD, pm_qos=True)
+    cb = loop.external()
+    assert cb() and loop.stats()["pm_qos"] is True and loop.stats()["rt_error"] is None
+    held = loop._external_qos
+    assert held is not None and held.active
+    assert int.from_bytes(target.read_bytes(), sys.byteorder, signed=True) == 0
+    loop.stop()
+    assert not held.active and loop._external_qos is None
+    monkeypatch.setattr(CpuLatencyRequest, "PATH", str(tmp_path / "missing"))
+    refused = ServoLoop(Counter(), PERIOD, pm_qos=True)
+    refused.external()
+    assert refused.stats()["pm_qos"] is False and "PM QoS" in refused.stats()["rt_error"]
+    refused.stop()
+    quiet = ServoLoop(Counter(), PERIOD)          # pm_qos follows rt: off
+    quiet.external()
+    assert quiet.stats()["pm_qos"] is False and quiet._external_qos is None
+    quiet.stop()
+
+
+@pytest.mark.realtime
 def test_late_tick_skips_ahead_and_counts_misses():
     tick = Counter(sleep_at=20, sleep_s=0.0045)
     loop = ServoLoop(tick, PERIOD)

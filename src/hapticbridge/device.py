@@ -94,8 +94,9 @@ class Device:
                 read_timeout = max(0.05, 50 * self.period)
             self.pipeline = Pipeline(transport, model, self.calibration, self.estimator,
                                      self.controller, self.safety, read_timeout=read_timeout)
+            idle = self.pipeline.between_ticks if transport.works_between_ticks() else None
             self.loop = ServoLoop(self.pipeline.step, period=self.period, rt=rt, cpu=cpu,
-                                  on_error=self._on_loop_error)
+                                  on_error=self._on_loop_error, idle=idle)
             if transport.clock == "device":   # periods between frames, compute without the wait
                 self.pipeline.on_sample = self.loop.mark_sample
             transport.on_fault = self._on_transport_fault
@@ -199,12 +200,26 @@ class Device:
             return self.state()
         self.start()
         p = self.pipeline
+        t_end = p.t + seconds
+        # sleep through most of it unnotified (a notification every tick costs the servo
+        # thread a futex wake-up), then wait for the ticks at the end
+        wall_deadline = time.monotonic() + 2.0 * seconds + 2.0
+        last_tick, last_progress = p.tick, time.monotonic()
+        while True:
+            remaining = t_end - p.t
+            if remaining < 20.0 * self.period or time.monotonic() > wall_deadline:
+                break
+            time.sleep(min(0.05, remaining - 10.0 * self.period))
+            now = time.monotonic()
+            if p.tick != last_tick:
+                last_tick, last_progress = p.tick, now
+            elif now - last_progress > 1.0:
+                raise DeviceLost(f"no servo tick for 1 s while running {self.transport.url.text!r}"
+                                 f" (fault: {self.safety.fault})"
+                                 ) from getattr(self.transport, "callback_error", None)
         with p.tick_event:
             p.waiting += 1          # the servo thread notifies only while someone waits
             try:
-                t_end = p.t + seconds
-                wall_deadline = time.monotonic() + 2.0 * seconds + 2.0
-                last_tick, last_progress = p.tick, time.monotonic()
                 while p.t < t_end - 0.5 * self.period:
                     now = time.monotonic()
                     if now > wall_deadline:

@@ -29,10 +29,7 @@ __all__ = ["Pipeline", "TickView"]
 _BIN_NS = 100
 _BINS = 10000
 
-try:  # the stylus orientation (issue 8); the pipeline works without it
-    from .stylus import stylus_quaternion_fast as _stylus_quat
-except ImportError:  # pragma: no cover - depends on build order
-    _stylus_quat = None
+from .stylus import stylus_quaternion_continuous
 
 class TickView:
     """What ``on_tick`` callbacks receive: the live per-tick values (SI, base frame).
@@ -94,7 +91,9 @@ class Pipeline:
         self.v = [0.0, 0.0, 0.0]
         self.J = (0.0,) * 9
         self.gimbal = [0.0, 0.0, 0.0]
-        self.quat = [0.0, 0.0, 0.0, 1.0]
+        self._quat = [0.0, 0.0, 0.0, 1.0]
+        self._quat_of = 0       # the _process call it was computed for (none yet: 0, 0, 0, 1)
+        self._calls = 0         # _process calls
         self.buttons = 0
         self.force = [0.0, 0.0, 0.0]
         self.force_requested = [0.0, 0.0, 0.0]   # controller + on_tick, before the safety clamp
@@ -115,6 +114,17 @@ class Pipeline:
         #: histogram of process() durations: the bridge's compute, without transport I/O
         self.compute_hist = [0] * (_BINS + 1)
         self.on_sample: Optional[Callable[[], None]] = None   # device clocks: the servo's mark_sample
+
+    @property
+    def quat(self) -> list:
+        """The stylus orientation (x, y, z, w, base frame) of the latest tick, computed
+        when first read in a tick (most ticks nobody reads it); its sign follows the
+        previous reading, so a stream read every tick (the recorder) is continuous."""
+        if self._quat_of != self._calls:
+            self._quat_of = self._calls
+            q, g = self.q, self.gimbal
+            stylus_quaternion_continuous(self._quat, q[0], q[1], q[2], g[0], g[1], g[2], self.model)
+        return self._quat
 
     # -- the tick -------------------------------------------------------------
     def step(self) -> bool:
@@ -146,6 +156,14 @@ class Pipeline:
             except Exception as exc:  # noqa: BLE001
                 self._fault_io("transport", exc)
         return True
+
+    def between_ticks(self) -> None:
+        """The servo loop's idle hook: let the transport work between ticks
+        (a simulated device's physics); a failure latches a fault like an I/O error."""
+        try:
+            self.transport.between_ticks()
+        except Exception as exc:  # noqa: BLE001 - any transport failure is a fault, never silent
+            self._fault_io("transport", exc)
 
     def process(self, sample: RawSample, cmd: MotorCommand) -> None:
         """Turn one RawSample into one MotorCommand (vendor units both)."""
@@ -210,12 +228,7 @@ class Pipeline:
         v[2] = J[6] * d0 + J[7] * d1 + J[8] * d2
         g = self.gimbal
         g[0], g[1], g[2] = cal.gimbal_to_angles(sample.gimbal)
-        if _stylus_quat is not None:
-            qt = self.quat
-            x, y, z, w = _stylus_quat(q[0], q[1], q[2], g[0], g[1], g[2], self.model)
-            if x * qt[0] + y * qt[1] + z * qt[2] + w * qt[3] < 0.0:  # q ≡ −q: keep the stream
-                x, y, z, w = -x, -y, -z, -w                         # continuous (the held pen is
-            qt[0], qt[1], qt[2], qt[3] = x, y, z, w                 # a half turn from w = 1)
+        self._calls += 1        # the orientation (``quat``) is computed when read
         self.buttons = sample.buttons
 
         force, extra = self.force, self.extra_torque

@@ -30,12 +30,14 @@ import numpy as np
 from .control import MODE_NAMES
 from .errors import CommandError, DeviceLost, HapticBridgeError
 from .recording.ring import untrack_shared_memory
+from .stylus import stylus_quaternion_continuous
 from .types import DeviceInfo, DeviceState
 
 __all__ = ["ProcessDevice"]
 
-# seq, t, tick, q3, qd3, p3, v3, gimbal3, quat4, buttons, force3, torque3, raw3, fault_code, mode_code
-_FIELDS = 1 + 1 + 1 + 3 * 5 + 4 + 1 + 3 + 3 + 3 + 1 + 1
+# seq, t, tick, q3, qd3, p3, v3, gimbal3, buttons, force3, torque3, raw3, fault_code, mode_code
+# (the stylus orientation is computed by the reader from q and the gimbal: not on the servo's clock)
+_FIELDS = 1 + 1 + 1 + 3 * 5 + 1 + 3 + 3 + 3 + 1 + 1
 _LAYOUT = struct.Struct(f"<{_FIELDS}d")
 
 
@@ -57,9 +59,9 @@ class _Publisher:
     def __call__(self, p) -> None:
         s = self.seq + 1
         self.counter(self.buf, 0, float(s))          # odd: write in progress
-        q, qd, pp, v, g, qt, f, tq, r = p.q, p.qd, p.p, p.v, p.gimbal, p.quat, p.force, p.torque, p.raw
+        q, qd, pp, v, g, f, tq, r = p.q, p.qd, p.p, p.v, p.gimbal, p.force, p.torque, p.raw
         self.pack(self.buf, 0, float(s), p.t, float(p.tick), q[0], q[1], q[2], qd[0], qd[1], qd[2],
-                  pp[0], pp[1], pp[2], v[0], v[1], v[2], g[0], g[1], g[2], qt[0], qt[1], qt[2], qt[3],
+                  pp[0], pp[1], pp[2], v[0], v[1], v[2], g[0], g[1], g[2],
                   float(p.buttons), f[0], f[1], f[2], tq[0], tq[1], tq[2], r[0], r[1], r[2],
                   float(p.fault_code), float(p.mode_code))
         self.seq = s + 1
@@ -194,6 +196,9 @@ class ProcessDevice:
             raise value
         self._info: DeviceInfo = value
         self.model = options.get("model")
+        self._model = self._call("attribute", "model")     # the resolved DeviceModel
+        self._quat = [0.0, 0.0, 0.0, 1.0]
+        self._quat_lock = threading.Lock()
         _live_devices.add(self)
 
     # -- plumbing -------------------------------------------------------------
@@ -231,6 +236,13 @@ class ProcessDevice:
                 return v
             time.sleep(0)
         raise DeviceLost("the servo process holds its state block mid-write (stuck?)")
+
+    def _orientation(self, v: tuple) -> np.ndarray:
+        """The stylus quaternion of a snapshot, from its joint and gimbal angles (continuous
+        with the previous reading, like Pipeline.quat)."""
+        with self._quat_lock:
+            return _ro(stylus_quaternion_continuous(self._quat, v[3], v[4], v[5], v[15], v[16], v[17],
+                                                    self._model))
 
     def _kill(self) -> None:
         if self._proc.poll() is None:
@@ -290,7 +302,7 @@ class ProcessDevice:
 
     @property
     def buttons(self) -> int:
-        return int(self._snapshot()[22])
+        return int(self._snapshot()[18])
 
     def run(self, seconds: float) -> DeviceState:
         """Lock-step: the child runs the ticks. Otherwise the parent watches device time in
@@ -321,13 +333,13 @@ class ProcessDevice:
     def state(self) -> DeviceState:
         v = self._snapshot()
         fault = None
-        if v[32]:
+        if v[28]:
             fault = self._call("attribute", "fault")
-        mode = MODE_NAMES.get(int(v[33]), str(int(v[33])))
+        mode = MODE_NAMES.get(int(v[29]), str(int(v[29])))
         return DeviceState(t=v[1], tick=int(v[2]), q=_ro(v[3:6]), qd=_ro(v[6:9]), position=_ro(v[9:12]),
-                           velocity=_ro(v[12:15]), gimbal=_ro(v[15:18]), orientation=_ro(v[18:22]),
-                           buttons=int(v[22]), force=_ro(v[23:26]), torque=_ro(v[26:29]),
-                           raw=_ro(v[29:32]), fault=fault, mode=mode)
+                           velocity=_ro(v[12:15]), gimbal=_ro(v[15:18]), orientation=self._orientation(v),
+                           buttons=int(v[18]), force=_ro(v[19:22]), torque=_ro(v[22:25]),
+                           raw=_ro(v[25:28]), fault=fault, mode=mode)
 
     def measured_js(self) -> np.ndarray:
         return _ro(self._snapshot()[3:6])
@@ -343,13 +355,13 @@ class ProcessDevice:
 
     def measured_pose(self) -> tuple[np.ndarray, np.ndarray]:
         v = self._snapshot()
-        return _ro(v[9:12]), _ro(v[18:22])
+        return _ro(v[9:12]), self._orientation(v)
 
     def measured_jf(self) -> np.ndarray:
-        return _ro(self._snapshot()[26:29])
+        return _ro(self._snapshot()[22:25])
 
     def measured_cf(self) -> np.ndarray:
-        return _ro(self._snapshot()[23:26])
+        return _ro(self._snapshot()[19:22])
 
     @property
     def fault(self) -> Optional[str]:

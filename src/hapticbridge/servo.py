@@ -90,7 +90,7 @@ class TimingStats:
     __slots__ = ("max_us", "nominal_ns", "period_hist", "jitter_hist", "compute_hist",
                  "ticks", "periods", "missed", "overruns", "late_wakes", "period_sum_ns", "period_max_ns",
                  "period_min_ns", "jitter_max_ns", "compute_sum_ns", "compute_max_ns",
-                 "start_ns", "end_ns", "start_time")
+                 "idle_hist", "idle_count", "idle_max_ns", "start_ns", "end_ns", "start_time")
 
     def __init__(self, max_us: int = 20000, period: float = 0.001) -> None:
         if not isinstance(max_us, int) or max_us < 10:
@@ -102,11 +102,12 @@ class TimingStats:
         self.period_hist = [0] * (max_us + 1)
         self.jitter_hist = [0] * (max_us + 1)
         self.compute_hist = [0] * (max_us + 1)
+        self.idle_hist = [0] * (max_us + 1)
         self.reset()
 
     def reset(self) -> None:
         """Forget everything recorded (histograms are zeroed in place)."""
-        for h in (self.period_hist, self.jitter_hist, self.compute_hist):
+        for h in (self.period_hist, self.jitter_hist, self.compute_hist, self.idle_hist):
             h[:] = itertools.repeat(0, len(h))
         self.ticks = 0
         self.periods = 0
@@ -119,6 +120,8 @@ class TimingStats:
         self.jitter_max_ns = 0
         self.compute_sum_ns = 0
         self.compute_max_ns = 0
+        self.idle_count = 0
+        self.idle_max_ns = 0
         self.start_ns = -1
         self.end_ns = -1
         self.start_time = 0.0
@@ -152,6 +155,15 @@ class TimingStats:
         i = (compute_ns + 500) // 1000
         self.compute_hist[i if i < top else top] += 1
 
+    def record_idle(self, idle_ns: int) -> None:
+        """The work done between two ticks (the ``idle`` hook: a simulated device's physics), ns."""
+        self.idle_count += 1
+        if idle_ns > self.idle_max_ns:
+            self.idle_max_ns = idle_ns
+        i = (idle_ns + 500) // 1000
+        top = self.max_us
+        self.idle_hist[i if i < top else top] += 1
+
     def mark_start(self, t_ns: int) -> None:
         """The clock's start (perf_counter_ns) and wall time, for elapsed/rate."""
         self.start_ns = t_ns
@@ -171,7 +183,9 @@ class TimingStats:
         ticks, rate_hz (1 / mean measured period), period_p50/p99/p999/max_us
         (measured periods), missed (skipped deadlines), compute_p50/p99_us;
         extras: period_mean_us, period_min_us, jitter_p50/p99/p999/max_us
-        (|period − nominal|), compute_mean/max_us, overruns (compute longer
+        (|period − nominal|), compute_mean/max_us, idle_work_p50/p99/max_us
+        (host clock: the ``idle`` hook's work between ticks, None without
+        one), overruns (compute longer
         than a period), late_wakes (host clock: the sleep ended after the
         deadline, so ``spin_us`` was too short), period_nominal_us,
         elapsed_s, start_time (Unix s).
@@ -182,6 +196,7 @@ class TimingStats:
         period_max_ns = self.period_max_ns
         compute_max_ns = self.compute_max_ns
         jitter_max_ns = self.jitter_max_ns
+        idle_max_ns = self.idle_max_ns
         mean_ns = self.period_sum_ns / periods if periods else None
         elapsed = (self.end_ns - self.start_ns) * 1e-9 if self.start_ns >= 0 else 0.0
         if mean_ns:
@@ -208,6 +223,9 @@ class TimingStats:
             "jitter_p99_us": self._pct(self.jitter_hist, 0.99, jitter_max_ns),
             "jitter_p999_us": self._pct(self.jitter_hist, 0.999, jitter_max_ns),
             "jitter_max_us": jitter_max_ns / 1000.0 if periods else None,
+            "idle_work_p50_us": self._pct(self.idle_hist, 0.50, idle_max_ns),
+            "idle_work_p99_us": self._pct(self.idle_hist, 0.99, idle_max_ns),
+            "idle_work_max_us": idle_max_ns / 1000.0 if self.idle_count else None,
             "overruns": self.overruns,
             "late_wakes": self.late_wakes,
             "period_nominal_us": self.nominal_ns / 1000.0,
@@ -373,15 +391,23 @@ class ServoLoop:
     ``CpuLatencyRequest(0)`` while a thread clock runs (system-wide: keeps
     idle CPUs out of halt states; a refusal lands in ``stats()["rt_error"]``);
     None (default) means the same as ``rt``: part of the real-time recipe.
+    ``idle()`` (host clock only) runs after each tick, outside the timed
+    tick, before the wait for the next deadline: a simulated device advances
+    its physics there, as a real device's time passes between ticks; its
+    duration is histogrammed apart (``idle_work_*`` in stats) and an
+    exception from it is handled like one from ``tick``.
     """
 
     def __init__(self, tick: Callable[..., Any], period: float = 0.001, *, rt: bool = False,
                  cpu: Optional[int] = None, spin_us: float = 200.0,
                  name: str = "hapticbridge-servo", on_error: Optional[Callable] = None,
                  rt_priority: int = 50, switch_interval: Optional[float] = 1e-4,
-                 max_us: int = 20000, pm_qos: Optional[bool] = None) -> None:
+                 max_us: int = 20000, pm_qos: Optional[bool] = None,
+                 idle: Optional[Callable[[], Any]] = None) -> None:
         if not callable(tick):
             raise TypeError(f"tick must be callable, got {tick!r}")
+        if idle is not None and not callable(idle):
+            raise TypeError(f"idle must be callable or None, got {idle!r}")
         if not (isinstance(period, (int, float)) and math.isfinite(period) and 1e-5 <= period <= 1.0):
             raise ValueError(f"period must be between 1e-5 and 1 s, got {period!r}")
         if not (isinstance(spin_us, (int, float)) and 0 <= spin_us <= period * 1e6):
@@ -395,6 +421,7 @@ class ServoLoop:
         if switch_interval is not None and not (0 < switch_interval < 1):
             raise ValueError(f"switch_interval must be in (0, 1) s or None, got {switch_interval!r}")
         self._tick = tick
+        self._idle = idle
         self.period = float(period)
         self._period_ns = int(round(period * 1e9))
         self.rt = bool(rt)
@@ -409,6 +436,7 @@ class ServoLoop:
         self._stats = TimingStats(max_us=max_us, period=self.period)
         self._thread: Optional[threading.Thread] = None
         self._external_active = False
+        self._external_qos: Optional[CpuLatencyRequest] = None
         self._virtual_active = False
         self._accepting = False          # wait_ticks may register (guarded by _lock)
         self._stop_requested = False
@@ -508,6 +536,9 @@ class ServoLoop:
             was_external, self._external_active = self._external_active, False
         if was_external:
             _SETTINGS.exit()
+            qos, self._external_qos = self._external_qos, None
+            if qos is not None:
+                qos.close()
             self._fire_waiters(final=True)
         return stopped
 
@@ -574,7 +605,9 @@ class ServoLoop:
     def _run_host(self) -> None:
         stats = self._stats
         record = stats.record
+        record_idle = stats.record_idle
         tick = self._tick
+        idle = self._idle
         pc = time.perf_counter_ns
         sleep = time.sleep
         period = self._period_ns
@@ -609,6 +642,14 @@ class ServoLoop:
                 skipped = late // period + 1
                 stats.missed += skipped
                 deadline += skipped * period
+            if idle is not None:
+                i0 = pc()
+                try:
+                    idle()
+                except Exception as exc:
+                    if not self._handle_error(exc):
+                        break
+                record_idle(pc() - i0)
 
     def _run_device(self) -> None:
         stats = self._stats
@@ -713,6 +754,7 @@ class ServoLoop:
             raise TypeError(f"external(fn): fn must be callable, got {fn!r}")
         self._begin("callback")
         _SETTINGS.enter(self.switch_interval)
+        self._hold_pm_qos_for_callback()
         self._external_active = True
         self._stats.mark_start(time.perf_counter_ns())
         tick = self._tick if fn is None else fn
@@ -734,6 +776,21 @@ class ServoLoop:
             return True
 
         return servo_callback
+
+    def _hold_pm_qos_for_callback(self) -> None:
+        """Callback clocks: the foreign scheduler thread sleeps between frames too, and
+        on a CPU allowed to halt every callback starts cold (here 40 µs instead of 8);
+        hold the same PM QoS request a thread clock does (when ``pm_qos``)."""
+        info = {"sched": self._rt_info.get("sched"), "cpu": None, "rt_error": None, "pm_qos": False}
+        if self.pm_qos:
+            qos = CpuLatencyRequest(0)
+            if qos.open():
+                self._external_qos = qos
+                info["pm_qos"] = True
+            else:
+                info["rt_error"] = qos.error
+                log.warning("servo loop %r: %s", self.name, qos.error)
+        self._rt_info = info
 
     # -- errors ------------------------------------------------------------------------------
     def _record_error(self, exc: BaseException) -> None:

@@ -60,6 +60,7 @@ import numpy as np
 from .model import OMNI, DeviceModel
 
 __all__ = [
+    "stylus_quaternion_continuous",
     "QUATERNION_ORDER", "GIMBAL_COUNT_MAX", "ROS_GIMBAL_SIGNS", "ROS_GIMBAL_OFFSETS",
     # scalar fast paths
     "stylus_rotation_fast", "stylus_quaternion_fast", "stylus_pose_fast", "quat_from_rotation_fast",
@@ -144,6 +145,18 @@ def stylus_quaternion_fast(q1: float, q2: float, q3: float, yaw: float, pitch: f
                            model: DeviceModel = OMNI) -> tuple[float, float, float, float]:
     """Stylus orientation (x, y, z, w) in the base frame; plain floats (the pipeline's call)."""
     return quat_from_rotation_fast(*stylus_rotation_fast(q1, q2, q3, yaw, pitch, roll, model))
+
+
+def stylus_quaternion_continuous(out: list, q1: float, q2: float, q3: float, yaw: float,
+                                 pitch: float, roll: float, model: DeviceModel = OMNI) -> list:
+    """``stylus_quaternion_fast`` written into ``out`` (x, y, z, w), its sign chosen to
+    lie in the hemisphere of the quaternion already in ``out`` (q ≡ −q), so that
+    successive readings form a continuous stream. Returns ``out``."""
+    x, y, z, w = quat_from_rotation_fast(*stylus_rotation_fast(q1, q2, q3, yaw, pitch, roll, model))
+    if x * out[0] + y * out[1] + z * out[2] + w * out[3] < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    out[0], out[1], out[2], out[3] = x, y, z, w
+    return out
 
 
 def stylus_pose_fast(q1: float, q2: float, q3: float, yaw: float, pitch: float, roll: float,

@@ -185,6 +185,16 @@ class Transport(ABC):
     def write(self, cmd: MotorCommand) -> None:
         """Send one motor command (vendor units, already clamped by safety)."""
 
+    def between_ticks(self) -> None:
+        """Host clock: called by the servo loop after each tick, outside the timed
+        tick, while it waits for the next deadline. A simulated device advances
+        its physics here, as a real device's time passes between ticks, so the
+        next ``read`` only hands over the sample. Default: nothing (not called)."""
+
+    def works_between_ticks(self) -> bool:
+        """Whether this transport does anything in ``between_ticks`` (host clock only)."""
+        return self.clock == "host" and type(self).between_ticks is not Transport.between_ticks
+
     def clear_fault(self) -> None:
         """The application cleared a latched fault (``Device.clear_fault``): re-arm
         whatever the transport or its device switched off. Default: nothing."""

@@ -4,9 +4,12 @@ URL options (all optional)::
 
     mock://?realtime=0&seed=3&hand=circle&q0=0,0.35,0.35&substeps=8&tremor=0.02&encoder_noise=0.5
 
-- ``realtime`` (default 1): 1 = host clock, each ``read`` advances the
-  simulation to the wall-clock time since ``open`` in whole sub-steps (a
-  catch-up longer than 50 ms after a stall is dropped, not replayed);
+- ``realtime`` (default 1): 1 = host clock: between ticks (the servo loop's
+  ``between_ticks`` hook, outside the timed tick) the simulation advances one
+  period with the torque just written, as a real device's time passes while
+  the host waits; each ``read`` then catches up to the wall-clock time since
+  ``open`` in whole sub-steps (a catch-up longer than 50 ms after a stall is
+  dropped, not replayed);
   0 = virtual clock (lock-step): each ``read`` advances exactly one servo
   period; a run is a pure function of the seed and the commands.
 - ``seed`` (default 0): seeds the gimbal potentiometer noise and hand tremor.
@@ -109,6 +112,9 @@ class MockTransport(Transport):
         self._seq = 0
         self._sim_t0 = self.sim.t
         self._wall0 = perf_counter()
+        self._read_t = self.sim.t
+        self._read_wall = self._wall0
+        self._refresh()
         self.is_open = True
 
     def close(self) -> None:
@@ -117,33 +123,67 @@ class MockTransport(Transport):
         # last_command_* keep what the host last wrote: tests check that it was a zero
         self.is_open = False
 
+    # -- physics -----------------------------------------------------------------
+    def _refresh(self) -> None:
+        """Sample the encoders and potentiometers after the physics advanced."""
+        sim = self.sim
+        self._joints = sim.encoder_counts()
+        self._gimbal = sim.gimbal_counts()
+
+    def _catch_up(self) -> None:
+        """Host clock: advance the simulation to the wall clock in whole sub-steps."""
+        sim = self.sim
+        h = self.period / sim.substeps
+        behind = (perf_counter() - self._wall0) - (sim.t - self._sim_t0)
+        if behind > MAX_CATCHUP:
+            self._wall0 += behind - MAX_CATCHUP
+            self.dropped_time += behind - MAX_CATCHUP
+            behind = MAX_CATCHUP
+        k = floor(behind / h)
+        if k > 0:
+            sim.step(k * h, self._tau)
+            self._refresh()
+
+    def between_ticks(self) -> None:
+        """Host clock, called by the servo loop after each tick: advance the physics
+        to just short of the next deadline (one period after the last read), with
+        the torque just written, so that the next ``read`` normally steps nothing."""
+        if not (self.is_open and self.realtime):
+            return
+        sim = self.sim
+        if sim.t > self._read_t:          # already advanced since the last read
+            return
+        # aim half a sub-step short of the next deadline: the next read then finds
+        # the simulation within the loop's jitter of the wall clock and steps nothing
+        dt = (self._read_wall - self._wall0) - (sim.t - self._sim_t0) + self.period \
+            - 0.5 * self.period / sim.substeps
+        if dt > 0.0:
+            sim.step(dt, self._tau)
+            self._refresh()
+
     # -- I/O ------------------------------------------------------------------
     def read(self, sample: RawSample, timeout: Optional[float] = None) -> bool:
-        """Advance the simulation (one period, or to the wall clock) and fill ``sample``."""
+        """Fill ``sample``, advancing the simulation first: to the wall clock (host
+        clock; most of it already done by ``between_ticks``) or by one period (lock-step)."""
         if not self.is_open:
             raise TransportError(f"{self.url.text!r} is not open")
         sim = self.sim
         if self.realtime:
-            h = self.period / sim.substeps
-            behind = (perf_counter() - self._wall0) - (sim.t - self._sim_t0)
-            if behind > MAX_CATCHUP:
-                self._wall0 += behind - MAX_CATCHUP
-                self.dropped_time += behind - MAX_CATCHUP
-                behind = MAX_CATCHUP
-            k = floor(behind / h)
-            fresh = k > 0
-            if fresh:
-                sim.step(k * h, self._tau)
+            self._catch_up()
+            fresh = sim.t > self._read_t
         else:
             sim.step(self.period, self._tau)
+            self._refresh()
             fresh = True
         if fresh:
             self._seq += 1
+            self._read_t = sim.t
+            self._read_wall = perf_counter()
         sample.t = sim.t
         sample.seq = self._seq
         j, g = sample.joints, sample.gimbal
-        j[0], j[1], j[2] = sim.encoder_counts()
-        g[0], g[1], g[2] = sim.gimbal_counts()
+        j[0], j[1], j[2] = self._joints
+        g[0], g[1], g[2] = self._gimbal
         sample.buttons = sim.buttons
         sample.status = 0
         sample.fresh = fresh

@@ -12,6 +12,14 @@ and reports the callback rate, the period jitter (|period − nominal|) and the
 time spent per callback (measured in C around the call, so it includes GIL
 acquisition). Ratios are against c_baseline measured in the same run.
 
+Every scenario runs while the process holds a PM QoS CPU-latency request
+(``/dev/cpu_dma_latency`` = 0, part of the real-time recipe: what
+``hb.open("openhaptics:…", rt=True)`` holds while its callback clock runs),
+so idle CPUs poll instead of halting between frames; ``shim_no_pm_qos``
+repeats the shim at 1 kHz without it, to show what the request buys on
+this machine (a halted vCPU wakes with cold caches). ``--no-pm-qos`` runs
+everything without it.
+
     python tools/bench_openhaptics.py --seconds 5      # --quick for a smoke run
 Prints a human summary and a JSON document (also to --json FILE).
 """
@@ -28,6 +36,7 @@ import time
 import hapticbridge as hb
 from hapticbridge.openhaptics import hdapi as hd
 from hapticbridge.openhaptics.standin import StandIn, build_standin
+from hapticbridge.servo import CpuLatencyRequest
 from hapticbridge.transports.base import parse_url
 from hapticbridge.transports.openhaptics import OpenHapticsTransport
 
@@ -135,7 +144,7 @@ def run_body_hot(path, n: int = 20000) -> dict:
 
 def run_pipeline(path, si, rate, seconds) -> dict:
     si.set_path(0, (0.0, 0.5, 0.8), (0.1, 0.1, 0.1), (0.5, 0.5, 0.5))
-    with hb.open(f"openhaptics:?lib={path}&rate={rate}", rate_hz=rate) as dev:
+    with hb.open(f"openhaptics:?lib={path}&rate={rate}", rate_hz=rate, rt=True) as dev:
         dev.run(0.05)
         si.clear_timing()
         dev.run(seconds)
@@ -153,6 +162,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="0.5 s per scenario (smoke run)")
     ap.add_argument("--rates", default="1000,2000", help="scheduler rates (Hz), comma-separated")
     ap.add_argument("--json", help="also write the JSON result to this file")
+    ap.add_argument("--no-pm-qos", action="store_true",
+                    help="run without the PM QoS CPU-latency request")
     args = ap.parse_args(argv)
     seconds = 0.5 if args.quick else args.seconds
     rates = [int(r) for r in args.rates.split(",") if r.strip()]
@@ -161,7 +172,11 @@ def main(argv=None) -> int:
     path = build_standin(build)
     si = StandIn(path)
     lib = hd.load_library(path)
-    results: dict = {"seconds": seconds, "python": sys.version.split()[0], "rates": {}}
+    qos = CpuLatencyRequest(0)
+    if not args.no_pm_qos:
+        qos.open()
+    results: dict = {"seconds": seconds, "python": sys.version.split()[0], "rates": {},
+                     "pm_qos": qos.active, "pm_qos_error": None if args.no_pm_qos else qos.error}
     for rate in rates:
         si.reset()
         hv = ctypes.c_uint(0)                                   # the default device's handle
@@ -172,6 +187,10 @@ def main(argv=None) -> int:
         r["shim"] = run_shim(path, si, rate, seconds)
         if rate == 1000:
             r["pipeline"] = run_pipeline(path, si, rate, seconds)
+            if qos.active:
+                qos.close()
+                r["shim_no_pm_qos"] = run_shim(path, si, rate, seconds)
+                qos.open()
         base = r["c_baseline"]
         for name, v in r.items():
             v["callback_p50_ratio_vs_c"] = v["callback_p50_us"] / base["callback_p50_us"]
@@ -179,15 +198,17 @@ def main(argv=None) -> int:
                                           if base["jitter_p99_us"] else float("nan"))
         results["rates"][str(rate)] = r
     results["shim_body_hot"] = run_body_hot(path, 2000 if args.quick else 20000)
+    qos.close()
 
     print(f"OpenHaptics shim on the stand-in libHD, {seconds:g} s per scenario "
-          f"(callback time measured in C around each call, GIL included)")
+          f"(callback time measured in C around each call, GIL included); PM QoS request "
+          f"{'held' if results['pm_qos'] else 'not held: ' + str(results['pm_qos_error'] or '--no-pm-qos')}")
     for rate, r in results["rates"].items():
         print(f"\n{rate} Hz")
-        print(f"  {'scenario':<11} {'rate Hz':>8} {'cb p50 µs':>10} {'cb p99 µs':>10} "
+        print(f"  {'scenario':<15} {'rate Hz':>8} {'cb p50 µs':>10} {'cb p99 µs':>10} "
               f"{'×C p50':>7} {'jit p50':>8} {'jit p99':>8} {'jit p99.9':>9} {'late':>5}")
         for name, v in r.items():
-            print(f"  {name:<11} {v['rate_hz']:8.1f} {v['callback_p50_us']:10.1f} "
+            print(f"  {name:<15} {v['rate_hz']:8.1f} {v['callback_p50_us']:10.1f} "
                   f"{v['callback_p99_us']:10.1f} {v['callback_p50_ratio_vs_c']:7.1f} "
                   f"{v['jitter_p50_us']:8.1f} {v['jitter_p99_us']:8.1f} {v['jitter_p999_us']:9.1f} "
                   f"{v['late_ticks']:5d}")

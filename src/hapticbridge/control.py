@@ -345,9 +345,10 @@ class Controller:
 
     # -- the hot path ------------------------------------------------------------------
     def compute(self, q: Sequence[float], qd: Sequence[float], p: Sequence[float],
-                v: Sequence[float], J: Sequence[float], force_out: list, torque_out: list) -> None:
+                v: Sequence[float], J: Sequence[float], force_out: list, torque_out: list) -> int:
         """One tick: write the tip force (N, base frame) into ``force_out`` and
-        the extra joint torque (N·m) into ``torque_out`` (lists of 3).
+        the extra joint torque (N·m) into ``torque_out`` (lists of 3); returns
+        the code of the mode that ran (``mode_code``).
 
         q, qd: joint angles (rad) and velocities (rad/s); p, v: tip position (m)
         and velocity (m/s); J: the row-major 9-tuple Jacobian (unused by the
@@ -399,6 +400,7 @@ class Controller:
             t2 += g2
             t3 += g3
         torque_out[0], torque_out[1], torque_out[2] = t1, t2, t3
+        return code
 
     def _integrate(self, sq: list, q: Sequence[float]) -> tuple:
         """One step of the stiction integrator on the joint error; each joint's

@@ -78,6 +78,7 @@ class Pipeline:
         self.stale_limit = stale_limit if transport.clock == "callback" else 0
         self.stale = 0
         self.lock = threading.RLock()
+        self._acquire, self._release = self.lock.acquire, self.lock.release   # the tick's: no ``with``
         self.tick_event = threading.Condition(self.lock)
         self.waiting = 0        # threads waiting on tick_event (Device.run)
         # per-tick values, updated in place
@@ -168,31 +169,39 @@ class Pipeline:
     def process(self, sample: RawSample, cmd: MotorCommand) -> None:
         """Turn one RawSample into one MotorCommand (vendor units both)."""
         start = perf_counter_ns()
-        with self.lock:
+        self._acquire()
+        try:
             try:
                 self._process(sample, cmd)
             except BaseException as exc:  # noqa: BLE001 - a bug must zero the output, not kill the loop
-                self.errors += 1
-                self.last_error = exc
-                self.safety.latch(FAULT_CODES["internal"], f"internal error in the tick: {type(exc).__name__}: {exc}")
-                self.fault_code = self.safety.fault_code
-                cmd.zero()
-                cmd.enable = False
-                if not isinstance(exc, Exception):   # SystemExit, KeyboardInterrupt: zeroed, then honoured
-                    self.tick += 1
-                    self.tick_event.notify_all()
-                    raise
+                self._internal_fault(exc, cmd)
             self.tick += 1
             i = (perf_counter_ns() - start) // _BIN_NS
             self.compute_hist[i if i < _BINS else _BINS] += 1
             if self.waiting:
                 self.tick_event.notify_all()
+        finally:
+            self._release()
         for tap in self.taps:   # a tuple, replaced (never mutated) by add/remove_tap
             try:
                 tap(self)
             except Exception as exc:  # noqa: BLE001 - a tap never stops the servo
                 self.errors += 1
                 self.last_error = exc
+
+    def _internal_fault(self, exc: BaseException, cmd: MotorCommand) -> None:
+        """A bug in the tick (lock held): latch, zero the output; SystemExit and
+        KeyboardInterrupt are re-raised once the output is zero."""
+        self.errors += 1
+        self.last_error = exc
+        self.safety.latch(FAULT_CODES["internal"], f"internal error in the tick: {type(exc).__name__}: {exc}")
+        self.fault_code = self.safety.fault_code
+        cmd.zero()
+        cmd.enable = False
+        if not isinstance(exc, Exception):   # SystemExit, KeyboardInterrupt: zeroed, then honoured
+            self.tick += 1
+            self.tick_event.notify_all()
+            raise exc
 
     def _process(self, sample: RawSample, cmd: MotorCommand) -> None:
         cal, est, safety = self.calibration, self.estimator, self.safety
@@ -233,8 +242,7 @@ class Pipeline:
 
         force, extra = self.force, self.extra_torque
         safety.check_state(p, v)
-        self.controller.compute(q, qd, p, v, J, force, extra)
-        self.mode_code = self.controller.mode_code
+        self.mode_code = self.controller.compute(q, qd, p, v, J, force, extra)
         if self.user_fn is not None:
             user = safety.guard_user(self.user_fn, self.view)
             if user is not None:   # None: no force, an overrun (dropped) or a fault (latched)

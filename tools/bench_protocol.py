@@ -3,6 +3,7 @@
     python tools/bench_protocol.py                 # full: 60 s service run
     python tools/bench_protocol.py --quick         # a few seconds in all
     python tools/bench_protocol.py --seconds 20 --json out.json
+    python tools/bench_protocol.py --seconds 20 --service-only          # part 3 alone
 
 1. Encode + decode per frame (STATE and COMMAND through the streaming
    decoder); baseline: the same framing with a pure-Python COBS, as written
@@ -11,7 +12,22 @@
    its own process) and over the python-can virtual bus (in-process);
    baseline: the pty round trip reading one byte at a time.
 3. Fraction of 1 kHz ticks served by a fresh state frame on a pty over
-   ``--seconds`` of device time (target ≥ 99.9 %).
+   ``--seconds`` of device time (target ≥ 99.9 %). The host loop runs
+   SCHED_FIFO 30 pinned to the last CPU, the emulator (its own process,
+   firmware thread SCHED_FIFO 40) on the CPU before, and the run holds a PM QoS
+   request (/dev/cpu_dma_latency = 0), as a real-time ServoLoop does: without
+   it an idle vCPU halts and every wake-up along the pty path (emulator,
+   the tty's kworker, host) starts cold, here 1 % of the ticks late instead
+   of 0.1-0.3 %. --no-pm-qos, --no-pin, --no-host-rt, --no-emu-rt,
+   --emu-spin-us change that for comparison.
+   The machine's floor in the same run: a C monitor (tools/vm_floor.c) on each
+   of the two CPUs, one FIFO priority below the thread that runs there, sleeps
+   to 1 ms deadlines. A tick not served fresh is "explained" only when its
+   sample time falls inside a stall of a monitor (its own wake ≥ 1 ms late,
+   from the deadline to the wake), stalls during which our own threads held
+   the CPU excepted; "beyond the floor" = (served + explained) / expected, for
+   the host loop's CPU alone and for either CPU (the emulator stands in for
+   firmware, whose stalls a real device would not have).
 
 Prints one JSON document, then a human summary. Medians and ratios are
 measured in the same run; absolute numbers depend on the machine's load.
@@ -20,18 +36,25 @@ from __future__ import annotations
 
 import argparse
 import binascii
+import bisect
 import json
 import os
 import statistics
 import struct
 import sys
+import threading
 import time
+from pathlib import Path
 
 import hapticbridge as hb
 from hapticbridge import protocol as P
 from hapticbridge.errors import TransportError
+from hapticbridge.servo import CpuLatencyRequest
 from hapticbridge.transports.base import parse_url, transport_class
 from hapticbridge.types import MotorCommand, RawSample
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import vm_floor  # noqa: E402  (tools/vm_floor.py, next to this file)
 
 
 def _pct(xs, q):
@@ -210,13 +233,17 @@ def bench_rtt_can(n: int) -> dict:
     return {"virtual_bus_in_process": _summ(ours)}
 
 
+HOST_PRIORITY = 30       # the host loop's SCHED_FIFO priority (the emulator's firmware thread: 40)
+EMU_PRIORITY = 40
+
+
 def _host_rt(on: bool):
     """SCHED_FIFO for this thread (opt-in); returns (active, error, previous policy)."""
     if not on:
         return False, "off", None
     try:
         prev = (os.sched_getscheduler(0), os.sched_getparam(0))
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(30))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HOST_PRIORITY))
         return True, None, prev
     except (AttributeError, OSError) as exc:
         return False, str(exc), None
@@ -227,54 +254,243 @@ def _host_rt_off(prev) -> None:
         os.sched_setscheduler(0, prev[0], prev[1])
 
 
-def bench_service(seconds: float, rt: bool) -> dict:
-    """Device-clocked loop on a pty: each tick reads the next STATE and answers it."""
-    with hb.emulate("pty", rt=rt) as emu:
-        emu_rt = emu.status()
-        host_rt, host_rt_error, prev = _host_rt(rt)
-        t = transport_class("serial")(parse_url(emu.url + "?watchdog_ms=100&link_timeout=0.5"))
-        t.open()
-        s, c = RawSample(), MotorCommand()
-        served = 0
-        first_t = None
-        gaps = []
-        last_wall = None
-        errors = 0
-        try:
-            while True:
+def _pin_process(pid: int, cpu: int):
+    """Pin every thread of process ``pid`` to ``cpu``; None or the reason it failed."""
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setaffinity(int(tid), {cpu})
+        return None
+    except (AttributeError, OSError, ValueError) as exc:
+        return f"pinning the emulator to CPU {cpu} refused: {exc}"
+
+
+def _fifo_threads(pid: int) -> list:
+    """The SCHED_FIFO threads of process ``pid`` (the emulator's firmware thread), else all."""
+    tids, fifo = [], []
+    try:
+        for name in os.listdir(f"/proc/{pid}/task"):
+            tids.append(int(name))
+            try:
+                if os.sched_getscheduler(int(name)) == os.SCHED_FIFO:
+                    fifo.append(int(name))
+            except OSError:
+                pass
+    except (AttributeError, OSError, ValueError):
+        return []
+    return fifo or tids
+
+
+def _cpus() -> list:
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return []
+
+
+def _intersect(a: list, b: list) -> list:
+    """Intersection of two sorted, merged interval lists."""
+    out, i, j = [], 0, 0
+    while i < len(a) and j < len(b):
+        lo, hi = max(a[i][0], b[j][0]), min(a[i][1], b[j][1])
+        if lo <= hi:
+            out.append([lo, hi])
+        if a[i][1] < b[j][1]:
+            i += 1
+        else:
+            j += 1
+    return out
+
+
+def _union(a: list, b: list) -> list:
+    merged: list = []
+    for x, y in sorted(a + b):
+        if merged and x <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], y)
+        else:
+            merged.append([x, y])
+    return merged
+
+
+def bench_service(seconds: float, rt: bool, *, host_rt=None, emu_rt=None, pm_qos: bool = True,
+                  pin: bool = True, emu_spin_us=None, floor: bool = True) -> dict:
+    """Device-clocked loop on a pty: each tick reads the next STATE and answers it.
+
+    ``rt``: SCHED_FIFO for both the host loop (30) and the emulator's firmware thread
+    (40), unless ``host_rt``/``emu_rt`` say otherwise; ``pm_qos``: hold
+    /dev/cpu_dma_latency = 0 during the run (a halted vCPU wakes cold: slower and
+    later); ``pin``: the host loop on the last CPU, the emulator process on another;
+    ``emu_spin_us``: the emulator's spin before each deadline (None: its default);
+    ``floor``: a C floor monitor (tools/vm_floor.py) on each CPU, one priority below
+    the thread that runs there, to tell the machine's stalls from ours.
+    """
+    host_rt = rt if host_rt is None else host_rt
+    emu_rt = rt if emu_rt is None else emu_rt
+    cpus = _cpus()
+    host_cpu = emu_cpu = None
+    if pin and len(cpus) >= 2:
+        host_cpu, emu_cpu = cpus[-1], cpus[-2]
+    qos = CpuLatencyRequest(0)
+    if pm_qos:
+        qos.open()
+    opts = {"rt": emu_rt}
+    if emu_spin_us is not None:
+        opts["spin_us"] = int(emu_spin_us)
+    notes = []
+    prev_aff = None
+    if floor:
+        vm_floor.build()            # compile the monitor before the emulator starts streaming
+    try:
+        with hb.emulate("pty", **opts) as emu:
+            if emu_cpu is not None:
+                err = _pin_process(emu.proc.pid, emu_cpu)
+                if err:
+                    notes.append(err)
+            emu_rt_status = emu.status()
+            if host_cpu is not None:
                 try:
-                    fresh = t.read(s, 0.05)
-                except TransportError:
-                    errors += 1
-                    continue
-                if not fresh:
-                    continue
-                now = time.perf_counter()
-                if last_wall is not None:
-                    gaps.append((now - last_wall) * 1e6)
-                last_wall = now
-                if first_t is None:
-                    first_t, first_seq = s.t, s.seq
-                served += 1
-                c.values[:] = [0, 0, 0]
-                c.enable, c.seq = False, s.seq
-                t.write(c)
-                if s.t - first_t >= seconds:
-                    break
-            stats = t.link_stats()
-        finally:
-            _host_rt_off(prev)
-            t.close()
+                    prev_aff = os.sched_getaffinity(0)
+                    os.sched_setaffinity(0, {host_cpu})
+                except OSError as exc:
+                    notes.append(f"pinning the host loop to CPU {host_cpu} refused: {exc}")
+                    prev_aff = None
+            host_active, host_rt_error, prev = _host_rt(host_rt)
+            monitors = []      # started before the link opens (opening it flushes what the emulator sent)
+            if floor:
+                emu_tids = _fifo_threads(emu.proc.pid)
+                host_tid = threading.get_native_id()
+                if host_cpu is not None:
+                    plan = [("host", host_cpu, HOST_PRIORITY - 1 if host_active else 0, [host_tid]),
+                            ("emulator", emu_cpu, EMU_PRIORITY - 1 if emu_rt_status["rt_active"] else 0,
+                             emu_tids)]
+                else:   # nothing pinned: one monitor per CPU, below both, watching both
+                    prio = HOST_PRIORITY - 1 if host_active else 0
+                    plan = [(f"cpu{c}", c, prio, [host_tid] + emu_tids) for c in cpus[-2:]]
+                for label, cpu, prio, watch in plan:
+                    m = vm_floor.FloorMonitor(cpu=cpu, priority=prio, keep_stalls=True, watch=watch,
+                                              label=label)
+                    m.__enter__()
+                    monitors.append(m)
+            t = transport_class("serial")(parse_url(emu.url + "?watchdog_ms=100&link_timeout=0.5"))
+            t.open()
+            s, c = RawSample(), MotorCommand()
+            served = 0
+            first_t = None
+            first_seq = 0
+            gaps = []
+            seqs = []           # the seq of each served tick
+            arrivals = []       # and when read() returned it (perf_counter_ns)
+            last_wall = None
+            errors = 0
+            pc = time.perf_counter_ns
+            try:
+                while True:
+                    try:
+                        fresh = t.read(s, 0.05)
+                    except TransportError:
+                        errors += 1
+                        continue
+                    if not fresh:
+                        continue
+                    now = pc()
+                    if last_wall is not None:
+                        gaps.append((now - last_wall) / 1000)
+                    last_wall = now
+                    if first_t is None:
+                        first_t, first_seq = s.t, s.seq
+                    served += 1
+                    seqs.append(s.seq)
+                    arrivals.append(now - int((s.t - first_t) * 1e9))
+                    c.values[:] = [0, 0, 0]
+                    c.enable, c.seq = False, s.seq
+                    t.write(c)
+                    if s.t - first_t >= seconds:
+                        break
+                stats = t.link_stats()
+            finally:
+                for m in monitors:
+                    m.__exit__(None, None, None)
+                _host_rt_off(prev)
+                if prev_aff is not None:
+                    os.sched_setaffinity(0, prev_aff)
+                t.close()
+    finally:
+        qos_active = qos.active
+        qos.close()
     expected = s.seq - first_seq + 1
     frac = served / expected
-    return {"seconds_device_time": round(s.t - first_t, 3), "ticks_expected": expected,
-            "ticks_served_fresh": served, "fraction_fresh": round(frac, 6), "target": 0.999,
-            "meets_target": frac >= 0.999, "lost": stats["lost"], "skipped_late": stats["skipped"],
-            "errors": errors, "interarrival_p50_us": round(_pct(gaps, 0.5), 1),
-            "interarrival_p99_us": round(_pct(gaps, 0.99), 1),
-            "interarrival_max_us": round(max(gaps), 1) if gaps else None,
-            "host_sched_fifo": host_rt, "host_rt_error": host_rt_error,
-            "emulator_sched_fifo": emu_rt["rt_active"], "emulator_rt_error": emu_rt["rt_error"]}
+    base = min(arrivals)
+    ages = [(a - base) / 1000 for a in arrivals]     # µs later than the fastest delivery of the run
+    out = {"seconds_device_time": round(s.t - first_t, 3), "ticks_expected": expected,
+           "ticks_served_fresh": served, "fraction_fresh": round(frac, 6), "target": 0.999,
+           "meets_target": frac >= 0.999, "lost": stats["lost"], "skipped_late": stats["skipped"],
+           "errors": errors, "interarrival_p50_us": round(_pct(gaps, 0.5), 1),
+           "interarrival_p99_us": round(_pct(gaps, 0.99), 1),
+           "interarrival_max_us": round(max(gaps), 1) if gaps else None,
+           "age_p50_us": round(_pct(ages, 0.5), 1), "age_p99_us": round(_pct(ages, 0.99), 1),
+           "age_max_us": round(max(ages), 1),
+           "host_sched_fifo": host_active, "host_rt_error": host_rt_error,
+           "emulator_sched_fifo": emu_rt_status["rt_active"], "emulator_rt_error": emu_rt_status["rt_error"],
+           "emulator_spin_us": emu_spin_us, "pm_qos": qos_active,
+           "pm_qos_error": qos.error if pm_qos and not qos_active else None,
+           "host_cpu": host_cpu, "emulator_cpu": emu_cpu, "notes": notes or None}
+    out["floor"] = _service_floor(monitors, seqs, arrivals, first_seq, expected, served,
+                                  pinned=host_cpu is not None) if floor else None
+    return out
+
+
+def _service_floor(monitors, seqs, arrivals, first_seq, expected, served, pinned) -> dict:
+    """Which unserved ticks fall inside a stall of the machine (the monitor's own wake
+    ≥ 1 ms late, from its deadline to its wake, stalls our threads caused excluded)?
+
+    A tick's time is when the emulator sampled it on CLOCK_MONOTONIC: its device time
+    plus the offset of device time to this clock, the smallest (arrival − device
+    time) over the run (so at most a tick's transport latency early)."""
+    results = {m.label: m.result for m in monitors}
+    if not monitors or not all(r.get("available") for r in results.values()):
+        bad = [r.get("error") for r in results.values() if not r.get("available")]
+        return {"available": False, "error": bad[0] if bad else "no monitor", "monitors": results}
+    offset = min(arrivals)                       # CLOCK_MONOTONIC at device time 0 (+ min latency)
+    got = set(seqs)
+    missing = [k for k in range(first_seq, first_seq + expected) if k not in got]
+    when = [offset + (k - first_seq) * 1_000_000 for k in missing]
+    iv = {label: vm_floor.stall_intervals(r) for label, r in results.items()}
+    labels = list(iv)
+    if pinned:
+        host_iv, any_iv = iv["host"], _union(iv["host"], iv["emulator"])
+    else:   # the host thread could have run on either CPU: explained only when both stalled
+        host_iv = _intersect(iv[labels[0]], iv[labels[-1]])
+        any_iv = _union(iv[labels[0]], iv[labels[-1]])
+    ex_host = vm_floor.count_in(host_iv, when)
+    ex_any = vm_floor.count_in(any_iv, when)
+    # the unexplained ones: how far from the nearest stall of either CPU (not counted as
+    # explained: a diagnostic)
+    dist = {"le_1ms": 0, "le_5ms": 0, "farther": 0}
+    starts = [a for a, _ in any_iv]
+    for t in when:
+        i = bisect.bisect_right(starts, t) - 1
+        if i >= 0 and t <= any_iv[i][1]:
+            continue
+        d = 1 << 62
+        if i >= 0:
+            d = t - any_iv[i][1]
+        if i + 1 < len(any_iv):
+            d = min(d, any_iv[i + 1][0] - t)
+        dist["le_1ms" if d <= 1_000_000 else "le_5ms" if d <= 5_000_000 else "farther"] += 1
+    for r in results.values():
+        r["stalls_kept"] = len(r.get("stalls") or ())
+        r.pop("stalls", None)
+    frac_host = (served + ex_host) / expected
+    frac_any = (served + ex_any) / expected
+    return {"available": True, "unserved": len(missing),
+            "explained_by_host_cpu_stalls": ex_host, "explained_by_either_cpu_stalls": ex_any,
+            "fraction_fresh_beyond_host_floor": round(frac_host, 6),
+            "fraction_fresh_beyond_floor_both_cpus": round(frac_any, 6),
+            "meets_target_beyond_host_floor": frac_host >= 0.999,
+            "meets_target_beyond_floor_both_cpus": frac_any >= 0.999,
+            "unexplained_distance_to_a_stall": dist,
+            "host_cpu_stall_ms": round(sum(b - a for a, b in host_iv) / 1e6, 1),
+            "either_cpu_stall_ms": round(sum(b - a for a, b in any_iv) / 1e6, 1),
+            "monitors": results}
 
 
 def main(argv=None) -> int:
@@ -284,20 +500,45 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="also write the JSON here")
     ap.add_argument("--no-rt", action="store_true",
                     help="do not ask for SCHED_FIFO (the service run uses it when permitted)")
+    ap.add_argument("--no-host-rt", action="store_true", help="service run: the host loop SCHED_OTHER")
+    ap.add_argument("--no-emu-rt", action="store_true", help="service run: the emulator SCHED_OTHER")
+    ap.add_argument("--no-pm-qos", dest="pm_qos", action="store_false",
+                    help="service run: no PM QoS request (/dev/cpu_dma_latency = 0 is held by default, "
+                         "as a real-time ServoLoop does)")
+    ap.add_argument("--no-pin", dest="pin", action="store_false",
+                    help="service run: leave the host loop and the emulator unpinned (default: host on "
+                         "the last CPU, emulator on the one before)")
+    ap.add_argument("--emu-spin-us", type=int, default=None,
+                    help="service run: the emulator's spin before each deadline (default: its own, 100)")
+    ap.add_argument("--no-floor", dest="floor", action="store_false",
+                    help="service run: no C floor monitors (tools/vm_floor.c)")
+    ap.add_argument("--service-only", action="store_true", help="only the fresh-frame service run")
     args = ap.parse_args(argv)
     seconds = min(args.seconds, 3.0) if args.quick else args.seconds
     n_codec = 20_000 if args.quick else 200_000
     n_rtt = 300 if args.quick else 2000
-    result = {"codec": bench_codec(n_codec), "rtt_pty": bench_rtt_pty(n_rtt),
-              "rtt_can": bench_rtt_can(n_rtt), "service_pty": bench_service(seconds, rt=not args.no_rt),
-              "python": sys.version.split()[0], "quick": args.quick}
+    rt = not args.no_rt
+    result = {}
+    if not args.service_only:
+        result.update(codec=bench_codec(n_codec), rtt_pty=bench_rtt_pty(n_rtt), rtt_can=bench_rtt_can(n_rtt))
+    result["service_pty"] = bench_service(seconds, rt=rt, host_rt=rt and not args.no_host_rt,
+                                          emu_rt=rt and not args.no_emu_rt, pm_qos=args.pm_qos,
+                                          pin=args.pin, emu_spin_us=args.emu_spin_us, floor=args.floor)
+    result.update(python=sys.version.split()[0], quick=args.quick)
     text = json.dumps(result, indent=1)
     print(text)
     if args.json:
         with open(args.json, "w") as f:
             f.write(text + "\n")
-    c, rp, rc, sv = result["codec"], result["rtt_pty"], result["rtt_can"], result["service_pty"]
     print("\nsummary")
+    if not args.service_only:
+        summary_codec_rtt(result)
+    print(summary_service(result["service_pty"]))
+    return 0
+
+
+def summary_codec_rtt(result: dict) -> None:
+    c, rp, rc = result["codec"], result["rtt_pty"], result["rtt_can"]
     print(f"  codec: STATE encode+decode {c['state_encode_decode_us_p50']} µs, COMMAND "
           f"{c['command_encode_decode_us_p50']} µs (target ≤ 3 µs); pure-Python COBS baseline "
           f"{c['baseline_pure_python_cobs_us_p50']} µs ({c['speedup_vs_baseline']}× slower)")
@@ -307,11 +548,41 @@ def main(argv=None) -> int:
           f"p50 {b['p50_us']} µs ({rp['p50_ratio_baseline_over_raw_bulk']}×)")
     v = rc["virtual_bus_in_process"]
     print(f"  CAN virtual bus round trip: p50 {v['p50_us']} µs, p99 {v['p99_us']} µs, max {v['max_us']} µs")
-    print(f"  pty service: {sv['ticks_served_fresh']}/{sv['ticks_expected']} ticks fresh over "
-          f"{sv['seconds_device_time']} s = {100 * sv['fraction_fresh']:.3f} % (target ≥ 99.9 %); "
-          f"lost {sv['lost']}, late {sv['skipped_late']}; SCHED_FIFO host {sv['host_sched_fifo']}, "
-          f"emulator {sv['emulator_sched_fifo']}")
-    return 0
+
+
+def summary_service(sv: dict) -> str:
+    pin = (f"host on CPU {sv['host_cpu']}, emulator on CPU {sv['emulator_cpu']}" if sv["host_cpu"] is not None
+           else "unpinned")
+    lines = [f"  pty service: {sv['ticks_served_fresh']}/{sv['ticks_expected']} ticks fresh over "
+             f"{sv['seconds_device_time']} s = {100 * sv['fraction_fresh']:.3f} % (target ≥ 99.9 %); "
+             f"lost {sv['lost']}, late {sv['skipped_late']}; interarrival p50 {sv['interarrival_p50_us']} "
+             f"p99 {sv['interarrival_p99_us']} max {sv['interarrival_max_us']} µs; frame age above the "
+             f"fastest p50 {sv['age_p50_us']} p99 {sv['age_p99_us']} µs",
+             f"    SCHED_FIFO host {sv['host_sched_fifo']}, emulator {sv['emulator_sched_fifo']}; "
+             f"PM QoS {sv['pm_qos']}{' (' + sv['pm_qos_error'] + ')' if sv.get('pm_qos_error') else ''}; "
+             f"{pin}; emulator spin {sv['emulator_spin_us'] if sv['emulator_spin_us'] is not None else 'default'}"
+             + (f"; {'; '.join(sv['notes'])}" if sv.get("notes") else "")]
+    f = sv.get("floor")
+    if f is None:
+        lines.append("    floor: not run (--no-floor)")
+    elif not f.get("available"):
+        lines.append(f"    floor: unavailable ({f.get('error')})")
+    else:
+        for label, r in f["monitors"].items():
+            lines.append(f"    {label} CPU: C {vm_floor.describe(r)}")
+        d = f["unexplained_distance_to_a_stall"]
+        where = ("the host loop's CPU monitor" if sv["host_cpu"] is not None
+                 else "both CPUs' monitors at once (unpinned: the host loop's CPU unknown)")
+        lines.append(f"    of {f['unserved']} unserved ticks, {f['explained_by_host_cpu_stalls']} fell inside a ≥ 1 ms "
+                     f"stall of {where}, {f['explained_by_either_cpu_stalls']} inside one of "
+                     f"either CPU's (stalls our own threads held the CPU through not counted); unexplained "
+                     f"ones within 1 ms of a stall {d['le_1ms']}, within 5 ms {d['le_5ms']}, farther {d['farther']}")
+        ok = lambda b: "met" if b else "MISSED"  # noqa: E731
+        lines.append(f"    fraction fresh ≥ 99.9 % beyond the floor (served + explained)/expected: host CPU "
+                     f"{100 * f['fraction_fresh_beyond_host_floor']:.3f} % {ok(f['meets_target_beyond_host_floor'])}; "
+                     f"both CPUs {100 * f['fraction_fresh_beyond_floor_both_cpus']:.3f} % "
+                     f"{ok(f['meets_target_beyond_floor_both_cpus'])}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,15 @@ CPU-latency request (``/dev/cpu_dma_latency`` = 0; not during the naive
 baseline, which is the loop a user writes without this library).
 Final figures belong to a quiet machine; use --quick while developing.
 
+The machine's floor, in the same run: beside each case a C monitor
+(tools/vm_floor.c, built at run time with ``cc -O2``) sleeps to the same 1 ms
+deadlines on the servo thread's CPU, one SCHED_FIFO priority below it (sleep
+only: it takes no CPU from the case), and counts its missed deadlines with the
+servo loop's own rule. So that both see the same CPU, the servo thread is then
+pinned to the last CPU unless --cpu says otherwise. Each case reports
+``floor`` and ``missed_beyond_floor`` = max(0, ours − floor); the misses
+target gets a second verdict against it. --no-floor: no monitor, no pinning.
+
     python tools/bench_servo.py --seconds 60 --rt        # the full benchmark
     python tools/bench_servo.py --quick                  # 3 s a case
 """
@@ -31,6 +40,10 @@ import platform
 import sys
 import threading
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import vm_floor  # noqa: E402  (tools/vm_floor.py, next to this file)
 
 from hapticbridge.estimation import JointEstimator
 from hapticbridge.kinematics import fk_jacobian_fast
@@ -38,6 +51,7 @@ from hapticbridge.model import OMNI
 from hapticbridge.servo import CpuLatencyRequest, ServoLoop, TimingStats
 
 PERIOD = 0.001
+RT_PRIORITY = 50          # ServoLoop's default rt_priority: the floor monitor runs one below
 CASES = ("naive", "synthetic-thread", "synthetic-process", "mock-thread", "mock-process")
 LOADS = ("idle", "load")
 
@@ -95,16 +109,63 @@ class BusyThread:
         self.thread.join()
 
 
+# -- the machine's floor ------------------------------------------------------------------------
+
+def floor_monitor(cfg, watch=()):
+    """A context manager for the case's measuring window: the C monitor (cfg a dict of
+    FloorMonitor's arguments) or nothing (cfg None); ``.result`` after the block.
+    ``watch``: TIDs of the servo thread(s), so stalls they caused are not the floor."""
+    if cfg is None:
+        return _NoFloor()
+    return vm_floor.FloorMonitor(**cfg, watch=[t for t in watch if t])
+
+
+def _loop_tid(loop) -> list:
+    t = getattr(loop, "_thread", None)
+    return [getattr(t, "native_id", None)]
+
+
+def _process_servo_tids(pid) -> list:
+    """The SCHED_FIFO threads of process ``pid`` (its servo), else all its threads."""
+    tids, fifo = [], []
+    try:
+        for name in os.listdir(f"/proc/{pid}/task"):
+            tids.append(int(name))
+            try:
+                if os.sched_getscheduler(int(name)) == getattr(os, "SCHED_FIFO", 1):
+                    fifo.append(int(name))
+            except OSError:
+                pass
+    except (OSError, ValueError):
+        return []
+    return fifo or tids
+
+
+class _NoFloor:
+    result = None
+
+    def __enter__(self) -> "_NoFloor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
 # -- the cases ------------------------------------------------------------------------------------
 
-def run_naive(seconds: float) -> dict:
+def run_naive(seconds: float, floor_cfg=None) -> dict:
     """``tick(); time.sleep(0.001)`` in a thread, timed with the same histograms."""
     tick = make_synthetic_tick()
     stats = TimingStats(period=PERIOD)
     nominal = stats.nominal_ns
     pc = time.perf_counter_ns
 
+    go = threading.Event()
+    tid = []
+
     def loop() -> None:
+        tid.append(threading.get_native_id())
+        go.wait()
         end = pc() + int(seconds * 1e9)
         last = -1
         stats.mark_start(pc())
@@ -127,33 +188,44 @@ def run_naive(seconds: float) -> dict:
 
     th = threading.Thread(target=loop, name="bench-naive")
     th.start()
-    th.join()
+    while not tid:
+        time.sleep(0.001)
+    with floor_monitor(floor_cfg, tid) as fm:
+        go.set()
+        th.join()
     d = stats.as_dict()
-    d.update(sched="SCHED_OTHER", rt_error=None)
+    d.update(sched="SCHED_OTHER", rt_error=None, floor=fm.result)
     return d
 
 
-def run_servo_thread(seconds: float, rt: bool, cpu, warmup: float = 0.3, pm_qos: bool = False) -> dict:
-    loop = ServoLoop(make_synthetic_tick(), PERIOD, rt=rt, cpu=cpu, name="bench-servo", pm_qos=pm_qos)
+def run_servo_thread(seconds: float, rt: bool, cpu, warmup: float = 0.3, pm_qos: bool = False,
+                     floor_cfg=None) -> dict:
+    loop = ServoLoop(make_synthetic_tick(), PERIOD, rt=rt, cpu=cpu, name="bench-servo", pm_qos=pm_qos,
+                     rt_priority=RT_PRIORITY)
     loop.start_thread("host")
     time.sleep(warmup)
-    loop.reset_stats()
-    time.sleep(seconds)
+    with floor_monitor(floor_cfg, _loop_tid(loop)) as fm:
+        loop.reset_stats()
+        time.sleep(seconds)
     loop.stop()
-    return loop.stats()
+    d = loop.stats()
+    d["floor"] = fm.result
+    return d
 
 
-def _servo_child(seconds: float, rt: bool, cpu, conn) -> None:
+def _servo_child(seconds: float, rt: bool, cpu, floor_cfg, conn) -> None:
     try:
-        conn.send(("ok", run_servo_thread(seconds, rt, cpu)))
+        conn.send(("ok", run_servo_thread(seconds, rt, cpu, floor_cfg=floor_cfg)))
     except BaseException as exc:  # noqa: BLE001 - report it to the parent
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
-def run_servo_process(seconds: float, rt: bool, cpu) -> dict:
+def run_servo_process(seconds: float, rt: bool, cpu, floor_cfg=None) -> dict:
+    """The monitor is started by the child around its own measuring window."""
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
-    proc = ctx.Process(target=_servo_child, args=(seconds, rt, cpu, child), name="bench-servo-process")
+    proc = ctx.Process(target=_servo_child, args=(seconds, rt, cpu, floor_cfg, child),
+                       name="bench-servo-process")
     proc.start()
     child.close()
     try:
@@ -183,7 +255,7 @@ def _timed(fn, stats: TimingStats):
     return wrapper
 
 
-def run_mock(seconds: float, rt: bool, cpu, process: bool) -> dict:
+def run_mock(seconds: float, rt: bool, cpu, process: bool, floor_cfg=None) -> dict:
     """The full pipeline on mock://. A tick's compute includes the simulated
     device's physics (inside transport.read); in thread mode the bridge's own
     part (Pipeline.process: calibration → estimator → kinematics → control →
@@ -195,33 +267,50 @@ def run_mock(seconds: float, rt: bool, cpu, process: bool) -> dict:
         if not process:
             dev.pipeline.process = _timed(dev.pipeline.process, part)
         dev.start()
-        time.sleep(seconds)
+        if process:
+            watch = _process_servo_tids(getattr(getattr(dev, "_proc", None), "pid", None))
+        else:
+            watch = _loop_tid(getattr(dev, "loop", None))
+        with floor_monitor(floor_cfg, watch) as fm:
+            time.sleep(seconds)
         stats = dev.stats()
     finally:
         dev.close()
     if not process:
         p = part.as_dict()
         stats.update(pipeline_compute_p50_us=p["compute_p50_us"], pipeline_compute_p99_us=p["compute_p99_us"])
+    stats["floor"] = fm.result
     return stats
 
 
-def run_case(case: str, load: str, seconds: float, rt: bool, cpu) -> dict:
+def floor_config(case: str, rt: bool, cpu, exe) -> dict:
+    """The monitor mirrors the case's thread: the same CPU, SCHED_FIFO one priority
+    below the servo (SCHED_OTHER when the servo is); the naive loop is neither rt
+    nor pinned, nor is its monitor."""
+    if case == "naive":
+        return {"cpu": None, "priority": 0, "exe": exe}
+    return {"cpu": cpu, "priority": RT_PRIORITY - 1 if rt else 0, "exe": exe}
+
+
+def run_case(case: str, load: str, seconds: float, rt: bool, cpu, floor_exe=None) -> dict:
     """One case; the busy thread (if any) is created BEFORE the servo thread,
-    so it never inherits SCHED_FIFO or the pinned CPU."""
+    so it never inherits SCHED_FIFO or the pinned CPU. ``floor_exe``: the built
+    monitor, run beside the case's measuring window (None: no monitor)."""
+    fc = floor_config(case, rt, cpu, floor_exe) if floor_exe else None
     busy = BusyThread() if load == "load" else None
     if busy:
         busy.__enter__()
     try:
         if case == "naive":
-            d = run_naive(seconds)
+            d = run_naive(seconds, fc)
         elif case == "synthetic-thread":
-            d = run_servo_thread(seconds, rt, cpu)
+            d = run_servo_thread(seconds, rt, cpu, floor_cfg=fc)
         elif case == "synthetic-process":
-            d = run_servo_process(seconds, rt, cpu)
+            d = run_servo_process(seconds, rt, cpu, fc)
         elif case == "mock-thread":
-            d = run_mock(seconds, rt, cpu, process=False)
+            d = run_mock(seconds, rt, cpu, process=False, floor_cfg=fc)
         elif case == "mock-process":
-            d = run_mock(seconds, rt, cpu, process=True)
+            d = run_mock(seconds, rt, cpu, process=True, floor_cfg=fc)
         else:
             raise ValueError(case)
     finally:
@@ -237,8 +326,24 @@ def run_case(case: str, load: str, seconds: float, rt: bool, cpu) -> dict:
 KEYS = ("ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_p999_us", "period_max_us",
         "jitter_p50_us", "jitter_p99_us", "jitter_p999_us", "jitter_max_us", "missed",
         "compute_p50_us", "compute_p99_us", "compute_max_us", "overruns", "late_wakes", "pm_qos",
-        "pipeline_compute_p50_us", "pipeline_compute_p99_us", "sched", "cpu", "rt_error",
-        "busy_loops", "process", "error")
+        "pipeline_compute_p50_us", "pipeline_compute_p99_us", "pipeline_p50_us", "pipeline_p99_us",
+        "idle_work_p50_us", "idle_work_p99_us", "idle_work_max_us", "sched", "cpu", "rt_error",
+        "busy_loops", "process", "error", "floor", "missed_beyond_floor")
+
+
+def floor_missed(d: dict):
+    """The floor our misses are compared with: the monitor's missed deadlines, without
+    those from stalls during which our own servo thread held the CPU; None without a
+    monitor."""
+    f = d.get("floor")
+    if not f or not f.get("available"):
+        return None
+    return f["missed_machine"]
+
+
+def beyond_floor(d: dict):
+    fm = floor_missed(d)
+    return None if fm is None or d.get("missed") is None else max(0, d["missed"] - fm)
 
 
 def evaluate(results: dict) -> dict:
@@ -255,8 +360,12 @@ def evaluate(results: dict) -> dict:
         checks = {
             "rate_within_0.1%": abs(d["rate_hz"] - 1000.0) <= 1.0,
             "misses_le_0.01%": d["missed"] <= 1e-4 * ticks,
-            "compute_p50_le_10us": (d["compute_p50_us"] or 0) <= 10.0,
         }
+        if beyond_floor(d) is not None:
+            checks["misses_le_0.01%_beyond_floor"] = beyond_floor(d) <= 1e-4 * ticks
+        checks.update({
+            "compute_p50_le_10us": (d["compute_p50_us"] or 0) <= 10.0,
+        })
         if d.get("pipeline_compute_p50_us") is not None:
             checks["pipeline_compute_p50_le_10us"] = d["pipeline_compute_p50_us"] <= 10.0
         if load == "idle":
@@ -290,28 +399,58 @@ def fmt(v, spec=".0f") -> str:
 
 
 def summary(doc: dict) -> str:
-    lines = [f"servo benchmark: {doc['config']['seconds']:g} s a case at 1 kHz, rt={doc['config']['rt']}, "
-             f"pm_qos={doc['config']['pm_qos']}, cpu={doc['config']['cpu']}, {doc['machine']['cpus']} CPUs, Python {doc['machine']['python']}",
+    cfg = doc["config"]
+    cpu_note = f" ({cfg['cpu_note']})" if cfg.get("cpu_note") else ""
+    lines = [f"servo benchmark: {cfg['seconds']:g} s a case at 1 kHz, rt={cfg['rt']}, "
+             f"pm_qos={cfg['pm_qos']}, cpu={cfg['cpu']}{cpu_note}, {doc['machine']['cpus']} CPUs, "
+             f"Python {doc['machine']['python']}",
              f"{'case':26s} {'rate Hz':>9s} {'jit p50':>7s} {'p99':>6s} {'p99.9':>6s} {'max':>7s} "
-             f"{'missed':>7s} {'cmp p50':>7s} {'p99':>5s}  sched", "-" * 100]
+             f"{'missed':>7s} {'floor':>6s} {'beyond':>6s} {'cmp p50':>7s} {'p99':>5s}  sched", "-" * 114]
     for key, d in doc["results"].items():
         if "rate_hz" not in d:
             lines.append(f"{key:26s} failed: {d.get('error')}")
             continue
+        fm, bf = floor_missed(d), d.get("missed_beyond_floor")
+        pl50 = d.get("pipeline_compute_p50_us", d.get("pipeline_p50_us"))
+        pl99 = d.get("pipeline_compute_p99_us", d.get("pipeline_p99_us"))
         lines.append(f"{key:26s} {d['rate_hz']:9.2f} {fmt(d['jitter_p50_us']):>7s} {fmt(d['jitter_p99_us']):>6s} "
                      f"{fmt(d['jitter_p999_us']):>6s} {fmt(d['jitter_max_us']):>7s} {d['missed']:7d} "
+                     f"{fmt(fm, 'd'):>6s} {fmt(bf, 'd'):>6s} "
                      f"{fmt(d['compute_p50_us']):>7s} {fmt(d['compute_p99_us']):>5s}  {d.get('sched')}"
                      + (f" ({d['rt_error']})" if d.get("rt_error") else "")
-                     + (f"; bridge part p50 {fmt(d['pipeline_compute_p50_us'])} p99 "
-                        f"{fmt(d['pipeline_compute_p99_us'])}" if d.get("pipeline_compute_p50_us") is not None else ""))
+                     + (f"; bridge part p50 {fmt(pl50)} p99 {fmt(pl99)}" if pl50 is not None else ""))
     lines.append("jitter = |period − 1000 µs| in µs (1 µs bins); compute = tick duration in µs "
-                 "(mock-*: includes the simulated device's physics; 'bridge part' = Pipeline.process)")
+                 "(mock-*: includes the simulated device's physics unless it runs between ticks; "
+                 "'bridge part' = Pipeline.process)")
+    if cfg.get("floor"):
+        lines.append("floor = deadlines the C monitor (tools/vm_floor.c) missed beside the case on the same CPU, "
+                     "one FIFO priority below the servo, counted by the servo's rule, without stalls during which "
+                     "our servo thread held the CPU; beyond = max(0, missed − floor)")
+    for key, d in doc["results"].items():
+        if "rate_hz" not in d:
+            continue
+        extra = []
+        if d.get("idle_work_p50_us") is not None or d.get("idle_work_p99_us") is not None:
+            extra.append(f"device physics (between ticks) p50 {fmt(d.get('idle_work_p50_us'))} "
+                         f"p99 {fmt(d.get('idle_work_p99_us'))} µs")
+        f = d.get("floor")
+        if f is not None or doc["config"].get("floor"):
+            extra.append("C " + vm_floor.describe(f))
+            if floor_missed(d) is not None:
+                extra.append(f"ours missed {d['missed']}, C floor missed {floor_missed(d)}: misses beyond the "
+                             f"machine's floor max(0, {d['missed']} − {floor_missed(d)}) = "
+                             f"{d['missed_beyond_floor']} ({100 * d['missed_beyond_floor'] / max(1, d['ticks'] + d['missed']):.4f} "
+                             f"% of deadlines; target ≤ 0.01 %)")
+        if extra:
+            lines.append(f"  {key}: " + ("\n  " + " " * (len(key) + 2)).join(extra))
     for key, r in doc["ratios"].items():
         lines.append(f"  {key}: naive p99 jitter is {r['naive_jitter_p99_over_this']:.1f}× this; "
                      f"p99.9 {r['naive_jitter_p999_over_this']:.1f}×")
     for key, checks in doc["targets"].items():
         bad = [k for k, ok in checks.items() if not ok]
-        lines.append(f"  targets {key}: " + ("all met" if not bad else "MISSED " + ", ".join(bad)))
+        lines.append(f"  targets {key}: " + ("all met" if not bad else "MISSED " + ", ".join(bad))
+                     + (" (met beyond the floor)" if "misses_le_0.01%" in bad
+                        and checks.get("misses_le_0.01%_beyond_floor") else ""))
     return "\n".join(lines)
 
 
@@ -324,7 +463,11 @@ def main(argv=None) -> int:
                     help="hold /dev/cpu_dma_latency at 0 during the run (default: on with --rt)")
     ap.add_argument("--no-pm-qos", dest="pm_qos", action="store_false",
                     help="the benchmark places no request (an rt device still does, as in a user's program)")
-    ap.add_argument("--cpu", type=int, default=None, help="pin the servo thread to this CPU")
+    ap.add_argument("--cpu", type=int, default=None,
+                    help="pin the servo thread to this CPU (default: the last CPU when the floor monitor "
+                         "is on, else not pinned)")
+    ap.add_argument("--no-floor", dest="floor", action="store_false",
+                    help="no C floor monitor beside the cases (and no default pinning)")
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
     ap.add_argument("--loads", default=",".join(LOADS), help="comma list of idle, load")
     ap.add_argument("--output", help="also write the JSON to this file")
@@ -341,6 +484,13 @@ def main(argv=None) -> int:
         if x not in LOADS:
             ap.error(f"unknown load {x!r}; choose from idle, load")
     pm_qos = args.rt if args.pm_qos is None else args.pm_qos
+    floor_exe, floor_error = vm_floor.build() if args.floor else (None, None)
+    if args.floor and floor_exe is None:
+        print(f"floor: unavailable ({floor_error})", file=sys.stderr)
+    cpu, cpu_note = args.cpu, None
+    if cpu is None and floor_exe is not None:
+        cpu = vm_floor.default_cpu()
+        cpu_note = "default: the last CPU, pinned so the floor monitor shares the servo's CPU"
     qos = CpuLatencyRequest(0)
     if pm_qos and not qos.open():
         print(f"note: {qos.error}", file=sys.stderr)
@@ -356,7 +506,10 @@ def main(argv=None) -> int:
             elif pm_qos:
                 qos.open()
             try:
-                d = run_case(case, load, seconds, args.rt, args.cpu)
+                d = run_case(case, load, seconds, args.rt, cpu, floor_exe)
+                if args.floor and d.get("floor") is None:
+                    d["floor"] = {"available": False, "error": floor_error or "not run"}
+                d["missed_beyond_floor"] = beyond_floor(d)
                 results[key] = {k: d.get(k) for k in KEYS if k in d}
                 results[key]["bench_pm_qos"] = qos.active
             except Exception as exc:  # noqa: BLE001 - a case that cannot run is reported, not hidden
@@ -364,7 +517,8 @@ def main(argv=None) -> int:
     qos.close()
     doc = {
         "benchmark": "servo",
-        "config": {"seconds": seconds, "rt": args.rt, "cpu": args.cpu, "period_us": PERIOD * 1e6,
+        "config": {"seconds": seconds, "rt": args.rt, "cpu": cpu, "cpu_note": cpu_note,
+                   "floor": args.floor, "floor_error": floor_error, "period_us": PERIOD * 1e6,
                    "pm_qos": qos_active, "pm_qos_error": qos.error if pm_qos else None},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "platform": platform.platform(), "load_avg": os.getloadavg()},

@@ -259,6 +259,8 @@ def describe(d: Optional[dict]) -> str:
          f"missed {d['missed_machine']} of {d['deadlines']}")
     if d.get("missed_watched"):
         s += f" (+{d['missed_watched']} in stalls while our threads held the CPU, not counted)"
+    if not d.get("watched_tids"):
+        s += " (our threads not watched: stalls they caused would count here)"
     if d.get("missed_runnable"):
         s += (f"; {d['missed_runnable']} of all its misses while runnable (the CPU busy in the guest: "
               f"kernel, interrupts, a higher-priority thread)")

@@ -274,3 +274,20 @@ def test_unknown_units_are_clear_errors():
         Calibration("degrees", "counts", "model_Nm")
     with pytest.raises(CalibrationError, match="torque units"):
         Calibration("counts", "counts", "amps")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(-40000, 40000), min_size=3, max_size=3),
+       st.lists(st.integers(0, 4095), min_size=3, max_size=3))
+def test_read_sample_is_joints_to_q_and_gimbal_to_angles_in_one_call(joints, gimbal):
+    from hapticbridge.types import RawSample
+    cal = Calibration("counts", "counts", "model_Nm", params={
+        "joints": {"offsets": [100, -250, 7], "signs": [1, -1, 1], "angle_offsets": [0.0, 0.5, -0.25]}})
+    s = RawSample()
+    s.joints[:] = joints
+    s.gimbal[:] = gimbal
+    raw, g = [0.0] * 3, [9.0] * 3
+    q = cal.read_sample(s, raw, g)
+    assert q == cal.joints_to_q(joints)
+    assert tuple(g) == cal.gimbal_to_angles(gimbal)
+    assert raw == joints

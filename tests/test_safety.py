@@ -306,3 +306,38 @@ def test_workspace_can_be_set_at_run_time():
     s.clear()
     s.workspace = None
     assert s.check_state(far, (0, 0, 0))
+
+
+def _reference_output(s: Safety, F, extra, J):
+    fx, fy, fz = s.clamp_force(*F)
+    Jm = np.array(J).reshape(3, 3)
+    tau = Jm.T @ np.array([fx, fy, fz]) + np.array(extra)
+    return (fx, fy, fz), s.clamp_torque(*tau)
+
+
+@pytest.mark.parametrize("F, extra", [((1.0, -2.0, 0.5), (0.0, 0.01, -0.02)),     # inside every limit
+                                      ((30.0, 0.0, -40.0), (0.0, 0.0, 0.0)),     # force clamped
+                                      ((0.5, 0.5, 0.5), (5.0, -5.0, 0.1)),       # torque clamped
+                                      ((80.0, 80.0, 80.0), (9.0, 9.0, -9.0))])   # both
+def test_limit_output_is_the_force_clamp_then_jt_f_then_the_torque_clamp(F, extra):
+    J = (0.01, 0.13, -0.02, 0.15, 0.0, 0.11, -0.03, 0.12, 0.09)
+    ref, fresh = Safety(OMNI), Safety(OMNI)
+    want_f, want_t = _reference_output(ref, F, extra, J)
+    force, torque = list(F), [7.0, 7.0, 7.0]
+    assert fresh.limit_output(force, extra, J, torque) is True
+    assert force == pytest.approx(want_f, abs=1e-15) and torque == pytest.approx(want_t, abs=1e-15)
+    assert (fresh.force_clamps, fresh.torque_clamps) == (ref.force_clamps, ref.torque_clamps)
+    assert np.linalg.norm(force) <= OMNI.max_force + 1e-12
+    assert all(abs(t) <= lim + 1e-15 for t, lim in zip(torque, OMNI.torque_limits))
+
+
+@pytest.mark.parametrize("F, extra", [((math.nan, 0.0, 0.0), (0.0, 0.0, 0.0)),
+                                      ((0.0, 0.0, 0.0), (0.0, math.inf, 0.0))])
+def test_limit_output_latches_on_non_finite_values_and_zeroes_both(F, extra):
+    s = Safety(OMNI)
+    force, torque = list(F), [1.0, 1.0, 1.0]
+    assert s.limit_output(force, extra, (0.1,) * 9, torque) is False
+    assert s.faulted and s.fault_code == FAULT_CODES["bad_output"]
+    assert force == [0.0, 0.0, 0.0] and torque == [0.0, 0.0, 0.0]
+    force = [1.0, 0.0, 0.0]                  # latched: zero until cleared
+    assert s.limit_output(force, (0.0, 0.0, 0.0), (0.1,) * 9, torque) is False and force == [0.0] * 3

@@ -34,7 +34,7 @@ the same shape::
     scales = [1000, 1000, 1000]      # counts per N·m ("counts" torque units)
     limits = [900, 900, 900]         # motor units
 
-The hot-path methods (``joints_to_q``, ``gimbal_to_angles``,
+The hot-path methods (``read_sample``, ``joints_to_q``, ``gimbal_to_angles``,
 ``torque_to_motor``) are plain floats and allocate nothing beyond a tuple.
 """
 from __future__ import annotations
@@ -294,6 +294,18 @@ class Calibration:
         self._integer_torque = self.torque_units == TORQUE_COUNTS
 
     # -- hot path (plain floats) ----------------------------------------------
+    def read_sample(self, sample, raw: MutableSequence, gimbal_out: MutableSequence) -> tuple[float, float, float]:
+        """The pipeline's input stage: copy the raw joint readings of ``sample`` (a
+        RawSample) into ``raw``, write its gimbal angles (rad) into ``gimbal_out``
+        and return the model joint angles (θ1, θ2, θ3) (rad)."""
+        j, g = sample.joints, sample.gimbal
+        a, b, c = j[0], j[1], j[2]
+        raw[0], raw[1], raw[2] = a, b, c
+        gimbal_out[0] = self._ga1 * g[0] + self._gc1
+        gimbal_out[1] = self._ga2 * g[1] + self._gc2
+        gimbal_out[2] = self._ga3 * g[2] + self._gc3
+        return (self._ja1 * a + self._jc1, self._ja2 * b + self._jc2, self._ja3 * c + self._jc3)
+
     def joints_to_q(self, joints: Sequence[float]) -> tuple[float, float, float]:
         """Raw joint readings → model joint angles (θ1, θ2, θ3) (rad, θ3 absolute)."""
         return (self._ja1 * joints[0] + self._jc1,

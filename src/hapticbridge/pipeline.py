@@ -93,8 +93,8 @@ class Pipeline:
         self.J = (0.0,) * 9
         self.gimbal = [0.0, 0.0, 0.0]
         self._quat = [0.0, 0.0, 0.0, 1.0]
-        self._quat_of = 0       # the _process call it was computed for (none yet: 0, 0, 0, 1)
-        self._calls = 0         # _process calls
+        self._quat_of = 0       # the tick it was computed for (none yet: 0, 0, 0, 1)
+        self._calls = 0         # ticks processed (the orientation's cache key)
         self.buttons = 0
         self.force = [0.0, 0.0, 0.0]
         self.force_requested = [0.0, 0.0, 0.0]   # controller + on_tick, before the safety clamp
@@ -167,12 +167,70 @@ class Pipeline:
             self._fault_io("transport", exc)
 
     def process(self, sample: RawSample, cmd: MotorCommand) -> None:
-        """Turn one RawSample into one MotorCommand (vendor units both)."""
+        """Turn one RawSample into one MotorCommand (vendor units both).
+
+        One function on purpose: on the servo thread every call costs cache
+        misses, so the stages are inline here and call each module once
+        (calibration in and out, estimator, kinematics, safety, controller)."""
         start = perf_counter_ns()
         self._acquire()
         try:
             try:
-                self._process(sample, cmd)
+                cal, est, safety = self.calibration, self.estimator, self.safety
+                if sample.fresh:
+                    self.stale = 0
+                elif self.stale_limit:
+                    self.stale += 1
+                    if self.stale >= self.stale_limit and not safety.faulted:
+                        safety.latch(FAULT_CODES["link_lost"],
+                                     f"link lost: no fresh sample for {self.stale} ticks")
+                t_prev = self.t
+                self.t = t = sample.t
+                self.seq = sample.seq
+                self.buttons = sample.buttons
+                # calibration: raw readings → model joint and gimbal angles (rad)
+                q1, q2, q3 = cal.read_sample(sample, self.raw, self.gimbal)
+                self._calls += 1        # the orientation (``quat``) is computed when read
+                # estimator; dt is the true interval (a device-clocked link hands over the
+                # newest frame after a late tick)
+                if self.initialised:
+                    dt = t - t_prev
+                    est.update(q1, q2, q3, dt if 0.0 < dt < 0.1 else None)
+                else:
+                    est.reset((q1, q2, q3))
+                    self.initialised = True
+                q, qd = est.q, est.qd
+                # kinematics: tip position, Jacobian, tip velocity J·q̇
+                r = fk_jacobian_fast(q[0], q[1], q[2], self.model)
+                p, v = self.p, self.v
+                p[0], p[1], p[2] = r[0], r[1], r[2]
+                self.J = J = r[3:]
+                d0, d1, d2 = qd[0], qd[1], qd[2]
+                v[0] = r[3] * d0 + r[4] * d1 + r[5] * d2
+                v[1] = r[6] * d0 + r[7] * d1 + r[8] * d2
+                v[2] = r[9] * d0 + r[10] * d1 + r[11] * d2
+                # guards, controller, the user's tick
+                force, extra = self.force, self.extra_torque
+                safety.check_state(p, v)
+                self.mode_code = self.controller.compute(q, qd, p, v, J, force, extra)
+                if self.user_fn is not None:
+                    user = safety.guard_user(self.user_fn, self.view)
+                    if user is not None:   # None: no force, an overrun (dropped) or a fault (latched)
+                        force[0] += user[0]
+                        force[1] += user[1]
+                        force[2] += user[2]
+                fr = self.force_requested
+                fr[0], fr[1], fr[2] = force[0], force[1], force[2]
+                # output: clamps, τ = Jᵀ·F + extra, motor units
+                torque = self.torque
+                if safety.limit_output(force, extra, J, torque):
+                    cal.torque_to_motor(torque[0], torque[1], torque[2], cmd.values)
+                    cmd.enable = True
+                else:
+                    cmd.zero()
+                    cmd.enable = False
+                cmd.seq = sample.seq
+                self.fault_code = safety.fault_code
             except BaseException as exc:  # noqa: BLE001 - a bug must zero the output, not kill the loop
                 self._internal_fault(exc, cmd)
             self.tick += 1
@@ -196,80 +254,14 @@ class Pipeline:
         self.last_error = exc
         self.safety.latch(FAULT_CODES["internal"], f"internal error in the tick: {type(exc).__name__}: {exc}")
         self.fault_code = self.safety.fault_code
+        f, tq = self.force, self.torque
+        f[0] = f[1] = f[2] = tq[0] = tq[1] = tq[2] = 0.0
         cmd.zero()
         cmd.enable = False
         if not isinstance(exc, Exception):   # SystemExit, KeyboardInterrupt: zeroed, then honoured
             self.tick += 1
             self.tick_event.notify_all()
             raise exc
-
-    def _process(self, sample: RawSample, cmd: MotorCommand) -> None:
-        cal, est, safety = self.calibration, self.estimator, self.safety
-        if sample.fresh:
-            self.stale = 0
-        elif self.stale_limit:
-            self.stale += 1
-            if self.stale >= self.stale_limit and not safety.faulted:
-                safety.latch(FAULT_CODES["link_lost"], f"link lost: no fresh sample for {self.stale} ticks")
-        t_prev = self.t
-        self.t = sample.t
-        self.seq = sample.seq
-        raw = self.raw
-        j = sample.joints
-        raw[0], raw[1], raw[2] = j[0], j[1], j[2]
-        q1, q2, q3 = cal.joints_to_q(j)
-        if not self.initialised:
-            est.reset((q1, q2, q3))
-            self.initialised = True
-        else:
-            # the true interval: a device-clocked link hands over the newest frame after a late tick
-            dt = sample.t - t_prev
-            est.update(q1, q2, q3, dt if 0.0 < dt < 0.1 else None)
-        q, qd = est.q, est.qd
-        r = fk_jacobian_fast(q[0], q[1], q[2], self.model)
-        p, v = self.p, self.v
-        p[0], p[1], p[2] = r[0], r[1], r[2]
-        J = r[3:]
-        self.J = J
-        d0, d1, d2 = qd[0], qd[1], qd[2]
-        v[0] = J[0] * d0 + J[1] * d1 + J[2] * d2
-        v[1] = J[3] * d0 + J[4] * d1 + J[5] * d2
-        v[2] = J[6] * d0 + J[7] * d1 + J[8] * d2
-        g = self.gimbal
-        g[0], g[1], g[2] = cal.gimbal_to_angles(sample.gimbal)
-        self._calls += 1        # the orientation (``quat``) is computed when read
-        self.buttons = sample.buttons
-
-        force, extra = self.force, self.extra_torque
-        safety.check_state(p, v)
-        self.mode_code = self.controller.compute(q, qd, p, v, J, force, extra)
-        if self.user_fn is not None:
-            user = safety.guard_user(self.user_fn, self.view)
-            if user is not None:   # None: no force, an overrun (dropped) or a fault (latched)
-                force[0] += user[0]
-                force[1] += user[1]
-                force[2] += user[2]
-
-        fr = self.force_requested
-        fr[0], fr[1], fr[2] = force[0], force[1], force[2]
-        torque = self.torque
-        if safety.faulted:
-            force[0] = force[1] = force[2] = 0.0
-            torque[0] = torque[1] = torque[2] = 0.0
-            cmd.zero()
-            cmd.enable = False
-        else:
-            fx, fy, fz = safety.clamp_force(force[0], force[1], force[2])
-            force[0], force[1], force[2] = fx, fy, fz
-            t1, t2, t3 = safety.clamp_torque(
-                J[0] * fx + J[3] * fy + J[6] * fz + extra[0],
-                J[1] * fx + J[4] * fy + J[7] * fz + extra[1],
-                J[2] * fx + J[5] * fy + J[8] * fz + extra[2])
-            torque[0], torque[1], torque[2] = t1, t2, t3
-            cal.torque_to_motor(t1, t2, t3, cmd.values)
-            cmd.enable = True
-        cmd.seq = sample.seq
-        self.fault_code = safety.fault_code
 
     def _fault_io(self, kind: str, exc: BaseException) -> None:
         with self.lock:

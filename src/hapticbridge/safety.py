@@ -6,6 +6,7 @@ The pipeline runs every tick, in this order (SI units, base frame)::
     ... controller + on_tick fill F (N) and τ_extra (N·m) ...
     F = safety.clamp_force(*F)             norm clamp to max_force, direction kept
     τ = safety.clamp_torque(*(Jᵀ·F + τ_extra))   per-joint clamp to torque_limits
+    safety.limit_output(F, τ_extra, J, τ)  both, in place (the pipeline's call)
 
 and writes zero output while ``safety.faulted``. The clamps are also NaN
 safe: a non-finite value that reaches them latches a fault and yields zero.
@@ -346,6 +347,29 @@ class Safety:
         return (l1 if t1 > l1 else (-l1 if t1 < -l1 else t1),
                 l2 if t2 > l2 else (-l2 if t2 < -l2 else t2),
                 l3 if t3 > l3 else (-l3 if t3 < -l3 else t3))
+
+    def limit_output(self, force: list, extra: Sequence[float], J: Sequence[float], torque: list) -> bool:
+        """The output stage, once a tick, in place: the tip force (N, base frame) in
+        ``force`` clamped as by ``clamp_force``, then ``torque`` = Jᵀ·F + ``extra``
+        (N·m; ``J`` the row-major 9-tuple Jacobian) clamped as by ``clamp_torque``.
+        Returns False, both zeroed, while faulted (also when a clamp latched a fault)."""
+        if not self.faulted:
+            fx, fy, fz = force[0], force[1], force[2]
+            if not fx * fx + fy * fy + fz * fz <= self._f2:     # over the limit, or NaN
+                fx, fy, fz = self.clamp_force(fx, fy, fz)
+                force[0], force[1], force[2] = fx, fy, fz
+            t1 = J[0] * fx + J[3] * fy + J[6] * fz + extra[0]
+            t2 = J[1] * fx + J[4] * fy + J[7] * fz + extra[1]
+            t3 = J[2] * fx + J[5] * fy + J[8] * fz + extra[2]
+            l1, l2, l3 = self.torque_limits
+            if not (-l1 <= t1 <= l1 and -l2 <= t2 <= l2 and -l3 <= t3 <= l3):
+                t1, t2, t3 = self.clamp_torque(t1, t2, t3)
+            if not self.faulted:
+                torque[0], torque[1], torque[2] = t1, t2, t3
+                return True
+        force[0] = force[1] = force[2] = 0.0
+        torque[0] = torque[1] = torque[2] = 0.0
+        return False
 
     # -- hot path: guards -------------------------------------------------------------
     def check_state(self, p: Sequence[float], v: Sequence[float]) -> bool:

@@ -121,8 +121,7 @@ def floor_monitor(cfg, watch=()):
 
 
 def _loop_tid(loop) -> list:
-    t = getattr(loop, "_thread", None)
-    return [getattr(t, "native_id", None)]
+    return [getattr(loop, "native_id", None)]
 
 
 def _process_servo_tids(pid) -> list:
@@ -256,16 +255,13 @@ def _timed(fn, stats: TimingStats):
 
 
 def run_mock(seconds: float, rt: bool, cpu, process: bool, floor_cfg=None) -> dict:
-    """The full pipeline on mock://. A tick's compute includes the simulated
-    device's physics (inside transport.read); in thread mode the bridge's own
-    part (Pipeline.process: calibration → estimator → kinematics → control →
-    safety) is also timed separately as pipeline_compute_*."""
+    """The full pipeline on mock://. A tick's compute is read + Pipeline.process +
+    write; the simulated device's physics runs between ticks (``idle_work_*``);
+    ``pipeline_p*_us`` is the bridge's own part (calibration → estimator →
+    kinematics → control → safety), as every Device.stats() reports it."""
     import hapticbridge as hb
     dev = hb.open("mock://", rt=rt, cpu=cpu, process=process)
-    part = TimingStats(period=PERIOD)
     try:
-        if not process:
-            dev.pipeline.process = _timed(dev.pipeline.process, part)
         dev.start()
         if process:
             watch = _process_servo_tids(getattr(getattr(dev, "_proc", None), "pid", None))
@@ -276,11 +272,29 @@ def run_mock(seconds: float, rt: bool, cpu, process: bool, floor_cfg=None) -> di
         stats = dev.stats()
     finally:
         dev.close()
-    if not process:
-        p = part.as_dict()
-        stats.update(pipeline_compute_p50_us=p["compute_p50_us"], pipeline_compute_p99_us=p["compute_p99_us"])
     stats["floor"] = fm.result
     return stats
+
+
+def run_warm_tick(n: int = 20000) -> dict:
+    """The same mock:// tick (read + Pipeline.process + write) called back to back in
+    this thread, the physics between calls untimed: what the code costs with warm
+    caches, beside what the servo thread measures after each ~1 ms wait."""
+    import hapticbridge as hb
+    pc = time.perf_counter_ns
+    with hb.open("mock://") as dev:
+        step, between = dev.pipeline.step, dev.pipeline.between_ticks
+        out = []
+        for k in range(n + 2000):
+            t0 = pc()
+            step()
+            t1 = pc()
+            between()
+            if k >= 2000:
+                out.append(t1 - t0)
+    out.sort()
+    return {"tick_p50_us": out[len(out) // 2] / 1000.0, "tick_p99_us": out[int(0.99 * len(out))] / 1000.0,
+            "ticks": n}
 
 
 def floor_config(case: str, rt: bool, cpu, exe) -> dict:
@@ -326,7 +340,7 @@ def run_case(case: str, load: str, seconds: float, rt: bool, cpu, floor_exe=None
 KEYS = ("ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_p999_us", "period_max_us",
         "jitter_p50_us", "jitter_p99_us", "jitter_p999_us", "jitter_max_us", "missed",
         "compute_p50_us", "compute_p99_us", "compute_max_us", "overruns", "late_wakes", "pm_qos",
-        "pipeline_compute_p50_us", "pipeline_compute_p99_us", "pipeline_p50_us", "pipeline_p99_us",
+        "pipeline_p50_us", "pipeline_p99_us",
         "idle_work_p50_us", "idle_work_p99_us", "idle_work_max_us", "sched", "cpu", "rt_error",
         "busy_loops", "process", "error", "floor", "missed_beyond_floor")
 
@@ -366,8 +380,8 @@ def evaluate(results: dict) -> dict:
         checks.update({
             "compute_p50_le_10us": (d["compute_p50_us"] or 0) <= 10.0,
         })
-        if d.get("pipeline_compute_p50_us") is not None:
-            checks["pipeline_compute_p50_le_10us"] = d["pipeline_compute_p50_us"] <= 10.0
+        if d.get("pipeline_p50_us") is not None:
+            checks["pipeline_p50_le_10us"] = d["pipeline_p50_us"] <= 10.0
         if load == "idle":
             checks["jitter_p99_le_50us"] = d["jitter_p99_us"] <= 50.0
         elif case.endswith("process"):
@@ -411,16 +425,20 @@ def summary(doc: dict) -> str:
             lines.append(f"{key:26s} failed: {d.get('error')}")
             continue
         fm, bf = floor_missed(d), d.get("missed_beyond_floor")
-        pl50 = d.get("pipeline_compute_p50_us", d.get("pipeline_p50_us"))
-        pl99 = d.get("pipeline_compute_p99_us", d.get("pipeline_p99_us"))
+        pl50, pl99 = d.get("pipeline_p50_us"), d.get("pipeline_p99_us")
         lines.append(f"{key:26s} {d['rate_hz']:9.2f} {fmt(d['jitter_p50_us']):>7s} {fmt(d['jitter_p99_us']):>6s} "
                      f"{fmt(d['jitter_p999_us']):>6s} {fmt(d['jitter_max_us']):>7s} {d['missed']:7d} "
                      f"{fmt(fm, 'd'):>6s} {fmt(bf, 'd'):>6s} "
                      f"{fmt(d['compute_p50_us']):>7s} {fmt(d['compute_p99_us']):>5s}  {d.get('sched')}"
                      + (f" ({d['rt_error']})" if d.get("rt_error") else "")
                      + (f"; bridge part p50 {fmt(pl50)} p99 {fmt(pl99)}" if pl50 is not None else ""))
+    warm = doc.get("warm_tick")
+    if warm:
+        lines.append(f"the mock:// tick called back to back in one thread (warm caches): p50 "
+                     f"{warm['tick_p50_us']:.1f} µs, p99 {warm['tick_p99_us']:.1f} µs; on the servo thread "
+                     f"each tick starts after a ~1 ms wait with colder caches (the cmp column)")
     lines.append("jitter = |period − 1000 µs| in µs (1 µs bins); compute = tick duration in µs "
-                 "(mock-*: includes the simulated device's physics unless it runs between ticks; "
+                 "(mock-*: read + Pipeline.process + write; the simulated device's physics runs between ticks; "
                  "'bridge part' = Pipeline.process)")
     if cfg.get("floor"):
         lines.append("floor = deadlines the C monitor (tools/vm_floor.c) missed beside the case on the same CPU, "
@@ -515,8 +533,10 @@ def main(argv=None) -> int:
             except Exception as exc:  # noqa: BLE001 - a case that cannot run is reported, not hidden
                 results[key] = {"error": f"{type(exc).__name__}: {exc}"}
     qos.close()
+    warm = run_warm_tick(2000 if args.quick else 20000) if any(c.startswith("mock") for c in cases) else None
     doc = {
         "benchmark": "servo",
+        "warm_tick": warm,
         "config": {"seconds": seconds, "rt": args.rt, "cpu": cpu, "cpu_note": cpu_note,
                    "floor": args.floor, "floor_error": floor_error, "period_us": PERIOD * 1e6,
                    "pm_qos": qos_active, "pm_qos_error": qos.error if pm_qos else None},

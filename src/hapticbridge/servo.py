@@ -463,6 +463,12 @@ class ServoLoop:
         return (t is not None and t.is_alive()) or self._external_active or self._virtual_active
 
     @property
+    def native_id(self) -> Optional[int]:
+        """The OS thread id of the servo thread (thread clocks, while running), else None."""
+        t = self._thread
+        return t.native_id if t is not None and t.is_alive() else None
+
+    @property
     def ticks(self) -> int:
         """Ticks run since the loop was created (never reset; for wait_ticks)."""
         return self._ticks

@@ -31,7 +31,7 @@ from typing import Callable, Optional
 from .. import protocol as P
 from ..errors import TransportError, URLError
 from ..model import OMNI, TOUCH, DeviceModel
-from ..servo import fast_switching
+from ..servo import CpuLatencyRequest, fast_switching
 from .hand import HAND_NAMES as HANDS
 
 __all__ = ["emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KINDS", "HANDS", "serve_forever"]
@@ -420,6 +420,7 @@ class Emulator:
         self.rt = bool(rt)              # opt-in SCHED_FIFO for the firmware thread (benchmarks)
         self.rt_active = False
         self.rt_error: Optional[str] = None
+        self.pm_qos_active = False      # rt also holds a PM QoS request (see servo.CpuLatencyRequest)
         self.decoder = P.FrameDecoder()
         self._lock = threading.Lock()
         self._faults = {"drop": 0, "corrupt": 0, "delay_n": 0}
@@ -468,7 +469,7 @@ class Emulator:
         with self._lock:
             s = self.core.status()
         s.update(url=self.url, frames_sent=self.frames_sent, frames_dropped=self.frames_dropped,
-                 rt_active=self.rt_active, rt_error=self.rt_error,
+                 rt_active=self.rt_active, rt_error=self.rt_error, pm_qos=self.pm_qos_active,
                  rx=self.decoder.counters() if self.kind == "serial" else self.link.decoder.counters())
         return s
 
@@ -553,8 +554,21 @@ class Emulator:
         core = self.core
         out: list = []
         perf = time.perf_counter_ns
+        qos = None
         if self.rt:
             self._enter_rt()
+            qos = CpuLatencyRequest(0)       # idle CPUs poll instead of halting: warm wake-ups
+            self.pm_qos_active = qos.open()
+            if not self.pm_qos_active:
+                self.rt_error = "; ".join(e for e in (self.rt_error, qos.error) if e)
+        try:
+            self._loop(core, out, perf)
+        finally:
+            if qos is not None:
+                qos.close()
+                self.pm_qos_active = False
+
+    def _loop(self, core, out: list, perf) -> None:
         with self._lock:
             self._send([core.hello()], perf())
         next_ns = perf() + core.period_ns

@@ -490,3 +490,16 @@ def test_ik_with_limits_rejects_solutions_outside_the_joint_ranges():
     with pytest.raises(hb.UnreachableError, match=r"1 of 3 targets; first, row 2"):
         kin.ik(np.array([inside, inside, wide]), limits=True)
     assert kin.ik(np.array([inside, inside]), limits=True).shape == (2, 3)
+
+
+@pytest.mark.parametrize("s", [2e-154, 1e-200, 1e-13, 0.0])
+def test_batch_ik_next_to_the_shoulder_of_an_equal_link_arm_stays_finite(s):
+    """Found by hypothesis: R² underflowed for a target 1e-154 m from the shoulder
+    (l2 == l3: reachable, the arm folded) and the batch path returned NaN."""
+    from hapticbridge.model import DeviceModel
+    m = DeviceModel(name="equal", l1=0.125, l2=0.125, l3=0.125)
+    p = np.array([0.0, s, m.l1])
+    q = kin.ik(np.array([p, [0.0, 0.1, m.l1]]), m, clamp=True)
+    assert np.isfinite(q).all()
+    np.testing.assert_allclose(kin.fk(q, m)[0], p, atol=1e-12)
+    np.testing.assert_allclose(kin.fk(kin.ik(p, m, clamp=True), m), p, atol=1e-12)

@@ -656,7 +656,7 @@ def _ik_block(a: np.ndarray, i: int, j: int, hint: Optional[np.ndarray], model: 
     # θ2 = atan2(dz, r) ± β, β the shoulder's angle in the triangle (l2, l3, R):
     # 2·l2·R·cos β = l2² − l3² + R², 2·l2·R·sin β = sqrt(Heron's product); then
     # cos θ2 and sin θ2 by the angle-sum formulas (no further trigonometry)
-    positive = R > 0.0
+    positive = R > AXIS_EPSILON   # below a picometre the triangle is numerically folded (R² underflows)
     Rs = np.where(positive, R, 1.0)
     num = R * R
     num += l2 * l2 - l3 * l3
@@ -670,7 +670,7 @@ def _ik_block(a: np.ndarray, i: int, j: int, hint: Optional[np.ndarray], model: 
     k = 1.0 / (2.0 * Rs * Rs)  # (l2/R)·(1/(2·l2·R))
     l2c2 = (r * num - dz * heron) * k
     l2s2 = (dz * num + r * heron) * k
-    folded = ~positive  # l2 == l3 and the tip at the shoulder: θ2 free, keep the hint
+    folded = ~positive  # l2 == l3 and the tip at (within 1e-12 m of) the shoulder: θ2 free, keep the hint
     if folded.any():
         q2f = hint[folded, 1] if hint is not None else pi / 2.0
         q2[folded] = q2f

@@ -78,7 +78,9 @@ def test_between_ticks_simulates_the_next_period_so_the_read_only_hands_it_over(
     tr.between_ticks()
     t_ahead = tr.sim.t
     period, h = tr.period, tr.period / tr.sim.substeps
-    assert t_ahead == pytest.approx(t_read + period - 0.5 * h, abs=h + 1e-3)  # ~ the next deadline
+    # half a sub-step short of one period after the read (plus the time the read itself took)
+    assert t_ahead == pytest.approx(t_read + period - 0.5 * h, abs=0.5 * h + 1e-4)
+    assert tr.sim.t - tr._sim_t0 <= time.perf_counter() - tr._wall0 + period   # never a period ahead
     assert tr.sim.applied_torque == (0.0, 0.05, 0.0)      # with the torque just written
     tr.between_ticks()
     assert tr.sim.t == t_ahead                             # once per read, never further ahead
@@ -88,6 +90,21 @@ def test_between_ticks_simulates_the_next_period_so_the_read_only_hands_it_over(
     assert tuple(s.joints) == tuple(tr.sim.encoder_counts())
     assert not make("mock://?realtime=0").works_between_ticks()   # lock-step: the read steps
     tr.close()
+
+
+def test_lockstep_readings_are_the_simulators_own_for_the_seed():
+    """mock:// draws nothing from the simulator's random stream but the readings
+    themselves: the same seed driven directly gives the same samples."""
+    from hapticbridge.sim.hand import hand_by_name
+    from hapticbridge.sim.omni import SimulatedOmni
+    _, trace = run_lockstep("mock://?realtime=0&seed=9&hand=circle", 0.3, torque=(0.0, 0.02, -0.01))
+    sim = SimulatedOmni(seed=9)
+    sim.set_hand(hand_by_name("circle", sim.tip_position(), 0.02))
+    direct = []
+    for k in range(len(trace)):
+        sim.step(0.001, (0.0, 0.0, 0.0) if k == 0 else (0.0, 0.02, -0.01))
+        direct.append((tuple(sim.encoder_counts()), tuple(sim.gimbal_counts())))
+    assert [(row[2], row[3]) for row in trace] == direct
 
 
 @pytest.mark.realtime

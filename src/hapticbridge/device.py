@@ -205,12 +205,18 @@ class Device:
         # thread a futex wake-up), then wait for the ticks at the end
         wall_deadline = time.monotonic() + 2.0 * seconds + 2.0
         last_tick, last_progress = p.tick, time.monotonic()
+        speed = None      # device seconds per wall second (a replay may run faster), measured
         while True:
-            remaining = t_end - p.t
-            if remaining < 20.0 * self.period or time.monotonic() > wall_deadline:
-                break
-            time.sleep(min(0.05, remaining - 10.0 * self.period))
+            t_dev, t_wall = p.t, time.monotonic()
+            remaining = t_end - t_dev
+            fast = 1.0 if speed is None or speed < 1.0 else speed
+            if remaining < 20.0 * self.period * fast or t_wall > wall_deadline:
+                break       # the last ~20 ticks: wait for them (notified)
+            wait = 0.002 if speed is None else (remaining - 10.0 * self.period * fast) / fast
+            time.sleep(min(0.05, wait))
             now = time.monotonic()
+            if now > t_wall and p.t > t_dev:
+                speed = (p.t - t_dev) / (now - t_wall)
             if p.tick != last_tick:
                 last_tick, last_progress = p.tick, now
             elif now - last_progress > 1.0:

@@ -203,12 +203,12 @@ def ik_fast(x: float, y: float, z: float, model: DeviceModel = OMNI,
         else:
             q1 = atan2(-y, -x)
             r = -r
-    if R > 0.0:
+    if R > AXIS_EPSILON:   # as the batch path: within 1e-12 m of the shoulder the arm is folded
         # the shoulder's angle β in the triangle (l2, l3, R), by atan2: 2·l2·R·cos β and,
         # from Heron's product, 2·l2·R·sin β (no acos: no domain error, no precision lost near β = 0)
         h = (R + l2 + l3) * (R + l2 - l3) * (l2 + l3 - R) * (R - l2 + l3)
         q2 = atan2(dz, r) + sign * atan2(sqrt(h) if h > 0.0 else 0.0, l2 * l2 - l3 * l3 + R * R)
-    else:  # l2 == l3 and the tip at the shoulder (folded): θ2 free, keep the hint
+    else:  # l2 == l3 and the tip at (within 1e-12 m of) the shoulder (folded): θ2 free, keep the hint
         q2 = float(q_hint[1]) if q_hint is not None else pi / 2.0
     q3 = atan2(r - l2 * cos(q2), l1 + l2 * sin(q2) - z)
     return (q1, q2, q3)

@@ -120,12 +120,15 @@ class Pipeline:
     def quat(self) -> list:
         """The stylus orientation (x, y, z, w, base frame) of the latest tick, computed
         when first read in a tick (most ticks nobody reads it); its sign follows the
-        previous reading, so a stream read every tick (the recorder) is continuous."""
-        if self._quat_of != self._calls:
-            self._quat_of = self._calls
-            q, g = self.q, self.gimbal
-            stylus_quaternion_continuous(self._quat, q[0], q[1], q[2], g[0], g[1], g[2], self.model)
-        return self._quat
+        previous reading (q ≡ −q), so a stream read every tick (the recorder) is
+        continuous, and occasional readings keep a consistent hemisphere. The list is
+        live: copy it (``tuple(p.quat)``) outside the servo thread, as ``state()`` does."""
+        with self.lock:     # the servo thread (taps) and application threads (state()) both read it
+            if self._quat_of != self._calls:
+                q, g = self.q, self.gimbal
+                stylus_quaternion_continuous(self._quat, q[0], q[1], q[2], g[0], g[1], g[2], self.model)
+                self._quat_of = self._calls
+            return self._quat
 
     # -- the tick -------------------------------------------------------------
     def step(self) -> bool:

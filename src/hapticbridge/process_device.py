@@ -196,9 +196,13 @@ class ProcessDevice:
             raise value
         self._info: DeviceInfo = value
         self.model = options.get("model")
-        self._model = self._call("attribute", "model")     # the resolved DeviceModel
         self._quat = [0.0, 0.0, 0.0, 1.0]
         self._quat_lock = threading.Lock()
+        try:
+            self._model = self._call("attribute", "model")     # the resolved DeviceModel
+        except BaseException:
+            self._kill()
+            raise
         _live_devices.add(self)
 
     # -- plumbing -------------------------------------------------------------

@@ -388,8 +388,8 @@ class ServoLoop:
     to stop sleeping and spin; ``switch_interval`` the GIL switch interval
     while running (s; None leaves it); ``on_error(exc)`` fault handler (see
     the module docstring); ``max_us`` histogram range; ``pm_qos`` hold a
-    ``CpuLatencyRequest(0)`` while a thread clock runs (system-wide: keeps
-    idle CPUs out of halt states; a refusal lands in ``stats()["rt_error"]``);
+    ``CpuLatencyRequest(0)`` while a thread or callback clock runs (system-wide:
+    keeps idle CPUs out of halt states; a refusal lands in ``stats()["rt_error"]``);
     None (default) means the same as ``rt``: part of the real-time recipe.
     ``idle()`` (host clock only) runs after each tick, outside the timed
     tick, before the wait for the next deadline: a simulated device advances
@@ -480,7 +480,8 @@ class ServoLoop:
 
     def stats(self) -> dict:
         """Timing statistics since the last start (see TimingStats.as_dict), plus
-        clock, sched ("SCHED_FIFO"/"SCHED_OTHER"), cpu, rt_error, errors."""
+        clock, sched ("SCHED_FIFO"/"SCHED_OTHER"; "foreign" for a callback clock), cpu,
+        rt_error, pm_qos, errors."""
         d = self._stats.as_dict()
         d.update(self._rt_info)
         d["clock"] = self._clock
@@ -787,7 +788,7 @@ class ServoLoop:
         """Callback clocks: the foreign scheduler thread sleeps between frames too, and
         on a CPU allowed to halt every callback starts cold (here 40 µs instead of 8);
         hold the same PM QoS request a thread clock does (when ``pm_qos``)."""
-        info = {"sched": self._rt_info.get("sched"), "cpu": None, "rt_error": None, "pm_qos": False}
+        info = {"sched": "foreign", "cpu": None, "rt_error": None, "pm_qos": False}   # the vendor's thread
         if self.pm_qos:
             qos = CpuLatencyRequest(0)
             if qos.open():

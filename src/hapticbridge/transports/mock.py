@@ -114,7 +114,8 @@ class MockTransport(Transport):
         self._wall0 = perf_counter()
         self._read_t = self.sim.t
         self._read_wall = self._wall0
-        self._refresh()
+        self._joints = None      # sampled at the first read (no noise drawn before it: lock-step
+        self._gimbal = None      # runs stay the same function of the seed)
         self.is_open = True
 
     def close(self) -> None:
@@ -175,6 +176,8 @@ class MockTransport(Transport):
             sim.step(self.period, self._tau)
             self._refresh()
             fresh = True
+        if self._joints is None:
+            self._refresh()
         if fresh:
             self._seq += 1
             self._read_t = sim.t

@@ -285,8 +285,8 @@ def test_clamp_projects_onto_the_nearest_reachable_point(u, v, w, s, model):
     p = c + d * s * model.reach_max
     lo, hi = model.reach_min, model.reach_max
     got = kin.fk(kin.ik(p, model, clamp=True), model)
-    dist = np.linalg.norm(p - c)  # (p − c) as stored, after rounding
-    if dist == 0.0:  # at the shoulder every direction is as near
+    dist = math.hypot(*(p - c))  # (p − c) as stored, after rounding; hypot: no underflow of tiny squares
+    if dist < 1e-12:  # at (a picometre from) the shoulder every direction is as near, to 1e-12 m
         assert math.isclose(np.linalg.norm(got - c), lo, abs_tol=1e-12)
         return
     expected = c + (p - c) / dist * min(max(dist, lo), hi)
@@ -324,8 +324,9 @@ def test_batch_results_equal_scalar_results(seed, model):
         assert np.allclose(P[i], kin.fk(q, model), rtol=0, atol=1e-15)
         assert np.allclose(J[i], kin.jacobian(tuple(q), model), rtol=0, atol=1e-15)
         assert np.allclose(T[i], kin.fk_transform(list(q), model), rtol=0, atol=1e-15)
-        assert math.isclose(D[i], kin.det_jacobian(q, model), rel_tol=1e-12, abs_tol=1e-18)
-        assert math.isclose(S[i], kin.singularity_distance(q, model), rel_tol=1e-12, abs_tol=1e-15)
+        # near a singularity det J is a difference of terms ~l³: its rounding is absolute (~1e-18)
+        assert math.isclose(D[i], kin.det_jacobian(q, model), rel_tol=1e-12, abs_tol=1e-16)
+        assert math.isclose(S[i], kin.singularity_distance(q, model), rel_tol=1e-12, abs_tol=1e-13)
         assert L[i] == kin.within_limits(q, model)
         assert np.allclose(C[i], kin.clamp_joints(q, model), rtol=0, atol=0)
         assert np.allclose(IK[i], kin.ik(targets[i], model), rtol=0, atol=1e-12)

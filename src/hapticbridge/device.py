@@ -201,10 +201,10 @@ class Device:
         self.start()
         p = self.pipeline
         t_end = p.t + seconds
+        wall_deadline = time.monotonic() + 2.0 * seconds + 2.0
+        watch = self._progress_watch()
         # sleep through most of it unnotified (a notification every tick costs the servo
         # thread a futex wake-up), then wait for the ticks at the end
-        wall_deadline = time.monotonic() + 2.0 * seconds + 2.0
-        last_tick, last_progress = p.tick, time.monotonic()
         speed = None      # device seconds per wall second (a replay may run faster), measured
         while True:
             t_dev, t_wall = p.t, time.monotonic()
@@ -217,12 +217,7 @@ class Device:
             now = time.monotonic()
             if now > t_wall and p.t > t_dev:
                 speed = (p.t - t_dev) / (now - t_wall)
-            if p.tick != last_tick:
-                last_tick, last_progress = p.tick, now
-            elif now - last_progress > 1.0:
-                raise DeviceLost(f"no servo tick for 1 s while running {self.transport.url.text!r}"
-                                 f" (fault: {self.safety.fault})"
-                                 ) from getattr(self.transport, "callback_error", None)
+            watch(now)
         with p.tick_event:
             p.waiting += 1          # the servo thread notifies only while someone waits
             try:
@@ -230,16 +225,26 @@ class Device:
                     now = time.monotonic()
                     if now > wall_deadline:
                         break
-                    if p.tick != last_tick:
-                        last_tick, last_progress = p.tick, now
-                    elif now - last_progress > 1.0:
-                        raise DeviceLost(f"no servo tick for 1 s while running {self.transport.url.text!r}"
-                                         f" (fault: {self.safety.fault})"
-                                         ) from getattr(self.transport, "callback_error", None)
+                    watch(now)
                     p.tick_event.wait(0.05)
             finally:
                 p.waiting -= 1
         return self.state()
+
+    def _progress_watch(self) -> Callable[[float], None]:
+        """A check for ``run``: ``watch(now)`` raises DeviceLost once no tick has
+        happened for 1 s of wall-clock time (monotonic seconds)."""
+        p = self.pipeline
+        last = [p.tick, time.monotonic()]
+
+        def watch(now: float) -> None:
+            if p.tick != last[0]:
+                last[0], last[1] = p.tick, now
+            elif now - last[1] > 1.0:
+                raise DeviceLost(f"no servo tick for 1 s while running {self.transport.url.text!r}"
+                                 f" (fault: {self.safety.fault})"
+                                 ) from getattr(self.transport, "callback_error", None)
+        return watch
 
     # -- reading --------------------------------------------------------------
     def state(self) -> DeviceState:

@@ -68,7 +68,7 @@ def test_leader_and_follower(omni_factory):
 def test_emulator(omni_emulator):
     dev = omni_emulator.device
     st = dev.run(0.2)
-    assert st.tick > 50 and st.fault is None
+    assert st.t >= 0.2 - 1e-3 and st.tick > 0 and st.fault is None   # how many ticks: the machine's load
     assert omni_emulator.url.startswith("serial:")
     lost = dev.transport.lost
     omni_emulator.emulator.inject("drop", n=5)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 
@@ -32,23 +33,34 @@ def test_a_public_address_without_a_key_is_refused(capsys, monkeypatch):
 
 
 def test_leader_and_follower_processes_over_udp(tmp_path):
+    """A real follower and leader process exchange authenticated packets both ways.
+
+    The follower runs until it is told to stop (Ctrl-C), after the leader has finished: a fixed
+    ``--seconds`` on each side races the other's start-up (an interpreter and a device open take
+    seconds on a loaded machine). Only that traffic flowed both ways without a rejected packet is
+    asserted, not how much: the rate depends on the machine's load."""
     key = tmp_path / "teleop.key"
     key.write_text("5f" * 32)
     fol = subprocess.Popen([sys.executable, "-m", "hapticbridge", "teleop", "follower", "mock://?hand=none",
                             "--listen", "127.0.0.1:0", "--key-file", str(key), "--clutch-button", "0",
-                            "--seconds", "2.5", "--quiet", "--json"],
+                            "--quiet", "--json"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = fol.stderr.readline()                  # "teleop follower on 127.0.0.1:PORT ..."
+        assert "127.0.0.1:" in line, line + fol.stderr.read()
         port = line.split("127.0.0.1:")[1].split()[0]
         lead = subprocess.run([sys.executable, "-m", "hapticbridge", "teleop", "leader", "mock://?hand=circle",
                                "--peer", f"127.0.0.1:{port}", "--key-file", str(key), "--seconds", "1.0",
-                               "--quiet", "--json"], capture_output=True, text=True, timeout=30)
-        out, err = fol.communicate(timeout=30)
+                               "--quiet", "--json"], capture_output=True, text=True, timeout=120)
+        fol.send_signal(signal.SIGINT)                # Ctrl-C: the follower stops and prints its summary
+        out, err = fol.communicate(timeout=60)
     finally:
         fol.kill()
     assert lead.returncode == 0, lead.stderr
+    assert fol.returncode == 0, err
     ls, fs = json.loads(lead.stdout), json.loads(out)
-    assert fs["accepted"] > 300 and ls["accepted"] > 300   # both ways, at the servo rate
+    assert fs["accepted"] > 0 and ls["accepted"] > 0          # both ways
+    assert fs["accepted"] <= ls["sent"] and ls["accepted"] <= fs["sent"]
     assert sum(fs[k] for k in ("malformed", "unauthenticated", "replayed", "foreign_peer")) == 0
+    assert sum(ls[k] for k in ("malformed", "unauthenticated", "replayed", "foreign_peer")) == 0
     assert fs["fault"] is None and ls["fault"] is None

@@ -14,7 +14,8 @@ plus device time elapsed since then.
 
 Written with the foxglove-sdk's MCAP writer (zstd chunks, message indexes,
 statistics, summary). Chunks are closed every ``flush_interval`` seconds
-(default 0.5 s) and written through to the OS, so a killed process loses at
+(default 0.5 s) and every ``flush_ticks`` ticks (default 1000; a chunk never
+holds more), and written through to the OS, so a killed process loses at
 most that much.
 """
 from __future__ import annotations
@@ -271,7 +272,8 @@ def writer_main(ring_name: str, capacity: int, path: str, sink_options: dict, fi
             stop = ring.stop_requested
             if not orphan and owner_pid is not None and os.getppid() != owner_pid:
                 orphan = True
-            recs, lost = ring.read_available(max_count=min(capacity // 2, flush_ticks))
+            # never more than a chunk's room: a chunk holds at most flush_ticks ticks
+            recs, lost = ring.read_available(max_count=min(capacity // 2, flush_ticks - unflushed))
             dropped += lost
             if len(recs):
                 sink.write_batch(recs)

@@ -6,8 +6,10 @@ publishes the state into a shared-memory block (a seqlock: the counter is
 odd while a write is in progress), which ``state()`` and ``measured_*``
 read without a round trip. Commands, stats and control go over a pipe and
 are acknowledged, so errors (an unreachable target, a NaN) still raise in
-the caller. ``on_tick`` callbacks run in the child: they must be picklable
-(a module-level function).
+the caller. ``on_tick`` callbacks run in the child: they are sent with
+cloudpickle, so a function of the user's script (``__main__``), a lambda or a
+closure travels by value (its code and a copy of what it uses) and a function
+of an importable module by reference.
 """
 from __future__ import annotations
 
@@ -214,12 +216,7 @@ class ProcessDevice:
                 raise HapticBridgeError("the device is closed")
             self._next_id += 1
             rid = self._next_id
-            try:
-                payload = pickle.dumps((args, kwargs))
-            except (pickle.PicklingError, AttributeError, TypeError) as exc:
-                raise CommandError(f"{name}: in process mode the arguments go to the servo process and "
-                                   f"must be picklable (define on_tick functions at module level): "
-                                   f"{exc}") from None
+            payload = _pack(name, args, kwargs)
             try:
                 self._conn.send((rid, name, payload))
                 while True:
@@ -396,7 +393,9 @@ class ProcessDevice:
         self._call("hold")
 
     def on_tick(self, fn: Optional[Callable]) -> None:
-        """``fn`` runs in the servo process: it must be picklable (module-level)."""
+        """``fn`` runs in the servo process, sent there by value (cloudpickle): any function,
+        lambda or closure of the script works; what it captures is a copy living in the servo
+        process. One holding a lock, socket, open file or device raises CommandError."""
         self._call("on_tick", fn)
 
     def stats(self) -> dict:
@@ -414,6 +413,33 @@ class ProcessDevice:
 
     def __repr__(self) -> str:
         return f"<ProcessDevice {self.url!r} pid={self._proc.pid}>"
+
+    def __reduce__(self):
+        # e.g. an on_tick function of the script that uses the global ``dev``
+        raise TypeError("the device itself cannot go to its servo process (read the view passed to "
+                        "the on_tick function instead of calling the device)")
+
+
+def _pack(name: str, args: tuple, kwargs: dict) -> bytes:
+    """A request's arguments as bytes for the servo process: plain pickle, or cloudpickle
+    when a callable is among them (by value for ``__main__``, lambdas and closures, as joblib
+    and dask send functions). CommandError when something cannot be sent at all."""
+    fn = next((v for v in (*args, *kwargs.values()) if callable(v)), None)
+    try:
+        if fn is None:
+            return pickle.dumps((args, kwargs))
+        import cloudpickle
+        return cloudpickle.dumps((args, kwargs))
+    except Exception as exc:  # noqa: BLE001 - TypeError, PicklingError, RecursionError…
+        why = f"{type(exc).__name__}: {exc}"
+        if fn is None:
+            raise CommandError(f"{name}: the arguments cannot be sent to the servo process "
+                               f"(process=True): {why}") from None
+        what = getattr(fn, "__qualname__", type(fn).__name__)
+        raise CommandError(f"{name}: {what} cannot be sent to the servo process (process=True): {why}; "
+                           f"something it uses (a global, a closed-over variable, a default) cannot "
+                           f"leave this process (a lock, socket, open file, device): create it inside "
+                           f"the function, or open the device with process=False") from None
 
 
 def _plain(values) -> object:

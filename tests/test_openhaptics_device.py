@@ -90,11 +90,22 @@ def test_two_devices_through_open(libpath, si):
         assert b.info().model == "Touch"
 
 
-def test_scheduler_rate_is_the_servo_rate(libpath, si):
-    with pytest.raises(hb.URLError, match="rate_hz=500"):
-        hb.open(f"openhaptics:?lib={libpath}&rate=500")      # the servo would assume 1 kHz
-    assert not si.is_initialized(0)
-    with hb.open(f"openhaptics:?lib={libpath}", rate_hz=500) as dev:
+def test_the_url_rate_runs_the_scheduler_and_the_servo_at_it(libpath, si):
+    with hb.open(f"openhaptics:?lib={libpath}&rate=500") as dev:   # what the README's rate= says
+        assert dev.rate_hz == 500.0 and dev.period == 0.002            # the pipeline's dt too
         dev.run(0.05)
         assert si.dll.standin_scheduler_rate() == 500.0
         assert dev.info().extra["rate_hz"] == 500
+    with hb.open(f"openhaptics:?lib={libpath}", rate_hz=500) as dev:  # the same from open()
+        dev.run(0.05)
+        assert si.dll.standin_scheduler_rate() == 500.0
+    with pytest.raises(hb.URLError, match="differs from the servo rate 1000 Hz"):
+        hb.open(f"openhaptics:?lib={libpath}&rate=500", rate_hz=1000)  # two rates: which one?
+    assert not si.is_initialized(0)
+
+
+def test_a_rate_the_driver_refuses_is_one_clear_error(libpath, si):
+    with pytest.raises(hb.HapticBridgeError, match=r"hdSetSchedulerRate\(5000\)") as ei:
+        hb.open(f"openhaptics:?lib={libpath}&rate=5000")     # the stand-in, like a device, refuses it
+    assert "HD_INVALID_VALUE" in str(ei.value)
+    assert not si.is_initialized(0) and not si.scheduler_running()

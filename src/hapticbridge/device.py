@@ -426,10 +426,12 @@ class Device:
 
 
 def open_device(url: str = "mock://", *, model: Optional[DeviceModel] = None,
-                calibration=None, rate_hz: float = 1000.0, estimator: str = "steady",
+                calibration=None, rate_hz: Optional[float] = None, estimator: str = "steady",
                 rt: bool = False, cpu: Optional[int] = None, process: bool = False,
                 max_force: Optional[float] = None, **options) -> "Device":
     """Open the device at ``url`` (see the README for schemes and options).
+
+    ``rate_hz``: the servo rate (Hz); default the URL's own (``openhaptics:?rate=500``), else 1000.
 
     ``calibration`` is a Calibration or a path to a JSON/TOML calibration
     file; ``process=True`` runs the servo loop in its own process.
@@ -446,5 +448,7 @@ def open_device(url: str = "mock://", *, model: Optional[DeviceModel] = None,
     cal = calibration
     if cal is not None and not isinstance(cal, Calibration):
         cal = Calibration.for_transport(transport, path=cal)
+    if rate_hz is None:
+        rate_hz = transport.url_rate_hz or 1000.0
     return Device(transport, model=mdl, calibration=cal, rate_hz=rate_hz, estimator=estimator,
                   rt=rt, cpu=cpu, max_force=max_force)

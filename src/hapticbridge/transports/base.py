@@ -145,6 +145,9 @@ class Transport(ABC):
     joint_units: ClassVar[str] = JOINT_COUNTS
     gimbal_units: ClassVar[str] = "counts"
     torque_units: ClassVar[str] = TORQUE_MODEL_NM
+    #: the servo rate (Hz) the URL itself names (``openhaptics:?rate=500``); None: 1000 Hz
+    #: unless ``hb.open(url, rate_hz=...)`` says otherwise
+    url_rate_hz: Optional[float] = None
 
     def __init__(self, url: DeviceURL, model: DeviceModel = OMNI) -> None:
         self.url = url

@@ -9,7 +9,9 @@ in vendor radians (j0..j2, j2 absolute; θ1 = −j0, θ2 = j1, θ3 = j2), torque
 in mN·m with vendor signs (calibration.py converts).
 
 URL options: ``lib=PATH`` (else $HAPTICBRIDGE_LIBHD, else the usual names),
-``rate=HZ`` (scheduler rate; default the servo rate, 1000), ``joints=auto|
+``rate=HZ`` (the scheduler's rate, which clocks the servo loop: ``hb.open``
+runs the servo at it unless given another ``rate_hz``, which is refused; the
+driver refuses rates the device does not support), ``joints=auto|
 angles|encoders`` (auto: joint angles, falling back to encoder values on a
 frame whose angles are unusable), ``cpr=N`` (encoder counts per revolution for
 that fallback; default the model's), ``calibration_timeout=S`` (seconds to wait
@@ -101,6 +103,7 @@ class OpenHapticsTransport(Transport):
         self.device_name, opts = _split_url(url)
         self.lib_path: Optional[str] = opts.get("lib") or None
         self._rate_opt = self._num(opts, "rate", int, 100, 10000)
+        self.url_rate_hz = None if self._rate_opt is None else float(self._rate_opt)
         src = opts.get("joints", "auto").strip().lower()
         if src not in _JOINT_SOURCES:
             raise URLError(f"{url.text!r}: joints={src!r}, expected one of {', '.join(_JOINT_SOURCES)}")
@@ -164,7 +167,7 @@ class OpenHapticsTransport(Transport):
         if self._rate_opt is not None and abs(self._rate_opt - float(rate_hz)) > 1e-9:
             raise URLError(f"{self.url.text!r}: ?rate={self._rate_opt} differs from the servo rate "
                            f"{float(rate_hz):g} Hz; the vendor's scheduler clocks the servo loop, "
-                           f"so open with rate_hz={self._rate_opt} (or drop ?rate=)")
+                           f"so give one of them (or the same rate to both)")
         super().configure(rate_hz)
 
     # -- open / close -----------------------------------------------------------------------

@@ -6,7 +6,8 @@ turns them off.
 
 Fixtures: ``omni`` (a lock-step simulated OMNI, deterministic, closed per
 test with zero force checked at teardown), ``omni_realtime`` (the simulated
-OMNI on the wall clock), ``omni_emulator`` (the firmware emulator served on
+OMNI on the wall clock, its servo thread running from the start of the
+test), ``omni_emulator`` (the firmware emulator served on
 a pseudo-terminal, with its fault-injection handle), ``omni_factory``
 (several devices, e.g. a leader and a follower).
 
@@ -72,10 +73,12 @@ def omni(request) -> Iterator[SimulatedOmniHarness]:
 
 @pytest.fixture
 def omni_realtime(request) -> Iterator[SimulatedOmniHarness]:
-    """The simulated OMNI on the wall clock (a real 1 kHz servo thread)."""
+    """The simulated OMNI on the wall clock: a real 1 kHz servo thread, already running
+    when the test begins (``run(s)`` waits s of device time; ``stop()`` pauses it)."""
     seed = request.config.getoption("--omni-seed")
     harness = SimulatedOmniHarness(seed=seed, url=f"mock://?seed={seed}&hand=none")
     try:
+        harness.device.start()
         yield harness
     finally:
         _teardown(harness)

@@ -19,7 +19,7 @@ from .estimation import JointEstimator
 from .kinematics import fk_jacobian_fast
 from .model import DeviceModel
 from .safety import FAULT_CODES, Safety
-from .servo import histogram_percentile
+from .servo import BLOCK_SHIFT, histogram_blocks, histogram_percentiles
 from .transports.base import Transport
 from .types import MotorCommand, RawSample
 
@@ -114,6 +114,7 @@ class Pipeline:
         self.last_error: Optional[BaseException] = None
         #: histogram of process() durations: the bridge's compute, without transport I/O
         self.compute_hist = [0] * (_BINS + 1)
+        self.compute_blocks = histogram_blocks(_BINS + 1)   # its block counts (histogram_percentiles)
         self.on_sample: Optional[Callable[[], None]] = None   # device clocks: the servo's mark_sample
 
     @property
@@ -238,7 +239,10 @@ class Pipeline:
                 self._internal_fault(exc, cmd)
             self.tick += 1
             i = (perf_counter_ns() - start) // _BIN_NS
-            self.compute_hist[i if i < _BINS else _BINS] += 1
+            if i > _BINS:
+                i = _BINS
+            self.compute_hist[i] += 1          # the bin before its block
+            self.compute_blocks[i >> BLOCK_SHIFT] += 1
             if self.waiting:
                 self.tick_event.notify_all()
         finally:
@@ -285,12 +289,9 @@ class Pipeline:
     def compute_stats(self) -> dict:
         """Percentiles of the bridge's own work per tick (µs): calibration to motor
         command, without the transport's I/O (nor a simulated device's physics)."""
-        h = self.compute_hist
-        out = {}
-        for key, p in (("p50", 0.5), ("p99", 0.99), ("p999", 0.999)):
-            v = histogram_percentile(h, p)
-            out[f"pipeline_{key}_us"] = None if v is None else v * _BIN_NS / 1000.0
-        return out
+        values = histogram_percentiles(self.compute_hist, self.compute_blocks, (0.5, 0.99, 0.999))
+        return {f"pipeline_{key}_us": None if v is None else v * _BIN_NS / 1000.0
+                for key, v in zip(("p50", "p99", "p999"), values)}
 
     def add_tap(self, fn: Callable[["Pipeline"], None]) -> None:
         """Call ``fn(pipeline)`` after every tick (copy-on-write: safe from any thread)."""

@@ -46,7 +46,6 @@ from __future__ import annotations
 import ctypes
 import gc
 import heapq
-import itertools
 import logging
 import math
 import os
@@ -57,7 +56,8 @@ from bisect import bisect_left
 from itertools import accumulate
 from typing import Any, Callable, Optional
 
-__all__ = ["TimingStats", "ServoLoop", "CpuLatencyRequest", "CLOCKS", "CONTRACT_KEYS"]
+__all__ = ["TimingStats", "ServoLoop", "CpuLatencyRequest", "CLOCKS", "CONTRACT_KEYS",
+           "histogram_percentile", "histogram_percentiles", "histogram_blocks"]
 
 log = logging.getLogger("hapticbridge.servo")
 
@@ -66,10 +66,36 @@ CLOCKS = ("host", "device")
 CONTRACT_KEYS = ("ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_p999_us",
                  "period_max_us", "missed", "compute_p50_us", "compute_p99_us")
 _NEVER = 1 << 62
+_P3 = (0.50, 0.99, 0.999)
+_P2 = (0.50, 0.99)
+
+
+#: the two-level histograms: fine bins grouped in blocks of 2**BLOCK_SHIFT, whose counts
+#: are kept beside the bins as they are recorded (one more increment), so a percentile
+#: reads ~hundreds of block counts and one block instead of every bin
+BLOCK_SHIFT = 6
+_BLOCK = 1 << BLOCK_SHIFT
+_ZEROS = [0] * 1024
+
+
+def histogram_blocks(n_bins: int) -> list:
+    """The block counts for a histogram of ``n_bins`` bins (all zero)."""
+    return [0] * ((n_bins + _BLOCK - 1) >> BLOCK_SHIFT)
+
+
+def zero_histogram(hist: list) -> None:
+    """Zero ``hist`` in place, 1024 bins at a time (never one long C call holding the GIL)."""
+    n = len(hist)
+    for a in range(0, n, 1024):
+        b = min(n, a + 1024)
+        hist[a:b] = _ZEROS[:b - a]
 
 
 def histogram_percentile(hist: list, p: float) -> Optional[float]:
-    """The p-quantile (0..1) of a histogram as a bin index (1 µs bins: µs); None if empty."""
+    """The p-quantile (0..1) of a histogram as a bin index (1 µs bins: µs); None if empty.
+
+    The plain reference: it accumulates every bin (a long C call and a list as long
+    as ``hist``); the servo's statistics use ``histogram_percentiles``."""
     cum = list(accumulate(hist))
     n = cum[-1]
     if n == 0:
@@ -78,16 +104,49 @@ def histogram_percentile(hist: list, p: float) -> Optional[float]:
     return float(bisect_left(cum, target))
 
 
+def histogram_percentiles(hist: list, blocks: list, ps) -> list:
+    """The p-quantiles (each 0..1) of ``hist`` as bin indices, None if empty; equal to
+    ``histogram_percentile(hist, p)`` for each p.
+
+    ``blocks[k]`` is the count of bins ``k·2**BLOCK_SHIFT …`` (kept by the recorder,
+    which increments the bin before its block, so a reading taken while a servo thread
+    records still finds every target in its block). Cost: one pass over the blocks and
+    one block per p; no C call longer than a few µs."""
+    cum = list(accumulate(blocks))
+    n = cum[-1] if cum else 0
+    if n <= 0:
+        return [None] * len(ps)
+    last = len(hist) - 1
+    out = []
+    for p in ps:
+        target = max(1, math.ceil(p * n))
+        k = bisect_left(cum, target)
+        if k >= len(cum):                   # a concurrent reset: the counts shrank meanwhile
+            k = len(cum) - 1
+        below = cum[k - 1] if k else 0
+        lo = k << BLOCK_SHIFT
+        within = list(accumulate(hist[lo:lo + _BLOCK]))
+        j = bisect_left(within, target - below)
+        if j >= len(within):                # a concurrent reset again
+            j = len(within) - 1
+        out.append(float(min(lo + j, last)))
+    return out
+
+
 class TimingStats:
     """Histograms of tick period, |period − nominal| and compute time.
 
     ``max_us`` bins of 1 µs each (values rounded to the nearest µs) plus an
     overflow bin; ``period`` the nominal period (s). ``record`` is
     allocation-free apart from transient ints. Percentiles are read from
-    the histograms (a value in the overflow bin reports the exact maximum).
+    the histograms (a value in the overflow bin reports the exact maximum),
+    through block counts kept as ticks are recorded (``histogram_percentiles``):
+    ``as_dict`` costs tens of µs and holds the GIL a few µs at a stretch, so
+    an application may poll it beside a running loop.
     """
 
     __slots__ = ("max_us", "nominal_ns", "period_hist", "jitter_hist", "compute_hist",
+                 "period_blocks", "jitter_blocks", "compute_blocks", "idle_blocks",
                  "ticks", "periods", "missed", "overruns", "late_wakes", "period_sum_ns", "period_max_ns",
                  "period_min_ns", "jitter_max_ns", "compute_sum_ns", "compute_max_ns",
                  "idle_hist", "idle_count", "idle_max_ns", "start_ns", "end_ns", "start_time")
@@ -103,12 +162,17 @@ class TimingStats:
         self.jitter_hist = [0] * (max_us + 1)
         self.compute_hist = [0] * (max_us + 1)
         self.idle_hist = [0] * (max_us + 1)
+        self.period_blocks = histogram_blocks(max_us + 1)
+        self.jitter_blocks = histogram_blocks(max_us + 1)
+        self.compute_blocks = histogram_blocks(max_us + 1)
+        self.idle_blocks = histogram_blocks(max_us + 1)
         self.reset()
 
     def reset(self) -> None:
-        """Forget everything recorded (histograms are zeroed in place)."""
-        for h in (self.period_hist, self.jitter_hist, self.compute_hist, self.idle_hist):
-            h[:] = itertools.repeat(0, len(h))
+        """Forget everything recorded (histograms are zeroed in place, in short pieces)."""
+        for h in (self.period_hist, self.jitter_hist, self.compute_hist, self.idle_hist,
+                  self.period_blocks, self.jitter_blocks, self.compute_blocks, self.idle_blocks):
+            zero_histogram(h)
         self.ticks = 0
         self.periods = 0
         self.missed = 0
@@ -135,7 +199,10 @@ class TimingStats:
             self.periods += 1
             self.period_sum_ns += period_ns
             i = (period_ns + 500) // 1000
-            self.period_hist[i if i < top else top] += 1
+            if i > top:
+                i = top
+            self.period_hist[i] += 1            # the bin before its block (histogram_percentiles)
+            self.period_blocks[i >> BLOCK_SHIFT] += 1
             if period_ns > self.period_max_ns:
                 self.period_max_ns = period_ns
             if period_ns < self.period_min_ns:
@@ -146,14 +213,20 @@ class TimingStats:
             if j > self.jitter_max_ns:
                 self.jitter_max_ns = j
             i = (j + 500) // 1000
-            self.jitter_hist[i if i < top else top] += 1
+            if i > top:
+                i = top
+            self.jitter_hist[i] += 1
+            self.jitter_blocks[i >> BLOCK_SHIFT] += 1
         self.compute_sum_ns += compute_ns
         if compute_ns > self.compute_max_ns:
             self.compute_max_ns = compute_ns
         if compute_ns > self.nominal_ns:
             self.overruns += 1
         i = (compute_ns + 500) // 1000
-        self.compute_hist[i if i < top else top] += 1
+        if i > top:
+            i = top
+        self.compute_hist[i] += 1
+        self.compute_blocks[i >> BLOCK_SHIFT] += 1
 
     def record_idle(self, idle_ns: int) -> None:
         """The work done between two ticks (the ``idle`` hook: a simulated device's physics), ns."""
@@ -162,7 +235,10 @@ class TimingStats:
             self.idle_max_ns = idle_ns
         i = (idle_ns + 500) // 1000
         top = self.max_us
-        self.idle_hist[i if i < top else top] += 1
+        if i > top:
+            i = top
+        self.idle_hist[i] += 1
+        self.idle_blocks[i >> BLOCK_SHIFT] += 1
 
     def mark_start(self, t_ns: int) -> None:
         """The clock's start (perf_counter_ns) and wall time, for elapsed/rate."""
@@ -170,12 +246,13 @@ class TimingStats:
         self.end_ns = t_ns
         self.start_time = time.time()
 
-    def _pct(self, hist: list, p: float, max_ns: int) -> Optional[float]:
-        v = histogram_percentile(hist, p)
-        if v is None:
-            return None
+    def _pcts(self, hist: list, blocks: list, ps, max_ns: int) -> list:
+        """Percentiles in µs; a value in the overflow bin, or rounded past the maximum
+        ``max_ns``, reports the maximum."""
         top = max_ns / 1000.0
-        return top if v >= self.max_us or v > top else v   # rounding never passes the max
+        cap = self.max_us
+        return [v if v is None or (v < cap and v <= top) else top
+                for v in histogram_percentiles(hist, blocks, ps)]
 
     def as_dict(self) -> dict:
         """The contract keys plus extras (µs unless named otherwise).
@@ -204,27 +281,31 @@ class TimingStats:
         else:
             rate = 0.0
         pmax = period_max_ns / 1000.0 if periods else None
+        p50, p99, p999 = self._pcts(self.period_hist, self.period_blocks, _P3, period_max_ns)
+        c50, c99, c999 = self._pcts(self.compute_hist, self.compute_blocks, _P3, compute_max_ns)
+        j50, j99, j999 = self._pcts(self.jitter_hist, self.jitter_blocks, _P3, jitter_max_ns)
+        i50, i99 = self._pcts(self.idle_hist, self.idle_blocks, _P2, idle_max_ns)
         return {
             "ticks": self.ticks,
             "rate_hz": rate,
-            "period_p50_us": self._pct(self.period_hist, 0.50, period_max_ns),
-            "period_p99_us": self._pct(self.period_hist, 0.99, period_max_ns),
-            "period_p999_us": self._pct(self.period_hist, 0.999, period_max_ns),
+            "period_p50_us": p50,
+            "period_p99_us": p99,
+            "period_p999_us": p999,
             "period_max_us": pmax,
             "missed": self.missed,
-            "compute_p50_us": self._pct(self.compute_hist, 0.50, compute_max_ns),
-            "compute_p99_us": self._pct(self.compute_hist, 0.99, compute_max_ns),
-            "compute_p999_us": self._pct(self.compute_hist, 0.999, compute_max_ns),
+            "compute_p50_us": c50,
+            "compute_p99_us": c99,
+            "compute_p999_us": c999,
             "compute_max_us": compute_max_ns / 1000.0 if self.ticks else None,
             "compute_mean_us": self.compute_sum_ns / self.ticks / 1000.0 if self.ticks else None,
             "period_mean_us": mean_ns / 1000.0 if mean_ns is not None else None,
             "period_min_us": self.period_min_ns / 1000.0 if periods else None,
-            "jitter_p50_us": self._pct(self.jitter_hist, 0.50, jitter_max_ns),
-            "jitter_p99_us": self._pct(self.jitter_hist, 0.99, jitter_max_ns),
-            "jitter_p999_us": self._pct(self.jitter_hist, 0.999, jitter_max_ns),
+            "jitter_p50_us": j50,
+            "jitter_p99_us": j99,
+            "jitter_p999_us": j999,
             "jitter_max_us": jitter_max_ns / 1000.0 if periods else None,
-            "idle_work_p50_us": self._pct(self.idle_hist, 0.50, idle_max_ns),
-            "idle_work_p99_us": self._pct(self.idle_hist, 0.99, idle_max_ns),
+            "idle_work_p50_us": i50,
+            "idle_work_p99_us": i99,
             "idle_work_max_us": idle_max_ns / 1000.0 if self.idle_count else None,
             "overruns": self.overruns,
             "late_wakes": self.late_wakes,

@@ -26,8 +26,14 @@ pinned to the last CPU unless --cpu says otherwise. Each case reports
 ``floor`` and ``missed_beyond_floor`` = max(0, ours − floor); the misses
 target gets a second verdict against it. --no-floor: no monitor, no pinning.
 
+--poll-compare ROUNDS: instead of the cases, the ``mock://`` loop bare (A) and
+with ``dev.state()`` + ``dev.stats()`` polled beside it at --poll-hz (B, 10 Hz
+as the CLI's status line), interleaved A, B, B, A … in the same run, each
+--seconds (default 6), --poll-modes thread,process; medians over the rounds.
+
     python tools/bench_servo.py --seconds 60 --rt        # the full benchmark
     python tools/bench_servo.py --quick                  # 3 s a case
+    python tools/bench_servo.py --poll-compare 5         # the loop with stats() polled beside it
 """
 from __future__ import annotations
 
@@ -276,6 +282,106 @@ def run_mock(seconds: float, rt: bool, cpu, process: bool, floor_cfg=None) -> di
     return stats
 
 
+def run_mock_polled(seconds: float, rt: bool, cpu, process: bool, poll_hz: float, floor_cfg=None) -> dict:
+    """``run_mock`` with the application's thread reading ``dev.state()`` and ``dev.stats()``
+    ``poll_hz`` times a second, as the CLI's status line does (poll_hz 0: the bare loop,
+    the same thread asleep). Adds the polls' count and cost (µs)."""
+    import hapticbridge as hb
+    pc = time.perf_counter_ns
+    costs = []
+    dev = hb.open("mock://", rt=rt, cpu=cpu, process=process)
+    try:
+        dev.start()
+        time.sleep(0.3)
+        if process:
+            watch = _process_servo_tids(getattr(getattr(dev, "_proc", None), "pid", None))
+        else:
+            watch = _loop_tid(getattr(dev, "loop", None))
+            dev.loop.reset_stats()
+        with floor_monitor(floor_cfg, watch) as fm:
+            t_end = time.monotonic() + seconds
+            nxt = time.monotonic()
+            while True:
+                nxt += 1.0 / poll_hz if poll_hz else 0.1
+                delay = min(nxt, t_end) - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                if time.monotonic() >= t_end:
+                    break
+                if poll_hz:
+                    t0 = pc()
+                    dev.state()
+                    dev.stats()
+                    costs.append(pc() - t0)
+        stats = dev.stats()
+    finally:
+        dev.close()
+    stats["floor"] = fm.result
+    costs.sort()
+    stats["polls"] = len(costs)
+    stats["poll_cost_p50_us"] = costs[len(costs) // 2] / 1000.0 if costs else None
+    stats["poll_cost_max_us"] = costs[-1] / 1000.0 if costs else None
+    return stats
+
+
+POLL_KEYS = ("ticks", "rate_hz", "missed", "period_max_us", "jitter_p99_us", "jitter_p999_us", "jitter_max_us",
+             "compute_p99_us", "polls", "poll_cost_p50_us", "poll_cost_max_us", "missed_beyond_floor", "sched")
+
+
+def run_poll_compare(rounds: int, seconds: float, rt: bool, cpu, modes, poll_hz: float, floor_exe=None) -> dict:
+    """The bare loop (A) and the loop with state()+stats() polled at ``poll_hz`` (B),
+    interleaved A, B, A, B … (B first on odd rounds), ``rounds`` of each, per mode
+    ("thread", "process"); medians over the rounds."""
+    out = {}
+    for mode in modes:
+        runs = {"bare": [], "polled": []}
+        for r in range(rounds):
+            order = ("bare", "polled") if r % 2 == 0 else ("polled", "bare")
+            for variant in order:
+                print(f"poll-compare {mode} round {r + 1}/{rounds}: {variant} for {seconds:g} s …",
+                      file=sys.stderr, flush=True)
+                fc = floor_config("mock-" + mode, rt, cpu, floor_exe) if floor_exe else None
+                d = run_mock_polled(seconds, rt, cpu, mode == "process", poll_hz if variant == "polled" else 0.0, fc)
+                d["missed_beyond_floor"] = beyond_floor(d)
+                runs[variant].append({k: d.get(k) for k in POLL_KEYS})
+        med = {}
+        for variant, lst in runs.items():
+            med[variant] = {k: _median([x[k] for x in lst]) for k in POLL_KEYS
+                            if k != "sched" and any(isinstance(x[k], (int, float)) for x in lst)}
+        out[mode] = {"median": med, "runs": runs}
+    return out
+
+
+def _median(values):
+    v = sorted(x for x in values if isinstance(x, (int, float)) and not isinstance(x, bool))
+    if not v:
+        return None
+    m = len(v) // 2
+    return v[m] if len(v) % 2 else (v[m - 1] + v[m]) / 2
+
+
+def poll_summary(doc: dict) -> str:
+    cfg = doc["config"]
+    lines = [f"servo loop with state()+stats() polled at {cfg['poll_hz']:g} Hz (the CLI's status line) against the "
+             f"bare loop, interleaved, {cfg['rounds']} rounds of {cfg['seconds']:g} s each, rt={cfg['rt']}, "
+             f"cpu={cfg['cpu']}; medians over the rounds",
+             f"{'mode/variant':18s} {'rate Hz':>9s} {'missed':>7s} {'beyond':>6s} {'max µs':>8s} {'jit p99':>7s} "
+             f"{'p99.9':>6s} {'polls':>6s} {'poll µs p50':>11s} {'max':>8s}   missed per round", "-" * 112]
+    for mode, r in doc["poll_compare"].items():
+        for variant in ("bare", "polled"):
+            m = r["median"][variant]
+            per = [x["missed"] for x in r["runs"][variant]]
+            lines.append(f"{mode + '/' + variant:18s} {fmt(m.get('rate_hz'), '.2f'):>9s} {fmt(m.get('missed'), 'g'):>7s} "
+                         f"{fmt(m.get('missed_beyond_floor'), 'g'):>6s} {fmt(m.get('period_max_us')):>8s} "
+                         f"{fmt(m.get('jitter_p99_us')):>7s} {fmt(m.get('jitter_p999_us')):>6s} "
+                         f"{fmt(m.get('polls'), 'g'):>6s} {fmt(m.get('poll_cost_p50_us'), '.1f'):>11s} "
+                         f"{fmt(m.get('poll_cost_max_us'), '.1f'):>8s}   {per}")
+    lines.append("missed = skipped deadlines; beyond = missed less the C floor monitor's (when built); max = the "
+                 "longest period; poll µs = one state() + stats() in the application's thread (process mode: "
+                 "a pipe round trip, the servo in its own process)")
+    return "\n".join(lines)
+
+
 def run_warm_tick(n: int = 20000) -> dict:
     """The same mock:// tick (read + Pipeline.process + write) called back to back in
     this thread, the physics between calls untimed: what the code costs with warm
@@ -474,7 +580,8 @@ def summary(doc: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=60.0, help="duration of each case (s), default 60")
+    ap.add_argument("--seconds", type=float, default=None,
+                    help="duration of each case (s), default 60 (--poll-compare: of each run, default 6)")
     ap.add_argument("--quick", action="store_true", help="3 s a case (development)")
     ap.add_argument("--rt", action="store_true", help="SCHED_FIFO for the servo thread (when permitted)")
     ap.add_argument("--pm-qos", dest="pm_qos", action="store_true", default=None,
@@ -489,8 +596,13 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
     ap.add_argument("--loads", default=",".join(LOADS), help="comma list of idle, load")
     ap.add_argument("--output", help="also write the JSON to this file")
+    ap.add_argument("--poll-compare", type=int, metavar="ROUNDS", default=0,
+                    help="instead of the cases: the mock:// loop bare and with state()+stats() polled beside "
+                         "it (as the CLI does), interleaved, ROUNDS of each (--seconds each, default 6 here)")
+    ap.add_argument("--poll-hz", type=float, default=10.0, help="polls a second for --poll-compare (default 10)")
+    ap.add_argument("--poll-modes", default="thread", help="comma list of thread, process for --poll-compare")
     args = ap.parse_args(argv)
-    seconds = 3.0 if args.quick else args.seconds
+    seconds = 3.0 if args.quick else args.seconds if args.seconds is not None else 6.0 if args.poll_compare else 60.0
     if not (math.isfinite(seconds) and seconds > 0):
         ap.error("--seconds must be > 0")
     cases = [c for c in args.cases.split(",") if c]
@@ -509,6 +621,13 @@ def main(argv=None) -> int:
     if cpu is None and floor_exe is not None:
         cpu = vm_floor.default_cpu()
         cpu_note = "default: the last CPU, pinned so the floor monitor shares the servo's CPU"
+    if args.poll_compare:
+        modes = [m for m in args.poll_modes.split(",") if m]
+        if any(m not in ("thread", "process") for m in modes) or not modes:
+            ap.error("--poll-modes takes a comma list of thread, process")
+        if not (math.isfinite(args.poll_hz) and 0 < args.poll_hz <= 1000):
+            ap.error("--poll-hz must be in (0, 1000]")
+        return poll_main(args, seconds, cpu, cpu_note, pm_qos, modes, floor_exe, floor_error)
     qos = CpuLatencyRequest(0)
     if pm_qos and not qos.open():
         print(f"note: {qos.error}", file=sys.stderr)
@@ -552,6 +671,30 @@ def main(argv=None) -> int:
         with open(args.output, "w") as f:
             f.write(text + "\n")
     print(summary(doc), file=sys.stderr)
+    return 0
+
+
+def poll_main(args, seconds: float, cpu, cpu_note, pm_qos: bool, modes, floor_exe, floor_error) -> int:
+    qos = CpuLatencyRequest(0)
+    if pm_qos and not qos.open():
+        print(f"note: {qos.error}", file=sys.stderr)
+    try:
+        res = run_poll_compare(args.poll_compare, seconds, args.rt, cpu, modes, args.poll_hz, floor_exe)
+    finally:
+        qos.close()
+    doc = {"benchmark": "servo-poll",
+           "config": {"rounds": args.poll_compare, "seconds": seconds, "poll_hz": args.poll_hz, "rt": args.rt,
+                      "cpu": cpu, "cpu_note": cpu_note, "floor": args.floor, "floor_error": floor_error,
+                      "pm_qos": qos.active or pm_qos, "modes": modes},
+           "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                       "platform": platform.platform(), "load_avg": os.getloadavg()},
+           "poll_compare": res}
+    text = json.dumps(doc, indent=2)
+    print(text)
+    if args.output:
+        with open(args.output, "w") as f:
+            f.write(text + "\n")
+    print(poll_summary(doc), file=sys.stderr)
     return 0
 
 

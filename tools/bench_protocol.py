@@ -29,7 +29,8 @@
    the host loop's CPU alone and for either CPU (the emulator stands in for
    firmware, whose stalls a real device would not have).
 
-Prints one JSON document, then a human summary. Medians and ratios are
+Prints one JSON document on stdout and a human summary on stderr, like the
+other benchmarks (``> out.json`` keeps the JSON alone). Medians and ratios are
 measured in the same run; absolute numbers depend on the machine's load.
 """
 from __future__ import annotations
@@ -530,10 +531,10 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as f:
             f.write(text + "\n")
-    print("\nsummary")
+    print("\nsummary", file=sys.stderr)
     if not args.service_only:
         summary_codec_rtt(result)
-    print(summary_service(result["service_pty"]))
+    print(summary_service(result["service_pty"]), file=sys.stderr)
     return 0
 
 
@@ -541,13 +542,14 @@ def summary_codec_rtt(result: dict) -> None:
     c, rp, rc = result["codec"], result["rtt_pty"], result["rtt_can"]
     print(f"  codec: STATE encode+decode {c['state_encode_decode_us_p50']} µs, COMMAND "
           f"{c['command_encode_decode_us_p50']} µs (target ≤ 3 µs); pure-Python COBS baseline "
-          f"{c['baseline_pure_python_cobs_us_p50']} µs ({c['speedup_vs_baseline']}× slower)")
+          f"{c['baseline_pure_python_cobs_us_p50']} µs ({c['speedup_vs_baseline']}× slower)", file=sys.stderr)
     b, o, rb = rp["baseline_byte_at_a_time"], rp["transport"], rp["raw_bulk_read"]
     print(f"  pty round trip through the serial transport: p50 {o['p50_us']} µs, p99 {o['p99_us']} µs, "
           f"max {o['max_us']} µs; bare port, bulk reads p50 {rb['p50_us']} µs vs one byte at a time "
-          f"p50 {b['p50_us']} µs ({rp['p50_ratio_baseline_over_raw_bulk']}×)")
+          f"p50 {b['p50_us']} µs ({rp['p50_ratio_baseline_over_raw_bulk']}×)", file=sys.stderr)
     v = rc["virtual_bus_in_process"]
-    print(f"  CAN virtual bus round trip: p50 {v['p50_us']} µs, p99 {v['p99_us']} µs, max {v['max_us']} µs")
+    print(f"  CAN virtual bus round trip: p50 {v['p50_us']} µs, p99 {v['p99_us']} µs, max {v['max_us']} µs",
+          file=sys.stderr)
 
 
 def summary_service(sv: dict) -> str:

@@ -1,0 +1,22 @@
+"""tools/bench_protocol.py speaks like the other benchmarks: one JSON document on stdout, the
+human summary on stderr (``> out.json`` keeps the JSON alone)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_json_on_stdout_and_the_summary_on_stderr(tmp_path):
+    # the shortest run that still prints every part: no SCHED_FIFO, PM QoS, pinning or C floor
+    proc = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_protocol.py"), "--quick",
+                           "--seconds", "0.2", "--no-rt", "--no-pm-qos", "--no-pin", "--no-floor"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout)             # the whole of stdout: nothing after the JSON
+    assert {"codec", "rtt_pty", "rtt_can", "service_pty"} <= set(result)
+    assert "summary" in proc.stderr and "codec: STATE encode+decode" in proc.stderr
+    assert "pty service:" in proc.stderr and "CAN virtual bus round trip" in proc.stderr

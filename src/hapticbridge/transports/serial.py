@@ -3,8 +3,8 @@
     serial:/dev/ttyACM0?baud=2000000        a device path (USB CDC ignores baud)
     serial:socket://127.0.0.1:5000          any pyserial URL (socket://, loop://, …)
 
-Query options (both ``serial:`` and ``can:``): ``rate`` state stream rate (Hz,
-default: the servo rate), ``watchdog_ms`` firmware watchdog (default 10),
+Query options (both ``serial:`` and ``can:``): ``rate`` state stream rate (Hz;
+the servo loop, a tick a frame, runs at it; default: the servo rate), ``watchdog_ms`` firmware watchdog (default 10),
 ``link_timeout`` seconds of silence before the link counts as lost (default
 0.02), ``scale`` µN·m per motor count (default 20), ``connect_timeout``
 seconds to wait for the device's HELLO (default 2).
@@ -27,7 +27,7 @@ import time
 from typing import Optional
 
 from .. import protocol as P
-from ..errors import CommandError, DeviceLost, TransportError
+from ..errors import CommandError, DeviceLost, TransportError, URLError
 from ..types import DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample, TORQUE_COUNTS
 from .base import Transport
 
@@ -56,6 +56,7 @@ class FirmwareTransport(Transport):
         super().__init__(url, model or OMNI)
         g = url.get
         self._rate_opt = g("rate", None, int)
+        self.url_rate_hz = None if self._rate_opt is None else float(self._rate_opt)  # the servo's too
         self.watchdog_us = int(round(g("watchdog_ms", P.DEFAULT_WATCHDOG_US / 1000, float) * 1000))
         self.link_timeout = g("link_timeout", 0.02, float)
         self.scale = g("scale", P.DEFAULT_TORQUE_SCALE, int)
@@ -107,6 +108,14 @@ class FirmwareTransport(Transport):
     @property
     def rate_hz(self) -> int:
         return self._rate_opt or int(round(1.0 / self.period))
+
+    def configure(self, rate_hz: float) -> None:
+        """The device clocks the servo loop, a tick a STATE frame: ``?rate=`` must agree."""
+        if self._rate_opt is not None and abs(self._rate_opt - float(rate_hz)) > 1e-9:
+            raise URLError(f"{self.url.text!r}: ?rate={self._rate_opt} differs from the servo rate "
+                           f"{float(rate_hz):g} Hz; the device's frames clock the servo loop, so give "
+                           f"one of them (or the same rate to both)")
+        super().configure(rate_hz)
 
     def _reset_stream(self) -> None:
         self._newest: Optional[P.State] = None

@@ -18,8 +18,12 @@ URL options:
   recorded timing (times ``speed``); 0 = virtual clock, one tick per read.
 - ``speed`` (default 1.0): playback speed with ``realtime=1``.
 - ``loop`` (default 0): 1 = start again at the end (device time keeps
-  increasing). Without it the last tick is held (reads are no longer fresh)
-  and ``finished`` is True.
+  increasing). Without it the recording ends: once its last tick has been
+  delivered ``finished`` is True (``end_message`` says so), and the next
+  read raises DeviceLost("end of the recording …"), which latches the
+  link-lost fault; the last tick's readings stay in the pipeline.
+  ``remaining_ticks`` is what is left to play (None when looping): the
+  command line runs exactly that far and reports the end as a normal end.
 """
 from __future__ import annotations
 
@@ -33,7 +37,9 @@ from ..model import OMNI, DeviceModel
 from ..types import DeviceInfo, MotorCommand, RawSample
 from .base import DeviceURL, Transport
 
-__all__ = ["ReplayTransport"]
+__all__ = ["ReplayTransport", "END_OF_RECORDING"]
+
+END_OF_RECORDING = "end of the recording"
 
 _OPTIONS = ("realtime", "speed", "loop", "model")
 
@@ -137,24 +143,37 @@ class ReplayTransport(Transport):
             rem = elapsed
         t = self._t[0] + rem
         i = self.index
+        if t < self._t[i]:     # a new lap began (loop): search from the top
+            i = 0
         while i + 1 < n and self._t[i + 1] <= t:
             i += 1
-        if self.loop and i < self.index:  # wrapped
-            i = 0
-            while i + 1 < n and self._t[i + 1] <= t:
-                i += 1
         return i
+
+    @property
+    def end_message(self) -> str:
+        """How the recording ends: "end of the recording FILE (t = last tick's time s)"."""
+        return f"{END_OF_RECORDING} {self.path} (t = {self._t[-1]:.3f} s)"
+
+    @property
+    def remaining_ticks(self) -> Optional[int]:
+        """Recorded ticks not yet delivered (None when looping: it never ends)."""
+        if self.loop:
+            return None
+        if self.finished:
+            return 0
+        n = len(self._t)
+        return n - self.index if not self.realtime else n - 1 - self.index
 
     def read(self, sample: RawSample, timeout: Optional[float] = None) -> bool:
         if not self.is_open:
             raise TransportError(f"{self.url.text!r} is not open")
         n = len(self._t)
         if self.finished and not self.loop:   # the last sample was delivered: the device is gone
-            raise DeviceLost(f"end of the recording {self.path} (t = {self._t[-1]:.3f} s)")
+            raise DeviceLost(self.end_message)
         if self.realtime:
-            prev = self.index
+            prev, prev_laps = self.index, self._laps
             i = self._target_index()
-            fresh = i != prev or sample.seq == -1
+            fresh = i != prev or self._laps != prev_laps or sample.seq == -1
             self.index = i
             if not self.loop and i == n - 1:
                 self.finished = True

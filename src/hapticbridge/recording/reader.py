@@ -138,7 +138,7 @@ def load(path: Union[str, os.PathLike]) -> Recording:
         except Exception as exc:  # noqa: BLE001 - a torn tail: keep what was complete
             if not schemas and state_cid is None and not metadata:
                 raise RecordingError(f"{path} is not a readable MCAP file: {type(exc).__name__}: {exc}") from exc
-    if state_cid is None and not (truncated and "layout" in metadata):
+    if state_cid is None and "layout" not in metadata:   # ours (the layout) with no tick yet: 0 ticks
         raise RecordingError(f"{path} holds no {TOPIC_STATE} channel: not a hapticbridge recording")
     bad = [i for i, c in enumerate(chunks) if len(c) != PROTO_SIZE]
     if bad:

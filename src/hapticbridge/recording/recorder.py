@@ -91,6 +91,24 @@ def device_metadata(dev) -> dict:
     }
 
 
+def _lock_output(path: str) -> int:
+    """An exclusive lock (flock) on the recording file ``path``, taken before it is
+    truncated; the open descriptor that holds it. A second recording of the same
+    file is refused with a RecordingError instead of tearing the first one."""
+    import fcntl
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        raise RecordingError(f"cannot write {path}: {exc.strerror or exc}") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise RecordingError(f"{path} is being recorded by another process; choose another file "
+                             f"or wait until that recording ends") from None
+    return fd
+
+
 class Recorder:
     """Record ``dev`` to ``path`` (MCAP); a context manager, or ``start()``/``stop()``.
 
@@ -131,6 +149,7 @@ class Recorder:
         self.proc = None
         self._conn = None
         self._tap = None
+        self._lock_fd: Optional[int] = None
         self._lock = threading.Lock()
         self.summary: Optional[dict] = None
         self.error: Optional[str] = None
@@ -142,9 +161,14 @@ class Recorder:
         with self._lock:
             if self.ring is not None:
                 return self
-            meta = device_metadata(self.dev)
+            lock_fd = _lock_output(self.path)   # before anything touches the file
+            try:
+                meta = device_metadata(self.dev)
+                ring = SharedRing(self.capacity)
+            except BaseException:
+                os.close(lock_fd)
+                raise
             p = self.dev.pipeline
-            ring = SharedRing(self.capacity)
             sink_options = dict(metadata=meta, epoch_ns=time.time_ns(), t0=float(p.t),
                                 viz_every=self.viz_every, compression=self.compression,
                                 chunk_size=self.chunk_size)
@@ -156,9 +180,14 @@ class Recorder:
             env = dict(os.environ)  # find this very package even when it is not installed
             pkg_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
             env["PYTHONPATH"] = os.pathsep.join(x for x in (pkg_root, env.get("PYTHONPATH", "")) if x)
-            proc = subprocess.Popen([sys.executable, "-m", "hapticbridge.recording.writer"],
-                                    stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, close_fds=True,
-                                    env=env)
+            try:   # the writer inherits the lock: it holds as long as either of us lives
+                proc = subprocess.Popen([sys.executable, "-m", "hapticbridge.recording.writer"],
+                                        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, close_fds=True,
+                                        pass_fds=(lock_fd,), env=env)
+            except BaseException:
+                os.close(lock_fd)
+                ring.close()
+                raise
             try:
                 proc.stdin.write((json.dumps(cfg, allow_nan=True) + "\n").encode())
                 proc.stdin.flush()
@@ -176,9 +205,10 @@ class Recorder:
                     proc.kill()
                 proc.wait()
                 ring.close()
+                os.close(lock_fd)
                 raise RecordingError(msg)
             parent_conn = proc.stdin
-            self.ring, self.proc, self._conn = ring, proc, parent_conn
+            self.ring, self.proc, self._conn, self._lock_fd = ring, proc, parent_conn, lock_fd
             self._tap = ring.make_tap()
             self.started_at_tick = int(p.tick)
             self.dev.add_tap(self._tap)
@@ -260,7 +290,9 @@ class Recorder:
             except OSError:
                 pass
             ring.close()
-            self.ring = self.proc = self._conn = None
+            if self._lock_fd is not None:
+                os.close(self._lock_fd)
+            self.ring = self.proc = self._conn = self._lock_fd = None
             _active.discard(self)
         if self.summary["dropped"]:
             warnings.warn(f"recording {self.path}: {self.summary['dropped']} tick(s) lost to ring "

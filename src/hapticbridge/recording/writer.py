@@ -104,6 +104,9 @@ class McapSink:
         self.epoch_ns = time.time_ns() if epoch_ns is None else int(epoch_ns)
         self.t0 = float(t0)
         self.count = 0
+        self.durable = 0     # ticks in the chunks closed without an error
+        self._durable_end = 0  # where the file ended after them (the next chunk starts there)
+        self._closing: Optional[int] = None   # ticks of the chunk being closed, while it is
         self.viz_count = 0
         self.flushes = 0
         self.first_tick: Optional[int] = None
@@ -196,15 +199,46 @@ class McapSink:
 
     def flush(self) -> None:
         """Close the open chunk and push everything to the OS (no fsync)."""
+        self._closing = self.count
         self._native(self._writer.flush)
         self._check()
         self.flushes += 1
+        self.durable, self._durable_end = self.count, self.bytes_written
+        self._closing = None
+
+    def readable_ticks(self) -> int:
+        """After a failed write (disk full…): the ticks a reader finds in the file. Those of
+        the last successful flush, plus the ticks of any chunk after it that reached the disk
+        whole (chunks also close by themselves, and a failed flush may have written its chunk
+        and failed after it); read back from the file, at most one flush's worth."""
+        if self._closing is None and self.count == self.durable:
+            return self.durable
+        from mcap.records import Channel, Message
+        from mcap.stream_reader import StreamReader
+        n = self.durable
+        try:
+            with open(self.path, "rb") as f:
+                state = None
+                for rec in StreamReader(f).records:       # the first chunk names the channels
+                    if isinstance(rec, Channel) and rec.topic == TOPIC_STATE:
+                        state = rec.id
+                        break
+                if state is None:
+                    return 0
+                f.seek(self._durable_end)
+                for rec in StreamReader(f, skip_magic=True).records:   # whole chunks only
+                    if isinstance(rec, Message) and rec.channel_id == state:
+                        n += 1
+        except Exception:  # noqa: BLE001 - the torn tail: what came before it counts
+            pass
+        return n
 
     def close(self, metadata: Optional[dict] = None) -> None:
         """Write closing metadata (timing statistics…), the summary, and close the file."""
         try:
             for name, data in (metadata or {}).items():
                 self._native(self._writer.write_metadata, name, _strings(data))
+            self._closing = self.count   # the last chunk goes first
             self._native(self._writer.close)
         finally:
             self._release_logging()
@@ -301,10 +335,12 @@ def writer_main(ring_name: str, capacity: int, path: str, sink_options: dict, fi
         ring.set_progress(saved, dropped, sink.flushes, os.path.getsize(path) if os.path.exists(path) else 0)
         ring.set_status("finished")
     except BaseException as exc:  # noqa: BLE001 - reported through the ring, never silent
-        ring.set_progress(saved, dropped, sink.flushes if sink else 0, sink.bytes_written if sink else 0)
-        ring.set_error(_describe(exc, path))
         if sink is not None:
             sink.abandon()
+        # saved: what the file holds (a torn last chunk is skipped by readers)
+        ring.set_progress(sink.readable_ticks() if sink else 0, dropped, sink.flushes if sink else 0,
+                          sink.bytes_written if sink else 0)
+        ring.set_error(_describe(exc, path))
     finally:
         if orphan:   # nobody is left to free the shared memory: the writer does
             try:
@@ -323,7 +359,8 @@ def _process_main() -> None:
     """
     import signal
     import sys
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)    # the owner stops it cleanly, or it finishes
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)   # alone once the owner is gone (systemd signals all)
     cfg = json.loads(sys.stdin.readline())
     try:  # yield the CPU to the servo loop: the ring gives the writer seconds of slack
         os.nice(int(cfg.get("nice", 10)))

@@ -345,8 +345,8 @@ def test_export(recording):
 
 
 def test_replay_through_the_pipeline(recording):
-    # the README: "a replay ends with the fault "end of the recording": run stops there, exit code 1"
-    out = _hb('hapticbridge run "replay:session.mcap?realtime=0" --seconds 30', recording, rc=1)
+    # the README: "run stops at the end of the recording, says "end of the recording …", exit code 0"
+    out = _hb('hapticbridge run "replay:session.mcap?realtime=0" --seconds 30', recording, rc=0)
     assert "end of the recording" in out.stdout + out.stderr
 
 

@@ -42,14 +42,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.print_help()
         return 2
     from ..errors import HapticBridgeError
+    from .session import terminate_gracefully
     try:
-        return int(args.func(args) or 0)
+        with terminate_gracefully():   # SIGTERM stops a command as Ctrl-C does
+            return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:
         return 0
     except HapticBridgeError as exc:   # a clear message, not a traceback
         print(f"hapticbridge {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:             # a file or port the system refused: one line too
+        what = f"{exc.strerror}: {exc.filename}" if exc.strerror and exc.filename else (exc.strerror or exc)
+        print(f"hapticbridge {args.command}: error: {what}", file=sys.stderr)
         return 1
 
 

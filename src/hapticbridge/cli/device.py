@@ -10,8 +10,9 @@ from typing import Optional
 
 DEMO_URL = "mock://"
 
-from .recording import (add_live_options, add_record_options, finish_session,  # noqa: E402
+from .recording import (add_live_options, add_record_options, check_target, finish_session,  # noqa: E402
                         start_live, start_recording)
+from .session import StatusLine, Stopped, graceful, run_for, seconds  # noqa: E402
 
 
 def register(sub) -> None:
@@ -20,7 +21,8 @@ def register(sub) -> None:
                        description="Open the simulated OMNI, let a simulated hand trace a circle "
                                    "that dips into a virtual wall (a horizontal plane) and render "
                                    "the wall at 1 kHz. Prints a live status line and a summary.")
-    p.add_argument("--seconds", type=float, default=10.0, help="device time to run (default 10 s)")
+    p.add_argument("--seconds", type=seconds, default=10.0,
+                   help="device time to run (default 10 s; whole servo ticks, at least one)")
     p.add_argument("--url", default=DEMO_URL, help="device URL (default: the simulated OMNI, mock://)")
     p.add_argument("--lockstep", action="store_true", help="virtual time, as fast as the CPU allows")
     p.add_argument("--stiffness", type=float, default=700.0, help="wall stiffness (N/m), default 700")
@@ -36,8 +38,10 @@ def register(sub) -> None:
 
     p = sub.add_parser("run", help="run the servo loop on a device with a live status line (Ctrl-C stops)")
     p.add_argument("url", nargs="?", default=DEMO_URL)
-    p.add_argument("--seconds", type=float, default=None, help="stop after this much device time")
+    p.add_argument("--seconds", type=seconds, default=None,
+                   help="stop after this much device time (default: Ctrl-C, SIGTERM or the end of a replay)")
     p.add_argument("--hold", action="store_true", help="hold the present pose instead of free")
+    p.add_argument("--process", action="store_true", help="run the servo loop in its own process")
     _common(p)
     p.set_defaults(func=cmd_run)
 
@@ -45,7 +49,6 @@ def register(sub) -> None:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rt", action="store_true", help="SCHED_FIFO priority for the servo thread when permitted")
     p.add_argument("--cpu", type=int, default=None, help="pin the servo thread to this CPU")
-    p.add_argument("--process", action="store_true", help="run the servo loop in its own process")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     add_live_options(p)
@@ -61,48 +64,47 @@ def _num(value, fmt: str) -> str:
 
 
 def _status(dev, extra: str = "") -> str:
+    """The live status line (reads ``dev.stats()``: call it only to show it)."""
     st = dev.state()
     s = dev.stats()
-    fault = f"  FAULT: {st.fault}" if st.fault else ""
+    fault = _fault(st.fault)
+    ended = _replay_end(dev)
+    tail = f"  FAULT: {fault}" if fault else (f"  {ended}" if ended else "")
     return (f"t={st.t:7.2f} s  rate={_num(s['rate_hz'], '7.1f')} Hz  |period-1ms| p99="
             f"{_num(s.get('jitter_p99_us'), '6.1f')} µs  missed={s['missed']}  p={_vec(st.position, 1000)} mm"
-            f"  |F|={math.sqrt(sum(f * f for f in st.force)):4.2f} N{extra}{fault}")
+            f"  |F|={math.sqrt(sum(f * f for f in st.force)):4.2f} N{extra}{tail}")
 
 
-def _advance(dev, step: float, t_before: float) -> bool:
-    """Run ``step`` seconds; False when device time did not move (end of a replay, a lost link)."""
-    from ..errors import DeviceLost
-    try:
-        st = dev.run(step)
-    except DeviceLost:            # no tick for a second: reported by the caller from the fault
-        return False
-    return st.t > t_before
+def _replay_end(dev) -> Optional[str]:
+    """"end of the recording FILE (t = … s)" once a replay has played to its end, else None.
+
+    A replay that reached its end ended normally: the command says so and exits 0,
+    whether or not the link-lost fault that follows the last tick has latched yet."""
+    from ..transports.replay import END_OF_RECORDING
+    tr = getattr(dev, "transport", None)
+    if getattr(tr, "scheme", "") == "replay" and tr.finished:
+        return tr.end_message
+    fault = dev.fault or ""
+    return fault[fault.index(END_OF_RECORDING):] if END_OF_RECORDING in fault else None
 
 
-class _Live:
-    """A status line refreshed in place on a terminal, a line a second otherwise."""
+def _fault(fault: Optional[str]) -> Optional[str]:
+    """A latched fault, except the end of a replay (a normal end, see _replay_end)."""
+    from ..transports.replay import END_OF_RECORDING
+    return None if fault is None or END_OF_RECORDING in fault else fault
 
-    def __init__(self, quiet: bool) -> None:
-        self.quiet = quiet
-        self.tty = sys.stderr.isatty()
-        self.last = 0.0
 
-    def show(self, line: str, force: bool = False) -> None:
-        if self.quiet:
-            return
-        now = time.monotonic()
-        if not force and now - self.last < (0.2 if self.tty else 1.0):
-            return
-        self.last = now
-        if self.tty:
-            sys.stderr.write("\r\x1b[K" + line)
-        else:
-            sys.stderr.write(line + "\n")
-        sys.stderr.flush()
+def _replay_room(dev):
+    """``room()`` for run_for: the device time a replay has left (inf for anything else)."""
+    tr = getattr(dev, "transport", None)
+    period = getattr(dev, "period", None) or 1e-3
+    if getattr(tr, "scheme", "") != "replay":
+        return lambda: math.inf
 
-    def done(self) -> None:
-        if self.tty and not self.quiet:
-            sys.stderr.write("\n")
+    def room() -> float:
+        n = tr.remaining_ticks
+        return math.inf if n is None else n * period
+    return room
 
 
 def _open(url: str, args, **extra):
@@ -114,11 +116,14 @@ def _open(url: str, args, **extra):
 class Wall:
     """A horizontal virtual wall z ≥ height rendered as a spring-damper (N/m, N·s/m).
 
-    The stylus is pushed up whenever it goes below ``height`` (m, base frame)."""
+    The stylus is pushed up whenever it goes below ``height`` (m, base frame).
+    Keeps the deepest penetration (m), the ticks in contact and the largest
+    force it asked for (N, before the device's safety limits)."""
 
     def __init__(self, height: float, stiffness: float, damping: float = 2.0) -> None:
         self.height, self.k, self.b = height, stiffness, damping
         self.max_penetration = 0.0
+        self.max_force = 0.0
         self.contact_ticks = 0
 
     def __call__(self, view):
@@ -129,7 +134,10 @@ class Wall:
             self.max_penetration = pen
         self.contact_ticks += 1
         vz = view.velocity[2]
-        return (0.0, 0.0, self.k * pen - (self.b * vz if vz < 0.0 else 0.0))
+        fz = self.k * pen - (self.b * vz if vz < 0.0 else 0.0)
+        if fz > self.max_force:
+            self.max_force = fz
+        return (0.0, 0.0, fz)
 
 
 def cmd_demo(args) -> int:
@@ -137,12 +145,10 @@ def cmd_demo(args) -> int:
     url = args.url
     if url == DEMO_URL:
         url = f"mock://?seed={args.seed}" + ("&realtime=0" if args.lockstep else "")
-    if args.process:
-        print("demo: --process is not supported by the demo (the wall callback lives here); "
-              "use `hapticbridge run URL --process`", file=sys.stderr)
-        return 2
-    live = _Live(args.quiet)
-    with _open(url, args) as dev:
+    if not check_target(args, "demo"):
+        return 1
+    live = StatusLine(args.quiet)
+    with graceful(), _open(url, args) as dev:
         sim = getattr(dev.transport, "sim", None)
         if sim is None:
             print(f"demo: {url} is not a simulated device; the demo needs mock://", file=sys.stderr)
@@ -153,46 +159,49 @@ def cmd_demo(args) -> int:
         sim.set_hand(CircleHand(center=center, radius=radius, freq=0.5, plane="xz"))
         dev.on_tick(wall)
         dev.free()
-        view, rec = start_live(dev, args), start_recording(dev, args)   # before the first tick
+        view = start_live(dev, args)       # first: a busy port leaves no recording behind
+        rec = start_recording(dev, args)   # before the first tick
         t0, tick0 = dev.state().t, dev.state().tick
-        max_force = 0.0
-        step = 0.05
+
+        def line() -> str:
+            return _status(dev, f"  deepest in wall={wall.max_penetration * 1000:4.1f} mm")
+
         try:
-            while dev.state().t - t0 < args.seconds - 1e-9:
-                st = dev.run(min(step, args.seconds - (dev.state().t - t0)))
-                max_force = max(max_force, math.sqrt(sum(f * f for f in st.force)))
-                live.show(_status(dev, f"  deepest in wall={wall.max_penetration * 1000:4.1f} mm"))
-        except KeyboardInterrupt:
+            run_for(dev, args.seconds, lambda: live.show(line), step=0.05)
+        except Stopped:
             pass
-        live.show(_status(dev), force=True)
+        dev.stop()   # the summary, the status line and the recording: the same ticks, none after
+        live.show(line, force=True)
         live.done()
-        st, stats = dev.state(), dev.stats()      # before the recording is closed and plotted
+        st, stats = dev.state(), dev.stats()
         files = finish_session(rec, view, prog="demo")
+        ticks = st.tick - tick0
         summary = {
-            "url": url, "device_time_s": round(st.t - t0, 6), "ticks": st.tick - tick0,
+            "url": url, "device_time_s": round(st.t - t0, 6), "ticks": ticks,
             "rate_hz": stats["rate_hz"], "period_p50_us": stats["period_p50_us"],
             "period_p99_us": stats["period_p99_us"], "period_max_us": stats["period_max_us"],
             "missed": stats["missed"], "compute_p50_us": stats["compute_p50_us"],
             "compute_p99_us": stats["compute_p99_us"],
             "wall_height_m": wall.height, "wall_stiffness_N_per_m": wall.k,
             "max_penetration_mm": round(wall.max_penetration * 1000, 3),
-            "contact_fraction": round(wall.contact_ticks / max(1, st.tick - tick0), 4),
-            "max_force_N": round(max_force, 4), "fault": st.fault,
+            "contact_fraction": round(wall.contact_ticks / max(1, ticks), 4),
+            "max_force_N": round(wall.max_force, 4), "fault": st.fault,
             "recording": files[0] if files else None, "plot": files[1] if files else None,
         }
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        print(f"demo: {summary['device_time_s']:.2f} s of device time on {url}: {summary['ticks']} ticks at "
-              f"{summary['rate_hz']:.1f} Hz, period p50 {summary['period_p50_us']:.1f} µs, "
-              f"p99 {summary['period_p99_us']:.1f} µs, {summary['missed']} missed")
+        print(f"demo: {summary['device_time_s']:.3f} s of device time on {url}: {ticks} ticks at "
+              f"{_num(summary['rate_hz'], '.1f')} Hz, period p50 {_num(summary['period_p50_us'], '.1f')} µs, "
+              f"p99 {_num(summary['period_p99_us'], '.1f')} µs, {summary['missed']} missed")
         print(f"      wall at z = {wall.height * 1000:.1f} mm, k = {wall.k:.0f} N/m: in contact "
               f"{summary['contact_fraction'] * 100:.0f}% of ticks, deepest penetration "
-              f"{summary['max_penetration_mm']:.2f} mm, peak force {summary['max_force_N']:.2f} N"
+              f"{summary['max_penetration_mm']:.2f} mm, peak wall force {summary['max_force_N']:.2f} N"
               + (f"; FAULT: {st.fault}" if st.fault else "; no fault"))
         if files:
-            print(f"      recorded {files[0]} (every tick; open it in Foxglove), plot {files[1]}")
-        if summary["missed"] > 0.001 * max(1, summary["ticks"]) and not args.rt and not args.lockstep:
+            print(f"      recorded {files[0]} (every tick; open it in Foxglove)"
+                  + (f", plot {files[1]}" if files[1] else ""))
+        if summary["missed"] > 0.001 * max(1, ticks) and not args.rt and not args.lockstep:
             print("      note: missed ticks mean the OS woke the servo thread late (busy or virtual "
                   "machine); --rt asks for SCHED_FIFO, see the README's Benchmarks")
     return 1 if st.fault else 0
@@ -226,33 +235,30 @@ def cmd_info(args) -> int:
 
 
 def cmd_run(args) -> int:
-    live = _Live(args.quiet)
-    with _open(args.url, args) as dev:
+    live = StatusLine(args.quiet)
+    with graceful(), _open(args.url, args) as dev:
         if args.hold:
             dev.run(0.01)
             dev.hold()
         view = start_live(dev, args)
-        t0 = dev.state().t
         stalled = None
         try:
-            while args.seconds is None or dev.state().t - t0 < args.seconds - 1e-9:
-                t_now = dev.state().t
-                step = 0.1 if args.seconds is None else min(0.1, args.seconds - (t_now - t0))
-                if not _advance(dev, step, t_now):
-                    stalled = None if dev.fault else "device time stopped advancing"
-                    break
-                live.show(_status(dev))
-        except KeyboardInterrupt:
-            pass
+            run_for(dev, args.seconds, lambda: live.show(lambda: _status(dev)), room=_replay_room(dev))
+        except Stopped as exc:
+            stalled = None if _fault(dev.fault) else str(exc)
+        dev.stop()
         finish_session(None, view)
-        live.show(_status(dev), force=True)
+        live.show(lambda: _status(dev), force=True)
         live.done()
         stats, st = dev.stats(), dev.state()
+        ended, fault = _replay_end(dev), _fault(st.fault)
     if args.json:
-        print(json.dumps({"stats": stats, "state": st.as_dict()}, indent=2, default=str))
+        state = dict(st.as_dict(), fault=fault)
+        print(json.dumps({"stats": stats, "state": state, "ended": ended or stalled}, indent=2, default=str))
     else:
         print(f"run: {stats['ticks']} ticks at {_num(stats['rate_hz'], '.1f')} Hz, period p99 "
               f"{_num(stats['period_p99_us'], '.1f')} µs, max {_num(stats['period_max_us'], '.1f')} µs, "
-              f"{stats['missed']} missed" + (f"; FAULT: {st.fault}" if st.fault else "")
+              f"{stats['missed']} missed" + (f"; FAULT: {fault}" if fault else "")
+              + (f"; {ended}" if ended else "")
               + (f"; stopped at t = {st.t:.3f} s: {stalled}" if stalled else ""))
-    return 1 if st.fault else 0
+    return 1 if fault or stalled else 0

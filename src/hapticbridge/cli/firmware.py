@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from .session import seconds
+
 __all__ = ["register"]
 
 
@@ -19,7 +21,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated arm")
     p.add_argument("--hand", default="none", choices=("none", "still", "circle", "figure8"),
                    help="a simulated hand on the stylus (default none: the arm alone on a bench)")
-    p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: never)")
+    p.add_argument("--seconds", type=seconds, default=None, help="stop after this long (default: never)")
     p.add_argument("--spin-us", type=int, default=100,
                    help="busy-wait this long before each frame for timing precision (µs)")
     p.add_argument("--rt", action="store_true",
@@ -34,9 +36,19 @@ def _emulate(args: argparse.Namespace) -> int:
     import sys
 
     from ..sim.emulator import serve_forever
+    if args.url.startswith("tcp:"):
+        port = args.url.rpartition(":")[2]
+        if not (port.isdigit() and 0 <= int(port) <= 65535):
+            print(f"emulate: {args.url!r}: expected tcp:HOST:PORT with a port in 0..65535 "
+                  f"(0: any free port)", file=sys.stderr)
+            return 2
     if args.url.startswith("can:virtual"):
         print("note: a python-can virtual bus exists only inside this process; from Python use "
               "hb.emulate('can:virtual:…') next to your host code", file=sys.stderr)
-    return serve_forever(args.url, control=args.control, seconds=args.seconds, model=args.model,
-                         seed=args.seed, rate_hz=args.rate, watchdog_ms=args.watchdog_ms,
-                         spin_us=args.spin_us, rt=args.rt, hand=args.hand)
+    try:
+        return serve_forever(args.url, control=args.control, seconds=args.seconds, model=args.model,
+                             seed=args.seed, rate_hz=args.rate, watchdog_ms=args.watchdog_ms,
+                             spin_us=args.spin_us, rt=args.rt, hand=args.hand)
+    except OSError as exc:      # a busy port, an address not ours, no such CAN channel
+        print(f"emulate: cannot serve {args.url}: {exc.strerror or exc}", file=sys.stderr)
+        return 1

@@ -10,8 +10,12 @@ import argparse
 import json
 import os
 import sys
-import time
 from typing import Optional
+
+from ..errors import HapticBridgeError
+from .session import StatusLine, Stopped, graceful, run_for, seconds
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def register(sub) -> None:
@@ -19,8 +23,11 @@ def register(sub) -> None:
                        description="Record every servo tick (state, pose, joints, forces, faults) to an "
                                    "MCAP file that Foxglove and the mcap tools open. Ctrl-C stops cleanly.")
     p.add_argument("url", help="device URL, e.g. mock:// or serial:/dev/ttyACM0")
-    p.add_argument("-o", "--output", required=True, help="the .mcap file to write")
-    p.add_argument("--duration", type=float, default=None, help="stop after this much device time (s)")
+    p.add_argument("-o", "--output", required=True,
+                   help="the .mcap file to write (an existing file that is not a recording: only with --force)")
+    p.add_argument("--force", action="store_true", help="overwrite the output even if it is not an MCAP recording")
+    p.add_argument("--duration", type=seconds, default=None,
+                   help="stop after this much device time (s; whole servo ticks, at least one)")
     p.add_argument("--hold", action="store_true", help="hold the present pose instead of free")
     p.add_argument("--plot", metavar="PNG", default=None, help="also write the summary plot here")
     p.add_argument("--viz-every", type=int, default=10,
@@ -64,7 +71,10 @@ def start_live(dev, args):
     if not getattr(args, "live", False):
         return None
     from ..live import LiveView
-    view = LiveView(dev, port=args.live_port).start()
+    try:
+        view = LiveView(dev, port=args.live_port).start()
+    except (OSError, ValueError) as exc:     # a busy port, a port out of range
+        raise HapticBridgeError(str(exc)) from None
     print(f"live view: Foxglove → Open connection → {view.url}", file=sys.stderr)
     return view
 
@@ -74,6 +84,46 @@ def add_record_options(p: argparse.ArgumentParser, default: Optional[str] = None
     p.add_argument("-o", "--record", metavar="FILE.mcap", default=default,
                    help="record the session to this MCAP file" + (f" (default {default})" if default else ""))
     p.add_argument("--no-record", action="store_true", help="do not record")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite the recording file even if it is not an MCAP recording")
+
+
+def check_target(args, prog: str, attr: str = "record") -> bool:
+    """Refuse (one line on stderr, False) to write a recording over a regular file that is
+    not one (a script, a CSV…; an empty file is fine) unless ``--force``; a folder that
+    does not exist is refused too."""
+    path = getattr(args, attr, None)
+    if not path or getattr(args, "no_record", False) or getattr(args, "force", False):
+        return True
+    if os.path.isdir(path):
+        print(f"{prog}: {path} is a directory; give a file name ending in .mcap", file=sys.stderr)
+        return False
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        print(f"{prog}: cannot write {path}: no folder {folder}", file=sys.stderr)
+        return False
+    if not os.path.isfile(path):       # nothing there yet, or a device (/dev/null…)
+        return True
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        print(f"{prog}: cannot check {path}: {exc.strerror or exc}", file=sys.stderr)
+        return False
+    if head and head != MCAP_MAGIC:
+        print(f"{prog}: {path} exists and is not an MCAP recording: not overwriting it "
+              f"(--force to overwrite)", file=sys.stderr)
+        return False
+    return True
+
+
+def _output_folder(path: str, prog: str) -> bool:
+    """The folder an output file goes to exists (else one line on stderr, False)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(folder):
+        return True
+    print(f"{prog}: cannot write {path}: no folder {folder}", file=sys.stderr)
+    return False
 
 
 def start_recording(dev, args, **options):
@@ -101,43 +151,35 @@ def _progress(rec, dev) -> str:
 def cmd_record(args) -> int:
     import hapticbridge as hb
     from ..record import Recorder, RecordingError
-    if args.duration is not None and not (args.duration >= 0):
-        print("record: --duration must be >= 0 seconds", file=sys.stderr)
-        return 2
-    tty = sys.stderr.isatty()
+    if not check_target(args, "record", "output"):
+        return 1
+    if args.plot and not _output_folder(args.plot, "record"):
+        return 1
+    live = StatusLine(args.quiet)
     status = 0
     summary = {}
-    with hb.open(args.url, rt=args.rt, cpu=args.cpu) as dev:
+    with graceful(), hb.open(args.url, rt=args.rt, cpu=args.cpu) as dev:
         if args.hold:
             dev.hold()
+        view = start_live(dev, args)   # first: a busy port leaves no file behind
         rec = Recorder(dev, args.output, viz_every=args.viz_every, compression=args.compression)
         try:
             rec.start()
         except RecordingError as exc:
+            if view is not None:
+                view.stop()
             print(f"record: {exc}", file=sys.stderr)
             return 1
-        view = start_live(dev, args)
-        t0 = dev.pipeline.t
-        last = 0.0
         try:
-            while args.duration is None or dev.pipeline.t - t0 < args.duration - 0.5 * dev.period:
-                step = 0.1 if args.duration is None else min(0.1, args.duration - (dev.pipeline.t - t0))
-                dev.run(max(step, dev.period))
-                now = time.monotonic()
-                if not args.quiet and now - last >= (0.2 if tty else 1.0):
-                    last = now
-                    line = _progress(rec, dev)
-                    sys.stderr.write(("\r\x1b[K" + line) if tty else line + "\n")
-                    sys.stderr.flush()
-                if rec.error:
-                    break
-        except KeyboardInterrupt:
-            pass
+            run_for(dev, args.duration, lambda: live.show(lambda: _progress(rec, dev)),
+                    room=lambda: 0.0 if rec.poll().get("error") else float("inf"))   # disk full…
+        except Stopped as exc:
+            print(f"record: {exc}", file=sys.stderr)
+            status = 1
         finally:
             if view is not None:
                 view.stop()
-            if tty and not args.quiet:
-                sys.stderr.write("\n")
+            live.done()
             try:
                 summary = rec.stop()
             except RecordingError as exc:
@@ -147,8 +189,12 @@ def cmd_record(args) -> int:
     if args.plot and status == 0:
         from ..recording.plot import plot_recording
         from ..record import load
-        plot_recording(load(args.output), args.plot)
-        summary["plot"] = args.plot
+        try:
+            plot_recording(load(args.output), args.plot)
+            summary["plot"] = args.plot
+        except (ValueError, OSError, RecordingError) as exc:
+            print(f"record: no plot: {exc}", file=sys.stderr)
+            status = 1
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
     else:
@@ -166,6 +212,8 @@ def cmd_export(args) -> int:
         print(f"export: {exc}", file=sys.stderr)
         return 1
     out = args.csv or args.npz
+    if not _output_folder(out, "export"):
+        return 1
     writer = to_csv if args.csv else to_npz
     opts = {"noise_rad": args.noise} if args.smooth else {}
     n = writer(rec, out, smooth=args.smooth, **opts)
@@ -183,9 +231,11 @@ def cmd_plot(args) -> int:
         print(f"plot: {exc}", file=sys.stderr)
         return 1
     out = args.output or os.path.splitext(args.file)[0] + ".png"
+    if not _output_folder(out, "plot"):
+        return 1
     try:
         plot_recording(rec, out)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
         print(f"plot: {exc}", file=sys.stderr)
         return 1
     print(f"wrote {out}")
@@ -208,5 +258,8 @@ def finish_session(rec, view=None, *, plot: bool = True, prog: str = "hapticbrid
     png = None
     if plot:
         from ..recording.plot import plot_recording
-        png = plot_recording(load(rec.path), os.path.splitext(rec.path)[0] + ".png")
+        try:
+            png = plot_recording(load(rec.path), os.path.splitext(rec.path)[0] + ".png")
+        except (ValueError, OSError, RecordingError) as exc:   # no ticks, a file gone meanwhile…
+            print(f"{prog}: no plot: {exc}", file=sys.stderr)
     return rec.path, png

@@ -7,6 +7,8 @@ import math
 import sys
 import time
 
+from .session import StatusLine, graceful, seconds, stop_requested
+
 KEY_HELP = ("pre-shared key file (hex or text, >= 16 bytes); default $HAPTICBRIDGE_TELEOP_KEY; "
             "required for any non-loopback address")
 
@@ -47,7 +49,7 @@ def register(sub) -> None:
 
     dp = tsub.add_parser("demo", help="two simulated OMNIs: the leader's hand presses the follower "
                                       "into a wall (lock-step, prints tracking, force error, latency)")
-    dp.add_argument("--seconds", type=float, default=6.0, help="device time (default 6 s)")
+    dp.add_argument("--seconds", type=seconds, default=6.0, help="device time (default 6 s)")
     dp.add_argument("--delay", type=float, default=0.0, metavar="MS", help="round-trip delay (ms), half each way")
     dp.add_argument("--jitter", type=float, default=0.0, metavar="MS", help="extra random delay per packet (ms)")
     dp.add_argument("--loss", type=float, default=0.0, help="packet loss probability (0..1)")
@@ -68,7 +70,8 @@ def _side_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--delay", type=float, default=0.0, metavar="MS", help="impair what this side sends: delay (ms)")
     p.add_argument("--jitter", type=float, default=0.0, metavar="MS", help="... jitter (ms)")
     p.add_argument("--loss", type=float, default=0.0, help="... loss probability (0..1)")
-    p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: Ctrl-C)")
+    p.add_argument("--seconds", type=seconds, default=None,
+                   help="stop after this long (wall-clock s; default: Ctrl-C or SIGTERM)")
     p.add_argument("--rt", action="store_true", help="SCHED_FIFO for the servo thread when permitted")
     p.add_argument("--json", action="store_true", help="print the final status as JSON")
     p.add_argument("--quiet", action="store_true", help="no live status line")
@@ -93,37 +96,41 @@ def _run_side(args, role: str) -> int:
     if not link.authenticated:
         print("note: no key given; loopback only, packets are checked for integrity, not authenticity",
               file=sys.stderr)
+    live = StatusLine(args.quiet)
+    side = st = None
     try:
-        with hb.open(args.url, rt=args.rt) as dev:
-            dev.run(0.01)
-            if role == "leader":
-                side = Leader(dev, link, passivity=not args.no_passivity, timeout=args.timeout / 1e3,
-                              max_force=args.max_force)
-            else:
-                rpy = [math.radians(float(v)) for v in args.rotate.split(",")]
-                mapping = WorkspaceMapping(scale=args.scale, rotation=rpy, force_scale=args.force_scale)
-                side = Follower(dev, link, mapping=mapping, clutch=args.clutch_button,
-                                stiffness=args.stiffness, damping=args.damping,
-                                passivity=not args.no_passivity, timeout=args.timeout / 1e3)
-            side.attach()
-            print(f"teleop {role} on {link.address[0]}:{link.address[1]}"
-                  + (f" → {link.peer[0]}:{link.peer[1]}" if link.peer else " (waiting for a leader)"),
-                  file=sys.stderr)
-            t_end = None if args.seconds is None else time.monotonic() + args.seconds
+        with graceful(), hb.open(args.url, rt=args.rt) as dev:
             try:
-                while t_end is None or time.monotonic() < t_end:
+                dev.run(0.01)
+                if role == "leader":
+                    side = Leader(dev, link, passivity=not args.no_passivity, timeout=args.timeout / 1e3,
+                                  max_force=args.max_force)
+                else:
+                    rpy = [math.radians(float(v)) for v in args.rotate.split(",")]
+                    mapping = WorkspaceMapping(scale=args.scale, rotation=rpy, force_scale=args.force_scale)
+                    side = Follower(dev, link, mapping=mapping, clutch=args.clutch_button,
+                                    stiffness=args.stiffness, damping=args.damping,
+                                    passivity=not args.no_passivity, timeout=args.timeout / 1e3)
+                side.attach()
+                print(f"teleop {role} on {link.address[0]}:{link.address[1]}"
+                      + (f" → {link.peer[0]}:{link.peer[1]}" if link.peer else " (waiting for a leader)"),
+                      file=sys.stderr, flush=True)
+                t_end = None if args.seconds is None else time.monotonic() + args.seconds
+                while (t_end is None or time.monotonic() < t_end) and not stop_requested():
                     dev.run(0.25)
-                    if not args.quiet:
-                        print("\r" + _status_line(side), end="", file=sys.stderr, flush=True)
-            except KeyboardInterrupt:
+                    live.show(lambda: _status_line(side))
+            except KeyboardInterrupt:      # Ctrl-C (or SIGTERM): stop, and still say how it went
                 pass
-            side.detach()
-            st = side.status()
-            st.update(fault=dev.fault)
+            finally:
+                if side is not None:
+                    side.detach()
+                    st = side.status()
+                    st.update(fault=dev.fault)
     finally:
         link.close()
-    if not args.quiet:
-        print(file=sys.stderr)
+    live.done()
+    if st is None:       # interrupted before the side was set up: nothing to report
+        return 130
     if args.json:
         print(json.dumps(st))
     else:
@@ -155,9 +162,6 @@ def cmd_follower(args) -> int:
 
 def cmd_demo(args) -> int:
     from ..teleop.demo import run_demo
-    if args.seconds <= 0 or not math.isfinite(args.seconds):
-        print("--seconds must be a positive number", file=sys.stderr)
-        return 2
     if args.delay < 0 or args.jitter < 0 or not (0.0 <= args.loss <= 1.0):
         print("--delay and --jitter must be >= 0 ms, --loss in 0..1", file=sys.stderr)
         return 2

@@ -1,0 +1,29 @@
+"""``hapticbridge teleop leader | follower`` as a process manager or a log file sees them."""
+from __future__ import annotations
+
+import json
+import signal
+
+from hapticbridge.cli import main
+
+from cli_helpers import spawn, stop, wait_for
+
+
+def test_the_status_line_is_whole_lines_on_a_non_terminal(capsys):
+    """It was one line joined with carriage returns, growing for as long as the side ran."""
+    assert main(["teleop", "follower", "mock://?realtime=0&hand=none", "--listen", "127.0.0.1:0",
+                 "--seconds", "0.3", "--json"]) == 0
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    status = [ln for ln in err.splitlines() if ln.startswith("link ")]
+    assert status and all("accepted" in ln for ln in status)
+
+
+def test_sigterm_stops_a_side_with_its_summary():
+    proc = spawn(["teleop", "follower", "mock://?hand=none", "--listen", "127.0.0.1:0", "--json"])
+    wait_for(proc, "teleop follower on 127.0.0.1:")
+    out, err = stop(proc, signal.SIGTERM)
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["fault"] is None and summary["accepted"] == 0
+    assert "Traceback" not in err

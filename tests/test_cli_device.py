@@ -123,6 +123,13 @@ def test_a_replay_that_reaches_its_end_ends_normally(session, options, extra, ca
     assert got["state"]["fault"] is None and got["ended"].startswith("end of the recording")
 
 
+def test_a_replay_in_its_own_process_ends_the_same_way(session, capsys):
+    path, rec = session
+    assert main(["run", f"replay:{path}?realtime=0", "--process", "--seconds", "5", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert f"end of the recording {path}" in out and "FAULT" not in out and "stopped" not in out
+
+
 def test_a_replay_stopped_before_its_end_does_not_claim_it(session, capsys):
     path, rec = session
     assert main(["run", f"replay:{path}?realtime=0", "--seconds", "0.1", "--quiet"]) == 0

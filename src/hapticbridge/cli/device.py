@@ -244,8 +244,8 @@ def cmd_run(args) -> int:
         stalled = None
         try:
             run_for(dev, args.seconds, lambda: live.show(lambda: _status(dev)), room=_replay_room(dev))
-        except Stopped as exc:
-            stalled = None if _fault(dev.fault) else str(exc)
+        except Stopped as exc:   # reported as the fault or the replay's end if either is why
+            stalled = None if dev.fault else str(exc)
         dev.stop()
         finish_session(None, view)
         live.show(lambda: _status(dev), force=True)

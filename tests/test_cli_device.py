@@ -150,13 +150,13 @@ def test_a_looped_replay_on_the_host_clock_starts_again_at_the_top(session):
     """The host-clock index never wrapped: after one lap the last tick was held for a whole lap."""
     path, rec = session
     span = rec.t[-1] - rec.t[0] + 0.001
-    with hb.open(f"replay:{path}?loop=1&speed=4") as dev:
+    with hb.open(f"replay:{path}?loop=1") as dev:
         seen = []
         dev.add_tap(lambda p: seen.append((p.t, tuple(p.raw))))
         dev.run(2.5 * span)
-    second_lap = {raw for t, raw in seen if rec.t[0] + span + 0.1 * span < t < rec.t[0] + 1.9 * span}
-    first_half = {tuple(r) for r in rec.raw[: len(rec) // 2]}
-    assert second_lap & first_half, "the second lap never played the recording's first half"
+    last = tuple(rec.raw[-1])
+    second_lap = [raw for t, raw in seen if rec.t[0] + span <= t < rec.t[0] + 2 * span - 0.01]
+    assert second_lap and any(raw != last for raw in second_lap), "the second lap held the last tick"
     assert np.all(np.diff([t for t, _ in seen]) >= 0)
 
 

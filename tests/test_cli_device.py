@@ -182,6 +182,36 @@ def test_sigterm_during_a_demo_finishes_its_recording(tmp_path):
     assert "leaked" not in err and "Traceback" not in err
 
 
+def test_ctrl_c_stops_a_lockstep_demo_without_a_fault(tmp_path):
+    """A lock-step run ticks in the main thread: Ctrl-C must stop it between steps, not be
+    raised inside the wall's on_tick (which latched a KeyboardInterrupt fault and exit 1)."""
+    out_file = tmp_path / "c.mcap"
+    proc = spawn(["demo", "--lockstep", "--seconds", "100000", "-o", str(out_file), "--json"])
+    wait_for(proc, "t=")
+    out, err = stop(proc, signal.SIGINT)
+    assert proc.returncode == 0, err
+    s = json.loads(out)
+    assert s["fault"] is None and s["ticks"] > 0
+    r = record.load(out_file)
+    assert not r.truncated and len(r) == s["ticks"]
+    assert "Traceback" not in err
+
+
+def test_ctrl_c_inside_a_command_loop_asks_it_to_stop_instead_of_raising():
+    """What makes the test above deterministic: within a command's loop, a first Ctrl-C only
+    sets stop_requested() (it is never raised wherever the main thread happens to be, a
+    lock-step tick included); a second one interrupts."""
+    from hapticbridge.cli.session import graceful, stop_requested, terminate_gracefully
+    with terminate_gracefully():
+        with graceful():
+            signal.raise_signal(signal.SIGINT)
+            assert stop_requested()
+            with pytest.raises(KeyboardInterrupt):
+                signal.raise_signal(signal.SIGINT)
+    assert not stop_requested()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_the_zero_tick_recording_of_an_early_stop_is_not_plotted(tmp_path, capsys):
     """A session stopped before its first tick: its file is finished, the plot step says why
     there is no plot instead of crashing."""

@@ -44,7 +44,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from ..errors import HapticBridgeError
     from .session import terminate_gracefully
     try:
-        with terminate_gracefully():   # SIGTERM stops a command as Ctrl-C does
+        with terminate_gracefully():   # Ctrl-C and SIGTERM stop a command at its next step
             return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130

@@ -6,9 +6,11 @@
   second otherwise; the line is a callable, evaluated only when it is shown;
 - ``run_for(dev, seconds, each)``: run whole servo ticks (at least one) of
   device time, in steps, stopping early on Ctrl-C or SIGTERM;
-- ``terminate_gracefully()``: SIGTERM (systemd, ``docker stop``, job runners)
-  treated as Ctrl-C: the command's loop stops, the device is closed, the file
-  finished, the summary printed, exit 0.
+- ``terminate_gracefully()``: Ctrl-C (SIGINT) and SIGTERM (systemd, ``docker
+  stop``, job runners) stop the command's loop at its next step: the device is
+  closed, the file finished, the summary printed, exit 0. Neither is raised
+  inside a servo tick (a lock-step run ticks in the main thread, where a raised
+  KeyboardInterrupt would latch a fault); a second one interrupts at once.
 """
 from __future__ import annotations
 
@@ -115,38 +117,39 @@ _loops = [0]
 
 
 def stop_requested() -> bool:
-    """True once SIGTERM asked the running command to stop."""
+    """True once Ctrl-C or SIGTERM asked the running command to stop."""
     return _term.is_set()
 
 
-def _on_sigterm(signum, frame) -> None:
+def _on_stop_signal(signum, frame) -> None:
     if not _term.is_set():
         _term.set()
         if _loops[0]:
             return          # inside graceful(): the loop stops at its next step
-    raise KeyboardInterrupt   # nothing polls (start-up, a second SIGTERM): as Ctrl-C
+    raise KeyboardInterrupt   # nothing polls (start-up, a second signal): interrupt now
 
 
 @contextlib.contextmanager
 def terminate_gracefully() -> Iterator[None]:
-    """While inside, SIGTERM stops the command as Ctrl-C would (main thread only)."""
+    """While inside, Ctrl-C and SIGTERM stop the command's loop at its next step (main thread only)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     _term.clear()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous = {sig: signal.signal(sig, _on_stop_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         _term.clear()
 
 
 @contextlib.contextmanager
 def graceful() -> Iterator[None]:
-    """A stretch (a command's loop and its clean-up) during which SIGTERM only
-    sets ``stop_requested()``: the loop stops at its next step and the clean-up
-    runs to its end; outside, or on a second SIGTERM, it interrupts as Ctrl-C."""
+    """A stretch (a command's loop and its clean-up) during which Ctrl-C or SIGTERM
+    only sets ``stop_requested()``: the loop stops at its next step and the clean-up
+    runs to its end; outside, or on a second signal, it raises KeyboardInterrupt."""
     _loops[0] += 1
     try:
         yield

@@ -9,7 +9,9 @@ Each round runs, one after the other in fresh interpreters:
   which here is a pipe: a line a second);
 - ``bare-demo``: the demo's own set-up (circle hand, 700 N/m wall in ``on_tick``) and one
   ``dev.run(SECONDS)``;
-- ``cli-demo``:  ``hapticbridge demo --seconds SECONDS --json`` (recording, plot, status line).
+- ``cli-demo``:  ``hapticbridge demo --seconds SECONDS --json`` (recording, plot, status line);
+- ``cli-demo-norec``: the same with ``--no-record`` (what the recording's writer process costs
+  the loop on this machine's cores).
 
 Rounds alternate the cases (A, B, A, B, ...) because this machine's own stalls change within
 minutes; the summary quotes medians over rounds of missed ticks, period p99/max and the
@@ -72,6 +74,8 @@ def main() -> int:
         "bare-demo": lambda d: [py, "-c", BARE_DEMO, secs],
         "cli-demo": lambda d: [py, "-m", "hapticbridge", "demo", "--seconds", secs, "--json",
                                "-o", os.path.join(d, "demo.mcap")],
+        "cli-demo-norec": lambda d: [py, "-m", "hapticbridge", "demo", "--seconds", secs, "--json",
+                                     "--no-record"],
     }
     results = {name: [] for name in cases}
     with tempfile.TemporaryDirectory() as d:
@@ -79,19 +83,20 @@ def main() -> int:
             order = list(cases) if r % 2 == 0 else list(reversed(cases))
             for name in order:
                 results[name].append(_run(cases[name](d), d))
-                print(f"round {r + 1}/{args.rounds} {name:9s} missed {results[name][-1]['missed']}",
+                print(f"round {r + 1}/{args.rounds} {name:15s} missed {results[name][-1]['missed']}",
                       file=sys.stderr)
     med = {name: {k: statistics.median(x[k] for x in rows) for k in ("missed", "period_p99_us", "period_max_us",
                                                                       "rate_hz")}
            for name, rows in results.items()}
     excess = {cli: statistics.median(c["missed"] - b["missed"] for c, b in zip(results[cli], results[bare]))
-              for cli, bare in (("cli-run", "bare-run"), ("cli-demo", "bare-demo"))}
+              for cli, bare in (("cli-run", "bare-run"), ("cli-demo", "bare-demo"),
+                                ("cli-demo-norec", "bare-demo"))}
     print(json.dumps({"seconds": args.seconds, "rounds": args.rounds, "runs": results, "median": med,
                       "median_excess_missed": excess}, indent=2))
-    print(f"\n{'case':10s} {'missed':>7s} {'p99 µs':>8s} {'max µs':>8s} {'rate Hz':>8s}   (medians of "
+    print(f"\n{'case':15s} {'missed':>7s} {'p99 µs':>8s} {'max µs':>8s} {'rate Hz':>8s}   (medians of "
           f"{args.rounds} interleaved rounds of {args.seconds:g} s)", file=sys.stderr)
     for name, m in med.items():
-        print(f"{name:10s} {m['missed']:7.0f} {m['period_p99_us']:8.1f} {m['period_max_us']:8.1f} "
+        print(f"{name:15s} {m['missed']:7.0f} {m['period_p99_us']:8.1f} {m['period_max_us']:8.1f} "
               f"{m['rate_hz']:8.2f}", file=sys.stderr)
     for cli, e in excess.items():
         print(f"{cli}: median {e:+.0f} missed ticks beyond the bare loop of the same round", file=sys.stderr)

@@ -678,6 +678,7 @@ def poll_main(args, seconds: float, cpu, cpu_note, pm_qos: bool, modes, floor_ex
     qos = CpuLatencyRequest(0)
     if pm_qos and not qos.open():
         print(f"note: {qos.error}", file=sys.stderr)
+    granted = qos.active          # before close(), which clears it
     try:
         res = run_poll_compare(args.poll_compare, seconds, args.rt, cpu, modes, args.poll_hz, floor_exe)
     finally:
@@ -685,7 +686,7 @@ def poll_main(args, seconds: float, cpu, cpu_note, pm_qos: bool, modes, floor_ex
     doc = {"benchmark": "servo-poll",
            "config": {"rounds": args.poll_compare, "seconds": seconds, "poll_hz": args.poll_hz, "rt": args.rt,
                       "cpu": cpu, "cpu_note": cpu_note, "floor": args.floor, "floor_error": floor_error,
-                      "pm_qos": qos.active or pm_qos, "modes": modes},
+                      "pm_qos": granted, "pm_qos_error": qos.error if pm_qos else None, "modes": modes},
            "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                        "platform": platform.platform(), "load_avg": os.getloadavg()},
            "poll_compare": res}

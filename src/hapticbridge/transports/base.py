@@ -148,6 +148,8 @@ class Transport(ABC):
     #: the servo rate (Hz) the URL itself names (``openhaptics:?rate=500``); None: 1000 Hz
     #: unless ``hb.open(url, rate_hz=...)`` says otherwise
     url_rate_hz: Optional[float] = None
+    #: what clocks the servo loop when the URL names its rate (said when rate_hz disagrees)
+    rate_clock: ClassVar[str] = "the device"
 
     def __init__(self, url: DeviceURL, model: DeviceModel = OMNI) -> None:
         self.url = url
@@ -165,7 +167,12 @@ class Transport(ABC):
             hook(exc)
 
     def configure(self, rate_hz: float) -> None:
-        """Tell the transport the servo rate before ``open`` (default 1000 Hz)."""
+        """Tell the transport the servo rate before ``open`` (default 1000 Hz); a rate the
+        URL names (``url_rate_hz``) must agree, since ``rate_clock`` clocks the loop."""
+        if self.url_rate_hz is not None and abs(self.url_rate_hz - float(rate_hz)) > 1e-9:
+            raise URLError(f"{self.url.text!r}: ?rate={self.url_rate_hz:g} differs from the servo rate "
+                           f"{float(rate_hz):g} Hz; {self.rate_clock} clocks the servo loop, so give "
+                           f"one of them (or the same rate to both)")
         self.period = 1.0 / float(rate_hz)
 
     @abstractmethod

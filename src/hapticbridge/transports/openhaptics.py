@@ -94,6 +94,7 @@ class OpenHapticsTransport(Transport):
 
     scheme = "openhaptics"
     clock = "callback"
+    rate_clock = "the vendor's scheduler"
     joint_units = JOINT_VENDOR_RAD
     gimbal_units = "vendor_rad"
     torque_units = TORQUE_VENDOR_MNM
@@ -161,14 +162,6 @@ class OpenHapticsTransport(Transport):
     def rate_hz(self) -> int:
         """The scheduler rate requested (Hz): ``?rate=``, else the servo rate."""
         return self._rate_opt or int(round(1.0 / self.period))
-
-    def configure(self, rate_hz: float) -> None:
-        """The servo rate IS the vendor scheduler's rate: ``?rate=`` must agree."""
-        if self._rate_opt is not None and abs(self._rate_opt - float(rate_hz)) > 1e-9:
-            raise URLError(f"{self.url.text!r}: ?rate={self._rate_opt} differs from the servo rate "
-                           f"{float(rate_hz):g} Hz; the vendor's scheduler clocks the servo loop, "
-                           f"so give one of them (or the same rate to both)")
-        super().configure(rate_hz)
 
     # -- open / close -----------------------------------------------------------------------
     def open(self) -> None:

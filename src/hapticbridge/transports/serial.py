@@ -45,6 +45,7 @@ class FirmwareTransport(Transport):
     """
 
     clock = "device"
+    rate_clock = "the device's frames"
     joint_units = JOINT_COUNTS
     gimbal_units = "counts"
     torque_units = TORQUE_COUNTS
@@ -108,14 +109,6 @@ class FirmwareTransport(Transport):
     @property
     def rate_hz(self) -> int:
         return self._rate_opt or int(round(1.0 / self.period))
-
-    def configure(self, rate_hz: float) -> None:
-        """The device clocks the servo loop, a tick a STATE frame: ``?rate=`` must agree."""
-        if self._rate_opt is not None and abs(self._rate_opt - float(rate_hz)) > 1e-9:
-            raise URLError(f"{self.url.text!r}: ?rate={self._rate_opt} differs from the servo rate "
-                           f"{float(rate_hz):g} Hz; the device's frames clock the servo loop, so give "
-                           f"one of them (or the same rate to both)")
-        super().configure(rate_hz)
 
     def _reset_stream(self) -> None:
         self._newest: Optional[P.State] = None

@@ -78,6 +78,10 @@ def test_cli_record_export_plot(tmp_path, capsys):
     assert main(["export", str(mcap), "--npz", str(tmp_path / "c.npz")]) == 0
     assert main(["plot", str(mcap), "-o", str(tmp_path / "p.png")]) == 0
     assert (tmp_path / "p.png").stat().st_size > 20_000
+    capsys.readouterr()
+    assert main(["plot", str(mcap), "-o", str(tmp_path / "noext")]) == 0   # matplotlib adds .png:
+    assert capsys.readouterr().out.strip() == f"wrote {tmp_path / 'noext.png'}"   # say that name
+    assert (tmp_path / "noext.png").exists() and not (tmp_path / "noext").exists()
 
 
 def test_cli_reports_bad_files(tmp_path, capsys):

@@ -190,8 +190,7 @@ def cmd_record(args) -> int:
         from ..recording.plot import plot_recording
         from ..record import load
         try:
-            plot_recording(load(args.output), args.plot)
-            summary["plot"] = args.plot
+            summary["plot"] = plot_recording(load(args.output), args.plot)
         except (ValueError, OSError, RecordingError) as exc:
             print(f"record: no plot: {exc}", file=sys.stderr)
             status = 1
@@ -199,7 +198,7 @@ def cmd_record(args) -> int:
         print(json.dumps(summary, indent=2, default=str))
     else:
         print(f"wrote {args.output}: {summary.get('saved', 0)} ticks, {summary.get('dropped', 0)} dropped, "
-              f"{_mb(summary.get('bytes', 0)).strip()}" + (f"; plot {args.plot}" if summary.get("plot") else ""))
+              f"{_mb(summary.get('bytes', 0)).strip()}" + (f"; plot {summary['plot']}" if summary.get("plot") else ""))
     return status
 
 
@@ -234,7 +233,7 @@ def cmd_plot(args) -> int:
     if not _output_folder(out, "plot"):
         return 1
     try:
-        plot_recording(rec, out)
+        out = plot_recording(rec, out)
     except (ValueError, OSError) as exc:
         print(f"plot: {exc}", file=sys.stderr)
         return 1

@@ -13,7 +13,8 @@ __all__ = ["plot_recording"]
 
 
 def plot_recording(rec: Recording, out: Union[str, os.PathLike], *, title: str = "", dpi: int = 110) -> str:
-    """Render ``rec`` to an image file (PNG, SVG or PDF by extension); returns the path."""
+    """Render ``rec`` to an image file (PNG, SVG or PDF by extension; none: ``.png`` is
+    added); returns the path written."""
     import matplotlib
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
@@ -90,6 +91,8 @@ def plot_recording(rec: Recording, out: Union[str, os.PathLike], *, title: str =
 
     fig.tight_layout(rect=(0, 0, 1, 0.94))
     out = os.fspath(out)
+    if not os.path.splitext(out)[1]:
+        out += ".png"          # what matplotlib would write: the name said is the file's
     fig.savefig(out)
     plt.close(fig)
     return out

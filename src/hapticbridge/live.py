@@ -13,7 +13,7 @@ thread samples ``dev.state()`` at ``rate_hz`` (default 60 Hz): nothing runs
 on the servo thread, and a sample (``state()`` + ``publish``, ~40 µs) holds
 the GIL only a few µs at a stretch. The first ``start()`` in a process loads
 foxglove's compiled extension, one piece of 1–3 ms holding the GIL: start the
-view before the device when the loop must not see it (the CLI does). The
+view before the loop's first tick when the loop must not see it (the CLI does). The
 server binds 127.0.0.1 unless told otherwise.
 """
 from __future__ import annotations

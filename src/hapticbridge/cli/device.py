@@ -237,10 +237,10 @@ def cmd_info(args) -> int:
 def cmd_run(args) -> int:
     live = StatusLine(args.quiet)
     with graceful(), _open(args.url, args) as dev:
+        view = start_live(dev, args)   # before the first tick (its first start holds the GIL ~2 ms)
         if args.hold:
             dev.run(0.01)
             dev.hold()
-        view = start_live(dev, args)
         stalled = None
         try:
             run_for(dev, args.seconds, lambda: live.show(lambda: _status(dev)), room=_replay_room(dev))

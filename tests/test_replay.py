@@ -88,3 +88,60 @@ def test_bad_replay_urls_are_clear(tmp_path, session):
         hb.open(f"replay:{path}?speed=-1")
     with pytest.raises(hb.TransportError, match="model"):
         hb.open(f"replay:{path}?model=touch")
+
+
+# -- a looped replay across the wrap (issue 13 item 8) -------------------------------------
+@pytest.fixture(scope="module")
+def circle(tmp_path_factory):
+    """1 s of the simulated OMNI under a hand moving in a circle, lock-step, from its first tick."""
+    path = tmp_path_factory.mktemp("replay_loop") / "circle.mcap"
+    with hb.open("mock://?realtime=0&hand=circle") as dev:
+        with dev.record(path):
+            dev.run(1.0)
+    rec = record.load(path)
+    jump = np.linalg.norm(rec.position[-1] - rec.position[0])
+    assert jump > 0.010, f"the recording must end away from where it began ({jump * 1e3:.1f} mm)"
+    return path, rec
+
+
+def test_a_looped_lockstep_replay_restarts_the_estimate_at_the_wrap(circle):
+    """The pose jumps from the last tick to the first: no velocity spike, no fault, and
+    every pass after the wrap equals the first one."""
+    path, rec = circle
+    n = len(rec)
+    with hb.open(f"replay:{path}?realtime=0&loop=1") as dev:
+        got = []
+        dev.add_tap(lambda p: got.append((p.t, list(p.p), list(p.v))))
+        dev.run(2.5 * n * 0.001)
+        assert dev.state().fault is None
+    assert len(got) >= 2 * n + n // 2
+    pos = np.array([g[1] for g in got])
+    vel = np.array([g[2] for g in got])
+    assert np.isfinite(vel).all()
+    np.testing.assert_array_equal(vel[n], 0.0)               # the wrap tick: the estimate restarts at rest
+    np.testing.assert_allclose(pos[n:2 * n], pos[:n], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pos[2 * n:], pos[:len(pos) - 2 * n], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(vel[n:2 * n], vel[:n], rtol=0, atol=1e-9)
+    speed = np.linalg.norm(vel, axis=1)
+    assert speed[n - 5:n + 20].max() <= speed[:n].max() + 1e-9   # no jump across the wrap
+
+
+def test_a_looped_replay_on_the_host_clock_does_not_fault_at_the_wrap(circle):
+    path, rec = circle
+    with hb.open(f"replay:{path}?loop=1") as dev:
+        speeds = []
+        dev.add_tap(lambda p: speeds.append(float(np.linalg.norm(p.v))))
+        dev.run(1.3)                          # device time: one wrap, at 1 s
+        assert dev.transport._laps >= 1
+        assert dev.state().fault is None
+    assert np.isfinite(speeds).all() and max(speeds) < 0.5   # m/s (the circle: 0.08; the jump read 2)
+
+
+@pytest.mark.parametrize("options", ["?realtime=0&loop=1", "?loop=1&speed=4"])
+def test_a_looped_replay_runs_on_from_the_command_line(circle, options, capsys):
+    from hapticbridge.cli import main
+    path, rec = circle
+    assert main(["run", f"replay:{path}{options}", "--seconds", "2.5", "--quiet", "--json"]) == 0
+    import json
+    got = json.loads(capsys.readouterr().out)
+    assert got["ended"] is None and got["state"]["fault"] is None

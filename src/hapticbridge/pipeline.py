@@ -196,8 +196,9 @@ class Pipeline:
                 q1, q2, q3 = cal.read_sample(sample, self.raw, self.gimbal)
                 self._calls += 1        # the orientation (``quat``) is computed when read
                 # estimator; dt is the true interval (a device-clocked link hands over the
-                # newest frame after a late tick)
-                if self.initialised:
+                # newest frame after a late tick); a discontinuity (a looped replay's wrap)
+                # restarts it on this sample at rest, so the jump is not taken for motion
+                if self.initialised and not sample.discontinuity:
                     dt = t - t_prev
                     est.update(q1, q2, q3, dt if 0.0 < dt < 0.1 else None)
                 else:

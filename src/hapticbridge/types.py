@@ -33,10 +33,13 @@ class RawSample:
     transport's ``joint_units``; ``gimbal`` three values in the transport's
     ``gimbal_units`` ("counts" or "vendor_rad"); ``buttons`` bitmask;
     ``status`` transport/firmware status flags (0 = fine); ``fresh`` whether
-    this is a new sample since the previous read.
+    this is a new sample since the previous read; ``discontinuity`` True when
+    the readings jump here by design (a looped replay starting again): the
+    pipeline restarts its estimate on this sample (velocity 0) instead of
+    taking the jump for motion.
     """
 
-    __slots__ = ("t", "seq", "joints", "gimbal", "buttons", "status", "fresh")
+    __slots__ = ("t", "seq", "joints", "gimbal", "buttons", "status", "fresh", "discontinuity")
 
     def __init__(self) -> None:
         self.t = 0.0
@@ -46,10 +49,12 @@ class RawSample:
         self.buttons = 0
         self.status = 0
         self.fresh = False
+        self.discontinuity = False
 
     def copy(self) -> "RawSample":
         s = RawSample()
         s.t, s.seq, s.buttons, s.status, s.fresh = self.t, self.seq, self.buttons, self.status, self.fresh
+        s.discontinuity = self.discontinuity
         s.joints = list(self.joints)
         s.gimbal = list(self.gimbal)
         return s

@@ -18,10 +18,13 @@ URL options:
   recorded timing (times ``speed``); 0 = virtual clock, one tick per read.
 - ``speed`` (default 1.0): playback speed with ``realtime=1``.
 - ``loop`` (default 0): 1 = start again at the end (device time keeps
-  increasing). Without it the recording ends: once its last tick has been
-  delivered ``finished`` is True (``end_message`` says so), and the next
-  read raises DeviceLost("end of the recording …"), which latches the
-  link-lost fault; the last tick's readings stay in the pipeline.
+  increasing); the first sample of each new pass is marked
+  ``discontinuity``, so the pipeline restarts its estimate there (at rest)
+  rather than taking the jump back to the first pose for a velocity, and
+  every pass replays like the first. Without it the recording ends: once
+  its last tick has been delivered ``finished`` is True (``end_message``
+  says so), and the next read raises DeviceLost("end of the recording …"),
+  which latches the link-lost fault; the last tick's readings stay in the pipeline.
   ``remaining_ticks`` is what is left to play (None when looping): the
   command line runs exactly that far and reports the end as a normal end.
 """
@@ -173,13 +176,15 @@ class ReplayTransport(Transport):
         if self.realtime:
             prev, prev_laps = self.index, self._laps
             i = self._target_index()
-            fresh = i != prev or self._laps != prev_laps or sample.seq == -1
+            wrapped = self._laps != prev_laps
+            fresh = i != prev or wrapped or sample.seq == -1
             self.index = i
             if not self.loop and i == n - 1:
                 self.finished = True
         else:
             i = self.index
             laps = self._laps
+            wrapped = laps > 0 and i == 0
             fresh = not self.finished
             if i + 1 < n:
                 self.index = i + 1
@@ -198,6 +203,7 @@ class ReplayTransport(Transport):
         sample.buttons = self._buttons[i]
         sample.status = self._status[i]
         sample.fresh = fresh
+        sample.discontinuity = wrapped   # the pose jumps back to the first tick's
         return fresh
 
     def write(self, cmd: MotorCommand) -> None:

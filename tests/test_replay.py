@@ -1,11 +1,14 @@
 """replay:FILE.mcap plays a recording back through the whole pipeline."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 import hapticbridge as hb
 from hapticbridge import record
+from hapticbridge.cli import main
 
 
 @pytest.fixture(scope="module")
@@ -139,9 +142,9 @@ def test_a_looped_replay_on_the_host_clock_does_not_fault_at_the_wrap(circle):
 
 @pytest.mark.parametrize("options", ["?realtime=0&loop=1", "?loop=1&speed=4"])
 def test_a_looped_replay_runs_on_from_the_command_line(circle, options, capsys):
-    from hapticbridge.cli import main
+    """``hapticbridge run replay:…?loop=1 --seconds 2.5``: 2.5 passes, exit 0, no fault."""
     path, rec = circle
     assert main(["run", f"replay:{path}{options}", "--seconds", "2.5", "--quiet", "--json"]) == 0
-    import json
     got = json.loads(capsys.readouterr().out)
     assert got["ended"] is None and got["state"]["fault"] is None
+    assert got["state"]["t"] - rec.t[0] >= 2.5 - 0.002

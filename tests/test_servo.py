@@ -562,3 +562,26 @@ def test_bad_tick_and_clock():
         loop.start_thread("vendor")
     with pytest.raises(ValueError):
         loop.run_virtual(-1)
+
+
+@pytest.mark.realtime
+def test_reset_stats_beside_a_running_loop_keeps_every_block_count_true():
+    """reset_stats() from another thread while the servo records: the statistics it leaves
+    are whole (each histogram's block counts equal the sums of their bins), so percentiles
+    stay right. Zeroing in place beside the recording thread could leave blocks off."""
+    from hapticbridge.servo import BLOCK_SHIFT
+    loop = ServoLoop(Counter(), period=20e-6, spin_us=0.0)   # ticks back to back: records most often
+    loop.start_thread("host")
+    try:
+        assert wait_until(lambda: loop.stats()["ticks"] > 0)
+        for _ in range(2000):
+            loop.reset_stats()
+        assert wait_until(lambda: loop.stats()["ticks"] > 0)
+    finally:
+        loop.stop()
+    s = loop._stats
+    for hist, blocks in ((s.period_hist, s.period_blocks), (s.jitter_hist, s.jitter_blocks),
+                         (s.compute_hist, s.compute_blocks), (s.idle_hist, s.idle_blocks)):
+        sums = [sum(hist[k << BLOCK_SHIFT:(k + 1) << BLOCK_SHIFT]) for k in range(len(blocks))]
+        assert sums == blocks
+    assert sum(s.compute_hist) == s.ticks > 0

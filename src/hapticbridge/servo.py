@@ -571,10 +571,17 @@ class ServoLoop:
         return d
 
     def reset_stats(self) -> None:
-        """Start the statistics afresh (the tick counter keeps counting)."""
-        self._stats.reset()
-        self._stats.mark_start(time.perf_counter_ns())
+        """Start the statistics afresh (the tick counter keeps counting).
+
+        Safe while the loop runs: a fresh TimingStats is built in the caller's
+        thread and swapped in whole; the servo thread takes it at its next tick
+        and never records into a half-zeroed one (resetting in place beside it
+        could leave block counts out of step with their bins)."""
+        old = self._stats
+        fresh = TimingStats(max_us=old.max_us, period=self.period)
+        fresh.mark_start(time.perf_counter_ns())
         self._last_ns = -1
+        self._stats = fresh
 
     # -- starting and stopping ---------------------------------------------------------------
     def _begin(self, clock: str) -> None:
@@ -717,6 +724,11 @@ class ServoLoop:
                 if not self._handle_error(exc):
                     break
             t1 = pc()
+            if self._stats is not stats:        # reset_stats swapped in a fresh one
+                stats = self._stats
+                record = stats.record
+                record_idle = stats.record_idle
+                last = -1
             record(t0 - last if last >= 0 else -1, t1 - t0)
             stats.end_ns = t1
             last = t0

@@ -14,6 +14,7 @@ of an importable module by reference.
 from __future__ import annotations
 
 import atexit
+import os
 import pickle
 import signal
 import socket
@@ -41,6 +42,13 @@ __all__ = ["ProcessDevice"]
 # (the stylus orientation is computed by the reader from q and the gimbal: not on the servo's clock)
 _FIELDS = 1 + 1 + 1 + 3 * 5 + 1 + 3 + 3 + 3 + 1 + 1
 _LAYOUT = struct.Struct(f"<{_FIELDS}d")
+
+# A SIGTERM while the parent lives is a whole-group stop (systemd, ``docker stop``): the parent
+# is stopping too and will close the servo process over the socket, so it keeps serving and
+# leaves by itself only after this long (s) without a request from the parent.
+_TERM_GRACE = 2.0
+# The parent's own "leave now" (``ProcessDevice._kill``): unlike SIGTERM, no grace.
+_STOP_NOW = signal.SIGUSR1
 
 
 def _ro(a) -> np.ndarray:
@@ -79,14 +87,46 @@ def _portable(exc: BaseException) -> BaseException:
         return HapticBridgeError(f"{type(exc).__name__}: {exc}")
 
 
+def _leave(*_) -> None:
+    sys.exit(0)                  # through ``finally``: forces zeroed, device closed
+
+
+class _Grace:
+    """The servo process's SIGTERM: at once when its parent is gone; else (the whole group is
+    being stopped) a deadline of ``_TERM_GRACE`` s of the parent's silence (SIGALRM), paused
+    while a request runs, so the parent's own clean-up (stats, a recording's end, close) is served."""
+
+    def __init__(self) -> None:
+        self.parent = os.getppid()
+        self.asked = False
+        self.busy = False
+
+    def on_term(self, *_) -> None:
+        if os.getppid() != self.parent:
+            _leave()
+        self.asked = True
+        if not self.busy:
+            signal.setitimer(signal.ITIMER_REAL, _TERM_GRACE)
+
+    def pause(self) -> None:
+        self.busy = True
+        signal.setitimer(signal.ITIMER_REAL, 0)
+
+    def resume(self) -> None:
+        self.busy = False
+        if self.asked:
+            signal.setitimer(signal.ITIMER_REAL, _TERM_GRACE)
+
+
 def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
     """Entry point of the servo process: open, serve commands until told to close.
 
     Messages are (request id, name, args, kwargs); replies (request id, status, value)."""
     from .device import open_device
-    # SIGTERM (the parent's multiprocessing at exit, a kill): leave through ``finally``,
-    # which zeroes the force and closes the device
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    grace = _Grace()
+    signal.signal(signal.SIGTERM, grace.on_term)
+    signal.signal(signal.SIGALRM, _leave)             # the grace is over
+    signal.signal(_STOP_NOW, _leave)
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the application's to handle
     shm = shared_memory.SharedMemory(name=shm_name)
     untrack_shared_memory(shm)       # the parent owns (and unlinks) the block
@@ -95,6 +135,8 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
     try:
         try:
             dev = open_device(url, **options)
+        except SystemExit:
+            raise
         except BaseException as exc:  # report the open error to the parent
             conn.send((0, "error", _portable(exc)))
             return
@@ -108,12 +150,16 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
                 rid, name, payload = conn.recv()
             except EOFError:  # the parent died: zero and leave
                 break
+            grace.pause()
             try:
                 args, kwargs = pickle.loads(payload)   # e.g. an on_tick function from a test module
+            except SystemExit:
+                raise
             except BaseException as exc:  # noqa: BLE001
                 conn.send((rid, "error", HapticBridgeError(
                     f"{name}: the servo process could not unpickle the arguments: "
                     f"{type(exc).__name__}: {exc}")))
+                grace.resume()
                 continue
             if name == "close":
                 dev.close()
@@ -139,9 +185,15 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
                 elif name in ("measured_js", "measured_cp", "measured_cv"):
                     result = result.tolist()
                 conn.send((rid, "ok", result))
+            except SystemExit:        # a signal's: leave
+                raise
             except BaseException as exc:  # noqa: BLE001 - every error goes back to the caller
                 conn.send((rid, "error", _portable(exc)))
+            grace.resume()
     finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        for sig in (signal.SIGTERM, signal.SIGALRM, _STOP_NOW):
+            signal.signal(sig, signal.SIG_IGN)     # let the device close
         if dev is not None:
             dev.close()
         pub = None  # release the buffer view before closing
@@ -246,8 +298,9 @@ class ProcessDevice:
                                                     self._model))
 
     def _kill(self) -> None:
+        """Stop the servo process now (through its ``finally``), SIGKILL if it does not within 2 s."""
         if self._proc.poll() is None:
-            self._proc.terminate()
+            self._proc.send_signal(_STOP_NOW)     # SIGTERM would wait out its grace
             try:
                 self._proc.wait(2)
             except subprocess.TimeoutExpired:

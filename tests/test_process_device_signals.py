@@ -3,12 +3,14 @@
 kills it or dies, and always through its ``finally`` (forces zeroed, exit code 0)."""
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
 import sys
 import textwrap
 import time
+from typing import Iterator
 
 import hapticbridge as hb
 from cli_helpers import spawn, stop, wait_for
@@ -84,40 +86,36 @@ PARENT = textwrap.dedent('''
 ''')
 
 
-def _parent_and_child() -> tuple[subprocess.Popen, int]:
+@contextlib.contextmanager
+def _parent_and_child() -> Iterator[tuple[subprocess.Popen, int]]:
+    """A user script holding a process-mode device, and its servo process's pid; whatever is
+    left of the script's session is killed afterwards."""
     parent = subprocess.Popen([sys.executable, "-c", PARENT], stdout=subprocess.PIPE, text=True,
                               start_new_session=True)
-    return parent, int(parent.stdout.readline())
-
-
-def test_a_servo_process_whose_parent_died_exits():
-    parent, child = _parent_and_child()
     try:
-        parent.kill()                     # no close, no atexit: the socket's end tells the child
-        parent.wait()
-        assert _gone(child), "the servo process outlived its parent"
+        yield parent, int(parent.stdout.readline())
     finally:
         try:
             os.killpg(parent.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
         parent.stdout.close()
+
+
+def test_a_servo_process_whose_parent_died_exits():
+    with _parent_and_child() as (parent, child):
+        parent.kill()                     # no close, no atexit: the socket's end tells the child
+        parent.wait()
+        assert _gone(child), "the servo process outlived its parent"
 
 
 def test_a_group_sigterm_to_a_script_that_ignores_it_ends_both():
     """A script of the user's without a SIGTERM handler dies at once; its servo process
     follows (the socket's end), not after hanging on."""
-    parent, child = _parent_and_child()
-    try:
+    with _parent_and_child() as (parent, child):
         os.killpg(parent.pid, signal.SIGTERM)
         assert parent.wait(60) == -signal.SIGTERM
         assert _gone(child), "the servo process outlived its parent"
-    finally:
-        try:
-            os.killpg(parent.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        parent.stdout.close()
 
 
 def _term_self_then_work(view):

@@ -665,13 +665,7 @@ def main(argv=None) -> int:
         "ratios": ratios(results),
         "targets": evaluate(results),
     }
-    text = json.dumps(doc, indent=2)
-    print(text)
-    if args.output:
-        with open(args.output, "w") as f:
-            f.write(text + "\n")
-    print(summary(doc), file=sys.stderr)
-    return 0
+    return emit(doc, args.output, summary)
 
 
 def poll_main(args, seconds: float, cpu, cpu_note, pm_qos: bool, modes, floor_exe, floor_error) -> int:
@@ -690,12 +684,17 @@ def poll_main(args, seconds: float, cpu, cpu_note, pm_qos: bool, modes, floor_ex
            "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                        "platform": platform.platform(), "load_avg": os.getloadavg()},
            "poll_compare": res}
+    return emit(doc, args.output, poll_summary)
+
+
+def emit(doc: dict, output, summarise) -> int:
+    """The JSON on stdout (and in ``output`` if given), the human summary on stderr."""
     text = json.dumps(doc, indent=2)
     print(text)
-    if args.output:
-        with open(args.output, "w") as f:
+    if output:
+        with open(output, "w") as f:
             f.write(text + "\n")
-    print(poll_summary(doc), file=sys.stderr)
+    print(summarise(doc), file=sys.stderr)
     return 0
 
 

@@ -137,13 +137,7 @@ def test_a_replay_stopped_before_its_end_does_not_claim_it(session, capsys):
     assert out.startswith("run: 100 ticks") and "end of the recording" not in out
 
 
-@pytest.mark.parametrize("options", ["?realtime=0&loop=1", "?loop=1&speed=4"])
-def test_a_looped_replay_runs_as_long_as_asked(session, options, capsys):
-    path, rec = session
-    assert main(["run", f"replay:{path}{options}", "--seconds", "0.75", "--quiet", "--json"]) == 0
-    got = json.loads(capsys.readouterr().out)
-    assert got["ended"] is None and got["state"]["fault"] is None
-    assert got["state"]["t"] - rec.t[0] >= 0.75 - 0.002
+# a looped replay from the command line: tests/test_replay.py (a recording whose ends differ)
 
 
 def test_a_looped_replay_on_the_host_clock_starts_again_at_the_top(session):

@@ -291,3 +291,69 @@ def test_read_sample_is_joints_to_q_and_gimbal_to_angles_in_one_call(joints, gim
     assert q == cal.joints_to_q(joints)
     assert tuple(g) == cal.gimbal_to_angles(gimbal)
     assert raw == joints
+
+
+# -- hostile files: every malformed value is a CalibrationError naming the file and the key ------
+BIG = "1" + "0" * 400            # beyond float range: float() raises OverflowError
+HUGE = "1" + "0" * 5000          # beyond Python's int(str) limit (4300 digits): a bare ValueError
+DEEP = "[" * 100_000 + "]" * 100_000   # RecursionError in either parser
+
+
+@pytest.mark.parametrize("name, content, where", [
+    ("big.json", '{"joints": {"offsets": [%s, 0, 0]}}' % BIG, "joints.offsets[0]"),
+    ("big.toml", "[joints]\noffsets = [%s, 0, 0]\n" % BIG, "joints.offsets[0]"),
+    ("bigscale.json", '{"torque": {"scales": [1, 1, -%s]}}' % BIG, "torque.scales[2]"),
+    ("huge.json", '{"joints": {"offsets": [0, %s, 0]}}' % HUGE, "joints.offsets[1]"),
+    ("huge.toml", "[joints]\noffsets = [0, 0,\n  %s]\n" % HUGE, "joints.offsets[2]"),
+    ("huge_inline.toml", "gimbal = {scales = [%s, 1, 1]}\n" % HUGE, "gimbal.scales[0]"),
+    ("hex.toml", "joints.offsets = [0x%s, 0, 0]\n" % ("f" * 5000), "joints.offsets[0]"),
+    ("deep.json", DEEP, "line 1, column 33"),
+    ("deep_key.json", '{"notes": %s}' % DEEP, "notes[0][0]"),
+    ("deep.toml", "[joints]\noffsets = %s\n" % DEEP, "joints.offsets[0]"),
+    ("deep_table.toml", "notes = " + "{a = " * 100_000 + "1" + "}" * 100_000, "notes.a.a"),
+    ("dict.json", '{"joints": {"offsets": {"a": 1, "b": 2, "c": 3}}}', "joints.offsets"),
+    ("twice.json", '{"joints": {"offsets": [1, 2, 3], "offsets": [4, 5, 6]}}', "offsets"),
+    ("float.json", '{"joints": {"angle_offsets": [0, 1e300, 0]}}', "joints.angle_offsets[1]"),
+    ("tiny.json", '{"gimbal": {"scales": [1, 5e-324, 1]}}', "gimbal.scales[1]"),
+    ("inf.toml", "[joints]\noffsets = [0, -inf, 0]\n", "joints.offsets[1]"),
+    ("nan.toml", "[torque]\nlimits = [1, 1, nan]\n", "torque.limits[2]"),
+    ("bool.json", '{"joints": {"signs": [1, true, 1]}}', "joints.signs[1]"),
+    ("units.json", '{"joint_units": ["counts"]}', "joint_units"),
+    ("device.json", '{"device": {"name": 5}}', "device"),
+    ("notes.toml", "notes = [1, 2]\n", "notes"),
+])
+def test_hostile_values_name_the_file_and_the_key(tmp_path, name, content, where):
+    f = tmp_path / name
+    f.write_text(content)
+    with pytest.raises(CalibrationError) as err:
+        Calibration.for_transport(UnitsOnly("counts", "counts", "model_Nm"), f)
+    msg = str(err.value)
+    assert str(f) in msg and where in msg, msg
+    assert len(msg) < 400 + len(str(f))           # a megabyte value is not echoed back
+
+
+def test_a_file_too_large_or_not_utf8_is_refused_unparsed(tmp_path):
+    tr = UnitsOnly("counts", "counts", "model_Nm")
+    big = tmp_path / "big.json"
+    big.write_text('{"notes": "%s"}' % ("x" * (2 << 20)))
+    with pytest.raises(CalibrationError, match="larger than"):
+        Calibration.for_transport(tr, big)
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes(b'notes = "\xe9"\n')
+    with pytest.raises(CalibrationError, match="UTF-8") as err:
+        Calibration.for_transport(tr, latin)
+    assert str(latin) in str(err.value)
+
+
+def test_brackets_inside_strings_and_comments_are_not_nesting(tmp_path):
+    tr = UnitsOnly("counts", "counts", "model_Nm")
+    t = tmp_path / "ok.toml"
+    t.write_text('notes = """%s"""\n[joints]  # %s\nsigns = [1, -1, 1]  # %s\n' % ("[" * 100, "{" * 100, "[" * 50))
+    assert Calibration.for_transport(tr, t).params["joints"]["signs"] == [1.0, -1.0, 1.0]
+    j = tmp_path / "ok.json"
+    j.write_text('{"notes": "%s\\" [[", "joints": {"signs": [1, -1, 1]}}' % ("[" * 100))
+    assert Calibration.for_transport(tr, j).params["joints"]["signs"] == [1.0, -1.0, 1.0]
+    # metadata of the documented kinds is still accepted
+    m = tmp_path / "meta.toml"
+    m.write_text('device = "lab omni 3"\nserial = 12345\nnotes = ["zeroed in the inkwell"]\n')
+    Calibration.for_transport(tr, m)

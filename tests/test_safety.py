@@ -341,3 +341,94 @@ def test_limit_output_latches_on_non_finite_values_and_zeroes_both(F, extra):
     assert force == [0.0, 0.0, 0.0] and torque == [0.0, 0.0, 0.0]
     force = [1.0, 0.0, 0.0]                  # latched: zero until cleared
     assert s.limit_output(force, (0.0, 0.0, 0.0), (0.1,) * 9, torque) is False and force == [0.0] * 3
+
+
+# -- the pipeline's latch: after any fault every tick writes a disabled, zero command ------------
+def _disabled_and_zero(cmd):
+    return cmd.enable is False and list(cmd.values) == [0.0, 0.0, 0.0]
+
+
+@pytest.mark.skipif(__import__("sys").platform == "win32", reason="the stand-in builds with a POSIX cc")
+def test_a_callback_clock_fed_stale_samples_latches_link_lost_and_disables(standin_libpath):
+    """The vendor scheduler calls the tick whether or not the device updated: 20 ticks in a row
+    without a fresh sample latch ``link_lost``; fewer do not, and one fresh sample restarts the count."""
+    from hapticbridge.openhaptics.standin import StandIn
+    from hapticbridge.types import MotorCommand, RawSample
+    si = StandIn(standin_libpath)
+    si.reset()
+    pose = (0.0, 0.5, 0.8)                       # vendor j0..j2 (rad)
+    si.set_path(0, centre=pose, amp=(0.0, 0.0, 0.0), freq_hz=(0.0, 0.0, 0.0))
+    try:
+        with hb.open(f"openhaptics:?lib={standin_libpath}") as dev:
+            assert dev.clock == "callback" and si.active_callbacks() == 0   # we are the scheduler here
+            p, s, cmd = dev.pipeline, RawSample(), MotorCommand()
+            s.joints[:] = pose
+            s.seq, s.fresh = 1, True
+
+            def tick(fresh):
+                s.t += 0.001
+                s.fresh = fresh
+                if fresh:
+                    s.seq += 1
+                p.process(s, cmd)
+
+            dev.servo_cf((0.5, 0.0, 0.0))
+            tick(True)
+            assert cmd.enable is True and any(v != 0.0 for v in cmd.values)
+            for _ in range(19):                  # 19 stale ticks: still serving
+                tick(False)
+                assert dev.safety.fault is None and cmd.enable is True
+            tick(True)                           # a fresh sample restarts the count
+            for n in range(1, 21):
+                tick(False)
+                if n < 20:
+                    assert dev.safety.fault is None and cmd.enable is True, n
+            assert dev.safety.fault_code == FAULT_CODES["link_lost"]
+            assert "no fresh sample for 20 ticks" in dev.state().fault
+            assert _disabled_and_zero(cmd)
+            for _ in range(5):                   # latched: fresh samples change nothing
+                tick(True)
+                assert _disabled_and_zero(cmd) and dev.safety.fault_code == FAULT_CODES["link_lost"]
+    finally:
+        si.reset()
+
+
+def _nan_force(view):
+    return (math.nan, 0.0, 0.0) if view.tick >= 300 else (0.2, 0.0, 0.0)
+
+
+def _raises(view):
+    if view.tick >= 300:
+        raise RuntimeError("user bug")
+    return (0.2, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("trigger, code", [("nan_force", "bad_user_force"), ("raises", "user_callback"),
+                                           ("velocity", "velocity"), ("workspace", "workspace")])
+def test_every_tick_after_a_latch_writes_enable_false_and_zero(trigger, code):
+    """Not only on close: from the latching tick on, each command the transport gets is
+    disabled with zero torque, while the controller and on_tick still ask for a force."""
+    with hb.open("mock://?realtime=0&hand=none") as dev:
+        seen = []
+        dev.pipeline.add_tap(lambda p: seen.append((p.tick, p.safety.faulted, p.cmd.enable,
+                                                    tuple(p.cmd.values))))
+        dev.run(0.01)
+        dev.hold()                               # the controller pushes against gravity
+        dev.run(0.2)
+        assert dev.safety.fault is None
+        if trigger in ("nan_force", "raises"):
+            dev.on_tick(_nan_force if trigger == "nan_force" else _raises)
+        else:
+            if trigger == "velocity":
+                dev.safety.max_velocity = 0.1
+            else:
+                dev.safety.workspace = SphereWorkspace(dev.state().position, 0.003)
+            dev.servo_cf((0.0, 0.0, 2.0))        # lifts the arm off the held pose
+        dev.run(0.5)
+        assert dev.safety.fault_code == FAULT_CODES[code], dev.safety.fault
+        before = [r for r in seen if not r[1]]
+        after = [r for r in seen if r[1]]
+        assert len(before) > 10 and len(after) > 100
+        assert any(r[2] and any(v != 0.0 for v in r[3]) for r in before)     # it was pushing
+        bad = [r for r in after if r[2] or any(v != 0.0 for v in r[3])]
+        assert bad == [], bad[:3]

@@ -1,6 +1,9 @@
 """Recording chunks: what a killed process can lose is bounded by the chunk size."""
 from __future__ import annotations
 
+import numpy as np
+import pytest
+
 import hapticbridge as hb
 
 
@@ -34,3 +37,64 @@ def test_no_chunk_holds_more_than_1000_ticks_of_a_lockstep_recording(tmp_path):
     counts = _state_messages_per_chunk(path)
     assert sum(counts) == 8000
     assert max(counts) <= 1000, f"ticks per chunk: {counts}"
+
+
+def _chunks(data: bytes):
+    """(offset, length) of every chunk's stored (maybe compressed) bytes in the file."""
+    import io
+
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+    out = []
+    for rec in StreamReader(io.BytesIO(data), emit_chunks=True).records:
+        if isinstance(rec, Chunk):
+            at = data.find(rec.data)
+            assert at > 0 and data.find(rec.data, at + 1) < 0
+            out.append((at, len(rec.data)))
+    return out
+
+
+@pytest.mark.parametrize("compression", ["none", "zstd"])
+def test_a_flipped_byte_is_never_loaded_and_later_chunks_still_are(tmp_path, compression):
+    """A bit flipped on disk inside a state message: its chunk fails its CRC, is skipped and
+    reported (Recording.damaged, a warning, its ticks in gaps); the chunks after it still load."""
+    from hapticbridge import record
+    from hapticbridge.recording.layout import PROTO_SIZE
+    from hapticbridge.recording.reader import RecordingDamagedWarning
+    path = tmp_path / "s.mcap"
+    with hb.open("mock://?realtime=0&hand=circle") as dev, dev.record(path, compression=compression):
+        dev.run(3.5)
+    good = record.load(path)
+    assert len(good) == 3500 and good.damaged == []
+    data = bytearray(path.read_bytes())
+    if compression == "none":     # the bytes of tick 1500's state message, q[1] (mid-message)
+        from mcap.reader import make_reader
+        with open(path, "rb") as f:
+            msg = [m.data for _, ch, m in make_reader(f).iter_messages(topics=["/omni/state"])][1500]
+        assert len(msg) == PROTO_SIZE
+        at = data.find(msg)
+        assert at > 0 and data.find(msg, at + 1) < 0
+        flip = at + PROTO_SIZE // 2
+    else:                         # a byte in the middle of the second chunk's compressed data
+        at, n = _chunks(bytes(data))[1]
+        flip = at + n // 2
+    data[flip] ^= 0x04
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.warns(RecordingDamagedWarning, match="damaged"):
+        r = record.load(bad)
+    assert len(r.damaged) == 1 and "chunk" in r.damaged[0]
+    assert not r.truncated                       # the file is whole: its end was read
+    missing = sorted(set(good.tick.tolist()) - set(r.tick.tolist()))
+    assert missing and missing == list(range(missing[0], missing[-1] + 1)) and len(missing) <= 1000
+    if compression == "none":
+        assert int(good.tick[1500]) in missing
+    assert r.gaps == len(missing) and r.tick[-1] == good.tick[-1]       # later chunks loaded
+    keep = np.isin(good.tick, r.tick)
+    for name in ("q", "qd", "position", "force", "torque", "t", "raw", "orientation"):
+        np.testing.assert_array_equal(getattr(r, name), getattr(good, name)[keep], name)
+    # recover() leaves the damaged chunk out too, and copies what follows it
+    info = record.recover(bad, tmp_path / "fixed.mcap")
+    assert len(info["damaged"]) == 1 and not info["truncated"]
+    fixed = record.load(tmp_path / "fixed.mcap")
+    assert fixed.damaged == [] and np.array_equal(fixed.tick, r.tick)

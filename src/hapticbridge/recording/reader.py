@@ -3,14 +3,18 @@
 ``load(path)`` walks the file record by record with the mcap library's
 stream reader, so a file whose writer was killed (no summary, a torn last
 chunk) still loads: everything up to the last complete chunk is returned
-and ``Recording.truncated`` is True.
+and ``Recording.truncated`` is True. Every chunk's CRC is checked: a damaged
+chunk (a flipped bit on disk) is skipped, never loaded, and reading goes on
+with the next one; ``Recording.damaged`` says what was skipped (its ticks show
+in ``gaps``) and ``load`` warns (``RecordingDamagedWarning``).
 """
 from __future__ import annotations
 
 import json
 import os
+import warnings
 from dataclasses import dataclass, field
-from typing import Union
+from typing import BinaryIO, Iterator, Union
 
 import numpy as np
 
@@ -18,9 +22,11 @@ from ..errors import HapticBridgeError, RecordingError  # noqa: F401 - re-export
 from .layout import FIELDS, PROTO_SIZE, STATE_SCHEMA_NAME, decode_states
 from .writer import TOPIC_STATE
 
-__all__ = ["Recording", "load", "RecordingError"]
+__all__ = ["Recording", "load", "RecordingError", "RecordingDamagedWarning"]
 
 
+class RecordingDamagedWarning(UserWarning):
+    """A recording had damaged chunks; they were skipped (``Recording.damaged``)."""
 
 
 @dataclass
@@ -35,6 +41,8 @@ class Recording:
     the Unix epoch).
     ``metadata``: name → dict (device, model, calibration, servo_timing,
     recording). ``truncated``: the file ended early (killed writer).
+    ``damaged``: one description per part skipped because it failed its CRC
+    (or did not decompress); empty for an intact file.
     """
 
     path: str
@@ -60,6 +68,7 @@ class Recording:
     sequence: np.ndarray
     metadata: dict = field(default_factory=dict)
     truncated: bool = False
+    damaged: list = field(default_factory=list)
     units: dict = field(default_factory=lambda: {f.name: f.unit for f in FIELDS})
 
     def __len__(self) -> int:
@@ -89,15 +98,51 @@ def _meta_value(v: str):
         return v
 
 
+def iter_records(f: BinaryIO, damaged: list) -> Iterator:
+    """The records of an MCAP stream in file order, with every chunk's CRC checked here: a
+    chunk that fails it (or does not decompress) is skipped and described in ``damaged``, and
+    reading goes on with the next chunk. A torn tail ends the iteration with an exception."""
+    from mcap.records import Chunk, DataEnd
+    from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+
+    records = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=1 << 30).records
+    n = 0
+    while True:
+        try:
+            rec = next(records)
+        except StopIteration:
+            return
+        except CRCValidationError as exc:
+            if not isinstance(exc.record, DataEnd):
+                raise
+            if not damaged:      # the skipped chunks explain it; else a record outside them is bad
+                damaged.append(f"the data section fails its CRC ({exc}): a record outside the chunks "
+                               f"is damaged")
+            yield exc.record
+            return
+        if isinstance(rec, Chunk):
+            n += 1
+            try:
+                inner = breakup_chunk(rec, validate_crc=True)
+            except Exception as exc:  # noqa: BLE001 - CRC mismatch, bad compressed data
+                damaged.append(f"chunk {n} (log times {rec.message_start_time}..{rec.message_end_time} ns, "
+                               f"{len(rec.data)} bytes) is damaged and was skipped: {type(exc).__name__}: {exc}")
+                continue
+            yield from inner
+        else:
+            yield rec
+
+
 def load(path: Union[str, os.PathLike]) -> Recording:
     """Load a recording (``/omni/state`` of a hapticbridge MCAP file) into arrays.
 
     Robust to a truncated tail: returns every complete chunk before it and
-    sets ``truncated``. Raises RecordingError if the file is not MCAP or
-    holds no ``/omni/state`` channel.
+    sets ``truncated``. A chunk that fails its CRC is skipped (its ticks are
+    missing: ``gaps``), listed in ``damaged`` and warned about
+    (RecordingDamagedWarning). Raises RecordingError if the file is not MCAP
+    or holds no ``/omni/state`` channel.
     """
-    from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
 
     path = os.fspath(path)
     try:
@@ -108,10 +153,10 @@ def load(path: Union[str, os.PathLike]) -> Recording:
     state_cid = None
     metadata: dict = {}
     truncated = True
+    damaged: list = []
     with f:
-        reader = StreamReader(f, validate_crcs=True, record_size_limit=1 << 30)
         try:
-            for rec in reader.records:
+            for rec in iter_records(f, damaged):
                 if isinstance(rec, Message):
                     if rec.channel_id == state_cid:
                         chunks.append(rec.data)
@@ -131,13 +176,15 @@ def load(path: Union[str, os.PathLike]) -> Recording:
                 elif isinstance(rec, (DataEnd, Footer)):
                     truncated = False
                     break
-                elif isinstance(rec, Chunk):
-                    pass
         except RecordingError:
             raise
         except Exception as exc:  # noqa: BLE001 - a torn tail: keep what was complete
             if not schemas and state_cid is None and not metadata:
                 raise RecordingError(f"{path} is not a readable MCAP file: {type(exc).__name__}: {exc}") from exc
+    if damaged:
+        warnings.warn(f"{path}: {len(damaged)} damaged part(s) skipped: {damaged[0]}"
+                      + (" (and more: Recording.damaged)" if len(damaged) > 1 else ""),
+                      RecordingDamagedWarning, stacklevel=2)
     if state_cid is None and "layout" not in metadata:   # ours (the layout) with no tick yet: 0 ticks
         raise RecordingError(f"{path} holds no {TOPIC_STATE} channel: not a hapticbridge recording")
     bad = [i for i, c in enumerate(chunks) if len(c) != PROTO_SIZE]
@@ -154,4 +201,4 @@ def load(path: Union[str, os.PathLike]) -> Recording:
             cols[fd.name] = cols[fd.name].astype(np.int64)
     return Recording(path=path, log_time=np.array(log_times, dtype=np.int64),
                      sequence=np.array(seqs, dtype=np.int64), metadata=metadata,
-                     truncated=truncated, **cols)
+                     truncated=truncated, damaged=damaged, **cols)

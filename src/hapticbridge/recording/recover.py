@@ -1,11 +1,12 @@
 """Rewrite a truncated recording (killed writer: no summary, torn last chunk)
-as a complete, indexed MCAP file, keeping every complete record."""
+as a complete, indexed MCAP file, keeping every complete record (a chunk that
+fails its CRC is left out and counted, and the copy goes on after it)."""
 from __future__ import annotations
 
 import os
 from typing import Optional, Union
 
-from .reader import RecordingError
+from .reader import RecordingError, iter_records
 
 __all__ = ["recover"]
 
@@ -13,10 +14,10 @@ __all__ = ["recover"]
 def recover(src: Union[str, os.PathLike], dst: Optional[Union[str, os.PathLike]] = None) -> dict:
     """Copy every schema, channel, message and metadata record of ``src``
     that is complete into ``dst`` (default: ``src`` with ``-recovered.mcap``),
-    then write the summary and indexes. Returns counts and whether ``src``
-    was truncated. Message times and sequence numbers are kept."""
+    then write the summary and indexes. Returns counts, whether ``src``
+    was truncated and ``damaged`` (descriptions of the chunks left out because
+    they failed their CRC). Message times and sequence numbers are kept."""
     from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
     from mcap.writer import Writer
 
     src = os.fspath(src)
@@ -26,6 +27,7 @@ def recover(src: Union[str, os.PathLike], dst: Optional[Union[str, os.PathLike]]
     schema_ids, channel_ids, buffered = {}, {}, []
     counts = {"messages": 0, "channels": 0, "metadata": 0}
     truncated = True
+    damaged: list = []
     try:
         fin = open(src, "rb")
     except OSError as exc:
@@ -34,7 +36,7 @@ def recover(src: Union[str, os.PathLike], dst: Optional[Union[str, os.PathLike]]
         w = Writer(fout)
         w.start(profile="", library="hapticbridge recover")
         try:
-            for rec in StreamReader(fin, validate_crcs=True, record_size_limit=1 << 30).records:
+            for rec in iter_records(fin, damaged):
                 if isinstance(rec, Message):
                     cid = channel_ids.get(rec.channel_id)
                     if cid is not None:
@@ -62,4 +64,4 @@ def recover(src: Union[str, os.PathLike], dst: Optional[Union[str, os.PathLike]]
             w.add_metadata(md.name, md.metadata)
             counts["metadata"] += 1
         w.finish()
-    return dict(counts, source=src, output=dst, truncated=truncated)
+    return dict(counts, source=src, output=dst, truncated=truncated, damaged=damaged)

@@ -504,3 +504,27 @@ def test_batch_ik_next_to_the_shoulder_of_an_equal_link_arm_stays_finite(s):
     assert np.isfinite(q).all()
     np.testing.assert_allclose(kin.fk(q, m)[0], p, atol=1e-12)
     np.testing.assert_allclose(kin.fk(kin.ik(p, m, clamp=True), m), p, atol=1e-12)
+
+
+def test_the_devices_tip_velocity_is_j_times_qdot_of_the_moving_arm():
+    """The servo tick's v is J·q̇ (not Jᵀ·q̇): checked on an arm moved by a simulated hand, where
+    J is far from symmetric and |q̇| is large, against an independent J and against the motion
+    itself (v integrated over 0.1 s is the displacement of the tip)."""
+    rows = []
+    with hb.open("mock://?realtime=0&hand=circle") as dev:
+        dev.pipeline.add_tap(lambda p: rows.append((p.t, *p.q, *p.qd, *p.p, *p.v)))
+        st_ = dev.run(2.0)
+    a = np.array(rows)
+    t, q, qd, p, v = a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7:10], a[:, 10:13]
+    np.testing.assert_array_equal(st_.velocity, v[-1])
+    moving = slice(500, None)
+    assert np.median(np.linalg.norm(qd[moving], axis=1)) > 0.1               # rad/s: it moves
+    J = kin.jacobian(q)
+    assert np.min(np.abs(J - np.swapaxes(J, 1, 2)).max(axis=(1, 2))[moving]) > 0.05   # m/rad
+    np.testing.assert_allclose(v, np.einsum("nij,nj->ni", J, qd), rtol=0, atol=1e-12)
+    for w0 in range(500, len(t) - 100, 100):
+        w = slice(w0, w0 + 100)
+        disp = p[w0 + 99] - p[w0]
+        moved = np.sum(0.5 * (v[w][1:] + v[w][:-1]) * np.diff(t[w])[:, None], axis=0)
+        assert np.linalg.norm(disp) > 0.002                                  # m in 0.1 s
+        assert np.linalg.norm(moved - disp) < 0.15 * np.linalg.norm(disp), w0

@@ -154,8 +154,10 @@ def test_on_tick_force_is_applied_through_the_jacobian_transpose():
         st = dev.run(0.01)
         J = kin.jacobian(st.q)
         np.testing.assert_allclose(st.force, [0.2, -0.1, 0.3])
-        # torque of the last tick was computed at the angles of that tick
-        assert np.allclose(st.torque[:1], (J.T @ st.force)[:1], atol=0.02)
+        # torque of the last tick was computed at the angles of that tick: all three joints, exactly
+        tau = J.T @ st.force
+        assert np.min(np.abs(tau)) > 0.005 and np.max(np.abs(J - J.T)) > 0.05   # τ = 0 or J·F would fail
+        np.testing.assert_allclose(st.torque, tau, rtol=0, atol=1e-12)
 
 
 def test_context_manager_always_leaves_zero_torque():

@@ -63,6 +63,7 @@ approach_angle (jp)         0.04                         0.04        rad
 max_joint_speed, _accel     2.0, 15.0                    2.0, 15.0   rad/s, rad/s²
 largest K accepted          4 · nominal_stiffness        2800        N/m
 largest D accepted          4 · nominal_damping          20          N·s/m
+largest cp ``velocity``     10 · model.max_velocity      20          m/s
 =========================== ============================ =========== ======
 
 So at the defaults the cp total stiffness at the home pose equals the
@@ -82,7 +83,7 @@ outside the joint ranges likewise raise UnreachableError unless clamp=True.
 """
 from __future__ import annotations
 
-from math import sqrt
+from math import hypot, sqrt
 from typing import Optional, Sequence, Union
 
 from .dynamics import gravity_torque
@@ -166,6 +167,9 @@ class Controller:
         self.jp_kd = d0 * self.lever2
         self.max_stiffness = 4.0 * k0
         self.max_damping = 4.0 * d0
+        #: the fastest cp ``velocity`` feed-forward accepted (m/s): ten times the tip speed guard;
+        #: beyond it D·v and J⁻¹·v would only saturate the clamps (or overflow)
+        self.max_feedforward_speed = 10.0 * model.max_velocity
         self._target = _Target(_FREE)
         # servo-thread state: the setpoint of the active target and its motion
         self._active: Optional[_Target] = None
@@ -248,9 +252,14 @@ class Controller:
         Returns the target used (x, y, z) (m).
         """
         p = validate_vector((x, y, z), "servo_cp position")
+        clamp = _flag(clamp, "servo_cp clamp")
         if q_hint is not None:
             q_hint = validate_vector(q_hint, "servo_cp q_hint")
         vel = (0.0, 0.0, 0.0) if velocity is None else validate_vector(velocity, "servo_cp velocity")
+        speed_ff = hypot(*vel)
+        if speed_ff > self.max_feedforward_speed:
+            raise CommandError(f"servo_cp velocity: {speed_ff:.4g} m/s is faster than the "
+                               f"{self.max_feedforward_speed:g} m/s accepted (max_feedforward_speed)")
         kx, ky, kz = self._gains(stiffness, self.cp_stiffness, self.max_stiffness, "servo_cp stiffness (N/m)")
         dx, dy, dz = self._gains(damping, self.cp_damping, self.max_damping, "servo_cp damping (N·s/m)")
         k1, k2, k3 = self._gains(joint_stiffness, self.cp_joint_stiffness, self.max_stiffness * self.lever2,
@@ -281,6 +290,7 @@ class Controller:
         target used (rad).
         """
         q = validate_vector((q1, q2, q3), "servo_jp angles")
+        clamp = _flag(clamp, "servo_jp clamp")
         w = (0.0, 0.0, 0.0) if velocity is None else validate_vector(velocity, "servo_jp velocity")
         k1, k2, k3 = self._gains(kp, self.jp_kp, self.max_stiffness * self.lever2, "servo_jp kp (N·m/rad)")
         d1, d2, d3 = self._gains(kd, self.jp_kd, self.max_damping * self.lever2, "servo_jp kd (N·m·s/rad)")
@@ -517,6 +527,17 @@ def _joint_velocity(q: Sequence[float], v: Sequence[float], model: DeviceModel) 
     return ((vx * co0 + b * (f * vz - vy * i) + c * (vy * h - e * vz)) / det,
             (a * (vy * i - f * vz) + vx * co1 + c * (d * vz - vy * g)) / det,
             (a * (e * vz - vy * h) + b * (vy * g - d * vz) + vx * co2) / det)
+
+
+def _flag(value, name: str) -> bool:
+    """A yes/no option: True/False (also numpy's, or 0/1); CommandError for anything else
+    (``clamp="no"`` would otherwise be truthy)."""
+    if value is True or value is False:
+        return value
+    if getattr(getattr(value, "dtype", None), "kind", None) == "b" or (
+            isinstance(value, int) and value in (0, 1)):
+        return bool(value)
+    raise CommandError(f"{name}: expected True or False, got {value!r}")
 
 
 def _mode_code(mode: str) -> int:

@@ -35,10 +35,12 @@ small ints, 0 meaning no fault.
 from __future__ import annotations
 
 import math
+import numbers
 import threading
 import time
+from collections.abc import Mapping, Sequence, Set
 from time import perf_counter_ns
-from typing import Any, Callable, Optional, Sequence, Union
+from typing import Any, Callable, Optional, Union
 
 from .errors import CommandError
 from .model import OMNI, DeviceModel
@@ -64,6 +66,11 @@ FAULT_CODES = {
 FAULT_NAMES = {code: name for name, code in FAULT_CODES.items()}
 
 
+def _speed(v: float) -> str:
+    """A speed for a message: 3 decimals, or 4 significant digits when huge (1.414e+200)."""
+    return f"{v:.3f}" if v < 1e6 else f"{v:.4g}"
+
+
 def _bad(name: str, detail: str) -> CommandError:
     return CommandError(f"{name}: {detail}")
 
@@ -86,36 +93,117 @@ def validate_scalar(x: Any, name: str, *, minimum: Optional[float] = None,
     return v
 
 
-def validate_vector(x: Any, name: str, n: int = 3) -> tuple:
-    """``x`` as a tuple of ``n`` finite floats; CommandError naming ``name`` otherwise.
+def _short(x: Any, limit: int = 80) -> str:
+    """``repr(x)`` cut to ``limit`` characters (messages name what was given, not all of it)."""
+    r = repr(x)
+    return r if len(r) <= limit else r[:limit - 1] + "…"
 
-    Accepts any sequence or array of shape (n,) (lists, tuples, numpy arrays);
-    rejects strings, nested shapes, non-numbers, NaN and ±inf, saying which
-    element is bad.
+
+def _not_a_number(item: Any) -> bool:
+    """Whether one element of a vector is not a real number: bools (Python's and numpy's),
+    strings, None, containers, complex numbers."""
+    if item is None or isinstance(item, (bool, str, bytes, bytearray)) or hasattr(item, "__len__"):
+        return True
+    if isinstance(item, numbers.Complex) and not isinstance(item, numbers.Real):
+        return True                              # complex, numpy's complex (float() drops .imag)
+    dtype = getattr(item, "dtype", None)         # numpy scalars: np.bool_ is not a number here
+    return dtype is not None and getattr(dtype, "kind", "f") not in _REAL_KINDS
+
+
+#: numpy dtype kinds of real numbers (signed, unsigned, floating)
+_REAL_KINDS = ("i", "u", "f")
+#: scalar types known to be real numbers (not bool, not complex); numpy's join at first sight
+_REAL_TYPES = {float, int}
+
+
+def quick_vector(x: Any) -> Optional[tuple]:
+    """Three finite floats from a tuple or list of known real types or a numeric numpy array
+    of shape (3,), cheaply; None when it is anything else (``vector_problem`` decides then)."""
+    t = type(x)
+    if t is tuple or t is list:
+        if len(x) != 3:
+            return None
+        a, b, c = x
+        r = _REAL_TYPES
+        ta, tb, tc = type(a), type(b), type(c)
+        if not (ta in r and tb in r and tc in r):
+            for v, tv in ((a, ta), (b, tb), (c, tc)):
+                if tv not in r:
+                    if _not_a_number(v):
+                        return None
+                    r.add(tv)      # e.g. numpy.float32: a real number type, checked once
+    elif getattr(x, "shape", None) == (3,) and getattr(getattr(x, "dtype", None), "kind", None) in _REAL_KINDS:
+        a, b, c = x.tolist()       # a numpy array of reals
+    else:
+        return None
+    try:
+        a, b, c = float(a), float(b), float(c)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    if a - a == 0.0 and b - b == 0.0 and c - c == 0.0:    # each finite (inf - inf, NaN: NaN)
+        return (a, b, c)
+    return None
+
+
+def vector_problem(x: Any, n: int = 3) -> "tuple[Optional[tuple], str]":
+    """``(values, "")`` with ``values`` a tuple of ``n`` finite floats, or ``(None, what is
+    wrong)``: the one rule for a vector (a command's and an ``on_tick`` force).
+
+    A vector is a sequence (list, tuple, range, array.array…) or an array of shape
+    (n,) of real numbers. Not one: str/bytes (their characters or bytes are not
+    numbers), dicts and sets (no order), generators and other one-shot iterables,
+    bools, complex numbers, NaN and ±inf.
     """
-    if isinstance(x, (str, bytes)) or x is None:
-        raise _bad(name, f"expected {n} numbers, got {x!r}")
+    if x is None or isinstance(x, (str, bytes, bytearray, memoryview)) or not hasattr(x, "__len__"):
+        return None, f"expected {n} numbers (a list, tuple or array), got {_short(x)}"
+    if isinstance(x, (Mapping, Set)):
+        return None, (f"expected {n} numbers (a list, tuple or array), got a {type(x).__name__} "
+                      f"{_short(x)} (its order is not an axis order)")
     shape = getattr(x, "shape", None)
-    if shape is not None and tuple(shape) != (n,):
-        raise _bad(name, f"expected shape ({n},), got shape {tuple(shape)}")
+    if shape is not None:
+        if tuple(shape) != (n,):
+            return None, f"expected shape ({n},), got shape {tuple(shape)}"
+        kind = getattr(getattr(x, "dtype", None), "kind", "f")
+        if kind not in _REAL_KINDS and kind != "O":      # object arrays: element by element
+            return None, f"expected {n} real numbers, got an array of dtype {x.dtype}: {_short(x)}"
+    elif not isinstance(x, Sequence):
+        return None, (f"expected {n} numbers (a list, tuple or array), got a {type(x).__name__} "
+                      f"{_short(x)}")
     try:
         items = list(x)
     except TypeError:
-        raise _bad(name, f"expected {n} numbers, got {x!r}") from None
+        return None, f"expected {n} numbers, got {_short(x)}"
     if len(items) != n:
-        raise _bad(name, f"expected {n} numbers, got {len(items)}: {x!r}")
+        return None, f"expected {n} numbers, got {len(items)}: {_short(x)}"
     out = []
     for i, item in enumerate(items):
-        if isinstance(item, (bool, str, bytes)) or item is None or hasattr(item, "__len__"):
-            raise _bad(name, f"element {i} is not a number: {item!r}")
+        if _not_a_number(item):
+            return None, f"element {i} is not a number: {_short(item)}"
         try:
             v = float(item)
-        except (TypeError, ValueError):
-            raise _bad(name, f"element {i} is not a number: {item!r}") from None
+        except (TypeError, ValueError, OverflowError):
+            return None, f"element {i} is not a number: {_short(item)}"
         if not math.isfinite(v):
-            raise _bad(name, f"element {i} must be finite, got {v!r} in {items!r}")
+            return None, f"element {i} must be finite, got {v!r} in {_short(items)}"
         out.append(v)
-    return tuple(out)
+    return tuple(out), ""
+
+
+def validate_vector(x: Any, name: str, n: int = 3) -> tuple:
+    """``x`` as a tuple of ``n`` finite floats; CommandError naming ``name`` otherwise.
+
+    Accepts a sequence or an array of shape (n,) of real numbers (lists, tuples,
+    numpy arrays); rejects strings, bytes, dicts, sets, one-shot iterables, nested
+    shapes, bools, complex numbers, NaN and ±inf, saying which element is bad.
+    """
+    if n == 3:
+        values = quick_vector(x)
+        if values is not None:
+            return values
+    values, problem = vector_problem(x, n)
+    if values is None:
+        raise _bad(name, problem)
+    return values
 
 
 class SphereWorkspace:
@@ -140,7 +228,7 @@ class SphereWorkspace:
         return dx * dx + dy * dy + dz * dz <= self._r2
 
     def describe(self, x: float, y: float, z: float) -> str:
-        d = math.sqrt((x - self.cx) ** 2 + (y - self.cy) ** 2 + (z - self.cz) ** 2)
+        d = math.hypot(x - self.cx, y - self.cy, z - self.cz)    # no overflow of the squares
         return (f"tip ({x:.4f}, {y:.4f}, {z:.4f}) m is {d - self.radius:.4f} m outside the sphere of "
                 f"radius {self.radius:.4f} m at ({self.cx:.4f}, {self.cy:.4f}, {self.cz:.4f})")
 
@@ -323,11 +411,14 @@ class Safety:
         n2 = fx * fx + fy * fy + fz * fz
         if n2 <= self._f2:
             return (fx, fy, fz)
-        if not math.isfinite(n2):
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
             self.latch(FAULT_CODES["bad_output"], f"non-finite force command ({fx}, {fy}, {fz}) N")
             return (0.0, 0.0, 0.0)
         self.force_clamps += 1
-        s = self._max_force / math.sqrt(n2)
+        # scaled first: fx² overflows to inf for |fx| > 1.3e154, a finite force all the same
+        m = max(abs(fx), abs(fy), abs(fz))
+        fx, fy, fz = fx / m, fy / m, fz / m
+        s = self._max_force / math.hypot(fx, fy, fz)
         return (fx * s, fy * s, fz * s)
 
     def clamp_torque(self, t1: float, t2: float, t3: float) -> tuple:
@@ -384,8 +475,8 @@ class Safety:
         v2 = vx * vx + vy * vy + vz * vz
         if self._v2 > 0.0 and not v2 <= self._v2:
             self.velocity_trips += 1
-            speed = math.sqrt(v2) if math.isfinite(v2) else v2
-            self.latch(FAULT_CODES["velocity"], f"velocity guard: tip speed {speed:.3f} m/s exceeds "
+            speed = math.hypot(vx, vy, vz)     # v2 overflows to inf from |v| ≈ 1.3e154 m/s
+            self.latch(FAULT_CODES["velocity"], f"velocity guard: tip speed {_speed(speed)} m/s exceeds "
                                                 f"{self.max_velocity:.3f} m/s")
             return False
         ws = self._workspace
@@ -425,17 +516,32 @@ class Safety:
             return None
         if out is None:
             return None
-        try:
+        t = type(out)
+        if (t is tuple or t is list) and len(out) == 3:     # the fast path: three floats
             fx, fy, fz = out
-            fx, fy, fz = float(fx), float(fy), float(fz)
-        except (TypeError, ValueError):
+            if type(fx) is float and type(fy) is float and type(fz) is float:
+                s = fx + fy + fz
+                if s - s == 0.0:     # all finite (inf/NaN, or a sum that overflows: decided below)
+                    return out if t is tuple else (fx, fy, fz)
+        return self._user_force(out)
+
+    def _user_force(self, out: Any) -> Optional[tuple]:
+        """guard_user's full check of a result off the fast path: ints, numpy arrays and
+        scalars pass; anything else latches ``bad_user_force`` saying what was returned."""
+        values = quick_vector(out)
+        if values is not None:
+            return values
+        values, problem = vector_problem(out, 3)
+        if values is not None:
+            return values
+        if "must be finite" in problem:
+            self.latch(FAULT_CODES["bad_user_force"], f"on_tick returned a non-finite force "
+                                                      f"{_short(out)} ({problem})")
+        else:
             self.latch(FAULT_CODES["bad_user_force"],
-                       f"on_tick must return a force of 3 numbers (N) or None, got {out!r}")
-            return None
-        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
-            self.latch(FAULT_CODES["bad_user_force"], f"on_tick returned a non-finite force {out!r}")
-            return None
-        return (fx, fy, fz)
+                       f"on_tick must return a force of 3 finite numbers (N: a list, tuple or array) "
+                       f"or None; it returned a {type(out).__name__}: {problem}")
+        return None
 
     def check_overrun(self, elapsed_ns: int, budget_ns: Optional[int] = None) -> bool:
         """Account one user-callback duration (ns) against the budget.

@@ -8,6 +8,7 @@ thread-safe and a context manager that always leaves zero force on exit.
 from __future__ import annotations
 
 import atexit
+import inspect
 import math
 import threading
 import time
@@ -30,6 +31,26 @@ from .types import DeviceInfo, DeviceState
 __all__ = ["Device", "open_device", "MODELS"]
 
 MODELS = {"omni": OMNI, "touch": TOUCH}
+
+#: the keyword options servo_cp / servo_jp pass on to Controller.set_cp / set_jp
+_CP_OPTIONS = tuple(n for n, p in inspect.signature(Controller.set_cp).parameters.items()
+                    if p.kind is p.KEYWORD_ONLY)
+_JP_OPTIONS = ("clamp",) + tuple(n for n, p in inspect.signature(Controller.set_jp).parameters.items()
+                                 if p.kind is p.KEYWORD_ONLY)
+
+
+def closed_error(url: str, call: str) -> HapticBridgeError:
+    """The one error of a call on a closed device (thread and process mode)."""
+    return HapticBridgeError(f"the device is closed: {call} needs an open device ({url!r}; "
+                             f"open it again with hb.open)")
+
+
+def check_options(call: str, options: dict, accepted: Sequence[str]) -> None:
+    """CommandError naming the unknown keyword options of ``call`` and the accepted ones."""
+    unknown = sorted(k for k in options if k not in accepted)
+    if unknown:
+        raise CommandError(f"{call}: unknown option(s) {', '.join(unknown)}; "
+                           f"it takes {', '.join(accepted)}")
 
 _open_devices: "weakref.WeakSet[Device]" = weakref.WeakSet()
 
@@ -100,6 +121,8 @@ class Device:
             if transport.clock == "device":   # periods between frames, compute without the wait
                 self.pipeline.on_sample = self.loop.mark_sample
             transport.on_fault = self._on_transport_fault
+            # the first sample now, before any tick: state() is a reading from the start
+            self.pipeline.prime()
         except BaseException:
             transport.close()
             raise
@@ -121,7 +144,7 @@ class Device:
     def start(self) -> "Device":
         """Start the servo loop (no-op in lock-step, where ``run`` drives time)."""
         with self._lock:
-            self._check_open()
+            self._check_open("start()")
             if self._started:
                 return self
             clock = self.transport.clock
@@ -181,9 +204,11 @@ class Device:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _check_open(self) -> None:
+    def _check_open(self, call: str = "this call") -> None:
+        """HapticBridgeError once the device is closed: every call but close(), stop(),
+        info() and remove_tap() needs an open device (the same in process mode)."""
         if self._closed:
-            raise HapticBridgeError("the device is closed")
+            raise closed_error(self.transport.url.text, call)
 
     def run(self, seconds: float) -> DeviceState:
         """Block until ``seconds`` of DEVICE time have passed (starts the loop if
@@ -191,7 +216,7 @@ class Device:
         as the CPU allows. Returns the state at the end."""
         if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds >= 0):
             raise CommandError(f"run() takes a finite, non-negative number of seconds, got {seconds!r}")
-        self._check_open()
+        self._check_open("run()")
         if self.lockstep:
             self._started = True
             n = int(round(seconds * self.rate_hz))
@@ -249,69 +274,82 @@ class Device:
     # -- reading --------------------------------------------------------------
     def state(self) -> DeviceState:
         """A consistent snapshot of the latest tick (SI units, base frame)."""
+        self._check_open("state()")
         p = self.pipeline
         with p.lock:   # copy plain floats under the lock; build arrays after releasing it
             t, tick, buttons, fault, mode = p.t, p.tick, p.buttons, self.safety.fault, self.controller.mode
+            measured = p.measured
             q, qd, pos, vel, g, f, tq, quat, raw = (tuple(p.q), tuple(p.qd), tuple(p.p), tuple(p.v),
                                                     tuple(p.gimbal), tuple(p.force), tuple(p.torque),
                                                     tuple(p.quat), tuple(p.raw))
         return DeviceState(t=t, tick=tick, q=_ro(q), qd=_ro(qd), position=_ro(pos), velocity=_ro(vel),
                            gimbal=_ro(g), buttons=int(buttons), force=_ro(f), torque=_ro(tq),
-                           fault=fault, orientation=_ro(quat), raw=_ro(raw), mode=mode)
+                           fault=fault, orientation=_ro(quat), raw=_ro(raw), mode=mode, measured=measured)
 
     def measured_js(self) -> np.ndarray:
         """Joint angles θ1, θ2, θ3 (rad; θ3 absolute from the horizontal)."""
+        self._check_open("measured_js()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.q)
         return _ro(values)
 
     def measured_jv(self) -> np.ndarray:
         """Joint velocities (rad/s)."""
+        self._check_open("measured_jv()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.qd)
         return _ro(values)
 
     def measured_jf(self) -> np.ndarray:
         """Joint torques sent to the motors at the last tick (N·m)."""
+        self._check_open("measured_jf()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.torque)
         return _ro(values)
 
     def measured_cp(self) -> np.ndarray:
         """Tip (gimbal centre) position (m, base frame)."""
+        self._check_open("measured_cp()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.p)
         return _ro(values)
 
     def measured_cv(self) -> np.ndarray:
         """Tip velocity (m/s, base frame)."""
+        self._check_open("measured_cv()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.v)
         return _ro(values)
 
     def measured_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Full stylus pose: (position (3,) m, orientation quaternion (x, y, z, w)), base frame."""
+        self._check_open("measured_pose()")
         with self.pipeline.lock:
             pos, quat = tuple(self.pipeline.p), tuple(self.pipeline.quat)
         return _ro(pos), _ro(quat)
 
     def measured_cf(self) -> np.ndarray:
         """The tip force commanded at the last tick, after safety (N, base frame)."""
+        self._check_open("measured_cf()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.force)
         return _ro(values)
 
     @property
     def buttons(self) -> int:
+        """The stylus buttons of the latest tick (bitmask)."""
+        self._check_open("buttons")
         return int(self.pipeline.buttons)
 
     @property
     def fault(self) -> Optional[str]:
         """The latched fault, or None."""
+        self._check_open("fault")
         return self.safety.fault
 
     def clear_fault(self) -> None:
         """Clear a latched fault; the device comes back in ``free`` mode (zero force)."""
+        self._check_open("clear_fault()")
         with self.pipeline.lock:
             self.controller.free()
             self.transport.clear_fault()
@@ -320,15 +358,15 @@ class Device:
             self.pipeline.stale = 0
 
     # -- commanding -----------------------------------------------------------
-    def _command(self) -> None:
-        self._check_open()
+    def _command(self, call: str) -> None:
+        self._check_open(call)
         if self.safety.faulted:
             raise FaultError(f"device is in a latched fault ({self.safety.fault}); "
                              f"output stays zero until clear_fault()")
 
     def servo_cf(self, force: Sequence[float]) -> None:
         """Command a tip force (N, base frame), clamped to the device's limit."""
-        self._command()
+        self._command("servo_cf()")
         f = self.safety.validate_vector(force, "servo_cf force")
         self.controller.set_cf(*f)
 
@@ -340,36 +378,40 @@ class Device:
         Unreachable targets raise hb.UnreachableError (or, with ``clamp=True``,
         are projected onto the reachable set). Further ``options`` go to
         ``Controller.set_cp``: ``velocity`` (m/s feed-forward), ``speed`` and
-        ``accel`` (approach limits), ``joint_stiffness``, ``joint_damping``."""
-        self._command()
+        ``accel`` (approach limits), ``joint_stiffness``, ``joint_damping``; another
+        option raises CommandError naming the accepted ones."""
+        self._command("servo_cp()")
+        check_options("servo_cp", options, ("stiffness", "damping", "clamp") + _CP_OPTIONS)
         p = self.safety.validate_vector(position, "servo_cp position")
-        with self.pipeline.lock:
-            hint = tuple(self.pipeline.q)
+        with self.pipeline.lock:   # the present angles pick θ1 on the base axis (none before a reading)
+            hint = tuple(self.pipeline.q) if self.pipeline.measured else None
         self.controller.set_cp(*p, stiffness=stiffness, damping=damping, q_hint=hint, clamp=clamp,
                                **options)
 
     def servo_jp(self, q: Sequence[float], kp: Optional[float] = None, kd: Optional[float] = None,
                  **options) -> None:
         """Joint PD to the angles ``q`` (rad; θ3 absolute); ``kp`` N·m/rad, ``kd`` N·m·s/rad.
-        Further ``options`` go to ``Controller.set_jp`` (``clamp``, ``velocity``, ``speed``, ``accel``)."""
-        self._command()
+        Further ``options`` go to ``Controller.set_jp`` (``clamp``, ``velocity``, ``speed``, ``accel``);
+        another option raises CommandError naming the accepted ones."""
+        self._command("servo_jp()")
+        check_options("servo_jp", options, ("kp", "kd") + _JP_OPTIONS)
         v = self.safety.validate_vector(q, "servo_jp angles")
         self.controller.set_jp(*v, kp=kp, kd=kd, **options)
 
     def servo_jf(self, torque: Sequence[float]) -> None:
         """Command joint torques directly (N·m), clamped to the motor limits."""
-        self._command()
+        self._command("servo_jf()")
         t = self.safety.validate_vector(torque, "servo_jf torque")
         self.controller.set_jf(*t)
 
     def free(self) -> None:
         """No force: the stylus moves freely."""
-        self._check_open()
+        self._check_open("free()")
         self.controller.free()
 
     def hold(self) -> None:
         """Hold the present pose."""
-        self._check_open()
+        self._check_open("hold()")
         with self.pipeline.lock:   # before the first tick: wherever that tick finds the arm
             q = tuple(self.pipeline.q) if self.pipeline.tick else None
         self.controller.hold(q)
@@ -379,20 +421,24 @@ class Device:
         force (3 numbers, N, base frame) added to the command, or None.
         An exception, a non-finite force or repeated overruns latch a fault.
         ``None`` removes the callback."""
+        self._check_open("on_tick()")
         if fn is not None and not callable(fn):
             raise CommandError(f"on_tick takes a callable or None, got {fn!r}")
         self.pipeline.user_fn = fn
 
     def add_tap(self, fn: Callable[[Pipeline], None]) -> None:
         """Observe every tick (after the output is written): ``fn(pipeline)``."""
+        self._check_open("add_tap()")
         self.pipeline.add_tap(fn)
 
     def remove_tap(self, fn: Callable[[Pipeline], None]) -> None:
+        """Stop calling ``fn`` (also on a closed device: a clean-up)."""
         self.pipeline.remove_tap(fn)
 
     # -- information ----------------------------------------------------------
     def stats(self) -> dict:
         """Servo timing statistics (see the README for the keys)."""
+        self._check_open("stats()")
         s = self.loop.stats()
         p = self.pipeline
         s.update(p.compute_stats())
@@ -405,6 +451,7 @@ class Device:
 
     def record(self, path, **options):
         """Record every tick to an MCAP file (a context manager); see hapticbridge.record."""
+        self._check_open("record()")
         from .record import Recorder
         return Recorder(self, path, **options)
 
@@ -422,7 +469,8 @@ class Device:
         return True
 
     def __repr__(self) -> str:
-        return f"<Device {self.transport.url.text!r} clock={self.clock} fault={self.fault!r}>"
+        state = "closed" if self._closed else f"fault={self.safety.fault!r}"
+        return f"<Device {self.transport.url.text!r} clock={self.clock} {state}>"
 
 
 def open_device(url: str = "mock://", *, model: Optional[DeviceModel] = None,

@@ -9,6 +9,7 @@ that taps (the recorder, the live view) can read them without copies.
 from __future__ import annotations
 
 import threading
+from math import nan
 from time import perf_counter_ns
 from typing import Callable, Optional
 
@@ -109,6 +110,11 @@ class Pipeline:
         self.user_fn: Optional[Callable] = None
         self.view = TickView(self)
         self.initialised = False
+        #: whether the state holds a reading of the device (``prime`` at open, or a tick); until
+        #: then the joint and tip values are NaN, never zeros that look like a pose
+        self.measured = False
+        self._unmeasured()
+        self._read = transport.read   # step's read (``prime`` hands a lock-step tick its sample)
         self.read_timeouts = 0
         self.errors = 0
         self.last_error: Optional[BaseException] = None
@@ -131,6 +137,57 @@ class Pipeline:
                 self._quat_of = self._calls
             return self._quat
 
+    # -- the first reading -----------------------------------------------------
+    def _unmeasured(self) -> None:
+        """No reading yet: joint and tip values NaN (velocities too), force and torque zero."""
+        for a in (self.q, self.qd, self.p, self.v, self.gimbal, self.raw):
+            a[0] = a[1] = a[2] = nan
+
+    def prime(self) -> bool:
+        """Read the device's first sample at open, before the servo loop runs, so the
+        state is a measurement from the start: joints, tip, gimbal, buttons and the
+        device time of that sample, velocities 0, tick 0, no output written.
+
+        A lock-step (virtual clock) transport advances one period a read: its sample
+        is then the one the first tick processes, so lock-step runs, tick counts and
+        replays are unchanged. Other clocks read a sample of their own now and the
+        first tick reads afresh (and restarts the estimate: time passes before the loop
+        starts). No fresh sample within ``read_timeout`` (a device-clocked link still
+        silent) leaves the state unmeasured (NaN) until the first tick; a transport
+        error latches a fault, as it would in the first tick. Returns ``measured``."""
+        virtual = self.transport.clock == "virtual"
+        sample = self.sample if virtual else RawSample()
+        try:
+            fresh = self.transport.read(sample, self.read_timeout)
+        except DeviceLost as exc:
+            self._fault_io("link_lost", exc)
+            return False
+        except Exception as exc:  # noqa: BLE001 - any transport failure is a fault, never silent
+            self._fault_io("transport", exc)
+            return False
+        if not fresh:
+            return False
+        with self.lock:
+            q1, q2, q3 = self.calibration.read_sample(sample, self.raw, self.gimbal)
+            self.estimator.reset((q1, q2, q3))      # the first tick restarts it (initialised False)
+            q = self.q
+            r = fk_jacobian_fast(q[0], q[1], q[2], self.model)
+            p, v = self.p, self.v
+            p[0], p[1], p[2] = r[0], r[1], r[2]
+            v[0] = v[1] = v[2] = 0.0
+            self.J = r[3:]
+            self.t, self.seq, self.buttons = sample.t, sample.seq, sample.buttons
+            self._calls += 1        # the orientation of this reading
+            self.measured = True
+        if virtual:
+            self._read = self._read_primed
+        return True
+
+    def _read_primed(self, sample: RawSample, timeout) -> bool:
+        """Lock-step: the first tick's read is the sample ``prime`` read at open."""
+        self._read = self.transport.read
+        return sample.fresh
+
     # -- the tick -------------------------------------------------------------
     def step(self) -> bool:
         """Read, process and write one tick (host, virtual and device clocks).
@@ -140,7 +197,7 @@ class Pipeline:
         """
         sample, cmd = self.sample, self.cmd
         try:
-            fresh = self.transport.read(sample, self.read_timeout)
+            fresh = self._read(sample, self.read_timeout)
         except DeviceLost as exc:
             self._fault_io("link_lost", exc)
             return False
@@ -203,7 +260,7 @@ class Pipeline:
                     est.update(q1, q2, q3, dt if 0.0 < dt < 0.1 else None)
                 else:
                     est.reset((q1, q2, q3))
-                    self.initialised = True
+                    self.initialised = self.measured = True
                 q, qd = est.q, est.qd
                 # kinematics: tip position, Jacobian, tip velocity J·q̇
                 r = fk_jacobian_fast(q[0], q[1], q[2], self.model)

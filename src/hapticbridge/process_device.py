@@ -31,7 +31,9 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from .control import MODE_NAMES
+from .device import closed_error
 from .errors import CommandError, DeviceLost, HapticBridgeError
+from .safety import quick_vector
 from .recording.ring import untrack_shared_memory
 from .stylus import stylus_quaternion_continuous
 from .types import DeviceInfo, DeviceState
@@ -265,7 +267,7 @@ class ProcessDevice:
         over from an interrupted call (Ctrl-C in ``recv``) is recognised and dropped."""
         with self._lock:
             if self._closed:
-                raise HapticBridgeError("the device is closed")
+                raise closed_error(self.url, args[0] if name == "attribute" else f"{name}()")
             self._next_id += 1
             rid = self._next_id
             payload = _pack(name, args, kwargs)
@@ -281,7 +283,9 @@ class ProcessDevice:
             raise value
         return value
 
-    def _snapshot(self) -> tuple:
+    def _snapshot(self, call: str = "state()") -> tuple:
+        if self._closed:
+            raise closed_error(self.url, call)
         buf = self._shm.buf
         for _ in range(1000):
             v = _LAYOUT.unpack_from(buf, 0)
@@ -318,6 +322,9 @@ class ProcessDevice:
         return self
 
     def stop(self) -> None:
+        """Stop the servo loop (zero force); a no-op once closed, as close() is."""
+        if self._closed:
+            return
         self._call("stop")
 
     def close(self) -> None:
@@ -356,11 +363,13 @@ class ProcessDevice:
 
     @property
     def buttons(self) -> int:
-        return int(self._snapshot()[18])
+        return int(self._snapshot("buttons")[18])
 
     def run(self, seconds: float) -> DeviceState:
         """Lock-step: the child runs the ticks. Otherwise the parent watches device time in
         shared memory, so other threads' commands are not held up meanwhile."""
+        if self._closed:
+            raise closed_error(self.url, "run()")
         if self.lockstep:
             self._call("run", seconds)
             return self.state()
@@ -390,32 +399,33 @@ class ProcessDevice:
         if v[28]:
             fault = self._call("attribute", "fault")
         mode = MODE_NAMES.get(int(v[29]), str(int(v[29])))
+        measured = v[3] == v[3]      # NaN joint angles: no reading yet (see Pipeline.prime)
         return DeviceState(t=v[1], tick=int(v[2]), q=_ro(v[3:6]), qd=_ro(v[6:9]), position=_ro(v[9:12]),
                            velocity=_ro(v[12:15]), gimbal=_ro(v[15:18]), orientation=self._orientation(v),
                            buttons=int(v[18]), force=_ro(v[19:22]), torque=_ro(v[22:25]),
-                           raw=_ro(v[25:28]), fault=fault, mode=mode)
+                           raw=_ro(v[25:28]), fault=fault, mode=mode, measured=measured)
 
     def measured_js(self) -> np.ndarray:
-        return _ro(self._snapshot()[3:6])
+        return _ro(self._snapshot("measured_js()")[3:6])
 
     def measured_jv(self) -> np.ndarray:
-        return _ro(self._snapshot()[6:9])
+        return _ro(self._snapshot("measured_jv()")[6:9])
 
     def measured_cp(self) -> np.ndarray:
-        return _ro(self._snapshot()[9:12])
+        return _ro(self._snapshot("measured_cp()")[9:12])
 
     def measured_cv(self) -> np.ndarray:
-        return _ro(self._snapshot()[12:15])
+        return _ro(self._snapshot("measured_cv()")[12:15])
 
     def measured_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        v = self._snapshot()
+        v = self._snapshot("measured_pose()")
         return _ro(v[9:12]), self._orientation(v)
 
     def measured_jf(self) -> np.ndarray:
-        return _ro(self._snapshot()[22:25])
+        return _ro(self._snapshot("measured_jf()")[22:25])
 
     def measured_cf(self) -> np.ndarray:
-        return _ro(self._snapshot()[19:22])
+        return _ro(self._snapshot("measured_cf()")[19:22])
 
     @property
     def fault(self) -> Optional[str]:
@@ -462,6 +472,8 @@ class ProcessDevice:
     def record(self, path, **options) -> "_RemoteRecording":
         """Record every tick to an MCAP file; the recorder runs in the servo process."""
         import os
+        if self._closed:
+            raise closed_error(self.url, "record()")
         return _RemoteRecording(self, os.path.abspath(os.fspath(path)), options)
 
     def __repr__(self) -> str:
@@ -496,12 +508,11 @@ def _pack(name: str, args: tuple, kwargs: dict) -> bytes:
 
 
 def _plain(values) -> object:
-    """Numbers as plain Python (picklable, no numpy needed in the child); pass through oddities
-    so the child's validation produces the usual clear error."""
-    try:
-        return [float(x) for x in values]
-    except (TypeError, ValueError):
-        return values
+    """A vector of real numbers as plain floats (picklable, no numpy needed in the child);
+    anything else as it is, so the child's Device checks it in its order (closed, fault,
+    then the vector: a set, str or dict is the same CommandError as in thread mode)."""
+    v = quick_vector(values)
+    return values if v is None else list(v)
 
 
 class _RemoteRecording:

@@ -187,6 +187,9 @@ def assert_zero_output(device) -> None:
     transport = getattr(device, "transport", None)
     values = getattr(transport, "last_command_values", None)
     enabled = getattr(transport, "last_command_enabled", None)
+    cmd = getattr(getattr(device, "pipeline", None), "cmd", None)   # the last command written
+    if values is None and cmd is not None:      # (state() of a closed device raises)
+        values, enabled = tuple(cmd.values), cmd.enable
     if values is None:
         st = device.state()
         values, enabled = tuple(st.torque), any(st.torque)

@@ -102,7 +102,11 @@ class DeviceState:
     roll (rad, model convention); buttons: bitmask; force: the tip force
     commanded this tick after safety (N); torque: joint torques sent (N·m);
     fault: None, or the latched fault's description; raw: the raw joint
-    readings (counts or vendor units); mode: the active command mode.
+    readings (counts or vendor units); mode: the active command mode;
+    measured: whether the state holds a reading of the device at all (the device
+    reads its first sample when it opens; if none came, q, position, velocity…
+    are NaN and measured is False until the first tick: never zeros that look
+    like a pose).
     """
 
     t: float
@@ -119,6 +123,7 @@ class DeviceState:
     orientation: np.ndarray = field(default_factory=lambda: _ro((0.0, 0.0, 0.0, 1.0)))
     raw: np.ndarray = field(default_factory=lambda: _ro((0.0, 0.0, 0.0)))
     mode: str = "free"
+    measured: bool = True
 
     def as_dict(self) -> dict:
         """Plain-Python form (lists, floats) for JSON."""

@@ -176,21 +176,29 @@ def test_tcp_unplug_is_lost_then_reconnected_automatically(tcp_emu):
 
 
 def test_delayed_frames_arrive_in_order_and_are_not_lost(tcp_emu):
+    """20 frames held back 30 ms (the frames behind them queue up, then come in a burst): they
+    reach the host ≥ 30 ms later than the others (against the device time they carry), and
+    every frame of the stream is used exactly once: none lost, none taken as stale or a
+    duplicate, each delivered or skipped for a newer one."""
     t = _open(tcp_emu.url)
     try:
-        pump(t, 10)
-        lost = t.lost
+        last = pump(t, 10)[0][-1].seq
+        before = {k: getattr(t, k) for k in ("frames", "lost", "stale", "duplicates", "out_of_sequence")}
         tcp_emu.inject("delay", seconds=0.03, n=20)
         s, c = RawSample(), MotorCommand()
-        seqs, guard = [], time.monotonic() + 20
+        seqs, times, guard = [], [], time.monotonic() + 20
         while len(seqs) < 150:
             assert time.monotonic() < guard
             if t.read(s, 0.05):
+                times.append(time.perf_counter() - s.t)      # arrival − device time (+ offset)
                 seqs.append(s.seq)
                 c.seq = s.seq
                 t.write(c)
-        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
-        assert t.lost == lost            # late is not lost: the line is a FIFO
+        assert all(b > a for a, b in zip([last] + seqs, seqs))          # increasing, no repeat
+        assert max(times) - min(times) >= 0.02       # the delay happened (30 ms, less the fastest transit)
+        assert t.frames - before["frames"] == seqs[-1] - last            # each seq used once
+        assert (t.lost, t.stale, t.duplicates, t.out_of_sequence) == (
+            before["lost"], before["stale"], before["duplicates"], before["out_of_sequence"])
     finally:
         t.close()
 

@@ -223,3 +223,155 @@ def test_a_simulated_hand_moves_the_stylus_in_a_child_process():
             t.close()
     with pytest.raises(TransportError, match="did not start"):
         hb.emulate("pty", hand="octopus")
+
+
+# -- the firmware thread's schedule, in virtual time -----------------------------------------
+class _VirtualLink:
+    """A byte link on a virtual clock: ``wait`` advances it by the timeout plus the wake-up's
+    lateness (``late_ns`` pops the next one, default 30 µs); ``send`` keeps the frames."""
+
+    def __init__(self, clock: list, late_ns: list, stop, frames: int) -> None:
+        self.clock, self.late_ns, self.stop, self.frames = clock, late_ns, stop, frames
+        self.decoder = P.FrameDecoder()
+        self.states: list = []          # (virtual ns when sent, State)
+        self.waits = 0
+        self.down = False
+
+    def wait(self, timeout: float) -> None:
+        self.waits += 1
+        self.clock[0] += int(timeout * 1e9) + (self.late_ns.pop(0) if self.late_ns else 30_000)
+
+    def recv(self) -> bytes:
+        return b""
+
+    def send(self, data: bytes) -> bool:
+        for m in self.decoder.feed(data):
+            if type(m) is P.State:
+                self.states.append((self.clock[0], m))
+        if len(self.states) >= self.frames:
+            self.stop.set()
+        return True
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_firmware_thread_never_sleeps_in_its_spin_and_catches_up_on_a_late_wake(monkeypatch):
+    """The send schedule, driven on a virtual clock: it sleeps (waking on input) until spin_us
+    before each deadline, then spins without any sleep (a time.sleep(0) there is a context
+    switch that ends ≥ 50 µs later and, on a busy machine, now and then a scheduler tick late:
+    that frame reached the host with the next one, which superseded it). A wake-up 2.5 periods
+    late sends every frame it missed at once, each sampled at its own deadline: none skipped."""
+    emu = hb.emulate("pty", process=False, spin_us=100)
+    emu.close()                               # its real thread stops; we run its loop ourselves
+    emu._stop.clear()
+    clock = [10_000_000_000]
+
+    def perf() -> int:                        # every look at the clock costs 2 µs of virtual time
+        clock[0] += 2_000
+        return clock[0]
+
+    sleeps: list = []
+
+    def no_sleep(seconds: float) -> None:
+        sleeps.append(seconds)
+        clock[0] += max(int(seconds * 1e9), 0) + 50_000
+
+    late = [30_000] * 5 + [2_500_000]          # the 6th wake-up comes 2.5 ms late
+    emu.link = link = _VirtualLink(clock, late, emu._stop, frames=12)
+    monkeypatch.setattr(time, "sleep", no_sleep)
+    emu.core.boot(clock[0])
+    emu._loop(emu.core, [], perf)
+    assert sleeps == []                        # old code: a time.sleep(0) every period
+    t_us = [st.t_us for _, st in link.states]
+    seqs = [st.seq for _, st in link.states]
+    assert seqs == list(range(seqs[0], seqs[0] + 12))
+    assert [b - a for a, b in zip(t_us, t_us[1:])] == [1000] * 11     # each at its own deadline
+    sent = [ns for ns, _ in link.states]
+    boot = emu.core.boot_ns
+    for (ns, st) in link.states:               # never before its deadline
+        assert ns >= boot + st.t_us * 1000
+    gaps = [b - a for a, b in zip(sent, sent[1:])]
+    assert sum(1 for g in gaps if g < 100_000) >= 2    # the catch-up: frames back to back
+    assert link.waits >= 8
+
+
+def test_the_firmware_thread_asks_for_a_1us_timer_slack():
+    """Its sleeps end within 1 µs of when they should (Linux's default slack: 50 µs, eaten
+    out of the spin before each deadline); status() reports what the thread read back."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("timer slack is a Linux setting")
+    with hb.emulate("pty", process=False) as emu:
+        deadline = time.monotonic() + 10
+        while emu.status()["timer_slack_ns"] is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert emu.status()["timer_slack_ns"] == 1000
+    with hb.emulate("pty") as emu:             # the CLI's emulator process too
+        assert emu.status()["timer_slack_ns"] == 1000
+
+
+def _slice_ns(tid: int = 0):
+    """The EEVDF slice a thread asked for (sched_getattr's sched_runtime, ns), or None."""
+    import ctypes
+    import platform
+    import struct
+    nr = {"x86_64": 315, "aarch64": 275}.get(platform.machine())
+    if nr is None:
+        return None
+    buf = ctypes.create_string_buffer(56)
+    if ctypes.CDLL(None, use_errno=True).syscall(nr, tid, buf, 56, 0) != 0:
+        return None
+    return struct.unpack("IIQiIQQQ", buf.raw[:48])[5]
+
+
+def _short_slice_supported() -> bool:
+    """request_short_slice works here (Linux ≥ 6.12 reads the slice back), tried in a thread."""
+    import threading
+    from hapticbridge.servo import SHORT_SLICE_NS, request_short_slice
+    got = []
+    t = threading.Thread(target=lambda: got.append(request_short_slice() and _slice_ns() == SHORT_SLICE_NS))
+    t.start()
+    t.join()
+    return bool(got and got[0])
+
+
+def test_a_short_slice_keeps_the_policy_and_the_nice_value():
+    """request_short_slice changes only the slice: a niced thread stays niced (resetting nice to 0
+    would need a privilege, or raise a user's `nice` job), a SCHED_FIFO thread is left alone."""
+    import os
+    import threading
+    from hapticbridge.servo import request_short_slice
+    if not _short_slice_supported():
+        pytest.skip("no EEVDF slice requests here (Linux < 6.12 or another machine)")
+    out = {}
+
+    def niced():
+        os.setpriority(os.PRIO_PROCESS, 0, 5)          # this thread only (Linux)
+        out["ok"] = request_short_slice()
+        out["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
+        out["policy"] = os.sched_getscheduler(0)
+        out["slice"] = _slice_ns()
+    t = threading.Thread(target=niced)
+    t.start()
+    t.join()
+    assert out == {"ok": True, "nice": 5, "policy": os.SCHED_OTHER, "slice": 100_000}
+
+
+def test_the_firmware_thread_and_the_device_clocked_servo_thread_ask_for_a_short_slice():
+    """Each wakes once a frame to run a fraction of a period; on a busy machine, behind a
+    CPU-bound task's slice (1.4 ms on 2 CPUs), a wake-up a period late let the next frame
+    supersede this one. With 0.1 ms slices they preempt it: both threads ask for one."""
+    if not _short_slice_supported():
+        pytest.skip("no EEVDF slice requests here (Linux < 6.12 or another machine)")
+    with hb.emulate("pty", process=False) as emu:
+        deadline = time.monotonic() + 10
+        while not emu.status()["short_slice"] and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert emu.status()["short_slice"] is True
+        assert _slice_ns(emu._thread.native_id) == 100_000
+        with hb.open(emu.url + "?watchdog_ms=300&link_timeout=0.5") as dev:
+            dev.run(0.05)
+            assert dev.stats()["short_slice"] is True
+            assert _slice_ns(dev.loop.native_id) == 100_000
+    with hb.emulate("pty") as emu:               # the CLI's emulator process too
+        assert emu.status()["short_slice"] is True

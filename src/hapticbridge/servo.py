@@ -396,6 +396,39 @@ def _set_timer_slack(ns: int) -> bool:
         return False
 
 
+#: sched_setattr's syscall number by machine (the syscall has no libc wrapper)
+_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274, "arm64": 274, "riscv64": 274, "i686": 351, "i386": 351,
+                  "armv7l": 380, "ppc64le": 355, "ppc64": 355, "s390x": 345}
+SHORT_SLICE_NS = 100_000    # the shortest slice EEVDF grants (0.1 ms)
+
+
+def request_short_slice(ns: int = SHORT_SLICE_NS) -> bool:
+    """Linux ≥ 6.12: ask the scheduler (EEVDF) for a short slice for this SCHED_OTHER thread.
+
+    ``sched_setattr``'s ``sched_runtime`` is a fair task's slice request; no privilege
+    needed. A thread that wakes every period to run for a fraction of it then preempts
+    a CPU-bound task when it wakes, instead of waiting for the end of that task's slice
+    (0.7 ms × (1 + log2 CPUs), 1.4 ms on 2 CPUs): on a busy machine its wake-ups are
+    late by a millisecond or more far less often. The policy and nice value are kept;
+    a SCHED_FIFO thread is left alone; older kernels accept and ignore the request.
+    True when the kernel took it."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import platform
+    import struct
+    nr = _SCHED_SETATTR.get(platform.machine())
+    try:
+        if nr is None or os.sched_getscheduler(0) != os.SCHED_OTHER:
+            return False
+        nice = os.getpriority(os.PRIO_PROCESS, 0)     # this thread's (Linux: per thread)
+        # struct sched_attr: size, policy, flags, nice, priority, runtime, deadline, period
+        attr = ctypes.create_string_buffer(struct.pack("IIQiIQQQ", 48, os.SCHED_OTHER, 0, nice, 0,
+                                                       int(ns), 0, 0), 48)
+        return ctypes.CDLL(None, use_errno=True).syscall(nr, 0, attr, 0) == 0
+    except (OSError, AttributeError, ValueError):
+        return False
+
+
 class CpuLatencyRequest:
     """Hold a Linux PM QoS CPU latency request (``/dev/cpu_dma_latency``) while open.
 
@@ -562,7 +595,7 @@ class ServoLoop:
     def stats(self) -> dict:
         """Timing statistics since the last start (see TimingStats.as_dict), plus
         clock, sched ("SCHED_FIFO"/"SCHED_OTHER"; "foreign" for a callback clock), cpu,
-        rt_error, pm_qos, errors."""
+        rt_error, pm_qos, errors; a device clock's short_slice (request_short_slice granted)."""
         d = self._stats.as_dict()
         d.update(self._rt_info)
         d["clock"] = self._clock
@@ -755,6 +788,9 @@ class ServoLoop:
         stats = self._stats
         tick = self._tick
         pc = time.perf_counter_ns
+        # each frame wakes this thread: on a busy machine, behind a CPU-bound task's slice,
+        # a wake-up a period late lets the next frame supersede this one (a tick lost)
+        self._rt_info["short_slice"] = request_short_slice()
         while not self._stop_requested:
             t0 = pc()
             self._mark_ns = -1

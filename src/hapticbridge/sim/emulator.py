@@ -31,7 +31,7 @@ from typing import Callable, Optional
 from .. import protocol as P
 from ..errors import TransportError, URLError
 from ..model import OMNI, TOUCH, DeviceModel
-from ..servo import CpuLatencyRequest, fast_switching
+from ..servo import CpuLatencyRequest, _set_timer_slack, fast_switching, request_short_slice
 from .hand import HAND_NAMES as HANDS
 
 __all__ = ["emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KINDS", "HANDS", "serve_forever"]
@@ -41,6 +41,15 @@ FAULT_KINDS = ("drop", "corrupt", "garbage", "delay", "stall", "reboot", "unplug
 _MODELS = {"omni": OMNI, "touch": TOUCH}
 _MAX_RATE_HZ = 10_000
 _CATCH_UP_NS = 250_000_000  # late by more than this, the emulator skips ticks instead
+_TIMER_SLACK_NS = 1000      # the firmware thread's sleeps end within 1 µs of their time (Linux: 50 µs)
+
+
+def _thread_timer_slack(ns: int) -> Optional[int]:
+    """Linux: set the calling thread's timer slack to ``ns`` and read it back (ns); None elsewhere."""
+    if not _set_timer_slack(ns):
+        return None
+    import ctypes
+    return int(ctypes.CDLL(None, use_errno=True).prctl(30, 0, 0, 0, 0))   # PR_GET_TIMERSLACK
 
 
 class FirmwareCore:
@@ -421,6 +430,8 @@ class Emulator:
         self.rt_active = False
         self.rt_error: Optional[str] = None
         self.pm_qos_active = False      # rt also holds a PM QoS request (see servo.CpuLatencyRequest)
+        self.timer_slack_ns: Optional[int] = None   # the firmware thread's, once it runs (Linux)
+        self.short_slice = False        # the firmware thread got a short EEVDF slice (servo.request_short_slice)
         self.decoder = P.FrameDecoder()
         self._lock = threading.Lock()
         self._faults = {"drop": 0, "corrupt": 0, "delay_n": 0}
@@ -470,6 +481,7 @@ class Emulator:
             s = self.core.status()
         s.update(url=self.url, frames_sent=self.frames_sent, frames_dropped=self.frames_dropped,
                  rt_active=self.rt_active, rt_error=self.rt_error, pm_qos=self.pm_qos_active,
+                 timer_slack_ns=self.timer_slack_ns, short_slice=self.short_slice,
                  rx=self.decoder.counters() if self.kind == "serial" else self.link.decoder.counters())
         return s
 
@@ -555,6 +567,10 @@ class Emulator:
         out: list = []
         perf = time.perf_counter_ns
         qos = None
+        self.timer_slack_ns = _thread_timer_slack(_TIMER_SLACK_NS)
+        # a frame a period late reaches the host with the next one, which supersedes it: on a
+        # busy machine, a wake-up behind a CPU-bound task's 1.4 ms slice is that late
+        self.short_slice = request_short_slice()
         if self.rt:
             self._enter_rt()
             qos = CpuLatencyRequest(0)       # idle CPUs poll instead of halting: warm wake-ups
@@ -603,15 +619,22 @@ class Emulator:
                         out.clear()
                     self._flush_delayed(now)
             # wait for the next deadline: sleep (waking on input), then spin the last stretch
-            remaining = next_ns - perf()
-            if self._delayed:
-                remaining = min(remaining, self._delayed[0][0] - perf())
+            # without sleeping. A sleep there, even time.sleep(0), is a context switch that
+            # ends ≥ 50 µs later (timer slack) and, on a busy machine, now and then a scheduler
+            # tick or more later: that frame then reaches the host together with the next one,
+            # which supersedes it (a tick without a fresh frame). The GIL still changes hands
+            # every switch interval (0.1 ms, fast_switching) while this thread spins.
+            until = next_ns
+            if self._delayed and self._delayed[0][0] < until:
+                until = self._delayed[0][0]
+            remaining = until - perf()
             if self._stall_until:
                 time.sleep(0.0005)
             elif remaining > self.spin_ns:
                 self.link.wait((remaining - self.spin_ns) * 1e-9)
             elif remaining > 0:
-                time.sleep(0)   # yield the GIL while spinning
+                while perf() < until:
+                    pass
 
     def _enter_rt(self) -> None:
         """SCHED_FIFO for this thread if permitted (root, CAP_SYS_NICE or rtprio); else say why.

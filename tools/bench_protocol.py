@@ -4,6 +4,7 @@
     python tools/bench_protocol.py --quick         # a few seconds in all
     python tools/bench_protocol.py --seconds 20 --json out.json
     python tools/bench_protocol.py --seconds 20 --service-only          # part 3 alone
+    python tools/bench_protocol.py --pair-only --baseline-src /tmp/old/src   # part 4, A/B
 
 1. Encode + decode per frame (STATE and COMMAND through the streaming
    decoder); baseline: the same framing with a pure-Python COBS, as written
@@ -28,6 +29,17 @@
    the CPU excepted; "beyond the floor" = (served + explained) / expected, for
    the host loop's CPU alone and for either CPU (the emulator stands in for
    firmware, whose stalls a real device would not have).
+4. The CLI pair as a user runs it, at default settings (no --rt, no pinning,
+   no PM QoS): ``hapticbridge emulate pty`` and ``hapticbridge run
+   serial:/dev/pts/N --seconds S --json`` as two processes, the run's status line
+   on a pty as on a terminal; fraction fresh = ticks / device periods (target
+   ≥ 99.5 %). Beside each run, the machine's floor: the C monitor as a plain
+   SCHED_OTHER 1 kHz sleeper on each CPU (fraction of its deadlines on time), and
+   the CPU the rest of the machine used meanwhile (/proc/stat less our
+   processes). ``--pair-runs`` runs of ``--pair-seconds`` each, medians;
+   ``--baseline-src DIR/src`` also runs that tree (e.g. ``git worktree add
+   /tmp/old COMMIT``), interleaved ABBA; ``--burners N`` CPU-burning processes
+   beside it for the figure under load; ``--pair-only`` this part alone.
 
 Prints one JSON document on stdout and a human summary on stderr, like the
 other benchmarks (``> out.json`` keeps the JSON alone). Medians and ratios are
@@ -494,6 +506,178 @@ def _service_floor(monitors, seqs, arrivals, first_seq, expected, served, pinned
             "monitors": results}
 
 
+# -- 4. the CLI pair, as a user runs it ----------------------------------------------------
+_BURN = "while True: pass"
+
+
+def _machine_busy_s() -> float:
+    """CPU seconds all CPUs spent busy so far (/proc/stat: everything but idle and iowait)."""
+    try:
+        with open("/proc/stat") as f:
+            parts = f.readline().split()
+    except OSError:
+        return float("nan")
+    v = [int(x) for x in parts[1:]]
+    return (sum(v[:8]) - v[3] - v[4]) / os.sysconf("SC_CLK_TCK")
+
+
+def _children_cpu_s() -> float:
+    import resource
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def cli_pair_once(seconds: float, src=None, floor: bool = True) -> dict:
+    """One ``hapticbridge emulate pty`` + ``hapticbridge run serial:/dev/pts/N --seconds S``
+    as a user runs them: two processes at default settings (no --rt, no pinning, no PM QoS),
+    the run's status line on a terminal (a pty we drain). ``src``: run that source tree
+    instead (PYTHONPATH, e.g. a ``git worktree`` of older code). Beside it, ``floor``: a C
+    1 kHz SCHED_OTHER sleeper on each CPU (tools/vm_floor.c), the machine's own floor.
+
+    Fraction fresh = ticks / the device periods run (each tick of a device-clocked loop is
+    one fresh frame; a frame lost or superseded before the host read it is a tick less)."""
+    import pty
+    import select
+    import subprocess
+    env = dict(os.environ)
+    if src:
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, (str(src), env.get("PYTHONPATH"))))
+    py = [sys.executable, "-m", "hapticbridge"]
+    monitors = []
+    if floor:
+        for c in _cpus()[-2:]:
+            m = vm_floor.FloorMonitor(cpu=c, priority=0, label=f"cpu{c}")
+            m.__enter__()
+            monitors.append(m)
+    busy0, ours0, wall0 = _machine_busy_s(), _children_cpu_s(), time.monotonic()
+    emu = subprocess.Popen(py + ["emulate", "pty", "--seconds", str(seconds + 60)], env=env,
+                           stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = None
+    master = -1
+    try:
+        r, _, _ = select.select([emu.stdout], [], [], 30.0)
+        url = emu.stdout.readline().strip() if r else ""
+        if not url.startswith("serial:"):
+            raise RuntimeError(f"the emulator did not start ({url!r})")
+        master, slave = pty.openpty()        # the status line refreshes in place, as on a terminal
+        run = subprocess.Popen(py + ["run", url, "--seconds", str(seconds), "--json"], env=env,
+                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=slave)
+        os.close(slave)
+        status = bytearray()
+        out = bytearray()
+        fds = {master: status, run.stdout.fileno(): out}
+        deadline = time.monotonic() + seconds + 60
+        while fds and time.monotonic() < deadline:
+            ready, _, _ = select.select(list(fds), [], [], 1.0)
+            for fd in ready:
+                try:
+                    chunk = os.read(fd, 65536)
+                except OSError:
+                    chunk = b""
+                if chunk:
+                    fds[fd] += chunk
+                else:
+                    del fds[fd]
+        code = run.wait(10)
+    finally:
+        for p in (run, emu):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+        if master != -1:
+            os.close(master)
+        for f in (emu.stdout, emu.stderr, run.stdout if run else None):
+            if f:
+                f.close()
+        for m in monitors:
+            m.__exit__(None, None, None)
+    wall = time.monotonic() - wall0
+    busy, ours = _machine_busy_s() - busy0, _children_cpu_s() - ours0
+    ncpu = len(_cpus()) or 1
+    try:
+        d = json.loads(out.decode())
+    except ValueError:
+        return {"ok": False, "error": f"run exited {code}: {status.decode(errors='replace')[-500:]!r}"}
+    st, sv = d["state"], d["stats"]
+    expected = max(1, round(st["t"] * 1e6 / sv["period_nominal_us"]) + 1)   # ticks at t = 0 … t
+    res = {"ok": code == 0, "exit_code": code, "device_time_s": st["t"], "ticks": sv["ticks"],
+           "ticks_expected": expected, "fraction_fresh": round(min(1.0, sv["ticks"] / expected), 6),
+           "rate_hz": sv["rate_hz"], "missed": sv["missed"], "period_p99_us": sv["period_p99_us"],
+           "fault": st.get("fault"),
+           "other_load_cpu_pct": round(100.0 * max(0.0, busy - ours) / (wall * ncpu), 1),
+           "ours_cpu_pct": round(100.0 * ours / (wall * ncpu), 1)}
+    fl = [m.result for m in monitors]
+    if fl and all(r.get("available") for r in fl):
+        res["floor_fraction_on_time"] = {r["label"]: round(1.0 - r["missed_machine"] / max(1, r["deadlines"]), 6)
+                                         for r in fl}
+        res["floor_late_gt_1ms"] = {r["label"]: r["late_gt_1ms"] for r in fl}
+    elif fl:
+        res["floor_error"] = next(r.get("error") for r in fl if not r.get("available"))
+    return res
+
+
+def bench_cli_pair(seconds: float, runs: int, baseline_src=None, floor: bool = True, burners: int = 0) -> dict:
+    """``runs`` CLI pairs of this code (and, with ``baseline_src``, of that tree, interleaved:
+    ABBA…), medians; ``burners`` CPU-burning processes beside them for the loaded figure."""
+    import subprocess
+    variants = [("this", None)] + ([("baseline", str(baseline_src))] if baseline_src else [])
+    if floor:
+        vm_floor.build()
+    burn = [subprocess.Popen([sys.executable, "-c", _BURN]) for _ in range(burners)]
+    results: dict = {name: [] for name, _ in variants}
+    try:
+        for i in range(runs):
+            order = variants if i % 2 == 0 else variants[::-1]
+            for name, src in order:
+                results[name].append(cli_pair_once(seconds, src, floor))
+    finally:
+        for b in burn:
+            b.kill()
+            b.wait()
+    out = {"seconds": seconds, "runs": runs, "burners": burners, "target": 0.995,
+           "baseline_src": str(baseline_src) if baseline_src else None}
+    for name, rs in results.items():
+        good = [r for r in rs if "fraction_fresh" in r]
+        fr = [r["fraction_fresh"] for r in good]
+        floors = [min(r["floor_fraction_on_time"].values()) for r in good if "floor_fraction_on_time" in r]
+        med = statistics.median(fr) if fr else None
+        out[name] = {"fraction_fresh_median": med, "fraction_fresh_runs": fr,
+                     "meets_target": med is not None and med >= 0.995,
+                     "missed_median": statistics.median(r["missed"] for r in good) if good else None,
+                     "floor_fraction_on_time_median": statistics.median(floors) if floors else None,
+                     "other_load_cpu_pct_median": (statistics.median(r["other_load_cpu_pct"] for r in good)
+                                                   if good else None),
+                     "faults": [r["fault"] for r in good if r.get("fault")],
+                     "failed": [r.get("error") for r in rs if "fraction_fresh" not in r],
+                     "runs_detail": rs}
+    return out
+
+
+def summary_cli_pair(cp: dict) -> str:
+    pct = lambda x: "-" if x is None else f"{100 * x:.2f} %"  # noqa: E731
+    lines = [f"  CLI pair (hapticbridge emulate pty + hapticbridge run --seconds {cp['seconds']:g}, defaults, "
+             f"status line on a pty), {cp['runs']} run(s) each"
+             + (f", {cp['burners']} CPU burner(s) beside" if cp["burners"] else "") + ":"]
+    for name in ("this", "baseline"):
+        v = cp.get(name)
+        if v is None:
+            continue
+        label = "this code" if name == "this" else f"baseline {cp['baseline_src']}"
+        lines.append(f"    {label}: fresh median {pct(v['fraction_fresh_median'])} (target ≥ 99.5 %: "
+                     f"{'met' if v['meets_target'] else 'MISSED'}); runs "
+                     + ", ".join(pct(x) for x in v["fraction_fresh_runs"])
+                     + f"; missed median {v['missed_median']}; C SCHED_OTHER floor on time (worse CPU) "
+                     f"median {pct(v['floor_fraction_on_time_median'])}; other load on the machine median "
+                     f"{v['other_load_cpu_pct_median']} % of its CPUs"
+                     + (f"; FAULTS {v['faults']}" if v["faults"] else "")
+                     + (f"; FAILED {v['failed']}" if v["failed"] else ""))
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="firmware protocol benchmark (JSON + summary)")
     ap.add_argument("--seconds", type=float, default=60.0, help="service run length, device time (s)")
@@ -514,17 +698,31 @@ def main(argv=None) -> int:
     ap.add_argument("--no-floor", dest="floor", action="store_false",
                     help="service run: no C floor monitors (tools/vm_floor.c)")
     ap.add_argument("--service-only", action="store_true", help="only the fresh-frame service run")
+    ap.add_argument("--pair-only", action="store_true",
+                    help="only part 4: the CLI pair (hapticbridge emulate pty + hapticbridge run) at defaults")
+    ap.add_argument("--pair-runs", type=int, default=5, help="CLI pair: runs of each variant (medians)")
+    ap.add_argument("--pair-seconds", type=float, default=10.0, help="CLI pair: run --seconds of each run")
+    ap.add_argument("--baseline-src", default=None,
+                    help="CLI pair: also run this source tree (PYTHONPATH; e.g. a git worktree of older "
+                         "code: DIR/src), interleaved with this code")
+    ap.add_argument("--burners", type=int, default=0,
+                    help="CLI pair: this many CPU-burning processes beside it (the figure under load)")
     args = ap.parse_args(argv)
     seconds = min(args.seconds, 3.0) if args.quick else args.seconds
     n_codec = 20_000 if args.quick else 200_000
     n_rtt = 300 if args.quick else 2000
     rt = not args.no_rt
+    pair_runs, pair_seconds = (1, min(args.pair_seconds, 1.0)) if args.quick else (args.pair_runs, args.pair_seconds)
     result = {}
-    if not args.service_only:
+    if not args.service_only and not args.pair_only:
         result.update(codec=bench_codec(n_codec), rtt_pty=bench_rtt_pty(n_rtt), rtt_can=bench_rtt_can(n_rtt))
-    result["service_pty"] = bench_service(seconds, rt=rt, host_rt=rt and not args.no_host_rt,
-                                          emu_rt=rt and not args.no_emu_rt, pm_qos=args.pm_qos,
-                                          pin=args.pin, emu_spin_us=args.emu_spin_us, floor=args.floor)
+    if not args.pair_only:
+        result["service_pty"] = bench_service(seconds, rt=rt, host_rt=rt and not args.no_host_rt,
+                                              emu_rt=rt and not args.no_emu_rt, pm_qos=args.pm_qos,
+                                              pin=args.pin, emu_spin_us=args.emu_spin_us, floor=args.floor)
+    if not args.service_only:
+        result["cli_pair"] = bench_cli_pair(pair_seconds, max(1, pair_runs), args.baseline_src,
+                                            floor=args.floor, burners=max(0, args.burners))
     result.update(python=sys.version.split()[0], quick=args.quick)
     text = json.dumps(result, indent=1)
     print(text)
@@ -532,9 +730,12 @@ def main(argv=None) -> int:
         with open(args.json, "w") as f:
             f.write(text + "\n")
     print("\nsummary", file=sys.stderr)
-    if not args.service_only:
+    if "codec" in result:
         summary_codec_rtt(result)
-    print(summary_service(result["service_pty"]), file=sys.stderr)
+    if "service_pty" in result:
+        print(summary_service(result["service_pty"]), file=sys.stderr)
+    if "cli_pair" in result:
+        print(summary_cli_pair(result["cli_pair"]), file=sys.stderr)
     return 0
 
 

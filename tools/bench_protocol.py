@@ -673,7 +673,7 @@ def summary_cli_pair(cp: dict) -> str:
                      + f"; missed median {v['missed_median']}; C SCHED_OTHER floor on time (worse CPU) "
                      f"median {pct(v['floor_fraction_on_time_median'])}; other load on the machine median "
                      f"{v['other_load_cpu_pct_median']} % of its CPUs"
-                     + (f"; FAULTS {v['faults']}" if v["faults"] else "")
+                     + (f"; a fault in {len(v['faults'])} run(s) (first: {v['faults'][0]})" if v["faults"] else "")
                      + (f"; FAILED {v['failed']}" if v["failed"] else ""))
     return "\n".join(lines)
 

@@ -271,11 +271,11 @@ def test_right_after_open_the_lockstep_state_is_the_first_reading_and_ticks_are_
     with hb.open(LOCKSTEP) as dev:
         st = dev.state()
         _assert_a_reading(st, dev.transport.sim)
-        assert st.t == pytest.approx(0.001)              # the sample of the first period
+        assert st.t == 0.0              # the device time at open; the reading is the first period's
         np.testing.assert_allclose(dev.measured_cp(), st.position)
         assert dev.stats()["ticks"] == 0
-        st1 = dev.run(0.001)                             # the first tick processes that sample
-        assert st1.tick == 1 and st1.t == st.t
+        st1 = dev.run(0.001)            # the first tick processes that sample, one period later
+        assert st1.tick == 1 and st1.t == pytest.approx(0.001)
         np.testing.assert_array_equal(st1.position, st.position)
         st10 = dev.run(0.009)
         assert st10.tick == 10 and st10.t == pytest.approx(0.010) and dev.stats()["ticks"] == 10
@@ -315,7 +315,7 @@ def test_a_lockstep_replay_starts_at_its_first_recorded_tick_and_loses_none(tmp_
         st = dev.state()
         assert st.measured and st.tick == 0
         np.testing.assert_allclose(st.position, rec.position[0], atol=1e-9)
-        assert st.t == rec.t[0]
+        assert st.t == pytest.approx(rec.t[0] - 0.001)    # one period before the first tick
         got = []
         dev.add_tap(lambda p: got.append(p.t))
         dev.run(len(rec) * 0.001)

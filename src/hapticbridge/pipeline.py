@@ -150,9 +150,11 @@ class Pipeline:
 
         A lock-step (virtual clock) transport advances one period a read: its sample
         is then the one the first tick processes, so lock-step runs, tick counts and
-        replays are unchanged. Other clocks read a sample of their own now and the
-        first tick reads afresh (and restarts the estimate: time passes before the loop
-        starts). No fresh sample within ``read_timeout`` (a device-clocked link still
+        replays are unchanged, and the state at open is dated one period before it
+        (the device time before the first tick, 0 on ``mock://?realtime=0``): every
+        tick, the first too, advances device time by one period. Other clocks read a
+        sample of their own now and the first tick reads afresh (and restarts the
+        estimate: time passes before the loop starts). No fresh sample within ``read_timeout`` (a device-clocked link still
         silent) leaves the state unmeasured (NaN) until the first tick; a transport
         error latches a fault, as it would in the first tick. Returns ``measured``."""
         virtual = self.transport.clock == "virtual"
@@ -176,7 +178,10 @@ class Pipeline:
             p[0], p[1], p[2] = r[0], r[1], r[2]
             v[0] = v[1] = v[2] = 0.0
             self.J = r[3:]
-            self.t, self.seq, self.buttons = sample.t, sample.seq, sample.buttons
+            self.seq, self.buttons = sample.seq, sample.buttons
+            # lock-step: the device time at open is one period before the first tick's sample,
+            # so that every tick, the first too, advances device time by one period
+            self.t = sample.t - self.transport.period if virtual else sample.t
             self._calls += 1        # the orientation of this reading
             self.measured = True
         if virtual:

@@ -127,11 +127,15 @@ def quick_vector(x: Any) -> Optional[tuple]:
         r = _REAL_TYPES
         ta, tb, tc = type(a), type(b), type(c)
         if not (ta in r and tb in r and tc in r):
-            for v, tv in ((a, ta), (b, tb), (c, tc)):
-                if tv not in r:
+            for v in (a, b, c):
+                if type(v) not in r:
                     if _not_a_number(v):
                         return None
-                    r.add(tv)      # e.g. numpy.float32: a real number type, checked once
+                    try:
+                        float(v)
+                    except (TypeError, ValueError, OverflowError):
+                        return None
+                    r.add(type(v))     # e.g. numpy.float32: a real number type, checked once
     elif getattr(x, "shape", None) == (3,) and getattr(getattr(x, "dtype", None), "kind", None) in _REAL_KINDS:
         a, b, c = x.tolist()       # a numpy array of reals
     else:

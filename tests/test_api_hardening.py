@@ -204,7 +204,7 @@ _CALLS = [
     ("measured_jf", ()), ("measured_cp", ()), ("measured_cv", ()), ("measured_cf", ()),
     ("measured_pose", ()), ("clear_fault", ()), ("servo_cf", ((0.0, 0.0, 0.1),)),
     ("servo_cp", ((0.17, 0.0, 0.05),)), ("servo_jp", ((0.0, 0.35, 0.35),)), ("servo_jf", ((0.0, 0.0, 0.0),)),
-    ("free", ()), ("hold", ()), ("on_tick", (None,)), ("on_tick", (lambda view: None,)), ("stats", ()),
+    ("free", ()), ("hold", ()), ("on_tick", (lambda view: None,)), ("stats", ()),
 ]
 _PROPERTIES = ("fault", "buttons")
 
@@ -220,6 +220,7 @@ def _assert_closed_everywhere(dev, tmp_path):
     assert not (tmp_path / "x.mcap").exists()
     dev.close()          # idempotent
     dev.stop()           # already stopped: nothing to do
+    dev.on_tick(None)    # a clean-up (a teleop side detached after its device closed)
     assert dev.info().url == LOCKSTEP
     assert "closed" in repr(dev) or "pid" in repr(dev)
 

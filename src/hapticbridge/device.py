@@ -206,7 +206,8 @@ class Device:
 
     def _check_open(self, call: str = "this call") -> None:
         """HapticBridgeError once the device is closed: every call but close(), stop(),
-        info() and remove_tap() needs an open device (the same in process mode)."""
+        info() and the clean-ups remove_tap() and on_tick(None) needs an open device
+        (the same in process mode)."""
         if self._closed:
             raise closed_error(self.transport.url.text, call)
 
@@ -418,12 +419,14 @@ class Device:
 
     def on_tick(self, fn: Optional[Callable]) -> None:
         """Call ``fn(view)`` every tick on the servo thread; it returns a tip
-        force (3 numbers, N, base frame) added to the command, or None.
-        An exception, a non-finite force or repeated overruns latch a fault.
-        ``None`` removes the callback."""
-        self._check_open("on_tick()")
-        if fn is not None and not callable(fn):
-            raise CommandError(f"on_tick takes a callable or None, got {fn!r}")
+        force (3 finite real numbers, N, base frame: a list, tuple or array) added
+        to the command, or None. An exception, anything else returned (a str, a
+        dict, NaN…) or repeated overruns latch a fault.
+        ``None`` removes the callback (also on a closed device: a clean-up)."""
+        if fn is not None:
+            self._check_open("on_tick()")
+            if not callable(fn):
+                raise CommandError(f"on_tick takes a callable or None, got {fn!r}")
         self.pipeline.user_fn = fn
 
     def add_tap(self, fn: Callable[[Pipeline], None]) -> None:

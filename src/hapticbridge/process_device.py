@@ -458,7 +458,10 @@ class ProcessDevice:
     def on_tick(self, fn: Optional[Callable]) -> None:
         """``fn`` runs in the servo process, sent there by value (cloudpickle): any function,
         lambda or closure of the script works; what it captures is a copy living in the servo
-        process. One holding a lock, socket, open file or device raises CommandError."""
+        process. One holding a lock, socket, open file or device raises CommandError.
+        ``None`` removes it (also on a closed device: a clean-up, as in thread mode)."""
+        if fn is None and self._closed:
+            return
         self._call("on_tick", fn)
 
     def stats(self) -> dict:

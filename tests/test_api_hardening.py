@@ -193,6 +193,9 @@ def test_unknown_servo_options_are_a_command_error_naming_the_accepted_ones():
             dev.servo_cp(p, clamp="no")
         with pytest.raises(CommandError, match="clamp"):
             dev.servo_jp(q, clamp="yes")
+        with pytest.raises(CommandError) as ei:
+            dev.record("never.mcap", bogus=1)
+        assert "bogus" in str(ei.value) and "compression" in str(ei.value)
         assert dev.controller.mode == "free"
         dev.servo_cp(p, speed=0.1, clamp=np.bool_(False))   # the accepted ones still work
         assert dev.run(0.01).fault is None and dev.controller.mode == "cp"
@@ -242,6 +245,9 @@ def test_process_mode_same_options_vectors_and_closed_errors(tmp_path):
             dev.servo_cp(st.position, bogus_option=1)
         with pytest.raises(CommandError, match="set"):
             dev.servo_cf({0.0, 0.1, 0.2})
+        with pytest.raises(CommandError, match="bogus"):
+            dev.record(tmp_path / "never.mcap", bogus=1).start()
+        assert not (tmp_path / "never.mcap").exists()
         dev.on_tick(lambda view: "123")
         st = dev.run(0.005)
         assert st.fault and "it returned a str" in st.fault

@@ -456,6 +456,8 @@ class Device:
         """Record every tick to an MCAP file (a context manager); see hapticbridge.record."""
         self._check_open("record()")
         from .record import Recorder
+        check_options("record", options, tuple(
+            n for n, p in inspect.signature(Recorder).parameters.items() if p.kind is p.KEYWORD_ONLY))
         return Recorder(self, path, **options)
 
     def _on_transport_fault(self, exc: BaseException) -> None:

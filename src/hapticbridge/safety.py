@@ -527,14 +527,13 @@ class Safety:
                 s = fx + fy + fz
                 if s - s == 0.0:     # all finite (inf/NaN, or a sum that overflows: decided below)
                     return out if t is tuple else (fx, fy, fz)
-        return self._user_force(out)
+        values = quick_vector(out)      # ints, numpy arrays and scalars
+        return values if values is not None else self._user_force(out)
 
     def _user_force(self, out: Any) -> Optional[tuple]:
-        """guard_user's full check of a result off the fast path: ints, numpy arrays and
-        scalars pass; anything else latches ``bad_user_force`` saying what was returned."""
-        values = quick_vector(out)
-        if values is not None:
-            return values
+        """guard_user's full check of a result that is not plainly 3 real numbers: the
+        rare ones pass (a range, an object array…); anything else latches
+        ``bad_user_force`` saying what was returned."""
         values, problem = vector_problem(out, 3)
         if values is not None:
             return values

@@ -212,8 +212,17 @@ _CALLS = [
 _PROPERTIES = ("fault", "buttons")
 
 
+#: what a closed device still does: the clean-ups and its identity
+_STILL_FINE = {"close", "stop", "info", "remove_tap", "clock", "lockstep"}
+
+
 def _assert_closed_everywhere(dev, tmp_path):
-    for name, args in _CALLS + [("record", (str(tmp_path / "x.mcap"),))]:
+    calls = _CALLS + [("record", (str(tmp_path / "x.mcap"),))]
+    if hasattr(dev, "add_tap"):
+        calls.append(("add_tap", (lambda p: None,)))
+    public = {n for n in dir(type(dev)) if not n.startswith("_")}
+    assert public == {n for n, _ in calls} | set(_PROPERTIES) | (_STILL_FINE & public)   # all covered
+    for name, args in calls:
         with pytest.raises(HapticBridgeError, match=r"^the device is closed: ") as ei:
             getattr(dev, name)(*args)
         assert type(ei.value) is HapticBridgeError and name in str(ei.value)
@@ -224,6 +233,7 @@ def _assert_closed_everywhere(dev, tmp_path):
     dev.close()          # idempotent
     dev.stop()           # already stopped: nothing to do
     dev.on_tick(None)    # a clean-up (a teleop side detached after its device closed)
+    assert dev.clock == "virtual" and dev.lockstep
     assert dev.info().url == LOCKSTEP
     assert "closed" in repr(dev) or "pid" in repr(dev)
 

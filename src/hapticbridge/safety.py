@@ -26,8 +26,13 @@ Guards:
   safety guard that pushes is a controller in disguise.
 - user callback: ``guard_user(fn, state)`` runs an ``on_tick`` function,
   latching ``user_callback`` if it raises, ``bad_user_force`` if it returns
-  anything but None or three finite numbers, and ``user_overrun`` after
-  ``overrun_limit`` consecutive ticks over ``user_budget_s``.
+  anything but None or three finite real numbers (a list, tuple or array of
+  shape (3,): not a str, bytes, dict, set, bools or complex numbers; see
+  ``vector_problem``), and ``user_overrun`` after ``overrun_limit``
+  consecutive ticks over ``user_budget_s``.
+
+Norms are overflow-safe: a huge but finite force (1e300 N) is clamped to
+``max_force`` like any other, only inf and NaN latch ``bad_output``.
 
 Fault codes (``FAULT_CODES``, shared with the pipeline and recordings) are
 small ints, 0 meaning no fault.

@@ -5,7 +5,8 @@
   another process (p50/p99/max, µs; CLOCK_MONOTONIC is system-wide), against
   a raw-socket baseline of the same size measured in the same run;
 - sustained packets per second (send as fast as possible, count accepted);
-- encode and verify cost per packet (µs);
+- encode and verify cost per packet (µs), and a session's set-up (the
+  follower's REPLY, the leader's check of it, the HKDF of the session keys);
 - tracking RMS error of the follower on two lock-step simulated OMNIs, the
   leader's hand tracing a 1 Hz, 30 mm circle, at 0 and 100 ms round trip.
 
@@ -22,6 +23,7 @@ import sys
 import time
 
 from hapticbridge.teleop import KIND_FOLLOWER, KIND_LEADER, Link, PacketCodec, UdpEndpoint
+from hapticbridge.teleop.handshake import HandshakeCodec
 from hapticbridge.teleop.packet import PACKET_SIZE
 
 KEY = os.urandom(32)
@@ -79,6 +81,14 @@ def _start(raw: bool, seconds: float):
     return p, parent, tuple(addr)
 
 
+def _connected_leader(addr) -> Link:
+    """A leader Link to the receiver at ``addr``, its session set up (the handshake is not timed)."""
+    link = Link(UdpEndpoint(("127.0.0.1", 0)), kind=KIND_LEADER, peer=addr, key=KEY)
+    if not link.wait_established(10.0):
+        raise SystemExit("bench_teleop: no session with the receiver process within 10 s")
+    return link
+
+
 def latency(seconds: float, raw: bool) -> dict:
     """Packets at 1 kHz (absolute deadlines) to the receiver process."""
     p, conn, addr = _start(raw, seconds)
@@ -87,7 +97,7 @@ def latency(seconds: float, raw: bool) -> dict:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         pad = b" " * (PACKET_SIZE - 24)
     else:
-        link = Link(UdpEndpoint(("127.0.0.1", 0)), kind=KIND_LEADER, peer=addr, key=KEY)
+        link = _connected_leader(addr)
     t0 = time.monotonic()
     for i in range(n):
         deadline = t0 + i * 0.001
@@ -111,7 +121,7 @@ def latency(seconds: float, raw: bool) -> dict:
 def throughput(seconds: float) -> dict:
     """Send as fast as possible for ``seconds``; how many the receiver accepted per second."""
     p, conn, addr = _start(False, seconds)
-    link = Link(UdpEndpoint(("127.0.0.1", 0)), kind=KIND_LEADER, peer=addr, key=KEY)
+    link = _connected_leader(addr)
     t0 = time.monotonic()
     sent = 0
     while time.monotonic() - t0 < seconds:
@@ -138,7 +148,15 @@ def codec_cost(n: int) -> dict:
     for _ in range(n):
         c.decode(data)
     dec = (time.perf_counter() - t) / n * 1e6
-    return {"encode_us": enc, "verify_decode_us": dec}
+    h = HandshakeCodec(KEY)
+    nl, nf = os.urandom(16), os.urandom(16)
+    m = max(100, n // 20)
+    t = time.perf_counter()
+    for _ in range(m):
+        h.decode(h.reply(1, nl, nf))
+        h.session_keys(nl, nf)
+    setup = (time.perf_counter() - t) / m * 1e6
+    return {"encode_us": enc, "verify_decode_us": dec, "session_setup_us": setup}
 
 
 def tick_cost(ticks: int) -> dict:
@@ -202,7 +220,8 @@ def main(argv=None) -> int:
               f"{ll['accepted']}/{ll['packets']} accepted", file=sys.stderr)
         print(f"sustained: {res['throughput']['accepted_per_s']:.0f} packets/s accepted "
               f"({res['throughput']['sent_per_s']:.0f}/s sent); encode {res['codec']['encode_us']:.1f} µs, "
-              f"verify+decode {res['codec']['verify_decode_us']:.1f} µs a packet", file=sys.stderr)
+              f"verify+decode {res['codec']['verify_decode_us']:.1f} µs a packet; a session's set-up "
+              f"(REPLY, its check, HKDF) {res['codec']['session_setup_us']:.1f} µs", file=sys.stderr)
         tc = res["tick_cost"]
         print(f"servo tick (lock-step, median): device alone {tc['device_alone_us']:.0f} µs, leader "
               f"{tc['leader_us']:.0f} µs (×{tc['leader_ratio']:.2f}), follower {tc['follower_us']:.0f} µs "

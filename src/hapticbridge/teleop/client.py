@@ -10,7 +10,10 @@
                    flags=FLAG_ENGAGED)
 
 The client does no control; it speaks the packet format (packet.py) with the
-link's checks (link.py): HMAC, peer lock, replay window, drop counters.
+link's checks (link.py): the handshake and per-session keys (handshake.py),
+HMAC, peer lock, replay window, drop counters. A session is set up inside
+``send`` and ``receive`` (the first ``send`` of a leader returns False: its
+HELLO went instead); ``connect`` waits for one.
 ``energy_in`` is for peers that run passivity (see passivity.py); a client
 that does not can leave it at 0, and a hapticbridge leader then dissipates
 everything its force would put out beyond zero, i.e. renders nothing: pass
@@ -88,9 +91,19 @@ class TeleopClient:
     def send(self, t: float, position: Sequence[float], velocity: Sequence[float] = (0.0, 0.0, 0.0),
              force: Sequence[float] = (0.0, 0.0, 0.0), *, orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
              buttons: int = 0, flags: int = 0, energy_in: float = 0.0) -> bool:
-        """Send one state: time t (s), position (m), velocity (m/s), force (N). False: no peer yet."""
+        """Send one state: time t (s), position (m), velocity (m/s), force (N). False: no session yet."""
         return self.link.send(t, position, velocity, force, orientation=orientation,
                               energy_in=energy_in, buttons=buttons, flags=flags)
+
+    def connect(self, timeout: float = 5.0) -> bool:
+        """Block up to ``timeout`` s for a session (a leader: the handshake; a follower: also
+        the leader's first state, then in ``latest``). False when none came."""
+        return self.link.wait_established(timeout)
+
+    @property
+    def established(self) -> bool:
+        """Whether a session is set up."""
+        return self.link.established
 
     def receive(self) -> Optional[Packet]:
         """The newest valid packet since the last call, or None (never blocks)."""

@@ -1,28 +1,51 @@
-"""The teleop link: authenticated, replay-checked datagrams over UDP or in memory.
+"""The teleop link: a handshake, then authenticated, replay-checked datagrams over UDP or in memory.
 
 ``Link`` turns states into packets (packet.py) and back, on an *endpoint*:
-``UdpEndpoint`` (a non-blocking socket, polled from the servo tick) or a
-``memory_pair()`` of in-process endpoints (lock-step tests). Every received
-datagram goes through, in order:
+``UdpEndpoint`` (a non-blocking socket) or a ``memory_pair()`` of in-process
+endpoints (lock-step tests).
+
+Sessions (handshake.py): the leader sends a HELLO with a fresh nonce, the
+follower answers with a REPLY carrying a session id and a fresh nonce of its
+own, and both derive the session's keys from the pre-shared key and both
+nonces (HKDF-SHA256). All of it happens inside ``send()`` and ``poll()``:
+until a session is set up ``send()`` sends the HELLO instead (the leader, at
+most every ``handshake_interval`` s; the follower nothing) and returns
+False, and ``poll()`` answers and takes handshake datagrams itself. The
+follower takes the session when the first state packet verifies under its
+key; a listening follower then locks onto that sender. A leader that hears
+nothing for ``session_timeout`` s starts a new handshake, still sending in
+the old session until the REPLY comes (a restarted follower); a follower
+answers a new HELLO from its peer at any time and from another address after
+``session_timeout`` s of silence (a restarted leader), and switches when the
+new session's first packet verifies. Nothing made under another session's
+key, or replayed from one, is ever accepted.
+
+Every received datagram goes through, in order:
 
 1. the peer check: a link with a fixed peer drops datagrams from any other
-   address; a listening link locks onto the first authenticated sender
+   address; a listening link drops them while its peer is live
    (``foreign_peer``);
-2. size, magic, version, HMAC, finite numbers (``malformed``,
-   ``bad_version``, ``unauthenticated``);
-3. the kind: a leader accepts follower packets and vice versa (``wrong_kind``);
-4. the session: the first accepted session id locks; another one is taken
-   only after ``session_timeout`` of silence (a restarted peer), and an
-   ended session is never taken back (a replay of it) (``foreign_session``);
-5. the sequence window: a seq already seen is ``replayed``; one older than
+2. size, magic, version (``malformed``, ``bad_version``);
+3. the session: a state packet must carry the id of this link's session or
+   of a handshake this follower answered (``foreign_session``); a REPLY must
+   answer this leader's HELLO (``foreign_session``);
+4. HMAC with that session's key (the pre-shared one for a handshake), finite
+   numbers, fields (``unauthenticated``, ``malformed``);
+5. the kind: a leader accepts follower packets and REPLYs, a follower leader
+   packets and HELLOs (``wrong_kind``);
+6. the sequence window: a seq already seen is ``replayed``; one older than
    the newest accepted is ``stale`` (reordered: the newer state already
    won). Only the newest packet of a poll is acted on.
 
-Every drop is counted by reason in ``counters`` and never acted on.
+``counters``: ``received`` = ``accepted`` (state packets) + ``handshake``
+(authentic handshake datagrams, answered, taken or repeated) + the drops by
+reason; ``sent`` (state packets) and ``handshake_sent``. Drops are never
+acted on.
 
 Security: ``bind`` defaults to 127.0.0.1; binding or sending to a
 non-loopback address without a key raises ``TeleopSecurityError``. Without a
-key a loopback link uses ``packet.LOOPBACK_KEY`` (integrity only).
+key a loopback link uses ``packet.LOOPBACK_KEY`` (integrity only), with the
+same handshake.
 """
 from __future__ import annotations
 
@@ -31,13 +54,15 @@ import errno
 import ipaddress
 import os
 import socket
+import struct
 import time
 from typing import Callable, Optional, Sequence
 
 from ..errors import HapticBridgeError
+from .handshake import HANDSHAKE_INTERVAL, HANDSHAKE_SIZE, KIND_HELLO, NONCE_SIZE, HandshakeCodec
 from .impair import Impairment
-from .packet import (KIND_FOLLOWER, KIND_LEADER, LOOPBACK_KEY, PACKET_SIZE, Packet, PacketCodec,
-                     PacketError)
+from .packet import (KIND_FOLLOWER, KIND_LEADER, LOOPBACK_KEY, MAGIC, PACKET_SIZE, VERSION, Packet,
+                     PacketCodec, PacketError)
 
 __all__ = ["Link", "UdpEndpoint", "MemoryEndpoint", "memory_pair", "TeleopSecurityError",
            "DROP_REASONS", "parse_address", "is_loopback"]
@@ -46,6 +71,9 @@ DROP_REASONS = ("malformed", "bad_version", "unauthenticated", "foreign_peer", "
                 "foreign_session", "replayed", "stale")
 WINDOW = 64
 _RING = 1024
+#: handshakes a follower keeps answered at once (the oldest is forgotten first)
+MAX_PENDING = 8
+_SESSION_ID = struct.Struct("<I")
 
 
 class TeleopSecurityError(HapticBridgeError, PermissionError):
@@ -177,22 +205,44 @@ def memory_pair() -> tuple:
 
 
 # -- the link ----------------------------------------------------------------------------
+class _Pending:
+    """A handshake a follower answered: its REPLY, and the session keys once a packet needs them."""
+
+    __slots__ = ("session", "leader_nonce", "follower_nonce", "addr", "reply", "replied_at", "rx", "tx")
+
+    def __init__(self, session: int, leader_nonce: bytes, follower_nonce: bytes, addr: tuple,
+                 reply: bytes) -> None:
+        self.session, self.leader_nonce, self.follower_nonce = session, leader_nonce, follower_nonce
+        self.addr, self.reply = addr, reply
+        self.replied_at = -float("inf")
+        self.rx: Optional[PacketCodec] = None
+        self.tx: Optional[PacketCodec] = None
+
+
 class Link:
     """One side of a teleop link.
 
     ``kind``: what this side sends (``KIND_LEADER`` or ``KIND_FOLLOWER``); it
-    accepts the other kind. ``peer``: the remote (host, port), or None to
-    listen and lock onto the first authenticated sender. ``key``: the
-    pre-shared key (bytes) or None (loopback only). ``clock``: seconds for
-    silence, echo and impairment (default ``time.monotonic``; lock-step:
-    the device time). ``impairment``: an Impairment applied to what this side sends.
+    accepts the other kind. The leader starts every session's handshake (it
+    needs a ``peer``); a follower answers. ``peer``: the remote (host, port),
+    or None to listen and lock onto the first leader that completes a
+    handshake. ``key``: the pre-shared key (bytes) or None (loopback only).
+    ``clock``: seconds for silence, echo, handshake resends and impairment
+    (default ``time.monotonic``; lock-step: the device time).
+    ``impairment``: an Impairment applied to what this side sends.
+    ``session_timeout`` (s): the silence after which a leader starts a new
+    handshake and a listening follower answers another address.
+    ``handshake_interval`` (s): how often a HELLO is resent until answered.
     """
 
     def __init__(self, endpoint, *, kind: int, peer: Optional[tuple] = None, key: Optional[bytes] = None,
                  clock: Callable[[], float] = time.monotonic, impairment: Optional[Impairment] = None,
-                 session_timeout: float = 1.0, session: Optional[int] = None) -> None:
+                 session_timeout: float = 1.0, handshake_interval: float = HANDSHAKE_INTERVAL) -> None:
         if kind not in (KIND_LEADER, KIND_FOLLOWER):
             raise ValueError(f"kind must be KIND_LEADER or KIND_FOLLOWER, got {kind!r}")
+        for name, v in (("session_timeout", session_timeout), ("handshake_interval", handshake_interval)):
+            if not (v > 0.0 and v < float("inf")):
+                raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
         self.endpoint = endpoint
         self.kind = kind
         self.expect = KIND_FOLLOWER if kind == KIND_LEADER else KIND_LEADER
@@ -206,19 +256,33 @@ class Link:
                         f"set $HAPTICBRIDGE_TELEOP_KEY or pass a key file")
             key = LOOPBACK_KEY
         self.authenticated = key is not LOOPBACK_KEY
-        self.codec = PacketCodec(key)
+        self.handshake = HandshakeCodec(key)     # checks the key; imports cryptography's HKDF here
         self.clock = clock
         self.impairment = impairment
         self.session_timeout = float(session_timeout)
-        self.session = session if session is not None else (int.from_bytes(os.urandom(4), "little") or 1)
+        self.handshake_interval = float(handshake_interval)
         self.seq = 0
-        self.counters = {"sent": 0, "received": 0, "accepted": 0}
+        self.counters = {"sent": 0, "received": 0, "accepted": 0, "handshake": 0, "handshake_sent": 0}
         for r in DROP_REASONS:
             self.counters[r] = 0
         self.last_error: dict = {}
+        self.sessions = 0                        # sessions set up so far
+        # the session: its id (the same both ways), its keys (one codec a direction)
+        self.session: Optional[int] = None
+        self.remote_session: Optional[int] = None   # == session (kept for the sides and callers)
+        self._tx: Optional[PacketCodec] = None
+        self._rx: Optional[PacketCodec] = None
+        self._nonces: tuple = (None, None)       # (leader nonce, follower nonce) of the session
+        self._heard = -float("inf")              # link clock: session set up, or last accepted packet
+        # leader: the handshake under way
+        self._hs_nonce: Optional[bytes] = None
+        self._hello: Optional[bytes] = None
+        self._hello_at = -float("inf")
+        # follower: the handshakes answered, by session id and by (leader nonce, address)
+        self._pending: dict = {}
+        self._by_hello: dict = {}
+        self._offpeer: list = []                 # (due, data, addr): replies to a not-yet peer
         # receive state
-        self.remote_session: Optional[int] = None
-        self._retired: collections.deque = collections.deque(maxlen=64)   # ended sessions, never again
         self.top = 0                    # newest accepted seq
         self.bitmap = 0                 # bit i: seq top - i was accepted
         self.last_rx: float = -float("inf")
@@ -231,14 +295,91 @@ class Link:
         self.last_rtt: Optional[float] = None
         self.last_one_way_wall: Optional[float] = None
 
+    # -- the session ---------------------------------------------------------------------
+    @property
+    def established(self) -> bool:
+        """Whether a session is set up (states flow)."""
+        return self.session is not None
+
+    @property
+    def handshake_state(self) -> str:
+        """``"established"``, ``"rekeying"`` (a leader's new handshake under way beside the
+        session), ``"handshaking"`` (a leader waiting for a REPLY), ``"answered"`` (a follower
+        waiting for the first packet of a handshake it answered) or ``"waiting"``."""
+        if self.session is not None:
+            return "rekeying" if self._hs_nonce is not None else "established"
+        if self.kind == KIND_LEADER:
+            return "handshaking" if self._hs_nonce is not None else "waiting"
+        return "answered" if self._pending else "waiting"
+
+    def _set_session(self, session: int, leader_nonce: bytes, follower_nonce: bytes, tx: PacketCodec,
+                     rx: PacketCodec, now: float) -> None:
+        self.session = self.remote_session = session
+        self._tx, self._rx = tx, rx
+        self._nonces = (leader_nonce, follower_nonce)
+        self._heard = now
+        self.top, self.bitmap = 0, 0
+        self.echo_seq, self._echo_at = 0, now
+        self.sessions += 1
+
+    def _hello_due(self, now: float) -> None:
+        """Leader: start a handshake if none is under way; (re)send its HELLO when due."""
+        if self._hs_nonce is None:
+            self._hs_nonce = os.urandom(NONCE_SIZE)
+            self._hello = self.handshake.hello(self._hs_nonce)
+            self._hello_at = -float("inf")
+        if now - self._hello_at >= self.handshake_interval:
+            self._hello_at = now
+            self._send_handshake(self._hello, self.peer, now)
+
+    def _send_handshake(self, data: bytes, addr: tuple, now: float) -> None:
+        """Through the impairment to the peer; to another address delayed by its delay only."""
+        self.counters["handshake_sent"] += 1
+        imp = self.impairment
+        if imp is None:
+            self.endpoint.send(data, addr)
+        elif addr == self.peer:
+            imp.submit(data, now)
+            self.flush(now)
+        elif imp.delay:
+            self._offpeer.append((now + imp.delay, data, addr))
+        else:
+            self.endpoint.send(data, addr)
+
+    def wait_established(self, timeout: float) -> bool:
+        """Block up to ``timeout`` s (wall clock) for a session, handshaking as needed (tools and
+        clients on a UdpEndpoint; never on the servo path). A follower needs the leader's
+        first packet: it stays in ``latest``."""
+        end = time.monotonic() + timeout
+        wait = getattr(self.endpoint, "wait", None)
+        while not self.established:
+            if self.kind == KIND_LEADER and self.peer is not None:
+                self._hello_due(self.clock())
+            self.poll()
+            if self.established:
+                break
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            if wait is not None:
+                wait(min(left, self.handshake_interval / 5))
+        return True
+
     # -- sending -------------------------------------------------------------------------
     def send(self, t_device: float, position: Sequence[float], velocity: Sequence[float],
              force: Sequence[float], *, orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
              energy_in: float = 0.0, buttons: int = 0, flags: int = 0) -> bool:
-        """Send one state (SI units). Returns False when there is no peer yet."""
+        """Send one state (SI units). Returns False when there is no session (or peer) yet: a
+        leader then sends its HELLO (at most every ``handshake_interval`` s) instead."""
         now = self.clock()
         self.flush(now)
         if self.peer is None:
+            return False
+        if self.kind == KIND_LEADER and (self.session is None or self._hs_nonce is not None
+                                         or now - self._heard > self.session_timeout):
+            self._hello_due(now)       # the first handshake, or a new one after silence
+        codec = self._tx
+        if codec is None:
             return False
         self.seq += 1
         seq = self.seq
@@ -246,10 +387,10 @@ class Link:
         self._sent_seq[i], self._sent_t[i] = seq, now
         age = now - self._echo_at if self.echo_seq else 0.0
         p, o, v, f = position, orientation, velocity, force
-        data = self.codec.encode(self.kind, self.session, seq, time.monotonic(), float(t_device),
-                                 p[0], p[1], p[2], o[0], o[1], o[2], o[3], v[0], v[1], v[2],
-                                 f[0], f[1], f[2], float(energy_in), int(buttons), int(flags),
-                                 self.echo_seq, age)
+        data = codec.encode(self.kind, self.session, seq, time.monotonic(), float(t_device),
+                            p[0], p[1], p[2], o[0], o[1], o[2], o[3], v[0], v[1], v[2],
+                            f[0], f[1], f[2], float(energy_in), int(buttons), int(flags),
+                            self.echo_seq, age)
         self.counters["sent"] += 1
         if self.impairment is not None:
             self.impairment.submit(data, now)
@@ -260,6 +401,14 @@ class Link:
 
     def flush(self, now: Optional[float] = None) -> None:
         """Send the impaired datagrams whose time has come."""
+        off = self._offpeer
+        if off:
+            now = self.clock() if now is None else now
+            due = [x for x in off if x[0] <= now + 1e-12]
+            if due:
+                off[:] = [x for x in off if x[0] > now + 1e-12]
+                for _, data, addr in due:
+                    self.endpoint.send(data, addr)
         imp = self.impairment
         if imp is None or self.peer is None or not len(imp):
             return
@@ -273,48 +422,117 @@ class Link:
 
     def poll(self) -> Optional[Packet]:
         """Read every waiting datagram; returns the newest accepted packet of
-        this poll, or None. ``latest`` keeps the newest ever accepted."""
+        this poll, or None. ``latest`` keeps the newest ever accepted.
+        Handshake datagrams are answered and taken here."""
         now = self.clock()
         self.flush(now)
         newest = None
         for data, addr in self.endpoint.recv():
             self.counters["received"] += 1
-            if (self.peer is not None and tuple(addr) != self.peer
+            addr = tuple(addr)
+            if (self.peer is not None and addr != self.peer
                     and (self.fixed_peer or now - self.last_rx < self.session_timeout)):
                 self._drop("foreign_peer", f"datagram from {addr}, the peer is {self.peer}")
                 continue
-            try:
-                pkt = self.codec.decode(data)
-            except PacketError as exc:
-                self._drop(exc.reason, str(exc))
-                continue
-            if pkt.kind != self.expect:
-                self._drop("wrong_kind", f"packet kind {pkt.kind}, expected {self.expect}")
-                continue
-            if pkt.session != self.remote_session:
-                if self.remote_session is not None and now - self.last_rx < self.session_timeout:
-                    self._drop("foreign_session", f"session {pkt.session:#x} while {self.remote_session:#x} is live")
-                    continue
-                if pkt.session in self._retired:
-                    self._drop("foreign_session", f"session {pkt.session:#x} has ended (a replay?)")
-                    continue
-                if self.remote_session is not None:
-                    self._retired.append(self.remote_session)
-                self.remote_session = pkt.session        # first contact or a restarted peer
-                self.top, self.bitmap = 0, 0
-            if not self._window(pkt.seq):
-                continue
-            if self.peer is None or not self.fixed_peer:
-                self.peer = tuple(addr)                   # lock onto this sender
-            self.counters["accepted"] += 1
-            self.last_rx = now
-            self.echo_seq, self._echo_at = pkt.seq, now
-            self.latest = newest = pkt
-            self.last_one_way_wall = time.monotonic() - pkt.t_wall
-            e = pkt.echo_seq
-            if e and self._sent_seq[e % _RING] == e:
-                self.last_rtt = now - self._sent_t[e % _RING] - pkt.echo_age
+            n = len(data)
+            if n == PACKET_SIZE:
+                pkt = self._on_state(data, addr, now)
+                if pkt is not None:
+                    newest = pkt
+            elif n == HANDSHAKE_SIZE:
+                self._on_handshake(data, addr, now)
+            else:
+                self._drop("malformed", f"a teleop datagram is {PACKET_SIZE} or {HANDSHAKE_SIZE} bytes, got {n}")
         return newest
+
+    def _on_state(self, data, addr: tuple, now: float) -> Optional[Packet]:
+        if data[:2] != MAGIC:
+            self._drop("malformed", "bad magic: not a hapticbridge teleop packet")
+            return None
+        if data[2] != VERSION:
+            self._drop("bad_version", f"packet version {data[2]}, this end speaks {VERSION}")
+            return None
+        sid = _SESSION_ID.unpack_from(data, 4)[0]
+        pend = None
+        if sid == self.session:
+            codec = self._rx
+        else:
+            pend = self._pending.get(sid)
+            if pend is None:
+                self._drop("foreign_session", f"session {sid:#x} is not this link's (an ended one, a replay?)")
+                return None
+            if pend.rx is None:        # the first packet of this handshake: derive its keys once
+                k_leader, k_follower = self.handshake.session_keys(pend.leader_nonce, pend.follower_nonce)
+                pend.rx, pend.tx = PacketCodec(k_leader), PacketCodec(k_follower)
+            codec = pend.rx
+        try:
+            pkt = codec.decode(data)
+        except PacketError as exc:
+            self._drop(exc.reason, str(exc))
+            return None
+        if pkt.kind != self.expect:
+            self._drop("wrong_kind", f"packet kind {pkt.kind}, expected {self.expect}")
+            return None
+        if pend is not None:           # the leader proved it holds the key: the new session
+            self._set_session(pend.session, pend.leader_nonce, pend.follower_nonce, pend.tx, pend.rx, now)
+            self._pending.clear()
+            self._by_hello.clear()
+        if not self._window(pkt.seq):
+            return None
+        if not self.fixed_peer:
+            self.peer = addr                       # lock onto this sender
+        self.counters["accepted"] += 1
+        self.last_rx = self._heard = now
+        self.echo_seq, self._echo_at = pkt.seq, now
+        self.latest = pkt
+        self.last_one_way_wall = time.monotonic() - pkt.t_wall
+        e = pkt.echo_seq
+        if e and self._sent_seq[e % _RING] == e:
+            self.last_rtt = now - self._sent_t[e % _RING] - pkt.echo_age
+        return pkt
+
+    def _on_handshake(self, data, addr: tuple, now: float) -> None:
+        try:
+            kind, sid, nl, nf = self.handshake.decode(data)
+        except PacketError as exc:
+            self._drop(exc.reason, str(exc))
+            return
+        if kind == KIND_HELLO:
+            if self.kind != KIND_FOLLOWER:
+                self._drop("wrong_kind", "a HELLO reached a leader")
+                return
+            self.counters["handshake"] += 1
+            if nl == self._nonces[0]:
+                return                 # a late copy of this session's HELLO: answered already
+            pend = self._by_hello.get((nl, addr))
+            if pend is None:           # a new handshake: a fresh nonce, a session id of its own
+                while True:
+                    sid = int.from_bytes(os.urandom(4), "little")
+                    if sid and sid != self.session and sid not in self._pending:
+                        break
+                nf = os.urandom(NONCE_SIZE)
+                pend = _Pending(sid, nl, nf, addr, self.handshake.reply(sid, nl, nf))
+                self._pending[sid] = pend
+                self._by_hello[(nl, addr)] = pend
+                if len(self._pending) > MAX_PENDING:
+                    old = self._pending.pop(next(iter(self._pending)))
+                    self._by_hello.pop((old.leader_nonce, old.addr), None)
+            if now - pend.replied_at >= self.handshake_interval:
+                pend.replied_at = now
+                self._send_handshake(pend.reply, addr, now)
+            return
+        if self.kind != KIND_LEADER:   # a REPLY
+            self._drop("wrong_kind", "a REPLY reached a follower")
+            return
+        if self._hs_nonce is not None and nl == self._hs_nonce:
+            self.counters["handshake"] += 1
+            k_leader, k_follower = self.handshake.session_keys(nl, nf)
+            self._hs_nonce = self._hello = None
+            self._set_session(sid, nl, nf, PacketCodec(k_leader), PacketCodec(k_follower), now)
+        elif nl == self._nonces[0] and sid == self.session:
+            self.counters["handshake"] += 1          # a copy of the REPLY that set up this session
+        else:
+            self._drop("foreign_session", "a REPLY to another HELLO (an ended handshake, a replay?)")
 
     def _window(self, seq: int) -> bool:
         top = self.top
@@ -352,5 +570,5 @@ class Link:
 
     def __repr__(self) -> str:
         side = "leader" if self.kind == KIND_LEADER else "follower"
-        return f"<Link {side} {self.address} → {self.peer} accepted={self.counters['accepted']}>"
-
+        return (f"<Link {side} {self.address} → {self.peer} {self.handshake_state} "
+                f"accepted={self.counters['accepted']}>")

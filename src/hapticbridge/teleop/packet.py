@@ -1,12 +1,12 @@
-"""The teleoperation packet: one fixed-size binary datagram, authenticated.
+"""The teleoperation packet: one fixed-size binary datagram, authenticated with its session's key.
 
 Layout (little-endian, ``struct`` format ``PACKET_FORMAT``), 184 bytes::
 
     offset size field
     0      2    magic b"HT"
-    2      1    version (``VERSION``)
-    3      1    kind: 1 = leader state, 2 = follower state
-    4      4    session: a random id the sender draws at start (uint32)
+    2      1    version (``VERSION``; other versions are dropped as ``bad_version``)
+    3      1    kind: 1 = leader state, 2 = follower state (3, 4: the handshake, handshake.py)
+    4      4    session: the id of the session the handshake set up (uint32, non-zero)
     8      8    seq: sender's packet counter, from 1, +1 a packet (uint64)
     16     8    t_wall: sender's monotonic clock at send (s, float64)
     24     8    t_device: sender's device time at the sample (s)
@@ -21,14 +21,19 @@ Layout (little-endian, ``struct`` format ``PACKET_FORMAT``), 184 bytes::
     148    4    flags (FLAG_*)
     152    8    echo_seq: the newest seq the sender accepted from its peer (0: none)
     160    8    echo_age: seconds between accepting echo_seq and this send
-    168    16   HMAC-SHA256 over bytes 0..167, truncated to 16 bytes
+    168    16   HMAC-SHA256 over bytes 0..167, truncated to 16 bytes, with the
+                 SESSION key of the sender's direction (handshake.py), never the pre-shared key
+
+Every float field must be finite (``malformed`` otherwise).
 
 Round-trip time without synchronised clocks: the receiver of an echo knows
 when it sent ``echo_seq``; RTT = now − sent(echo_seq) − echo_age.
 
 Keys: a pre-shared key of at least 16 bytes, from a file or the environment
 variable ``HAPTICBRIDGE_TELEOP_KEY`` (hex if it parses as hex, else the raw
-text). See ``load_key``.
+text). See ``load_key``. The link (link.py) derives a key per session from
+it and fresh nonces of both ends (handshake.py); a ``PacketCodec`` holds one
+such key.
 """
 from __future__ import annotations
 
@@ -45,7 +50,8 @@ __all__ = ["VERSION", "MAGIC", "KIND_LEADER", "KIND_FOLLOWER", "PACKET_FORMAT", 
            "MAC_SIZE", "FLAG_ENGAGED", "FLAG_HOLDING", "FLAG_PASSIVITY", "KEY_ENV", "MIN_KEY_BYTES",
            "LOOPBACK_KEY", "Packet", "PacketCodec", "PacketError", "load_key"]
 
-VERSION = 1
+#: 2: per-session keys from a handshake (1: the pre-shared key itself, replayable across sessions)
+VERSION = 2
 MAGIC = b"HT"
 KIND_LEADER = 1
 KIND_FOLLOWER = 2
@@ -102,8 +108,9 @@ class Packet:
 
 
 class PacketCodec:
-    """Encode and verify packets with one key. ``encode`` writes into a
-    preallocated buffer and returns it (valid until the next ``encode``)."""
+    """Encode and verify packets with one key (a link's: one session's key of
+    one direction). ``encode`` writes into a preallocated buffer and returns
+    it (valid until the next ``encode``)."""
 
     def __init__(self, key: bytes) -> None:
         if not isinstance(key, (bytes, bytearray)) or len(key) < MIN_KEY_BYTES:
@@ -152,7 +159,7 @@ class PacketCodec:
         if kind not in KINDS:
             raise PacketError("malformed", f"unknown packet kind {kind}")
         floats = f[5:21] + (f[24],)
-        if not all(isfinite(x) for x in floats):
+        if not isfinite(sum(floats)) and not all(isfinite(x) for x in floats):   # exact: NaN, ±inf
             raise PacketError("malformed", "the packet carries a non-finite number")
         if f[4] < 1:
             raise PacketError("malformed", "sequence numbers start at 1")

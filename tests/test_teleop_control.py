@@ -228,10 +228,16 @@ def test_jitter_loss_reordering_and_duplicates_keep_it_passive():
     with TeleopRig(delay=0.1, jitter=0.01, reorder=0.1, duplicate=0.2, seed=5) as rig:
         p0 = rig.leader_p0
         rig.leader_sim.set_hand(RecordedHand([0.0, 0.2, 1.0], [p0, p0, (p0[0], p0[1], p0[2] - 0.02)]))
-        rig.run(2.0)
+        rig.run(1.5)
+        felt = []
+        for _ in range(500):
+            rig.step()
+            felt.append(rig.leader.rendered[2])
         assert rig.follower_link.drops["replayed"] > 100            # the duplicates
         assert rig.leader_dev.fault is None and rig.follower_dev.fault is None
-        assert rig.leader.rendered[2] > 0.5                           # pressing, force felt
+        # pressing, force felt: on average over the last 0.5 s (under jitter and reordering it
+        # dips to ~0 now and then, so one tick's value depends on the draw of the impairment)
+        assert np.mean(felt) > 0.5
 
 
 def test_sides_refuse_bad_configuration():
@@ -253,3 +259,146 @@ def test_sides_refuse_bad_configuration():
             Follower(dev, fol_link, stiffness=1e6)
         with pytest.raises(ValueError, match="filter_hz"):
             Leader(dev, lead_link, filter_hz=float("nan"))
+
+
+# -- the network I/O off the servo thread (real-time devices, loopback UDP) --------------------
+import os
+import subprocess
+import sys
+import threading
+import time
+
+from hapticbridge.teleop import Follower, Leader, open_link
+
+
+def _until(pred, timeout: float = 30.0, step=None) -> bool:
+    end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > end:
+            return False
+        (step or (lambda: time.sleep(0.02)))()
+    return True
+
+
+class _Calls:
+    """Wraps a Link method (an instance attribute over the class's): the thread of every call,
+    and optionally a delay (s) in each, as a slow network stack or a loaded machine makes it."""
+
+    def __init__(self, link, name: str, delay: float = 0.0) -> None:
+        self.threads: set = set()
+        self.n = 0
+        inner = getattr(link, name)
+
+        def call(*a, **k):
+            self.threads.add(threading.get_native_id())
+            self.n += 1
+            if delay:
+                time.sleep(delay)
+            return inner(*a, **k)
+        setattr(link, name, call)
+
+
+_FLOODER = """
+import os, socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+junk = [b"HT\\x01\\x01" + os.urandom(180) for _ in range(8)] + [b"HT" + os.urandom(20), b"x"]
+for i in range(int(sys.argv[2])):
+    s.sendto(junk[i % len(junk)], ("127.0.0.1", int(sys.argv[1])))
+"""
+
+
+@pytest.fixture
+def udp_pair():
+    """A leader and a follower on two real-time simulated OMNIs over keyed loopback UDP;
+    the on_tick budget raised to 10 ms, so only a tick that does slow work overruns it."""
+    import hapticbridge as hb
+    key = os.urandom(32)
+    fl = open_link("follower", listen="127.0.0.1:0", key=key)
+    ll = open_link("leader", peer=fl.address, key=key)
+    ldev, fdev = hb.open("mock://?hand=circle"), hb.open("mock://?hand=none")
+    try:
+        for d in (ldev, fdev):
+            d.safety.user_budget_ns = 10_000_000
+            d.run(0.01)
+        yield ldev, fdev, ll, fl
+    finally:
+        for d in (ldev, fdev):
+            d.close()
+        ll.close()
+        fl.close()
+
+
+def test_the_servo_tick_never_calls_the_link_and_a_slow_network_stack_costs_it_nothing(udp_pair):
+    """On a UDP link with devices on their own clocks, an I/O thread polls and sends: the tick
+    only swaps slots. Every Link.poll and Link.send is made by that thread, even when each
+    takes 20 ms (done in the tick, 5 such in a row latch an on_tick overrun)."""
+    ldev, fdev, ll, fl = udp_pair
+    calls = {name: _Calls(fl, name, delay=0.02 if name == "poll" else 0.0) for name in ("poll", "send")}
+    lcalls = {name: _Calls(ll, name) for name in ("poll", "send")}
+    fol = Follower(fdev, fl, clutch=0)
+    lead = Leader(ldev, ll)
+    assert fol.io.mode == "thread" and lead.io.mode == "thread"
+    fol.attach()
+    lead.attach()
+    try:
+        assert _until(lambda: fol.status()["accepted"] > 5 and lead.status()["accepted"] > 5)
+        t0 = fdev.state().tick
+        assert _until(lambda: fdev.state().tick > t0 + 20)
+    finally:
+        fol.detach()
+        lead.detach()
+    assert fdev.fault is None and ldev.fault is None
+    assert fdev.stats()["user_overruns"] == 0
+    servo = {fdev.loop.native_id, ldev.loop.native_id}
+    assert None not in servo
+    for c in list(calls.values()) + list(lcalls.values()):
+        assert c.n > 0 and not (c.threads & servo)
+    # in lock-step the tick pumps the same slots itself (deterministic runs)
+    with TeleopRig(udp=True) as rig:
+        assert rig.follower.io.mode == "tick" and rig.leader.io.mode == "tick"
+        rig.run(0.1)
+        assert rig.follower.status()["accepted"] > 50
+
+
+def test_a_flood_of_garbage_is_dropped_and_counted_off_the_servo_thread():
+    """A burst of datagrams (the right size and magic, a wrong MAC; short junk) at a follower
+    waiting for its leader: no fault, every datagram is read and dropped (never accepted) or
+    dropped by the kernel at the full socket buffer and counted, none on the servo thread;
+    then a leader gets through as if nothing had happened."""
+    import hapticbridge as hb
+    key = os.urandom(32)
+    fl = open_link("follower", listen="127.0.0.1:0", key=key)
+    polls = _Calls(fl, "poll")
+    fol = lead = ll = None
+    with hb.open("mock://?hand=none") as fdev:
+        fdev.safety.user_budget_ns = 10_000_000
+        try:
+            fol = Follower(fdev, fl, clutch=0).attach()
+            assert _until(lambda: fol.io.polls > 0)
+            before = fol.status()
+            n = 20000         # from another process, as fast as it can (here it would share the GIL)
+            subprocess.run([sys.executable, "-c", _FLOODER, str(fl.address[1]), str(n)], check=True, timeout=60)
+            k0 = before["kernel_dropped"]
+
+            def counted():
+                st = fol.status()
+                read = st["received"] - before["received"]
+                return read + (st["kernel_dropped"] - k0) == n if k0 is not None else read > 0
+            assert _until(counted)
+            st = fol.status()
+            assert st["accepted"] == 0 and (k0 is None or st["kernel_dropped"] > k0)
+            assert fdev.fault is None and fdev.stats()["user_overruns"] == 0
+            servo = fdev.loop.native_id
+            with hb.open("mock://?hand=circle") as ldev:
+                ldev.run(0.01)
+                ll = open_link("leader", peer=fl.address, key=key)
+                lead = Leader(ldev, ll).attach()
+                assert _until(lambda: fol.status()["accepted"] > 5)
+                lead.detach()
+        finally:
+            if fol is not None:
+                fol.detach()
+            for link in (fl, ll):
+                if link is not None:
+                    link.close()
+        assert polls.n > 0 and servo not in polls.threads

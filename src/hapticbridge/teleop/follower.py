@@ -14,12 +14,18 @@ the follower holds its reference and the leader moves freely; closed again,
 the mapping re-anchors so nothing jumps. Link loss: after ``timeout`` s of
 silence the clutch is forced open (the follower holds); when packets return
 it re-engages anchored, without a jump.
+
+The tick never calls the Link: it takes the newest leader packet from, and
+posts its own state to, a ``LinkIO`` (io.py); on a UDP link with a device on
+its own clock an I/O thread does the network work (``io="thread"``), in
+lock-step the tick pumps the same slots itself (``io="tick"``).
 """
 from __future__ import annotations
 
 from math import sqrt
 from typing import Optional
 
+from .io import LinkIO
 from .link import Link
 from .mapping import Clutch, WorkspaceMapping
 from .packet import FLAG_ENGAGED, FLAG_HOLDING, FLAG_PASSIVITY, KIND_FOLLOWER
@@ -43,12 +49,13 @@ class Follower:
     controller's Cartesian force IS the force the follower exerts;
     ``feedback``: what goes back, "controller" (that force, damping included)
     or "spring" (its spring part only); ``passivity`` (default on);
-    ``timeout`` (s).
+    ``timeout`` (s); ``io``: "auto", "thread" or "tick" (see io.py).
     """
 
     def __init__(self, dev, link: Link, *, mapping: Optional[WorkspaceMapping] = None,
                  clutch=1, stiffness: Optional[float] = None, damping: Optional[float] = None,
-                 passivity: bool = True, timeout: float = 0.05, feedback: str = "controller") -> None:
+                 passivity: bool = True, timeout: float = 0.05, feedback: str = "controller",
+                 io: str = "auto") -> None:
         if feedback not in ("spring", "controller"):
             raise ValueError(f"feedback must be 'spring' or 'controller', got {feedback!r}")
         self.feedback_mode = feedback
@@ -58,6 +65,8 @@ class Follower:
             raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
         self.dev = dev
         self.link = link
+        self.io = LinkIO(link, mode=io, lockstep=bool(getattr(dev, "lockstep", False)))
+        self._tap = None
         self.mapping = mapping or WorkspaceMapping()
         self.clutch = clutch if isinstance(clutch, Clutch) else Clutch(clutch)
         ctl = dev.controller
@@ -87,30 +96,38 @@ class Follower:
     def attach(self) -> "Follower":
         """Hold the present pose and install the per-tick callback."""
         self.dev.hold()
+        self.io.start()
+        if self.io.threaded and self.io.wake == "tap":
+            self._tap = self.io.kick            # wakes the I/O thread once the tick's output is out
+            self.dev.add_tap(self._tap)
         self.dev.on_tick(self.tick)
         return self
 
     def detach(self) -> None:
-        """Remove the callback; the device holds where it is."""
+        """Remove the callback (and stop the I/O thread); the device holds where it is."""
         self.dev.on_tick(None)
+        if self._tap is not None:
+            self.dev.remove_tap(self._tap)
+            self._tap = None
+        self.io.stop()
         self.dev.hold()
 
     def tick(self, view) -> None:
         """The on_tick callback (servo thread)."""
-        link, pc, mp = self.link, self.passivity, self.mapping
-        pkt = link.poll()
+        io, pc, mp = self.io, self.passivity, self.mapping
+        pkt = io.take()
         if pkt is not None:
-            if link.remote_session != self._session:
+            if io.session != self._session:
                 if self._session is not None:
                     pc.reset_remote()
-                self._session = link.remote_session
+                self._session = io.session
             pc.update_remote(pkt.energy_in)
             lp, lv = self.leader_position, self.leader_velocity
             lp[0], lp[1], lp[2] = pkt.position
             lv[0], lv[1], lv[2] = pkt.velocity
             self.leader_buttons = pkt.buttons
             self.have_leader = True
-        up = self.have_leader and link.silence() <= self.timeout
+        up = self.have_leader and io.silence() <= self.timeout
         if self.link_up and not up:
             self.link_losses += 1
         self.link_up = up
@@ -156,8 +173,7 @@ class Follower:
         fb = self.feedback
         fb[0], fb[1], fb[2] = -bx, -by, -bz
         flags = (FLAG_ENGAGED if engaged else FLAG_HOLDING) | (FLAG_PASSIVITY if pc.enabled else 0)
-        link.send(view.t, p, view.velocity, fb, orientation=view.orientation, energy_in=pc.energy_in,
-                  buttons=0, flags=flags)
+        io.post(view.t, p, view.velocity, fb, view.orientation, pc.energy_in, 0, flags)
         self.ticks += 1
         return None
 
@@ -167,4 +183,5 @@ class Follower:
         return {"link_up": self.link_up, "engaged": self.clutch.engaged, "reference_m": list(self.reference),
                 "feedback_N": list(self.feedback), "energy_in_J": pc.energy_in,
                 "energy_out_J": pc.energy_out, "remote_in_J": pc.remote_in,
-                "dissipated_J": pc.dissipated, "link_losses": self.link_losses, **self.link.counters}
+                "dissipated_J": pc.dissipated, "link_losses": self.link_losses, **self.link.counters,
+                **self.io.status()}

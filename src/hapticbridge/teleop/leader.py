@@ -7,12 +7,15 @@ feedback force: already mapped into this frame and scaled by the follower
 ``max_force`` and passed through the passivity controller (passivity.py).
 Link loss: after ``timeout`` s of silence the force ramps to zero over
 ``fade`` s; when packets return it ramps back the same way (no jump).
+The tick never calls the Link: it goes through a ``LinkIO`` (io.py), an I/O
+thread on a UDP link with a device on its own clock, the tick itself in lock-step.
 """
 from __future__ import annotations
 
 from math import sqrt
 from typing import Optional
 
+from .io import LinkIO
 from .link import Link
 from .packet import FLAG_ENGAGED, FLAG_PASSIVITY, KIND_LEADER
 from .passivity import LeaderPassivity
@@ -27,12 +30,13 @@ class Leader:
     ``timeout`` (s, default 0.05): silence after which the link counts as lost;
     ``fade`` (s): force ramp time on loss and on return; ``max_force`` (N):
     clamp on the rendered force (default: the device's limit);
-    ``max_damping`` (N·s/m): the passivity damper's bound.
+    ``max_damping`` (N·s/m): the passivity damper's bound; ``io``: "auto",
+    "thread" or "tick" (see io.py).
     """
 
     def __init__(self, dev, link: Link, *, passivity: bool = True, timeout: float = 0.05,
                  fade: float = 0.05, max_force: Optional[float] = None, max_damping: float = 10.0,
-                 damping: float = 0.0, filter_hz: Optional[float] = None) -> None:
+                 damping: float = 0.0, filter_hz: Optional[float] = None, io: str = "auto") -> None:
         if link.kind != KIND_LEADER:
             raise ValueError("the leader needs a leader-kind Link")
         for name, v in (("timeout", timeout), ("fade", fade)):
@@ -40,6 +44,8 @@ class Leader:
                 raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
         self.dev = dev
         self.link = link
+        self.io = LinkIO(link, mode=io, lockstep=bool(getattr(dev, "lockstep", False)))
+        self._tap = None
         self.timeout = float(timeout)
         self.fade = float(fade)
         self.dt = dev.period
@@ -74,31 +80,39 @@ class Leader:
     def attach(self) -> "Leader":
         """Zero force with gravity compensation, and the per-tick callback."""
         self.dev.servo_cf((0.0, 0.0, 0.0))
+        self.io.start()
+        if self.io.threaded and self.io.wake == "tap":
+            self._tap = self.io.kick            # wakes the I/O thread once the tick's output is out
+            self.dev.add_tap(self._tap)
         self.dev.on_tick(self.tick)
         self._attached = True
         return self
 
     def detach(self) -> None:
-        """Remove the callback and leave the stylus free of teleop forces."""
+        """Remove the callback (and stop the I/O thread); the stylus is free of teleop forces."""
         self.dev.on_tick(None)
+        if self._tap is not None:
+            self.dev.remove_tap(self._tap)
+            self._tap = None
+        self.io.stop()
         self._attached = False
 
     def tick(self, view) -> tuple:
         """The on_tick callback (servo thread): returns the force to add (N)."""
-        link, pc = self.link, self.passivity
-        pkt = link.poll()
+        io, pc = self.io, self.passivity
+        pkt = io.take()
         if pkt is not None:
-            if link.remote_session != self._session:
+            if io.session != self._session:
                 if self._session is not None:
                     pc.reset_remote()
-                self._session = link.remote_session
+                self._session = io.session
             pc.update_remote(pkt.energy_in)
             nf, f = self.network_force, pkt.force
             nf[0], nf[1], nf[2] = f[0], f[1], f[2]
             fp = self.follower_position
             fp[0], fp[1], fp[2] = pkt.position
             self.engaged = bool(pkt.flags & FLAG_ENGAGED)
-        up = link.silence() <= self.timeout
+        up = io.silence() <= self.timeout
         if self.link_up and not up:
             self.link_losses += 1
         self.link_up = up
@@ -133,8 +147,8 @@ class Leader:
         fx, fy, fz = pc.step(fx, fy, fz, ux, uy, uz, dt)
         r = self.rendered
         r[0], r[1], r[2] = fx, fy, fz
-        link.send(view.t, view.position, v, r, orientation=view.orientation, energy_in=pc.energy_in,
-                  buttons=view.buttons, flags=FLAG_PASSIVITY if pc.enabled else 0)
+        io.post(view.t, view.position, v, r, view.orientation, pc.energy_in, view.buttons,
+                FLAG_PASSIVITY if pc.enabled else 0)
         self.ticks += 1
         return fx, fy, fz
 
@@ -145,4 +159,4 @@ class Leader:
                 "rendered_N": list(self.rendered), "rtt_s": self.link.last_rtt,
                 "energy_in_J": pc.energy_in, "energy_out_J": pc.energy_out,
                 "remote_in_J": pc.remote_in, "dissipated_J": pc.dissipated,
-                "link_losses": self.link_losses, **self.link.counters}
+                "link_losses": self.link_losses, **self.link.counters, **self.io.status()}

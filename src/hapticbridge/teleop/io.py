@@ -1,0 +1,271 @@
+"""The servo tick's side of a teleop Link: take the newest received packet, post the outgoing state.
+
+A side (leader.py, follower.py) never calls its Link from the servo tick.
+It talks to a ``LinkIO`` through two slots:
+
+- received: an immutable tuple ``(n, packet, remote_session, last_rx)``
+  whose reference is swapped by whoever polled the link; the tick compares
+  ``n`` with the last one it took (``take()``), so it allocates nothing;
+- outgoing: ``post(...)`` stores one tuple of plain floats (the state of this
+  tick) for the sender to encode and send.
+
+Two modes, chosen by the endpoint (``mode="auto"``):
+
+- ``"thread"`` (a ``UdpEndpoint`` on a device with its own clock): an I/O
+  thread owns the Link. After every tick a servo tap (``kick``, run once
+  the tick's output is written) releases a lock the thread waits on; the
+  thread then runs while the servo thread sleeps: it sends the posted state
+  (HMAC, sendto) and reads at most ``max_batch`` datagrams (the Link checks
+  size and magic before the HMAC), publishing the newest accepted packet.
+  Under a flood the rest waits in the socket or is dropped by the kernel at
+  the full buffer (``kernel_dropped``, Linux), never read on the servo
+  thread. Nothing in the tick makes a system call or wakes a thread: on a
+  loaded 2-core machine a wake-up from inside ``on_tick`` (a pipe write, a
+  lock release) let the scheduler preempt the tick for milliseconds, and a
+  thread on a fixed cadence of its own took the GIL in the middle of ticks
+  (tools/bench_teleop_cli.py). Cost: a packet is read after the tick
+  following its arrival, up to one period later than a poll in the tick.
+- ``"tick"`` (memory endpoints, lock-step devices): the same slots, pumped
+  by the tick itself: ``take()`` polls the Link, ``post()`` sends at once.
+  Lock-step runs stay deterministic.
+
+The Link is not thread-safe: in thread mode only the I/O thread calls it
+(its handshake included); other threads read ``counters`` (a dict copy).
+"""
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import threading
+import time
+from typing import Optional
+
+from .link import Link, UdpEndpoint
+from .packet import PACKET_SIZE
+
+__all__ = ["LinkIO", "MAX_BATCH", "IO_MODES"]
+
+#: datagrams read per wake of the I/O thread (the rest waits in, or is dropped by, the kernel)
+MAX_BATCH = 64
+IO_MODES = ("auto", "thread", "tick")
+#: Linux's SO_MEMINFO (not in Python's socket module): the socket's memory counters, the last
+#: of its 9 (SK_MEMINFO_DROPS) the datagrams dropped at its full receive buffer
+_SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55 if sys.platform.startswith("linux") else None)
+_NO_RX = (0, None, None, -float("inf"))
+
+
+class _BoundedUdp(UdpEndpoint):
+    """The Link's UdpEndpoint as the I/O thread reads it: at most ``max_batch`` datagrams a
+    ``recv()``; ``full`` says the last one stopped there (more were waiting)."""
+
+    def __init__(self, inner: UdpEndpoint, max_batch: int) -> None:   # noqa: D107 - no super().__init__
+        self.inner = inner
+        self.sock = inner.sock
+        self.address = inner.address
+        self.send_errors = 0
+        self.max_batch = max_batch
+        self.full = False
+
+    def __getattr__(self, name: str):    # anything else the Link keeps on its endpoint
+        return getattr(self.__dict__["inner"], name)
+
+    def recv(self) -> list:
+        out = []
+        recvfrom, n, size = self.sock.recvfrom, self.max_batch, PACKET_SIZE + 64
+        while len(out) < n:
+            try:
+                data, addr = recvfrom(size)
+            except (BlockingIOError, InterruptedError):
+                self.full = False
+                return out
+            except ConnectionRefusedError:   # ICMP from a previous send; nothing to read
+                continue
+            out.append((data, addr[:2]))
+        self.full = True
+        return out
+
+    def kernel_drops(self) -> Optional[int]:
+        """Datagrams the kernel dropped at this socket's full receive buffer (Linux), else None."""
+        if _SO_MEMINFO is None:
+            return None
+        try:
+            info = self.sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 36)
+        except OSError:
+            return None
+        return int.from_bytes(info[32:36], sys.byteorder) if len(info) >= 36 else None
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class LinkIO:
+    """Exchange states with the peer at the other end of ``link`` for one side's servo tick.
+
+    ``mode``: "auto" (an I/O thread for a ``UdpEndpoint`` unless ``lockstep``),
+    "thread" or "tick" (see the module doc); ``max_batch``: datagrams read per
+    wake of the I/O thread; ``idle_timeout`` (s): the I/O thread's longest
+    wait (delayed datagrams of an Impairment are sent by then at the latest).
+    """
+
+    def __init__(self, link: Link, *, mode: str = "auto", lockstep: bool = False,
+                 max_batch: int = MAX_BATCH, idle_timeout: float = 0.001, wake="tap") -> None:
+        if mode not in IO_MODES:
+            raise ValueError(f"mode must be one of {', '.join(IO_MODES)}, got {mode!r}")
+        if not (isinstance(max_batch, int) and max_batch >= 1):
+            raise ValueError(f"max_batch must be an int >= 1, got {max_batch!r}")
+        if mode == "auto":
+            mode = "thread" if isinstance(link.endpoint, UdpEndpoint) and not lockstep else "tick"
+        if mode == "thread" and not isinstance(link.endpoint, UdpEndpoint):
+            raise ValueError("an I/O thread needs the link on a UdpEndpoint")
+        self.link = link
+        self.mode = mode
+        self.threaded = mode == "thread"
+        self.max_batch = max_batch
+        self.idle_timeout = float(idle_timeout)
+        self.wake = wake
+        self._clock = link.clock
+        self._rx = _NO_RX            # (n, packet, remote_session, last_rx): the received slot
+        self._taken = 0
+        self._tx = None              # the posted state (a tuple), or None
+        self._sent = None            # the last one sent
+        self.session: Optional[int] = None   # the remote session of the packet last taken
+        self.last_rx = -float("inf")         # link clock at its arrival
+        self.polls = 0                       # Link.poll calls
+        self.floods = 0                      # batches that came back full (the I/O thread paused)
+        self.error: Optional[BaseException] = None   # what stopped the I/O thread, if anything
+        self._thread: Optional[threading.Thread] = None
+        self._stop = False
+        self._wake = threading.Lock()        # a binary semaphore: locked = nothing to do
+        self._ep: Optional[_BoundedUdp] = None
+        self._inner = None
+
+    # -- the servo tick's side -----------------------------------------------------------
+    def take(self):
+        """The newest packet accepted since the last call, or None (servo thread).
+        ``session`` and ``last_rx`` are those of the packet returned."""
+        if not self.threaded:
+            self._poll()
+        rx = self._rx
+        if rx[0] == self._taken:
+            return None
+        self._taken = rx[0]
+        self.session = rx[2]
+        self.last_rx = rx[3]
+        return rx[1]
+
+    def silence(self) -> float:
+        """Seconds (link clock) since the packet last taken arrived; inf before the first."""
+        return self._clock() - self.last_rx
+
+    def post(self, t, position, velocity, force, orientation, energy_in, buttons, flags) -> None:
+        """Hand over this tick's state (SI units) to be sent (servo thread)."""
+        p, v, f, o = position, velocity, force, orientation
+        tx = (t, p[0], p[1], p[2], v[0], v[1], v[2], f[0], f[1], f[2], o[0], o[1], o[2], o[3],
+              energy_in, buttons, flags)
+        self._tx = tx
+        if not self.threaded:
+            self._send(tx)          # the I/O thread is woken by kick(), a tap after the tick
+
+    def kick(self, _pipeline=None) -> None:
+        """Wake the I/O thread (a servo tap: after the tick's output is written)."""
+        if self._wake.locked():
+            try:
+                self._wake.release()
+            except RuntimeError:
+                pass
+
+    # -- pumping (the I/O thread, or the tick in "tick" mode) -----------------------------
+    def _send(self, tx) -> None:
+        self._sent = tx
+        self.link.send(tx[0], (tx[1], tx[2], tx[3]), (tx[4], tx[5], tx[6]), (tx[7], tx[8], tx[9]),
+                       orientation=(tx[10], tx[11], tx[12], tx[13]), energy_in=tx[14],
+                       buttons=tx[15], flags=tx[16])
+
+    def _poll(self) -> None:
+        link = self.link
+        self.polls += 1
+        pkt = link.poll()
+        if pkt is not None:
+            last_rx = getattr(link, "last_rx", None)
+            if last_rx is None:
+                last_rx = self._clock() - link.silence()
+            self._rx = (self._rx[0] + 1, pkt, link.remote_session, last_rx)
+
+    # -- the I/O thread --------------------------------------------------------------------
+    def start(self) -> "LinkIO":
+        """Start the I/O thread (thread mode; a no-op in tick mode)."""
+        if not self.threaded or self._thread is not None:
+            return self
+        self._inner = self.link.endpoint
+        self._ep = _BoundedUdp(self._inner, self.max_batch)
+        self.link.endpoint = self._ep
+        self._stop = False
+        if not self._wake.locked():
+            self._wake.acquire()
+        self._thread = threading.Thread(target=self._run, name="hapticbridge-teleop-io", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the I/O thread; the Link is the caller's again. Idempotent."""
+        th = self._thread
+        if th is None:
+            return
+        self._stop = True
+        self._release()
+        th.join(timeout)
+        self._thread = None
+        if self.link.endpoint is self._ep:
+            self.link.endpoint = self._inner
+
+    def _release(self) -> None:
+        wake = self._wake
+        if wake.locked():
+            try:
+                wake.release()
+            except RuntimeError:      # released meanwhile by another caller
+                pass
+
+    @property
+    def running(self) -> bool:
+        th = self._thread
+        return th is not None and th.is_alive()
+
+    @property
+    def kernel_dropped(self) -> Optional[int]:
+        """Datagrams the kernel dropped at this socket's full buffer (Linux), else None."""
+        ep = self._ep
+        return ep.kernel_drops() if ep is not None else None
+
+    def _run(self) -> None:
+        ep, acquire, timeout = self._ep, self._wake.acquire, self.idle_timeout
+        mono = time.monotonic
+        next_t = mono() + timeout
+        try:
+            while not self._stop:
+                if self.wake == "tap":
+                    acquire(True, timeout)      # the tick's wake (or, without ticks, the timeout)
+                else:                           # a fixed cadence of its own
+                    now = mono()
+                    if next_t > now:
+                        acquire(True, next_t - now)
+                    next_t += timeout
+                    if next_t < now:
+                        next_t = now + timeout
+                if self._stop:
+                    break
+                tx = self._tx
+                if tx is not None and tx is not self._sent:
+                    self._send(tx)
+                self._poll()                # at most max_batch datagrams; the kernel keeps or drops the rest
+                if ep.full:
+                    self.floods += 1
+        except BaseException as exc:  # noqa: BLE001 - kept for status(); the side sees silence
+            self.error = exc
+
+    def status(self) -> dict:
+        """The I/O figures for display (any thread)."""
+        return {"io": self.mode, "io_polls": self.polls, "io_floods": self.floods,
+                "kernel_dropped": self.kernel_dropped,
+                "io_error": (f"{type(self.error).__name__}: {self.error}" if self.error else None)}

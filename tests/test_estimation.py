@@ -190,3 +190,74 @@ def test_bad_reset_and_dt_are_refused():
         est.update(0.0, 0.0, 0.0, dt=-0.001)
     with pytest.raises(ValueError, match="rad_per_count"):
         steady_state_gain(DT)
+
+
+# -- pinned by a mutation audit (each of these one-line changes passed every test before) ----------
+@pytest.mark.parametrize("mode", ["steady", "filterpy"])
+def test_the_three_joints_are_the_same_linear_filter(mode):
+    """Fed the same angles, the three joints give the same estimates, and negated angles give
+    exactly negated ones (no joint has its own gain, none treats the sign of the error apart)."""
+    rng = np.random.default_rng(7)
+    z = quantise(np.cumsum(rng.normal(0.0, 0.002, 400)))
+    a, b = JointEstimator(DT, mode=mode), JointEstimator(DT, mode=mode)
+    for zi in z:
+        zi = float(zi)
+        a.update(zi, zi, zi)
+        b.update(-zi, -zi, -zi)
+        assert a.q[0] == a.q[1] == a.q[2] and a.qd[0] == a.qd[1] == a.qd[2]
+        assert b.q == [-v for v in a.q] and b.qd == [-v for v in a.qd]
+
+
+@pytest.mark.parametrize("mode", ["steady", "filterpy"])
+def test_explicit_dt_is_used_for_every_joint(mode):
+    est = JointEstimator(DT, mode=mode)
+    est.reset((0.0, 0.1, 0.2), qd=(1.0, -2.0, 3.0))
+    est.update(0.002, 0.1 - 0.004, 0.2 + 0.006, dt=0.002)   # exactly where a 2 ms prediction lands
+    assert est.q == pytest.approx([0.002, 0.096, 0.206], abs=1e-12)
+    assert est.qd == pytest.approx([1.0, -2.0, 3.0], abs=1e-9)
+
+
+@pytest.mark.parametrize("where", [0, 1, 2])
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_a_non_finite_angle_of_any_joint_is_refused(where, bad):
+    est = JointEstimator(DT)
+    est.update(0.1, 0.2, 0.3)
+    z = [0.1, 0.2, 0.3]
+    z[where] = bad
+    with pytest.raises(ValueError, match="finite"):
+        est.update(*z)
+    with pytest.raises(ValueError, match="finite"):
+        est.reset(z)
+    assert est.q == [0.1, 0.2, 0.3] and est.qd == [0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="dt"):
+        est.update(0.1, 0.2, 0.3, dt=0.0)
+    for n in (2, 4):
+        with pytest.raises(ValueError, match="3 values"):
+            est.update_vec([0.1] * n)
+
+
+def test_reset_without_angles_zeroes_the_velocity_and_restarts_on_the_next_angle():
+    est = JointEstimator(DT)
+    for i in range(200):
+        est.update(0.001 * i, -0.002 * i, 0.0)
+    assert abs(est.qd[0]) > 0.5 and abs(est.qd[1]) > 1.0
+    est.reset()
+    assert est.qd == [0.0, 0.0, 0.0]
+    est.update(0.5, 0.6, 0.7)
+    assert est.q == [0.5, 0.6, 0.7] and est.qd == [0.0, 0.0, 0.0]
+
+
+def test_filterpy_reset_restarts_the_covariance_too():
+    """After a reset the filterpy mode behaves as a fresh filter started there (its converged
+    covariance would make it trust the old motion model instead)."""
+    used, fresh = JointEstimator(DT, mode="filterpy"), JointEstimator(DT, mode="filterpy")
+    for i in range(300):
+        used.update(0.001 * i, 0.0, 0.0)
+    used.reset((0.2, 0.3, 0.4))
+    fresh.reset((0.2, 0.3, 0.4))
+    np.testing.assert_array_equal(used.filters[0].P, fresh.filters[0].P)
+    for i in range(20):
+        z = (0.2 + 0.002 * i, 0.3, 0.4 - 0.001 * i)
+        used.update(*z)
+        fresh.update(*z)
+    assert used.q == pytest.approx(fresh.q, abs=1e-15) and used.qd == pytest.approx(fresh.qd, abs=1e-12)

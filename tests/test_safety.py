@@ -432,3 +432,46 @@ def test_every_tick_after_a_latch_writes_enable_false_and_zero(trigger, code):
         assert any(r[2] and any(v != 0.0 for v in r[3]) for r in before)     # it was pushing
         bad = [r for r in after if r[2] or any(v != 0.0 for v in r[3])]
         assert bad == [], bad[:3]
+
+
+# -- pinned by a mutation audit (each of these one-line changes passed every test before) ----------
+def test_a_good_tick_restarts_the_overrun_run_and_clear_does_too():
+    s = Safety(user_budget_s=0.0005, overrun_limit=3)
+    assert not s.check_overrun(600_000) and not s.check_overrun(600_000)
+    assert s.check_overrun(100_000)           # a good tick: the run starts again
+    assert not s.check_overrun(600_000) and not s.check_overrun(600_000) and not s.faulted
+    assert not s.check_overrun(600_000) and s.fault_code == FAULT_CODES["user_overrun"]
+    s.clear()                                  # a cleared fault starts a new run too
+    assert not s.check_overrun(600_000) and not s.check_overrun(600_000) and not s.faulted
+    assert not s.check_overrun(600_000) and s.faulted
+
+
+@pytest.mark.parametrize("joint", [0, 1, 2])
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_limit_output_clamps_a_joint_that_alone_is_over_its_limit(joint, sign):
+    s = Safety(OMNI)
+    extra = [0.0, 0.0, 0.0]
+    extra[joint] = sign * 2.0 * OMNI.torque_limits[joint]
+    force, torque = [0.1, 0.0, 0.0], [0.0, 0.0, 0.0]
+    J = (0.01, 0.13, -0.02, 0.15, 0.0, 0.11, -0.03, 0.12, 0.09)
+    assert s.limit_output(force, extra, J, torque) is True
+    assert torque[joint] == sign * OMNI.torque_limits[joint] and s.torque_clamps == 1
+    for i in range(3):
+        if i != joint:
+            assert torque[i] == pytest.approx(J[i] * 0.1, abs=1e-15)     # (Jᵀ·F)_i, F along x
+
+
+def test_every_excursion_is_counted_also_after_a_clear_or_a_new_workspace():
+    """The workspace guard counts excursions: leaving again after a clear, or being outside a
+    newly set workspace, is a new one (and latches again)."""
+    s = Safety(workspace=SphereWorkspace((0.0, 0.0, 0.0), 0.05))
+    out = (0.1, 0.0, 0.0)
+    assert not s.check_state(out, (0, 0, 0)) and s.workspace_exits == 1
+    s.clear()
+    assert not s.check_state(out, (0, 0, 0))                  # still outside: latched again
+    assert s.faulted and s.workspace_exits == 2
+    counting = Safety(workspace=SphereWorkspace((0.0, 0.0, 0.0), 0.05), workspace_action="count")
+    assert counting.check_state(out, (0, 0, 0)) and counting.check_state(out, (0, 0, 0))
+    assert counting.workspace_exits == 1                       # one excursion, two ticks
+    counting.workspace = BoxWorkspace((0.2, 0.2, 0.2), (0.3, 0.3, 0.3))
+    assert counting.check_state(out, (0, 0, 0)) and counting.workspace_exits == 2

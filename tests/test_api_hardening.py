@@ -389,3 +389,57 @@ def test_without_a_reading_at_open_the_state_says_so_with_nan_not_zeros():
             dev.free()
     finally:
         REGISTRY.pop("late", None)
+
+
+# -- properties over arbitrary input (bounded, derandomized under CI) ---------------------------
+from hypothesis import given, settings, strategies as hs  # noqa: E402
+
+_finite = hs.floats(allow_nan=False, allow_infinity=False)
+_scalar = hs.one_of(_finite, hs.floats(), hs.integers(-10**6, 10**6), hs.booleans(), hs.none(),
+                    hs.text(max_size=3), hs.binary(max_size=3), hs.complex_numbers(max_magnitude=10))
+_result = hs.one_of(
+    hs.none(), _scalar,
+    hs.lists(_scalar, max_size=5), hs.lists(_scalar, max_size=5).map(tuple),
+    hs.tuples(_finite, _finite, _finite),
+    hs.dictionaries(hs.integers(0, 3), _finite, max_size=3), hs.sets(_finite, max_size=4),
+    hs.text(max_size=4), hs.binary(max_size=4),
+    hs.tuples(_finite, _finite, _finite).map(np.array))
+
+
+def _is_real(v) -> bool:
+    return type(v) in (float, int, np.float64) and (type(v) is not float or math.isfinite(v))
+
+
+@settings(max_examples=300, deadline=None)
+@given(_result)
+def test_guard_user_either_gives_three_finite_floats_or_latches_bad_user_force(out):
+    s = Safety(user_budget_s=1.0)
+    got = s.guard_user(lambda st: out, None)
+    items = None
+    if isinstance(out, (list, tuple, np.ndarray)) and len(out) == 3:
+        items = list(out)
+    if out is None:
+        assert got is None and not s.faulted
+    elif items is not None and all(_is_real(v) for v in items) and not any(
+            isinstance(v, bool) for v in items):
+        assert not s.faulted and got == tuple(float(v) for v in items)
+        assert all(math.isfinite(v) for v in got)
+    else:
+        assert got is None and s.fault_code == FAULT_CODES["bad_user_force"]
+        assert s.fault.startswith("on_tick ")
+
+
+@settings(max_examples=300, deadline=None)
+@given(hs.tuples(_finite, _finite, _finite))
+def test_any_finite_force_is_clamped_to_max_force_with_its_direction(f):
+    s = Safety()
+    F, tq = list(f), [0.0, 0.0, 0.0]
+    J = tuple(kin.jacobian((0.1, 0.4, 0.3)).ravel())
+    assert s.limit_output(F, (0.0, 0.0, 0.0), J, tq) and not s.faulted
+    assert all(map(math.isfinite, F + tq))
+    assert math.hypot(*F) <= MAX_F * (1 + 1e-12)
+    if F != list(f):                       # clamped: the same direction, the norm at the limit
+        m = max(map(abs, f))
+        u = np.array(f) / m
+        np.testing.assert_allclose(np.array(F), MAX_F * u / np.linalg.norm(u), rtol=1e-9, atol=1e-300)
+        assert math.hypot(*F) == pytest.approx(MAX_F, rel=1e-12)

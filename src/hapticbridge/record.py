@@ -17,12 +17,12 @@ servo_timing, recording. SI units, base frame.
 from __future__ import annotations
 
 from .recording.layout import FIELDS
-from .recording.reader import Recording, RecordingError, load
+from .recording.reader import Recording, RecordingDamagedWarning, RecordingError, load
 from .recording.recover import recover
 from .recording.recorder import Recorder, device_metadata
 from .recording.export import EXPORT_COLUMNS, read_csv, rts_smooth, to_csv, to_npz
 from .recording.writer import McapSink, TOPIC_JOINTS, TOPIC_POSE, TOPIC_STATE, TOPIC_TF
 
-__all__ = ["Recorder", "Recording", "RecordingError", "load", "recover", "FIELDS", "McapSink",
+__all__ = ["Recorder", "Recording", "RecordingError", "RecordingDamagedWarning", "load", "recover", "FIELDS", "McapSink",
            "device_metadata", "to_csv", "to_npz", "read_csv", "rts_smooth", "EXPORT_COLUMNS",
            "TOPIC_STATE", "TOPIC_POSE", "TOPIC_TF", "TOPIC_JOINTS"]

@@ -258,6 +258,27 @@ def test_hello_reply_and_state_packets_are_refused_by_the_wrong_side():
     assert leader.session == follower.session
 
 
+def test_authenticated_but_invalid_handshakes_are_malformed():
+    codec = hs.HandshakeCodec(KEY)
+
+    def signed(kind, session, nl, nf, reserved=bytes(8)):
+        body = struct.pack("<2sBBI16s16s", pk.MAGIC, pk.VERSION, kind, session, nl, nf) + reserved
+        return body + hmac.digest(codec._mac_key, body, hashlib.sha256)[:pk.MAC_SIZE]
+
+    n = bytes(range(16))
+    assert codec.decode(signed(hs.KIND_HELLO, 0, n, bytes(16))) == (hs.KIND_HELLO, 0, n, bytes(16))
+    for bad in (signed(hs.KIND_HELLO, 5, n, bytes(16)),            # a HELLO with a session id
+                signed(hs.KIND_HELLO, 0, n, n),                     # ... with a follower nonce
+                signed(hs.KIND_REPLY, 0, n, n),                     # a REPLY without a session id
+                signed(9, 1, n, n),                                 # an unknown kind
+                signed(hs.KIND_REPLY, 1, n, n, reserved=b"\1" + bytes(7))):
+        assert pytest.raises(PacketError, codec.decode, bad).value.reason == "malformed"
+    # the handshake key is derived from the shared key: a MAC with the shared key itself fails
+    body = signed(hs.KIND_HELLO, 0, n, bytes(16))[:48]
+    assert pytest.raises(PacketError, codec.decode, _resigned(body)).value.reason == "unauthenticated"
+    assert pytest.raises(ValueError, hs.HandshakeCodec, b"short")
+
+
 def test_reordered_and_duplicated_datagrams_only_the_newest_acts():
     a, b, leader, follower = _pair()
     _connect(leader, follower, (0.0, 0.0, 0.0))

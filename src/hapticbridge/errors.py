@@ -7,6 +7,7 @@ __all__ = [
     "URLError",
     "TransportError",
     "DeviceLost",
+    "DeviceFault",
     "FaultError",
     "CommandError",
     "RecordingError",
@@ -31,6 +32,17 @@ class TransportError(HapticBridgeError, OSError):
 
 class DeviceLost(TransportError):
     """The device vanished or went silent (unplugged, link timeout)."""
+
+
+class DeviceFault(TransportError):
+    """The device's firmware reported a fault of its own (FAULT message or STATUS_FAULT):
+    overcurrent, overtemperature, encoder… ``code`` and ``detail`` are the FAULT's
+    (0 when only the status bit told)."""
+
+    def __init__(self, message: str, code: int = 0, detail: int = 0) -> None:
+        super().__init__(message)
+        self.code = code
+        self.detail = detail
 
 
 class FaultError(HapticBridgeError, RuntimeError):

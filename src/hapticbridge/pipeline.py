@@ -15,7 +15,7 @@ from typing import Callable, Optional
 
 from .calibration import Calibration
 from .control import Controller
-from .errors import DeviceLost
+from .errors import DeviceFault, DeviceLost
 from .estimation import JointEstimator
 from .kinematics import fk_jacobian_fast
 from .model import DeviceModel
@@ -334,10 +334,13 @@ class Pipeline:
             raise exc
 
     def _fault_io(self, kind: str, exc: BaseException) -> None:
+        label = kind.replace('_', ' ')
+        if isinstance(exc, DeviceFault):   # the firmware's own fault (overcurrent, encoder…)
+            kind, label = "device", "firmware fault"
         with self.lock:
             self.errors += 1
             self.last_error = exc
-            self.safety.latch(FAULT_CODES[kind], f"{kind.replace('_', ' ')}: {exc}")
+            self.safety.latch(FAULT_CODES[kind], f"{label}: {exc}")
             self.fault_code = self.safety.fault_code
             f, t = self.force, self.torque
             f[0] = f[1] = f[2] = t[0] = t[1] = t[2] = 0.0

@@ -31,7 +31,8 @@ __all__ = [
     "STATUS_MOTORS_ON", "STATUS_WATCHDOG", "STATUS_FAULT", "STATUS_BOOT", "STATUS_OVERRUN",
     "FAULT_WATCHDOG", "FAULT_OVERCURRENT", "FAULT_OVERTEMP", "FAULT_ENCODER",
     "FAULT_BAD_CONFIG", "FAULT_BAD_COMMAND", "FAULT_REBOOT", "FAULT_NAMES",
-    "CONFIG_CLEAR_FAULT", "DEFAULT_RATE_HZ", "DEFAULT_WATCHDOG_US", "DEFAULT_TORQUE_SCALE",
+    "fault_text", "CONFIG_CLEAR_FAULT", "DEFAULT_RATE_HZ", "DEFAULT_WATCHDOG_US",
+    "DEFAULT_TORQUE_SCALE",
     "MAX_FRAME", "crc16", "encode_payload", "decode_payload", "encode_frame", "decode_frame",
     "encode", "encode_state", "encode_command", "FrameError", "ProtocolVersionError",
     "check_version", "FrameDecoder",
@@ -88,6 +89,26 @@ FAULT_NAMES = {FAULT_WATCHDOG: "watchdog", FAULT_OVERCURRENT: "overcurrent",
                FAULT_OVERTEMP: "overtemperature", FAULT_ENCODER: "encoder",
                FAULT_BAD_CONFIG: "bad configuration", FAULT_BAD_COMMAND: "bad command",
                FAULT_REBOOT: "reboot"}
+
+
+def fault_text(code: int, detail: int) -> str:
+    """What a FAULT(code, detail) means, in words ("overcurrent on motor 2")."""
+    if code == FAULT_WATCHDOG:
+        return f"watchdog ({detail} µs without a command)"
+    if code in (FAULT_OVERCURRENT, FAULT_OVERTEMP):
+        return f"{FAULT_NAMES[code]} on motor {detail}"
+    if code == FAULT_ENCODER:
+        return f"encoder fault on joint {detail}"
+    if code == FAULT_BAD_CONFIG:
+        return f"bad configuration (refused value {detail})"
+    if code == FAULT_BAD_COMMAND:
+        return f"bad command (refused torque scale {detail})"
+    if code == FAULT_REBOOT:
+        return f"reboot (reset cause {detail})"
+    if code >= 0x100:
+        return f"vendor fault 0x{code:04x} (detail {detail})"
+    return f"unknown fault code {code} (detail {detail})"
+
 
 CONFIG_CLEAR_FAULT = 1 << 0   # Config.flags: clear latched faults and re-arm the watchdog
 

@@ -4,7 +4,8 @@ It behaves like firmware: it owns the clock and streams STATE at the
 configured rate, obeys COMMAND (motor counts × scale µN·m), runs the
 command watchdog, answers GET_INFO / CONFIG / HEARTBEAT and reports faults.
 For tests it can inject faults: drop, corrupt, garbage, delay, stall,
-reboot, unplug.
+reboot, unplug, and the firmware's own: a sequence jump, a HELLO of another
+version, a FAULT (overcurrent, encoder…) latched with STATUS_FAULT.
 
     with hb.emulate("pty") as emu:           # a separate process on a pseudo-terminal
         with hb.open(emu.url) as dev: ...     # emu.url == "serial:/dev/pts/N"
@@ -36,7 +37,8 @@ from .hand import HAND_NAMES as HANDS
 
 __all__ = ["emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KINDS", "HANDS", "serve_forever"]
 
-FAULT_KINDS = ("drop", "corrupt", "garbage", "delay", "stall", "reboot", "unplug")
+FAULT_KINDS = ("drop", "corrupt", "garbage", "delay", "stall", "reboot", "unplug",
+               "seq_jump", "hello", "fault")
 #: the simulated user's hand (as mock://?hand=): HANDS; "none": the arm on a bench, nobody holding it
 _MODELS = {"omni": OMNI, "touch": TOUCH}
 _MAX_RATE_HZ = 10_000
@@ -76,8 +78,11 @@ class FirmwareCore:
         self._make_sim = lambda: SimulatedOmni(model, seed=seed, substeps=substeps)
         self.watchdog_trips = 0
         self.commands = 0
+        self.enabled_commands = 0    # COMMANDs received with enable = 1 (applied or not)
         self.bad_commands = 0
         self.reboots = 0
+        self.pending: list = []      # injected messages, sent before the next STATE
+        self._bogus = (0, 0)         # (seq offset, frames): injected out-of-sequence STATEs
         self.boot(time.perf_counter_ns(), first=True)
 
     def boot(self, now_ns: int, first: bool = False) -> None:
@@ -96,6 +101,9 @@ class FirmwareCore:
         self.last_cmd_ns = now_ns
         self.torque = (0.0, 0.0, 0.0)   # N·m applied to the joints
         self.overrun = False
+        self.fault_code = 0          # a latched firmware fault (FAULT_OVERCURRENT…), 0 = none
+        self.fault_detail = 0
+        self.fault_persist = False   # its cause remains: CLEAR_FAULT clears it, it latches again
         if not first:
             self.reboots += 1
 
@@ -118,7 +126,27 @@ class FirmwareCore:
             s |= P.STATUS_BOOT
         if self.overrun:
             s |= P.STATUS_OVERRUN
+        if self.fault_code:
+            s |= P.STATUS_FAULT
         return s
+
+    def inject_fault(self, code: int, detail: int, persist: bool = False, message: bool = True) -> None:
+        """Latch a firmware fault: motors off, STATUS_FAULT, FAULT(code, detail) sent once
+        (``message`` False: only the status bit tells); CONFIG with CLEAR_FAULT clears it
+        unless ``persist`` (its cause remains: it latches again at once)."""
+        self.fault_code, self.fault_detail, self.fault_persist = int(code), int(detail), bool(persist)
+        self.motors_on = False
+        self.torque = (0.0, 0.0, 0.0)
+        if message:
+            self.pending.append(P.Fault(self.fault_code, self.fault_detail))
+
+    def inject_seq_jump(self, n: int, frames: int = 1) -> None:
+        """The next ``frames`` STATEs carry seq + ``n`` (time as usual); ``frames`` 0:
+        the sequence counter itself jumps by ``n``."""
+        if frames <= 0:
+            self.seq += int(n)
+        else:
+            self._bogus = (int(n), int(frames))
 
     def hello(self) -> P.Hello:
         code = P.MODEL_TOUCH if self.model.name.upper() == "TOUCH" else P.MODEL_OMNI
@@ -130,8 +158,14 @@ class FirmwareCore:
         t = type(msg)
         if t is P.Command:
             self.commands += 1
+            if msg.enable:
+                self.enabled_commands += 1
             self.last_cmd_ns = now_ns
             self.armed = True
+            if self.fault_code:         # a latched fault: the motors stay off until CLEAR_FAULT
+                self.torque = (0.0, 0.0, 0.0)
+                self.motors_on = False
+                return
             if self.tripped:
                 if not msg.enable:      # the host's deliberate re-arm
                     self.tripped = False
@@ -154,7 +188,13 @@ class FirmwareCore:
             if msg.flags & P.CONFIG_CLEAR_FAULT:
                 self.tripped = False
                 self.armed = False
+                code, detail, persist = self.fault_code, self.fault_detail, self.fault_persist
+                self.fault_code = 0
             out.append(P.Config(self.rate_hz, self.watchdog_us, 0))
+            if msg.flags & P.CONFIG_CLEAR_FAULT and code and persist:   # its cause remains
+                self.inject_fault(code, detail, persist=True)
+                out.extend(self.pending)
+                self.pending.clear()
         elif t is P.GetInfo:
             out.append(self.hello())
         elif t is P.Heartbeat:
@@ -163,6 +203,9 @@ class FirmwareCore:
 
     def tick(self, now_ns: int, out: list) -> P.State:
         """Advance physics to ``now_ns``, run the watchdog, append and return the STATE."""
+        if self.pending:
+            out.extend(self.pending)
+            self.pending.clear()
         if self.armed and self.watchdog_us and not self.tripped:
             silent_us = (now_ns - self.last_cmd_ns) // 1000
             if silent_us > self.watchdog_us:
@@ -180,7 +223,11 @@ class FirmwareCore:
         e1, e2, e3 = self.sim.encoder_counts()
         g1, g2, g3 = self.sim.gimbal_counts()
         clip = lambda g: 0 if g < 0 else (65535 if g > 65535 else int(g))  # noqa: E731
-        st = P.State(self.seq & 0xFFFFFFFF, ((now_ns - self.boot_ns) // 1000) & 0xFFFFFFFF,
+        seq = self.seq
+        if self._bogus[1]:
+            seq += self._bogus[0]
+            self._bogus = (self._bogus[0], self._bogus[1] - 1)
+        st = P.State(seq & 0xFFFFFFFF, ((now_ns - self.boot_ns) // 1000) & 0xFFFFFFFF,
                      int(e1), int(e2), int(e3), clip(g1), clip(g2), clip(g3),
                      int(self.sim.buttons) & 0xFF, self.status_flags())
         self.seq += 1
@@ -191,8 +238,9 @@ class FirmwareCore:
         return {"seq": self.seq, "rate_hz": self.rate_hz, "watchdog_us": self.watchdog_us,
                 "motors_on": self.motors_on and not self.tripped, "tripped": self.tripped,
                 "applied_torque": list(self.torque if self.motors_on and not self.tripped else (0.0,) * 3),
-                "commands": self.commands, "watchdog_trips": self.watchdog_trips,
-                "reboots": self.reboots, "booting": self.booting,
+                "commands": self.commands, "enabled_commands": self.enabled_commands,
+                "watchdog_trips": self.watchdog_trips,
+                "reboots": self.reboots, "booting": self.booting, "fault_code": self.fault_code,
                 "q": list(self.sim.q), "t": self.sim.t}
 
 
@@ -453,7 +501,11 @@ class Emulator:
     # -- control ---------------------------------------------------------------
     def inject(self, kind: str, **params) -> None:
         """Inject a fault: ``drop(n)``, ``corrupt(n)``, ``garbage(n bytes)``,
-        ``delay(seconds, n)``, ``stall(seconds)``, ``reboot()``, ``unplug(seconds)``."""
+        ``delay(seconds, n)``, ``stall(seconds)``, ``reboot()``, ``unplug(seconds)``;
+        the firmware's: ``seq_jump(n, frames=1)`` (the next ``frames`` STATEs carry seq + n;
+        frames=0: the counter jumps), ``hello(major, minor, serial)`` (a HELLO mid-stream),
+        ``fault(code, detail, persist=False, message=True)`` (a latched firmware fault,
+        STATUS_FAULT; see FirmwareCore.inject_fault)."""
         now = time.perf_counter_ns()
         with self._lock:
             if kind == "drop":
@@ -472,6 +524,17 @@ class Emulator:
             elif kind == "unplug":
                 self._unplug_until = now + int(float(params.get("seconds", 0.1)) * 1e9)
                 self.link.unplug(True)
+            elif kind == "seq_jump":
+                self.core.inject_seq_jump(int(params.get("n", 2**30)), int(params.get("frames", 1)))
+            elif kind == "hello":
+                h = self.core.hello()
+                self.core.pending.append(h._replace(major=int(params.get("major", P.PROTOCOL_MAJOR + 1)),
+                                                    minor=int(params.get("minor", 0)),
+                                                    serial=int(params.get("serial", h.serial))))
+            elif kind == "fault":
+                self.core.inject_fault(int(params.get("code", P.FAULT_OVERCURRENT)),
+                                       int(params.get("detail", 1)), bool(params.get("persist", False)),
+                                       bool(params.get("message", True)))
             else:
                 raise ValueError(f"unknown fault {kind!r}; known: {', '.join(FAULT_KINDS)}")
 

@@ -9,12 +9,23 @@ firmware_protocol/PROTOCOL.md (section 6; the database is firmware_protocol/omni
 is passed to python-can when given. The other options, the device clock,
 link-loss and fault behaviour are those of the ``serial:`` transport (see
 transports/serial.py): STATE arrives as three frames and is assembled on
-the last; seq (8 bits) and t_us (24 bits) are unwrapped here.
+the last; seq (8 bits) and t_us (24 bits) are unwrapped here (the seq where
+the device time says it is, so a gap of more than 128 frames unwraps right).
+
+Two hosts: several hosts on one bus are fine, for different nodes. A COMMAND or
+CONFIG for our node from another sender means a second host drives our device:
+seen while connecting, ``open`` refuses; seen later, it latches a link fault
+(TransportError, output zero, enable 0) until ``clear_fault``. CAN has no
+exclusive open, so this is detection, not prevention: the other host's commands
+still reach the device. GET_INFO and HEARTBEAT of other hosts (a status tool)
+are only counted (``foreign_host_frames``).
 """
 from __future__ import annotations
 
+import time
+
 from .. import protocol as P
-from ..errors import CommandError, DeviceLost
+from ..errors import CommandError, DeviceLost, TransportError
 from ..types import DeviceInfo
 from .serial import FirmwareTransport
 
@@ -46,6 +57,8 @@ class CanTransport(FirmwareTransport):
         self._decoder = P.CanDecoder(self.node)
         self._cmd_id = P.CAN_BASE["COMMAND"] + self.node
         self._Message = None
+        self.foreign_host_frames = 0   # host frames for our node from another sender
+        self._foreign_commands = 0     # of which COMMAND or CONFIG (another host drives our node)
 
     def _open_link(self) -> None:
         import can
@@ -97,15 +110,49 @@ class CanTransport(FirmwareTransport):
             while m is not None:
                 if not (m.is_error_frame or m.is_remote_frame):
                     msg = dec.feed(m.arbitration_id, bytes(m.data))
-                    if msg is not None and dec.last not in _HOST_FRAMES:
-                        out.append(msg)
+                    if msg is not None:
+                        if dec.last not in _HOST_FRAMES:
+                            out.append(msg)
+                        elif getattr(m, "is_rx", True):     # not our own frame echoed back
+                            self._foreign(dec.last)
                 m = bus.recv(0.0)
         except Exception as exc:  # noqa: BLE001
             raise DeviceLost(f"CAN receive on {self.interface}:{self.channel} failed: {exc}") from exc
         return out
 
+    def _foreign(self, name: str) -> None:
+        self.foreign_host_frames += 1
+        if name not in ("COMMAND", "CONFIG"):
+            return
+        self._foreign_commands += 1
+        if self.is_open:
+            self._latch(TransportError(
+                f"another host is commanding CAN node {self.node} on {self.interface}:{self.channel} "
+                f"(a {name} from another sender): two hosts must not drive one device; stop the "
+                f"other one, then clear_fault()"))
+
+    def _handshake(self) -> None:
+        self._foreign_commands = 0
+        # listen first (5 periods, ≥ 20 ms): a host driving the node commands every period,
+        # and refusing before our GET_INFO and CONFIG leaves that host's session untouched
+        end = time.perf_counter() + max(0.02, 5.0 / self.rate_hz)
+        while not self._foreign_commands and time.perf_counter() < end:
+            self._poll(max(0.0, end - time.perf_counter()))
+        if not self._foreign_commands:
+            super()._handshake()
+        if self._foreign_commands:
+            raise TransportError(
+                f"CAN node {self.node} on {self.interface}:{self.channel} is already commanded by "
+                f"another host ({self._foreign_commands} COMMAND/CONFIG frames from another sender "
+                f"while connecting): two hosts must not drive one device")
+
     def _decoder_counters(self) -> dict:
         return self._decoder.counters()
+
+    def link_stats(self) -> dict:
+        s = super().link_stats()
+        s["foreign_host_frames"] = self.foreign_host_frames
+        return s
 
     def info(self) -> DeviceInfo:
         base = super().info()

@@ -16,24 +16,51 @@ TransportError once. The link recovers by itself when frames flow again (an
 I/O error makes ``read`` reopen the port, at most every 0.2 s); ``reconnect()``
 forces a fresh connection and handshake.
 
+Sequence: a STATE is used only when its ``seq`` and ``t_us`` advance together
+(within 2 ms, or 2 periods) past the newest used frame and its time is not
+ahead of the host's clock; duplicates, stale and out-of-sequence frames are
+counted and dropped, and do not keep the link alive. Three consecutive frames
+of a new, self-consistent sequence whose seq and time disagree with the old
+one resynchronise the stream (``resyncs``; the sample is marked
+``discontinuity``); old frames of the stream (a replay) never do.
+
+Link faults latch in the transport: a FAULT or STATUS_FAULT from the firmware
+(DeviceFault), a mid-stream HELLO of another protocol major or another device
+(ProtocolVersionError, TransportError), and on CAN a second host commanding
+the node. The error is raised once (the
+facade latches it) and every COMMAND written while latched is zero torque
+with enable = 0, whatever the caller asks, until ``clear_fault()``: it sends
+CONFIG with CLEAR_FAULT (after a HELLO fault also GET_INFO) and the latch
+clears when the device acknowledges (a HELLO of the right major and identity);
+a fault that persists latches again (PROTOCOL.md, section 4).
+
 Units at this edge: encoder and gimbal counts, motor counts (``scale``
 µN·m each): ``calibration_defaults()`` hands calibration the scales.
 """
 from __future__ import annotations
 
+import errno
 import math
+import os
 import select
 import time
 from typing import Optional
 
 from .. import protocol as P
-from ..errors import CommandError, DeviceLost, TransportError, URLError
+from ..errors import CommandError, DeviceFault, DeviceLost, TransportError, URLError
 from ..types import DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample, TORQUE_COUNTS
 from .base import Transport
 
 __all__ = ["FirmwareTransport", "SerialTransport"]
 
 _INFO_BITS = P.STATUS_MOTORS_ON | P.STATUS_BOOT   # informational status bits, not problems
+#: consecutive frames of a new, self-consistent sequence that resynchronise the stream
+RESYNC_FRAMES = 3
+#: how far (s) a frame's device time may run ahead of the host clock (against the best
+#: latency seen) before it counts as out of sequence: a bogus seq and t_us jump of one frame
+_AHEAD_S = 0.25
+#: seconds to wait for the device to acknowledge clear_fault() before the latch stands again
+_CLEAR_TIMEOUT = 0.5
 
 
 class FirmwareTransport(Transport):
@@ -82,6 +109,16 @@ class FirmwareTransport(Transport):
         self.reboots = 0
         self.reconnects = 0
         self.clamped = 0       # motor values beyond int16, clamped
+        self.duplicates = 0    # STATE frames repeating the newest used seq (dropped)
+        self.stale = 0         # STATE frames older than the newest used one (dropped)
+        self.out_of_sequence = 0   # STATE frames whose seq and t_us disagree, or from the future
+        self.resyncs = 0       # times the stream was resynchronised onto a new sequence
+        self.firmware_faults = 0   # FAULT messages (not watchdog, reboot) and STATUS_FAULT latches
+        self._latched: Optional[TransportError] = None   # a latched link fault: output forced to zero
+        self._latch_ack = "config"
+        self._latch_raised = False      # raised to the caller since it latched (or since a failed clear)
+        self._clear_request = False     # clear_fault() asked; the reading thread acts on it
+        self._clearing: Optional[tuple] = None   # (what acknowledges it: "config"/"hello", deadline)
         self._lost_since: Optional[float] = None
         self._last_reopen = 0.0
         self._raise_once: Optional[Exception] = None
@@ -113,7 +150,14 @@ class FirmwareTransport(Transport):
     def _reset_stream(self) -> None:
         self._newest: Optional[P.State] = None
         self._seq: Optional[int] = None
-        self._last_rx = time.perf_counter()
+        self._last_rx = time.perf_counter()    # the newest USED frame (the link timeout's)
+        self._unused = 0                       # frames dropped since then (the DeviceLost message)
+        self._cand: Optional[tuple] = None     # (seq, t_us, host s) of a new sequence being watched
+        self._cand_n = 0
+        self._offset = math.inf                # min(host µs − device µs) of used frames
+        self._discontinuity = False
+        self._period_us = 1e6 / self.rate_hz
+        self._tol_us = max(2000.0, 2.0 * self._period_us)
         self._tripped = False
         # until the device shows a STATE without STATUS_BOOT (it applied our CONFIG), BOOT
         # flags are the old news of frames already on the wire, not a new reboot
@@ -122,6 +166,9 @@ class FirmwareTransport(Transport):
     def open(self) -> None:
         if self.is_open:
             return
+        self._latched = None          # a deliberate (re)connection starts clean
+        self._clearing = None
+        self._clear_request = False
         self._open_link()
         try:
             self._handshake()
@@ -196,14 +243,90 @@ class FirmwareTransport(Transport):
             self._record_fault(msg)
             if msg.code == P.FAULT_REBOOT:
                 self._on_reboot()
+            elif msg.code != P.FAULT_WATCHDOG:    # the watchdog: STATUS_WATCHDOG raises, enable=0 re-arms
+                self.firmware_faults += 1
+                self._latch(DeviceFault(f"{P.fault_text(msg.code, msg.detail)} (FAULT {msg.code} "
+                                        f"from {self.url.text!r})", msg.code, msg.detail))
         elif t is P.Heartbeat:
             if msg.counter == self._hb_counter and self._hb_sent:
                 self.heartbeat_rtts.append(time.perf_counter() - self._hb_sent)
                 self._hb_sent = 0.0
         elif t is P.Hello:
-            self.hello = msg
+            self._on_hello(msg)
         elif t is P.Config:
             self.config_ack = msg
+            if self._clearing is not None and self._clearing[0] == "config":
+                self._clearing = None     # frames after the acknowledgement tell the device's state
+                self._latched = None
+
+    def _on_hello(self, h: P.Hello) -> None:
+        """A HELLO mid-stream: a reboot announces itself so; another major or another
+        device latches a fault (its counts and torques are not the ones calibrated)."""
+        ref = self.hello
+        if h.major != P.PROTOCOL_MAJOR:
+            was = f"{ref.major}.{ref.minor}" if ref is not None else "?"
+            self._latch(P.ProtocolVersionError(
+                f"the device at {self.url.text!r} announced firmware protocol {h.major}.{h.minor} in "
+                f"the middle of the session (it connected as {was}; this hapticbridge speaks "
+                f"{P.PROTOCOL_VERSION}): refusing to drive the motors"), ack="hello")
+            return
+        if ref is not None and (h.model, h.counts_per_rev, h.serial) != (ref.model, ref.counts_per_rev,
+                                                                          ref.serial):
+            self._latch(TransportError(
+                f"another device answered on {self.url.text!r}: HELLO of serial {h.serial:08X}, "
+                f"model {h.model}, {h.counts_per_rev} counts/rev where {ref.serial:08X}, model "
+                f"{ref.model}, {ref.counts_per_rev} counts/rev connected: refusing to drive the motors"),
+                ack="hello")
+            return
+        self.hello = h
+        if self._clearing is not None and self._clearing[0] == "hello":
+            self._clearing = None         # the device is back to the one we calibrated
+            self._latched = None
+
+    def _latch(self, exc: TransportError, ack: str = "config") -> None:
+        """Latch a link fault (the first one stands): raised once by ``read``, and every
+        COMMAND is zero torque with enable = 0 until ``clear_fault`` clears it, when the
+        device answers CLEAR_FAULT (``ack`` "config") or GET_INFO (``ack`` "hello")."""
+        if self._latched is not None and self._clearing is None:
+            if ack == "hello":           # clearing must then also see the right HELLO
+                self._latch_ack = ack
+            return
+        # (a fault while a clear is under way: the clear failed, this one stands, raised again)
+        self._latched = exc
+        self._latch_ack = ack
+        self._latch_raised = False
+        self._clearing = None
+        try:
+            self._send_command(self._seq or 0, 0, 0, 0, False)   # motors off now, not at the next tick
+        except Exception:  # noqa: BLE001 - the link may be gone; the firmware watchdog takes over
+            pass
+
+    @property
+    def latched(self) -> Optional[str]:
+        """The latched link fault (its message), or None."""
+        exc = self._latched
+        return None if exc is None else str(exc)
+
+    def clear_fault(self) -> None:
+        """The application cleared its fault (``Device.clear_fault``, any thread): the reading
+        thread sends CONFIG with CLEAR_FAULT (after a HELLO fault also GET_INFO); a latched link
+        fault clears when the device acknowledges, and stands again (raised) if it does not."""
+        self._clear_request = True
+
+    def _start_clear(self) -> None:
+        self._clear_request = False
+        latched = self._latched
+        if latched is None:
+            return
+        try:
+            self._send(P.Config(self.rate_hz, self.watchdog_us, P.CONFIG_CLEAR_FAULT))
+            kind = self._latch_ack
+            if kind == "hello":
+                self._send(P.GetInfo())
+        except Exception:  # noqa: BLE001 - no link: the latch stands (raised again)
+            self._latch_raised = False
+            return
+        self._clearing = (kind, time.perf_counter() + _CLEAR_TIMEOUT)
 
     def _on_reboot(self) -> None:
         if self._seq is None or self._booting:
@@ -211,6 +334,7 @@ class FirmwareTransport(Transport):
         self._booting = True
         self.reboots += 1
         self._seq = None
+        self._cand = None
         self._raise_once = TransportError(
             f"the device at {self.url.text!r} rebooted (motors off); the link was reconfigured")
         try:
@@ -218,8 +342,25 @@ class FirmwareTransport(Transport):
         except Exception:  # noqa: BLE001
             pass
 
+    def _relate(self, seq0: int, t0: int, st: P.State) -> tuple:
+        """``st``'s (seq, t_us) unwrapped against a frame (seq0, t0), and whether the two
+        counters advance together (seq × period ≈ t_us; an OVERRUN frame may skip time)."""
+        t = P.unwrap(t0, st.t_us, self.time_bits)
+        dt = t - t0
+        per = self._period_us
+        if st.status & P.STATUS_OVERRUN:       # the device skipped deadlines: time ran on alone
+            seq = P.unwrap(seq0, st.seq, self.seq_bits)
+            ds = seq - seq0
+            return seq, t, ds > 0 and dt >= ds * per - self._tol_us
+        # the short CAN seq is unwrapped where the device time says it should be
+        seq = P.unwrap(seq0 + int(round(dt / per)), st.seq, self.seq_bits)
+        ds = seq - seq0
+        err = dt - ds * per
+        tol = self._tol_us + abs(ds) * per * 0.004
+        return seq, t, -tol <= err <= tol
+
     def _on_state(self, st: P.State) -> None:
-        self._last_rx = time.perf_counter()
+        now = time.perf_counter()
         if st.status & P.STATUS_BOOT:
             if self.config_ack is not None:
                 self._on_reboot()
@@ -235,37 +376,96 @@ class FirmwareTransport(Transport):
                 if t_us <= self._t_us:       # the device rebooted: keep time monotonic
                     self._t_origin += t_us - self._t_us - int(1e6 / self.rate_hz)
                 self._t_us = t_us
+                self._discontinuity = True
+            self._offset = math.inf
         else:
-            seq = P.unwrap(prev, st.seq, self.seq_bits)
-            gap = seq - prev - 1
-            if gap > 0:
-                self.lost += gap
-            elif gap < 0:      # a duplicate or a stale frame: ignore it
-                return
-            self._t_us = P.unwrap(self._t_us, st.t_us, self.time_bits)
+            seq, t_us, ok = self._relate(prev, self._t_us, st)
+            if ok and seq > prev and (now * 1e6 - t_us) < self._offset - _AHEAD_S * 1e6:
+                ok = False                   # device time ahead of the host's: a bogus jump
+            if ok and seq > prev:
+                self.lost += seq - prev - 1
+                self._t_us = t_us
+                self._cand = None
+            else:
+                self._unused += 1
+                if ok:        # an old frame of this stream (never served: a replay is not news)
+                    if seq == prev:
+                        self.duplicates += 1
+                    else:
+                        self.stale += 1
+                    return
+                # seq and time disagree with the stream: a bogus frame, or a new sequence?
+                c = self._cand
+                n = 1
+                if c is not None:       # it continues the candidate, no faster than the host's clock
+                    cs, ct, cok = self._relate(c[0], c[1], st)
+                    if cok and cs > c[0] and ct - c[1] <= (now - c[2] + _AHEAD_S) * 1e6:
+                        n = self._cand_n + 1
+                if n == 1:
+                    cs, ct = st.seq, st.t_us
+                self._cand, self._cand_n = (cs, ct, now), n
+                if n < RESYNC_FRAMES:
+                    self.out_of_sequence += 1
+                    return
+                # resynchronise: host time goes on by the host's elapsed time (≥ one period)
+                self.resyncs += 1
+                self._cand = None
+                bridge = max(self._period_us, (now - self._last_rx) * 1e6)
+                self._t_origin += ct - self._t_us - int(bridge)
+                self._t_us = ct
+                seq = cs
+                self._offset = math.inf
+                self._discontinuity = True
         self._seq = seq
+        self._last_rx = now
+        self._unused = 0
+        off = now * 1e6 - self._t_us
+        if off < self._offset:
+            self._offset = off
         self.frames += 1
         if self._newest is not None:
             self.skipped += 1
         self._newest = st
-        tripped = bool(st.status & P.STATUS_WATCHDOG)
+        status = st.status
+        tripped = bool(status & P.STATUS_WATCHDOG)
         if tripped and not self._tripped:
             self.watchdog_trips += 1
             self._raise_once = TransportError(
                 f"the firmware watchdog of {self.url.text!r} tripped (no command for "
                 f"{self.watchdog_us / 1000:g} ms): motors are off until a command with enable=0 re-arms it")
         self._tripped = tripped
+        if status & P.STATUS_FAULT and self._latched is None:
+            self.firmware_faults += 1
+            f = self.last_fault
+            if f is not None and f.code not in (P.FAULT_WATCHDOG, P.FAULT_REBOOT):
+                why, code, detail = (f"{P.fault_text(f.code, f.detail)} (FAULT {f.code}; the device "
+                                     f"still reports it)"), f.code, f.detail
+            else:
+                why, code, detail = "the device reports a latched fault (STATUS_FAULT)", 0, 0
+            self._latch(DeviceFault(f"{why}, from {self.url.text!r}", code, detail))
 
     def read(self, sample: RawSample, timeout: Optional[float] = None) -> bool:
         """Block until the next STATE (True), or ``timeout`` (False); DeviceLost after
-        ``link_timeout`` of silence; TransportError once after a watchdog trip or reboot."""
+        ``link_timeout`` without a usable frame; TransportError once after a watchdog trip
+        or reboot, and once when a link fault latches (DeviceFault for the firmware's)."""
         if not self.is_open:
             raise TransportError(f"{self.url.text!r} is not open")
         perf = time.perf_counter
         now = perf()
         deadline = now + (self.link_timeout if timeout is None else timeout)
         polled_late = False
+        if self._clear_request:
+            self._start_clear()
+        clearing = self._clearing
+        if clearing is not None and now > clearing[1]:     # not acknowledged: the latch stands
+            self._clearing = None
+            self._latch_raised = False
         while True:
+            exc = self._latched
+            if exc is not None and not self._latch_raised:
+                self._latch_raised = True
+                self._newest = None
+                raise exc
             exc = self._raise_once
             if exc is not None:
                 self._raise_once = None
@@ -283,6 +483,8 @@ class FirmwareTransport(Transport):
                 sample.buttons = st.buttons
                 sample.status = st.status & ~_INFO_BITS
                 sample.fresh = True
+                sample.discontinuity = self._discontinuity
+                self._discontinuity = False
                 return True
             now = perf()
             lost_at = self._last_rx + self.link_timeout
@@ -299,9 +501,13 @@ class FirmwareTransport(Transport):
                     if self._lost_since is None:
                         self._lost_since = now
                     sample.fresh = False
-                    raise DeviceLost(f"no state frame from {self.url.text!r} for "
+                    why = ("unplugged or stalled?" if not self._unused else
+                           f"{self._unused} frames arrived but none in sequence (duplicates "
+                           f"{self.duplicates}, stale {self.stale}, out of sequence "
+                           f"{self.out_of_sequence} so far)")
+                    raise DeviceLost(f"no usable state frame from {self.url.text!r} for "
                                      f"{now - self._last_rx:.3f} s (link_timeout "
-                                     f"{self.link_timeout:g} s): unplugged or stalled?")
+                                     f"{self.link_timeout:g} s): {why}")
                 sample.fresh = False
                 return False
             for m in self._poll_or_lost(wait_until - now, deadline):
@@ -340,7 +546,11 @@ class FirmwareTransport(Transport):
 
     # -- outgoing ----------------------------------------------------------------------
     def write(self, cmd: MotorCommand) -> None:
-        """Send one COMMAND: ``cmd.values`` are motor counts (rounded, clamped to int16)."""
+        """Send one COMMAND: ``cmd.values`` are motor counts (rounded, clamped to int16);
+        zero torque with enable = 0 while a link fault is latched."""
+        if self._latched is not None:
+            self._send_command(cmd.seq if cmd.seq >= 0 else 0, 0, 0, 0, False)
+            return
         v = cmd.values
         a, b, c = v[0], v[1], v[2]
         if not (-math.inf < a < math.inf and -math.inf < b < math.inf and -math.inf < c < math.inf):
@@ -379,11 +589,16 @@ class FirmwareTransport(Transport):
                           vendor="hapticbridge firmware protocol", clock=self.clock, extra=extra)
 
     def link_stats(self) -> dict:
-        """Counters: frames, lost, skipped, decoder errors, watchdog trips, reboots, reconnects."""
+        """Counters: frames used, lost (seq gaps), skipped, duplicates, stale, out of
+        sequence, resyncs, watchdog trips, reboots, reconnects, faults, the latched link
+        fault (or None), decoder errors."""
         return {"frames": self.frames, "lost": self.lost, "skipped": self.skipped,
+                "duplicates": self.duplicates, "stale": self.stale,
+                "out_of_sequence": self.out_of_sequence, "resyncs": self.resyncs,
                 "watchdog_trips": self.watchdog_trips, "reboots": self.reboots,
                 "reconnects": self.reconnects, "clamped": self.clamped,
-                "faults": len(self.faults), "decoder": self._decoder_counters()}
+                "faults": len(self.faults), "firmware_faults": self.firmware_faults,
+                "latched": self.latched, "decoder": self._decoder_counters()}
 
     def _decoder_counters(self) -> dict:
         return {}
@@ -408,9 +623,17 @@ class SerialTransport(FirmwareTransport):
 
     def _open_link(self) -> None:
         import serial
+        # a device path is opened exclusively (flock on POSIX): a second host on the same
+        # port would command the same motors; URL handlers (socket://, loop://) have no lock
+        kw = {"exclusive": True} if os.name == "posix" and "://" not in self.port else {}
         try:
-            ser = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0, write_timeout=0.1)
+            ser = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0, write_timeout=0.1,
+                                        **kw)
         except (serial.SerialException, OSError, ValueError) as exc:
+            if kw and getattr(exc, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EBUSY):
+                raise TransportError(
+                    f"serial port {self.port} is in use by another program (opened exclusively): "
+                    f"two hosts must not command one device; close the other one first") from exc
             raise DeviceLost(f"cannot open serial port {self.port!r}: {exc}") from exc
         try:
             ser.set_low_latency_mode(True)    # FTDI and friends: 1 ms latency timer

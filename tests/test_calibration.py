@@ -357,3 +357,24 @@ def test_brackets_inside_strings_and_comments_are_not_nesting(tmp_path):
     m = tmp_path / "meta.toml"
     m.write_text('device = "lab omni 3"\nserial = 12345\nnotes = ["zeroed in the inkwell"]\n')
     Calibration.for_transport(tr, m)
+
+
+def test_only_sequences_are_triples():
+    """A mapping or a set is no list of 3 numbers, even with 3 entries (a dict of int keys
+    would otherwise give its keys, a set an arbitrary order)."""
+    for bad in ({0: 5, 1: 6, 2: 7}, {5.0, 6.0, 7.0}, "567", b"567"):
+        with pytest.raises(CalibrationError, match=r"joints\.offsets: expected a list of 3 numbers"):
+            Calibration("counts", "counts", "model_Nm", params={"joints": {"offsets": bad}})
+    cal = Calibration("counts", "counts", "model_Nm", params={"joints": {"offsets": (5, 6, np.float64(7))}})
+    assert cal.params["joints"]["offsets"] == [5.0, 6.0, 7.0]
+
+
+@pytest.mark.parametrize("name, content", [("deep.json", DEEP), ("deep.toml", "x = " + DEEP)])
+def test_the_parsers_recursion_is_caught_even_past_the_depth_check(tmp_path, monkeypatch, name, content):
+    from hapticbridge import calibration
+    monkeypatch.setattr(calibration, "MAX_DEPTH", 10**9)      # the pre-check lets it through
+    f = tmp_path / name
+    f.write_text(content)
+    with pytest.raises(CalibrationError) as err:
+        Calibration.for_transport(UnitsOnly("counts", "counts", "model_Nm"), f)
+    assert str(f) in str(err.value) and "RecursionError" in str(err.value)

@@ -4,7 +4,7 @@
 Times ``guard_user(fn, None)`` for callbacks returning a tuple of floats (the
 fast path), a list of floats, a tuple of ints, a numpy array and None, beside
 two references measured in the same run, interleaved (A/B/C per round,
-medians over rounds):
+medians over rounds, and the least disturbed round):
 
 - ``call``: the bare ``fn(None)`` call, the floor every guard pays;
 - ``old``: the check before issue 14 item 10 (unpack three, ``float()`` each,
@@ -14,7 +14,7 @@ medians over rounds):
 The guard's own cost is ``guard - call`` (ns a tick). JSON on stdout, a
 summary on stderr. No pass/fail: compare the figures of one run.
 
-    python tools/bench_user_force.py          # --rounds 31 --calls 20000
+    python tools/bench_user_force.py          # --rounds 101 --calls 2000
 """
 from __future__ import annotations
 
@@ -93,29 +93,34 @@ def measure(rounds: int, calls: int) -> dict:
         assert s.guard_user(fn, None) == (None if value is None else tuple(float(x) for x in value))
         assert not s.faulted, s.fault
         res = {"call": [], "old": [], "guard": []}
-        for _ in range(rounds):                   # interleaved A/B/C
-            res["call"].append(_time(bare, calls))
-            res["old"].append(_time(old, calls))
-            res["guard"].append(_time(new, calls))
+        runs = (("call", bare), ("old", old), ("guard", new))
+        for r in range(rounds):                   # interleaved, the order reversed every round (ABC CBA)
+            for key, run in (runs if r % 2 == 0 else runs[::-1]):
+                res[key].append(_time(run, calls))
         med = {k: statistics.median(v) for k, v in res.items()}
+        low = {k: min(v) for k, v in res.items()}   # the machine's least disturbed block
         out[name] = {"call_ns": round(med["call"], 1), "old_ns": round(med["old"], 1),
                      "guard_ns": round(med["guard"], 1),
                      "old_cost_ns": round(med["old"] - med["call"], 1),
-                     "guard_cost_ns": round(med["guard"] - med["call"], 1)}
+                     "guard_cost_ns": round(med["guard"] - med["call"], 1),
+                     "old_cost_min_ns": round(low["old"] - low["call"], 1),
+                     "guard_cost_min_ns": round(low["guard"] - low["call"], 1)}
     return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rounds", type=int, default=31)
-    ap.add_argument("--calls", type=int, default=20000)
+    ap.add_argument("--rounds", type=int, default=101)
+    ap.add_argument("--calls", type=int, default=2000)
     args = ap.parse_args(argv)
     res = measure(args.rounds, args.calls)
     json.dump({"rounds": args.rounds, "calls": args.calls, "cases": res}, sys.stdout, indent=1)
     print(file=sys.stdout)
-    print("on_tick result check, median ns a tick (cost = total - the bare call):", file=sys.stderr)
+    print("on_tick result check, ns a tick (cost = total - the bare call; median of the blocks, "
+          "and the least disturbed block):", file=sys.stderr)
     for name, r in res.items():
-        print(f"  {name:12s} old {r['old_cost_ns']:7.1f}   new {r['guard_cost_ns']:7.1f}   "
+        print(f"  {name:12s} old {r['old_cost_ns']:7.1f} (min {r['old_cost_min_ns']:6.1f})   "
+              f"new {r['guard_cost_ns']:7.1f} (min {r['guard_cost_min_ns']:6.1f})   "
               f"(bare call {r['call_ns']:.1f})", file=sys.stderr)
     return 0
 

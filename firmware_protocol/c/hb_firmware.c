@@ -42,6 +42,7 @@ uint8_t hb_fw_status(const hb_fw_t *fw)
     if (fw->motors_on && !fw->tripped) s |= HB_STATUS_MOTORS_ON;
     if (fw->tripped) s |= HB_STATUS_WATCHDOG;
     if (fw->booting) s |= HB_STATUS_BOOT;
+    if (fw->overrun) s |= HB_STATUS_OVERRUN;
     return s;
 }
 
@@ -135,6 +136,7 @@ void hb_fw_tick(hb_fw_t *fw, uint32_t now_us, const int32_t enc[3], const uint16
     memcpy(m.u.state.gimbal, gimbal, sizeof m.u.state.gimbal);
     m.u.state.buttons = buttons;
     m.u.state.status = hb_fw_status(fw);
+    fw->overrun = 0;
     send(fw, &m);
     if (fw->motors_on && !fw->tripped) memcpy(torque_out, fw->motor, 3 * sizeof *torque_out);
     else torque_out[0] = torque_out[1] = torque_out[2] = 0;

@@ -36,6 +36,9 @@ typedef struct {
     int16_t motor[3];
     uint8_t scale;
     uint32_t rx_errors, commands, watchdog_trips;
+    /* set by the caller when it skipped stream deadlines (sampled late): the next STATE
+       carries STATUS_OVERRUN, and its t_us may advance more than its seq (PROTOCOL.md 4) */
+    uint8_t overrun;
 } hb_fw_t;
 
 void hb_fw_init(hb_fw_t *fw, const hb_hello_t *identity, hb_tx_fn tx, void *tx_ctx, uint32_t now_us);

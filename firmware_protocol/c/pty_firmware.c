@@ -83,7 +83,10 @@ int main(int argc, char **argv)
             hb_fw_tick(&fw, next, enc, gim, 0, tq);
             for (j = 0; j < 3; j++) enc[j] += tq[j] / 256;
             next += hb_fw_period_us(&fw);
-            if ((int32_t)(now - next) > 50000) next = now;   /* far behind: skip ahead */
+            if ((int32_t)(now - next) > 50000) {   /* far behind: skip ahead, say so */
+                next = now;
+                fw.overrun = 1;
+            }
         }
     }
     close(slave);

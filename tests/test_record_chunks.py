@@ -98,3 +98,43 @@ def test_a_flipped_byte_is_never_loaded_and_later_chunks_still_are(tmp_path, com
     assert len(info["damaged"]) == 1 and not info["truncated"]
     fixed = record.load(tmp_path / "fixed.mcap")
     assert fixed.damaged == [] and np.array_equal(fixed.tick, r.tick)
+
+
+@pytest.fixture(scope="module")
+def small_recording(tmp_path_factory):
+    from hapticbridge import record
+    path = tmp_path_factory.mktemp("flip") / "s.mcap"
+    with hb.open("mock://?realtime=0&hand=circle") as dev, dev.record(path, compression="none"):
+        dev.run(1.5)
+    return path.read_bytes(), record.load(path)
+
+
+def test_a_bit_flipped_anywhere_is_never_loaded_silently(small_recording, tmp_path):
+    """Any single flipped bit: the file loads exactly as before (the bit was outside what the
+    reader uses), or the damage is reported (Recording.damaged + warning, or RecordingError);
+    never a recording that differs without a word."""
+    import random
+    import warnings
+
+    from hapticbridge import record
+    data, good = small_recording
+    rng = random.Random(14)
+    path = tmp_path / "f.mcap"
+    for _ in range(60):
+        b = bytearray(data)
+        i = rng.randrange(len(b))
+        b[i] ^= 1 << rng.randrange(8)
+        path.write_bytes(bytes(b))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                r = record.load(path)
+            except record.RecordingError:
+                continue
+        if r.damaged:
+            assert any(issubclass(w.category, record.RecordingDamagedWarning) for w in caught)
+            continue
+        assert not r.truncated and r.metadata == good.metadata, i
+        for name in ("t", "tick", "q", "qd", "position", "force", "torque", "raw", "orientation",
+                     "buttons", "status", "fault_code", "log_time"):
+            np.testing.assert_array_equal(getattr(r, name), getattr(good, name), f"byte {i}: {name}")

@@ -98,6 +98,11 @@ def test_a_flipped_byte_is_never_loaded_and_later_chunks_still_are(tmp_path, com
     assert len(info["damaged"]) == 1 and not info["truncated"]
     fixed = record.load(tmp_path / "fixed.mcap")
     assert fixed.damaged == [] and np.array_equal(fixed.tick, r.tick)
+    if compression == "none":   # and the CLI's export says so
+        from cli_helpers import run_cli
+        res = run_cli(["export", str(bad), "--csv", str(tmp_path / "bad.csv")])
+        assert res.returncode == 0 and f"{len(r)} rows" in res.stdout
+        assert f"1 damaged part(s) left out, {len(missing)} ticks missing" in res.stdout
 
 
 @pytest.fixture(scope="module")

@@ -217,6 +217,8 @@ def cmd_export(args) -> int:
     opts = {"noise_rad": args.noise} if args.smooth else {}
     n = writer(rec, out, smooth=args.smooth, **opts)
     note = "  (the file was truncated: its last chunk was lost)" if rec.truncated else ""
+    if rec.damaged:
+        note += f"  ({len(rec.damaged)} damaged part(s) left out, {rec.gaps} ticks missing)"
     print(f"wrote {out}: {n} rows{note}")
     return 0
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -49,7 +48,14 @@ class CountsTransport(Transport):
 
 
 TRANSPORT = CountsTransport()
-DIR = tempfile.mkdtemp(prefix="calfuzz")
+DIR = ""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _files_dir(tmp_path_factory):
+    """The mutated files go to pytest's temporary directory (one per module)."""
+    global DIR
+    DIR = str(tmp_path_factory.mktemp("calfuzz"))
 
 
 def triple(elements):

@@ -27,3 +27,25 @@ def test_sigterm_stops_a_side_with_its_summary():
     summary = json.loads(out)
     assert summary["fault"] is None and summary["accepted"] == 0
     assert "Traceback" not in err
+
+
+def test_the_status_line_shows_a_latched_fault():
+    """It went on showing 'link up engaged' after the follower had latched a fault and stopped."""
+    import hapticbridge as hb
+    from hapticbridge.cli.teleop import _status_line
+    from hapticbridge.teleop import KIND_FOLLOWER, Follower, Link, memory_pair
+
+    _, b = memory_pair()
+    link = Link(b, kind=KIND_FOLLOWER)
+
+    def broken():
+        raise OSError("the network stack failed")
+    link.poll = broken                       # lock-step: the tick pumps the link, so the tick raises
+    with hb.open("mock://?realtime=0&hand=none") as dev:
+        dev.run(0.002)
+        side = Follower(dev, link, clutch=0).attach()
+        assert "FAULT" not in _status_line(side)
+        dev.run(0.01)
+        assert dev.fault and "OSError" in dev.fault
+        line = _status_line(side)
+        assert line.startswith("FAULT: ") and dev.fault in line

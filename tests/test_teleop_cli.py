@@ -64,3 +64,36 @@ def test_leader_and_follower_processes_over_udp(tmp_path):
     assert sum(fs[k] for k in ("malformed", "unauthenticated", "replayed", "foreign_peer")) == 0
     assert sum(ls[k] for k in ("malformed", "unauthenticated", "replayed", "foreign_peer")) == 0
     assert fs["fault"] is None and ls["fault"] is None
+
+
+def test_a_latched_fault_exits_1_with_one_line_naming_it(capsys):
+    """Without passivity, 200 ms round trip shakes the arms until the velocity guard latches."""
+    assert main(["teleop", "demo", "--no-passivity", "--delay", "200", "--json"]) == 1
+    cap = capsys.readouterr()
+    r = json.loads(cap.out)
+    fault = [f for f in r["faults"] if f]
+    assert fault
+    lines = [ln for ln in cap.err.splitlines() if "FAULT" in ln]
+    assert len(lines) == 1 and fault[0] in lines[0]
+    assert main(["teleop", "demo", "--no-passivity", "--delay", "200"]) == 1
+    out = capsys.readouterr().out
+    assert sum("FAULT" in ln for ln in out.splitlines()) == 1
+
+
+def test_a_short_demo_reports_no_nan(capsys):
+    assert main(["teleop", "demo", "--seconds", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "nan" not in out.lower() and "tracking error" in out
+    assert main(["teleop", "demo", "--seconds", "0.5", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)           # strict JSON: no NaN
+    assert r["tracking_rms_mm"] is not None and r["force_rms_error_N"] is None
+
+
+def test_sigterm_stops_the_demo_with_its_summary_exit_0():
+    from cli_helpers import spawn, stop, wait_for
+    proc = spawn(["teleop", "demo", "--seconds", "600"])
+    wait_for(proc, "Ctrl-C or SIGTERM stops early")
+    out, err = stop(proc, signal.SIGTERM)
+    assert proc.returncode == 0, err
+    assert "stopped early" in out and "tracking error" in out
+    assert "Traceback" not in err

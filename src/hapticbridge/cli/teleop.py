@@ -125,7 +125,9 @@ def _run_side(args, role: str) -> int:
                 if side is not None:
                     side.detach()
                     st = side.status()
-                    st.update(fault=dev.fault)
+                    sv = dev.stats()
+                    st.update(fault=dev.fault, servo={k: sv.get(k) for k in (
+                        "ticks", "rate_hz", "period_p99_us", "compute_p99_us", "missed", "user_overruns")})
     finally:
         link.close()
     live.done()
@@ -133,6 +135,8 @@ def _run_side(args, role: str) -> int:
         return 130
     if args.json:
         print(json.dumps(st))
+        if st["fault"]:
+            print(f"hapticbridge teleop {role}: FAULT: {st['fault']}", file=sys.stderr)
     else:
         drops = {k: st[k] for k in ("malformed", "bad_version", "unauthenticated", "foreign_peer",
                                      "wrong_kind", "foreign_session", "replayed", "stale") if st[k]}
@@ -144,6 +148,9 @@ def _run_side(args, role: str) -> int:
 
 def _status_line(side) -> str:
     st = side.status()
+    fault = side.dev.fault
+    if fault:
+        return f"FAULT: {fault}  (accepted {st['accepted']}, sent {st['sent']})"
     rtt = st.get("rtt_s")
     rtt_s = f"{rtt * 1e3:6.1f} ms" if rtt is not None else "   -   "
     f = st.get("rendered_N") or st.get("feedback_N")
@@ -160,30 +167,62 @@ def cmd_follower(args) -> int:
     return _run_side(args, "follower")
 
 
+def _finite(x):
+    """``x`` with every non-finite float as None (JSON has no NaN)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
+
+
+def _n(x, spec: str, none: str = "-") -> str:
+    """``x`` formatted with ``spec``, or ``none`` when there was nothing to measure (None, nan)."""
+    return format(x, spec) if x is not None and math.isfinite(x) else none
+
+
 def cmd_demo(args) -> int:
     from ..teleop.demo import run_demo
     if args.delay < 0 or args.jitter < 0 or not (0.0 <= args.loss <= 1.0):
         print("--delay and --jitter must be >= 0 ms, --loss in 0..1", file=sys.stderr)
         return 2
-    r = run_demo(seconds=args.seconds, delay=args.delay / 1e3, jitter=args.jitter / 1e3, loss=args.loss,
-                 passivity=not args.no_passivity, path=args.path, udp=args.udp, seed=args.seed)
+    with graceful():         # Ctrl-C / SIGTERM end the run at its next 50 ticks, with the summary
+        print(f"teleop demo: {args.seconds:g} s of device time in lock-step (Ctrl-C or SIGTERM stops early)",
+              file=sys.stderr, flush=True)
+        r = run_demo(seconds=args.seconds, delay=args.delay / 1e3, jitter=args.jitter / 1e3, loss=args.loss,
+                     passivity=not args.no_passivity, path=args.path, udp=args.udp, seed=args.seed,
+                     stop=stop_requested)
+    faults = [f for f in r["faults"] if f]
     if args.json:
-        print(json.dumps(r))
-        return 0
+        print(json.dumps(_finite(r)))
+        if faults:
+            print(f"hapticbridge teleop demo: FAULT: {'; '.join(faults)}", file=sys.stderr)
+        return 1 if faults else 0
     pas = "off" if args.no_passivity else "on"
     print(f"teleop demo: two simulated OMNIs, {args.path}, {r['seconds']:.1f} s device time "
           f"in {r['wall_seconds']:.1f} s, passivity {pas}, round trip {args.delay:g} ms"
-          f"{f', jitter {args.jitter:g} ms' if args.jitter else ''}{f', loss {args.loss:g}' if args.loss else ''}")
-    print(f"  tracking error (free motion)  RMS {r['tracking_rms_mm']:6.2f} mm, max {r['tracking_max_mm']:.2f} mm;"
-          f" vs the leader one delay ago {r['tracking_rms_delay_compensated_mm']:.2f} mm")
+          f"{f', jitter {args.jitter:g} ms' if args.jitter else ''}{f', loss {args.loss:g}' if args.loss else ''}"
+          f"{' (stopped early)' if r['stopped'] else ''}")
+    if math.isfinite(r["tracking_rms_mm"]):
+        print(f"  tracking error (free motion)  RMS {r['tracking_rms_mm']:6.2f} mm, max {r['tracking_max_mm']:.2f} mm;"
+              f" vs the leader one delay ago {_n(r['tracking_rms_delay_compensated_mm'], '.2f')} mm")
+    else:
+        print("  tracking error (free motion)  - (no engaged free-motion tick after the first "
+              f"{min(0.5, 0.5 * r['seconds']):.2f} s)")
     if args.path == "press":
-        print(f"  force error (in contact)      RMS {r['force_rms_error_N']:6.2f} N, normal {r['normal_force_rms_error_N']:.2f} N"
-              f" (wall force {r['contact_force_mean_N']:.2f} N, in contact {100 * r['contact_fraction']:.0f} % of the time)")
-    print(f"  link latency                  one way {r['link_age_ms_p50']:.1f} ms (device time), "
-          f"round trip {r['rtt_ms'] if r['rtt_ms'] is not None else float('nan'):.1f} ms")
+        if math.isfinite(r["force_rms_error_N"]):
+            print(f"  force error (in contact)      RMS {r['force_rms_error_N']:6.2f} N, normal "
+                  f"{r['normal_force_rms_error_N']:.2f} N (wall force {r['contact_force_mean_N']:.2f} N, "
+                  f"in contact {100 * r['contact_fraction']:.0f} % of the time)")
+        else:
+            print("  force error (in contact)      - (the follower never touched the wall: "
+                  "the hand reaches it after about 1 s)")
+    print(f"  link latency                  one way {_n(r['link_age_ms_p50'], '.1f')} ms (device time), "
+          f"round trip {_n(r['rtt_ms'], '.1f')} ms")
     print(f"  network energy                min {r['network_energy_min_J']:+.4f} J (passive if >= 0), "
           f"dissipated by the leader {r['leader_dissipated_J']:.4f} J")
-    faults = [f for f in r["faults"] if f]
     if faults:
         print(f"  FAULT: {'; '.join(faults)}")
-    return 0
+    return 1 if faults else 0

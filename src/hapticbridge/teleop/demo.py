@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -108,13 +108,18 @@ class TeleopRig:
         self.leader_dev.run(self.leader_dev.period)
         self.follower_dev.run(self.follower_dev.period)
 
-    def run(self, seconds: float, record: Optional[dict] = None) -> None:
-        """Step both devices for ``seconds`` of device time; with ``record`` (a dict) append series."""
+    def run(self, seconds: float, record: Optional[dict] = None,
+            stop: Optional[Callable[[], bool]] = None) -> int:
+        """Step both devices for ``seconds`` of device time; with ``record`` (a dict) append series.
+        ``stop()`` is asked every 50 ticks: True ends the run early. Returns the ticks run."""
         n = int(round(seconds * self.leader_dev.rate_hz))
-        for _ in range(n):
+        for i in range(n):
+            if stop is not None and i % 50 == 0 and stop():
+                return i
             self.step()
             if record is not None:
                 self._sample(record)
+        return n
 
     def _sample(self, r: dict) -> None:
         ls, fs = self.leader_sim, self.follower_sim
@@ -156,9 +161,13 @@ def _rms(x: np.ndarray) -> float:
 
 
 def summarise(rec: dict, delay: float, settle: float = 0.5) -> dict:
-    """Figures from a recorded run (SI units; errors also in mm)."""
-    t = np.asarray(rec["t"])
+    """Figures from a recorded run (SI units; errors also in mm). The first ``settle`` s
+    (at most half the run) are left out; a figure with no tick to measure is nan."""
+    t = np.asarray(rec.get("t", ()), dtype=float)
+    if not t.size:
+        raise ValueError("nothing to summarise: the run recorded no tick")
     t = t - t[0]
+    settle = min(settle, 0.5 * float(t[-1]))
     lp, fp, mp = (np.asarray(rec[k]) for k in ("leader", "follower", "mapped"))
     rend, wall = np.asarray(rec["rendered"]), np.asarray(rec["wall"])
     energy = np.asarray(rec["energy"])
@@ -187,7 +196,7 @@ def summarise(rec: dict, delay: float, settle: float = 0.5) -> dict:
         "contact_fraction": float(contact.sum() / max(1, ok.sum())),
         "network_energy_min_J": float(energy.min()) if energy.size else 0.0,
         "network_energy_final_J": float(energy[-1]) if energy.size else 0.0,
-        "leader_z_std_first_half_mm": float(np.std(z[:half]) * 1e3),
+        "leader_z_std_first_half_mm": float(np.std(z[:half]) * 1e3) if half else float("nan"),
         "leader_z_std_second_half_mm": float(np.std(z[half:]) * 1e3),
         "link_age_ms_p50": float(np.nanmedian(age) * 1e3) if np.isfinite(age).any() else float("nan"),
     }
@@ -196,10 +205,11 @@ def summarise(rec: dict, delay: float, settle: float = 0.5) -> dict:
 def run_demo(*, seconds: float = 6.0, delay: float = 0.0, jitter: float = 0.0, loss: float = 0.0,
              passivity: bool = True, path: str = "press", seed: int = 0, udp: bool = False,
              wall: Optional[float] = 2000.0, radius: float = 0.03, freq: float = 1.0,
-             series: bool = False, **rig) -> dict:
+             series: bool = False, stop: Optional[Callable[[], bool]] = None, **rig) -> dict:
     """Run the two-OMNI demo in lock-step and summarise it (see the module doc).
 
-    ``delay``: round-trip delay (s); ``path``: "press" or "circle"."""
+    ``delay``: round-trip delay (s); ``path``: "press" or "circle"; ``stop()``:
+    asked every 50 ticks, True ends the run early (``stopped`` in the result)."""
     t0 = time.perf_counter()
     with TeleopRig(delay=delay, jitter=jitter, loss=loss, passivity=passivity, seed=seed, udp=udp,
                    wall=wall if path == "press" else None, **rig) as r:
@@ -212,8 +222,13 @@ def run_demo(*, seconds: float = 6.0, delay: float = 0.0, jitter: float = 0.0, l
             raise ValueError(f"path must be 'press' or 'circle', got {path!r}")
         r.leader_sim.set_hand(hand)
         rec: dict = {}
-        r.run(seconds, rec)
+        n = int(round(seconds * r.leader_dev.rate_hz))
+        ran = r.run(seconds, rec, stop=stop)
+        if not ran:             # stopped before the first tick: one, so there is something to report
+            r.step()
+            r._sample(rec)
         out = summarise(rec, delay)
+        out["stopped"] = ran < n
         out.update(passivity=passivity, path=path, jitter_ms=jitter * 1e3, loss=loss, udp=udp,
                    drops={**r.leader_link.drops, **{f"follower_{k}": v for k, v in r.follower_link.drops.items()}},
                    packets_sent=r.leader_link.counters["sent"] + r.follower_link.counters["sent"],

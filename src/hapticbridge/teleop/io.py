@@ -49,6 +49,7 @@ __all__ = ["LinkIO", "MAX_BATCH", "IO_MODES"]
 #: datagrams read per wake of the I/O thread (the rest waits in, or is dropped by, the kernel)
 MAX_BATCH = 64
 IO_MODES = ("auto", "thread", "tick")
+WAKES = ("tap", "cadence")
 #: Linux's SO_MEMINFO (not in Python's socket module): the socket's memory counters, the last
 #: of its 9 (SK_MEMINFO_DROPS) the datagrams dropped at its full receive buffer
 _SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55 if sys.platform.startswith("linux") else None)
@@ -105,13 +106,18 @@ class LinkIO:
     ``mode``: "auto" (an I/O thread for a ``UdpEndpoint`` unless ``lockstep``),
     "thread" or "tick" (see the module doc); ``max_batch``: datagrams read per
     wake of the I/O thread; ``idle_timeout`` (s): the I/O thread's longest
-    wait (delayed datagrams of an Impairment are sent by then at the latest).
+    wait (delayed datagrams of an Impairment are sent by then at the latest);
+    ``wake``: "tap" (the servo tap ``kick`` wakes the thread after each tick;
+    the side installs it) or "cadence" (the thread runs every ``idle_timeout``
+    on its own, asynchronous to the ticks; measured worse, kept for comparison).
     """
 
     def __init__(self, link: Link, *, mode: str = "auto", lockstep: bool = False,
-                 max_batch: int = MAX_BATCH, idle_timeout: float = 0.001, wake="tap") -> None:
+                 max_batch: int = MAX_BATCH, idle_timeout: float = 0.001, wake: str = "tap") -> None:
         if mode not in IO_MODES:
             raise ValueError(f"mode must be one of {', '.join(IO_MODES)}, got {mode!r}")
+        if wake not in WAKES:
+            raise ValueError(f"wake must be one of {', '.join(WAKES)}, got {wake!r}")
         if not (isinstance(max_batch, int) and max_batch >= 1):
             raise ValueError(f"max_batch must be an int >= 1, got {max_batch!r}")
         if mode == "auto":
@@ -132,11 +138,11 @@ class LinkIO:
         self.session: Optional[int] = None   # the remote session of the packet last taken
         self.last_rx = -float("inf")         # link clock at its arrival
         self.polls = 0                       # Link.poll calls
-        self.floods = 0                      # batches that came back full (the I/O thread paused)
+        self.floods = 0                      # batches that came back full (more was waiting: a flood)
         self.error: Optional[BaseException] = None   # what stopped the I/O thread, if anything
         self._thread: Optional[threading.Thread] = None
         self._stop = False
-        self._wake = threading.Lock()        # a binary semaphore: locked = nothing to do
+        self._bell = threading.Lock()        # a binary semaphore the thread waits on: locked = idle
         self._ep: Optional[_BoundedUdp] = None
         self._inner = None
 
@@ -169,9 +175,9 @@ class LinkIO:
 
     def kick(self, _pipeline=None) -> None:
         """Wake the I/O thread (a servo tap: after the tick's output is written)."""
-        if self._wake.locked():
+        if self._bell.locked():
             try:
-                self._wake.release()
+                self._bell.release()
             except RuntimeError:
                 pass
 
@@ -201,8 +207,8 @@ class LinkIO:
         self._ep = _BoundedUdp(self._inner, self.max_batch)
         self.link.endpoint = self._ep
         self._stop = False
-        if not self._wake.locked():
-            self._wake.acquire()
+        if not self._bell.locked():
+            self._bell.acquire()
         self._thread = threading.Thread(target=self._run, name="hapticbridge-teleop-io", daemon=True)
         self._thread.start()
         return self
@@ -220,7 +226,7 @@ class LinkIO:
             self.link.endpoint = self._inner
 
     def _release(self) -> None:
-        wake = self._wake
+        wake = self._bell
         if wake.locked():
             try:
                 wake.release()
@@ -239,7 +245,7 @@ class LinkIO:
         return ep.kernel_drops() if ep is not None else None
 
     def _run(self) -> None:
-        ep, acquire, timeout = self._ep, self._wake.acquire, self.idle_timeout
+        ep, acquire, timeout = self._ep, self._bell.acquire, self.idle_timeout
         mono = time.monotonic
         next_t = mono() + timeout
         try:

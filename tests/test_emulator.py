@@ -296,18 +296,25 @@ def test_the_firmware_thread_never_sleeps_in_its_spin_and_catches_up_on_a_late_w
     assert link.waits >= 8
 
 
+def _when_set(emu, key: str, timeout: float = 10.0):
+    """``emu.status()[key]`` once the firmware thread has set it (it starts after the URL is out)."""
+    deadline = time.monotonic() + timeout
+    value = emu.status()[key]
+    while value in (None, False) and time.monotonic() < deadline:
+        time.sleep(0.01)
+        value = emu.status()[key]
+    return value
+
+
 def test_the_firmware_thread_asks_for_a_1us_timer_slack():
     """Its sleeps end within 1 µs of when they should (Linux's default slack: 50 µs, eaten
     out of the spin before each deadline); status() reports what the thread read back."""
     if not sys.platform.startswith("linux"):
         pytest.skip("timer slack is a Linux setting")
     with hb.emulate("pty", process=False) as emu:
-        deadline = time.monotonic() + 10
-        while emu.status()["timer_slack_ns"] is None and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert emu.status()["timer_slack_ns"] == 1000
+        assert _when_set(emu, "timer_slack_ns") == 1000
     with hb.emulate("pty") as emu:             # the CLI's emulator process too
-        assert emu.status()["timer_slack_ns"] == 1000
+        assert _when_set(emu, "timer_slack_ns") == 1000
 
 
 def _slice_ns(tid: int = 0):
@@ -364,14 +371,11 @@ def test_the_firmware_thread_and_the_device_clocked_servo_thread_ask_for_a_short
     if not _short_slice_supported():
         pytest.skip("no EEVDF slice requests here (Linux < 6.12 or another machine)")
     with hb.emulate("pty", process=False) as emu:
-        deadline = time.monotonic() + 10
-        while not emu.status()["short_slice"] and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert emu.status()["short_slice"] is True
+        assert _when_set(emu, "short_slice") is True
         assert _slice_ns(emu._thread.native_id) == 100_000
         with hb.open(emu.url + "?watchdog_ms=300&link_timeout=0.5") as dev:
             dev.run(0.05)
             assert dev.stats()["short_slice"] is True
             assert _slice_ns(dev.loop.native_id) == 100_000
     with hb.emulate("pty") as emu:               # the CLI's emulator process too
-        assert emu.status()["short_slice"] is True
+        assert _when_set(emu, "short_slice") is True

@@ -67,6 +67,8 @@ RUN = {
                                               "(and tests/test_bench_protocol.py runs it shortened)",
     "python tools/bench_openhaptics.py --seconds 5": "test_benchmarks_offer_the_documented_flags",
     "python tools/bench_teleop.py --quick": "test_benchmarks_offer_the_documented_flags",
+    "python tools/bench_teleop_cli.py sessions": "test_benchmarks_offer_the_documented_flags",
+    "python tools/bench_teleop_cli.py flood": "test_benchmarks_offer_the_documented_flags",
     "python tools/vm_floor.py --seconds 10 --cpu 1": "test_benchmarks_offer_the_documented_flags",
 }
 

@@ -1,0 +1,300 @@
+#!/usr/bin/env python3
+"""Benchmark the teleop sides as a user runs them: faults under load, and a UDP flood.
+
+``sessions``: the README's follower and leader commands (``hapticbridge
+teleop follower mock:// ... --clutch-button 0`` and ``teleop leader
+"mock://?hand=circle" --peer ...``), ``--seconds`` each, ``--runs`` times
+back to back, with a CPU-burning process (``python3 -c 'while 1: pass'``)
+beside them (``--burners``). Counts the runs in which either side latched a
+fault or exited non-zero. With several ``--src NAME=DIR`` (a source tree put
+first on PYTHONPATH, e.g. an old checkout's ``src``), the variants run
+interleaved, one run of each in turn, so they share the machine's load.
+
+``flood``: a follower (a real-time ``mock://`` device and ``Follower`` on
+loopback UDP, in this process) driven by a leader process; a flooder process
+sends unauthenticated datagrams (the right size and magic, a wrong HMAC: the
+most expensive to reject) at the follower's port as fast as it can. Windows
+of ``--window`` s alternate idle and flooded (the flooder stopped and
+continued with SIGSTOP/SIGCONT); each window's servo statistics come from
+``dev.stats()`` after a ``reset_stats``. Reports the median over windows of
+the period and compute p99 (µs), idle against flooded, the faults, the
+follower's drop counters and the flood's rate. Run it against another tree
+with ``--src DIR``.
+
+    python tools/bench_teleop_cli.py sessions [--runs 20] [--seconds 4] [--src new=src --src old=OLD/src]
+    python tools/bench_teleop_cli.py flood [--windows 6] [--window 1.0] [--src DIR]
+
+JSON on stdout, a human summary on stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import signal
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO_SRC = os.path.join(os.path.dirname(HERE), "src")
+
+
+def _env(src: str, key: str) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = src + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["HAPTICBRIDGE_TELEOP_KEY"] = key
+    return env
+
+
+def _burners(n: int) -> list:
+    return [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(n)]
+
+
+def _stop_all(procs) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+    for p in procs:
+        p.wait()
+
+
+def _parse_json(text: str):
+    for line in reversed(text.strip().splitlines()):
+        try:
+            return json.loads(line)
+        except ValueError:
+            continue
+    return None
+
+
+def one_session(src: str, key: str, seconds: float) -> dict:
+    """The README's follower + leader for ``seconds`` each; their exit codes and faults."""
+    env = _env(src, key)
+    hb = [sys.executable, "-m", "hapticbridge", "teleop"]
+    fol = subprocess.Popen(hb + ["follower", "mock://", "--listen", "127.0.0.1:0", "--clutch-button", "0",
+                                 "--seconds", str(seconds), "--json"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    lead = None
+    try:
+        first, port = [], None
+        for line in fol.stderr:
+            first.append(line)
+            if "teleop follower on 127.0.0.1:" in line:
+                port = line.split("127.0.0.1:")[1].split()[0]
+                break
+        if port is None:
+            out, err = fol.communicate(timeout=60)
+            return {"follower_rc": fol.returncode, "leader_rc": None, "faults": ["follower did not start"],
+                    "error": "".join(first) + err}
+        lead = subprocess.Popen(hb + ["leader", "mock://?hand=circle", "--peer", f"127.0.0.1:{port}",
+                                      "--seconds", str(seconds), "--json"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        lout, lerr = lead.communicate(timeout=seconds + 60)
+        fout, ferr = fol.communicate(timeout=seconds + 60)
+    finally:
+        _stop_all([p for p in (fol, lead) if p is not None])
+    fs, ls = _parse_json(fout) or {}, _parse_json(lout) or {}
+    ferr = "".join(first) + ferr
+    faults = [f"{side}: {st.get('fault')}" for side, st in (("follower", fs), ("leader", ls)) if st.get("fault")]
+    status_lines = [ln for ln in (ferr + lerr).splitlines() if ln.startswith("link ")]
+    return {"follower_rc": fol.returncode, "leader_rc": lead.returncode, "faults": faults,
+            "fault_in_status_line": any("FAULT" in ln for ln in status_lines),
+            "follower_accepted": fs.get("accepted"), "leader_accepted": ls.get("accepted"),
+            "follower_sent": fs.get("sent"), "leader_sent": ls.get("sent"),
+            "user_overruns": {"follower": (fs.get("servo") or {}).get("user_overruns"),
+                              "leader": (ls.get("servo") or {}).get("user_overruns")}}
+
+
+def sessions(a) -> dict:
+    variants = dict(s.split("=", 1) for s in a.src) if a.src else {"this": REPO_SRC}
+    variants = {k: os.path.abspath(v) for k, v in variants.items()}
+    key = secrets.token_hex(32)
+    runs: dict = {k: [] for k in variants}
+    burn = _burners(a.burners)
+    try:
+        time.sleep(0.5)
+        for i in range(a.runs):
+            order = list(variants) if i % 2 == 0 else list(reversed(variants))   # ABBA
+            for name in order:
+                r = one_session(variants[name], key, a.seconds)
+                runs[name].append(r)
+                if not a.json_only:
+                    bad = r["faults"] or r["follower_rc"] or r["leader_rc"]
+                    print(f"  {name:>6} run {i + 1:2d}: follower exit {r['follower_rc']}, leader exit "
+                          f"{r['leader_rc']}{', ' + '; '.join(r['faults']) if bad and r['faults'] else ''}",
+                          file=sys.stderr, flush=True)
+    finally:
+        _stop_all(burn)
+    out = {"mode": "sessions", "runs": a.runs, "seconds": a.seconds, "burners": a.burners,
+           "cpus": os.cpu_count(), "variants": {}}
+    for name, rs in runs.items():
+        faulted = [r for r in rs if r["faults"]]
+        nonzero = [r for r in rs if r["follower_rc"] != 0 or r["leader_rc"] != 0]
+        acc = [r["follower_accepted"] for r in rs if r["follower_accepted"] is not None]
+        out["variants"][name] = {
+            "src": variants[name], "runs_with_fault": len(faulted), "runs_nonzero_exit": len(nonzero),
+            "faults": [f for r in rs for f in r["faults"]],
+            "fault_shown_in_status_line": sum(1 for r in faulted if r.get("fault_in_status_line")),
+            "follower_accepted_median": statistics.median(acc) if acc else None, "runs_detail": rs}
+    return out
+
+
+# -- flood ------------------------------------------------------------------------------------
+def _flooder(port: int, conn) -> None:
+    """Send 184-byte datagrams with the magic and a wrong MAC at 127.0.0.1:port as fast as possible."""
+    import socket
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    junk = [b"HT\x01\x01" + os.urandom(180) for _ in range(64)]
+    dest = ("127.0.0.1", port)
+    n, t0 = 0, time.monotonic()
+    signal.signal(signal.SIGTERM, lambda *a: (conn.send((n, time.monotonic() - t0)), os._exit(0)))
+    sendto = s.sendto
+    while True:
+        for d in junk:
+            try:
+                sendto(d, dest)
+            except OSError:
+                pass
+        n += 64
+
+
+def flood(a) -> dict:
+    import multiprocessing as mp
+    if a.src:
+        sys.path.insert(0, os.path.abspath(a.src))
+    import hapticbridge as hb
+    from hapticbridge.teleop import Follower, open_link
+    key = bytes.fromhex(secrets.token_hex(32))
+    link = open_link("follower", listen="127.0.0.1:0", key=key)
+    port = link.address[1]
+    res: dict = {"mode": "flood", "src": os.path.dirname(hb.__file__), "windows": a.windows,
+                 "window_s": a.window, "cpus": os.cpu_count(), "max_batch": a.max_batch,
+                 "loadavg_before": os.getloadavg()}
+    leader = flooder = None
+    with hb.open("mock://?hand=none") as dev:
+        dev.run(0.05)
+        side = Follower(dev, link, clutch=0)
+        if a.max_batch and hasattr(side, "io"):
+            side.io.max_batch = a.max_batch
+        side.attach()
+        leader = subprocess.Popen([sys.executable, "-m", "hapticbridge", "teleop", "leader", "mock://?hand=circle",
+                                   "--peer", f"127.0.0.1:{port}", "--quiet", "--json"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                  env=_env(os.path.dirname(os.path.dirname(hb.__file__)), key.hex()))
+        parent, child = mp.Pipe()
+        flooder = mp.Process(target=_flooder, args=(port, child), daemon=True)
+        flooder.start()
+        os.kill(flooder.pid, signal.SIGSTOP)
+        try:
+            t_wait = time.monotonic() + 30
+            while side.status()["accepted"] == 0 and time.monotonic() < t_wait:
+                dev.run(0.05)
+            dev.run(0.5)
+            wins = []
+            for i in range(2 * a.windows):
+                flooded = i % 2 == 1
+                os.kill(flooder.pid, signal.SIGCONT if flooded else signal.SIGSTOP)
+                time.sleep(0.05)
+                before = side.status()
+                dev.loop.reset_stats()
+                dev.run(a.window)
+                st, after = dev.stats(), side.status()
+                wins.append({"flooded": flooded, "period_p99_us": st["period_p99_us"],
+                             "compute_p99_us": st["compute_p99_us"], "missed": st["missed"],
+                             "user_overruns": st["user_overruns"], "fault": dev.fault,
+                             "received": after["received"] - before["received"],
+                             "accepted": after["accepted"] - before["accepted"],
+                             "unauthenticated": after["unauthenticated"] - before["unauthenticated"],
+                             "kernel_dropped": (None if after.get("kernel_dropped") is None else
+                                                after["kernel_dropped"] - (before.get("kernel_dropped") or 0)),
+                             "link_up_at_end": after["link_up"]})
+                if dev.fault:
+                    break
+        finally:
+            if flooder.is_alive():
+                os.kill(flooder.pid, signal.SIGCONT)
+                flooder.terminate()
+                sent, secs = parent.recv() if parent.poll(5) else (None, None)
+                flooder.join(5)
+            side.detach()
+            final = side.status()
+            leader.send_signal(signal.SIGINT)
+            try:
+                leader.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                leader.kill()
+                leader.communicate()
+    link.close()
+    idle = [w for w in wins if not w["flooded"]]
+    fl = [w for w in wins if w["flooded"]]
+
+    def med(ws, k):
+        xs = [w[k] for w in ws if w[k] is not None]
+        return statistics.median(xs) if xs else None
+    res.update(windows_detail=wins, fault=final.get("fault") if "fault" in final else dev.fault,
+               flood_sent=sent, flood_rate_per_s=(sent / secs if sent and secs else None),
+               idle_period_p99_us=med(idle, "period_p99_us"), flood_period_p99_us=med(fl, "period_p99_us"),
+               idle_compute_p99_us=med(idle, "compute_p99_us"), flood_compute_p99_us=med(fl, "compute_p99_us"),
+               flood_received_per_window=med(fl, "received"), flood_accepted_per_window=med(fl, "accepted"),
+               idle_accepted_per_window=med(idle, "accepted"),
+               flood_kernel_dropped_per_window=med(fl, "kernel_dropped"),
+               final_counters={k: final.get(k) for k in ("received", "accepted", "unauthenticated", "malformed",
+                                                         "kernel_dropped", "io", "io_floods", "link_losses")},
+               faulted=any(w["fault"] for w in wins))
+    for k in ("period", "compute"):
+        i, f = res[f"idle_{k}_p99_us"], res[f"flood_{k}_p99_us"]
+        res[f"{k}_p99_ratio"] = (f / i) if i and f is not None else None
+    res["flood_seconds"] = secs
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="mode", required=True)
+    s = sub.add_parser("sessions", help="faults in back-to-back CLI sessions beside a CPU burner")
+    s.add_argument("--runs", type=int, default=20)
+    s.add_argument("--seconds", type=float, default=4.0)
+    s.add_argument("--burners", type=int, default=1)
+    s.add_argument("--src", action="append", default=[], metavar="NAME=DIR",
+                   help="a source tree to run (repeat to compare, interleaved); default this checkout")
+    s.add_argument("--json-only", action="store_true")
+    f = sub.add_parser("flood", help="servo p99 of a follower, idle against flooded")
+    f.add_argument("--windows", type=int, default=6, help="idle/flooded window pairs")
+    f.add_argument("--window", type=float, default=1.0, help="seconds a window")
+    f.add_argument("--src", default=None, metavar="DIR", help="the source tree to import (default installed)")
+    f.add_argument("--max-batch", type=int, default=None,
+                   help="datagrams the follower's I/O thread reads a wake (default teleop.io.MAX_BATCH)")
+    f.add_argument("--json-only", action="store_true")
+    a = ap.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))   # clean up the burner and the sides
+    res = sessions(a) if a.mode == "sessions" else flood(a)
+    print(json.dumps(res))
+    if a.json_only:
+        return 0
+    if a.mode == "sessions":
+        print(f"\n{a.runs} runs of the README's follower + leader, {a.seconds:g} s each, "
+              f"{a.burners} CPU burner(s) beside them, {os.cpu_count()} CPUs:", file=sys.stderr)
+        for name, v in res["variants"].items():
+            print(f"  {name:>6}: {v['runs_with_fault']} runs with a fault, {v['runs_nonzero_exit']} exited non-zero,"
+                  f" fault shown in the status line in {v['fault_shown_in_status_line']}/{v['runs_with_fault']};"
+                  f" follower accepted median {v['follower_accepted_median']}  ({v['src']})", file=sys.stderr)
+    else:
+        r = res
+        rate = r["flood_rate_per_s"]
+        print(f"\nflood of {rate / 1e3 if rate else float('nan'):.0f} k datagrams/s (wrong MAC) at a follower, "
+              f"{a.windows} idle/flooded {a.window:g} s windows interleaved ({r['src']}):", file=sys.stderr)
+        print(f"  servo period p99 idle {r['idle_period_p99_us']} µs, flooded {r['flood_period_p99_us']} µs "
+              f"(×{r['period_p99_ratio'] or float('nan'):.2f}); compute p99 idle {r['idle_compute_p99_us']} µs, "
+              f"flooded {r['flood_compute_p99_us']} µs (×{r['compute_p99_ratio'] or float('nan'):.2f})",
+              file=sys.stderr)
+        print(f"  fault: {r['fault']}; per flooded window: {r['flood_received_per_window']} read, "
+              f"{r['flood_accepted_per_window']} leader packets accepted (idle {r['idle_accepted_per_window']}), "
+              f"{r['flood_kernel_dropped_per_window']} dropped by the kernel", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

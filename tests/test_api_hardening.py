@@ -443,3 +443,22 @@ def test_any_finite_force_is_clamped_to_max_force_with_its_direction(f):
         u = np.array(f) / m
         np.testing.assert_allclose(np.array(F), MAX_F * u / np.linalg.norm(u), rtol=1e-9, atol=1e-300)
         assert math.hypot(*F) == pytest.approx(MAX_F, rel=1e-12)
+
+
+@pytest.mark.skipif(__import__("sys").platform == "win32", reason="the stand-in builds with a POSIX cc")
+def test_right_after_open_on_a_callback_clock(standin_libpath):
+    """OpenHaptics: the first frame is read through the vendor's scheduler at open."""
+    from hapticbridge.openhaptics.standin import StandIn
+    si = StandIn(standin_libpath)
+    si.reset()
+    pose = (0.3, 0.45, 0.85)                                   # vendor j0..j2 (rad)
+    si.set_path(0, centre=pose, amp=(0.0, 0.0, 0.0), freq_hz=(0.0, 0.0, 0.0))
+    try:
+        with hb.open(f"openhaptics:?lib={standin_libpath}") as dev:
+            st = dev.state()
+            assert dev.clock == "callback" and st.measured and st.tick == 0 and st.fault is None
+            q = (-pose[0], pose[1], pose[2])                       # θ1 = −j0, θ2 = j1, θ3 = j2
+            assert st.q == pytest.approx(q, abs=1e-9)
+            assert st.position == pytest.approx(kin.fk_fast(*q), abs=1e-9)
+    finally:
+        si.reset()

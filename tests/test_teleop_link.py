@@ -624,6 +624,8 @@ def test_udp_loopback_both_ways_with_clients():
         assert back.force == (0.0, 0.0, 1.5) and back.echo_seq == lead.link.seq
         assert lead.link.last_rtt is not None and lead.link.last_rtt >= 0.0
         # a third party with the right key but another address is refused by the locked follower
+        # (while its leader is live: within session_timeout, made long so load cannot age it)
+        fol.link.session_timeout = 600.0
         with TeleopClient("leader", listen="127.0.0.1:0", peer=fol.address, key=KEY) as intruder:
             intruder.send(0.0, (9, 9, 9))                          # its HELLO
             deadline = time.monotonic() + 5.0

@@ -446,17 +446,17 @@ class Link:
         return newest
 
     def _on_state(self, data, addr: tuple, now: float) -> Optional[Packet]:
-        if data[:2] != MAGIC:
-            self._drop("malformed", "bad magic: not a hapticbridge teleop packet")
-            return None
-        if data[2] != VERSION:
-            self._drop("bad_version", f"packet version {data[2]}, this end speaks {VERSION}")
-            return None
         sid = _SESSION_ID.unpack_from(data, 4)[0]
         pend = None
-        if sid == self.session:
+        if sid == self.session:        # the usual case: decode() checks magic and version
             codec = self._rx
         else:
+            if data[:2] != MAGIC:
+                self._drop("malformed", "bad magic: not a hapticbridge teleop packet")
+                return None
+            if data[2] != VERSION:
+                self._drop("bad_version", f"packet version {data[2]}, this end speaks {VERSION}")
+                return None
             pend = self._pending.get(sid)
             if pend is None:
                 self._drop("foreign_session", f"session {sid:#x} is not this link's (an ended one, a replay?)")

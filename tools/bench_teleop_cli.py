@@ -3,8 +3,8 @@
 
 ``sessions``: the README's follower and leader commands (``hapticbridge
 teleop follower mock:// ... --clutch-button 0`` and ``teleop leader
-"mock://?hand=circle" --peer ...``), ``--seconds`` each, ``--runs`` times
-back to back, with a CPU-burning process (``python3 -c 'while 1: pass'``)
+"mock://?hand=circle" --peer ...``), started together, ``--seconds`` each,
+``--runs`` times back to back, with a CPU-burning process (``python3 -c 'while 1: pass'``)
 beside them (``--burners``). Counts the runs in which either side latched a
 fault or exited non-zero. With several ``--src NAME=DIR`` (a source tree put
 first on PYTHONPATH, e.g. an old checkout's ``src``), the variants run
@@ -70,36 +70,37 @@ def _parse_json(text: str):
     return None
 
 
+def _free_port() -> int:
+    import socket
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
 def one_session(src: str, key: str, seconds: float) -> dict:
-    """The README's follower + leader for ``seconds`` each; their exit codes and faults."""
+    """The README's follower + leader for ``seconds`` each, started together (as in two
+    terminals; a free port picked for the follower); their exit codes, faults, traffic."""
     env = _env(src, key)
     hb = [sys.executable, "-m", "hapticbridge", "teleop"]
-    fol = subprocess.Popen(hb + ["follower", "mock://", "--listen", "127.0.0.1:0", "--clutch-button", "0",
+    port = _free_port()
+    fol = subprocess.Popen(hb + ["follower", "mock://", "--listen", f"127.0.0.1:{port}", "--clutch-button", "0",
                                  "--seconds", str(seconds), "--json"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    lead = None
+    lead = subprocess.Popen(hb + ["leader", "mock://?hand=circle", "--peer", f"127.0.0.1:{port}",
+                                  "--seconds", str(seconds), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
-        first, port = [], None
-        for line in fol.stderr:
-            first.append(line)
-            if "teleop follower on 127.0.0.1:" in line:
-                port = line.split("127.0.0.1:")[1].split()[0]
-                break
-        if port is None:
-            out, err = fol.communicate(timeout=60)
-            return {"follower_rc": fol.returncode, "leader_rc": None, "faults": ["follower did not start"],
-                    "error": "".join(first) + err}
-        lead = subprocess.Popen(hb + ["leader", "mock://?hand=circle", "--peer", f"127.0.0.1:{port}",
-                                      "--seconds", str(seconds), "--json"],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-        lout, lerr = lead.communicate(timeout=seconds + 60)
-        fout, ferr = fol.communicate(timeout=seconds + 60)
+        lout, lerr = lead.communicate(timeout=seconds + 120)
+        fout, ferr = fol.communicate(timeout=seconds + 120)
     finally:
-        _stop_all([p for p in (fol, lead) if p is not None])
+        _stop_all([fol, lead])
     fs, ls = _parse_json(fout) or {}, _parse_json(lout) or {}
-    ferr = "".join(first) + ferr
     faults = [f"{side}: {st.get('fault')}" for side, st in (("follower", fs), ("leader", ls)) if st.get("fault")]
-    status_lines = [ln for ln in (ferr + lerr).splitlines() if ln.startswith("link ")]
+    if not fs or not ls:
+        faults.append(f"no summary: {(ferr + lerr).strip().splitlines()[-1:] }")
+    status_lines = [ln for ln in (ferr + lerr).splitlines() if ln.startswith(("link ", "FAULT"))]
     return {"follower_rc": fol.returncode, "leader_rc": lead.returncode, "faults": faults,
             "fault_in_status_line": any("FAULT" in ln for ln in status_lines),
             "follower_accepted": fs.get("accepted"), "leader_accepted": ls.get("accepted"),
@@ -129,16 +130,18 @@ def sessions(a) -> dict:
     finally:
         _stop_all(burn)
     out = {"mode": "sessions", "runs": a.runs, "seconds": a.seconds, "burners": a.burners,
-           "cpus": os.cpu_count(), "variants": {}}
+           "cpus": os.cpu_count(), "loadavg_after": os.getloadavg(), "variants": {}}
     for name, rs in runs.items():
         faulted = [r for r in rs if r["faults"]]
         nonzero = [r for r in rs if r["follower_rc"] != 0 or r["leader_rc"] != 0]
         acc = [r["follower_accepted"] for r in rs if r["follower_accepted"] is not None]
+        lacc = [r["leader_accepted"] for r in rs if r["leader_accepted"] is not None]
         out["variants"][name] = {
             "src": variants[name], "runs_with_fault": len(faulted), "runs_nonzero_exit": len(nonzero),
             "faults": [f for r in rs for f in r["faults"]],
             "fault_shown_in_status_line": sum(1 for r in faulted if r.get("fault_in_status_line")),
-            "follower_accepted_median": statistics.median(acc) if acc else None, "runs_detail": rs}
+            "follower_accepted_median": statistics.median(acc) if acc else None,
+            "leader_accepted_median": statistics.median(lacc) if lacc else None, "runs_detail": rs}
     return out
 
 
@@ -280,7 +283,8 @@ def main(argv=None) -> int:
         for name, v in res["variants"].items():
             print(f"  {name:>6}: {v['runs_with_fault']} runs with a fault, {v['runs_nonzero_exit']} exited non-zero,"
                   f" fault shown in the status line in {v['fault_shown_in_status_line']}/{v['runs_with_fault']};"
-                  f" follower accepted median {v['follower_accepted_median']}  ({v['src']})", file=sys.stderr)
+                  f" packets accepted (median) by the follower {v['follower_accepted_median']}, by the leader "
+                  f"{v['leader_accepted_median']}  ({v['src']})", file=sys.stderr)
     else:
         r = res
         rate = r["flood_rate_per_s"]

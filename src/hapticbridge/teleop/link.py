@@ -18,7 +18,9 @@ the old session until the REPLY comes (a restarted follower); a follower
 answers a new HELLO from its peer at any time and from another address after
 ``session_timeout`` s of silence (a restarted leader), and switches when the
 new session's first packet verifies. Nothing made under another session's
-key, or replayed from one, is ever accepted.
+key, or replayed from one, is ever accepted. (A follower keeps at most
+``MAX_PENDING`` answered handshakes: recorded HELLOs replayed faster than a
+round trip can delay a session by a ``session_timeout``, never take one over.)
 
 Every received datagram goes through, in order:
 

@@ -158,6 +158,8 @@ class FirmwareTransport(Transport):
         self._discontinuity = False
         self._period_us = 1e6 / self.rate_hz
         self._tol_us = max(2000.0, 2.0 * self._period_us)
+        self._seq_mask = (1 << self.seq_bits) - 1
+        self._t_mask = (1 << self.time_bits) - 1
         self._tripped = False
         # until the device shows a STATE without STATUS_BOOT (it applied our CONFIG), BOOT
         # flags are the old news of frames already on the wire, not a new reboot
@@ -378,6 +380,14 @@ class FirmwareTransport(Transport):
                 self._t_us = t_us
                 self._discontinuity = True
             self._offset = math.inf
+        elif ((st.seq - prev) & self._seq_mask == 1 and not st.status & P.STATUS_OVERRUN
+              and -self._tol_us <= ((st.t_us - self._t_us) & self._t_mask) - self._period_us
+              <= self._tol_us):
+            # the usual case, allocation-free: the next frame, one period later (it cannot
+            # be ahead of the host's clock: the frame before was not, and one period passed)
+            seq = prev + 1
+            self._t_us += (st.t_us - self._t_us) & self._t_mask
+            self._cand = None
         else:
             seq, t_us, ok = self._relate(prev, self._t_us, st)
             if ok and seq > prev and (now * 1e6 - t_us) < self._offset - _AHEAD_S * 1e6:

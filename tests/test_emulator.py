@@ -256,12 +256,11 @@ class _VirtualLink:
         pass
 
 
-def test_the_firmware_thread_never_sleeps_in_its_spin_and_catches_up_on_a_late_wake(monkeypatch):
+def test_the_firmware_schedule_is_absolute_and_a_late_wake_skips_no_frame(monkeypatch):
     """The send schedule, driven on a virtual clock: it sleeps (waking on input) until spin_us
-    before each deadline, then spins without any sleep (a time.sleep(0) there is a context
-    switch that ends ≥ 50 µs later and, on a busy machine, now and then a scheduler tick late:
-    that frame reached the host with the next one, which superseded it). A wake-up 2.5 periods
-    late sends every frame it missed at once, each sampled at its own deadline: none skipped."""
+    before each deadline, then yields (time.sleep(0), never a timed sleep past the deadline);
+    no frame leaves before its deadline. A wake-up 2.5 periods late sends every frame it
+    missed at once, each sampled at its own deadline: none skipped."""
     emu = hb.emulate("pty", process=False, spin_us=100)
     emu.close()                               # its real thread stops; we run its loop ourselves
     emu._stop.clear()
@@ -282,7 +281,7 @@ def test_the_firmware_thread_never_sleeps_in_its_spin_and_catches_up_on_a_late_w
     monkeypatch.setattr(time, "sleep", no_sleep)
     emu.core.boot(clock[0])
     emu._loop(emu.core, [], perf)
-    assert sleeps == []                        # old code: a time.sleep(0) every period
+    assert all(s == 0 for s in sleeps)         # yields only: no timed sleep past a deadline
     t_us = [st.t_us for _, st in link.states]
     seqs = [st.seq for _, st in link.states]
     assert seqs == list(range(seqs[0], seqs[0] + 12))

@@ -527,11 +527,12 @@ def _children_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def cli_pair_once(seconds: float, src=None, floor: bool = True) -> dict:
+def cli_pair_once(seconds: float, src=None, floor: bool = True, env_extra=None) -> dict:
     """One ``hapticbridge emulate pty`` + ``hapticbridge run serial:/dev/pts/N --seconds S``
     as a user runs them: two processes at default settings (no --rt, no pinning, no PM QoS),
     the run's status line on a terminal (a pty we drain). ``src``: run that source tree
-    instead (PYTHONPATH, e.g. a ``git worktree`` of older code). Beside it, ``floor``: a C
+    instead (PYTHONPATH, e.g. a ``git worktree`` of older code); ``env_extra``: more environment
+    variables for both processes. Beside it, ``floor``: a C
     1 kHz SCHED_OTHER sleeper on each CPU (tools/vm_floor.c), the machine's own floor.
 
     Fraction fresh = ticks / the device periods run (each tick of a device-clocked loop is
@@ -539,7 +540,7 @@ def cli_pair_once(seconds: float, src=None, floor: bool = True) -> dict:
     import pty
     import select
     import subprocess
-    env = dict(os.environ)
+    env = dict(os.environ, **(env_extra or {}))
     if src:
         env["PYTHONPATH"] = os.pathsep.join(filter(None, (str(src), env.get("PYTHONPATH"))))
     py = [sys.executable, "-m", "hapticbridge"]

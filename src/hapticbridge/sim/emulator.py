@@ -681,12 +681,11 @@ class Emulator:
                         self._send(out, now)
                         out.clear()
                     self._flush_delayed(now)
-            # wait for the next deadline: sleep (waking on input), then spin the last stretch
-            # without sleeping. A sleep there, even time.sleep(0), is a context switch that
-            # ends ≥ 50 µs later (timer slack) and, on a busy machine, now and then a scheduler
-            # tick or more later: that frame then reaches the host together with the next one,
-            # which supersedes it (a tick without a fresh frame). The GIL still changes hands
-            # every switch interval (0.1 ms, fast_switching) while this thread spins.
+            # wait for the next deadline: sleep (waking on input), then wait out the last stretch
+            # in time.sleep(0) calls (with the 1 µs timer slack above each is a yield of ~20 µs,
+            # not the 50-70 µs sleep it was). Not a pure spin: measured with both CLI pairs at
+            # once on a busy machine, spinning used up the thread's 0.1 ms slice before the
+            # tick, which was then preempted (2-3 pp fewer fresh ticks than yielding).
             until = next_ns
             if self._delayed and self._delayed[0][0] < until:
                 until = self._delayed[0][0]
@@ -696,8 +695,7 @@ class Emulator:
             elif remaining > self.spin_ns:
                 self.link.wait((remaining - self.spin_ns) * 1e-9)
             elif remaining > 0:
-                while perf() < until:
-                    pass
+                time.sleep(0)   # yield the GIL and the CPU while waiting
 
     def _enter_rt(self) -> None:
         """SCHED_FIFO for this thread if permitted (root, CAP_SYS_NICE or rtprio); else say why.

@@ -224,6 +224,7 @@ def flood(a) -> dict:
                 flooder.join(5)
             side.detach()
             final = side.status()
+            final_fault = dev.fault
             leader.send_signal(signal.SIGINT)
             try:
                 leader.communicate(timeout=30)
@@ -237,7 +238,10 @@ def flood(a) -> dict:
     def med(ws, k):
         xs = [w[k] for w in ws if w[k] is not None]
         return statistics.median(xs) if xs else None
-    res.update(windows_detail=wins, fault=final.get("fault") if "fault" in final else dev.fault,
+    first = next((i for i, w in enumerate(wins) if w["fault"]), None)
+    res.update(windows_detail=wins, fault=final_fault,
+               fault_window=(None if first is None else
+                             f"{first + 1} of {len(wins)} ({'flooded' if wins[first]['flooded'] else 'idle'})"),
                flood_sent=sent, flood_rate_per_s=(sent / secs if sent and secs else None),
                idle_period_p99_us=med(idle, "period_p99_us"), flood_period_p99_us=med(fl, "period_p99_us"),
                idle_compute_p99_us=med(idle, "compute_p99_us"), flood_compute_p99_us=med(fl, "compute_p99_us"),
@@ -294,7 +298,7 @@ def main(argv=None) -> int:
               f"(×{r['period_p99_ratio'] or float('nan'):.2f}); compute p99 idle {r['idle_compute_p99_us']} µs, "
               f"flooded {r['flood_compute_p99_us']} µs (×{r['compute_p99_ratio'] or float('nan'):.2f})",
               file=sys.stderr)
-        print(f"  fault: {r['fault']}; per flooded window: {r['flood_received_per_window']} read, "
+        print(f"  fault: {r['fault']}{' in window ' + r['fault_window'] if r['fault'] else ''}; per flooded window: {r['flood_received_per_window']} read, "
               f"{r['flood_accepted_per_window']} leader packets accepted (idle {r['idle_accepted_per_window']}), "
               f"{r['flood_kernel_dropped_per_window']} dropped by the kernel", file=sys.stderr)
     return 0

@@ -46,8 +46,10 @@ from .packet import PACKET_SIZE
 
 __all__ = ["LinkIO", "MAX_BATCH", "IO_MODES"]
 
-#: datagrams read per wake of the I/O thread (the rest waits in, or is dropped by, the kernel)
-MAX_BATCH = 64
+#: datagrams read per wake of the I/O thread (the rest waits in, or is dropped by, the kernel):
+#: ~5 µs each (recvfrom, size/magic/HMAC), so a flooded wake stays well inside the ~700 µs the
+#: servo thread sleeps between ticks, also when a loaded machine makes it 2-3x slower
+MAX_BATCH = 32
 IO_MODES = ("auto", "thread", "tick")
 WAKES = ("tap", "cadence")
 #: Linux's SO_MEMINFO (not in Python's socket module): the socket's memory counters, the last

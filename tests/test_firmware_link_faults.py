@@ -42,6 +42,15 @@ def emu():
         yield e
 
 
+def run_until(dev, cond, what, timeout=20.0):
+    """Run the device until ``cond()`` (a loaded host may be far behind the device's
+    stream: frames buffered before an injection still come first)."""
+    guard = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < guard, f"timed out waiting for {what}"
+        dev.run(0.05)
+
+
 def _enabled(emu):
     return emu.status()["enabled_commands"]
 
@@ -65,7 +74,9 @@ def test_one_frame_with_a_seq_jump_of_2_30_is_dropped_and_the_link_goes_on(emu):
         dev.servo_jf([0.0, 0.0, 0.03])
         dev.run(0.05)
         emu.inject("seq_jump", n=2**30, frames=1)
-        s = dev.run(0.4)                         # on the old host: DeviceLost (fault: None)
+        # on the old host: DeviceLost (fault: None), every later frame taken for stale
+        run_until(dev, lambda: dev.transport.out_of_sequence, "the bogus frame")
+        s = dev.run(0.3)
         st = dev.transport.link_stats()
         assert s.fault is None and st["out_of_sequence"] == 1 and st["resyncs"] == 0
         n = _enabled(emu)
@@ -79,7 +90,8 @@ def test_a_permanent_seq_jump_resynchronises_after_a_few_frames(emu):
         dev.run(0.1)
         before = dev.state().t
         emu.inject("seq_jump", n=2**30, frames=0)      # the device's counter jumps for good
-        s = dev.run(0.3)
+        run_until(dev, lambda: dev.transport.resyncs, "the resynchronisation")
+        s = dev.run(0.1)
         st = dev.transport.link_stats()
         assert s.fault is None and st["resyncs"] == 1 and st["out_of_sequence"] == RESYNC_FRAMES - 1
         assert s.t > before and dev.transport._seq >= 2**30    # time monotonic, the new seq followed
@@ -228,8 +240,7 @@ def test_a_hello_of_protocol_2_mid_stream_latches_and_zeroes_the_motors(emu):
     with hb.open(f"{emu.url}?{OPTS}") as dev:
         dev.run(0.1)
         dev.servo_jf([0.0, 0.0, 0.03])
-        dev.run(0.1)
-        assert emu.status()["applied_torque"][2] > 0.02
+        run_until(dev, lambda: emu.status()["applied_torque"][2] > 0.02, "the torque")
         emu.inject("hello", major=2, minor=0)
         wait_for(lambda: dev.fault is not None, "the fault")
         assert "protocol 2.0" in dev.fault and "refusing to drive the motors" in dev.fault
@@ -237,9 +248,9 @@ def test_a_hello_of_protocol_2_mid_stream_latches_and_zeroes_the_motors(emu):
         # the device answers GET_INFO as 1.0 again: clear_fault re-arms it
         dev.clear_fault()
         dev.servo_jf([0.0, 0.0, 0.03])
-        dev.run(0.2)
-        assert dev.fault is None and dev.transport.latched is None
-        assert emu.status()["applied_torque"][2] > 0.02
+        run_until(dev, lambda: dev.transport.latched is None, "the device's HELLO 1.0")
+        run_until(dev, lambda: emu.status()["applied_torque"][2] > 0.02, "the torque again")
+        assert dev.fault is None
 
 
 def test_a_hello_of_another_device_mid_stream_latches(emu):
@@ -270,9 +281,9 @@ def test_a_firmware_fault_latches_naming_its_reason_and_zeroes_the_output(emu, c
         # clear_fault sends CONFIG with CLEAR_FAULT: the device and the host re-arm
         dev.clear_fault()
         dev.servo_jf([0.0, 0.0, 0.03])
-        dev.run(0.2)
+        run_until(dev, lambda: dev.transport.latched is None, "the CONFIG echo")
+        run_until(dev, lambda: emu.status()["applied_torque"][2] > 0.02, "the torque again")
         assert dev.fault is None and emu.status()["fault_code"] == 0
-        assert emu.status()["applied_torque"][2] > 0.02
 
 
 def test_the_status_bit_alone_latches_and_a_fault_that_persists_latches_again(emu):
@@ -323,8 +334,8 @@ def test_a_second_host_on_the_same_pty_is_refused_and_the_first_keeps_working(em
         with pytest.raises(TransportError, match=f"serial port {path} is in use by another program"):
             hb.open(f"{emu.url}?{OPTS}")
         dev.servo_jf([0.0, 0.0, 0.03])
-        s = dev.run(0.2)
-        assert s.fault is None and emu.status()["applied_torque"][2] > 0.02
+        run_until(dev, lambda: emu.status()["applied_torque"][2] > 0.02, "the first host's torque")
+        assert dev.fault is None
     with hb.open(f"{emu.url}?{OPTS}") as dev:      # once the first closed, the port is free
         assert dev.run(0.05).fault is None
 

@@ -34,6 +34,10 @@ CONFIG with CLEAR_FAULT (after a HELLO fault also GET_INFO) and the latch
 clears when the device acknowledges (a HELLO of the right major and identity);
 a fault that persists latches again (PROTOCOL.md, section 4).
 
+One port, one host: a device path is opened exclusively (pyserial's
+``exclusive=True``, flock, on POSIX; not socket:// or loop:// URLs); a second
+host gets TransportError "serial port … is in use by another program".
+
 Units at this edge: encoder and gimbal counts, motor counts (``scale``
 µN·m each): ``calibration_defaults()`` hands calibration the scales.
 """

@@ -44,12 +44,15 @@ from typing import Optional
 from .link import Link, UdpEndpoint
 from .packet import PACKET_SIZE
 
-__all__ = ["LinkIO", "MAX_BATCH", "IO_MODES"]
+__all__ = ["LinkIO", "MAX_BATCH", "FLOOD_BATCH", "IO_MODES"]
 
 #: datagrams read per wake of the I/O thread (the rest waits in, or is dropped by, the kernel):
 #: ~5 µs each (recvfrom, size/magic/HMAC), so a flooded wake stays well inside the ~700 µs the
 #: servo thread sleeps between ticks, also when a loaded machine makes it 2-3x slower
 MAX_BATCH = 32
+#: datagrams read per wake while a flood lasts (the last wake's batch came back full): the
+#: servo's timing before the link's (the leader gets through less often; the follower holds)
+FLOOD_BATCH = 8
 IO_MODES = ("auto", "thread", "tick")
 WAKES = ("tap", "cadence")
 #: Linux's SO_MEMINFO (not in Python's socket module): the socket's memory counters, the last
@@ -107,15 +110,17 @@ class LinkIO:
 
     ``mode``: "auto" (an I/O thread for a ``UdpEndpoint`` unless ``lockstep``),
     "thread" or "tick" (see the module doc); ``max_batch``: datagrams read per
-    wake of the I/O thread; ``idle_timeout`` (s): the I/O thread's longest
-    wait (delayed datagrams of an Impairment are sent by then at the latest);
+    wake of the I/O thread, ``flood_batch`` while the previous wake found more
+    waiting; ``idle_timeout`` (s): the I/O thread's longest wait (delayed
+    datagrams of an Impairment are sent by then at the latest);
     ``wake``: "tap" (the servo tap ``kick`` wakes the thread after each tick;
     the side installs it) or "cadence" (the thread runs every ``idle_timeout``
     on its own, asynchronous to the ticks; measured worse, kept for comparison).
     """
 
     def __init__(self, link: Link, *, mode: str = "auto", lockstep: bool = False,
-                 max_batch: int = MAX_BATCH, idle_timeout: float = 0.001, wake: str = "tap") -> None:
+                 max_batch: int = MAX_BATCH, flood_batch: int = FLOOD_BATCH, idle_timeout: float = 0.001,
+                 wake: str = "tap") -> None:
         if mode not in IO_MODES:
             raise ValueError(f"mode must be one of {', '.join(IO_MODES)}, got {mode!r}")
         if wake not in WAKES:
@@ -130,6 +135,7 @@ class LinkIO:
         self.mode = mode
         self.threaded = mode == "thread"
         self.max_batch = max_batch
+        self.flood_batch = max(1, min(int(flood_batch), max_batch))
         self.idle_timeout = float(idle_timeout)
         self.wake = wake
         self._clock = link.clock
@@ -267,8 +273,11 @@ class LinkIO:
                 if tx is not None and tx is not self._sent:
                     self._send(tx)
                 self._poll()                # at most max_batch datagrams; the kernel keeps or drops the rest
-                if ep.full:
+                if ep.full:                 # more was waiting: a flood; read less until it ends
                     self.floods += 1
+                    ep.max_batch = self.flood_batch
+                else:
+                    ep.max_batch = self.max_batch
         except BaseException as exc:  # noqa: BLE001 - kept for status(); the side sees silence
             self.error = exc
 

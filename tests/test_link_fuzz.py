@@ -167,6 +167,8 @@ def test_the_link_state_machine_holds_its_invariant(flavour, seq0, t0, evs):
         wrap = {"bogus_seq": lambda a: 64 + a % 129, "jump": lambda a: 64 + a % 129,
                 "bogus_time": lambda a: 10_000 + a % (2**24 - 20_000)}
         evs = [(k, wrap[k](a)) if k in wrap else (k, a) for k, a in evs]
+        if any(k == "jump" for k, _ in evs):    # two seq offsets may sum to 0 mod 256: the
+            evs = [e for e in evs if e[0] != "bogus_seq"]   # "bogus" frame then is the valid one
     fake = FakeDevice(seq0, t0)
     link = (MemCanLink if flavour == "can" else MemLink)(fake)
     dev = Device(link, read_timeout=0.0)

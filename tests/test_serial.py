@@ -207,3 +207,45 @@ def test_a_loopback_url_is_not_mistaken_for_a_device():
     t = SerialTransport(parse_url("serial:loop://?connect_timeout=0.2"))
     with pytest.raises(TransportError, match="no HELLO"):
         t.open()                      # it hears only its own GET_INFO echoed back
+
+
+def test_a_descheduled_write_is_not_a_write_timeout(monkeypatch):
+    """pyserial's write() raised 'Write timeout' after a complete write when the thread
+    lost the CPU for write_timeout inside it (a loaded machine): the host took it for a
+    lost device. Here pyserial's clock jumps 0.2 s at every reading, as such a stall does."""
+    import serial.serialutil as su
+    clock = [time.monotonic()]
+
+    def jumping():
+        clock[0] += 0.2
+        return clock[0]
+
+    with hb.emulate("pty", seed=3) as emu:
+        t = SerialTransport(parse_url(emu.url))
+        t.open()
+        try:
+            monkeypatch.setattr(su.Timeout, "TIME", staticmethod(jumping))
+            samples, errors = pump(t, 20, values=(100, 0, 0), enable=True)
+        finally:
+            monkeypatch.undo()
+            t.close()
+    assert errors == [] and len(samples) == 20
+
+
+def test_a_device_that_reads_nothing_is_lost_after_the_write_timeout():
+    """A full output buffer that stays full (the device stopped reading) is DeviceLost
+    with a message that says so, and no partial frame is left unreported."""
+    import os
+    master, slave = os.openpty()
+    try:
+        t = SerialTransport(parse_url(f"serial:{os.ttyname(slave)}"))
+        t._open_link()                 # the link alone: nobody answers a handshake here
+        try:
+            with pytest.raises(DeviceLost, match="took nothing for 0.1 s"):
+                for _ in range(1000):  # a pty buffers a few KiB; nobody reads the master
+                    t._write(b"\x55" * 4096)
+        finally:
+            t._close_link()
+    finally:
+        os.close(master)
+        os.close(slave)

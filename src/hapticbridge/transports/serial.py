@@ -632,6 +632,7 @@ class SerialTransport(FirmwareTransport):
         self.baud = url.get("baud", 2_000_000, int)
         self._ser = None
         self._fd = None
+        self._wfd: Optional[int] = None
         self.low_latency = False
         self._decoder = P.FrameDecoder()
 
@@ -663,6 +664,10 @@ class SerialTransport(FirmwareTransport):
             self._fd = ser.fileno()
         except Exception:  # noqa: BLE001
             self._fd = None
+        # a POSIX port is written on its non-blocking fd directly: pyserial's write()
+        # raises 'Write timeout' after a complete write when the thread was descheduled
+        # for write_timeout inside it (a loaded machine), and costs a select() a command
+        self._wfd = self._fd if kw and type(ser).__module__ == "serial.serialposix" else None
         self._decoder.reset()
         # a leading delimiter resynchronises a device that saw half a frame
         self._write(b"\x00")
@@ -675,14 +680,47 @@ class SerialTransport(FirmwareTransport):
             except Exception:  # noqa: BLE001
                 pass
 
+    WRITE_TIMEOUT = 0.1   # seconds a full output buffer may stay full before the device counts as lost
+
     def _write(self, data: bytes) -> None:
         ser = self._ser
         if ser is None:
             raise DeviceLost(f"serial port {self.port!r} is closed")
+        fd = self._wfd
+        if fd is None:
+            try:
+                ser.write(data)
+            except Exception as exc:  # noqa: BLE001 - pyserial raises SerialException/OSError/timeout
+                raise DeviceLost(f"write to {self.port!r} failed: {exc}") from exc
+            return
         try:
-            ser.write(data)
-        except Exception as exc:  # noqa: BLE001 - pyserial raises SerialException/OSError/timeout
+            n = os.write(fd, data)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except OSError as exc:
             raise DeviceLost(f"write to {self.port!r} failed: {exc}") from exc
+        if n != len(data):
+            self._write_rest(fd, memoryview(data)[n:])
+
+    def _write_rest(self, fd: int, rest: memoryview) -> None:
+        """The tail of a partial write: wait for room in the port's output buffer; a device
+        that takes nothing for ``WRITE_TIMEOUT`` s (a full buffer, not a late thread) is lost."""
+        deadline = time.perf_counter() + self.WRITE_TIMEOUT
+        while rest:
+            try:
+                left = deadline - time.perf_counter()
+                if not select.select([], [fd], [], max(left, 0.0))[1]:
+                    raise DeviceLost(
+                        f"write to {self.port!r} timed out: the device took nothing for "
+                        f"{self.WRITE_TIMEOUT:g} s ({len(rest)} bytes not sent)")
+                n = os.write(fd, rest)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError as exc:
+                raise DeviceLost(f"write to {self.port!r} failed: {exc}") from exc
+            if n:
+                rest = rest[n:]
+                deadline = time.perf_counter() + self.WRITE_TIMEOUT   # progress: the device reads
 
     def _send(self, msg) -> None:
         self._write(P.encode(msg))

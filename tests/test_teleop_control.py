@@ -268,7 +268,7 @@ import sys
 import threading
 import time
 
-from hapticbridge.teleop import Follower, Leader, open_link
+from hapticbridge.teleop import DROP_REASONS, Follower, Leader, open_link
 
 
 def _until(pred, timeout: float = 30.0, step=None) -> bool:
@@ -402,3 +402,32 @@ def test_a_flood_of_garbage_is_dropped_and_counted_off_the_servo_thread():
                 if link is not None:
                     link.close()
         assert polls.n > 0 and servo not in polls.threads
+
+
+def test_a_flood_from_another_port_after_the_lock_is_refused_by_the_kernel(udp_pair):
+    """Once the sides have each other, their sockets are connected to the peer: a flood from
+    another local port (wrong MACs, junk) at both is dropped by the kernel before it is queued
+    or wakes the I/O thread. Not one datagram is read or counted by either Link (nor dropped at
+    a full buffer), the states still flow, no fault."""
+    ldev, fdev, ll, fl = udp_pair
+    fl.session_timeout = ll.session_timeout = 600.0       # load cannot end the session meanwhile
+    fol = Follower(fdev, fl, clutch=0).attach()
+    lead = Leader(ldev, ll).attach()
+    try:
+        assert _until(lambda: fol.status()["accepted"] > 5 and lead.status()["accepted"] > 5)
+        assert fl.tied == ll.address and ll.tied == fl.address
+        before = {"follower": fol.status(), "leader": lead.status()}
+        for link in (fl, ll):
+            subprocess.run([sys.executable, "-c", _FLOODER, str(link.address[1]), "5000"], check=True, timeout=60)
+        acc = {"follower": before["follower"]["accepted"], "leader": before["leader"]["accepted"]}
+        assert _until(lambda: fol.status()["accepted"] > acc["follower"] + 5
+                      and lead.status()["accepted"] > acc["leader"] + 5)
+    finally:
+        lead.detach()
+        fol.detach()
+    assert fdev.fault is None and ldev.fault is None
+    for name, side in (("follower", fol), ("leader", lead)):
+        b, a = before[name], side.status()
+        assert a["received"] - b["received"] == (a["accepted"] - b["accepted"]) + (a["handshake"] - b["handshake"])
+        assert all(a[r] == b[r] for r in DROP_REASONS), name
+        assert a["kernel_dropped"] in (None, b["kernel_dropped"]), name

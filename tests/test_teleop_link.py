@@ -479,6 +479,102 @@ def _replay(datagrams, target: Link, rounds: int = 1) -> socket.socket:
     return attacker
 
 
+def _from_another_port(datagrams, target: Link, leader: Link, position=(0.3, 0.0, 0.0)) -> socket.socket:
+    """Send ``datagrams`` to ``target`` from another local port, then one state from ``leader``
+    (its peer); poll ``target`` until that state is accepted (the others were sent first)."""
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other.bind(("127.0.0.1", 0))
+    try:
+        for d in datagrams:
+            other.sendto(d, target.address)
+        accepted = target.counters["accepted"]
+        assert leader.send(0.0, position, Z3, Z3)
+        deadline = time.monotonic() + 10.0
+        while target.counters["accepted"] == accepted and time.monotonic() < deadline:
+            _wait(target.endpoint.sock)
+            target.poll()
+        assert target.counters["accepted"] == accepted + 1
+        target.poll()                                    # nothing else is waiting either
+    finally:
+        other.close()
+
+
+def test_the_socket_is_connected_to_the_peer_so_other_ports_never_reach_the_link():
+    """A flood needs no reading once a side has its peer: the leader's socket is connected to its
+    fixed peer from the start, a listening follower's to its leader once the session's first packet
+    verifies. Datagrams from another local port (forged states, HELLOs, junk) are then refused
+    by the kernel: neither received nor dropped by the Link, while the peer's still arrive."""
+    follower = Link(UdpEndpoint(), kind=KIND_FOLLOWER, key=KEY, session_timeout=600.0)
+    leader = Link(UdpEndpoint(), kind=KIND_LEADER, peer=follower.address, key=KEY)
+    try:
+        assert leader.tied == follower.address                      # a fixed peer: from the start
+        assert follower.tied is None                                # listening: anyone may handshake
+        _udp_connect(leader, follower)
+        assert follower.tied == leader.address == follower.peer
+        junk = ([b"HT\x01\x01" + bytes(180)] * 50 + [b"x" * 7] * 10
+                + [hs.HandshakeCodec(KEY).hello(b"\x01" * hs.NONCE_SIZE)] * 5)
+        before = dict(follower.counters)
+        _from_another_port(junk, follower, leader)
+        c = follower.counters
+        assert c["received"] == before["received"] + 1 and c["accepted"] == before["accepted"] + 1
+        assert {r: c[r] for r in DROP_REASONS} == {r: before[r] for r in DROP_REASONS}
+        assert c["handshake"] == before["handshake"] and c["handshake_sent"] == before["handshake_sent"]
+        assert _adds_up(follower)
+        # the fixed-peer leader likewise: a forged follower packet from another port never arrives
+        lbefore = dict(leader.counters)
+        other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        other.bind(("127.0.0.1", 0))
+        for _ in range(20):
+            other.sendto(b"HT\x01\x02" + bytes(180), leader.address)
+        other.close()
+        assert follower.send(0.0, (0.1, 0.0, 0.0), Z3, Z3)
+        deadline = time.monotonic() + 10.0
+        while leader.counters["accepted"] == lbefore["accepted"] and time.monotonic() < deadline:
+            _wait(leader.endpoint.sock)
+            leader.poll()
+        leader.poll()
+        assert leader.counters["received"] == lbefore["received"] + 1
+        assert leader.counters["accepted"] == lbefore["accepted"] + 1 and _adds_up(leader)
+    finally:
+        leader.close()
+        follower.close()
+
+
+def test_after_session_timeout_of_silence_a_follower_hears_a_new_address_again():
+    """A restarted leader may come from a new port: while the session is live its HELLOs are
+    refused by the kernel (the socket is connected to the old leader); after ``session_timeout``
+    (link clock) of silence the follower disconnects, answers, and ties itself to the new one."""
+    now = [0.0]
+    follower = Link(UdpEndpoint(), kind=KIND_FOLLOWER, key=KEY, session_timeout=1.0, clock=lambda: now[0])
+    old = Link(UdpEndpoint(), kind=KIND_LEADER, peer=follower.address, key=KEY, clock=lambda: now[0])
+    new = Link(UdpEndpoint(), kind=KIND_LEADER, peer=follower.address, key=KEY, clock=lambda: now[0])
+    try:
+        _udp_connect(old, follower, (0.1, 0.0, 0.0))
+        assert follower.tied == old.address
+        session, received = follower.session, follower.counters["received"]
+        now[0] = 0.5                                                 # the old one live: refused
+        new.send(0.5, (0.2, 0.0, 0.0), Z3, Z3)                       # its HELLO
+        _from_another_port([], follower, old, (0.15, 0.0, 0.0))      # a state of the old peer after it
+        assert follower.counters["received"] == received + 1 and follower.drops["foreign_peer"] == 0
+        assert follower.session == session and not new.established
+        now[0] = 2.0                                                 # 1.5 s of silence
+        follower.poll()
+        assert follower.tied is None
+        deadline = time.monotonic() + 10.0
+        while follower.latest.position != (0.2, 0.0, 0.0) and time.monotonic() < deadline:
+            new.send(2.0, (0.2, 0.0, 0.0), Z3, Z3)                   # its HELLO again, then states
+            _wait(follower.endpoint.sock)
+            follower.poll()
+            _wait(new.endpoint.sock, timeout=0.0005)
+            new.poll()
+        assert follower.latest.position == (0.2, 0.0, 0.0) and follower.session != session
+        assert follower.peer == follower.tied == new.address
+        assert _adds_up(follower)
+    finally:
+        for link in (old, new, follower):
+            link.close()
+
+
 @pytest.mark.parametrize("uptime", [0.0, 0.5, 3600.0])
 def test_a_captured_session_replayed_to_a_fresh_follower_is_never_accepted(capture, uptime):
     """1130 of 1390 packets of an ended session were accepted by a fresh follower, which moved
@@ -522,10 +618,13 @@ def test_a_captured_session_replayed_beside_a_live_one_changes_nothing(capture):
         _udp_connect(leader, follower, (0.2, 0.0, 0.0))
         assert follower.established and follower.latest.position == (0.2, 0.0, 0.0)
         accepted, session, peer = follower.counters["accepted"], follower.session, follower.peer
-        _replay(capture.to_follower, follower).close()
-        assert follower.counters["accepted"] == accepted and follower.latest.position == (0.2, 0.0, 0.0)
+        received = follower.counters["received"]
+        _from_another_port(capture.to_follower, follower, leader)
+        assert follower.counters["accepted"] == accepted + 1 and follower.latest.position == (0.3, 0.0, 0.0)
         assert follower.session == session and follower.peer == peer == leader.address
-        assert follower.drops["foreign_peer"] == len(capture.to_follower)   # another address, peer live
+        # another address while the peer is live: the connected socket never even got them
+        assert follower.counters["received"] == received + 1 and follower.drops["foreign_peer"] == 0
+        assert _adds_up(follower)
     finally:
         leader.close()
         follower.close()
@@ -626,14 +725,17 @@ def test_udp_loopback_both_ways_with_clients():
         # a third party with the right key but another address is refused by the locked follower
         # (while its leader is live: within session_timeout, made long so load cannot age it)
         fol.link.session_timeout = 600.0
+        # (its socket is connected to the leader: the kernel refuses the intruder's datagrams)
         with TeleopClient("leader", listen="127.0.0.1:0", peer=fol.address, key=KEY) as intruder:
             intruder.send(0.0, (9, 9, 9))                          # its HELLO
+            received, accepted = fol.counters["received"], fol.counters["accepted"]
             deadline = time.monotonic() + 5.0
-            while fol.counters["foreign_peer"] == 0 and time.monotonic() < deadline:
-                fol.link.endpoint.wait(0.05)
+            while fol.counters["accepted"] < accepted + 3 and time.monotonic() < deadline:
                 lead.send(0.003, (0.1, 0.2, 0.3))                  # the peer stays live
+                fol.link.endpoint.wait(0.05)
                 fol.receive()
-            assert fol.counters["foreign_peer"] == 1 and fol.counters["handshake_sent"] == 1   # unanswered
+            assert fol.counters["accepted"] == accepted + 3 == fol.counters["received"] - received + accepted
+            assert fol.counters["foreign_peer"] == 0 and fol.counters["handshake_sent"] == 1   # unanswered
             assert fol.latest.position == (0.1, 0.2, 0.3) and fol.link.peer == lead.address
 
 

@@ -19,7 +19,9 @@ Two modes, chosen by the endpoint (``mode="auto"``):
   size and magic before the HMAC), publishing the newest accepted packet.
   Under a flood the rest waits in the socket or is dropped by the kernel at
   the full buffer (``kernel_dropped``, Linux), never read on the servo
-  thread. Nothing in the tick makes a system call or wakes a thread: on a
+  thread; once the Link has its peer its socket is connected to it, and
+  the kernel drops other senders' datagrams before they are queued or wake
+  anyone. Nothing in the tick makes a system call or wakes a thread: on a
   loaded 2-core machine a wake-up from inside ``on_tick`` (a pipe write, a
   lock release) let the scheduler preempt the tick for milliseconds, and a
   thread on a fixed cadence of its own took the GIL in the middle of ticks
@@ -34,15 +36,11 @@ The Link is not thread-safe: in thread mode only the I/O thread calls it
 """
 from __future__ import annotations
 
-import os
-import socket
-import sys
 import threading
 import time
 from typing import Optional
 
 from .link import Link, UdpEndpoint
-from .packet import PACKET_SIZE
 
 __all__ = ["LinkIO", "MAX_BATCH", "FLOOD_BATCH", "IO_MODES"]
 
@@ -55,54 +53,7 @@ MAX_BATCH = 32
 FLOOD_BATCH = 8
 IO_MODES = ("auto", "thread", "tick")
 WAKES = ("tap", "cadence")
-#: Linux's SO_MEMINFO (not in Python's socket module): the socket's memory counters, the last
-#: of its 9 (SK_MEMINFO_DROPS) the datagrams dropped at its full receive buffer
-_SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55 if sys.platform.startswith("linux") else None)
 _NO_RX = (0, None, None, -float("inf"))
-
-
-class _BoundedUdp(UdpEndpoint):
-    """The Link's UdpEndpoint as the I/O thread reads it: at most ``max_batch`` datagrams a
-    ``recv()``; ``full`` says the last one stopped there (more were waiting)."""
-
-    def __init__(self, inner: UdpEndpoint, max_batch: int) -> None:   # noqa: D107 - no super().__init__
-        self.inner = inner
-        self.sock = inner.sock
-        self.address = inner.address
-        self.send_errors = 0
-        self.max_batch = max_batch
-        self.full = False
-
-    def __getattr__(self, name: str):    # anything else the Link keeps on its endpoint
-        return getattr(self.__dict__["inner"], name)
-
-    def recv(self) -> list:
-        out = []
-        recvfrom, n, size = self.sock.recvfrom, self.max_batch, PACKET_SIZE + 64
-        while len(out) < n:
-            try:
-                data, addr = recvfrom(size)
-            except (BlockingIOError, InterruptedError):
-                self.full = False
-                return out
-            except ConnectionRefusedError:   # ICMP from a previous send; nothing to read
-                continue
-            out.append((data, addr[:2]))
-        self.full = True
-        return out
-
-    def kernel_drops(self) -> Optional[int]:
-        """Datagrams the kernel dropped at this socket's full receive buffer (Linux), else None."""
-        if _SO_MEMINFO is None:
-            return None
-        try:
-            info = self.sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 36)
-        except OSError:
-            return None
-        return int.from_bytes(info[32:36], sys.byteorder) if len(info) >= 36 else None
-
-    def close(self) -> None:
-        self.inner.close()
 
 
 class LinkIO:
@@ -151,8 +102,6 @@ class LinkIO:
         self._thread: Optional[threading.Thread] = None
         self._stop = False
         self._bell = threading.Lock()        # a binary semaphore the thread waits on: locked = idle
-        self._ep: Optional[_BoundedUdp] = None
-        self._inner = None
 
     # -- the servo tick's side -----------------------------------------------------------
     def take(self):
@@ -196,10 +145,10 @@ class LinkIO:
                        orientation=(tx[10], tx[11], tx[12], tx[13]), energy_in=tx[14],
                        buttons=tx[15], flags=tx[16])
 
-    def _poll(self) -> None:
+    def _poll(self, max_datagrams: Optional[int] = None) -> None:
         link = self.link
         self.polls += 1
-        pkt = link.poll()
+        pkt = link.poll() if max_datagrams is None else link.poll(max_datagrams)
         if pkt is not None:
             last_rx = getattr(link, "last_rx", None)
             if last_rx is None:
@@ -211,9 +160,6 @@ class LinkIO:
         """Start the I/O thread (thread mode; a no-op in tick mode)."""
         if not self.threaded or self._thread is not None:
             return self
-        self._inner = self.link.endpoint
-        self._ep = _BoundedUdp(self._inner, self.max_batch)
-        self.link.endpoint = self._ep
         self._stop = False
         if not self._bell.locked():
             self._bell.acquire()
@@ -230,8 +176,6 @@ class LinkIO:
         self._release()
         th.join(timeout)
         self._thread = None
-        if self.link.endpoint is self._ep:
-            self.link.endpoint = self._inner
 
     def _release(self) -> None:
         wake = self._bell
@@ -249,12 +193,13 @@ class LinkIO:
     @property
     def kernel_dropped(self) -> Optional[int]:
         """Datagrams the kernel dropped at this socket's full buffer (Linux), else None."""
-        ep = self._ep
-        return ep.kernel_drops() if ep is not None else None
+        drops = getattr(self.link.endpoint, "kernel_drops", None)
+        return drops() if drops is not None else None
 
     def _run(self) -> None:
-        ep, acquire, timeout = self._ep, self._bell.acquire, self.idle_timeout
+        acquire, timeout = self._bell.acquire, self.idle_timeout
         mono = time.monotonic
+        batch = self.max_batch
         next_t = mono() + timeout
         try:
             while not self._stop:
@@ -272,12 +217,12 @@ class LinkIO:
                 tx = self._tx
                 if tx is not None and tx is not self._sent:
                     self._send(tx)
-                self._poll()                # at most max_batch datagrams; the kernel keeps or drops the rest
-                if ep.full:                 # more was waiting: a flood; read less until it ends
+                self._poll(batch)           # at most batch datagrams; the kernel keeps or drops the rest
+                if self.link.endpoint.full:   # more was waiting: a flood; read less until it ends
                     self.floods += 1
-                    ep.max_batch = self.flood_batch
+                    batch = self.flood_batch
                 else:
-                    ep.max_batch = self.max_batch
+                    batch = self.max_batch
         except BaseException as exc:  # noqa: BLE001 - kept for status(); the side sees silence
             self.error = exc
 

@@ -26,7 +26,11 @@ Every received datagram goes through, in order:
 
 1. the peer check: a link with a fixed peer drops datagrams from any other
    address; a listening link drops them while its peer is live
-   (``foreign_peer``);
+   (``foreign_peer``). On a ``UdpEndpoint`` the kernel does it first: the
+   socket is connected to the peer (a fixed one from the start, a listening
+   follower's once its session's first packet verifies, until
+   ``session_timeout`` s of silence), so another address's datagrams are never
+   queued, read or counted here (only those queued before the lock are);
 2. size, magic, version (``malformed``, ``bad_version``);
 3. the session: a state packet must carry the id of this link's session or
    of a handshake this follower answered (``foreign_session``); a REPLY must
@@ -57,6 +61,7 @@ import ipaddress
 import os
 import socket
 import struct
+import sys
 import time
 from typing import Callable, Optional, Sequence
 
@@ -118,8 +123,19 @@ def is_loopback(host: str) -> bool:
 
 
 # -- endpoints ---------------------------------------------------------------------------
+#: Linux's SO_MEMINFO (not in Python's socket module): the socket's memory counters, the last
+#: of its 9 (SK_MEMINFO_DROPS) the datagrams dropped at its full receive buffer
+_SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55 if sys.platform.startswith("linux") else None)
+
+
 class UdpEndpoint:
-    """A non-blocking UDP socket bound to ``bind`` (host, port); port 0 picks one."""
+    """A non-blocking UDP socket bound to ``bind`` (host, port); port 0 picks one.
+
+    ``connect(peer)`` ties the socket to one remote address: the kernel then
+    delivers only that address's datagrams to it (a datagram from any other
+    address finds no socket and is dropped in the kernel, never queued, read
+    or woken for; Linux answers it with an ICMP port unreachable, rate-limited).
+    ``disconnect()`` unties it (any address is heard again)."""
 
     def __init__(self, bind: tuple = ("127.0.0.1", 0)) -> None:
         host, port = bind
@@ -133,10 +149,44 @@ class UdpEndpoint:
             raise
         self.address = self.sock.getsockname()[:2]
         self.send_errors = 0
+        self.connected: Optional[tuple] = None   # the remote (host, port) the socket is tied to
+        self.full = False                        # the last recv() stopped at max_datagrams
+
+    def connect(self, peer: tuple) -> None:
+        """Hear only ``peer`` (host, port) from now on (the kernel drops every other sender)."""
+        self.sock.connect(tuple(peer)[:2])
+        self.connected = tuple(self.sock.getpeername()[:2])
+
+    def disconnect(self) -> None:
+        """Hear every sender again: a connect with AF_UNSPEC, then the bound (host, port) again
+        where the kernel gave up a port it picked (bound to port 0); a new socket on the same
+        address where AF_UNSPEC is refused. Raises OSError if the port was taken meanwhile."""
+        if self.connected is None:
+            return
+        if _unspec_connect(self.sock):
+            if self.sock.getsockname()[1] != self.address[1]:
+                # bound to port 0, the kernel's port is given up with the association: take it back
+                self.sock.bind(self.address)
+        else:
+            old = self.sock
+            new = socket.socket(old.family, socket.SOCK_DGRAM)
+            new.setblocking(False)
+            old.close()
+            new.bind(self.address)
+            self.sock = new
+        self.connected = None
 
     def send(self, data, addr: tuple) -> None:
         try:
-            self.sock.sendto(data, addr)
+            if self.connected is not None and tuple(addr) == self.connected:
+                try:
+                    self.sock.send(data)
+                except ConnectionRefusedError:
+                    # an earlier datagram's ICMP port unreachable (a connected socket reports it
+                    # once, in place of sending this one): the peer was down; try this one anew
+                    self.sock.send(data)
+            else:
+                self.sock.sendto(data, addr)
         except (BlockingIOError, InterruptedError):
             self.send_errors += 1          # the kernel buffer is full: a lost datagram
         except OSError as exc:             # e.g. ECONNREFUSED from an earlier ICMP: the peer is down
@@ -144,17 +194,34 @@ class UdpEndpoint:
                 raise
             self.send_errors += 1
 
-    def recv(self) -> list:
+    def recv(self, max_datagrams: Optional[int] = None) -> list:
+        """The waiting datagrams as (data, (host, port)), at most ``max_datagrams`` (None: all);
+        ``full`` then says whether it stopped there (more may be waiting)."""
         out = []
-        recvfrom = self.sock.recvfrom
-        while True:
+        recvfrom, size = self.sock.recvfrom, PACKET_SIZE + 64
+        n = -1 if max_datagrams is None else int(max_datagrams)
+        while len(out) != n:
             try:
-                data, addr = recvfrom(PACKET_SIZE + 64)
+                data, addr = recvfrom(size)
             except (BlockingIOError, InterruptedError):
+                self.full = False
                 return out
             except ConnectionRefusedError:  # ICMP from a previous send; nothing to read
                 continue
             out.append((data, addr[:2]))
+        self.full = True
+        return out
+
+    def kernel_drops(self) -> Optional[int]:
+        """Datagrams the kernel dropped at this socket's full receive buffer (Linux), else None.
+        (Datagrams a connected socket refuses are not among them: they never reach it.)"""
+        if _SO_MEMINFO is None:
+            return None
+        try:
+            info = self.sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 36)
+        except OSError:
+            return None
+        return int.from_bytes(info[32:36], sys.byteorder) if len(info) >= 36 else None
 
     def wait(self, timeout: float) -> bool:
         """Block up to ``timeout`` s for a datagram (tools; never on the servo path)."""
@@ -166,6 +233,19 @@ class UdpEndpoint:
         self.sock.close()
 
 
+def _unspec_connect(sock: socket.socket) -> bool:
+    """Dissolve a UDP socket's association: connect() to an address of family AF_UNSPEC (POSIX;
+    Python's connect() cannot express it). False where it is refused."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        addr = ctypes.create_string_buffer(32 if sock.family == socket.AF_INET6 else 16)
+        # sa_family = AF_UNSPEC (0): the buffer is zeroed
+        return libc.connect(sock.fileno(), addr, len(addr)) == 0 or ctypes.get_errno() == errno.EAFNOSUPPORT
+    except (OSError, AttributeError):
+        return False
+
+
 class MemoryEndpoint:
     """One end of an in-process datagram pipe (see ``memory_pair``)."""
 
@@ -175,6 +255,7 @@ class MemoryEndpoint:
         self.peer: Optional["MemoryEndpoint"] = None
         self.send_errors = 0
         self.network: dict = {}
+        self.full = False
 
     def send(self, data, addr: tuple) -> None:
         target = self.network.get(tuple(addr))
@@ -183,9 +264,16 @@ class MemoryEndpoint:
             return
         target.inbox.append((bytes(data), self.address))
 
-    def recv(self) -> list:
-        out = list(self.inbox)
-        self.inbox.clear()
+    def recv(self, max_datagrams: Optional[int] = None) -> list:
+        """The waiting datagrams, at most ``max_datagrams`` (None: all); ``full`` as UdpEndpoint's."""
+        inbox = self.inbox
+        if max_datagrams is None or len(inbox) <= max_datagrams:
+            out = list(inbox)
+            inbox.clear()
+            self.full = max_datagrams is not None and len(out) == max_datagrams
+            return out
+        out = [inbox.popleft() for _ in range(max_datagrams)]
+        self.full = True
         return out
 
     def inject(self, data, addr: tuple) -> None:
@@ -296,6 +384,31 @@ class Link:
         self._sent_t = [0.0] * _RING
         self.last_rtt: Optional[float] = None
         self.last_one_way_wall: Optional[float] = None
+        if self.fixed_peer:
+            self._tie(self.peer)               # only the peer's datagrams reach this socket
+
+    # -- the socket's peer ---------------------------------------------------------------
+    @property
+    def tied(self) -> Optional[tuple]:
+        """The remote address the endpoint's socket is connected to (only its datagrams reach
+        this link: the kernel drops the rest), or None."""
+        return getattr(self.endpoint, "connected", None)
+
+    def _tie(self, addr: tuple) -> None:
+        connect = getattr(self.endpoint, "connect", None)
+        if connect is None or self.tied == addr:
+            return
+        try:
+            connect(addr)
+        except OSError as exc:          # e.g. a name that does not resolve: the peer check still filters
+            self.last_error["connect"] = f"could not connect the socket to {addr}: {exc}"
+
+    def _untie(self) -> None:
+        """A listening link whose session went silent: hear any address again (a restarted leader
+        may come from a new one)."""
+        disconnect = getattr(self.endpoint, "disconnect", None)
+        if disconnect is not None:
+            disconnect()
 
     # -- the session ---------------------------------------------------------------------
     @property
@@ -422,14 +535,17 @@ class Link:
         self.counters[reason] += 1
         self.last_error[reason] = detail
 
-    def poll(self) -> Optional[Packet]:
-        """Read every waiting datagram; returns the newest accepted packet of
-        this poll, or None. ``latest`` keeps the newest ever accepted.
-        Handshake datagrams are answered and taken here."""
+    def poll(self, max_datagrams: Optional[int] = None) -> Optional[Packet]:
+        """Read the waiting datagrams (at most ``max_datagrams``; None: all); returns the newest
+        accepted packet of this poll, or None. ``latest`` keeps the newest ever accepted.
+        Handshake datagrams are answered and taken here. A listening link whose peer has been
+        silent for ``session_timeout`` s unties its socket from that peer first."""
         now = self.clock()
         self.flush(now)
+        if not self.fixed_peer and now - self.last_rx >= self.session_timeout and self.tied is not None:
+            self._untie()
         newest = None
-        for data, addr in self.endpoint.recv():
+        for data, addr in self.endpoint.recv(max_datagrams):
             self.counters["received"] += 1
             addr = tuple(addr)
             if (self.peer is not None and addr != self.peer
@@ -483,6 +599,8 @@ class Link:
             return None
         if not self.fixed_peer:
             self.peer = addr                       # lock onto this sender
+            if self.tied != addr:
+                self._tie(addr)                    # the kernel drops everyone else's datagrams
         self.counters["accepted"] += 1
         self.last_rx = self._heard = now
         self.echo_seq, self._echo_at = pkt.seq, now

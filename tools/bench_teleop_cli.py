@@ -14,15 +14,19 @@ interleaved, one run of each in turn, so they share the machine's load.
 loopback UDP, in this process) driven by a leader process; a flooder process
 sends unauthenticated datagrams (the right size and magic, a wrong HMAC: the
 most expensive to reject) at the follower's port as fast as it can. Windows
-of ``--window`` s alternate idle and flooded (the flooder stopped and
-continued with SIGSTOP/SIGCONT); each window's servo statistics come from
+of ``--window`` s rotate idle, flooded and burner (the flooder, or a CPU
+burner alone as the control: what a busy CPU costs without a flood, stopped
+and continued with SIGSTOP/SIGCONT); each window's servo statistics come from
 ``dev.stats()`` after a ``reset_stats``. Reports the median over windows of
-the period and compute p99 (µs), idle against flooded, the faults, the
-follower's drop counters and the flood's rate. Run it against another tree
+the period and compute p99 (µs), flooded ÷ idle beside burner ÷ idle, the
+faults, the follower's drop counters (the Link's, the full socket buffer's,
+and the kernel's UDP NoPorts: datagrams no socket took, as a socket connected
+to its peer refuses others') and the flood's rate. ``--no-leader``: the flood
+at a listening follower that has no peer yet. Run it against another tree
 with ``--src DIR``.
 
     python tools/bench_teleop_cli.py sessions [--runs 20] [--seconds 4] [--src new=src --src old=OLD/src]
-    python tools/bench_teleop_cli.py flood [--windows 6] [--window 1.0] [--src DIR]
+    python tools/bench_teleop_cli.py flood [--windows 6] [--window 1.0] [--src DIR] [--no-leader]
 
 JSON on stdout, a human summary on stderr.
 """
@@ -164,26 +168,53 @@ def _flooder(port: int, conn) -> None:
         n += 64
 
 
+def _snmp() -> dict:
+    """The kernel's UDP NoPorts (datagrams for which no socket took them, e.g. a connected
+    socket's refusals) and ICMP OutDestUnreachs (its answers, rate-limited) counters (Linux)."""
+    out: dict = {}
+    try:
+        with open("/proc/net/snmp") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return out
+    for names, values in zip(lines[::2], lines[1::2]):
+        proto, names = names.split(":", 1)
+        vals = dict(zip(names.split(), values.split(":", 1)[1].split()))
+        if proto == "Udp":
+            out["udp_noports"] = int(vals.get("NoPorts", 0))
+            out["udp_rcvbuf_errors"] = int(vals.get("RcvbufErrors", 0))
+        elif proto == "Icmp":
+            out["icmp_out_dest_unreachs"] = int(vals.get("OutDestUnreachs", 0))
+    return out
+
+
+WINDOW_KINDS = ("idle", "flooded", "burner")
+
+
 def flood(a) -> dict:
     import multiprocessing as mp
     if a.src:
         sys.path.insert(0, os.path.abspath(a.src))
     import hapticbridge as hb
-    from hapticbridge.teleop import Follower, open_link
+    from hapticbridge.teleop import DROP_REASONS, Follower, open_link
     key = bytes.fromhex(secrets.token_hex(32))
     link = open_link("follower", listen="127.0.0.1:0", key=key)
     port = link.address[1]
     res: dict = {"mode": "flood", "src": os.path.dirname(hb.__file__), "windows": a.windows,
                  "window_s": a.window, "cpus": os.cpu_count(), "max_batch": a.max_batch,
-                 "loadavg_before": os.getloadavg()}
+                 "no_leader": a.no_leader, "loadavg_before": os.getloadavg()}
     leader = flooder = None
+    sent = secs = None
+    # the control: a CPU burner alone beside the follower (what a busy CPU costs, flood or not)
+    burner = subprocess.Popen([sys.executable, "-c", "while 1: pass"])
+    os.kill(burner.pid, signal.SIGSTOP)
     with hb.open("mock://?hand=none") as dev:
         dev.run(0.05)
         side = Follower(dev, link, clutch=0)
         if a.max_batch and hasattr(side, "io"):
             side.io.max_batch = a.max_batch
         side.attach()
-        leader = subprocess.Popen([sys.executable, "-m", "hapticbridge", "teleop", "leader", "mock://?hand=circle",
+        leader = None if a.no_leader else subprocess.Popen([sys.executable, "-m", "hapticbridge", "teleop", "leader", "mock://?hand=circle",
                                    "--peer", f"127.0.0.1:{port}", "--quiet", "--json"],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                   env=_env(os.path.dirname(os.path.dirname(hb.__file__)), key.hex()))
@@ -193,19 +224,23 @@ def flood(a) -> dict:
         os.kill(flooder.pid, signal.SIGSTOP)
         try:
             t_wait = time.monotonic() + 30
-            while side.status()["accepted"] == 0 and time.monotonic() < t_wait:
+            while leader is not None and side.status()["accepted"] == 0 and time.monotonic() < t_wait:
                 dev.run(0.05)
             dev.run(0.5)
+            res["socket_connected_to"] = list(link.tied) if getattr(link, "tied", None) else None
             wins = []
-            for i in range(2 * a.windows):
-                flooded = i % 2 == 1
+            for i in range(len(WINDOW_KINDS) * a.windows):
+                c, j = divmod(i, len(WINDOW_KINDS))
+                kind = WINDOW_KINDS[(j + c) % len(WINDOW_KINDS)]     # each kind first in turn
+                flooded = kind == "flooded"
                 os.kill(flooder.pid, signal.SIGCONT if flooded else signal.SIGSTOP)
+                os.kill(burner.pid, signal.SIGCONT if kind == "burner" else signal.SIGSTOP)
                 time.sleep(0.05)
-                before = side.status()
+                before, k0 = side.status(), _snmp()
                 dev.loop.reset_stats()
                 dev.run(a.window)
-                st, after = dev.stats(), side.status()
-                wins.append({"flooded": flooded, "period_p99_us": st["period_p99_us"],
+                st, after, k1 = dev.stats(), side.status(), _snmp()
+                wins.append({"kind": kind, "flooded": flooded, "period_p99_us": st["period_p99_us"],
                              "compute_p99_us": st["compute_p99_us"], "missed": st["missed"],
                              "user_overruns": st["user_overruns"], "fault": dev.fault,
                              "received": after["received"] - before["received"],
@@ -213,6 +248,8 @@ def flood(a) -> dict:
                              "unauthenticated": after["unauthenticated"] - before["unauthenticated"],
                              "kernel_dropped": (None if after.get("kernel_dropped") is None else
                                                 after["kernel_dropped"] - (before.get("kernel_dropped") or 0)),
+                             "link_dropped": sum(after[r] - before[r] for r in DROP_REASONS),
+                             **{k: k1[k] - k0[k] for k in k1 if k in k0},
                              "link_up_at_end": after["link_up"]})
                 if dev.fault:
                     break
@@ -222,18 +259,21 @@ def flood(a) -> dict:
                 flooder.terminate()
                 sent, secs = parent.recv() if parent.poll(5) else (None, None)
                 flooder.join(5)
+            _stop_all([burner])
             side.detach()
             final = side.status()
             final_fault = dev.fault
-            leader.send_signal(signal.SIGINT)
-            try:
-                leader.communicate(timeout=30)
-            except subprocess.TimeoutExpired:
-                leader.kill()
-                leader.communicate()
+            if leader is not None:
+                leader.send_signal(signal.SIGINT)
+                try:
+                    leader.communicate(timeout=30)
+                except subprocess.TimeoutExpired:
+                    leader.kill()
+                    leader.communicate()
     link.close()
-    idle = [w for w in wins if not w["flooded"]]
-    fl = [w for w in wins if w["flooded"]]
+    idle = [w for w in wins if w["kind"] == "idle"]
+    fl = [w for w in wins if w["kind"] == "flooded"]
+    burn = [w for w in wins if w["kind"] == "burner"]
 
     def med(ws, k):
         xs = [w[k] for w in ws if w[k] is not None]
@@ -241,19 +281,25 @@ def flood(a) -> dict:
     first = next((i for i, w in enumerate(wins) if w["fault"]), None)
     res.update(windows_detail=wins, fault=final_fault,
                fault_window=(None if first is None else
-                             f"{first + 1} of {len(wins)} ({'flooded' if wins[first]['flooded'] else 'idle'})"),
+                             f"{first + 1} of {len(wins)} ({wins[first]['kind']})"),
                flood_sent=sent, flood_rate_per_s=(sent / secs if sent and secs else None),
                idle_period_p99_us=med(idle, "period_p99_us"), flood_period_p99_us=med(fl, "period_p99_us"),
                idle_compute_p99_us=med(idle, "compute_p99_us"), flood_compute_p99_us=med(fl, "compute_p99_us"),
                flood_received_per_window=med(fl, "received"), flood_accepted_per_window=med(fl, "accepted"),
                idle_accepted_per_window=med(idle, "accepted"),
                flood_kernel_dropped_per_window=med(fl, "kernel_dropped"),
+               flood_link_dropped_per_window=med(fl, "link_dropped"),
+               flood_udp_noports_per_window=med(fl, "udp_noports"),
+               flood_icmp_unreach_per_window=med(fl, "icmp_out_dest_unreachs"),
+               burner_period_p99_us=med(burn, "period_p99_us"), burner_compute_p99_us=med(burn, "compute_p99_us"),
                final_counters={k: final.get(k) for k in ("received", "accepted", "unauthenticated", "malformed",
                                                          "kernel_dropped", "io", "io_floods", "link_losses")},
                faulted=any(w["fault"] for w in wins))
     for k in ("period", "compute"):
-        i, f = res[f"idle_{k}_p99_us"], res[f"flood_{k}_p99_us"]
-        res[f"{k}_p99_ratio"] = (f / i) if i and f is not None else None
+        i, f, b = res[f"idle_{k}_p99_us"], res[f"flood_{k}_p99_us"], res[f"burner_{k}_p99_us"]
+        res[f"{k}_p99_ratio"] = (f / i) if i and f is not None else None            # flooded ÷ idle
+        res[f"burner_{k}_p99_ratio"] = (b / i) if i and b is not None else None     # burner ÷ idle
+        res[f"flood_vs_burner_{k}_p99_ratio"] = (f / b) if b and f is not None else None
     res["flood_seconds"] = secs
     return res
 
@@ -274,6 +320,8 @@ def main(argv=None) -> int:
     f.add_argument("--src", default=None, metavar="DIR", help="the source tree to import (default installed)")
     f.add_argument("--max-batch", type=int, default=None,
                    help="datagrams the follower's I/O thread reads a wake (default teleop.io.MAX_BATCH)")
+    f.add_argument("--no-leader", action="store_true",
+                   help="no leader: the flood at a follower still listening (before any lock)")
     f.add_argument("--json-only", action="store_true")
     a = ap.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))   # clean up the burner and the sides
@@ -294,13 +342,21 @@ def main(argv=None) -> int:
         rate = r["flood_rate_per_s"]
         print(f"\nflood of {rate / 1e3 if rate else float('nan'):.0f} k datagrams/s (wrong MAC) at a follower, "
               f"{a.windows} idle/flooded {a.window:g} s windows interleaved ({r['src']}):", file=sys.stderr)
+        nan = float("nan")
         print(f"  servo period p99 idle {r['idle_period_p99_us']} µs, flooded {r['flood_period_p99_us']} µs "
-              f"(×{r['period_p99_ratio'] or float('nan'):.2f}); compute p99 idle {r['idle_compute_p99_us']} µs, "
-              f"flooded {r['flood_compute_p99_us']} µs (×{r['compute_p99_ratio'] or float('nan'):.2f})",
+              f"(×{r['period_p99_ratio'] or nan:.2f}), a CPU burner alone {r['burner_period_p99_us']} µs "
+              f"(×{r['burner_period_p99_ratio'] or nan:.2f}); flooded ÷ burner ×"
+              f"{r['flood_vs_burner_period_p99_ratio'] or nan:.2f}", file=sys.stderr)
+        print(f"  compute p99 idle {r['idle_compute_p99_us']} µs, flooded {r['flood_compute_p99_us']} µs "
+              f"(×{r['compute_p99_ratio'] or nan:.2f}), burner {r['burner_compute_p99_us']} µs "
+              f"(×{r['burner_compute_p99_ratio'] or nan:.2f}); socket connected to {r['socket_connected_to']}",
               file=sys.stderr)
         print(f"  fault: {r['fault']}{' in window ' + r['fault_window'] if r['fault'] else ''}; per flooded window: {r['flood_received_per_window']} read, "
               f"{r['flood_accepted_per_window']} leader packets accepted (idle {r['idle_accepted_per_window']}), "
-              f"{r['flood_kernel_dropped_per_window']} dropped by the kernel", file=sys.stderr)
+              f"{r['flood_kernel_dropped_per_window']} dropped at the full socket buffer, "
+              f"{r['flood_link_dropped_per_window']} dropped by the Link, {r['flood_udp_noports_per_window']} "
+              f"refused by the kernel (UDP NoPorts; {r['flood_icmp_unreach_per_window']} ICMP unreachables sent)",
+              file=sys.stderr)
     return 0
 
 

@@ -341,7 +341,8 @@ def main(argv=None) -> int:
         r = res
         rate = r["flood_rate_per_s"]
         print(f"\nflood of {rate / 1e3 if rate else float('nan'):.0f} k datagrams/s (wrong MAC) at a follower, "
-              f"{a.windows} idle/flooded {a.window:g} s windows interleaved ({r['src']}):", file=sys.stderr)
+              f"{a.windows} idle/flooded/burner {a.window:g} s windows interleaved"
+              f"{', no leader' if a.no_leader else ''} ({r['src']}):", file=sys.stderr)
         nan = float("nan")
         print(f"  servo period p99 idle {r['idle_period_p99_us']} µs, flooded {r['flood_period_p99_us']} µs "
               f"(×{r['period_p99_ratio'] or nan:.2f}), a CPU burner alone {r['burner_period_p99_us']} µs "

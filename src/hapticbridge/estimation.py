@@ -18,11 +18,24 @@ In the servo loop the filter runs in one of two modes:
 After convergence both modes give the same estimates (see the tests).
 
 Timing: ``update(..., dt=None)`` advances by the nominal ``dt``. A device
-clock with jitter may pass the measured interval instead; the prediction then
-uses that interval while the steady gain stays the one designed for the
-nominal ``dt`` (the gain changes by well under 1 % for ±10 % jitter, far
-below the quantisation noise). The filterpy mode rebuilds ``F`` and ``Q``
-for the given interval.
+clock with jitter, or a servo loop that stalled, may pass the measured
+interval ``h`` instead. The prediction then uses that interval, and in
+"steady" mode so does the gain: the steady-state posterior covariance is
+predicted over ``h`` (``F(h)·P·F(h)ᵀ + Q(h)``) and the Kalman gain taken from
+that, a handful of float operations (at ``h = dt`` it is the steady gain
+exactly; ±10 % jitter changes it by a few %). Keeping the 1 ms gain across a
+gap is wrong: after a 17 ms gap it takes a third of the innovation into the
+position, so the estimate lags the arm by two thirds of what it moved, and the
+next 1 ms updates turn that lag into velocity (67.5 /s per rad of lag): a tip
+really at 1.25 m/s was estimated at 2.44 m/s and latched the velocity guard.
+With the gap's gain the position lands on the measurement (k_pos 0.994 at
+17 ms). The velocity gain is capped at ``k_vel·h ≤ k_pos``: the new velocity
+is then a blend of the prior one and the mean velocity over the interval, no
+faster than either (the uncapped gain, k_vel·h → 2 for long gaps, extrapolates
+a constant acceleration, up to twice any speed the arm had, and rings on
+repeated gaps). The cap binds from h ≈ 5 ms; at the nominal dt
+k_vel·dt = 0.07 against k_pos = 0.33. The filterpy mode rebuilds ``F`` and
+``Q`` for the given interval (the full filter, no cap).
 
 The default ``accel_std`` (see ``DEFAULT_ACCEL_STD``) is chosen for a
 15000 counts/rev encoder at 1 kHz so that the velocity estimate can feed
@@ -157,7 +170,7 @@ class JointEstimator:
     """
 
     __slots__ = ("dt", "mode", "accel_std", "rad_per_count", "k_pos", "k_vel",
-                 "q", "qd", "_primed", "_filters", "_filter_dt")
+                 "q", "qd", "_primed", "_filters", "_filter_dt", "_gap")
 
     def __init__(self, dt: float = 0.001, model: DeviceModel = OMNI, mode: str = "steady",
                  accel_std: float = DEFAULT_ACCEL_STD, rad_per_count: Optional[float] = None) -> None:
@@ -169,6 +182,11 @@ class JointEstimator:
             "rad_per_count", model.rad_per_count if rad_per_count is None else rad_per_count)
         self.mode = mode
         self.k_pos, self.k_vel = steady_state_gain(self.dt, self.rad_per_count, self.accel_std)
+        # for an interval h other than dt: the steady posterior covariance (p00, p01, p11),
+        # the white-acceleration variance and R, to predict the covariance over h
+        P = steady_state_covariance(self.dt, self.rad_per_count, self.accel_std)
+        self._gap = (float(P[0, 0]), float(P[0, 1]), float(P[1, 1]), self.accel_std ** 2,
+                     self.rad_per_count ** 2 / 12.0)
         self.q = [0.0, 0.0, 0.0]
         self.qd = [0.0, 0.0, 0.0]
         self._primed = False
@@ -228,8 +246,19 @@ class JointEstimator:
         if self._filters is not None:
             self._update_filterpy(q1, q2, q3, h)
             return
-        kp = self.k_pos
-        kv = self.k_vel
+        if h == self.dt:
+            kp = self.k_pos
+            kv = self.k_vel
+        else:   # the gain for this interval: the steady covariance predicted over h
+            p00, p01, p11, var, r = self._gap
+            h2 = h * h
+            a00 = p00 + 2.0 * h * p01 + h2 * p11 + 0.25 * h2 * h2 * var
+            a01 = p01 + h * p11 + 0.5 * h2 * h * var
+            s = a00 + r
+            kp = a00 / s
+            kv = a01 / s
+            if kv * h > kp:   # no more than the mean velocity over the interval (see the doc)
+                kv = kp / h
         q = self.q
         qd = self.qd
         v = qd[0]

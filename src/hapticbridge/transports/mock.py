@@ -9,7 +9,11 @@ URL options (all optional)::
   period with the torque just written, as a real device's time passes while
   the host waits; each ``read`` then catches up to the wall-clock time since
   ``open`` in whole sub-steps (a catch-up longer than 50 ms after a stall is
-  dropped, not replayed);
+  dropped, not replayed). Through a stall of the servo loop the torque last
+  written keeps acting, as on a device without a command watchdog (the
+  firmware protocol's device switches its motors off after its 10 ms watchdog
+  and the serial host latches a fault); the physics stays in fixed sub-steps
+  however long the catch-up;
   0 = virtual clock (lock-step): each ``read`` advances exactly one servo
   period; a run is a pure function of the seed and the commands.
 - ``seed`` (default 0): seeds the gimbal potentiometer noise and hand tremor.

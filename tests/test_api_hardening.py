@@ -246,6 +246,42 @@ def test_every_call_on_a_closed_device_raises_the_one_closed_error(tmp_path):
     dev.remove_tap(lambda p: None)       # a clean-up: fine on a closed device
 
 
+@pytest.mark.parametrize("user, command", [
+    ((1e308, 0.0, 0.0), (1e308, 0.0, 0.0)),
+    ((0.0, 1.7e308, 0.0), (1.7e308, 0.0, 0.0)),
+    ((1.7e308, 1e308, -1e308), (1.7e308, 0.0, -1.7e308)),
+    ((-1.7e308, 0.0, 0.0), (1.7e308, 1.0, 0.0)),          # they cancel out: a small force
+])
+def test_a_huge_on_tick_force_on_a_huge_command_is_clamped_not_called_non_finite(user, command):
+    """The on_tick force added to the command force: a sum of finite forces that
+    overflows is clamped to max_force in the direction of the true sum."""
+    with hb.open(LOCKSTEP) as dev:
+        dev.servo_cf(command)
+        dev.on_tick(lambda view: user)
+        st = dev.run(0.01)
+        assert st.fault is None and dev.fault is None
+        quarter = np.array(command) / 4 + np.array(user) / 4      # the sum / 4: no overflow
+        n = math.hypot(*quarter)
+        want = quarter / n * MAX_F if n > MAX_F / 4 else quarter * 4
+        np.testing.assert_allclose(st.force, want, rtol=1e-12, atol=1e-12)
+        assert dev.transport.last_command_enabled
+
+
+def test_a_flag_is_a_bool_not_a_number():
+    with hb.open(LOCKSTEP) as dev:
+        p, q = dev.state().position, dev.state().q
+        for bad in (1, 0, 1.0, np.int64(1), np.array([True]), None):
+            with pytest.raises(CommandError, match="servo_cp clamp: expected True or False"):
+                dev.servo_cp(p, clamp=bad)
+            with pytest.raises(CommandError, match="servo_jp clamp: expected True or False"):
+                dev.servo_jp(q, clamp=bad)
+        assert dev.controller.mode == "free"
+        for ok in (True, False, np.bool_(True), np.bool_(False)):
+            dev.servo_cp(p, clamp=ok)
+            dev.servo_jp(q, clamp=ok)
+        assert dev.run(0.005).fault is None
+
+
 def test_process_mode_same_options_vectors_and_closed_errors(tmp_path):
     dev = hb.open(LOCKSTEP, process=True)
     try:

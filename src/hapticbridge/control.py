@@ -248,7 +248,8 @@ class Controller:
         damping (streams, trajectories; default 0). ``speed`` (m/s) and
         ``accel`` (m/s²) bound the approach to a far target. ``q_hint``:
         present joint angles, to pick θ1 on the base axis. Unreachable:
-        UnreachableError, or with ``clamp=True`` the nearest reachable point.
+        UnreachableError, or with ``clamp=True`` the nearest reachable point
+        (``clamp`` a bool: anything else, 0 and 1 too, is CommandError).
         Returns the target used (x, y, z) (m).
         """
         p = validate_vector((x, y, z), "servo_cp position")
@@ -286,8 +287,8 @@ class Controller:
         ``velocity`` (rad/s) the target's own velocity, fed forward (default
         0); ``speed`` (rad/s) and ``accel`` (rad/s²) bound the approach to a
         far target, on the joint that moves most. Angles outside the joint
-        ranges: UnreachableError, or clamped with ``clamp=True``. Returns the
-        target used (rad).
+        ranges: UnreachableError, or clamped with ``clamp=True`` (a bool:
+        anything else, 0 and 1 too, is CommandError). Returns the target used (rad).
         """
         q = validate_vector((q1, q2, q3), "servo_jp angles")
         clamp = _flag(clamp, "servo_jp clamp")
@@ -530,12 +531,11 @@ def _joint_velocity(q: Sequence[float], v: Sequence[float], model: DeviceModel) 
 
 
 def _flag(value, name: str) -> bool:
-    """A yes/no option: True/False (also numpy's, or 0/1); CommandError for anything else
-    (``clamp="no"`` would otherwise be truthy)."""
+    """A yes/no option: a bool (Python's or numpy's); CommandError for anything else, 0 and 1
+    too (``clamp="no"`` would otherwise be truthy, ``clamp=1`` a number where a flag belongs)."""
     if value is True or value is False:
         return value
-    if getattr(getattr(value, "dtype", None), "kind", None) == "b" or (
-            isinstance(value, int) and value in (0, 1)):
+    if getattr(getattr(value, "dtype", None), "kind", None) == "b" and getattr(value, "ndim", 0) == 0:
         return bool(value)
     raise CommandError(f"{name}: expected True or False, got {value!r}")
 

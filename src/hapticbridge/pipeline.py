@@ -283,9 +283,20 @@ class Pipeline:
                 if self.user_fn is not None:
                     user = safety.guard_user(self.user_fn, self.view)
                     if user is not None:   # None: no force, an overrun (dropped) or a fault (latched)
-                        force[0] += user[0]
-                        force[1] += user[1]
-                        force[2] += user[2]
+                        f0 = force[0] + user[0]
+                        f1 = force[1] + user[1]
+                        f2 = force[2] + user[2]
+                        s = f0 + f1 + f2
+                        if s - s == 0.0:       # finite: the usual path
+                            force[0] = f0
+                            force[1] = f1
+                            force[2] = f2
+                        else:   # inf/NaN: two huge finite forces overflowed their sum (halved, the
+                            # same direction, still far beyond max_force: limit_output clamps it
+                            # like any huge force), or the controller's is non-finite (latched there)
+                            force[0] = 0.5 * force[0] + 0.5 * user[0]
+                            force[1] = 0.5 * force[1] + 0.5 * user[1]
+                            force[2] = 0.5 * force[2] + 0.5 * user[2]
                 fr = self.force_requested
                 fr[0], fr[1], fr[2] = force[0], force[1], force[2]
                 # output: clamps, τ = Jᵀ·F + extra, motor units

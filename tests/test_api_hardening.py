@@ -3,9 +3,10 @@
 10. an ``on_tick`` result is a force only when it is 3 finite real numbers (a
     list, tuple or array of shape (3,)); anything else latches bad_user_force;
 11. a huge finite force is clamped to max_force like any other (no norm overflow);
-12. unknown keyword options and non-vector types raise CommandError; every call
-    on a closed device (thread and process mode) raises the one "device is closed"
-    error;
+12. unknown keyword options and non-vector types raise CommandError; a flag
+    (clamp=) is a bool; a closed device (thread and process mode) refuses every
+    command, callback and record() with the one "device is closed" error, and
+    its reads (state, measured_*, fault, buttons, stats) give those at close;
 13. the state right after open is a reading of the device (never zeros that look
     like a pose), or says it is not one (measured False, NaN).
 """
@@ -202,34 +203,55 @@ def test_unknown_servo_options_are_a_command_error_naming_the_accepted_ones():
 
 
 # every public call of a Device, with arguments that would be fine on an open one
-_CALLS = [
-    ("start", ()), ("run", (0.001,)), ("state", ()), ("measured_js", ()), ("measured_jv", ()),
-    ("measured_jf", ()), ("measured_cp", ()), ("measured_cv", ()), ("measured_cf", ()),
-    ("measured_pose", ()), ("clear_fault", ()), ("servo_cf", ((0.0, 0.0, 0.1),)),
+#: what a closed device refuses: commands, running, callbacks and record()
+_REFUSED = [
+    ("start", ()), ("run", (0.001,)), ("clear_fault", ()), ("servo_cf", ((0.0, 0.0, 0.1),)),
     ("servo_cp", ((0.17, 0.0, 0.05),)), ("servo_jp", ((0.0, 0.35, 0.35),)), ("servo_jf", ((0.0, 0.0, 0.0),)),
-    ("free", ()), ("hold", ()), ("on_tick", (lambda view: None,)), ("stats", ()),
+    ("free", ()), ("hold", ()), ("on_tick", (lambda view: None,)),
 ]
+#: the pure reads: frozen at close, still readable (lab scripts check ``d.fault`` after the with)
+_READS = ("state", "measured_js", "measured_jv", "measured_jf", "measured_cp", "measured_cv",
+          "measured_cf", "measured_pose", "stats")
 _PROPERTIES = ("fault", "buttons")
 
 
-#: what a closed device still does: the clean-ups and its identity
+#: what a closed device still does besides the reads: the clean-ups and its identity
 _STILL_FINE = {"close", "stop", "info", "remove_tap", "clock", "lockstep"}
 
 
-def _assert_closed_everywhere(dev, tmp_path):
-    calls = _CALLS + [("record", (str(tmp_path / "x.mcap"),))]
+def _assert_closed_everywhere(dev, tmp_path, before):
+    """``before``: the state just before close (its last tick)."""
+    calls = _REFUSED + [("record", (str(tmp_path / "x.mcap"),))]
     if hasattr(dev, "add_tap"):
         calls.append(("add_tap", (lambda p: None,)))
     public = {n for n in dir(type(dev)) if not n.startswith("_")}
-    assert public == {n for n, _ in calls} | set(_PROPERTIES) | (_STILL_FINE & public)   # all covered
+    assert public == ({n for n, _ in calls} | set(_READS) | set(_PROPERTIES)
+                      | (_STILL_FINE & public))   # all covered
     for name, args in calls:
         with pytest.raises(HapticBridgeError, match=r"^the device is closed: ") as ei:
             getattr(dev, name)(*args)
         assert type(ei.value) is HapticBridgeError and name in str(ei.value)
-    for name in _PROPERTIES:
-        with pytest.raises(HapticBridgeError, match=r"^the device is closed: " + name):
-            getattr(dev, name)
     assert not (tmp_path / "x.mcap").exists()
+    # the reads give the state at close: the last tick, its pose, the force zeroed
+    st = dev.state()
+    assert st.tick == before.tick and st.t == before.t and st.fault == before.fault
+    np.testing.assert_array_equal(st.position, before.position)
+    np.testing.assert_array_equal(st.q, before.q)
+    np.testing.assert_array_equal(st.force, 0.0)
+    np.testing.assert_array_equal(st.torque, 0.0)
+    np.testing.assert_array_equal(dev.measured_js(), before.q)
+    np.testing.assert_array_equal(dev.measured_jv(), before.qd)
+    np.testing.assert_array_equal(dev.measured_cp(), before.position)
+    np.testing.assert_array_equal(dev.measured_cv(), before.velocity)
+    np.testing.assert_array_equal(dev.measured_cf(), 0.0)
+    np.testing.assert_array_equal(dev.measured_jf(), 0.0)
+    pos, quat = dev.measured_pose()
+    np.testing.assert_array_equal(pos, before.position)
+    np.testing.assert_allclose(quat, before.orientation, atol=1e-12)
+    assert dev.fault == before.fault and dev.buttons == before.buttons
+    s = dev.stats()
+    assert s["ticks"] == before.tick and s["fault"] == before.fault
+    assert dev.stats()["ticks"] == s["ticks"] and dev.state().t == st.t          # frozen
     dev.close()          # idempotent
     dev.stop()           # already stopped: nothing to do
     dev.on_tick(None)    # a clean-up (a teleop side detached after its device closed)
@@ -240,10 +262,30 @@ def _assert_closed_everywhere(dev, tmp_path):
 
 def test_every_call_on_a_closed_device_raises_the_one_closed_error(tmp_path):
     dev = hb.open(LOCKSTEP)
-    dev.run(0.01)
+    dev.servo_cf((0.0, 0.0, 0.5))
+    before = dev.run(0.01)
     dev.close()
-    _assert_closed_everywhere(dev, tmp_path)
+    _assert_closed_everywhere(dev, tmp_path, before)
     dev.remove_tap(lambda p: None)       # a clean-up: fine on a closed device
+
+
+@pytest.mark.parametrize("process", [False, True], ids=["thread", "process"])
+def test_a_lab_script_reads_the_fault_and_stats_after_the_with_block(process):
+    """``with hb.open(...) as d: ...`` then ``if d.fault:`` / ``d.stats()``: the fault
+    latched before close, and the statistics at close, stay readable."""
+    with hb.open(LOCKSTEP, process=process) as d:
+        d.on_tick(lambda view: "123")
+        d.run(0.005)
+        ticks = d.stats()["ticks"]
+    assert d.fault and "on_tick" in d.fault and "str" in d.fault
+    assert d.state().fault == d.fault and d.state().tick == ticks
+    s = d.stats()
+    assert s["fault"] == d.fault and s["ticks"] == ticks and s.get("process", False) is process
+    with pytest.raises(HapticBridgeError, match="^the device is closed: clear_fault"):
+        d.clear_fault()          # a closed device's fault stays latched
+    with hb.open(LOCKSTEP, process=process) as d:
+        d.run(0.002)
+    assert d.fault is None and d.state().fault is None and d.stats()["fault"] is None
 
 
 @pytest.mark.parametrize("user, command", [
@@ -291,8 +333,11 @@ def test_process_mode_same_options_vectors_and_closed_errors(tmp_path):
             dev.servo_cp(st.position, bogus_option=1)
         with pytest.raises(CommandError, match="set"):
             dev.servo_cf({0.0, 0.1, 0.2})
-        with pytest.raises(CommandError, match="bogus"):
-            dev.record(tmp_path / "never.mcap", bogus=1).start()
+        with pytest.raises(CommandError) as ei:     # at record(), as in thread mode
+            dev.record(tmp_path / "never.mcap", bogus=1)
+        assert "bogus" in str(ei.value) and "compression" in str(ei.value)
+        with pytest.raises(CommandError, match="clamp"):
+            dev.servo_cp(st.position, clamp=1)
         assert not (tmp_path / "never.mcap").exists()
         dev.on_tick(lambda view: "123")
         st = dev.run(0.005)
@@ -302,9 +347,15 @@ def test_process_mode_same_options_vectors_and_closed_errors(tmp_path):
         dev.servo_cf((1e300, 0.0, 0.0))
         st = dev.run(0.005)
         assert st.fault is None and st.force[0] == pytest.approx(MAX_F)
+        dev.on_tick(lambda view: (1e308, 0.0, 0.0))       # item 11: the sum overflows
+        dev.servo_cf((1e308, 0.0, 0.0))
+        st = dev.run(0.005)
+        assert st.fault is None and st.force[0] == pytest.approx(MAX_F)
+        dev.on_tick(None)
+        before = dev.state()
     finally:
         dev.close()
-    _assert_closed_everywhere(dev, tmp_path)
+    _assert_closed_everywhere(dev, tmp_path, before)
 
 
 # -- 13: the state right after open ---------------------------------------------------------------

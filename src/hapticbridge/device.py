@@ -52,6 +52,12 @@ def check_options(call: str, options: dict, accepted: Sequence[str]) -> None:
         raise CommandError(f"{call}: unknown option(s) {', '.join(unknown)}; "
                            f"it takes {', '.join(accepted)}")
 
+def record_options() -> tuple:
+    """The keyword options of ``record()`` (the Recorder's; imported when first asked)."""
+    from .record import Recorder
+    return tuple(n for n, p in inspect.signature(Recorder).parameters.items() if p.kind is p.KEYWORD_ONLY)
+
+
 _open_devices: "weakref.WeakSet[Device]" = weakref.WeakSet()
 
 
@@ -194,6 +200,11 @@ class Device:
                 except Exception:  # noqa: BLE001
                     pass
             finally:
+                try:      # the reads stay those at close (state, measured_*, fault, stats)
+                    self._final_stats = self.stats()
+                except Exception as exc:  # noqa: BLE001 - a close must finish
+                    self._final_stats = {"fault": self.safety.fault, "clock": self.transport.clock,
+                                         "error": f"no statistics at close: {type(exc).__name__}: {exc}"}
                 self._closed = True
                 _open_devices.discard(self)
                 self.transport.close()
@@ -205,9 +216,10 @@ class Device:
         self.close()
 
     def _check_open(self, call: str = "this call") -> None:
-        """HapticBridgeError once the device is closed: every call but close(), stop(),
-        info() and the clean-ups remove_tap() and on_tick(None) needs an open device
-        (the same in process mode)."""
+        """HapticBridgeError once the device is closed: commands, run/start, callbacks
+        (on_tick, add_tap) and record() need an open device (the same in process mode);
+        the reads (state, measured_*, fault, buttons, stats: frozen at close), info(),
+        close(), stop() and the clean-ups remove_tap() and on_tick(None) do not."""
         if self._closed:
             raise closed_error(self.transport.url.text, call)
 
@@ -274,8 +286,8 @@ class Device:
 
     # -- reading --------------------------------------------------------------
     def state(self) -> DeviceState:
-        """A consistent snapshot of the latest tick (SI units, base frame)."""
-        self._check_open("state()")
+        """A consistent snapshot of the latest tick (SI units, base frame); once closed,
+        the state at close (force and torque zeroed)."""
         p = self.pipeline
         with p.lock:   # copy plain floats under the lock; build arrays after releasing it
             t, tick, buttons, fault, mode = p.t, p.tick, p.buttons, self.safety.fault, self.controller.mode
@@ -289,49 +301,42 @@ class Device:
 
     def measured_js(self) -> np.ndarray:
         """Joint angles θ1, θ2, θ3 (rad; θ3 absolute from the horizontal)."""
-        self._check_open("measured_js()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.q)
         return _ro(values)
 
     def measured_jv(self) -> np.ndarray:
         """Joint velocities (rad/s)."""
-        self._check_open("measured_jv()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.qd)
         return _ro(values)
 
     def measured_jf(self) -> np.ndarray:
         """Joint torques sent to the motors at the last tick (N·m)."""
-        self._check_open("measured_jf()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.torque)
         return _ro(values)
 
     def measured_cp(self) -> np.ndarray:
         """Tip (gimbal centre) position (m, base frame)."""
-        self._check_open("measured_cp()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.p)
         return _ro(values)
 
     def measured_cv(self) -> np.ndarray:
         """Tip velocity (m/s, base frame)."""
-        self._check_open("measured_cv()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.v)
         return _ro(values)
 
     def measured_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Full stylus pose: (position (3,) m, orientation quaternion (x, y, z, w)), base frame."""
-        self._check_open("measured_pose()")
         with self.pipeline.lock:
             pos, quat = tuple(self.pipeline.p), tuple(self.pipeline.quat)
         return _ro(pos), _ro(quat)
 
     def measured_cf(self) -> np.ndarray:
         """The tip force commanded at the last tick, after safety (N, base frame)."""
-        self._check_open("measured_cf()")
         with self.pipeline.lock:
             values = tuple(self.pipeline.force)
         return _ro(values)
@@ -339,13 +344,11 @@ class Device:
     @property
     def buttons(self) -> int:
         """The stylus buttons of the latest tick (bitmask)."""
-        self._check_open("buttons")
         return int(self.pipeline.buttons)
 
     @property
     def fault(self) -> Optional[str]:
         """The latched fault, or None."""
-        self._check_open("fault")
         return self.safety.fault
 
     def clear_fault(self) -> None:
@@ -377,7 +380,8 @@ class Device:
         (``stiffness`` N/m, ``damping`` N·s/m; defaults within the nominal limits).
 
         Unreachable targets raise hb.UnreachableError (or, with ``clamp=True``,
-        are projected onto the reachable set). Further ``options`` go to
+        are projected onto the reachable set; ``clamp`` is a bool, anything else,
+        0 and 1 too, is CommandError). Further ``options`` go to
         ``Controller.set_cp``: ``velocity`` (m/s feed-forward), ``speed`` and
         ``accel`` (approach limits), ``joint_stiffness``, ``joint_damping``; another
         option raises CommandError naming the accepted ones."""
@@ -440,8 +444,9 @@ class Device:
 
     # -- information ----------------------------------------------------------
     def stats(self) -> dict:
-        """Servo timing statistics (see the README for the keys)."""
-        self._check_open("stats()")
+        """Servo timing statistics (see the README for the keys); once closed, those at close."""
+        if self._closed:
+            return dict(self._final_stats)
         s = self.loop.stats()
         p = self.pipeline
         s.update(p.compute_stats())
@@ -456,8 +461,7 @@ class Device:
         """Record every tick to an MCAP file (a context manager); see hapticbridge.record."""
         self._check_open("record()")
         from .record import Recorder
-        check_options("record", options, tuple(
-            n for n, p in inspect.signature(Recorder).parameters.items() if p.kind is p.KEYWORD_ONLY))
+        check_options("record", options, record_options())
         return Recorder(self, path, **options)
 
     def _on_transport_fault(self, exc: BaseException) -> None:

@@ -31,7 +31,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from .control import MODE_NAMES
-from .device import closed_error
+from .device import check_options, closed_error, record_options
 from .errors import CommandError, DeviceLost, HapticBridgeError
 from .safety import quick_vector
 from .recording.ring import untrack_shared_memory
@@ -163,9 +163,10 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
                     f"{type(exc).__name__}: {exc}")))
                 grace.resume()
                 continue
-            if name == "close":
+            if name == "close":       # the reads at close go back with the reply (frozen there)
                 dev.close()
-                conn.send((rid, "ok", None))
+                pub(dev.pipeline)     # the state at close (force and torque zeroed), as in thread mode
+                conn.send((rid, "ok", {"fault": dev.fault, "stats": dev.stats()}))
                 break
             try:
                 if name == "record_start":          # the Recorder lives beside the pipeline
@@ -224,6 +225,8 @@ class ProcessDevice:
         self._conn = Connection(parent_sock.detach())
         self._lock = threading.Lock()
         self._closed = False
+        self._frozen: Optional[tuple] = None     # the state block at close
+        self._final: dict = {}                   # the fault and stats at close
         self._next_id = 0
         self.url = url
         # a fresh interpreter running this module (not multiprocessing's spawn, which would
@@ -285,7 +288,13 @@ class ProcessDevice:
 
     def _snapshot(self, call: str = "state()") -> tuple:
         if self._closed:
-            raise closed_error(self.url, call)
+            if self._frozen is None:    # the state block was unreadable at close
+                raise closed_error(self.url, call)
+            return self._frozen
+        return self._read_block()
+
+    def _read_block(self) -> tuple:
+        """The state block, consistent (the seqlock's counter even and unchanged)."""
         buf = self._shm.buf
         for _ in range(1000):
             v = _LAYOUT.unpack_from(buf, 0)
@@ -337,7 +346,10 @@ class ProcessDevice:
                 self._conn.send((-1, "close", pickle.dumps(((), {}))))
                 deadline = time.monotonic() + 10
                 while self._conn.poll(max(0.0, deadline - time.monotonic())):
-                    if self._conn.recv()[0] == -1:
+                    got, status, value = self._conn.recv()
+                    if got == -1:
+                        if status == "ok" and isinstance(value, dict):
+                            self._final = value
                         break
             except (EOFError, OSError, BrokenPipeError):
                 pass
@@ -345,7 +357,19 @@ class ProcessDevice:
             self._proc.wait(10)
         except subprocess.TimeoutExpired:
             pass
+        self._freeze()
         self._kill()
+
+    def _freeze(self) -> None:
+        """Keep the last state block (the servo process has published its state at close),
+        so state(), measured_*, buttons, fault and stats() read it once closed."""
+        try:
+            self._frozen = self._read_block()
+        except Exception:  # noqa: BLE001 - stuck mid-write: the reads raise the closed error
+            self._frozen = None
+        if "fault" not in self._final and self._frozen is not None and self._frozen[28]:
+            self._final["fault"] = (f"fault code {int(self._frozen[28])} (the servo process gave "
+                                    f"no final state at close)")
 
     def __enter__(self) -> "ProcessDevice":
         return self
@@ -394,9 +418,12 @@ class ProcessDevice:
         return self.state()
 
     def state(self) -> DeviceState:
+        """The latest tick's state (from shared memory); once closed, the state at close."""
         v = self._snapshot()
         fault = None
-        if v[28]:
+        if self._closed:
+            fault = self._final.get("fault")
+        elif v[28]:
             fault = self._call("attribute", "fault")
         mode = MODE_NAMES.get(int(v[29]), str(int(v[29])))
         measured = v[3] == v[3]      # NaN joint angles: no reading yet (see Pipeline.prime)
@@ -429,6 +456,11 @@ class ProcessDevice:
 
     @property
     def fault(self) -> Optional[str]:
+        """The latched fault, or None; once closed, the fault at close."""
+        if self._closed:
+            if self._frozen is None and "fault" not in self._final:
+                raise closed_error(self.url, "fault")
+            return self._final.get("fault")
         return self._call("attribute", "fault")
 
     def clear_fault(self) -> None:
@@ -465,7 +497,14 @@ class ProcessDevice:
         self._call("on_tick", fn)
 
     def stats(self) -> dict:
-        s = self._call("stats")
+        """The servo process's statistics (as Device.stats, plus process=True); once closed,
+        those at close."""
+        if self._closed:
+            if "stats" not in self._final:
+                raise closed_error(self.url, "stats() (the servo process gave none at close)")
+            s = dict(self._final["stats"])
+        else:
+            s = self._call("stats")
         s["process"] = True
         return s
 
@@ -473,10 +512,12 @@ class ProcessDevice:
         return self._info
 
     def record(self, path, **options) -> "_RemoteRecording":
-        """Record every tick to an MCAP file; the recorder runs in the servo process."""
+        """Record every tick to an MCAP file; the recorder runs in the servo process.
+        An unknown option is a CommandError here, as in thread mode (not at ``start()``)."""
         import os
         if self._closed:
             raise closed_error(self.url, "record()")
+        check_options("record", options, record_options())
         return _RemoteRecording(self, os.path.abspath(os.fspath(path)), options)
 
     def __repr__(self) -> str:

@@ -3,13 +3,16 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hapticbridge import frames, stylus
+from hapticbridge import calibration, frames, stylus
 from hapticbridge.calibration import Calibration, CalibrationError, load_calibration_file
 from hapticbridge.model import OMNI
 from hapticbridge.transports.base import Transport, parse_url
@@ -378,3 +381,88 @@ def test_the_parsers_recursion_is_caught_even_past_the_depth_check(tmp_path, mon
     with pytest.raises(CalibrationError) as err:
         Calibration.for_transport(UnitsOnly("counts", "counts", "model_Nm"), f)
     assert str(f) in str(err.value) and "RecursionError" in str(err.value)
+
+
+# -- hostile shapes that cost time or memory (issue 14 item 14) ----------------------------
+# Each load runs in a child process with its address space capped (RLIMIT_AS) and a hang guard,
+# so a regression fails the test instead of exhausting the test machine.
+_CHILD = r'''
+import resource, sys
+resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30))
+from hapticbridge.calibration import CalibrationError, load_calibration_file
+try:
+    load_calibration_file(sys.argv[1])
+    print("loaded")
+except CalibrationError as exc:
+    print("CalibrationError: " + str(exc))
+'''
+_PARTS = 100_000          # 200 KB of key, under the 1 MiB cap; tomllib needed > 3.5 GB for 30 000
+
+
+def _load_in_child(path) -> str:
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    try:
+        r = subprocess.run([sys.executable, "-c", _CHILD, str(path)], capture_output=True, text=True,
+                           timeout=60, env=env)
+    except subprocess.TimeoutExpired:
+        pytest.fail("loading the file hung (> 60 s)")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout.strip()
+
+
+@pytest.mark.parametrize("name, content, where", [
+    ("key.toml", "joints" + ".a" * _PARTS + " = 1\n", "line 1, column 1"),
+    ("spaced.toml", "\n\njoints" + " . a" * _PARTS + " = 1\n", "line 3, column "),
+    ("quoted.toml", "joints" + '."a"' * _PARTS + " = 1\n", "line 1, column "),
+    ("header.toml", "[joints]\nsigns = [1, 1, 1]\n[joints" + ".a" * _PARTS + "]\n", "line 3, column "),
+    ("array.toml", "[[joints" + ".a" * _PARTS + "]]\n", "line 1, column "),
+    ("inline.toml", "joints = {offsets = [1, 2, 3], " + "a." * _PARTS + "a = 1}\n", "line 1, column 32"),
+])
+def test_a_dotted_key_of_100000_parts_is_refused_before_parsing(tmp_path, name, content, where):
+    f = tmp_path / name
+    f.write_text(content)
+    out = _load_in_child(f)
+    assert out.startswith("CalibrationError: ") and str(f) in out, out[:500]
+    assert f"a dotted key of more than {calibration.MAX_DEPTH} parts" in out and where in out, out[:500]
+    assert len(out) < 400 + len(str(f))
+
+
+@pytest.mark.parametrize("name, content", [
+    # every quote opens a string that never closes: the pre-check tokenizer rescanned the rest
+    # of the file from each quote (quadratic: minutes for 200 KB)
+    ("escapes.json", '{"notes": ' + '"\\' * _PARTS),
+    ("escapes.toml", "notes = " + '"\\' * _PARTS + "\n"),
+    ("multiline.toml", 'notes = """' + '\n\\"""' * _PARTS),
+    ("literal.toml", "notes = '''" + "\n'" * _PARTS),
+])
+def test_unterminated_strings_are_read_in_linear_time(tmp_path, name, content):
+    f = tmp_path / name
+    f.write_text(content)
+    out = _load_in_child(f)
+    assert out.startswith("CalibrationError: ") and str(f) in out, out[:500]
+
+
+def test_dots_in_quoted_keys_strings_and_comments_are_not_key_parts(tmp_path):
+    tomllib = pytest.importorskip("tomllib")
+    tr = UnitsOnly("counts", "counts", "model_Nm")
+    dots = "." * 1000
+    f = tmp_path / "ok.toml"
+    f.write_text(f'notes = ["{dots}", \'{dots}\', """{dots}\n{dots}""", \'\'\'{dots}\'\'\']  # {dots}\n'
+                 f'joints.offsets = [1, 2, 3]\n"joints"."signs" = [1, -1, 1]  # a{dots}b\n'
+                 f'gimbal = {{ "offsets" = [1, 2, 3], scales = [1, 1, 1] }}\n'
+                 f'[ torque ]  # {dots}\nlimits = [1, 2, 3]\n')
+    cal = Calibration.for_transport(tr, f)
+    assert cal.params["joints"]["offsets"] == [1.0, 2.0, 3.0]
+    assert cal.params["joints"]["signs"] == [1.0, -1.0, 1.0]
+    assert cal.params["gimbal"]["offsets"] == [1.0, 2.0, 3.0]
+    assert cal.params["torque"]["limits"] == [1.0, 2.0, 3.0]
+    q = tmp_path / "quoted_key.toml"            # one quoted part full of dots is one part
+    q.write_text(f'"a{dots}b" = 1\n[["c{dots}"]]\n')
+    assert load_calibration_file(q) == {f"a{dots}b": 1, f"c{dots}": [{}]}
+    n = calibration.MAX_DEPTH                   # exactly the limit is read (then judged by key)
+    k = tmp_path / "limit.toml"
+    k.write_text("x" + ".x" * (n - 1) + " = 1\n")
+    assert load_calibration_file(k) == tomllib.loads(k.read_text())
+    k.write_text("x" + ".x" * n + " = 1\n")
+    with pytest.raises(CalibrationError, match=f"x.x.x.x.x.x…: a dotted key of more than {n} parts"):
+        load_calibration_file(k)

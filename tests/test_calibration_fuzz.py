@@ -268,3 +268,40 @@ def test_unknown_and_missing_keys(data, fmt, extra, in_section):
     _, result = load(render(data, fmt), fmt)
     assert isinstance(result, CalibrationError), result
     assert "unknown key" in str(result) or "not valid" in str(result), str(result)
+
+
+# -- dotted keys (issue 14 item 14): counted in parts, not fooled by dots in quotes ---------------
+_BARE = st.text("abcxyz_-09", min_size=1, max_size=4)
+_QUOTED = st.text("ab. #[]{}=,'", max_size=6).map(lambda s: '"' + s + '"')
+_QUOTED_LITERAL = st.text('ab. #[]{}=,"', max_size=6).map(lambda s: "'" + s + "'")
+_PART = _BARE | _QUOTED | _QUOTED_LITERAL
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 40).flatmap(lambda n: st.lists(_PART, min_size=n, max_size=n)), st.sampled_from(["key", "header", "array", "inline"]),
+       st.sampled_from([".", " . ", ". ", " ."]), st.text("a.#[]'\" ", max_size=30))
+def test_dotted_keys_are_counted_in_parts(parts, where, dot, comment):
+    """Up to MAX_DEPTH parts, a dotted key reads as tomllib reads it; beyond, a CalibrationError
+    naming the file and the line and column (dots in quoted parts and comments do not count)."""
+    from hapticbridge.calibration import MAX_DEPTH, load_calibration_file
+    tomllib = pytest.importorskip("tomllib")
+    key = dot.join(parts)
+    comment = " # " + comment.replace("\n", " ")
+    text = {"key": f"{key} = 1{comment}\n", "header": f"[{key}]{comment}\nv = 1\n",
+            "array": f"[[{key}]]{comment}\n", "inline": f"t = {{ x = 1, {key} = 1 }}{comment}\n"}[where]
+    path = os.path.join(DIR, "dotted.toml")
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text)
+    try:
+        expected = tomllib.loads(text)
+    except tomllib.TOMLDecodeError:                 # e.g. a quoted part ending a bare one without a dot
+        expected = None
+    if len(parts) > MAX_DEPTH:
+        with pytest.raises(CalibrationError, match=f"a dotted key of more than {MAX_DEPTH} parts") as err:
+            load_calibration_file(path)
+        assert path in str(err.value) and "line 1, column " in str(err.value)
+    elif expected is None:
+        with pytest.raises(CalibrationError):
+            load_calibration_file(path)
+    else:
+        assert load_calibration_file(path) == expected

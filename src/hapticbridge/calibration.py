@@ -300,7 +300,10 @@ def _too_deep(path: str, at: str, text: str, pos: int) -> CalibrationError:
                             f"({_where(text, pos)})")
 
 
-_JSON_TOKENS = re.compile(r'"(?:[^"\\]|\\.)*"|[\[\]{}:,]', re.DOTALL)
+# Every alternative matches in one left-to-right pass and none can fail part-way: an unterminated
+# string runs to the end (the parser then rejects it). A string that could fail after scanning
+# to the end would be rescanned from each of its quotes: quadratic ('"\\"\\"\\…' took minutes).
+_JSON_TOKENS = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"?|[\[\]{}:,]', re.DOTALL)
 
 
 def _json_depth_check(text: str, path: str) -> None:
@@ -360,11 +363,11 @@ def _parse_json(text: str, path: str) -> dict:
                                f"{str(exc)[:200]}") from None
 
 
-_TOML_TOKENS = re.compile(
-    r'"""(?:\\.|[^\\])*?"""'        # multi-line basic string
-    r"|'''.*?'''"                   # multi-line literal string
-    r'|"(?:\\.|[^"\\\n])*"'         # basic string
-    r"|'[^'\n]*'"                   # literal string
+_TOML_TOKENS = re.compile(       # linear, as _JSON_TOKENS: an unterminated string runs to its end
+    r'"""[^"\\]*(?:(?:\\.|"(?!""))[^"\\]*)*(?:"""|\\?\Z)'   # multi-line basic string
+    r"|'''[^']*(?:'(?!'')[^']*)*(?:'''|\Z)"                   # multi-line literal string
+    r'|"[^"\\\n]*(?:\\.[^"\\\n]*)*"?'                         # basic string
+    r"|'[^'\n]*'?"                                               # literal string
     r"|#[^\n]*"                     # comment
     r"|[\[\]{}=,\n]"
     r"|[A-Za-z0-9_+\-:.]+",         # bare keys, numbers, dates, booleans
@@ -379,8 +382,11 @@ def _toml_key_parts(tok: str) -> list:
 
 
 def _toml_check(text: str, path: str, *, long_ints: bool) -> None:
-    """Refuse nesting deeper than MAX_DEPTH (and, with ``long_ints``, locate a decimal integer
-    beyond Python's conversion limit), naming the key and the line and column."""
+    """Refuse nesting deeper than MAX_DEPTH and dotted keys (of a key/value, a [table] or
+    [[array]] header, or in an inline table) of more than MAX_DEPTH parts (tomllib takes
+    time and memory quadratic in the parts: 30 000 parts took 16 s and 3.5 GB), and, with
+    ``long_ints``, locate a decimal integer beyond Python's conversion limit; the error names
+    the key and the line and column."""
     table: list = []          # the current [table] header's keys
     key: list = []            # the key being assigned at the top level
     pending: list = []        # key parts read since the last '=', ',' or newline
@@ -391,6 +397,12 @@ def _toml_check(text: str, path: str, *, long_ints: bool) -> None:
 
     def here() -> str:
         return _path_text(table + key + [e[1] for e in stack])
+
+    def add_parts(parts: list, tok: str, pos: int) -> None:
+        parts.extend(_toml_key_parts(tok))
+        if len(parts) > MAX_DEPTH:
+            raise CalibrationError(f"{path}: {_path_text(parts)}: a dotted key of more than {MAX_DEPTH} "
+                                   f"parts ({_where(text, pos)})")
 
     for m in _TOML_TOKENS.finditer(text):
         tok = m.group()
@@ -404,7 +416,7 @@ def _toml_check(text: str, path: str, *, long_ints: bool) -> None:
             if tok == "]":
                 table, key, header = header, [], None
             elif tok != "[":
-                header.extend(_toml_key_parts(tok))
+                add_parts(header, tok, m.start())
             continue
         if tok == "[" and not stack and line_start:
             header = []
@@ -439,7 +451,7 @@ def _toml_check(text: str, path: str, *, long_ints: bool) -> None:
                 raise CalibrationError(f"{path}: {at + ': ' if at else ''}an integer of {digits} digits "
                                        f"is out of range ({_where(text, m.start())})")
         else:
-            pending.extend(_toml_key_parts(tok))
+            add_parts(pending, tok, m.start())
 
 
 def _parse_toml(text: str, path: str) -> dict:

@@ -201,7 +201,7 @@ class Device:
                     pass
             finally:
                 try:      # the reads stay those at close (state, measured_*, fault, stats)
-                    self._final_stats = self.stats()
+                    self._final_stats = self._live_stats()
                 except Exception as exc:  # noqa: BLE001 - a close must finish
                     self._final_stats = {"fault": self.safety.fault, "clock": self.transport.clock,
                                          "error": f"no statistics at close: {type(exc).__name__}: {exc}"}
@@ -447,6 +447,9 @@ class Device:
         """Servo timing statistics (see the README for the keys); once closed, those at close."""
         if self._closed:
             return dict(self._final_stats)
+        return self._live_stats()
+
+    def _live_stats(self) -> dict:
         s = self.loop.stats()
         p = self.pipeline
         s.update(p.compute_stats())

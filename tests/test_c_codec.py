@@ -123,7 +123,8 @@ def test_the_serial_transport_drives_the_c_reference_firmware_on_a_pty(tmp_path)
     try:
         url = proc.stdout.readline().strip()
         assert url.startswith("serial:/dev/")
-        t = SerialTransport(parse_url(url + "?watchdog_ms=40&link_timeout=0.25"))
+        # a watchdog a loaded machine's stalls do not trip (40 ms did, beside a CPU burner)
+        t = SerialTransport(parse_url(url + "?watchdog_ms=200&link_timeout=0.5"))
         t.open()
         assert t.hello.serial == 0xC0DE and t.hello.major == P.PROTOCOL_MAJOR
         s, c = RawSample(), MotorCommand()
@@ -145,7 +146,7 @@ def test_the_serial_transport_drives_the_c_reference_firmware_on_a_pty(tmp_path)
 
         samples, errors = pump(100, 2560, True)       # the toy arm moves 10 counts per tick
         assert errors == [] and samples[-1].joints[0] - samples[0].joints[0] >= 500
-        _, errors = pump(100, 0, False, write=False)  # silence: the C watchdog trips
+        _, errors = pump(400, 0, False, write=False)  # silence (0.4 s): the C watchdog trips
         assert any("watchdog of" in str(e) for e in errors) and t.last_fault.code == P.FAULT_WATCHDOG
         pump(3, 0, False)                              # re-arm
         samples, errors = pump(50, 2560, True)

@@ -259,7 +259,7 @@ def test_leaving_the_context_always_leaves_zero_torque():
         dev.run(0.1)
         assert any(abs(t) > 1e-3 for t in written[-1][0]) and written[-1][1]
     assert written[-1] == ((0.0, 0.0, 0.0), False)
-    assert list(dev.pipeline.torque) == [0.0, 0.0, 0.0]      # state() of a closed device raises
+    assert list(dev.pipeline.torque) == [0.0, 0.0, 0.0]
     with pytest.raises(ZeroDivisionError):
         with hb.open(URL) as dev2:
             written = spy_on_writes(dev2)

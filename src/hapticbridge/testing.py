@@ -188,7 +188,7 @@ def assert_zero_output(device) -> None:
     values = getattr(transport, "last_command_values", None)
     enabled = getattr(transport, "last_command_enabled", None)
     cmd = getattr(getattr(device, "pipeline", None), "cmd", None)   # the last command written
-    if values is None and cmd is not None:      # (state() of a closed device raises)
+    if values is None and cmd is not None:      # the command itself, not the state's torque
         values, enabled = tuple(cmd.values), cmd.enable
     if values is None:
         st = device.state()

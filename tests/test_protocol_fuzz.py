@@ -13,15 +13,22 @@ u8 = st.integers(0, 255)
 i16 = st.integers(-32768, 32767)
 i24 = st.integers(-2**23, 2**23 - 1)
 
-messages = st.one_of(
-    st.builds(P.State, u32, u32, i32, i32, i32, u16, u16, u16, u8, u8),
-    st.builds(P.Command, u32, i16, i16, i16, st.integers(1, 127), st.booleans()),
-    st.builds(P.Hello, u8, u8, u8, u8, st.integers(1, 2**32 - 1), u32),
-    st.builds(P.Heartbeat, u32, u8),
-    st.builds(P.Fault, u16, u32),
-    st.builds(P.Config, st.integers(1, 65535), u32, u8),
-    st.just(P.GetInfo()),
-)
+
+
+def message_strategy(encoder: st.SearchStrategy) -> st.SearchStrategy:
+    """Any protocol message, its encoder counts drawn from ``encoder`` (the link's range)."""
+    return st.one_of(
+        st.builds(P.State, u32, u32, encoder, encoder, encoder, u16, u16, u16, u8, u8),
+        st.builds(P.Command, u32, i16, i16, i16, st.integers(1, 127), st.booleans()),
+        st.builds(P.Hello, u8, u8, u8, u8, st.integers(1, 2**32 - 1), u32),
+        st.builds(P.Heartbeat, u32, u8),
+        st.builds(P.Fault, u16, u32),
+        st.builds(P.Config, st.integers(1, 65535), u32, u8),
+        st.just(P.GetInfo()),
+    )
+
+
+messages = message_strategy(i32)
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -167,15 +174,7 @@ def test_can_decoder_takes_exactly_the_valid_frames_and_decodes_them_exactly(fra
 
 
 i24s = st.integers(-2**23, 2**23 - 1)
-can_messages = st.one_of(
-    st.builds(P.State, u32, u32, i24s, i24s, i24s, u16, u16, u16, u8, u8),
-    st.builds(P.Command, u32, i16, i16, i16, st.integers(1, 127), st.booleans()),
-    st.builds(P.Hello, u8, u8, u8, u8, st.integers(1, 2**32 - 1), u32),
-    st.builds(P.Heartbeat, u32, u8),
-    st.builds(P.Fault, u16, u32),
-    st.builds(P.Config, st.integers(1, 65535), u32, u8),
-    st.just(P.GetInfo()),
-)
+can_messages = message_strategy(i24s)
 
 
 def _can_wire(msg):

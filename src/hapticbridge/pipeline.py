@@ -159,15 +159,7 @@ class Pipeline:
         error latches a fault, as it would in the first tick. Returns ``measured``."""
         virtual = self.transport.clock == "virtual"
         sample = self.sample if virtual else RawSample()
-        try:
-            fresh = self.transport.read(sample, self.read_timeout)
-        except DeviceLost as exc:
-            self._fault_io("link_lost", exc)
-            return False
-        except Exception as exc:  # noqa: BLE001 - any transport failure is a fault, never silent
-            self._fault_io("transport", exc)
-            return False
-        if not fresh:
+        if not self._read_or_fault(self.transport.read, sample):
             return False
         with self.lock:
             q1, q2, q3 = self.calibration.read_sample(sample, self.raw, self.gimbal)
@@ -193,6 +185,17 @@ class Pipeline:
         self._read = self.transport.read
         return sample.fresh
 
+    def _read_or_fault(self, read, sample: RawSample) -> Optional[bool]:
+        """``read(sample, read_timeout)``: whether the sample is fresh, or None after a
+        transport failure, which latches a fault (link_lost for DeviceLost) and zeroes the output."""
+        try:
+            return read(sample, self.read_timeout)
+        except DeviceLost as exc:
+            self._fault_io("link_lost", exc)
+        except Exception as exc:  # noqa: BLE001 - any transport failure is a fault, never silent
+            self._fault_io("transport", exc)
+        return None
+
     # -- the tick -------------------------------------------------------------
     def step(self) -> bool:
         """Read, process and write one tick (host, virtual and device clocks).
@@ -201,13 +204,8 @@ class Pipeline:
         device problem: it latches a fault and keeps the output at zero.
         """
         sample, cmd = self.sample, self.cmd
-        try:
-            fresh = self._read(sample, self.read_timeout)
-        except DeviceLost as exc:
-            self._fault_io("link_lost", exc)
-            return False
-        except Exception as exc:  # noqa: BLE001 - any transport failure is a fault, never silent
-            self._fault_io("transport", exc)
+        fresh = self._read_or_fault(self._read, sample)
+        if fresh is None:
             return False
         if not fresh:
             self.read_timeouts += 1

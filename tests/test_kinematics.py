@@ -329,8 +329,13 @@ def test_batch_results_equal_scalar_results(seed, model):
         assert math.isclose(S[i], kin.singularity_distance(q, model), rel_tol=1e-12, abs_tol=1e-13)
         assert L[i] == kin.within_limits(q, model)
         assert np.allclose(C[i], kin.clamp_joints(q, model), rtol=0, atol=0)
-        assert np.allclose(IK[i], kin.ik(targets[i], model), rtol=0, atol=1e-12)
-        assert np.allclose(IKd[i], kin.ik(targets[i], model, "elbow_down"), rtol=0, atol=1e-12)
+        # at a stretched arm (singularity distance ~1e-11, seed 387) the elbow angle goes as
+        # the square root of the rounding, so there the two must reach the same tip instead
+        tol = 1e-12 if S[i] > 1e-6 else 1e-5
+        for mine, conf in ((IK[i], "elbow_up"), (IKd[i], "elbow_down")):
+            scalar = kin.ik(targets[i], model, conf)
+            assert np.allclose(mine, scalar, rtol=0, atol=tol)
+            assert np.allclose(kin.fk(mine, model), kin.fk(scalar, model), rtol=0, atol=1e-12)
 
 
 def test_array_inputs_of_every_kind():

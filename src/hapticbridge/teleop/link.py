@@ -18,9 +18,11 @@ the old session until the REPLY comes (a restarted follower); a follower
 answers a new HELLO from its peer at any time and from another address after
 ``session_timeout`` s of silence (a restarted leader), and switches when the
 new session's first packet verifies. Nothing made under another session's
-key, or replayed from one, is ever accepted. (A follower keeps at most
-``MAX_PENDING`` answered handshakes: recorded HELLOs replayed faster than a
-round trip can delay a session by a ``session_timeout``, never take one over.)
+key, or replayed from one, is ever accepted. (A limit: a follower keeps at most
+``MAX_PENDING`` answered handshakes, so recorded HELLOs replayed from many
+source addresses faster than a round trip can keep a listening follower from
+establishing a session for as long as they last; they never take one over,
+and once a session is established its connected socket no longer hears them.)
 
 Every received datagram goes through, in order:
 

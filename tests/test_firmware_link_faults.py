@@ -199,42 +199,6 @@ def test_duplicate_and_stale_frames_are_not_served_and_are_counted(ptydev):
         t.close()
 
 
-def _frames(*seqs):
-    return b"".join(P.encode(P.State(q, q * 1000, q % 1000, 7, 0, 2048, 2048, 2048, 0, 0)) for q in seqs)
-
-
-def test_frames_that_arrive_together_are_all_served_in_order_up_to_the_backlog(ptydev):
-    """A late device (or a late host) delivers frames in one read: each is served in
-    order, with its own seq and device time, so no tick is lost to the bunching; only a
-    backlog longer than BACKLOG frames skips its oldest (counted)."""
-    from hapticbridge.transports.serial import BACKLOG
-    t = _host(ptydev.path)
-    s = RawSample()
-
-    def together(*seqs):
-        ptydev.write(_frames(*seqs))                      # one write: one read of the host
-        wait_for(lambda: t._ser.in_waiting >= len(_frames(*seqs)), "the frames in the tty")
-        got = []
-        while t.read(s, 0.05):
-            got.append((s.seq, round((s.t - t0) * 1e3, 6), s.joints[0]))
-        return got
-
-    try:
-        ptydev.write(_frames(10))
-        assert t.read(s, 0.5) and s.seq == 10
-        t0 = s.t
-        assert together(11, 12) == [(11, 1.0, 11), (12, 2.0, 12)]
-        last = 12 + BACKLOG
-        assert together(*range(13, last + 1)) == [(q, q - 10.0, q) for q in range(13, last + 1)]
-        assert t.link_stats()["skipped"] == 0
-        first = last + 1
-        got = together(*range(first, first + BACKLOG + 2))   # two more than the backlog
-        assert [g[0] for g in got] == list(range(first + 2, first + BACKLOG + 2))
-        assert t.link_stats()["skipped"] == 2
-    finally:
-        t.close()
-
-
 def test_wrapping_seq_and_time_are_followed_across_2_32(ptydev):
     t = _host(ptydev.path)
     s = RawSample()

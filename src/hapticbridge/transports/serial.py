@@ -9,9 +9,7 @@ the servo loop, a tick a frame, runs at it; default: the servo rate), ``watchdog
 0.02), ``scale`` µN·m per motor count (default 20), ``connect_timeout``
 seconds to wait for the device's HELLO (default 2).
 
-Device clock: ``read`` blocks until the next STATE frame; frames that came in
-one read (a late device or host) are each served, in order, up to ``BACKLOG``
-(the oldest beyond it are skipped, counted). Silence longer than
+Device clock: ``read`` blocks until the next STATE frame. Silence longer than
 ``link_timeout`` raises DeviceLost (the facade latches a fault and zeroes
 the output); a firmware watchdog trip or a device reboot raises
 TransportError once. The link recovers by itself when frames flow again (an
@@ -59,9 +57,6 @@ from .base import Transport
 
 __all__ = ["FirmwareTransport", "SerialTransport"]
 
-#: frames served in order when they arrive together (a late device or host): every one
-#: of a backlog of up to BACKLOG frames gets its tick; beyond that the oldest are skipped
-BACKLOG = 4
 _INFO_BITS = P.STATUS_MOTORS_ON | P.STATUS_BOOT   # informational status bits, not problems
 #: consecutive frames of a new, self-consistent sequence that resynchronise the stream
 RESYNC_FRAMES = 3
@@ -158,13 +153,6 @@ class FirmwareTransport(Transport):
 
     def _reset_stream(self) -> None:
         self._newest: Optional[P.State] = None
-        # frames before the newest, not yet read, oldest first (frames that came in one read
-        # are all served, in order, up to BACKLOG in all): each with its seq and device µs
-        self._held = [None] * (BACKLOG - 1)
-        self._held_seq = [0] * (BACKLOG - 1)
-        self._held_t = [0] * (BACKLOG - 1)
-        self._held_first = 0
-        self._held_n = 0
         self._seq: Optional[int] = None
         self._last_rx = time.perf_counter()    # the newest USED frame (the link timeout's)
         self._unused = 0                       # frames dropped since then (the DeviceLost message)
@@ -379,7 +367,6 @@ class FirmwareTransport(Transport):
 
     def _on_state(self, st: P.State) -> None:
         now = time.perf_counter()
-        t_prev = self._t_us
         if st.status & P.STATUS_BOOT:
             if self.config_ack is not None:
                 self._on_reboot()
@@ -450,20 +437,8 @@ class FirmwareTransport(Transport):
         if off < self._offset:
             self._offset = off
         self.frames += 1
-        old = self._newest
-        if old is not None:          # read() has not taken the frame before: hold it
-            if prev is None or self._discontinuity:   # across a resync or reboot: not served
-                self.skipped += 1 + self._held_n
-                self._held_n = 0
-            else:
-                n, m = self._held_n, BACKLOG - 1
-                if n == m:           # a longer backlog: its oldest frame goes
-                    self.skipped += 1
-                    self._held_first = (self._held_first + 1) % m
-                    n -= 1
-                i = (self._held_first + n) % m
-                self._held[i], self._held_seq[i], self._held_t[i] = old, prev, t_prev
-                self._held_n = n + 1
+        if self._newest is not None:
+            self.skipped += 1
         self._newest = st
         status = st.status
         tripped = bool(status & P.STATUS_WATCHDOG)
@@ -504,30 +479,12 @@ class FirmwareTransport(Transport):
             if exc is not None and not self._latch_raised:
                 self._latch_raised = True
                 self._newest = None
-                self._held_n = 0
                 raise exc
             exc = self._raise_once
             if exc is not None:
                 self._raise_once = None
                 self._newest = None
-                self._held_n = 0
                 raise exc
-            if self._held_n:            # frames that came with the newest: served first
-                i = self._held_first
-                st = self._held[i]
-                self._held_first = (i + 1) % (BACKLOG - 1)
-                self._held_n -= 1
-                self._lost_since = None
-                sample.t = (self._held_t[i] - self._t_origin) * 1e-6
-                sample.seq = self._held_seq[i]
-                j, g = sample.joints, sample.gimbal
-                j[0], j[1], j[2] = st.enc1, st.enc2, st.enc3
-                g[0], g[1], g[2] = st.gimbal1, st.gimbal2, st.gimbal3
-                sample.buttons = st.buttons
-                sample.status = st.status & ~_INFO_BITS
-                sample.fresh = True
-                sample.discontinuity = False
-                return True
             st = self._newest
             if st is not None:
                 self._newest = None

@@ -18,36 +18,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hapticbridge.calibration import Calibration, CalibrationError
-from hapticbridge.transports.base import Transport, parse_url
+from test_calibration import UnitsOnly
 
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-class CountsTransport(Transport):
-    """Declares counts units and a motor scale; no I/O."""
-
-    joint_units, gimbal_units, torque_units = "counts", "counts", "counts"
-
-    def __init__(self):
-        super().__init__(parse_url("mock://"))
-
-    def calibration_defaults(self):
-        return {"torque": {"scales": [1000.0, 1000.0, 1000.0]}}
-
-    def open(self):
-        pass
-
-    def close(self):
-        pass
-
-    def read(self, sample, timeout=None):
-        return False
-
-    def write(self, cmd):
-        pass
-
-
-TRANSPORT = CountsTransport()
+# declares counts units and a motor scale; no I/O
+TRANSPORT = UnitsOnly("counts", "counts", "counts", {"torque": {"scales": [1000.0, 1000.0, 1000.0]}})
 DIR = ""
 
 

@@ -144,6 +144,19 @@ def assert_usable(cal):
 FORMATS = st.sampled_from(["json", "toml"])
 
 
+
+def assert_loaded_or_named(result, fmt: str, key: str) -> None:
+    """A file with a bad value at ``key``: a usable Calibration (only a value really valid
+    there may load, e.g. limits = inf, signs = -1) or an error naming ``key`` (a TOML
+    syntax error has a line and column instead)."""
+    if isinstance(result, Calibration):
+        assert_usable(result)
+        return
+    msg = str(result)
+    if fmt == "toml" and "not valid TOML" in msg:
+        return
+    assert key in msg, msg
+
 @SETTINGS
 @given(valid_files, FORMATS)
 def test_valid_files_load(data, fmt):
@@ -200,14 +213,7 @@ def test_a_bad_value_at_a_key_names_that_key(data, fmt, where, bad, index):
     else:
         values[key] = bad                     # the whole value replaced
     path, result = load(render(data, fmt), fmt)
-    if isinstance(result, Calibration):
-        # only a value that is really valid there may load (e.g. limits = inf, signs = -1)
-        assert_usable(result)
-        return
-    msg = str(result)
-    if fmt == "toml" and "not valid TOML" in msg:
-        return                                # a syntax error has a line and column, not a key
-    assert f"{section}.{key}" in msg, msg
+    assert_loaded_or_named(result, fmt, f"{section}.{key}")
 
 
 @SETTINGS
@@ -218,13 +224,7 @@ def test_wrong_types_and_hostile_values_of_top_level_keys(data, fmt, key, bad):
         bad = Raw("nil")
     data[key] = bad
     _, result = load(render(data, fmt), fmt)
-    if isinstance(result, Calibration):
-        assert_usable(result)
-        return
-    msg = str(result)
-    if fmt == "toml" and "not valid TOML" in msg:
-        return
-    assert key in msg, msg
+    assert_loaded_or_named(result, fmt, key)
 
 
 @SETTINGS

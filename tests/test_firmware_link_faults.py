@@ -18,7 +18,7 @@ from hapticbridge import protocol as P
 from hapticbridge.errors import DeviceLost, TransportError
 from hapticbridge.transports.base import parse_url
 from hapticbridge.transports.can import CanTransport
-from hapticbridge.transports.serial import RESYNC_FRAMES, SerialTransport
+from hapticbridge.transports.serial import BURST, RESYNC_FRAMES, SerialTransport
 from hapticbridge.types import MotorCommand, RawSample
 from link_helpers import pump
 
@@ -210,6 +210,58 @@ def test_wrapping_seq_and_time_are_followed_across_2_32(ptydev):
             seqs.append(s.seq)
         assert seqs == list(range(seqs[0], seqs[0] + 6))       # unwrapped: no freeze at 2**32
         assert t.link_stats()["stale"] == 0 and t.lost == 0
+    finally:
+        t.close()
+
+
+def _served(t, s, n, timeout=0.5):
+    """n reads: (seq, encoder 1) of each frame served, None for a read that served none."""
+    return [(s.seq, s.joints[0]) if t.read(s, timeout) else None for _ in range(n)]
+
+
+@pytest.mark.parametrize("burst, want, skipped", [
+    ((11, 12), [11, 12], 0),               # two frames in one read: both served, in order
+    ((11, 12, 13, 14), [11, 12, 13, 14], 0),
+    ((11, 12, 13, 14, 15, 16), [13, 14, 15, 16], 2),   # longer than BURST: the oldest go
+    ((11, 13), [13], 1),                   # a gap: the older frame is not served late
+])
+def test_a_burst_of_frames_is_served_in_order(ptydev, burst, want, skipped):
+    """A device (or host) that ran late delivers frames in a burst: the host used to serve
+    only the newest, a sample lost each time. Now the burst's last BURST frames are each
+    served, oldest first; the frames arrived before the first read (no timing in the test)."""
+    t = _host(ptydev.path)
+    s = RawSample()
+    try:
+        ptydev.state(10)
+        assert t.read(s, 0.5) and s.seq == 10
+        for seq in burst:
+            ptydev.state(seq)
+        got = _served(t, s, len(want))
+        assert got == [(q, q) for q in want]
+        assert abs(s.t - want[-1] * 1e-3 + 10e-3) < 1e-9         # each frame with its own device time
+        assert t.link_stats()["skipped"] == skipped
+        assert t.link_stats()["lost"] == (1 if burst == (11, 13) else 0)
+        assert BURST == 4
+    finally:
+        t.close()
+
+
+def test_a_host_that_stays_behind_a_burst_skips_to_the_newest(ptydev):
+    """While a burst is served, a newer frame that came meanwhile supersedes the rest of
+    it: a host slower than the stream goes to the newest frame, it never stays behind."""
+    t = _host(ptydev.path)
+    s = RawSample()
+    try:
+        ptydev.state(10)
+        assert t.read(s, 0.5)
+        for seq in (11, 12, 13):
+            ptydev.state(seq)
+        assert _served(t, s, 1) == [(11, 11)]
+        ptydev.state(14)                      # arrived while the host worked on 11
+        assert _served(t, s, 1) == [(14, 14)]
+        ptydev.state(15)
+        assert _served(t, s, 1) == [(15, 15)]
+        assert t.link_stats()["skipped"] == 2 and t.link_stats()["frames"] == 6
     finally:
         t.close()
 

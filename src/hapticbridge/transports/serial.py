@@ -60,6 +60,9 @@ __all__ = ["FirmwareTransport", "SerialTransport"]
 _INFO_BITS = P.STATUS_MOTORS_ON | P.STATUS_BOOT   # informational status bits, not problems
 #: consecutive frames of a new, self-consistent sequence that resynchronise the stream
 RESYNC_FRAMES = 3
+#: the most frames of one burst (frames that came in one read) served, oldest first
+BURST = 4
+
 #: how far (s) a frame's device time may run ahead of the host clock (against the best
 #: latency seen) before it counts as out of sequence: a bogus seq and t_us jump of one frame
 _AHEAD_S = 0.25
@@ -153,6 +156,10 @@ class FirmwareTransport(Transport):
 
     def _reset_stream(self) -> None:
         self._newest: Optional[P.State] = None
+        # a burst's frames older than _newest, oldest first, each (seq, device µs, frame), served
+        # before it; _catching: the last read served one (the next read looks for newer first)
+        self._held: list = []
+        self._catching = False
         self._seq: Optional[int] = None
         self._last_rx = time.perf_counter()    # the newest USED frame (the link timeout's)
         self._unused = 0                       # frames dropped since then (the DeviceLost message)
@@ -390,8 +397,19 @@ class FirmwareTransport(Transport):
             # the usual case, allocation-free: the next frame, one period later (it cannot
             # be ahead of the host's clock: the frame before was not, and one period passed)
             seq = prev + 1
+            held_t = self._t_us
             self._t_us += (st.t_us - self._t_us) & self._t_mask
             self._cand = None
+            newest = self._newest
+            if newest is not None and not self._catching:
+                # a burst: the unserved frame before this one is kept and served first (the
+                # oldest of a burst longer than BURST is superseded)
+                held = self._held
+                held.append((prev, held_t, newest))
+                if len(held) >= BURST:
+                    del held[0]
+                    self.skipped += 1
+                self._newest = None
         else:
             seq, t_us, ok = self._relate(prev, self._t_us, st)
             if ok and seq > prev and (now * 1e6 - t_us) < self._offset - _AHEAD_S * 1e6:
@@ -439,6 +457,11 @@ class FirmwareTransport(Transport):
         self.frames += 1
         if self._newest is not None:
             self.skipped += 1
+        if self._held and (self._catching or prev is None or seq != prev + 1):
+            # news while a burst is served (this host stays behind), a gap or a new sequence:
+            # the burst's older frames are not news any more
+            self.skipped += len(self._held)
+            self._held.clear()
         self._newest = st
         status = st.status
         tripped = bool(status & P.STATUS_WATCHDOG)
@@ -479,18 +502,39 @@ class FirmwareTransport(Transport):
             if exc is not None and not self._latch_raised:
                 self._latch_raised = True
                 self._newest = None
+                self._held.clear()
+                self._catching = False
                 raise exc
             exc = self._raise_once
             if exc is not None:
                 self._raise_once = None
                 self._newest = None
+                self._held.clear()
+                self._catching = False
                 raise exc
+            if self._catching and not polled_late:
+                # serving a burst: anything newer since the last read? (then the rest of the
+                # burst is superseded, as any unserved frame is: a host that stays behind skips)
+                polled_late = True
+                for m in self._poll_or_lost(0.0, deadline):
+                    self._handle(m)
+                continue
+            held = self._held
             st = self._newest
-            if st is not None:
+            if held:
+                # a burst (frames that came in one read: the device or this host ran late):
+                # its frames in order, one a read, while nothing newer comes, so a burst costs
+                # no sample and a host that keeps up catches up in a fraction of a period
+                seq, t_us, st = held.pop(0)
+                self._catching = True
+            elif st is not None:
+                self._catching = False
                 self._newest = None
+                seq, t_us = self._seq, self._t_us
+            if st is not None:
                 self._lost_since = None
-                sample.t = (self._t_us - self._t_origin) * 1e-6
-                sample.seq = self._seq
+                sample.t = (t_us - self._t_origin) * 1e-6
+                sample.seq = seq
                 j, g = sample.joints, sample.gimbal
                 j[0], j[1], j[2] = st.enc1, st.enc2, st.enc3
                 g[0], g[1], g[2] = st.gimbal1, st.gimbal2, st.gimbal3

@@ -8,7 +8,7 @@ import pytest
 from filterpy.common import Q_discrete_white_noise
 
 from hapticbridge.estimation import (DEFAULT_ACCEL_STD, JointEstimator, design_cv_filter,
-                                     steady_state_covariance, steady_state_gain)
+                                     steady_state_covariance, steady_state_gain, white_noise_q)
 from hapticbridge.model import OMNI
 
 DT = 0.001
@@ -36,6 +36,22 @@ def test_design_uses_filterpy_q_and_quantisation_r():
     np.testing.assert_allclose(kf.H, [[1.0, 0.0]])
     np.testing.assert_allclose(kf.Q, Q_discrete_white_noise(2, DT, 49.0))
     assert kf.R[0, 0] == pytest.approx(DELTA ** 2 / 12.0)
+
+
+@pytest.mark.parametrize("dt", [DT, 0.0005, 0.017, 1.0])
+@pytest.mark.parametrize("var", [1.0, 100.0, 900.0])
+def test_white_noise_q_is_filterpys_bit_for_bit(dt, var):
+    q = white_noise_q(dt, var)
+    assert q.shape == (2, 2) and q.dtype == np.float64
+    assert np.array_equal(q, Q_discrete_white_noise(dim=2, dt=dt, var=var))
+
+
+def test_steady_gain_from_dt_equals_the_gain_of_the_designed_filter():
+    # the dt form builds the matrices without filterpy: the same numbers exactly
+    for a in (1.0, DEFAULT_ACCEL_STD, 30.0):
+        assert steady_state_gain(DT, DELTA, a) == steady_state_gain(design_cv_filter(DT, DELTA, a))
+        assert np.array_equal(steady_state_covariance(DT, DELTA, a),
+                              steady_state_covariance(design_cv_filter(DT, DELTA, a)))
 
 
 def test_steady_state_gain_is_the_riccati_fixed_point():

@@ -4,7 +4,9 @@ Each actuated joint gets a constant-velocity Kalman filter: state
 ``[θ (rad), θ̇ (rad/s)]``, transition ``[[1, dt], [0, 1]]``, measurement
 ``θ`` only. Process noise ``Q`` is filterpy's ``Q_discrete_white_noise`` for
 a white acceleration of standard deviation ``accel_std`` (rad/s²);
-measurement noise ``R`` is the variance of the encoder's quantisation,
+``white_noise_q`` computes the same matrix without importing filterpy (and
+scipy beneath it), which loads only for ``design_cv_filter`` and the
+"filterpy" mode; measurement noise ``R`` is the variance of the encoder's quantisation,
 ``Δ²/12`` with ``Δ`` the resolution in rad/count.
 
 In the servo loop the filter runs in one of two modes:
@@ -49,16 +51,17 @@ ramp within a count. Larger ``accel_std`` trades noise for lag (30 rad/s²:
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence, Union
+from typing import TYPE_CHECKING, Any, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 
 from .model import OMNI, DeviceModel
 
+if TYPE_CHECKING:   # filterpy (and scipy beneath it, ~1 s) loads only where it is used
+    from filterpy.kalman import KalmanFilter
+
 __all__ = ["DEFAULT_ACCEL_STD", "MODES", "design_cv_filter", "steady_state_gain",
-           "steady_state_covariance", "JointEstimator"]
+           "steady_state_covariance", "white_noise_q", "JointEstimator"]
 
 #: white-acceleration standard deviation of the motion model (rad/s²)
 DEFAULT_ACCEL_STD = 10.0
@@ -77,8 +80,29 @@ def _check_positive(name: str, value: float) -> float:
     return v
 
 
+def white_noise_q(dt: float, var: float) -> np.ndarray:
+    """Process noise of a constant-velocity model (2×2; rad², rad²/s, rad²/s²).
+
+    ``dt`` interval (s), ``var`` white-acceleration variance (rad²/s⁴): the
+    matrix filterpy's ``Q_discrete_white_noise(dim=2, dt=dt, var=var)``
+    returns, bit for bit, without importing filterpy.
+    """
+    return np.array([[.25 * dt ** 4, .5 * dt ** 3],
+                     [.5 * dt ** 3, dt ** 2]]) * var
+
+
+def _cv_matrices(dt: float, rad_per_count: float,
+                 accel_std: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(F, H, Q, R)`` of the constant-velocity model, as ``design_cv_filter`` sets them."""
+    dt = _check_positive("dt", dt)
+    delta = _check_positive("rad_per_count", rad_per_count)
+    accel_std = _check_positive("accel_std", accel_std)
+    return (np.array([[1.0, dt], [0.0, 1.0]]), np.array([[1.0, 0.0]]),
+            white_noise_q(dt, accel_std ** 2), np.array([[delta * delta / 12.0]]))
+
+
 def design_cv_filter(dt: float, rad_per_count: float, accel_std: float = DEFAULT_ACCEL_STD,
-                     q0: float = 0.0, vel_std: float = RESET_VEL_STD) -> KalmanFilter:
+                     q0: float = 0.0, vel_std: float = RESET_VEL_STD) -> "KalmanFilter":
     """A constant-velocity filterpy KalmanFilter for one joint.
 
     ``dt`` sample interval (s); ``rad_per_count`` encoder resolution (rad);
@@ -91,6 +115,8 @@ def design_cv_filter(dt: float, rad_per_count: float, accel_std: float = DEFAULT
     accel_std = _check_positive("accel_std", accel_std)
     if not math.isfinite(q0):
         raise ValueError(f"q0 must be finite, got {q0!r}")
+    from filterpy.common import Q_discrete_white_noise
+    from filterpy.kalman import KalmanFilter
     kf = KalmanFilter(dim_x=2, dim_z=1)
     kf.F = np.array([[1.0, dt], [0.0, 1.0]])
     kf.H = np.array([[1.0, 0.0]])
@@ -102,14 +128,15 @@ def design_cv_filter(dt: float, rad_per_count: float, accel_std: float = DEFAULT
 
 
 def _riccati(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray,
-             tol: float = 1e-14, max_iter: int = 200_000):
+             tol: float = 1e-14,
+             max_iter: int = 200_000) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Iterate the filter's Riccati recursion to its fixed point.
 
     Returns ``(K, P_prior, P_post)`` where K is the converged Kalman gain.
     Raises RuntimeError if it does not converge.
     """
     P = np.array(Q, dtype=float) + np.eye(F.shape[0])  # any positive start converges
-    K_old = None
+    K_old: Optional[np.ndarray] = None
     for _ in range(max_iter):
         P_prior = F @ P @ F.T + Q
         S = H @ P_prior @ H.T + R
@@ -122,20 +149,20 @@ def _riccati(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray,
     raise RuntimeError("the Riccati recursion did not converge; check dt, R and Q")
 
 
-def _matrices(kf_or_dt, rad_per_count, accel_std):
-    if isinstance(kf_or_dt, KalmanFilter):
-        kf = kf_or_dt
+def _matrices(kf_or_dt: Union["KalmanFilter", float], rad_per_count: Optional[float],
+              accel_std: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    if hasattr(kf_or_dt, "dim_x"):   # a KalmanFilter (told apart without importing filterpy)
+        kf: Any = kf_or_dt
         if kf.dim_x != 2 or kf.dim_z != 1:
             raise ValueError("steady_state_gain expects a 2-state, 1-measurement filter")
         return np.asarray(kf.F, float), np.asarray(kf.H, float), np.asarray(kf.Q, float), \
             np.asarray(kf.R, float).reshape(1, 1)
     if rad_per_count is None:
         raise ValueError("steady_state_gain(dt, …) needs rad_per_count")
-    kf = design_cv_filter(kf_or_dt, rad_per_count, accel_std)
-    return kf.F, kf.H, kf.Q, kf.R
+    return _cv_matrices(kf_or_dt, rad_per_count, accel_std)
 
 
-def steady_state_gain(kf_or_dt: Union[KalmanFilter, float], rad_per_count: Optional[float] = None,
+def steady_state_gain(kf_or_dt: Union["KalmanFilter", float], rad_per_count: Optional[float] = None,
                       accel_std: float = DEFAULT_ACCEL_STD) -> tuple[float, float]:
     """The converged Kalman gain ``(k_pos, k_vel)`` of a constant-velocity filter.
 
@@ -149,7 +176,7 @@ def steady_state_gain(kf_or_dt: Union[KalmanFilter, float], rad_per_count: Optio
     return float(K[0, 0]), float(K[1, 0])
 
 
-def steady_state_covariance(kf_or_dt: Union[KalmanFilter, float], rad_per_count: Optional[float] = None,
+def steady_state_covariance(kf_or_dt: Union["KalmanFilter", float], rad_per_count: Optional[float] = None,
                             accel_std: float = DEFAULT_ACCEL_STD) -> np.ndarray:
     """The converged posterior covariance (2×2; rad², rad²/s, rad²/s²)."""
     _, _, P = _riccati(*_matrices(kf_or_dt, rad_per_count, accel_std))
@@ -191,7 +218,7 @@ class JointEstimator:
         self.qd = [0.0, 0.0, 0.0]
         self._primed = False
         self._filter_dt = self.dt
-        self._filters = None
+        self._filters: Optional[List[Any]] = None   # KalmanFilter, "filterpy" mode
         if mode == "filterpy":
             self._filters = [design_cv_filter(self.dt, self.rad_per_count, self.accel_std)
                              for _ in range(3)]
@@ -216,7 +243,7 @@ class JointEstimator:
         self._primed = True
 
     @staticmethod
-    def _three(name: str, values) -> tuple[float, float, float]:
+    def _three(name: str, values: Sequence[float]) -> tuple[float, float, float]:
         try:
             vals = tuple(float(v) for v in values)
         except (TypeError, ValueError):
@@ -285,7 +312,9 @@ class JointEstimator:
 
     def _update_filterpy(self, q1: float, q2: float, q3: float, h: float) -> None:
         filters = self._filters
+        assert filters is not None
         if h != self._filter_dt:
+            from filterpy.common import Q_discrete_white_noise   # loaded by design_cv_filter
             F = np.array([[1.0, h], [0.0, 1.0]])
             Q = Q_discrete_white_noise(dim=2, dt=h, var=self.accel_std ** 2)
             for kf in filters:
@@ -300,7 +329,7 @@ class JointEstimator:
             self.qd[i] = float(kf.x[1, 0])
 
     @property
-    def filters(self) -> Optional[list]:
+    def filters(self) -> Optional[List[Any]]:
         """The per-joint filterpy filters ("filterpy" mode), else None."""
         return self._filters
 

@@ -18,7 +18,7 @@ from hapticbridge import protocol as P
 from hapticbridge.errors import DeviceLost, TransportError
 from hapticbridge.transports.base import parse_url
 from hapticbridge.transports.can import CanTransport
-from hapticbridge.transports.serial import BURST, RESYNC_FRAMES, SerialTransport
+from hapticbridge.transports.serial import BURST, RESYNC_FRAMES, SUSPEND_READS, SerialTransport
 from hapticbridge.types import MotorCommand, RawSample
 from link_helpers import pump
 
@@ -154,9 +154,24 @@ class PtyDevice:
             os.write(self.master, data)
 
     def state(self, seq, status=0):
-        """STATE number ``seq`` (t = seq ms, encoders say which frame it is)."""
-        self.write(P.encode(P.State(seq & 0xFFFFFFFF, (seq * 1000) & 0xFFFFFFFF, seq % 1000, 7, 0,
-                                    2048, 2048, 2048, 0, status)))
+        """STATE number ``seq`` (t = seq ms, encoders say which frame it is). Returns once the
+        host's end can read it: the pty hands bytes over asynchronously, so frames written
+        back to back could otherwise reach the host's reads split at any point (the tests that
+        write a burst need it whole; the host does not read while the test writes)."""
+        data = P.encode(P.State(seq & 0xFFFFFFFF, (seq * 1000) & 0xFFFFFFFF, seq % 1000, 7, 0,
+                                2048, 2048, 2048, 0, status))
+        before = self._readable()
+        self.write(data)
+        guard = time.monotonic() + 2.0           # a hang guard, not a timing assertion
+        while self._readable() < before + len(data) and time.monotonic() < guard:
+            time.sleep(0.0005)
+
+    def _readable(self) -> int:
+        """Bytes waiting on the host's end (the slave side) of the pty."""
+        import fcntl
+        import struct
+        import termios
+        return struct.unpack("i", fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0"))[0]
 
     def commands(self):
         return [m for m in self.received if isinstance(m, P.Command)]
@@ -246,9 +261,11 @@ def test_a_burst_of_frames_is_served_in_order(ptydev, burst, want, skipped):
         t.close()
 
 
-def test_a_host_that_stays_behind_a_burst_skips_to_the_newest(ptydev):
-    """While a burst is served, a newer frame that came meanwhile supersedes the rest of
-    it: a host slower than the stream goes to the newest frame, it never stays behind."""
+def test_a_host_that_stays_behind_goes_to_the_newest_and_stops_catching_up(ptydev):
+    """A burst is served one frame a read while newer frames keep coming; after BURST late
+    frames the host is still behind (it does not keep up with the stream): it goes to the
+    newest frame, and for SUSPEND_READS reads it serves only the newest, as before bursts
+    were served. Its lag behind the newest frame it has stays under BURST frames."""
     t = _host(ptydev.path)
     s = RawSample()
     try:
@@ -256,12 +273,19 @@ def test_a_host_that_stays_behind_a_burst_skips_to_the_newest(ptydev):
         assert t.read(s, 0.5)
         for seq in (11, 12, 13):
             ptydev.state(seq)
-        assert _served(t, s, 1) == [(11, 11)]
-        ptydev.state(14)                      # arrived while the host worked on 11
-        assert _served(t, s, 1) == [(14, 14)]
-        ptydev.state(15)
-        assert _served(t, s, 1) == [(15, 15)]
-        assert t.link_stats()["skipped"] == 2 and t.link_stats()["frames"] == 6
+        newest, got, lags = 13, [], []
+        for _ in range(5):               # one new frame arrives while the host works on each
+            got += [q for q, _ in _served(t, s, 1)]
+            lags.append(newest - got[-1])
+            newest += 1
+            ptydev.state(newest)
+        assert got == [11, 12, 13, 14, 17]          # 15 and 16 superseded after BURST late frames
+        assert max(lags) < BURST
+        ptydev.state(19)
+        ptydev.state(20)
+        assert _served(t, s, 1) == [(20, 20)]      # suspended: a burst is not served late
+        assert t.link_stats()["skipped"] == 4      # 15, 16, 18, 19
+        assert SUSPEND_READS >= 10
     finally:
         t.close()
 

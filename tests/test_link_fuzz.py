@@ -18,8 +18,8 @@ silences, and clear_fault. The invariant, after every tick:
   frame), unless the host reported a resynchronisation;
 
 a HELLO of another major or device, a FAULT and a STATUS_FAULT always latch a
-fault; and at the end, after a few more valid frames, the host follows the
-device's latest frame, or (at the latest one link timeout later) a fault is
+fault; and at the end, after a few more valid frames (and at most BURST more
+ticks, a burst being served in order), the host follows the device's latest frame, or (at the latest one link timeout later) a fault is
 latched. clear_fault on a healthy device clears the transport's latch.
 """
 from __future__ import annotations
@@ -32,7 +32,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from hapticbridge import protocol as P
 from hapticbridge.device import Device
 from hapticbridge.transports.base import parse_url
-from hapticbridge.transports.serial import RESYNC_FRAMES, FirmwareTransport
+from hapticbridge.transports.serial import BURST, RESYNC_FRAMES, FirmwareTransport
 
 LINK_TIMEOUT = 0.02
 HELLO = P.Hello(1, 0, P.MODEL_OMNI, 0, 15000, 0xC0FFEE)
@@ -269,6 +269,8 @@ def test_the_link_state_machine_holds_its_invariant(flavour, seq0, t0, evs):
         if must_fault:
             assert safety.faulted
         if not safety.faulted:
+            if _served_id(pipe.sample) != fake.n:
+                tick(BURST)        # a burst being served: at most BURST late frames, then the newest
             if _served_id(pipe.sample) != fake.n:
                 time.sleep(LINK_TIMEOUT * 1.3)       # not following: it must be lost by now
                 tick(1)

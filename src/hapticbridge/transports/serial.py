@@ -19,7 +19,9 @@ forces a fresh connection and handshake.
 Sequence: a STATE is used only when its ``seq`` and ``t_us`` advance together
 (within 2 ms, or 2 periods) past the newest used frame and its time is not
 ahead of the host's clock; duplicates, stale and out-of-sequence frames are
-counted and dropped, and do not keep the link alive. Three consecutive frames
+counted and dropped, and do not keep the link alive. Frames that arrive together
+(a burst: the device or the host ran late) are served in order, one a read, at
+most ``BURST`` late frames; a host that is still behind then goes to the newest. Three consecutive frames
 of a new, self-consistent sequence whose seq and time disagree with the old
 one resynchronise the stream (``resyncs``; the sample is marked
 ``discontinuity``); old frames of the stream (a replay) never do.
@@ -60,8 +62,12 @@ __all__ = ["FirmwareTransport", "SerialTransport"]
 _INFO_BITS = P.STATUS_MOTORS_ON | P.STATUS_BOOT   # informational status bits, not problems
 #: consecutive frames of a new, self-consistent sequence that resynchronise the stream
 RESYNC_FRAMES = 3
-#: the most frames of one burst (frames that came in one read) served, oldest first
+#: a burst (frames that came in one read: the device or the host ran late) is served in
+#: order, oldest first, one frame a read: at most BURST late frames before the newest (the
+#: host's lag stays under BURST periods); a host that is still behind then (it does not keep
+#: up with the stream) goes to the newest frame and does not catch up for SUSPEND_READS reads
 BURST = 4
+SUSPEND_READS = 100
 
 #: how far (s) a frame's device time may run ahead of the host clock (against the best
 #: latency seen) before it counts as out of sequence: a bogus seq and t_us jump of one frame
@@ -157,9 +163,13 @@ class FirmwareTransport(Transport):
     def _reset_stream(self) -> None:
         self._newest: Optional[P.State] = None
         # a burst's frames older than _newest, oldest first, each (seq, device µs, frame), served
-        # before it; _catching: the last read served one (the next read looks for newer first)
+        # before it; _catching: the last read served one (the next read looks for newer first);
+        # _episode: held frames served since the host last served its newest; _suspend: reads
+        # left with no catch-up (after a burst that did not drain)
         self._held: list = []
         self._catching = False
+        self._episode = 0
+        self._suspend = 0
         self._seq: Optional[int] = None
         self._last_rx = time.perf_counter()    # the newest USED frame (the link timeout's)
         self._unused = 0                       # frames dropped since then (the DeviceLost message)
@@ -401,7 +411,7 @@ class FirmwareTransport(Transport):
             self._t_us += (st.t_us - self._t_us) & self._t_mask
             self._cand = None
             newest = self._newest
-            if newest is not None and not self._catching:
+            if newest is not None and not self._suspend:
                 # a burst: the unserved frame before this one is kept and served first (the
                 # oldest of a burst longer than BURST is superseded)
                 held = self._held
@@ -457,9 +467,8 @@ class FirmwareTransport(Transport):
         self.frames += 1
         if self._newest is not None:
             self.skipped += 1
-        if self._held and (self._catching or prev is None or seq != prev + 1):
-            # news while a burst is served (this host stays behind), a gap or a new sequence:
-            # the burst's older frames are not news any more
+        if self._held and (prev is None or seq != prev + 1):
+            # a gap or a new sequence: the burst's older frames are not news any more
             self.skipped += len(self._held)
             self._held.clear()
         self._newest = st
@@ -504,6 +513,7 @@ class FirmwareTransport(Transport):
                 self._newest = None
                 self._held.clear()
                 self._catching = False
+                self._episode = 0
                 raise exc
             exc = self._raise_once
             if exc is not None:
@@ -511,6 +521,7 @@ class FirmwareTransport(Transport):
                 self._newest = None
                 self._held.clear()
                 self._catching = False
+                self._episode = 0
                 raise exc
             if self._catching and not polled_late:
                 # serving a burst: anything newer since the last read? (then the rest of the
@@ -521,14 +532,24 @@ class FirmwareTransport(Transport):
                 continue
             held = self._held
             st = self._newest
+            if held and self._episode >= BURST:
+                # BURST late frames served and still behind: this host does not keep up with
+                # the stream, so it goes to the newest frame and stops catching up for a while
+                self.skipped += len(held)
+                held.clear()
+                self._suspend = SUSPEND_READS
             if held:
                 # a burst (frames that came in one read: the device or this host ran late):
-                # its frames in order, one a read, while nothing newer comes, so a burst costs
-                # no sample and a host that keeps up catches up in a fraction of a period
+                # its frames in order, one a read, so a burst costs no sample and a host that
+                # keeps up is on the newest frame again a fraction of a period later
                 seq, t_us, st = held.pop(0)
                 self._catching = True
+                self._episode += 1
             elif st is not None:
                 self._catching = False
+                self._episode = 0
+                if self._suspend:
+                    self._suspend -= 1
                 self._newest = None
                 seq, t_us = self._seq, self._t_us
             if st is not None:

@@ -51,3 +51,20 @@ def test_filterpy_mode_imports_filterpy_when_asked():
     before, after, q = loaded
     assert before is False and after is True
     assert q == pytest.approx([0.1, 0.2, 0.3])
+
+
+def test_bench_import_reports_json_and_the_heavy_modules():
+    """tools/bench_import.py runs (one round) and says which heavy modules each case loaded;
+    its timings are figures, not asserted."""
+    import pathlib
+    tool = pathlib.Path(__file__).resolve().parents[1] / "tools" / "bench_import.py"
+    p = subprocess.run([sys.executable, str(tool), "--runs", "1", "--warmup", "0"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    report = json.loads(p.stdout)
+    assert set(report["cases"]) == {"baseline", "import", "open-mock", "cli-info"}
+    for case in report["cases"].values():
+        assert case["median_s"] > 0 and len(case["samples_s"]) == 1
+        assert case["heavy_loaded"] == []
+    assert "hapticbridge" in report["cases"]["cli-info"]["slowest_top_level_us"]   # parsed
+    assert "cli-info" in p.stderr and "target" in p.stderr

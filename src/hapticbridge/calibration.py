@@ -48,7 +48,7 @@ import reprlib
 from math import floor, pi
 from typing import Any, Mapping, MutableSequence, Optional, Sequence, Union
 
-from .errors import HapticBridgeError
+from .errors import CalibrationError, HapticBridgeError
 from .model import OMNI, DeviceModel
 from .types import (JOINT_COUNTS, JOINT_MODEL_RAD, JOINT_VENDOR_RAD, TORQUE_COUNTS,
                     TORQUE_MODEL_NM, TORQUE_VENDOR_MNM)
@@ -67,10 +67,6 @@ _SECTION_KEYS = {
 }
 _TOP_KEYS = ("joints", "gimbal", "torque", "joint_units", "gimbal_units", "torque_units",
              "device", "serial", "notes")
-
-
-class CalibrationError(HapticBridgeError, ValueError):
-    """A calibration file or parameter set is malformed (the message names the file and key)."""
 
 
 def default_gimbal_count_map(model: DeviceModel = OMNI) -> dict:
@@ -330,8 +326,8 @@ def _json_depth_check(text: str, path: str) -> None:
             stack[-1][1] += 1
 
 
-class _DuplicateKey(Exception):
-    pass
+class _DuplicateKey(HapticBridgeError):
+    """A key twice in one JSON object (caught and named as a CalibrationError)."""
 
 
 def _no_duplicates(pairs: list) -> dict:

@@ -11,6 +11,10 @@ __all__ = [
     "FaultError",
     "CommandError",
     "RecordingError",
+    "CalibrationError",
+    "CalibrationNeeded",
+    "PacketError",
+    "NotSimulated",
 ]
 
 
@@ -55,3 +59,29 @@ class CommandError(HapticBridgeError, ValueError):
 
 class RecordingError(HapticBridgeError):
     """A recording could not be written or read (disk full, corrupt file…)."""
+
+
+class CalibrationError(HapticBridgeError, ValueError):
+    """A calibration file or parameter set is malformed (the message names the file and key),
+    or the device itself needs calibrating (``CalibrationNeeded``)."""
+
+
+class CalibrationNeeded(CalibrationError, TransportError):
+    """The device needs calibrating before it can be used (e.g. the inkwell);
+    ``status`` is the vendor's calibration status code (0 when unknown)."""
+
+    def __init__(self, message: str, status: int = 0) -> None:
+        self.status = int(status)
+        super().__init__(message)
+
+
+class PacketError(HapticBridgeError, ValueError):
+    """A datagram is not a valid teleop packet; ``reason`` is the drop counter's name."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class NotSimulated(HapticBridgeError, RuntimeError):
+    """A scripting call (hand, buttons, virtual time) on a device that is not simulated."""

@@ -21,6 +21,7 @@ from typing import Callable, Optional, Sequence, Union
 import numpy as np
 
 import hapticbridge as hb
+from .errors import NotSimulated
 
 __all__ = ["SimulatedOmniHarness", "Trace", "NotSimulated", "plane", "sphere",
            "assert_outside", "assert_force_below", "assert_force_follows",
@@ -29,10 +30,6 @@ __all__ = ["SimulatedOmniHarness", "Trace", "NotSimulated", "plane", "sphere",
 
 #: default RMS tremor of a scripted hand (N): seeded, so runs differ by seed and repeat by seed
 TREMOR = 0.02
-
-
-class NotSimulated(RuntimeError):
-    """A scripting call (hand, buttons, virtual time) on a device that is not simulated."""
 
 
 # -- traces ------------------------------------------------------------------

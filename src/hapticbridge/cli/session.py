@@ -23,6 +23,8 @@ import threading
 import time
 from typing import Callable, Iterator, Optional
 
+from ..errors import HapticBridgeError
+
 __all__ = ["seconds", "StatusLine", "run_for", "terminate_gracefully", "stop_requested", "graceful", "Stopped"]
 
 
@@ -71,7 +73,7 @@ class StatusLine:
         self.shown = False
 
 
-class Stopped(Exception):
+class Stopped(HapticBridgeError):
     """Raised by ``run_for`` when the device time stopped advancing."""
 
 

@@ -6,8 +6,8 @@
 - The transport itself is ``hapticbridge.transports.openhaptics``
   (URL ``openhaptics:<device name>?lib=<path to libHD>``).
 """
-from .hdapi import (CalibrationError, HDDeviceError, HDError, HDLibrary, HDLicenseError,
+from .hdapi import (CalibrationError, CalibrationNeeded, HDDeviceError, HDError, HDLibrary, HDLicenseError,
                     HDSafetyError, HDUsageError, LibraryNotFoundError, error_name, load_library)
 
 __all__ = ["HDError", "HDUsageError", "HDSafetyError", "HDDeviceError", "HDLicenseError",
-           "LibraryNotFoundError", "CalibrationError", "HDLibrary", "load_library", "error_name"]
+           "LibraryNotFoundError", "CalibrationError", "CalibrationNeeded", "HDLibrary", "load_library", "error_name"]

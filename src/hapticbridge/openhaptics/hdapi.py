@@ -23,11 +23,11 @@ from ctypes import (POINTER, Structure, c_char_p, c_double, c_float, c_int, c_lo
                     c_ubyte, c_uint, c_ulong, c_ushort, c_void_p)
 from typing import Optional, Sequence
 
-from ..errors import DeviceLost, TransportError
+from ..errors import CalibrationError, CalibrationNeeded, DeviceLost, TransportError
 
 __all__ = [
     "HDError", "HDUsageError", "HDSafetyError", "HDDeviceError", "HDLicenseError",
-    "LibraryNotFoundError", "CalibrationError", "HDErrorInfo", "HDLibrary", "CALLBACK",
+    "LibraryNotFoundError", "CalibrationError", "CalibrationNeeded", "HDErrorInfo", "HDLibrary", "CALLBACK",
     "load_library", "error_name", "error_class", "library_candidates", "ENV_VAR",
 ]
 
@@ -279,14 +279,6 @@ class LibraryNotFoundError(TransportError):
             "then point hapticbridge at the library with "
             "openhaptics:<device>?lib=/path/to/libHD.so or the environment variable "
             f"{ENV_VAR}=/path/to/libHD.so (hd.dll on Windows).")
-
-
-class CalibrationError(TransportError):
-    """The device needs calibrating before it can be used (e.g. the inkwell)."""
-
-    def __init__(self, message: str, status: int = 0) -> None:
-        self.status = int(status)
-        super().__init__(message)
 
 
 # ---- prototypes ----------------------------------------------------------------

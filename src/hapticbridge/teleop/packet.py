@@ -46,6 +46,8 @@ from math import isfinite
 from pathlib import Path
 from typing import Optional, Union
 
+from ..errors import PacketError
+
 __all__ = ["VERSION", "MAGIC", "KIND_LEADER", "KIND_FOLLOWER", "PACKET_FORMAT", "PACKET_SIZE",
            "MAC_SIZE", "FLAG_ENGAGED", "FLAG_HOLDING", "FLAG_PASSIVITY", "KEY_ENV", "MIN_KEY_BYTES",
            "LOOPBACK_KEY", "Packet", "PacketCodec", "PacketError", "load_key"]
@@ -78,14 +80,6 @@ MIN_KEY_BYTES = 16
 LOOPBACK_KEY = b"hapticbridge-teleop-loopback-only"
 
 
-class PacketError(ValueError):
-    """A datagram is not a valid teleop packet; ``reason`` is the drop counter's name."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
-
-
 @dataclass(slots=True)
 class Packet:
     """One decoded packet (SI units; see the module doc for each field)."""
@@ -95,10 +89,10 @@ class Packet:
     seq: int
     t_wall: float
     t_device: float
-    position: tuple = (0.0, 0.0, 0.0)
-    orientation: tuple = (0.0, 0.0, 0.0, 1.0)
-    velocity: tuple = (0.0, 0.0, 0.0)
-    force: tuple = (0.0, 0.0, 0.0)
+    position: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+    orientation: Tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+    velocity: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+    force: Tuple[float, float, float] = (0.0, 0.0, 0.0)
     energy_in: float = 0.0
     buttons: int = 0
     flags: int = 0

@@ -36,7 +36,7 @@ from urllib.parse import parse_qsl, unquote
 from ..errors import CommandError, TransportError, URLError
 from ..model import DeviceModel, OMNI
 from ..openhaptics import hdapi as hd
-from ..openhaptics.hdapi import CalibrationError, HDDeviceError, HDError, HDSafetyError
+from ..openhaptics.hdapi import CalibrationNeeded, HDDeviceError, HDError, HDSafetyError
 from ..types import (DeviceInfo, JOINT_VENDOR_RAD, MotorCommand, RawSample,
                      TORQUE_VENDOR_MNM)
 from .base import DeviceURL, Transport
@@ -304,16 +304,16 @@ class OpenHapticsTransport(Transport):
         self.calibration_status = hd.CALIBRATION_NAMES.get(status, f"0x{status:04X}")
         dev = self.device_name or "the default device"
         if status == hd.HD_CALIBRATION_NEEDS_MANUAL_INPUT:
-            raise CalibrationError(
+            raise CalibrationNeeded(
                 f"{dev} needs calibrating: put the stylus in the inkwell (its holder on the base) "
                 f"and open it again, or open with ?calibration_timeout=30 to wait while you dock it",
                 status)
         if status == hd.HD_CALIBRATION_NEEDS_UPDATE and not style:
-            raise CalibrationError(
+            raise CalibrationNeeded(
                 f"{dev} needs a calibration update in the encoder-reset style: hold the arm in its "
                 f"reset position (see the vendor's manual) and open with ?calibrate=reset", status)
-        raise CalibrationError(f"{dev}: calibration did not complete "
-                               f"(status {self.calibration_status}, styles 0x{styles:X})", status)
+        raise CalibrationNeeded(f"{dev}: calibration did not complete "
+                                f"(status {self.calibration_status}, styles 0x{styles:X})", status)
 
     def info(self) -> DeviceInfo:
         """Model, serial, firmware, vendor, and in ``extra`` the nominal forces (N),

@@ -14,7 +14,7 @@ from hapticbridge import protocol as P
 from hapticbridge.calibration import Calibration
 from hapticbridge.errors import CommandError, DeviceLost, TransportError, URLError
 from hapticbridge.transports.base import parse_url
-from hapticbridge.transports.serial import SerialTransport
+from hapticbridge.transports.serial import BURST, SerialTransport
 from hapticbridge.types import MotorCommand, RawSample
 from link_helpers import pump
 
@@ -196,7 +196,8 @@ def test_delayed_frames_arrive_in_order_and_are_not_lost(tcp_emu):
                 t.write(c)
         assert all(b > a for a, b in zip([last] + seqs, seqs))          # increasing, no repeat
         assert max(times) - min(times) >= 0.02       # the delay happened (30 ms, less the fastest transit)
-        assert t.frames - before["frames"] == seqs[-1] - last            # each seq used once
+        # each seq used once, up to the newest used (a burst's last frames may be still unserved)
+        assert t.frames - before["frames"] == t._seq - last and t._seq - seqs[-1] < BURST
         assert (t.lost, t.stale, t.duplicates, t.out_of_sequence) == (
             before["lost"], before["stale"], before["duplicates"], before["out_of_sequence"])
     finally:

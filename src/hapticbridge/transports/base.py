@@ -21,16 +21,17 @@ import importlib
 import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar, Optional
+from typing import Any, Callable, ClassVar, Optional
 from urllib.parse import parse_qsl
 
 from ..errors import URLError
 from ..model import DeviceModel, OMNI
 from ..types import (DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample,
                      TORQUE_MODEL_NM)
+from .options import MODEL, Option, parse_query
 
 __all__ = ["Transport", "DeviceURL", "parse_url", "REGISTRY", "register",
-           "transport_class", "known_schemes", "CLOCKS"]
+           "transport_class", "known_schemes", "CLOCKS", "Option"]
 
 CLOCKS = ("host", "virtual", "device", "callback")
 _QUERY = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]*=[^&]*(&[A-Za-z_][A-Za-z0-9_.-]*=[^&]*)*$|^$")
@@ -47,9 +48,9 @@ class DeviceURL:
     text: str
     scheme: str
     path: str
-    params: dict = field(default_factory=dict)
+    params: dict[str, str] = field(default_factory=dict)
 
-    def get(self, key: str, default=None, type: Callable = str):
+    def get(self, key: str, default: Any = None, type: Callable[[str], Any] = str) -> Any:
         """A query parameter converted with ``type``; a clear error if it does not convert."""
         if key not in self.params:
             return default
@@ -150,15 +151,33 @@ class Transport(ABC):
     url_rate_hz: Optional[float] = None
     #: what clocks the servo loop when the URL names its rate (said when rate_hz disagrees)
     rate_clock: ClassVar[str] = "the device"
+    #: the URL query options this transport takes (name, type, default, doc): ``__init__``
+    #: refuses others and ill-typed values (URLError) and puts the values in ``opts``;
+    #: ``hapticbridge info --options URL`` and the README's URL-options table list them
+    options: ClassVar[tuple[Option, ...]] = (MODEL,)
 
     def __init__(self, url: DeviceURL, model: DeviceModel = OMNI) -> None:
         self.url = url
+        #: every declared option's value (the URL's, typed and checked, else the default)
+        self.opts: dict[str, Any] = self.parse_options(url)
         self.model = model
         self.period = 0.001
         self.is_open = False
         #: set by the device: called with an exception when the transport detects a
         #: device-side fault on its own (e.g. in a vendor callback); latches a fault
         self.on_fault: Optional[Callable[[BaseException], None]] = None
+
+    @classmethod
+    def query(cls, url: DeviceURL) -> dict[str, str]:
+        """The URL's query options as text (a transport whose URLs hold a query of their
+        own form overrides it)."""
+        return url.params
+
+    @classmethod
+    def parse_options(cls, url: DeviceURL) -> dict[str, Any]:
+        """Every declared option's value for ``url``; URLError for an unknown or ill-typed
+        one. Nothing is opened: ``hapticbridge info --options`` checks a URL with it."""
+        return parse_query(cls.options, cls.query(url), url.text, cls.scheme or url.scheme)
 
     def report_fault(self, exc: BaseException) -> None:
         """Tell the device about a fault found outside ``read``/``write`` (any thread)."""

@@ -44,11 +44,10 @@ from ..sim.hand import HAND_NAMES as HANDS, hand_by_name
 from ..sim.omni import DEFAULT_Q0, SimulatedOmni
 from ..types import DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample, TORQUE_MODEL_NM
 from .base import DeviceURL, Transport
+from .options import MODEL, Option, floats
 
 __all__ = ["MockTransport", "HANDS"]
 
-_OPTIONS = ("realtime", "seed", "hand", "q0", "substeps", "tremor", "encoder_noise", "gimbal_noise",
-            "model")   # model: resolved by hb.open (the DeviceModel preset), passed in as ``model``
 #: the longest wall-clock gap one read catches up on (s); beyond it time is dropped
 MAX_CATCHUP = 0.05
 
@@ -60,45 +59,32 @@ class MockTransport(Transport):
     joint_units = JOINT_COUNTS
     gimbal_units = "counts"
     torque_units = TORQUE_MODEL_NM
+    options = (
+        Option("realtime", bool, True, "1: host clock, the simulation keeps up with the wall clock; "
+                                       "0: lock-step virtual time, a pure function of the seed"),
+        Option("seed", int, 0, "seeds the potentiometer noise and the hand's tremor"),
+        Option("hand", str, "still", "what the simulated hand does with the stylus", choices=HANDS),
+        Option("q0", floats(3), DEFAULT_Q0, "start joint angles θ1,θ2,θ3 (rad, θ3 absolute)"),
+        Option("substeps", int, 8, "physics sub-steps per servo period", low=1),
+        Option("tremor", float, 0.02, "RMS of the hand's seeded ~10 Hz tremor (N)", low=0.0),
+        Option("encoder_noise", float, 0.0, "seeded RMS noise of the encoders (counts)", low=0.0),
+        Option("gimbal_noise", float, 0.5, "seeded RMS noise of the potentiometers (counts)", low=0.0),
+        MODEL,
+    )
 
     def __init__(self, url: DeviceURL, model: DeviceModel = OMNI) -> None:
         super().__init__(url, model)
-        unknown = sorted(set(url.params) - set(_OPTIONS))
-        if unknown:
-            raise URLError(f"{url.text!r}: unknown option(s) {', '.join(unknown)}; "
-                           f"mock:// takes {', '.join(_OPTIONS)}")
-        self.realtime = url.get("realtime", True, bool)
+        o = self.opts
+        self.realtime: bool = o["realtime"]
         self.clock = "host" if self.realtime else "virtual"
-        self.seed = url.get("seed", 0, int)
-        self.hand_name = url.get("hand", "still").strip().lower()
-        if self.hand_name not in HANDS:
-            raise URLError(f"{url.text!r}: hand={self.hand_name!r}; choose one of {', '.join(HANDS)}")
-        substeps = url.get("substeps", 8, int)
-        if substeps < 1:
-            raise URLError(f"{url.text!r}: substeps must be >= 1, got {substeps}")
-        tremor = url.get("tremor", 0.02, float)
-        if not (isfinite(tremor) and tremor >= 0.0):
-            raise URLError(f"{url.text!r}: tremor must be a non-negative RMS force in N, got {tremor}")
-        q0 = DEFAULT_Q0
-        if "q0" in url.params:
-            try:
-                q0 = tuple(float(v) for v in url.params["q0"].split(","))
-                if len(q0) != 3 or not all(isfinite(v) for v in q0):
-                    raise ValueError
-            except ValueError:
-                raise URLError(f"{url.text!r}: q0 must be three finite joint angles in rad, "
-                               f"e.g. q0=0,0.35,0.35") from None
-        noise = {}
-        for key, default in (("encoder_noise", 0.0), ("gimbal_noise", 0.5)):
-            v = url.get(key, default, float)
-            if not (isfinite(v) and v >= 0.0):
-                raise URLError(f"{url.text!r}: {key} must be a non-negative RMS in counts, got {v}")
-            noise[key] = v
+        self.seed: int = o["seed"]
+        self.hand_name: str = o["hand"]
         try:
-            self.sim = SimulatedOmni(model, seed=self.seed, substeps=substeps, q0=q0, **noise)
+            self.sim = SimulatedOmni(model, seed=self.seed, substeps=o["substeps"], q0=o["q0"],
+                                     encoder_noise=o["encoder_noise"], gimbal_noise=o["gimbal_noise"])
         except ValueError as exc:
             raise URLError(f"{url.text!r}: {exc}") from None
-        self.tremor = tremor
+        self.tremor: float = o["tremor"]
         self._attach_hand()
         self._tau = (0.0, 0.0, 0.0)
         self.last_command_values = (0.0, 0.0, 0.0)
@@ -106,6 +92,10 @@ class MockTransport(Transport):
         self._seq = 0
         self._wall0 = 0.0
         self._sim_t0 = 0.0
+        self._read_t = 0.0
+        self._read_wall = 0.0
+        self._joints = self._gimbal = (0, 0, 0)
+        self._sampled = False    # the sensors not yet sampled since open
         self.dropped_time = 0.0   # wall-clock seconds not simulated after stalls (host clock)
 
     def _attach_hand(self) -> None:
@@ -118,8 +108,8 @@ class MockTransport(Transport):
         self._wall0 = perf_counter()
         self._read_t = self.sim.t
         self._read_wall = self._wall0
-        self._joints = None      # sampled at the first read (no noise drawn before it: lock-step
-        self._gimbal = None      # runs stay the same function of the seed)
+        self._sampled = False    # sampled at the first read (no noise drawn before it: lock-step
+        #                          runs stay the same function of the seed)
         self.is_open = True
 
     def close(self) -> None:
@@ -134,6 +124,7 @@ class MockTransport(Transport):
         sim = self.sim
         self._joints = sim.encoder_counts()
         self._gimbal = sim.gimbal_counts()
+        self._sampled = True
 
     def _catch_up(self) -> None:
         """Host clock: advance the simulation to the wall clock in whole sub-steps."""
@@ -180,7 +171,7 @@ class MockTransport(Transport):
             sim.step(self.period, self._tau)
             self._refresh()
             fresh = True
-        if self._joints is None:
+        if not self._sampled:
             self._refresh()
         if fresh:
             self._seq += 1

@@ -30,7 +30,6 @@ URL options:
 """
 from __future__ import annotations
 
-import math
 import os
 from time import perf_counter
 from typing import Optional
@@ -39,12 +38,11 @@ from ..errors import DeviceLost, TransportError, URLError
 from ..model import OMNI, DeviceModel
 from ..types import DeviceInfo, MotorCommand, RawSample
 from .base import DeviceURL, Transport
+from .options import MODEL, Option
 
 __all__ = ["ReplayTransport", "END_OF_RECORDING"]
 
 END_OF_RECORDING = "end of the recording"
-
-_OPTIONS = ("realtime", "speed", "loop", "model")
 
 
 class ReplayTransport(Transport):
@@ -52,21 +50,22 @@ class ReplayTransport(Transport):
 
     scheme = "replay"
     clock = "host"
+    options = (
+        Option("realtime", bool, True, "1: the recorded timing (times speed), host clock; "
+                                       "0: lock-step, one recorded tick a read"),
+        Option("speed", float, 1.0, "playback speed with realtime=1", low=0.0, low_exclusive=True),
+        Option("loop", bool, False, "1: start again at the end (device time keeps increasing)"),
+        MODEL,
+    )
 
     def __init__(self, url: DeviceURL, model: DeviceModel = OMNI) -> None:
         super().__init__(url, model)
-        unknown = sorted(set(url.params) - set(_OPTIONS))
-        if unknown:
-            raise URLError(f"{url.text!r}: unknown option(s) {', '.join(unknown)}; "
-                           f"replay: takes {', '.join(_OPTIONS)}")
         if not url.path:
             raise URLError(f"{url.text!r}: give the recording, e.g. replay:session.mcap")
         self.path = url.path
-        self.realtime = url.get("realtime", True, bool)
-        self.speed = url.get("speed", 1.0, float)
-        if not (math.isfinite(self.speed) and self.speed > 0):
-            raise URLError(f"{url.text!r}: speed must be a positive number, got {self.speed!r}")
-        self.loop = url.get("loop", False, bool)
+        self.realtime: bool = self.opts["realtime"]
+        self.speed: float = self.opts["speed"]
+        self.loop: bool = self.opts["loop"]
         self.clock = "host" if self.realtime else "virtual"
         self._load()
         self.index = 0

@@ -1,0 +1,180 @@
+"""The URL query options a transport declares, and their one parser.
+
+Each Transport class lists its options (``Transport.options``: name, type,
+default, a one-line doc, and the allowed words or range); :func:`parse_query`
+turns a URL's ``?key=value&…`` into typed values with them, and refuses an
+unknown or ill-typed option with a URLError before anything opens. The same
+declarations feed ``hapticbridge info --options URL`` (:func:`options_text`)
+and the README's URL-options table (:func:`options_markdown`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping, Optional, Sequence
+
+from ..errors import URLError
+
+if TYPE_CHECKING:
+    from .base import Transport
+
+__all__ = ["Option", "parse_query", "floats", "options_text", "options_markdown", "MODEL",
+           "MODEL_NAMES"]
+
+
+def floats(n: int) -> Callable[[str], tuple[float, ...]]:
+    """A parser of ``n`` comma-separated finite numbers (``q0=0,0.35,0.35``)."""
+
+    def parse(text: str) -> tuple[float, ...]:
+        values = tuple(float(v) for v in text.split(","))
+        if len(values) != n or not all(math.isfinite(v) for v in values):
+            raise ValueError(text)
+        return values
+
+    parse.__name__ = ",".join(["float"] * n)
+    return parse
+
+
+@dataclass(frozen=True)
+class Option:
+    """One URL query option of a transport: ``?name=value``.
+
+    ``type`` converts the text: ``bool`` (1/0, true/false, yes/no, on/off),
+    ``int``, ``float`` (finite), ``str``, or a parser raising ValueError
+    (e.g. :func:`floats`). ``choices``: the words a str option allows (matched
+    without case). ``low``/``high``: the inclusive bounds of a number
+    (``low_exclusive``: ``low`` itself is refused). ``default`` is the value when the
+    option is absent; ``default_text`` says it in words when it is not a
+    constant (None: "the servo rate").
+    """
+
+    name: str
+    type: Callable[[str], Any]
+    default: Any
+    doc: str
+    choices: tuple[str, ...] = ()
+    low: Optional[float] = None
+    high: Optional[float] = None
+    low_exclusive: bool = False
+    default_text: str = ""
+
+    @property
+    def type_name(self) -> str:
+        """``int``, ``float``, ``bool``, ``str``, ``a|b|c`` for choices, or the parser's name."""
+        if self.choices:
+            return "|".join(self.choices)
+        return getattr(self.type, "__name__", str(self.type))
+
+    @property
+    def default_str(self) -> str:
+        """The default as it would be written in a URL (``1`` for True), or in words."""
+        if self.default_text:
+            return self.default_text
+        return _url_form(self.default)
+
+    @property
+    def range_str(self) -> str:
+        """The allowed range of a number in words ("1..127", "> 0", "≥ 0"), or ""."""
+        lo, hi = self.low, self.high
+        if lo is not None and hi is not None:
+            return f"({_url_form(lo)}, {_url_form(hi)}]" if self.low_exclusive else \
+                f"{_url_form(lo)}..{_url_form(hi)}"
+        if lo is not None:
+            return f"> {_url_form(lo)}" if self.low_exclusive else f"≥ {_url_form(lo)}"
+        if hi is not None:
+            return f"≤ {_url_form(hi)}"
+        return ""
+
+    def parse(self, raw: str, url_text: str) -> Any:
+        """The typed value of ``?name=raw``; URLError naming the URL, option and expectation."""
+        conv = self.type
+        try:
+            if conv is bool:
+                low = raw.strip().lower()
+                if low in ("1", "true", "yes", "on"):
+                    return True
+                if low in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(raw)
+            value = conv(raw.strip()) if conv in (int, float) else conv(raw)
+            if conv is float and not math.isfinite(value):
+                raise ValueError(raw)
+        except (TypeError, ValueError):
+            raise URLError(f"{url_text!r}: {self.name}={raw!r} is not a valid {self.type_name}"
+                           f" ({self.doc})") from None
+        if self.choices:
+            word = str(value).strip().lower()
+            if word not in self.choices:
+                raise URLError(f"{url_text!r}: {self.name}={raw!r}; choose one of "
+                               f"{', '.join(self.choices)}")
+            return word
+        lo, hi = self.low, self.high
+        if (lo is not None and (value < lo or (self.low_exclusive and value == lo))) or \
+                (hi is not None and value > hi):
+            raise URLError(f"{url_text!r}: {self.name}={raw!r} is out of range: {self.name} must be "
+                           f"{self.range_str} ({self.doc})")
+        return value
+
+
+def _url_form(value: Any) -> str:
+    if value is True:
+        return "1"
+    if value is False:
+        return "0"
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, tuple):
+        return ",".join(_url_form(v) for v in value)
+    return str(value)
+
+
+#: the device model presets ``?model=`` names (``hb.open`` resolves them: device.MODELS)
+MODEL_NAMES = ("omni", "touch")
+#: ``model=``: every transport takes it
+MODEL = Option("model", str, "omni", "the device model preset (hb.open resolves it)",
+               choices=MODEL_NAMES)
+
+
+def parse_query(options: Sequence[Option], params: Mapping[str, str], url_text: str,
+                scheme: str) -> dict[str, Any]:
+    """Every declared option's value: the URL's, typed and checked, else its default.
+
+    Raises URLError for an option the schema does not declare (naming the
+    known ones) or one whose value does not convert or lies out of range.
+    """
+    known = {o.name: o for o in options}
+    unknown = sorted(set(params) - set(known))
+    if unknown:
+        raise URLError(f"{url_text!r}: unknown option(s) {', '.join(unknown)} for {scheme}: "
+                       f"(known: {', '.join(known) or 'none'})")
+    return {name: (o.parse(params[name], url_text) if name in params else o.default)
+            for name, o in known.items()}
+
+
+def _rows(cls: "type[Transport]") -> list[tuple[str, str, str, str]]:
+    out = []
+    for o in cls.options:
+        doc = o.doc + (f"; {o.range_str}" if o.range_str else "")
+        out.append((o.name, o.type_name, o.default_str, doc))
+    return out
+
+
+def options_text(cls: "type[Transport]") -> str:
+    """The options of a transport class as aligned plain-text lines (``info --options``)."""
+    rows = [("option", "type", "default", "meaning")] + _rows(cls)
+    widths = [max(len(r[k]) for r in rows) for k in range(3)]
+    return "\n".join(f"  {r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}".rstrip()
+                     for r in rows)
+
+
+def options_markdown(schemes: Iterable[str]) -> str:
+    """The README's URL-options table: one row per option of each scheme."""
+    from .base import transport_class
+    lines = ["| scheme | option | type | default | meaning |", "|---|---|---|---|---|"]
+    for scheme in schemes:
+        for name, typ, default, doc in _rows(transport_class(scheme)):
+            cells = (f"`{scheme}:`", f"`{name}`", typ, default, doc)
+            lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(lines)

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hapticbridge import calibration, frames, stylus
+from hapticbridge import calibration, frames
 from hapticbridge.calibration import Calibration, CalibrationError, load_calibration_file
 from hapticbridge.model import OMNI
 from hapticbridge.transports.base import Transport, parse_url
@@ -138,11 +138,11 @@ def test_gimbal_counts_and_vendor_radians():
     assert cal.gimbal_to_angles([c + 100, c, c])[0] == pytest.approx(zero[0] + step)
     for g in [(4.5, 0.2, -1.0), (8.0, 1.5, 2.0)]:
         assert cal.gimbal_to_angles(cal.angles_to_gimbal(*g)) == pytest.approx(g, abs=1e-12)
-        # engineer B's stylus conversions agree with the calibration's map
-        assert cal.angles_to_gimbal(*g) == pytest.approx(stylus.model_gimbal_to_counts(*g), abs=0.5)
+        # the gimbal unit conversions (frames) agree with the calibration's map
+        assert cal.angles_to_gimbal(*g) == pytest.approx(frames.model_gimbal_to_counts(*g), abs=0.5)
     vend = Calibration("vendor_rad", "vendor_rad", "vendor_mNm")
     g = (0.4, -0.5, -2.0)
-    assert vend.gimbal_to_angles(g) == pytest.approx(stylus.vendor_gimbal_to_model(*g))
+    assert vend.gimbal_to_angles(g) == pytest.approx(frames.vendor_gimbal_to_model(*g))
 
 
 def test_simulated_potentiometers_encode_with_the_calibration_map():
@@ -152,7 +152,7 @@ def test_simulated_potentiometers_encode_with_the_calibration_map():
     for g in [(4.0, -0.4, -2.5), (6.3, 0.6, 0.0), (8.8, 1.7, 2.5)]:
         sim.gimbal = g
         counts = sim.gimbal_counts()
-        assert counts == stylus.model_gimbal_to_counts(*g)
+        assert counts == frames.model_gimbal_to_counts(*g)
         assert cal.gimbal_to_angles(counts) == pytest.approx(g, abs=0.5 * OMNI.gimbal_rad_per_count + 1e-12)
 
 
@@ -374,8 +374,8 @@ def test_only_sequences_are_triples():
 
 @pytest.mark.parametrize("name, content", [("deep.json", DEEP), ("deep.toml", "x = " + DEEP)])
 def test_the_parsers_recursion_is_caught_even_past_the_depth_check(tmp_path, monkeypatch, name, content):
-    from hapticbridge import calibration
-    monkeypatch.setattr(calibration, "MAX_DEPTH", 10**9)      # the pre-check lets it through
+    from hapticbridge.calibration import files
+    monkeypatch.setattr(files, "MAX_DEPTH", 10**9)            # the pre-check lets it through
     f = tmp_path / name
     f.write_text(content)
     with pytest.raises(CalibrationError) as err:
@@ -466,3 +466,20 @@ def test_dots_in_quoted_keys_strings_and_comments_are_not_key_parts(tmp_path):
     k.write_text("x" + ".x" * n + " = 1\n")
     with pytest.raises(CalibrationError, match=f"x.x.x.x.x.x…: a dotted key of more than {n} parts"):
         load_calibration_file(k)
+
+
+def test_calibration_defaults_use_the_documented_gimbal_map():
+    """The pipeline's calibration (counts and vendor radians) agrees with this module's maps."""
+    from hapticbridge.calibration import Calibration
+
+    for counts in [(2048, 2048, 2048), (300, 3000, 1500)]:
+        cal = Calibration("counts", "counts", "model_Nm")
+        np.testing.assert_allclose(cal.gimbal_to_angles(counts), frames.gimbal_counts_to_model(*counts),
+                                   atol=1e-12)
+    g = (0.3, -0.2, 1.0)
+    cal = Calibration("vendor_rad", "vendor_rad", "vendor_mNm")
+    np.testing.assert_allclose(cal.gimbal_to_angles(g), frames.vendor_gimbal_to_model(*g), atol=1e-12)
+    # a model with other signs/offsets (another unit) is honoured by both
+    m = OMNI.with_(gimbal_signs=(-1.0, 1.0, -1.0), gimbal_offsets=(math.pi, 0.1, 0.0))
+    cal = Calibration("vendor_rad", "vendor_rad", "vendor_mNm", m)
+    np.testing.assert_allclose(cal.gimbal_to_angles(g), frames.vendor_gimbal_to_model(*g, m), atol=1e-12)

@@ -163,3 +163,49 @@ def test_force_map_batches_and_rejects_nan():
     assert np.allclose(kin.vendor_force_to_base(Fs), [[3.0, 1.0, 2.0], [0.5, 0.0, -1.0]])
     with pytest.raises(ValueError, match="NaN"):
         kin.vendor_force_to_base([0.0, math.nan, 0.0])
+
+
+# -- gimbal units (moved here from stylus.py with the conversions) ------------------------
+def test_counts_vendor_model_round_trip():
+    k = OMNI.gimbal_rad_per_count
+    assert frames.gimbal_counts_to_vendor(2048, 2048, 2048) == (0.0, 0.0, 0.0)
+    g = frames.gimbal_counts_to_vendor(2048 + 100, 2048 - 50, 2048)
+    np.testing.assert_allclose(g, (100 * k, -50 * k, 0.0))
+    assert frames.vendor_gimbal_to_counts(*g) == (2148, 1998, 2048)
+    # counts → model → counts is exact; model angles from vendor zero are the offsets
+    for counts in [(2048, 2048, 2048), (100, 4000, 1234), (0, 4095, 2047)]:
+        m = frames.gimbal_counts_to_model(*counts)
+        assert frames.model_gimbal_to_counts(*m) == counts
+    np.testing.assert_allclose(frames.gimbal_counts_to_model(2048, 2048, 2048), OMNI.gimbal_offsets)
+
+
+def test_vendor_counts_saturate_and_arrays_work():
+    assert frames.vendor_gimbal_to_counts(10.0, -10.0, 0.0) == (frames.GIMBAL_COUNT_MAX, 0, 2048)
+    assert all(type(v) is int for v in frames.vendor_gimbal_to_counts(0.1, 0, np.float64(0.2)))
+    half = 0.5 * OMNI.gimbal_rad_per_count  # half a count rounds up, in both forms
+    assert frames.vendor_gimbal_to_counts(half * 1.000001, 0.0, 0.0)[0] == 2049
+    assert frames.vendor_gimbal_to_counts(np.array([half * 1.000001]), np.zeros(1), np.zeros(1))[0][0] == 2049
+    c = frames.vendor_gimbal_to_counts(np.array([0.0, 0.1]), np.array([0.0, -0.1]), np.zeros(2))
+    assert c[0].dtype == np.int64 and c[0].tolist() == [2048, 2048 + round(0.1 / OMNI.gimbal_rad_per_count)]
+    m = frames.vendor_gimbal_to_model(np.array([0.0, 0.5]), np.array([0.1, 0.2]), np.zeros(2))
+    np.testing.assert_allclose(m[0], [2 * math.pi, 2 * math.pi + 0.5])
+
+
+def test_model_to_vendor_inverts_up_to_whole_turns_and_wraps():
+    rng = np.random.default_rng(8)
+    g = rng.uniform(-math.pi, math.pi, size=(3, 200))
+    m = frames.vendor_gimbal_to_model(*g)
+    back = frames.model_gimbal_to_vendor(*m)
+    np.testing.assert_allclose(back, g, atol=1e-12)
+    # a model yaw written without the extra turn reads the same on the potentiometer
+    np.testing.assert_allclose(frames.model_gimbal_to_vendor(0.3, 0.0, 0.0),
+                               frames.model_gimbal_to_vendor(0.3 + 2 * math.pi, 0.0, 0.0), atol=1e-12)
+    y, p, r = frames.model_gimbal_to_vendor(7.0 * math.pi, 0.0, 0.0)
+    assert -math.pi <= y < math.pi
+
+
+def test_ros_preset_is_the_ros_driver_formula():
+    g0, g1, g2 = 0.4, -0.3, 1.1
+    got = frames.vendor_gimbal_to_model(g0, g1, g2, signs=frames.ROS_GIMBAL_SIGNS,
+                                     offsets=frames.ROS_GIMBAL_OFFSETS)
+    np.testing.assert_allclose(got, (-g0 + math.pi, -g1 - 3 * math.pi / 4, -g2 - math.pi))

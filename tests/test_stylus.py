@@ -1,4 +1,5 @@
-"""The stylus's full pose (issue 8): gimbal chain, quaternions, gimbal unit conversions."""
+"""The stylus's full pose (hapticbridge.stylus): the gimbal chain against the URDF, batch and scalar
+forms, gimbal ranges, the orientation reaching the device state; and the names stylus.py re-exports."""
 from __future__ import annotations
 
 import math
@@ -8,7 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hapticbridge import frames
 from hapticbridge import kinematics as kin
+from hapticbridge import quaternion as qt
 from hapticbridge import stylus as sty
 from hapticbridge.model import OMNI
 
@@ -177,46 +180,12 @@ def test_shoulder_does_not_change_the_orientation():
 
 
 # --------------------------------------------------------------------------
-# quaternions
+# the pose's quaternion (the quaternion library itself: test_quaternion.py)
 # --------------------------------------------------------------------------
-def _half_turns():
-    axes = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (0, -1, 1), (1, -2, 3)]
-    return [_rot_axis(a, math.pi) for a in axes] + [_rot_axis(a, math.pi - 1e-9) for a in axes]
-
-
-def test_quaternion_matrix_round_trip_every_branch():
-    rng = np.random.default_rng(4)
-    qs = rng.normal(size=(2000, 4))
-    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
-    R = sty.matrix_from_quat(qs)
-    R = np.concatenate([R, np.array(_half_turns()), np.eye(3)[None]])
-    q_back = sty.quat_from_matrix(R)
-    np.testing.assert_allclose(sty.matrix_from_quat(q_back), R, atol=1e-12)
-    np.testing.assert_allclose(np.linalg.norm(q_back, axis=1), 1.0, atol=1e-12)
-    assert (q_back[:, 3] >= 0.0).all()
-    canon = qs * np.where(qs[:, 3:4] < 0, -1.0, 1.0)
-    np.testing.assert_allclose(q_back[:2000], canon, atol=1e-12)
-    # the scalar form takes the same branches and gives the same numbers
-    for Rk, qk in zip(R, q_back):
-        np.testing.assert_allclose(sty.quat_from_matrix(Rk), qk, atol=1e-15)
-
-
-def test_quaternion_known_values_w_last():
-    np.testing.assert_allclose(sty.quat_from_matrix(np.eye(3)), [0, 0, 0, 1])
-    s = math.sqrt(0.5)
-    np.testing.assert_allclose(sty.quat_from_matrix(_rot_axis((0, 0, 1), math.pi / 2)), [0, 0, s, s],
-                               atol=1e-15)
-    np.testing.assert_allclose(sty.matrix_from_quat([s, 0, 0, s]), _rot_axis((1, 0, 0), math.pi / 2),
-                               atol=1e-15)
-    # not normalised: normalised first
-    np.testing.assert_allclose(sty.matrix_from_quat([0, 0, 2, 2]), _rot_axis((0, 0, 1), math.pi / 2),
-                               atol=1e-15)
-
-
 def test_pose_quaternion_matches_its_rotation():
     Q, G = rng_poses(1000, seed=5)
     pose = sty.stylus_pose(Q, G)
-    np.testing.assert_allclose(sty.matrix_from_quat(pose.quaternion), pose.rotation, atol=1e-12)
+    np.testing.assert_allclose(qt.matrix_from_quat(pose.quaternion), pose.rotation, atol=1e-12)
 
 
 # --------------------------------------------------------------------------
@@ -268,80 +237,16 @@ def test_stylus_pose_rejects_bad_input(q, g, match):
         sty.stylus_pose(q, g)
 
 
-def test_quaternion_functions_reject_bad_input():
-    with pytest.raises(ValueError, match="zero"):
-        sty.matrix_from_quat([0, 0, 0, 0])
-    with pytest.raises(ValueError, match="NaN"):
-        sty.matrix_from_quat([0, 0, float("nan"), 1])
-    with pytest.raises(ValueError, match="shape"):
-        sty.matrix_from_quat([0, 0, 1])
-    with pytest.raises(ValueError, match="proper rotation"):
-        sty.quat_from_matrix(np.diag([1.0, 1.0, -1.0]))  # a reflection
-    with pytest.raises(ValueError, match="proper rotation"):
-        sty.quat_from_matrix(2.0 * np.eye(3))
-    with pytest.raises(ValueError, match="matrix 1"):
-        sty.quat_from_matrix(np.stack([np.eye(3), 2.0 * np.eye(3)]))
-    with pytest.raises(ValueError, match="shape"):
-        sty.quat_from_matrix(np.eye(4))
-    with pytest.raises(ValueError, match="inf"):
-        sty.quat_from_matrix(np.full((3, 3), np.inf))
-
-
 # --------------------------------------------------------------------------
-# gimbal unit conversions
+# the default gimbal map and the gimbal ranges (the unit conversions: test_frames.py)
 # --------------------------------------------------------------------------
-def test_counts_vendor_model_round_trip():
-    k = OMNI.gimbal_rad_per_count
-    assert sty.gimbal_counts_to_vendor(2048, 2048, 2048) == (0.0, 0.0, 0.0)
-    g = sty.gimbal_counts_to_vendor(2048 + 100, 2048 - 50, 2048)
-    np.testing.assert_allclose(g, (100 * k, -50 * k, 0.0))
-    assert sty.vendor_gimbal_to_counts(*g) == (2148, 1998, 2048)
-    # counts → model → counts is exact; model angles from vendor zero are the offsets
-    for counts in [(2048, 2048, 2048), (100, 4000, 1234), (0, 4095, 2047)]:
-        m = sty.gimbal_counts_to_model(*counts)
-        assert sty.model_gimbal_to_counts(*m) == counts
-    np.testing.assert_allclose(sty.gimbal_counts_to_model(2048, 2048, 2048), OMNI.gimbal_offsets)
-
-
-def test_vendor_counts_saturate_and_arrays_work():
-    assert sty.vendor_gimbal_to_counts(10.0, -10.0, 0.0) == (sty.GIMBAL_COUNT_MAX, 0, 2048)
-    assert all(type(v) is int for v in sty.vendor_gimbal_to_counts(0.1, 0, np.float64(0.2)))
-    half = 0.5 * OMNI.gimbal_rad_per_count  # half a count rounds up, in both forms
-    assert sty.vendor_gimbal_to_counts(half * 1.000001, 0.0, 0.0)[0] == 2049
-    assert sty.vendor_gimbal_to_counts(np.array([half * 1.000001]), np.zeros(1), np.zeros(1))[0][0] == 2049
-    c = sty.vendor_gimbal_to_counts(np.array([0.0, 0.1]), np.array([0.0, -0.1]), np.zeros(2))
-    assert c[0].dtype == np.int64 and c[0].tolist() == [2048, 2048 + round(0.1 / OMNI.gimbal_rad_per_count)]
-    m = sty.vendor_gimbal_to_model(np.array([0.0, 0.5]), np.array([0.1, 0.2]), np.zeros(2))
-    np.testing.assert_allclose(m[0], [2 * math.pi, 2 * math.pi + 0.5])
-
-
-def test_model_to_vendor_inverts_up_to_whole_turns_and_wraps():
-    rng = np.random.default_rng(8)
-    g = rng.uniform(-math.pi, math.pi, size=(3, 200))
-    m = sty.vendor_gimbal_to_model(*g)
-    back = sty.model_gimbal_to_vendor(*m)
-    np.testing.assert_allclose(back, g, atol=1e-12)
-    # a model yaw written without the extra turn reads the same on the potentiometer
-    np.testing.assert_allclose(sty.model_gimbal_to_vendor(0.3, 0.0, 0.0),
-                               sty.model_gimbal_to_vendor(0.3 + 2 * math.pi, 0.0, 0.0), atol=1e-12)
-    y, p, r = sty.model_gimbal_to_vendor(7.0 * math.pi, 0.0, 0.0)
-    assert -math.pi <= y < math.pi
-
-
-def test_ros_preset_is_the_ros_driver_formula():
-    g0, g1, g2 = 0.4, -0.3, 1.1
-    got = sty.vendor_gimbal_to_model(g0, g1, g2, signs=sty.ROS_GIMBAL_SIGNS,
-                                     offsets=sty.ROS_GIMBAL_OFFSETS)
-    np.testing.assert_allclose(got, (-g0 + math.pi, -g1 - 3 * math.pi / 4, -g2 - math.pi))
-
-
 def test_default_vendor_map_justification():
     """The documented reasons for the default map: vendor zero is mid-range in every URDF range,
     and at the inkwell pose (0°, 15°, −36°) the pen then points (nearly) straight down."""
-    zero = sty.vendor_gimbal_to_model(0.0, 0.0, 0.0)
+    zero = frames.vendor_gimbal_to_model(0.0, 0.0, 0.0)
     assert sty.gimbal_within_limits(zero)
-    ros_zero = sty.vendor_gimbal_to_model(0.0, 0.0, 0.0, signs=sty.ROS_GIMBAL_SIGNS,
-                                          offsets=sty.ROS_GIMBAL_OFFSETS)
+    ros_zero = frames.vendor_gimbal_to_model(0.0, 0.0, 0.0, signs=frames.ROS_GIMBAL_SIGNS,
+                                          offsets=frames.ROS_GIMBAL_OFFSETS)
     assert not sty.gimbal_within_limits(ros_zero)
     inkwell = np.radians([0.0, 15.0, -36.0])
     axis = sty.stylus_pose(inkwell, zero).axis
@@ -360,24 +265,6 @@ def test_gimbal_limits_and_clamp():
     assert sty.gimbal_within_limits(c).all()
     with pytest.raises(ValueError, match="NaN"):
         sty.clamp_gimbal([float("nan"), 0, 0])
-
-
-
-def test_calibration_defaults_use_the_documented_gimbal_map():
-    """The pipeline's calibration (counts and vendor radians) agrees with this module's maps."""
-    from hapticbridge.calibration import Calibration
-
-    for counts in [(2048, 2048, 2048), (300, 3000, 1500)]:
-        cal = Calibration("counts", "counts", "model_Nm")
-        np.testing.assert_allclose(cal.gimbal_to_angles(counts), sty.gimbal_counts_to_model(*counts),
-                                   atol=1e-12)
-    g = (0.3, -0.2, 1.0)
-    cal = Calibration("vendor_rad", "vendor_rad", "vendor_mNm")
-    np.testing.assert_allclose(cal.gimbal_to_angles(g), sty.vendor_gimbal_to_model(*g), atol=1e-12)
-    # a model with other signs/offsets (another unit) is honoured by both
-    m = OMNI.with_(gimbal_signs=(-1.0, 1.0, -1.0), gimbal_offsets=(math.pi, 0.1, 0.0))
-    cal = Calibration("vendor_rad", "vendor_rad", "vendor_mNm", m)
-    np.testing.assert_allclose(cal.gimbal_to_angles(g), sty.vendor_gimbal_to_model(*g, m), atol=1e-12)
 
 
 def _assert_same_rotation(a, b, atol=1e-12):
@@ -400,7 +287,7 @@ def test_device_state_carries_the_stylus_orientation_end_to_end():
         expected = sty.stylus_pose(st.q, st.gimbal).quaternion
         _assert_same_rotation(st.orientation, expected)
         true = sty.stylus_pose(sim.q, sim.gimbal).rotation
-        got = sty.matrix_from_quat(st.orientation)
+        got = qt.matrix_from_quat(st.orientation)
         angle = math.acos(min(1.0, (np.trace(got.T @ true) - 1.0) / 2.0))
         assert angle < math.radians(1.0)
         pos, quat = dev.measured_pose()
@@ -434,50 +321,6 @@ def test_cli_fk_prints_the_full_pose_with_gimbal(capsys):
     assert "gimbal angles must be finite" in capsys.readouterr().err
 
 
-def _small_rotations(n, sigma, rng):
-    out = []
-    for v in rng.normal(scale=sigma, size=(n, 3)):
-        out.append(_rot_axis(v, float(np.linalg.norm(v))) if np.linalg.norm(v) > 0 else np.eye(3))
-    return np.array(out)
-
-
-@pytest.mark.parametrize("signs, offsets", [((1.0, 1.0, 1.0), (2 * math.pi, 0.0, 0.0)),
-                                            ((-1.0, -1.0, 1.0), (math.pi, -0.75 * math.pi, 0.0)),
-                                            ((1.0, -1.0, -1.0), (0.4, 0.3, 0.0))])
-def test_fit_gimbal_map_recovers_a_units_map_from_noisy_vendor_orientations(signs, offsets):
-    rng = np.random.default_rng(12)
-    Q, G_true = rng_poses(60, seed=13)
-    s, o = np.array(signs), np.array(offsets)
-    g_vendor = sty._wrap((G_true - o) / s) + rng.normal(scale=OMNI.gimbal_rad_per_count, size=G_true.shape)
-    C = _rot_axis((0.3, -1.0, 0.5), 2.0)  # the vendor's stylus body axes: unknown to the fit
-    measured = sty.stylus_pose(Q, G_true).rotation @ C @ _small_rotations(60, math.radians(0.2), rng)
-    fit = sty.fit_gimbal_map(Q, g_vendor, measured)
-    assert fit.signs == signs
-    np.testing.assert_allclose(sty._wrap(np.array(fit.offsets) - o), 0.0, atol=0.01)
-    np.testing.assert_allclose(fit.body_rotation, C, atol=0.01)
-    assert fit.rms_error_rad < math.radians(0.5) and fit.in_range == 1.0
-    # the fitted map, used as a calibration, reproduces the measured orientations
-    m = OMNI.with_(gimbal_signs=fit.signs, gimbal_offsets=fit.offsets)
-    R = sty.stylus_pose(Q, np.stack(sty.vendor_gimbal_to_model(*g_vendor.T, m), axis=1), m).rotation
-    err = np.arccos(np.clip((np.einsum("nij,nij->n", R @ fit.body_rotation, measured) - 1) / 2, -1, 1))
-    assert err.max() < math.radians(1.0)
-
-
-def test_fit_gimbal_map_rejects_bad_input():
-    Q, G = rng_poses(10, seed=1)
-    R = sty.stylus_pose(Q, G).rotation
-    with pytest.raises(ValueError, match="at least 6"):
-        sty.fit_gimbal_map(Q[:5], G[:5], R[:5])
-    with pytest.raises(ValueError, match="shapes"):
-        sty.fit_gimbal_map(Q, G[:9], R)
-    with pytest.raises(ValueError, match="proper rotation"):
-        sty.fit_gimbal_map(Q, G, R * 2.0)
-    bad = R.copy()
-    bad[0, 0, 0] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
-        sty.fit_gimbal_map(Q, G, bad)
-
-
 def test_cli_fk_vendor_gimbal_readings(capsys):
     import json
 
@@ -485,42 +328,10 @@ def test_cli_fk_vendor_gimbal_readings(capsys):
 
     assert main(["fk", "--vendor", "0", "0.2618", "-0.6283", "--gimbal", "0.1", "0.2", "0.3", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
-    g = sty.vendor_gimbal_to_model(0.1, 0.2, 0.3)
+    g = frames.vendor_gimbal_to_model(0.1, 0.2, 0.3)
     np.testing.assert_allclose(rep["gimbal_rad"], g)
     np.testing.assert_allclose(rep["quaternion_xyzw"],
                                sty.stylus_pose([0.0, 0.2618, -0.6283], g).quaternion, atol=1e-15)
-
-
-def test_quaternion_algebra_matches_matrices():
-    rng = np.random.default_rng(21)
-    a, b = rng.normal(size=(2, 500, 4))
-    a /= np.linalg.norm(a, axis=1, keepdims=True)
-    b /= np.linalg.norm(b, axis=1, keepdims=True)
-    Ra, Rb = sty.matrix_from_quat(a), sty.matrix_from_quat(b)
-    np.testing.assert_allclose(sty.matrix_from_quat(sty.quat_multiply(a, b)), Ra @ Rb, atol=1e-12)
-    np.testing.assert_allclose(sty.matrix_from_quat(sty.quat_conjugate(a)), np.transpose(Ra, (0, 2, 1)),
-                               atol=1e-12)
-    rel = np.einsum("nji,njk->nik", Ra, Rb)
-    expected = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))
-    np.testing.assert_allclose(sty.quat_angle(a, b), expected, atol=1e-6)
-    assert sty.quat_angle(a[0], -a[0]) == pytest.approx(0.0, abs=1e-7)  # q and −q: one rotation
-    s = math.sqrt(0.5)
-    assert sty.quat_angle([0, 0, 0, 1], [0, 0, s, s]) == pytest.approx(math.pi / 2)
-    with pytest.raises(ValueError, match="zero"):
-        sty.quat_angle([0, 0, 0, 0], [0, 0, 0, 1])
-
-
-def test_quat_make_continuous_removes_hemisphere_jumps():
-    # the stylus rolled through a half turn: canonical w ≥ 0 quaternions jump sign at w = 0
-    roll = np.linspace(0.0, 2.0 * math.pi, 200)
-    q = np.stack([np.sin(roll / 2), np.zeros_like(roll), np.zeros_like(roll), np.cos(roll / 2)], axis=1)
-    canon = sty.quat_from_matrix(sty.matrix_from_quat(q))
-    assert (np.sum(canon[1:] * canon[:-1], axis=1) < 0).any()
-    cont = sty.quat_make_continuous(canon)
-    assert (np.sum(cont[1:] * cont[:-1], axis=1) > 0).all()
-    np.testing.assert_allclose(sty.matrix_from_quat(cont), sty.matrix_from_quat(canon), atol=1e-12)
-    with pytest.raises(ValueError, match=r"\(N, 4\)"):
-        sty.quat_make_continuous([0, 0, 0, 1])
 
 
 def _angular_velocity_fd(q, g, qd, gd, h=1e-6):
@@ -569,7 +380,7 @@ def test_vendor_gimbal_angles_from_the_standin_libhd_reach_the_state(standin_lib
                 if st.tick >= 20:
                     break
                 st = dev.run(0.1)
-            np.testing.assert_allclose(st.gimbal, sty.vendor_gimbal_to_model(*g_vendor), atol=1e-12)
+            np.testing.assert_allclose(st.gimbal, frames.vendor_gimbal_to_model(*g_vendor), atol=1e-12)
             _assert_same_rotation(st.orientation, sty.stylus_pose(st.q, st.gimbal).quaternion)
     finally:
         si.reset()
@@ -604,3 +415,24 @@ def test_device_orientation_stream_is_continuous_through_w_zero():
     stream, canon = np.array(stream), np.array(canon)
     assert (np.sum(canon[1:] * canon[:-1], axis=1) < 0).any()       # w ≥ 0 form jumps
     assert (np.sum(stream[1:] * stream[:-1], axis=1) > 0).all()     # the state does not
+
+
+# the old import paths: stylus.py re-exports what moved to quaternion.py, frames.py and calibration
+def test_stylus_still_exports_every_name_it_had():
+    from hapticbridge import calibration
+    from hapticbridge.calibration import gimbal_fit
+    moved = {qt: ["QUATERNION_ORDER", "ROTATION_TOLERANCE", "quat_from_rotation_fast", "quat_from_matrix",
+                  "matrix_from_quat", "quat_multiply", "quat_conjugate", "quat_angle",
+                  "quat_make_continuous"],
+             frames: ["GIMBAL_COUNT_MAX", "ROS_GIMBAL_SIGNS", "ROS_GIMBAL_OFFSETS", "gimbal_counts_to_vendor",
+                      "vendor_gimbal_to_counts", "vendor_gimbal_to_model", "model_gimbal_to_vendor",
+                      "gimbal_counts_to_model", "model_gimbal_to_counts"],
+             gimbal_fit: ["GimbalFit", "fit_gimbal_map"]}
+    for module, names in moved.items():
+        for name in names:
+            assert getattr(sty, name) is getattr(module, name), name
+            assert name in sty.__all__ and name in module.__all__
+    assert calibration.fit_gimbal_map is gimbal_fit.fit_gimbal_map
+    ns: dict = {}
+    exec("from hapticbridge.stylus import *", ns)
+    assert set(sty.__all__) <= set(ns)

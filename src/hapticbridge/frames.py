@@ -15,13 +15,36 @@ The joint and torque maps are sign flips and scale factors; they take and
 return the same kinds they are given (floats or numpy arrays) and do not
 validate (they sit on the transport's hot path). The position and transform
 functions validate their input (ValueError for NaN/inf, wrong shapes).
+
+Gimbal units
+------------
+``HD_CURRENT_GIMBAL_ANGLES`` (g0, g1, g2, rad) map to model angles (the URDF
+convention of ``hapticbridge.stylus``) as ``angle_i = sign_i·g_i + offset_i``
+with ``DeviceModel.gimbal_signs`` / ``gimbal_offsets`` (defaults (+1, +1, +1)
+and (2π, 0, 0)): the identity map sawSensablePhantom uses between the vendor's
+angles and its own URDF, with yaw shifted by one turn so that it lands inside
+the URDF's yaw range 3.92..8.83. With it every URDF range is centred near
+vendor zero, and at the inkwell pose (0°, 15°, −36°) with vendor zero the pen
+points straight down (7° from the vertical), into the inkwell. A ROS driver's
+map (yaw = −g0 + π, pitch = −g1 − 3π/4, roll = −g2 − π) is offered as
+``ROS_GIMBAL_SIGNS`` / ``ROS_GIMBAL_OFFSETS`` for comparison; for this URDF it
+puts vendor zero outside the pitch range. Per-device zero offsets belong in
+the calibration file; ``calibration.fit_gimbal_map`` identifies a unit's signs
+and yaw/pitch offsets from the vendor's own stylus transform
+(HD_CURRENT_TRANSFORM) recorded at a few dozen poses.
+
+Firmware and simulated potentiometers report counts:
+``g = (counts − model.gimbal_center_count) · model.gimbal_rad_per_count``.
+The gimbal maps take floats or numpy arrays and do not validate.
 """
 from __future__ import annotations
 
-from typing import Sequence, Union
+from math import floor, pi
+from typing import Optional, Sequence, Union
 
 import numpy as np
 
+from ._arrays import as_vectors
 from .model import OMNI, DeviceModel
 
 __all__ = ["VENDOR_TO_BASE_ROTATION", "vendor_joints_to_model", "model_joints_to_vendor",
@@ -29,7 +52,12 @@ __all__ = ["VENDOR_TO_BASE_ROTATION", "vendor_joints_to_model", "model_joints_to
            "vendor_position_mm_to_base", "base_to_vendor_position_mm",
            "vendor_position_mm_to_base_fast", "base_to_vendor_position_mm_fast",
            "vendor_transform_to_base", "vendor_force_to_base", "base_force_to_vendor",
-           "vendor_velocity_mm_s_to_base", "base_velocity_to_vendor_mm_s"]
+           "vendor_velocity_mm_s_to_base", "base_velocity_to_vendor_mm_s",
+           # gimbal units
+           "GIMBAL_COUNT_MAX", "ROS_GIMBAL_SIGNS", "ROS_GIMBAL_OFFSETS",
+           "gimbal_counts_to_vendor", "vendor_gimbal_to_counts",
+           "vendor_gimbal_to_model", "model_gimbal_to_vendor",
+           "gimbal_counts_to_model", "model_gimbal_to_counts"]
 
 Number = Union[float, np.ndarray]
 
@@ -38,6 +66,13 @@ VENDOR_TO_BASE_ROTATION = np.array([[0.0, 0.0, 1.0],
                                     [1.0, 0.0, 0.0],
                                     [0.0, 1.0, 0.0]])
 VENDOR_TO_BASE_ROTATION.setflags(write=False)
+#: largest potentiometer count (12-bit converter, about 11 useful bits)
+GIMBAL_COUNT_MAX = 4095
+#: a public ROS driver's vendor → URDF map (yaw = −g0 + π, pitch = −g1 − 3π/4, roll = −g2 − π)
+ROS_GIMBAL_SIGNS = (-1.0, -1.0, -1.0)
+ROS_GIMBAL_OFFSETS = (pi, -0.75 * pi, -pi)
+
+_TWO_PI = 2.0 * pi
 
 
 def vendor_joints_to_model(j0: Number, j1: Number, j2: Number) -> tuple:
@@ -89,16 +124,7 @@ def base_to_vendor_position_mm_fast(x: float, y: float, z: float,
 
 
 def _points(p, name: str) -> np.ndarray:
-    try:
-        a = np.array(p, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numbers of shape (3,) or (N, 3)") from None
-    if a.shape[-1:] != (3,) or a.ndim not in (1, 2):
-        raise ValueError(f"{name} must have shape (3,) or (N, 3), got shape {a.shape}")
-    if not np.isfinite(a).all():
-        kind = "NaN" if np.isnan(a).any() else "inf"
-        raise ValueError(f"{name} must be finite: contains {kind}")
-    return a
+    return as_vectors(p, name, 3)
 
 
 def vendor_position_mm_to_base(p_hd: Sequence[float], model: DeviceModel = OMNI) -> np.ndarray:
@@ -152,3 +178,72 @@ def vendor_transform_to_base(m, model: DeviceModel = OMNI) -> np.ndarray:
     T[:3, 3] = vendor_position_mm_to_base(a[:3, 3], model)
     return T
 
+
+# -- gimbal units (transport edge; floats or numpy arrays) --------------------
+def _wrap(a):
+    """Angle(s) into [−π, π)."""
+    return (a + pi) % _TWO_PI - pi
+
+
+def gimbal_counts_to_vendor(c0, c1, c2, model: DeviceModel = OMNI) -> tuple:
+    """Potentiometer counts → vendor gimbal angles (rad): (c − centre) · rad_per_count."""
+    k, c = model.gimbal_rad_per_count, model.gimbal_center_count
+    return ((c0 - c) * k, (c1 - c) * k, (c2 - c) * k)
+
+
+def vendor_gimbal_to_counts(g0, g1, g2, model: DeviceModel = OMNI) -> tuple:
+    """Vendor gimbal angles (rad) → potentiometer counts (ints, saturated to 0..GIMBAL_COUNT_MAX).
+
+    Rounds half up. Floats give Python ints (plain math, for emulators' ticks);
+    numpy arrays give int64 arrays.
+    """
+    k, c = 1.0 / model.gimbal_rad_per_count, model.gimbal_center_count + 0.5
+    if type(g0) is float and type(g1) is float and type(g2) is float or \
+            np.ndim(g0) == np.ndim(g1) == np.ndim(g2) == 0:
+        g0, g1, g2, top = float(g0), float(g1), float(g2), GIMBAL_COUNT_MAX
+        return (min(max(floor(g0 * k + c), 0), top), min(max(floor(g1 * k + c), 0), top),
+                min(max(floor(g2 * k + c), 0), top))
+    return tuple(np.clip(np.floor(np.asarray(g, dtype=float) * k + c), 0, GIMBAL_COUNT_MAX)
+                 .astype(np.int64) for g in (g0, g1, g2))
+
+
+def vendor_gimbal_to_model(g0, g1, g2, model: DeviceModel = OMNI,
+                           signs: Optional[Sequence[float]] = None,
+                           offsets: Optional[Sequence[float]] = None) -> tuple:
+    """Vendor gimbal angles (rad, HD_CURRENT_GIMBAL_ANGLES) → model (yaw, pitch, roll) (rad).
+
+    ``angle_i = sign_i · g_i + offset_i``; signs and offsets default to the
+    model's ``gimbal_signs`` / ``gimbal_offsets`` (a calibration may pass its own).
+    """
+    s0, s1, s2 = model.gimbal_signs if signs is None else signs
+    o0, o1, o2 = model.gimbal_offsets if offsets is None else offsets
+    return (s0 * g0 + o0, s1 * g1 + o1, s2 * g2 + o2)
+
+
+def model_gimbal_to_vendor(yaw, pitch, roll, model: DeviceModel = OMNI,
+                           signs: Optional[Sequence[float]] = None,
+                           offsets: Optional[Sequence[float]] = None) -> tuple:
+    """Model (yaw, pitch, roll) (rad) → vendor gimbal angles (rad), wrapped into [−π, π).
+
+    The inverse of ``vendor_gimbal_to_model`` up to whole turns (a
+    potentiometer reads an angle, not a turn count).
+    """
+    s0, s1, s2 = model.gimbal_signs if signs is None else signs
+    o0, o1, o2 = model.gimbal_offsets if offsets is None else offsets
+    return (_wrap((yaw - o0) / s0), _wrap((pitch - o1) / s1), _wrap((roll - o2) / s2))
+
+
+def gimbal_counts_to_model(c0, c1, c2, model: DeviceModel = OMNI,
+                           signs: Optional[Sequence[float]] = None,
+                           offsets: Optional[Sequence[float]] = None) -> tuple:
+    """Potentiometer counts → model (yaw, pitch, roll) (rad)."""
+    return vendor_gimbal_to_model(*gimbal_counts_to_vendor(c0, c1, c2, model), model,
+                                  signs, offsets)
+
+
+def model_gimbal_to_counts(yaw, pitch, roll, model: DeviceModel = OMNI,
+                           signs: Optional[Sequence[float]] = None,
+                           offsets: Optional[Sequence[float]] = None) -> tuple:
+    """Model (yaw, pitch, roll) (rad) → potentiometer counts (what a simulated pot reports)."""
+    return vendor_gimbal_to_counts(*model_gimbal_to_vendor(yaw, pitch, roll, model, signs, offsets),
+                                   model)

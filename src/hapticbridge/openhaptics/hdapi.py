@@ -21,7 +21,7 @@ import sys
 import threading
 from ctypes import (POINTER, Structure, c_char_p, c_double, c_float, c_int, c_long,
                     c_ubyte, c_uint, c_ulong, c_ushort, c_void_p)
-from typing import Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 from ..errors import CalibrationError, CalibrationNeeded, DeviceLost, TransportError
 
@@ -55,11 +55,13 @@ class HDErrorInfo(Structure):
     _fields_ = [("errorCode", HDerror), ("internalErrorCode", c_int), ("hHD", HHD)]
 
 
-IS_WIN32_STDCALL = sys.platform == "win32" and struct.calcsize("P") == 4
-if IS_WIN32_STDCALL:  # pragma: no cover - 32-bit Windows only
+# sys.platform tested in the condition itself, so that type checkers skip the other branch
+if sys.platform == "win32" and struct.calcsize("P") == 4:  # pragma: no cover - 32-bit Windows only
+    IS_WIN32_STDCALL = True
     _FUNCTYPE = ctypes.WINFUNCTYPE
-    _DLL = ctypes.WinDLL
+    _DLL: type[ctypes.CDLL] = ctypes.WinDLL
 else:
+    IS_WIN32_STDCALL = False
     _FUNCTYPE = ctypes.CFUNCTYPE
     _DLL = ctypes.CDLL
 
@@ -322,6 +324,9 @@ PROTOTYPES: dict[str, tuple] = {
 }
 
 
+#: a bound libHD function (a ctypes foreign function)
+_Fn = Callable[..., Any]
+
 #: bound when the library has them; the shim itself never calls them
 OPTIONAL = frozenset({"hdGetCurrentDevice", "hdGetBooleanv", "hdGetFloatv", "hdSetBooleanv",
                       "hdSetIntegerv", "hdSetFloatv", "hdSetLongv", "hdWaitForCompletion"})
@@ -332,13 +337,49 @@ class HDLibrary:
 
     The vendor runs ONE scheduler for every device of the process, so starting
     and stopping it is reference-counted here (:meth:`acquire_scheduler`).
-    Functions are attributes by their HD names (``lib.hdBeginFrame(h)``).
+    Functions are attributes by their HD names (``lib.hdBeginFrame(h)``), one for
+    every entry of ``PROTOTYPES`` (the ``OPTIONAL`` ones only when the library has them).
     """
 
-    def __init__(self, dll, path: str) -> None:
+    # the bound functions (ctypes foreign functions; set in __init__ from PROTOTYPES)
+    hdInitDevice: _Fn
+    hdMakeCurrentDevice: _Fn
+    hdGetCurrentDevice: _Fn
+    hdDisableDevice: _Fn
+    hdBeginFrame: _Fn
+    hdEndFrame: _Fn
+    hdGetError: _Fn
+    hdGetErrorString: _Fn
+    hdEnable: _Fn
+    hdDisable: _Fn
+    hdIsEnabled: _Fn
+    hdGetBooleanv: _Fn
+    hdGetIntegerv: _Fn
+    hdGetFloatv: _Fn
+    hdGetDoublev: _Fn
+    hdGetLongv: _Fn
+    hdGetString: _Fn
+    hdSetBooleanv: _Fn
+    hdSetIntegerv: _Fn
+    hdSetFloatv: _Fn
+    hdSetDoublev: _Fn
+    hdSetLongv: _Fn
+    hdCheckCalibration: _Fn
+    hdUpdateCalibration: _Fn
+    hdStartScheduler: _Fn
+    hdStopScheduler: _Fn
+    hdSetSchedulerRate: _Fn
+    hdScheduleAsynchronous: _Fn
+    hdScheduleSynchronous: _Fn
+    hdUnschedule: _Fn
+    hdWaitForCompletion: _Fn
+    hdGetSchedulerTimeStamp: _Fn
+
+    def __init__(self, dll: ctypes.CDLL, path: str) -> None:
         self.dll = dll
         self.path = path
-        missing, self.missing_optional = [], []
+        missing: list[str] = []
+        self.missing_optional: list[str] = []
         for name, (restype, argtypes) in PROTOTYPES.items():
             try:
                 fn = getattr(dll, name)
@@ -354,7 +395,7 @@ class HDLibrary:
         self.scheduler_users = 0
         self.scheduler_rate: Optional[int] = None
         self._pinned: dict[int, int] = {}   # scheduler thread id → PyGILState_Ensure's state
-        self._pydll = None                   # the same library, calls holding the GIL (exact())
+        self._pydll: Optional[ctypes.PyDLL] = None   # the same library, calls holding the GIL (exact())
 
     # -- the scheduler thread's Python thread state ---------------------------------
     def pin_thread_state(self) -> None:
@@ -389,7 +430,7 @@ class HDLibrary:
         self.hdScheduleSynchronous(cb, None, HD_MAX_SCHEDULER_PRIORITY)
         self.drain()
 
-    def exact(self, name: str, restype, *argtypes):
+    def exact(self, name: str, restype: Any, *argtypes: Any) -> _Fn:
         """A second binding of ``name`` for the servo path: exact argument types
         (e.g. ``c_double * 3`` instead of ``POINTER(c_double)``, so ctypes checks
         the type instead of converting it) and, where the calling convention

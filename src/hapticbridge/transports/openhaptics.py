@@ -30,7 +30,8 @@ import threading
 import time
 import weakref
 from ctypes import c_double, c_int, c_long
-from typing import Callable, Optional
+from enum import IntEnum
+from typing import Any, Callable, NamedTuple, Optional
 from urllib.parse import parse_qsl, unquote
 
 from ..errors import CommandError, TransportError, URLError
@@ -40,11 +41,28 @@ from ..openhaptics.hdapi import CalibrationNeeded, HDDeviceError, HDError, HDSaf
 from ..types import (DeviceInfo, JOINT_VENDOR_RAD, MotorCommand, RawSample,
                      TORQUE_VENDOR_MNM)
 from .base import DeviceURL, Transport
+from .options import MODEL, Option
 
-__all__ = ["OpenHapticsTransport"]
+__all__ = ["OpenHapticsTransport", "JointSource"]
 
-_OPTIONS = ("lib", "rate", "joints", "cpr", "calibration_timeout", "calibrate", "priority", "model")
-_JOINT_SOURCES = {"auto": 0, "angles": 1, "encoders": 2}
+
+class JointSource(IntEnum):
+    """Where a frame's joint angles come from (``?joints=``; the servo callback's cases)."""
+
+    #: the driver's joint angles; encoder values on a frame whose angles are unusable, and
+    #: from then on once the angles froze while the encoders moved
+    AUTO = 0
+    #: the joint angles only: a frame whose angles are unusable is invalid (no torque)
+    ANGLES = 1
+    #: the encoder values only (× 2π / cpr)
+    ENCODERS = 2
+
+    @classmethod
+    def named(cls, name: str) -> "JointSource":
+        """The source of a ``?joints=`` word (auto, angles, encoders)."""
+        return cls[name.upper()]
+
+
 #: joint angles outside ±this (rad), or NaN, are unusable (some USB units return garbage)
 _ANGLE_SANE = 10.0
 #: a torque command outside ±this (mN·m), or NaN, is never sent
@@ -64,9 +82,25 @@ def _close_all() -> None:
             pass
 
 
-def _split_url(url: DeviceURL) -> tuple[str, dict]:
-    """Device name and options. ``?lib=/a/b`` holds a '/', which the generic
-    parser leaves in the path, so split at the first '?' here."""
+class _ServoCalls(NamedTuple):
+    """The libHD functions the servo callback calls, each bound with exact types."""
+
+    make_current: hd._Fn
+    begin: hd._Fn
+    end: hd._Fn
+    getd: hd._Fn
+    setd: hd._Fn
+    geti: hd._Fn
+    getl: hd._Fn
+    get_error: hd._Fn
+    stamp: hd._Fn
+    enable: hd._Fn
+    disable: hd._Fn
+
+
+def _split_url(url: DeviceURL) -> tuple[str, dict[str, str]]:
+    """Device name and query. A ``?lib=`` path holding a '?' is left in the path by the
+    generic parser (it splits at the last '?'), so split at the first '?' here."""
     path, params = url.path, dict(url.params)
     if "?" in path:
         path, _, query = path.partition("?")
@@ -74,10 +108,6 @@ def _split_url(url: DeviceURL) -> tuple[str, dict]:
             params.update(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
         except ValueError:
             raise URLError(f"malformed query {query!r} in {url.text!r}: expected key=value&…") from None
-    unknown = sorted(set(params) - set(_OPTIONS))
-    if unknown:
-        raise URLError(f"{url.text!r}: unknown option(s) {', '.join(unknown)} for openhaptics: "
-                       f"(known: {', '.join(_OPTIONS)})")
     return unquote(path.lstrip("/")) if path.startswith("//") else unquote(path), params
 
 
@@ -98,26 +128,37 @@ class OpenHapticsTransport(Transport):
     joint_units = JOINT_VENDOR_RAD
     gimbal_units = "vendor_rad"
     torque_units = TORQUE_VENDOR_MNM
+    options = (
+        Option("lib", str, None, "path to libHD (hd.dll on Windows)",
+               default_text=f"${hd.ENV_VAR}, else the usual names"),
+        Option("rate", int, None, "the vendor scheduler's rate (Hz), which clocks the servo loop",
+               low=100, high=10000, default_text="the servo rate"),
+        Option("joints", str, "auto", "joint angles, or encoder values (auto: on a frame whose "
+                                      "angles are unusable)", choices=("auto", "angles", "encoders")),
+        Option("cpr", float, None, "encoder counts per revolution, for encoder values", low=1.0,
+               high=1e9, default_text="the model's"),
+        Option("calibration_timeout", float, 0.0, "seconds to wait for the stylus in the inkwell "
+                                                  "when the device needs it", low=0.0, high=3600.0),
+        Option("calibrate", str, "auto", "reset: allow the encoder-reset style (the arm held in its "
+                                         "reset pose)", choices=("auto", "reset")),
+        Option("priority", int, hd.HD_MAX_SCHEDULER_PRIORITY, "the servo callback's scheduler priority",
+               low=hd.HD_MIN_SCHEDULER_PRIORITY, high=hd.HD_MAX_SCHEDULER_PRIORITY),
+        MODEL,
+    )
 
     def __init__(self, url: DeviceURL, model: DeviceModel = OMNI) -> None:
         super().__init__(url, model)
-        self.device_name, opts = _split_url(url)
-        self.lib_path: Optional[str] = opts.get("lib") or None
-        self._rate_opt = self._num(opts, "rate", int, 100, 10000)
+        self.device_name = _split_url(url)[0]
+        o = self.opts
+        self.lib_path: Optional[str] = o["lib"] or None
+        self._rate_opt: Optional[int] = o["rate"]
         self.url_rate_hz = None if self._rate_opt is None else float(self._rate_opt)
-        src = opts.get("joints", "auto").strip().lower()
-        if src not in _JOINT_SOURCES:
-            raise URLError(f"{url.text!r}: joints={src!r}, expected one of {', '.join(_JOINT_SOURCES)}")
-        self.joint_source = src
-        self.joint_source_active = "encoders" if src == "encoders" else "angles"
-        cpr = self._num(opts, "cpr", float, 1.0, 1e9) or float(model.counts_per_rev)
-        self.encoder_rad_per_count = 2.0 * math.pi / cpr
-        self.calibration_timeout = self._num(opts, "calibration_timeout", float, 0.0, 3600.0) or 0.0
-        self.calibrate = opts.get("calibrate", "auto").strip().lower()
-        if self.calibrate not in ("auto", "reset"):
-            raise URLError(f"{url.text!r}: calibrate={self.calibrate!r}, expected auto or reset")
-        prio = self._num(opts, "priority", int, 0, hd.HD_MAX_SCHEDULER_PRIORITY)
-        self.priority = hd.HD_MAX_SCHEDULER_PRIORITY if prio is None else prio
+        self.joint_source: str = o["joints"]
+        self.joint_source_active = "encoders" if self.joint_source == "encoders" else "angles"
+        self.encoder_rad_per_count = 2.0 * math.pi / (o["cpr"] or float(model.counts_per_rev))
+        self.calibration_timeout: float = o["calibration_timeout"]
+        self.calibrate: str = o["calibrate"]
+        self.priority: int = o["priority"]
 
         self.lib: Optional[hd.HDLibrary] = None
         self.handle: Optional[int] = None
@@ -131,7 +172,7 @@ class OpenHapticsTransport(Transport):
         self._tq, self._zero = (c_double * 3)(), (c_double * 3)()
         self._sample = RawSample()
         self._cmd = MotorCommand()
-        self._servo_cb = None
+        self._servo_cb: Optional[Any] = None      # the scheduled CALLBACK object
         self._sched_handle: Optional[int] = None
         self._retired: list = []        # callback objects the scheduler may still hold
         self._running = False
@@ -146,17 +187,31 @@ class OpenHapticsTransport(Transport):
         self.stopped = threading.Event()
         self._last_read_seq = -1
         self._t0 = 0.0
+        # the servo callback's joint source (``joints=auto`` may switch it to ENCODERS) and
+        # its reader, and the frozen-angle watch's last sample and hits (``_watch_frozen``)
+        self._source = JointSource.named(self.joint_source)
+        self._read_joints: Callable[[], bool] = _no_reader
+        self._frozen_ref: Optional[tuple[float, float, float, int, int, int]] = None
+        self._frozen_hits = 0
 
-    def _num(self, opts: dict, key: str, typ, lo, hi):
-        if key not in opts:
-            return None
-        try:
-            v = typ(opts[key])
-        except ValueError:
-            raise URLError(f"{self.url.text!r}: {key}={opts[key]!r} is not a valid {typ.__name__}") from None
-        if not (lo <= v <= hi) or (isinstance(v, float) and not math.isfinite(v)):
-            raise URLError(f"{self.url.text!r}: {key}={v} is out of range [{lo}, {hi}]")
-        return v
+    @classmethod
+    def query(cls, url: DeviceURL) -> dict[str, str]:
+        """The query, split at the first '?' (see ``_split_url``)."""
+        return _split_url(url)[1]
+
+    def _lib(self) -> hd.HDLibrary:
+        """The loaded library; TransportError before ``open`` loaded it."""
+        lib = self.lib
+        if lib is None:
+            raise TransportError(f"{self.url.text!r} is not open")
+        return lib
+
+    def _hd(self) -> tuple[hd.HDLibrary, int]:
+        """The loaded library and the device handle; TransportError when not open."""
+        lib, h = self.lib, self.handle
+        if lib is None or h is None:
+            raise TransportError(f"{self.url.text!r} is not open")
+        return lib, h
 
     @property
     def rate_hz(self) -> int:
@@ -237,7 +292,7 @@ class OpenHapticsTransport(Transport):
 
     # -- identity and calibration -------------------------------------------------------------
     def _read_identity(self) -> None:
-        lib, h = self.lib, self.handle
+        lib, h = self._hd()
         lib.hdMakeCurrentDevice(h)
         lib.check("hdMakeCurrentDevice")
         ident = {}
@@ -266,7 +321,7 @@ class OpenHapticsTransport(Transport):
         self.identity = ident
 
     def _calibration_step(self, update_style: int) -> Callable[[], int]:
-        lib, h = self.lib, self.handle
+        lib, h = self._hd()
 
         def step() -> int:
             lib.hdMakeCurrentDevice(h)
@@ -336,7 +391,7 @@ class OpenHapticsTransport(Transport):
     def _sync(self, fn: Callable[[], object], call: str):
         """Run ``fn`` once in the scheduler thread (hdScheduleSynchronous); its HD
         errors are drained there and raised here, as is any exception."""
-        lib = self.lib
+        lib = self._lib()
         self._not_in_scheduler(call)
         box: list = [None, None, ()]
 
@@ -360,7 +415,7 @@ class OpenHapticsTransport(Transport):
         return box[0]
 
     def _zero_frame(self) -> None:
-        lib, h = self.lib, self.handle
+        lib, h = self._hd()
         lib.hdMakeCurrentDevice(h)
         lib.hdBeginFrame(h)
         lib.hdSetDoublev(hd.HD_CURRENT_JOINT_TORQUE, self._zero)
@@ -368,7 +423,7 @@ class OpenHapticsTransport(Transport):
 
     def _read_frame(self, sample: RawSample, cmd: Optional[MotorCommand] = None) -> bool:
         """One frame outside the servo callback: read, optionally write; True if valid."""
-        lib, h = self.lib, self.handle
+        lib, h = self._hd()
         ja, ga, btn = (c_double * 3)(), (c_double * 3)(), c_int(0)
         lib.hdMakeCurrentDevice(h)
         lib.hdBeginFrame(h)
@@ -387,7 +442,7 @@ class OpenHapticsTransport(Transport):
 
     def _fill(self, sample: RawSample, ja, ga, btn, enc) -> bool:
         """Read the latched frame into ``sample`` (off the hot path)."""
-        lib = self.lib
+        lib = self._lib()
         lib.hdGetDoublev(hd.HD_CURRENT_GIMBAL_ANGLES, ga)
         lib.hdGetIntegerv(hd.HD_CURRENT_BUTTONS, btn)
         valid = True
@@ -465,7 +520,7 @@ class OpenHapticsTransport(Transport):
         self._require_open()
         if self._running:
             raise TransportError("the callback clock is already running")
-        lib = self.lib
+        lib = self._lib()
         self.stopped.clear()
         self.callback_error = None
         self._cmd.zero()
@@ -489,7 +544,7 @@ class OpenHapticsTransport(Transport):
         was_running, self._running = self._running, False
         if handle is None:
             return
-        lib = self.lib
+        lib = self._lib()
         if was_running and not self.stopped.is_set():
             lib.hdUnschedule(handle)
             errors = lib.drain()
@@ -527,7 +582,7 @@ class OpenHapticsTransport(Transport):
 
     def _on_hd_errors(self, first) -> int:
         """HD errors drained after a frame (scheduler thread). Returns the callback code."""
-        lib = self.lib
+        lib = self._lib()
         errors = lib.drain()
         errors.append((int(first.errorCode), int(first.internalErrorCode), int(first.hHD)))
         err = lib.make_error(errors, "servo callback")
@@ -545,64 +600,148 @@ class OpenHapticsTransport(Transport):
         self._record(err)                 # usage errors: keep going, it is logged
         return hd.HD_CALLBACK_CONTINUE
 
-    def _watch_frozen(self, j0: float, j1: float, j2: float, getl) -> int:
+    def _watch_frozen(self, j0: float, j1: float, j2: float, getl: hd._Fn) -> bool:
         """Every 64th frame in ``joints=auto``: joint angles bit-identical while the
         encoders moved ≥ 3 counts, twice running, means the driver froze them
-        (reported under decimal-comma locales): switch to encoder values.
-        Returns the joint source for this frame (0 angles, 2 encoders)."""
+        (reported under decimal-comma locales): switch to encoder values. True when
+        it switched (this frame on)."""
         enc = self._enc
         getl(hd.HD_CURRENT_ENCODER_VALUES, enc)
         ref, now = self._frozen_ref, (j0, j1, j2, enc[0], enc[1], enc[2])
         self._frozen_ref = now
         if ref is None:
-            return 0
+            return False
         moved = max(abs(now[3] - ref[3]), abs(now[4] - ref[4]), abs(now[5] - ref[5])) >= 3
         if moved and now[:3] == ref[:3]:
             self._frozen_hits += 1
             if self._frozen_hits >= 2:
-                self._source = 2
+                self._source = JointSource.ENCODERS
                 self.joint_source_active = "encoders"
                 self.error_log.append(TransportError(
                     "joint angles froze while the encoders moved: switched to encoder values "
                     "(check the locale and the driver; force joints=encoders to skip this check)"))
-                return 2
+                return True
         else:
             self._frozen_hits = 0
-        return 0
+        return False
 
-    def _make_servo(self, tick: Callable[[RawSample, MotorCommand], object]) -> Callable[[int], int]:
-        """The per-frame callback: plain floats, preallocated ctypes buffers, one
-        hdGetError per frame on the fast path."""
-        lib, h, me = self.lib, self.handle, self
-        make_current = lib.exact("hdMakeCurrentDevice", None, hd.HHD)
-        begin = lib.exact("hdBeginFrame", None, hd.HHD)
-        end = lib.exact("hdEndFrame", None, hd.HHD)
-        d3, l6 = type(self._ja), type(self._enc)
-        getd = lib.exact("hdGetDoublev", None, hd.HDenum, d3)
-        setd = lib.exact("hdSetDoublev", None, hd.HDenum, d3)
-        geti = lib.exact("hdGetIntegerv", None, hd.HDenum, type(self._btn))
-        getl = lib.exact("hdGetLongv", None, hd.HDenum, l6)
-        get_error = lib.exact("hdGetError", hd.HDErrorInfo)
-        stamp = lib.exact("hdGetSchedulerTimeStamp", hd.HDdouble)
-        enable = lib.exact("hdEnable", None, hd.HDenum)
-        disable = lib.exact("hdDisable", None, hd.HDenum)
-        ja, ga, btn, enc, tq, zero = self._ja, self._ga, self._btn, self._enc, self._tq, self._zero
+    def _joint_readers(self, getd: hd._Fn, getl: hd._Fn) -> dict[JointSource, Callable[[], bool]]:
+        """The servo callback's joint reader of each JointSource: it reads the current
+        frame's joints into the servo sample and returns False when the frame has no
+        usable ones (then the sample keeps the last joints and no torque is sent)."""
+        me, ja, enc, joints = self, self._ja, self._enc, self._sample.joints
+        scale, A = self.encoder_rad_per_count, _ANGLE_SANE
+        JA, EN = hd.HD_CURRENT_JOINT_ANGLES, hd.HD_CURRENT_ENCODER_VALUES
+
+        def read_encoders() -> bool:
+            getl(EN, enc)
+            joints[0] = enc[0] * scale
+            joints[1] = enc[1] * scale
+            joints[2] = enc[2] * scale
+            me.encoder_frames += 1
+            return True
+
+        def read_angles() -> bool:
+            getd(JA, ja)
+            j0, j1, j2 = ja[0], ja[1], ja[2]
+            if -A < j0 < A and -A < j1 < A and -A < j2 < A:
+                joints[0] = j0
+                joints[1] = j1
+                joints[2] = j2
+                return True
+            return False                 # garbage or NaN: this frame has no joints
+
+        def read_auto() -> bool:
+            getd(JA, ja)
+            j0, j1, j2 = ja[0], ja[1], ja[2]
+            if not (me.frames & 63) and me._watch_frozen(j0, j1, j2, getl):
+                me._read_joints = read_encoders      # the angles froze: encoders from now on
+                return read_encoders()
+            if -A < j0 < A and -A < j1 < A and -A < j2 < A:
+                joints[0] = j0
+                joints[1] = j1
+                joints[2] = j2
+                return True
+            return read_encoders()       # this frame's angles are unusable: its encoders
+
+        return {JointSource.AUTO: read_auto, JointSource.ANGLES: read_angles,
+                JointSource.ENCODERS: read_encoders}
+
+    def _servo_calls(self, lib: hd.HDLibrary) -> _ServoCalls:
+        """The servo callback's libHD functions, bound with exact types (``HDLibrary.exact``)."""
+        d3, l6, i1 = type(self._ja), type(self._enc), type(self._btn)
+        x = lib.exact
+        return _ServoCalls(
+            make_current=x("hdMakeCurrentDevice", None, hd.HHD), begin=x("hdBeginFrame", None, hd.HHD),
+            end=x("hdEndFrame", None, hd.HHD), getd=x("hdGetDoublev", None, hd.HDenum, d3),
+            setd=x("hdSetDoublev", None, hd.HDenum, d3), geti=x("hdGetIntegerv", None, hd.HDenum, i1),
+            getl=x("hdGetLongv", None, hd.HDenum, l6), get_error=x("hdGetError", hd.HDErrorInfo),
+            stamp=x("hdGetSchedulerTimeStamp", hd.HDdouble), enable=x("hdEnable", None, hd.HDenum),
+            disable=x("hdDisable", None, hd.HDenum))
+
+    def _make_servo(self, tick: Callable[[RawSample, MotorCommand], object]) -> Callable[[Any], int]:
+        """The per-frame callback, run in the vendor's scheduler thread at its rate: read
+        the frame into the servo sample (the joints by the JointSource's reader), run
+        ``tick``, send its torque. Everything it touches is bound to a local here:
+        plain floats, preallocated ctypes buffers, one hdGetError per frame on the
+        fast path, no allocation that outlives the frame."""
+        lib, h = self._hd()
+        make_current, begin, end, getd, setd, geti, getl, get_error, stamp, enable, disable = \
+            self._servo_calls(lib)
+        me = self
+        ga, btn, tq, zero = self._ga, self._btn, self._tq, self._zero
         sample, cmd = self._sample, self._cmd
-        joints, gimbal, values = sample.joints, sample.gimbal, cmd.values
+        gimbal, values = sample.gimbal, cmd.values
         perf, t0 = time.perf_counter, self._t0
-        scale = self.encoder_rad_per_count
-        self._source = _JOINT_SOURCES[self.joint_source]
+        self._source = JointSource.named(self.joint_source)
         self._frozen_ref = None
         self._frozen_hits = 0
-        JA, GA, BT, EN = (hd.HD_CURRENT_JOINT_ANGLES, hd.HD_CURRENT_GIMBAL_ANGLES,
-                          hd.HD_CURRENT_BUTTONS, hd.HD_CURRENT_ENCODER_VALUES)
+        self._read_joints = self._joint_readers(getd, getl)[self._source]
+        GA, BT = hd.HD_CURRENT_GIMBAL_ANGLES, hd.HD_CURRENT_BUTTONS
         JT, FO = hd.HD_CURRENT_JOINT_TORQUE, hd.HD_FORCE_OUTPUT
         CONTINUE, DONE = hd.HD_CALLBACK_CONTINUE, hd.HD_CALLBACK_DONE
-        A, T = _ANGLE_SANE, _TORQUE_SANE
+        T = _TORQUE_SANE
+
+        def absurd_torque() -> None:
+            setd(JT, zero)
+            me._record(CommandError(f"non-finite or absurd torque {list(values)} mN·m not sent"))
+
+        def stop() -> int:
+            """The tick returned False: forces off, the clock stops."""
+            make_current(h)
+            disable(FO)
+            me.forces_on = False
+            me._servo_finished(None)
+            return DONE
+
+        def arm_forces() -> int:
+            """Forces on, once a first valid frame was read (and after a safety trip's reset)."""
+            enable(FO)
+            e = get_error()
+            if e.errorCode:
+                return me._on_hd_errors(e)
+            me.forces_on = True
+            return CONTINUE
+
+        def abort(exc: BaseException, in_frame: bool) -> int:
+            """An exception in the frame (nothing may escape into C): torque zero, forces
+            off, the clock stops with the exception recorded."""
+            try:
+                if in_frame:
+                    setd(JT, zero)
+                    end(h)
+                make_current(h)
+                disable(FO)
+                me.forces_on = False
+                lib.drain()
+            except BaseException:  # noqa: BLE001
+                pass
+            me._servo_finished(exc)
+            return DONE
 
         pinned = [False]
 
-        def servo(_data) -> int:
+        def servo(_data: Any) -> int:
             in_frame = False
             try:
                 if not pinned[0]:
@@ -611,24 +750,7 @@ class OpenHapticsTransport(Transport):
                 make_current(h)
                 begin(h)
                 in_frame = True
-                valid = True
-                source = me._source
-                if source != 2:
-                    getd(JA, ja)
-                    j0, j1, j2 = ja[0], ja[1], ja[2]
-                    if source == 0 and not (me.frames & 63):
-                        source = me._watch_frozen(j0, j1, j2, getl)
-                if source == 2 or not (-A < j0 < A and -A < j1 < A and -A < j2 < A):
-                    if source == 1:
-                        valid = False
-                    else:
-                        getl(EN, enc)
-                        j0, j1, j2 = enc[0] * scale, enc[1] * scale, enc[2] * scale
-                        me.encoder_frames += 1
-                if valid:
-                    joints[0] = j0
-                    joints[1] = j1
-                    joints[2] = j2
+                valid = me._read_joints()
                 getd(GA, ga)
                 gimbal[0] = ga[0]
                 gimbal[1] = ga[1]
@@ -647,9 +769,7 @@ class OpenHapticsTransport(Transport):
                         tq[2] = v2
                         setd(JT, tq)
                     else:
-                        setd(JT, zero)
-                        me._record(CommandError(f"non-finite or absurd torque {list(values)} mN·m "
-                                                f"not sent"))
+                        absurd_torque()
                 else:
                     setd(JT, zero)
                 end(h)
@@ -659,31 +779,12 @@ class OpenHapticsTransport(Transport):
                 if e.errorCode:
                     return me._on_hd_errors(e)
                 if go_on is False:
-                    make_current(h)
-                    disable(FO)
-                    me.forces_on = False
-                    me._servo_finished(None)
-                    return DONE
+                    return stop()
                 if not me.forces_on and valid and not me._safety_tripped:
-                    enable(FO)              # forces only after a first valid frame
-                    e = get_error()
-                    if e.errorCode:
-                        return me._on_hd_errors(e)
-                    me.forces_on = True
+                    return arm_forces()
                 return CONTINUE
             except BaseException as exc:  # noqa: BLE001 - nothing may escape into C
-                try:
-                    if in_frame:
-                        setd(JT, zero)
-                        end(h)
-                    make_current(h)
-                    disable(FO)
-                    me.forces_on = False
-                    lib.drain()
-                except BaseException:  # noqa: BLE001
-                    pass
-                me._servo_finished(exc)
-                return DONE
+                return abort(exc, in_frame)
 
         return servo
 
@@ -717,6 +818,11 @@ def _c_numeric_locale():
         yield
     finally:
         locale.setlocale(locale.LC_NUMERIC, previous)
+
+
+def _no_reader() -> bool:
+    """The joint reader before the servo callback is made (never called by it)."""
+    return False
 
 
 def _sane_torque(v: float) -> float:

@@ -60,6 +60,10 @@ __all__ = ["VENDOR_TO_BASE_ROTATION", "vendor_joints_to_model", "model_joints_to
            "gimbal_counts_to_model", "model_gimbal_to_counts"]
 
 Number = Union[float, np.ndarray]
+#: three floats or three arrays (the unit maps return what they are given)
+Triple = tuple[Number, Number, Number]
+#: a point or vector (3,), or N of them (N, 3)
+Points = Union[Sequence[float], Sequence[Sequence[float]], np.ndarray]
 
 #: p_base = R · p_hd (rotation part): base x = hd z, base y = hd x, base z = hd y
 VENDOR_TO_BASE_ROTATION = np.array([[0.0, 0.0, 1.0],
@@ -127,34 +131,34 @@ def _points(p, name: str) -> np.ndarray:
     return as_vectors(p, name, 3)
 
 
-def vendor_position_mm_to_base(p_hd: Sequence[float], model: DeviceModel = OMNI) -> np.ndarray:
+def vendor_position_mm_to_base(p_hd: Points, model: DeviceModel = OMNI) -> np.ndarray:
     """Vendor position(s) (mm, HD frame) → base position(s) (m): (3,) → (3,), (N, 3) → (N, 3)."""
     a = _points(p_hd, "p_hd")
     return np.asarray(model.vendor_origin) + 0.001 * a[..., [2, 0, 1]]
 
 
-def base_to_vendor_position_mm(p: Sequence[float], model: DeviceModel = OMNI) -> np.ndarray:
+def base_to_vendor_position_mm(p: Points, model: DeviceModel = OMNI) -> np.ndarray:
     """Base position(s) (m) → vendor position(s) (mm, HD frame): (3,) → (3,), (N, 3) → (N, 3)."""
     a = _points(p, "p") - np.asarray(model.vendor_origin)
     return 1000.0 * a[..., [1, 2, 0]]
 
 
-def vendor_force_to_base(f_hd: Sequence[float]) -> np.ndarray:
+def vendor_force_to_base(f_hd: Points) -> np.ndarray:
     """A force (N) in vendor axes (HD_CURRENT_FORCE) → base axes: (3,) → (3,), (N, 3) → (N, 3)."""
     return _points(f_hd, "f_hd")[..., [2, 0, 1]]
 
 
-def base_force_to_vendor(f: Sequence[float]) -> np.ndarray:
+def base_force_to_vendor(f: Points) -> np.ndarray:
     """A force (N) in base axes → vendor axes (for HD_CURRENT_FORCE): (3,) or (N, 3)."""
     return _points(f, "f")[..., [1, 2, 0]]
 
 
-def vendor_velocity_mm_s_to_base(v_hd: Sequence[float]) -> np.ndarray:
+def vendor_velocity_mm_s_to_base(v_hd: Points) -> np.ndarray:
     """A tip velocity in vendor axes, mm/s (HD_CURRENT_VELOCITY) → base axes, m/s."""
     return 0.001 * _points(v_hd, "v_hd")[..., [2, 0, 1]]
 
 
-def base_velocity_to_vendor_mm_s(v: Sequence[float]) -> np.ndarray:
+def base_velocity_to_vendor_mm_s(v: Points) -> np.ndarray:
     """A tip velocity in base axes, m/s → vendor axes, mm/s."""
     return 1000.0 * _points(v, "v")[..., [1, 2, 0]]
 
@@ -185,13 +189,13 @@ def _wrap(a):
     return (a + pi) % _TWO_PI - pi
 
 
-def gimbal_counts_to_vendor(c0, c1, c2, model: DeviceModel = OMNI) -> tuple:
+def gimbal_counts_to_vendor(c0, c1, c2, model: DeviceModel = OMNI) -> Triple:
     """Potentiometer counts → vendor gimbal angles (rad): (c − centre) · rad_per_count."""
     k, c = model.gimbal_rad_per_count, model.gimbal_center_count
     return ((c0 - c) * k, (c1 - c) * k, (c2 - c) * k)
 
 
-def vendor_gimbal_to_counts(g0, g1, g2, model: DeviceModel = OMNI) -> tuple:
+def vendor_gimbal_to_counts(g0, g1, g2, model: DeviceModel = OMNI) -> Triple:
     """Vendor gimbal angles (rad) → potentiometer counts (ints, saturated to 0..GIMBAL_COUNT_MAX).
 
     Rounds half up. Floats give Python ints (plain math, for emulators' ticks);
@@ -203,13 +207,14 @@ def vendor_gimbal_to_counts(g0, g1, g2, model: DeviceModel = OMNI) -> tuple:
         g0, g1, g2, top = float(g0), float(g1), float(g2), GIMBAL_COUNT_MAX
         return (min(max(floor(g0 * k + c), 0), top), min(max(floor(g1 * k + c), 0), top),
                 min(max(floor(g2 * k + c), 0), top))
-    return tuple(np.clip(np.floor(np.asarray(g, dtype=float) * k + c), 0, GIMBAL_COUNT_MAX)
-                 .astype(np.int64) for g in (g0, g1, g2))
+    a0, a1, a2 = (np.clip(np.floor(np.asarray(g, dtype=float) * k + c), 0, GIMBAL_COUNT_MAX)
+                  .astype(np.int64) for g in (g0, g1, g2))
+    return (a0, a1, a2)
 
 
 def vendor_gimbal_to_model(g0, g1, g2, model: DeviceModel = OMNI,
                            signs: Optional[Sequence[float]] = None,
-                           offsets: Optional[Sequence[float]] = None) -> tuple:
+                           offsets: Optional[Sequence[float]] = None) -> Triple:
     """Vendor gimbal angles (rad, HD_CURRENT_GIMBAL_ANGLES) → model (yaw, pitch, roll) (rad).
 
     ``angle_i = sign_i · g_i + offset_i``; signs and offsets default to the
@@ -222,7 +227,7 @@ def vendor_gimbal_to_model(g0, g1, g2, model: DeviceModel = OMNI,
 
 def model_gimbal_to_vendor(yaw, pitch, roll, model: DeviceModel = OMNI,
                            signs: Optional[Sequence[float]] = None,
-                           offsets: Optional[Sequence[float]] = None) -> tuple:
+                           offsets: Optional[Sequence[float]] = None) -> Triple:
     """Model (yaw, pitch, roll) (rad) → vendor gimbal angles (rad), wrapped into [−π, π).
 
     The inverse of ``vendor_gimbal_to_model`` up to whole turns (a
@@ -235,7 +240,7 @@ def model_gimbal_to_vendor(yaw, pitch, roll, model: DeviceModel = OMNI,
 
 def gimbal_counts_to_model(c0, c1, c2, model: DeviceModel = OMNI,
                            signs: Optional[Sequence[float]] = None,
-                           offsets: Optional[Sequence[float]] = None) -> tuple:
+                           offsets: Optional[Sequence[float]] = None) -> Triple:
     """Potentiometer counts → model (yaw, pitch, roll) (rad)."""
     return vendor_gimbal_to_model(*gimbal_counts_to_vendor(c0, c1, c2, model), model,
                                   signs, offsets)
@@ -243,7 +248,7 @@ def gimbal_counts_to_model(c0, c1, c2, model: DeviceModel = OMNI,
 
 def model_gimbal_to_counts(yaw, pitch, roll, model: DeviceModel = OMNI,
                            signs: Optional[Sequence[float]] = None,
-                           offsets: Optional[Sequence[float]] = None) -> tuple:
+                           offsets: Optional[Sequence[float]] = None) -> Triple:
     """Model (yaw, pitch, roll) (rad) → potentiometer counts (what a simulated pot reports)."""
     return vendor_gimbal_to_counts(*model_gimbal_to_vendor(yaw, pitch, roll, model, signs, offsets),
                                    model)

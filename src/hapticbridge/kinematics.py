@@ -479,15 +479,15 @@ def tip_velocity(q: ArrayLike, qd: ArrayLike, model: DeviceModel = OMNI) -> np.n
                          J[3] * d[0] + J[4] * d[1] + J[5] * d[2],
                          J[6] * d[0] + J[7] * d[1] + J[8] * d[2]))
     a = _as_batch(q, "q")
-    d = _as_batch(qd, "qd")
-    if d.shape != a.shape:
-        raise ValueError(f"qd must have the shape of q {a.shape}, got {d.shape}")
+    da = _as_batch(qd, "qd")
+    if da.shape != a.shape:
+        raise ValueError(f"qd must have the shape of q {a.shape}, got {da.shape}")
     l2, l3 = model.l2, model.l3
     out = np.empty_like(a)
     for i, j, S, C in _trig_chunks(a):
         s1, s2, s3 = S
         c1, c2, c3 = C
-        d1, d2, d3 = d[i:j, 0], d[i:j, 1], d[i:j, 2]
+        d1, d2, d3 = da[i:j, 0], da[i:j, 1], da[i:j, 2]
         w = (l2 * c2 + l3 * s3) * d1          # r·θ̇1: tangential speed
         u = l3 * c3 * d3 - l2 * s2 * d2       # ṙ: radial speed in the arm's plane
         out[i:j, 0] = c1 * u - s1 * w
@@ -571,19 +571,19 @@ def ik(p: ArrayLike, model: DeviceModel = OMNI, branch: str = "elbow_up", *,
         return q
     a = _as_batch(p, "p")
     n = a.shape[0]
-    hint = None
+    hints: Optional[np.ndarray] = None
     if q_hint is not None:
-        hint = np.asarray(q_hint, dtype=float)
-        if hint.shape == (3,):
-            hint = np.broadcast_to(hint, (n, 3))
-        hint = _as_batch(hint, "q_hint")
-        if hint.shape != (n, 3):
-            raise ValueError(f"q_hint must have shape (3,) or ({n}, 3), got {hint.shape}")
+        hints = np.asarray(q_hint, dtype=float)
+        if hints.shape == (3,):
+            hints = np.broadcast_to(hints, (n, 3))
+        hints = _as_batch(hints, "q_hint")
+        if hints.shape != (n, 3):
+            raise ValueError(f"q_hint must have shape (3,) or ({n}, 3), got {hints.shape}")
     sign = 1.0 if branch == "elbow_up" else -1.0
     out = np.empty((n, 3))
     for i in range(0, n, _CHUNK):
         j = min(n, i + _CHUNK)
-        _ik_block(a, i, j, None if hint is None else hint[i:j], model, sign, clamp, out[i:j])
+        _ik_block(a, i, j, None if hints is None else hints[i:j], model, sign, clamp, out[i:j])
     if limits:
         _require_limits(out, model)
     return out
@@ -667,9 +667,9 @@ def _ik_block(a: np.ndarray, i: int, j: int, hint: Optional[np.ndarray], model: 
     np.arctan2(dz, r, out=q2)
     q2 += sign * np.arctan2(heron, num)
     heron *= sign
-    k = 1.0 / (2.0 * Rs * Rs)  # (l2/R)·(1/(2·l2·R))
-    l2c2 = (r * num - dz * heron) * k
-    l2s2 = (dz * num + r * heron) * k
+    inv = 1.0 / (2.0 * Rs * Rs)  # (l2/R)·(1/(2·l2·R))
+    l2c2 = (r * num - dz * heron) * inv
+    l2s2 = (dz * num + r * heron) * inv
     folded = ~positive  # l2 == l3 and the tip at (within 1e-12 m of) the shoulder: θ2 free, keep the hint
     if folded.any():
         q2f = hint[folded, 1] if hint is not None else pi / 2.0

@@ -129,7 +129,8 @@ def quat_from_matrix(R) -> np.ndarray:
     for i in range(0, flat.shape[0], _CHUNK):
         f = flat[i:i + _CHUNK]
         _check_rotations(f, i)
-        _quat_from_rows(*(f[:, k] for k in range(9)), out=out[i:i + _CHUNK])
+        _quat_from_rows(f[:, 0], f[:, 1], f[:, 2], f[:, 3], f[:, 4], f[:, 5], f[:, 6], f[:, 7], f[:, 8],
+                        out=out[i:i + _CHUNK])
     return out
 
 
@@ -192,7 +193,7 @@ def quat_conjugate(q) -> np.ndarray:
     return out
 
 
-def quat_angle(a, b) -> np.ndarray:
+def quat_angle(a, b) -> Union[float, np.ndarray]:
     """Angle (rad, 0..π) of the rotation between orientations a and b (x, y, z, w); (4,) or (N, 4)."""
     qa, qb = as_vectors(a, "a", 4), as_vectors(b, "b", 4)
     na, nb = np.linalg.norm(qa, axis=-1), np.linalg.norm(qb, axis=-1)

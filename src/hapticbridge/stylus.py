@@ -187,7 +187,8 @@ def stylus_pose(q, gimbal, model: DeviceModel = OMNI) -> StylusPose:
     ga = as_vectors(gimbal, "gimbal", 3)
     if qa.ndim == 1 and ga.ndim == 1:
         q1, q2, q3 = qa.tolist()
-        rot = stylus_rotation_fast(q1, q2, q3, *ga.tolist(), model)
+        yaw, pitch, roll = ga.tolist()
+        rot = stylus_rotation_fast(q1, q2, q3, yaw, pitch, roll, model)
         R = np.array(rot).reshape(3, 3)
         r = model.l2 * cos(q2) + model.l3 * sin(q3)
         p = np.array((cos(q1) * r, sin(q1) * r, model.l1 + model.l2 * sin(q2) - model.l3 * cos(q3)))

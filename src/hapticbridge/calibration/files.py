@@ -13,8 +13,9 @@ import numbers
 import os
 import re
 import reprlib
+import sys
 from math import pi
-from typing import Any, Mapping, Sequence, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 from ..errors import CalibrationError, HapticBridgeError
 
@@ -300,7 +301,7 @@ def _toml_check(text: str, path: str, *, long_ints: bool) -> None:
     key: list = []            # the key being assigned at the top level
     pending: list = []        # key parts read since the last '=', ',' or newline
     stack: list = []          # open arrays/inline tables: [kind, key or index]
-    header = None             # the keys of a [header] being read
+    header: Optional[list] = None   # the keys of a [header] being read
     in_value = False          # after '=' (or inside an array)
     line_start = True
 
@@ -364,9 +365,9 @@ def _toml_check(text: str, path: str, *, long_ints: bool) -> None:
 
 
 def _parse_toml(text: str, path: str) -> dict:
-    try:
-        import tomllib  # Python ≥ 3.11
-    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover - Python 3.10
         try:
             import tomli as tomllib
         except ModuleNotFoundError:

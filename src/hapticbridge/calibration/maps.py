@@ -93,6 +93,7 @@ def _unit_defaults(model: DeviceModel, joint_units: str, gimbal_units: str, torq
     else:
         raise CalibrationError(f"unknown gimbal units {gimbal_units!r}; known: {', '.join(GIMBAL_UNITS)}")
     inf3 = [math.inf] * 3
+    torque: dict[str, Optional[list[float]]]
     if torque_units == TORQUE_MODEL_NM:
         torque = {"signs": one, "scales": one, "limits": inf3}
     elif torque_units == TORQUE_VENDOR_MNM:     # τ_vendor = (−τ1, τ2, τ3)·1000

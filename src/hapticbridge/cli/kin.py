@@ -120,7 +120,8 @@ def run_fk(args: argparse.Namespace) -> int:
         if args.vendor:
             from ..stylus import vendor_gimbal_to_model
             rep["vendor_gimbal_rad"] = g
-            g = list(vendor_gimbal_to_model(*g, MODELS[args.model]))
+            g0, g1, g2 = g
+            g = list(vendor_gimbal_to_model(g0, g1, g2, MODELS[args.model]))
         rep.update(_stylus_report(q, g, MODELS[args.model]))
     if args.json:
         print(json.dumps(rep))

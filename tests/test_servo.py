@@ -1,4 +1,5 @@
-"""The servo loop and its timing statistics.
+"""The servo loop: its clocks, errors, waiters and scheduling settings (the statistics:
+test_timing.py; the process-wide settings: test_runtime.py).
 
 Real-time tests are short and tolerant of a loaded machine: they assert that
 the loop ran and that its statistics are consistent, never how fast it was.
@@ -15,7 +16,7 @@ import tracemalloc
 
 import pytest
 
-from hapticbridge.servo import CONTRACT_KEYS, CpuLatencyRequest, ServoLoop, TimingStats
+from hapticbridge.servo import CONTRACT_KEYS, CpuLatencyRequest, ServoLoop, TickWaiters
 
 PERIOD = 0.001
 
@@ -58,84 +59,7 @@ def assert_ordered(d, prefix):
     assert p50 <= p99 <= p999 <= mx
 
 
-# -- TimingStats ---------------------------------------------------------------------------
-
-def test_stats_percentiles_from_known_periods():
-    st = TimingStats(max_us=5000, period=0.001)
-    st.record(-1, 2_000)                       # the first tick: no period
-    for _ in range(990):
-        st.record(1_000_000, 2_000)             # exactly nominal
-    for _ in range(9):
-        st.record(1_100_000, 3_000)             # 100 µs late
-    st.record(4_000_000, 1_500_000)             # one long one, compute beyond the period
-    d = st.as_dict()
-    assert set(CONTRACT_KEYS) <= set(d)
-    assert d["ticks"] == 1001
-    assert d["period_p50_us"] == 1000.0
-    assert d["period_p99_us"] == 1000.0         # 990/1000 periods at nominal
-    assert d["period_p999_us"] == 1100.0
-    assert d["period_max_us"] == 4000.0
-    assert d["jitter_p50_us"] == 0.0 and d["jitter_p999_us"] == 100.0 and d["jitter_max_us"] == 3000.0
-    assert d["compute_p50_us"] == 2.0 and d["compute_max_us"] == 1500.0
-    assert d["overruns"] == 1
-    mean = (990 * 1000 + 9 * 1100 + 4000) / 1000
-    assert d["period_mean_us"] == pytest.approx(mean)
-    assert d["rate_hz"] == pytest.approx(1e6 / mean)
-
-
-def test_stats_overflow_bin_reports_the_exact_maximum():
-    st = TimingStats(max_us=100, period=0.00005)
-    for _ in range(10):
-        st.record(250_321, 10)
-    d = st.as_dict()
-    assert d["period_p50_us"] == d["period_max_us"] == pytest.approx(250.321)
-
-
-def test_stats_reset_and_empty():
-    st = TimingStats()
-    st.record(1_000_000, 1_000)
-    st.missed += 3
-    st.reset()
-    d = st.as_dict()
-    assert d["ticks"] == 0 and d["missed"] == 0 and d["period_p50_us"] is None
-    assert d["rate_hz"] == 0.0
-    assert sum(st.period_hist) == sum(st.compute_hist) == 0
-
-
-def test_stats_record_allocates_nothing_that_survives():
-    st = TimingStats()
-    st.record(1_000_000, 1_000)
-    tracemalloc.start()
-    try:
-        before = tracemalloc.get_traced_memory()[0]
-        for k in range(20_000):
-            st.record(999_000 + k % 3000, 1_000 + k % 700)
-        after = tracemalloc.get_traced_memory()[0]
-    finally:
-        tracemalloc.stop()
-    assert after - before < 4096
-
-
-@pytest.mark.parametrize("kwargs", [{"max_us": 5}, {"max_us": 1.5}, {"period": 0.0},
-                                    {"period": float("nan")}])
-def test_stats_bad_arguments(kwargs):
-    with pytest.raises(ValueError):
-        TimingStats(**kwargs)
-
-
-# -- PM QoS latency request (never the real device in tests: a file stands in) ----------
-
-def test_cpu_latency_request_writes_the_value_and_closes(tmp_path, monkeypatch):
-    target = tmp_path / "cpu_dma_latency"
-    target.write_bytes(b"")
-    monkeypatch.setattr(CpuLatencyRequest, "PATH", str(target))
-    req = CpuLatencyRequest(0)
-    with req:
-        assert req.active and req.error is None
-    assert not req.active
-    assert int.from_bytes(target.read_bytes(), sys.byteorder, signed=True) == 0
-    req.close()                                # idempotent
-
+# -- PM QoS: what the loop reports (the request itself: test_runtime.py) ------------------
 
 def test_cpu_latency_refusal_is_reported(tmp_path, monkeypatch):
     monkeypatch.setattr(CpuLatencyRequest, "PATH", str(tmp_path / "missing"))
@@ -379,6 +303,31 @@ def test_wait_ticks():
     loop.stop()
     w.join(2.0)
     assert late == [False]                                    # woken by stop, not by the timeout
+
+
+def test_tick_waiters_wake_in_order_and_every_one_on_close():
+    """The waiter heap alone, with a counter the test moves (no clock, no timing)."""
+    w = TickWaiters()
+    count = [0]
+    assert w.wait(1, lambda: count[0], timeout=0.01) is False     # not open: no waiting
+    w.open()
+    woke: "queue.Queue[tuple]" = queue.Queue()
+    threads = [threading.Thread(target=lambda n=n: woke.put((n, w.wait(n, lambda: count[0], 30.0))))
+               for n in (7, 3, 5)]
+    for t in threads:
+        t.start()
+    assert wait_until(lambda: len(w._heap) == 3)
+    assert w.wake_at == 3                                        # the smallest first
+    count[0] = 5
+    w.fire(5)
+    assert sorted((woke.get(timeout=5.0), woke.get(timeout=5.0))) == [(3, True), (5, True)]
+    assert w.wake_at == 7
+    w.fire(count[0], final=True)                                 # the loop stopped: wake the rest
+    assert woke.get(timeout=5.0) == (7, False)
+    for t in threads:
+        t.join(5.0)
+    assert w.wake_at > 10 ** 12 and w.wait(6, lambda: count[0], 0.01) is False
+    assert w.wait(5, lambda: count[0]) is True                   # already reached: no waiting
 
 
 def test_stop_from_inside_the_tick():

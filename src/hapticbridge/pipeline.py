@@ -20,7 +20,7 @@ from .estimation import JointEstimator
 from .kinematics import fk_jacobian_fast
 from .model import DeviceModel
 from .safety import FAULT_CODES, Safety
-from .servo import BLOCK_SHIFT, histogram_blocks, histogram_percentiles
+from .timing import Histogram
 from .transports.base import Transport
 from .types import MotorCommand, RawSample
 
@@ -119,8 +119,7 @@ class Pipeline:
         self.errors = 0
         self.last_error: Optional[BaseException] = None
         #: histogram of process() durations: the bridge's compute, without transport I/O
-        self.compute_hist = [0] * (_BINS + 1)
-        self.compute_blocks = histogram_blocks(_BINS + 1)   # its block counts (histogram_percentiles)
+        self.compute_histogram = Histogram(_BINS + 1, bin_ns=_BIN_NS, rounded=False)
         self.on_sample: Optional[Callable[[], None]] = None   # device clocks: the servo's mark_sample
 
     @property
@@ -310,11 +309,7 @@ class Pipeline:
             except BaseException as exc:  # noqa: BLE001 - a bug must zero the output, not kill the loop
                 self._internal_fault(exc, cmd)
             self.tick += 1
-            i = (perf_counter_ns() - start) // _BIN_NS
-            if i > _BINS:
-                i = _BINS
-            self.compute_hist[i] += 1          # the bin before its block
-            self.compute_blocks[i >> BLOCK_SHIFT] += 1
+            self.compute_histogram.record(perf_counter_ns() - start)
             if self.waiting:
                 self.tick_event.notify_all()
         finally:
@@ -364,9 +359,8 @@ class Pipeline:
     def compute_stats(self) -> dict:
         """Percentiles of the bridge's own work per tick (µs): calibration to motor
         command, without the transport's I/O (nor a simulated device's physics)."""
-        values = histogram_percentiles(self.compute_hist, self.compute_blocks, (0.5, 0.99, 0.999))
-        return {f"pipeline_{key}_us": None if v is None else v * _BIN_NS / 1000.0
-                for key, v in zip(("p50", "p99", "p999"), values)}
+        values = self.compute_histogram.percentiles_us((0.5, 0.99, 0.999))
+        return {f"pipeline_{key}_us": v for key, v in zip(("p50", "p99", "p999"), values)}
 
     def add_tap(self, fn: Callable[["Pipeline"], None]) -> None:
         """Call ``fn(pipeline)`` after every tick (copy-on-write: safe from any thread)."""

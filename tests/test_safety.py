@@ -1,4 +1,5 @@
 """Safety: validation, clamps, guards and the fault latch (no device needed)."""
+import json
 import math
 
 import numpy as np
@@ -7,8 +8,8 @@ import pytest
 import hapticbridge as hb
 from hapticbridge.errors import CommandError
 from hapticbridge.model import OMNI, TOUCH
-from hapticbridge.safety import (FAULT_CODES, BoxWorkspace, Safety, SphereWorkspace,
-                                 validate_scalar, validate_vector)
+from hapticbridge.safety import (FAULT_CODES, FAULT_NAMES, BoxWorkspace, FaultKind, Safety,
+                                 SphereWorkspace, validate_scalar, validate_vector)
 
 
 # -- validation ---------------------------------------------------------------
@@ -155,6 +156,33 @@ def test_first_fault_wins_until_cleared():
     assert not s.faulted and s.fault is None and s.fault_code == 0 and s.fault_tick is None
     assert s.latch(FAULT_CODES["workspace"], "third")
     assert s.fault == "third"
+
+
+#: the fault codes of the state and of recordings (the file format): they never change
+RECORDED_FAULT_CODES = {"none": 0, "user_callback": 1, "user_overrun": 2, "bad_user_force": 3,
+                        "transport": 4, "link_lost": 5, "velocity": 6, "workspace": 7,
+                        "internal": 8, "device": 9, "bad_output": 10}
+
+
+def test_fault_kinds_are_an_int_enum_of_the_recorded_codes():
+    assert {k.label: k.value for k in FaultKind} == RECORDED_FAULT_CODES
+    assert dict(FAULT_CODES) == RECORDED_FAULT_CODES
+    assert dict(FAULT_NAMES) == {c: n for n, c in RECORDED_FAULT_CODES.items()}
+    assert all(type(c) is int for c in FAULT_CODES.values())
+    with pytest.raises(TypeError):
+        FAULT_CODES["velocity"] = 99          # derived from the enum: read-only
+    assert FAULT_CODES["velocity"] == 6
+
+
+def test_a_latched_fault_kind_shows_as_its_plain_code_and_name():
+    s = Safety()
+    assert s.latch(FaultKind.LINK_LOST, "gone")
+    assert type(s.fault_code) is int and s.fault_code == 5 and s.fault_name == "link_lost"
+    st = json.loads(json.dumps(s.stats()))
+    assert st["fault_code"] == 5 and st["fault"] == "gone"
+    s.clear()
+    s.latch(0, "no kind given")               # 0 is no fault: it latches as internal
+    assert s.fault_code == FaultKind.INTERNAL == 8 and s.fault_name == "internal"
 
 
 # -- guards --------------------------------------------------------------------

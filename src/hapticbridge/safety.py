@@ -34,8 +34,9 @@ Guards:
 Norms are overflow-safe: a huge but finite force (1e300 N) is clamped to
 ``max_force`` like any other, only inf and NaN latch ``bad_output``.
 
-Fault codes (``FAULT_CODES``, shared with the pipeline and recordings) are
-small ints, 0 meaning no fault.
+Fault kinds are the ``FaultKind`` enum, whose values are the small integer
+codes the state and recordings carry (0 meaning no fault); ``fault_code`` is
+that plain int and ``fault_name`` its name (``FaultKind.label``).
 """
 from __future__ import annotations
 
@@ -44,31 +45,44 @@ import numbers
 import threading
 import time
 from collections.abc import Mapping, Sequence, Set
+from enum import IntEnum
 from time import perf_counter_ns
+from types import MappingProxyType
 from typing import Any, Callable, Optional, Union
 
 from .errors import CommandError
 from .model import OMNI, DeviceModel
 
-__all__ = ["FAULT_CODES", "FAULT_NAMES", "Safety", "SphereWorkspace", "BoxWorkspace",
+__all__ = ["FAULT_CODES", "FAULT_NAMES", "FaultKind", "Safety", "SphereWorkspace", "BoxWorkspace",
            "validate_vector", "validate_scalar"]
 
-#: fault codes written into the state and recordings (0 = no fault); the
-#: single table the pipeline, the state and the recorder use
-FAULT_CODES = {
-    "none": 0,
-    "user_callback": 1,
-    "user_overrun": 2,
-    "bad_user_force": 3,
-    "transport": 4,
-    "link_lost": 5,
-    "velocity": 6,
-    "workspace": 7,
-    "internal": 8,
-    "device": 9,
-    "bad_output": 10,
-}
-FAULT_NAMES = {code: name for name, code in FAULT_CODES.items()}
+
+class FaultKind(IntEnum):
+    """Why the fault latch closed. The values are the fault codes written into the
+    state and recordings (the file format: never renumber); 0 is no fault."""
+
+    NONE = 0
+    USER_CALLBACK = 1      # an on_tick callback raised
+    USER_OVERRUN = 2       # on_tick over its budget overrun_limit ticks in a row
+    BAD_USER_FORCE = 3     # on_tick returned something that is not 3 finite numbers
+    TRANSPORT = 4          # the transport failed to read or write
+    LINK_LOST = 5          # no fresh sample for too long, or the link closed
+    VELOCITY = 6           # tip speed over max_velocity
+    WORKSPACE = 7          # tip outside the workspace guard
+    INTERNAL = 8           # a bug in the tick or the servo loop
+    DEVICE = 9             # the device (firmware, vendor driver) reported a fault
+    BAD_OUTPUT = 10        # a non-finite force or torque reached the clamps
+
+    @property
+    def label(self) -> str:
+        """The name shown in states, stats and JSON ("link_lost")."""
+        return self.name.lower()
+
+
+#: fault name → code (plain ints), read-only, derived from FaultKind
+FAULT_CODES: Mapping[str, int] = MappingProxyType({k.label: k.value for k in FaultKind})
+#: fault code → name, read-only
+FAULT_NAMES: Mapping[int, str] = MappingProxyType({k.value: k.label for k in FaultKind})
 
 
 def _speed(v: float) -> str:
@@ -383,7 +397,7 @@ class Safety:
         with self._lock:
             if self.faulted:
                 return False
-            self.fault_code = int(code) if code else FAULT_CODES["internal"]
+            self.fault_code = int(code) if code else FaultKind.INTERNAL.value
             self.fault = str(reason)
             self.fault_time = time.monotonic()
             self.fault_tick = self.ticks
@@ -421,7 +435,7 @@ class Safety:
         if n2 <= self._f2:
             return (fx, fy, fz)
         if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
-            self.latch(FAULT_CODES["bad_output"], f"non-finite force command ({fx}, {fy}, {fz}) N")
+            self.latch(FaultKind.BAD_OUTPUT, f"non-finite force command ({fx}, {fy}, {fz}) N")
             return (0.0, 0.0, 0.0)
         self.force_clamps += 1
         # scaled first: fx² overflows to inf for |fx| > 1.3e154, a finite force all the same
@@ -441,7 +455,7 @@ class Safety:
         if -l1 <= t1 <= l1 and -l2 <= t2 <= l2 and -l3 <= t3 <= l3:
             return (t1, t2, t3)
         if not (math.isfinite(t1) and math.isfinite(t2) and math.isfinite(t3)):
-            self.latch(FAULT_CODES["bad_output"], f"non-finite torque command ({t1}, {t2}, {t3}) N·m")
+            self.latch(FaultKind.BAD_OUTPUT, f"non-finite torque command ({t1}, {t2}, {t3}) N·m")
             return (0.0, 0.0, 0.0)
         self.torque_clamps += 1
         return (l1 if t1 > l1 else (-l1 if t1 < -l1 else t1),
@@ -485,7 +499,7 @@ class Safety:
         if self._v2 > 0.0 and not v2 <= self._v2:
             self.velocity_trips += 1
             speed = math.hypot(vx, vy, vz)     # v2 overflows to inf from |v| ≈ 1.3e154 m/s
-            self.latch(FAULT_CODES["velocity"], f"velocity guard: tip speed {_speed(speed)} m/s exceeds "
+            self.latch(FaultKind.VELOCITY, f"velocity guard: tip speed {_speed(speed)} m/s exceeds "
                                                 f"{self.max_velocity:.3f} m/s")
             return False
         ws = self._workspace
@@ -498,7 +512,7 @@ class Safety:
                     self.workspace_exits += 1
                     self._outside = True
                 if self._workspace_action == "latch":
-                    self.latch(FAULT_CODES["workspace"], f"workspace guard: {ws.describe(x, y, z)}")
+                    self.latch(FaultKind.WORKSPACE, f"workspace guard: {ws.describe(x, y, z)}")
                     return False
         return True
 
@@ -517,7 +531,7 @@ class Safety:
         try:
             out = fn(state)
         except BaseException as exc:  # noqa: BLE001 - user code must never kill the loop
-            self.latch(FAULT_CODES["user_callback"], f"on_tick raised {type(exc).__name__}: {exc}")
+            self.latch(FaultKind.USER_CALLBACK, f"on_tick raised {type(exc).__name__}: {exc}")
             if not isinstance(exc, Exception):
                 raise   # SystemExit/KeyboardInterrupt: latched here, output zeroed by the pipeline
             return None
@@ -543,10 +557,10 @@ class Safety:
         if values is not None:
             return values
         if "must be finite" in problem:
-            self.latch(FAULT_CODES["bad_user_force"], f"on_tick returned a non-finite force "
+            self.latch(FaultKind.BAD_USER_FORCE, f"on_tick returned a non-finite force "
                                                       f"{_short(out)} ({problem})")
         else:
-            self.latch(FAULT_CODES["bad_user_force"],
+            self.latch(FaultKind.BAD_USER_FORCE,
                        f"on_tick must return a force of 3 finite numbers (N: a list, tuple or array) "
                        f"or None; it returned a {type(out).__name__}: {problem}")
         return None
@@ -564,7 +578,7 @@ class Safety:
         self.user_overruns += 1
         self._consecutive_overruns += 1
         if self._consecutive_overruns >= self.overrun_limit:
-            self.latch(FAULT_CODES["user_overrun"],
+            self.latch(FaultKind.USER_OVERRUN,
                        f"on_tick overran its budget of {budget / 1e3:.0f} µs {self._consecutive_overruns} "
                        f"ticks in a row (last {elapsed_ns / 1e3:.0f} µs)")
         return False

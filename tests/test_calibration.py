@@ -383,7 +383,7 @@ def test_the_parsers_recursion_is_caught_even_past_the_depth_check(tmp_path, mon
     assert str(f) in str(err.value) and "RecursionError" in str(err.value)
 
 
-# -- hostile shapes that cost time or memory (issue 14 item 14) ----------------------------
+# -- hostile shapes that cost time or memory -----------------------------------------------
 # Each load runs in a child process with its address space capped (RLIMIT_AS) and a hang guard,
 # so a regression fails the test instead of exhausting the test machine.
 _CHILD = r'''

@@ -1,4 +1,4 @@
-"""Fuzz: the calibration reader on mutated files (issue 14).
+"""Fuzz: the calibration reader on mutated files.
 
 Valid calibration files (JSON and TOML) are mutated — byte flips, truncations,
 huge numbers, deep nesting, wrong types, NaN/inf, missing and unknown keys —
@@ -190,7 +190,7 @@ BAD_VALUES = st.sampled_from([
     Raw("1" + "0" * 400),                  # OverflowError in float()
     Raw("-" + "9" * 5000),                 # beyond int(str)'s 4300 digits
     Raw("[" * 2000 + "]" * 2000),          # deep nesting
-    Raw("[" * 100_000 + "]" * 100_000),    # the issue's 100 000 brackets
+    Raw("[" * 100_000 + "]" * 100_000),    # 100 000 brackets
     Raw("1e999"), math.nan, math.inf, -math.inf, 1e300, 5e-324, -1.0, 0, 2,
     "text", True, None, [], [1, 2], [1, 2, 3, 4], {"a": 1}, [[1], 2, 3], ["1", 2, 3],
 ])
@@ -247,7 +247,7 @@ def test_unknown_and_missing_keys(data, fmt, extra, in_section):
     assert "unknown key" in str(result) or "not valid" in str(result), str(result)
 
 
-# -- dotted keys (issue 14 item 14): counted in parts, not fooled by dots in quotes ---------------
+# -- dotted keys: counted in parts, not fooled by dots in quotes ---------------
 _BARE = st.text("abcxyz_-09", min_size=1, max_size=4)
 _QUOTED = st.text("ab. #[]{}=,'", max_size=6).map(lambda s: '"' + s + '"')
 _QUOTED_LITERAL = st.text('ab. #[]{}=,"', max_size=6).map(lambda s: "'" + s + "'")

@@ -58,7 +58,7 @@ __all__ = [
     "vendor_position_mm_to_base_fast", "base_to_vendor_position_mm_fast",
     "vendor_transform_to_base", "vendor_force_to_base", "base_force_to_vendor",
     "vendor_velocity_mm_s_to_base", "base_velocity_to_vendor_mm_s",
-    # stylus orientation (from .stylus, issue 8)
+    # the stylus pose (from .stylus)
     "stylus_pose",
 ]
 
@@ -681,4 +681,4 @@ def _ik_block(a: np.ndarray, i: int, j: int, hint: Optional[np.ndarray], model: 
     np.arctan2(r, l2s2, out=out[:, 2])
 
 
-from .stylus import stylus_pose  # noqa: E402  (stylus orientation, issue 8; stylus.py imports no kinematics)
+from .stylus import stylus_pose  # noqa: E402  (re-exported last: stylus.py imports no kinematics)

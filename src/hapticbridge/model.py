@@ -1,16 +1,16 @@
 """Device models: geometry, limits and nominal figures of the OMNI family.
 
 Every length is in metres, every angle in radians, forces in newtons and
-torques in newton-metres. Values marked "estimate" are documented guesses
-(see ../shared/omni-model.md in the developers' notes and the README); they
-live here, in one place, so that they can be identified from data later.
+torques in newton-metres. docs/device.md says where each value comes from;
+values marked "estimate" are documented guesses, kept here in one place so
+that they can be identified from data later.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
 
-__all__ = ["DeviceModel", "OMNI", "TOUCH"]
+__all__ = ["DeviceModel", "OMNI", "TOUCH", "MODELS"]
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ class DeviceModel:
     gimbal_center_count: int = 2048
     #: pen point: distance from the gimbal centre along the stylus axis (m)
     stylus_length: float = 0.039
-    #: vendor gimbal radians → model (URDF) angles: angle = sign·g + offset (stylus.py);
+    #: vendor gimbal radians → model (URDF) angles: angle = sign·g + offset (frames.py);
     #: yaw offset 2π puts vendor zero inside the URDF yaw range; per-device values are calibration
     gimbal_signs: tuple[float, float, float] = (1.0, 1.0, 1.0)
     gimbal_offsets: tuple[float, float, float] = (2.0 * math.pi, 0.0, 0.0)
@@ -172,3 +172,5 @@ class DynamicsParams:
 OMNI = DeviceModel()
 #: The Geomagic Touch: same geometry (no source says otherwise), softer nominal rendering.
 TOUCH = DeviceModel(name="TOUCH", nominal_stiffness=400.0, nominal_damping=4.0, workspace_radius=0.075)
+#: the models by name (lower case): ``?model=`` in URLs, ``--model`` on the command line, the emulator
+MODELS: dict[str, DeviceModel] = {"omni": OMNI, "touch": TOUCH}

@@ -14,7 +14,7 @@ Raw joint units (``Transport.joint_units``):
 Gimbal units: ``"counts"`` (potentiometers; ``default_gimbal_count_map``),
 ``"vendor_rad"`` (γi = sign_i·g_i + offset_i with the model's ``gimbal_signs``
 and ``gimbal_offsets``: yaw = g0 + 2π, pitch = g1, roll = g2 by default, see
-stylus.py), ``"model_rad"``.
+frames.py), ``"model_rad"``.
 Torque units: ``"model_Nm"`` (identity), ``"vendor_mNm"`` ((−τ1, τ2, τ3)·1000),
 ``"counts"`` (integer motor units: ``scales`` in counts per N·m, required).
 
@@ -63,7 +63,7 @@ def default_gimbal_count_map(model: DeviceModel = OMNI) -> dict:
 
     ``model.gimbal_center_count`` reads vendor zero; one count is
     ``model.gimbal_rad_per_count``; then the model's vendor map (``gimbal_signs``,
-    ``gimbal_offsets``; stylus.py). The simulated device encodes its gimbal with
+    ``gimbal_offsets``; frames.py). The simulated device encodes its gimbal with
     exactly this map.
     """
     c = float(model.gimbal_center_count)
@@ -85,7 +85,7 @@ def _unit_defaults(model: DeviceModel, joint_units: str, gimbal_units: str, torq
         raise CalibrationError(f"unknown joint units {joint_units!r}; known: {', '.join(JOINT_UNITS)}")
     if gimbal_units == "counts":
         gimbal = default_gimbal_count_map(model)
-    elif gimbal_units == "vendor_rad":          # γ = sign·g + offset, the model's map (stylus.py)
+    elif gimbal_units == "vendor_rad":          # γ = sign·g + offset, the model's map (frames.py)
         gimbal = {"signs": [float(v) for v in model.gimbal_signs], "offsets": zero, "scales": one,
                   "angle_offsets": [float(v) for v in model.gimbal_offsets]}
     elif gimbal_units == "model_rad":

@@ -133,7 +133,7 @@ def run_fk(args: argparse.Namespace) -> int:
 
 
 def _stylus_report(q, g, model: DeviceModel) -> dict:
-    """The stylus pose (issue 8): orientation (x, y, z, w), stylus axis, pen point."""
+    """The stylus pose: orientation (x, y, z, w), stylus axis, pen point."""
     from ..stylus import gimbal_within_limits, stylus_pose
     pose = stylus_pose(q, g, model)
     return {"gimbal_rad": [float(v) for v in g], "quaternion_xyzw": pose.quaternion.tolist(),

@@ -11,7 +11,7 @@ Compares, in the same run:
 
 Prints one JSON object on stdout (``--json-only`` for just that) and a human
 summary on stderr. Figures are medians over repeated blocks; ratios are
-against numbers measured in this same run. Targets (from issue 2): scalar
+against numbers measured in this same run. Targets: scalar
 fk+jacobian ≤ 1.5 µs, batch fk ≥ 10 M configurations/s, ≥ 10× faster per
 call than roboticstoolbox's fastest form.
 
@@ -21,64 +21,27 @@ call than roboticstoolbox's fastest form.
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import math
 import platform
-import statistics
 import sys
-import time
 
 import numpy as np
+from benchutil import batch_rate as _batch_rate
+from benchutil import per_call_us
 
 from hapticbridge import kinematics as kin
 from hapticbridge.model import OMNI
-from hapticbridge.stylus import stylus_pose_fast  # stylus section (issue 8; tools/bench_stylus.py has more)
+from hapticbridge.stylus import stylus_pose_fast  # the full pose's cost (tools/bench_stylus.py has more)
 
 TARGET_FK_JAC_US = 1.5
 TARGET_BATCH_FK_MPS = 10.0
 TARGET_RTB_RATIO = 10.0
 
 
-def per_call_us(fn, seconds: float, block: int = 200) -> dict:
-    """Median and p90 time (µs) of one call of ``fn()``, from repeated timed blocks."""
-    for _ in range(block):  # warm-up
-        fn()
-    samples = []
-    deadline = time.perf_counter() + seconds
-    gc_was = gc.isenabled()
-    gc.disable()
-    try:
-        while True:
-            t0 = time.perf_counter_ns()
-            for _ in range(block):
-                fn()
-            samples.append((time.perf_counter_ns() - t0) / block / 1000.0)
-            if len(samples) >= 5 and time.perf_counter() > deadline:
-                break
-    finally:
-        if gc_was:
-            gc.enable()
-    samples.sort()
-    return {"median_us": statistics.median(samples),
-            "p90_us": samples[int(0.9 * (len(samples) - 1))],
-            "blocks": len(samples), "calls_per_block": block}
-
-
 def batch_rate(fn, arg, seconds: float, min_reps: int = 3) -> dict:
-    """Median seconds per call of ``fn(arg)`` on a batch, and configurations per second."""
-    fn(arg)
-    times = []
-    deadline = time.perf_counter() + seconds
-    while len(times) < min_reps or time.perf_counter() < deadline:
-        t0 = time.perf_counter()
-        fn(arg)
-        times.append(time.perf_counter() - t0)
-        if len(times) >= 200:
-            break
-    med = statistics.median(times)
-    n = len(arg)
-    return {"n": n, "median_s": med, "mconf_per_s": n / med / 1e6, "reps": len(times)}
+    """``benchutil.batch_rate`` of ``fn(arg)`` on a batch of len(arg) configurations."""
+    return _batch_rate(lambda: fn(arg), len(arg), seconds, min_reps, rate_key="mconf_per_s")
 
 
 # -------------------------------------------------------------- baselines

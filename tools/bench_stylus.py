@@ -14,7 +14,7 @@ Compares, in the same run:
 
 Prints one JSON object on stdout (``--json-only`` for just that) and a human
 summary on stderr. Figures are medians over repeated blocks; ratios are
-against numbers measured in this same run. Targets (issue 8): scalar
+against numbers measured in this same run. Targets: scalar
 ``stylus_pose_fast`` ≤ 3 µs, batch ``stylus_pose`` ≥ 2 M poses/s.
 
     python tools/bench_stylus.py --quick          # a few seconds
@@ -23,15 +23,14 @@ against numbers measured in this same run. Targets (issue 8): scalar
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import math
 import platform
-import statistics
 import sys
-import time
 
 import numpy as np
+from benchutil import batch_rate as _batch_rate
+from benchutil import per_call_us
 
 from hapticbridge import kinematics as kin
 from hapticbridge import stylus as sty
@@ -41,43 +40,9 @@ TARGET_SCALAR_US = 3.0
 TARGET_BATCH_MPS = 2.0
 
 
-def per_call_us(fn, seconds: float, block: int = 200) -> dict:
-    """Median and p90 time (µs) of one call of ``fn()``, from repeated timed blocks."""
-    for _ in range(block):
-        fn()
-    samples = []
-    deadline = time.perf_counter() + seconds
-    gc_was = gc.isenabled()
-    gc.disable()
-    try:
-        while True:
-            t0 = time.perf_counter_ns()
-            for _ in range(block):
-                fn()
-            samples.append((time.perf_counter_ns() - t0) / block / 1000.0)
-            if len(samples) >= 5 and time.perf_counter() > deadline:
-                break
-    finally:
-        if gc_was:
-            gc.enable()
-    samples.sort()
-    return {"median_us": statistics.median(samples), "p90_us": samples[int(0.9 * (len(samples) - 1))],
-            "blocks": len(samples), "calls_per_block": block}
-
-
 def batch_rate(fn, n: int, seconds: float, min_reps: int = 3) -> dict:
-    """Median seconds per ``fn()`` call over a batch of ``n``, and poses per second."""
-    fn()
-    times = []
-    deadline = time.perf_counter() + seconds
-    while len(times) < min_reps or time.perf_counter() < deadline:
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-        if len(times) >= 200:
-            break
-    med = statistics.median(times)
-    return {"n": n, "median_s": med, "mposes_per_s": n / med / 1e6, "reps": len(times)}
+    """``benchutil.batch_rate`` of ``fn()`` on a batch of ``n`` poses."""
+    return _batch_rate(fn, n, seconds, min_reps, rate_key="mposes_per_s")
 
 
 # -------------------------------------------------------------- baselines

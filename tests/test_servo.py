@@ -8,6 +8,7 @@ SCHED_FIFO is never requested here.
 from __future__ import annotations
 
 import gc
+import json
 import queue
 import sys
 import threading
@@ -16,7 +17,8 @@ import tracemalloc
 
 import pytest
 
-from hapticbridge.servo import CONTRACT_KEYS, CpuLatencyRequest, ServoLoop, TickWaiters
+from hapticbridge.servo import THREAD_CLOCKS, CONTRACT_KEYS, CpuLatencyRequest, ServoLoop, TickWaiters
+from hapticbridge.transports.base import Clock
 
 PERIOD = 0.001
 
@@ -328,6 +330,43 @@ def test_tick_waiters_wake_in_order_and_every_one_on_close():
         t.join(5.0)
     assert w.wake_at > 10 ** 12 and w.wait(6, lambda: count[0], 0.01) is False
     assert w.wait(5, lambda: count[0]) is True                   # already reached: no waiting
+
+
+def test_clock_is_one_vocabulary_and_serialises_as_its_value():
+    assert THREAD_CLOCKS == (Clock.HOST, Clock.DEVICE) == ("host", "device")
+    loop = ServoLoop(Counter(), PERIOD)
+    assert loop.clock is None
+    loop.run_virtual(3)
+    d = loop.stats()
+    assert d["clock"] is Clock.VIRTUAL and loop.clock == "virtual"
+    assert json.loads(json.dumps({"clock": d["clock"]})) == {"clock": "virtual"}
+    assert f"{loop.clock}" == str(loop.clock) == "virtual" and "clock=virtual" in repr(loop)
+    for given in ("host", Clock.HOST):                           # a plain string is still taken
+        loop.start_thread(given)
+        try:
+            assert loop.wait_ticks(loop.ticks + 2, timeout=5.0)
+            assert loop.stats()["clock"] is Clock.HOST
+        finally:
+            loop.stop()
+    loop.external()
+    assert loop.clock is Clock.CALLBACK
+    loop.stop()
+
+
+def test_the_old_servo_CLOCKS_name_still_imports_with_a_deprecation():
+    with pytest.warns(DeprecationWarning, match="THREAD_CLOCKS"):
+        from hapticbridge.servo import CLOCKS
+    assert CLOCKS == THREAD_CLOCKS
+
+
+def test_device_stats_name_the_clock_as_a_plain_string_in_json():
+    import hapticbridge as hb
+    with hb.open("mock://?realtime=0") as dev:
+        dev.run(0.01)
+        d = dev.stats()
+    assert d["clock"] is Clock.VIRTUAL
+    assert json.loads(json.dumps(d, default=str))["clock"] == "virtual"
+    assert '"clock": "virtual"' in json.dumps({"clock": d["clock"]})
 
 
 def test_stop_from_inside_the_tick():

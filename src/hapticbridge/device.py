@@ -25,7 +25,7 @@ from .model import OMNI, TOUCH, DeviceModel
 from .pipeline import Pipeline
 from .safety import Safety
 from .servo import ServoLoop
-from .transports.base import Transport, parse_url, transport_class
+from .transports.base import Clock, Transport, parse_url, transport_class
 from .types import DeviceInfo, DeviceState
 
 __all__ = ["Device", "open_device", "MODELS"]
@@ -113,7 +113,7 @@ class Device:
         try:
             self.calibration = calibration or Calibration.for_transport(transport)
             if user_budget_s is None:   # 0.5 ms; none in lock-step, where a wall-clock budget
-                user_budget_s = 1e6 if transport.clock == "virtual" else 0.0005   # breaks determinism
+                user_budget_s = 1e6 if transport.clock == Clock.VIRTUAL else 0.0005   # breaks determinism
             self.safety = Safety(model, max_force=max_force, user_budget_s=user_budget_s)
             self.controller = Controller(model, dt=self.period)
             self.estimator = JointEstimator(dt=self.period, model=model, mode=estimator)
@@ -124,7 +124,7 @@ class Device:
             idle = self.pipeline.between_ticks if transport.works_between_ticks() else None
             self.loop = ServoLoop(self.pipeline.step, period=self.period, rt=rt, cpu=cpu,
                                   on_error=self._on_loop_error, idle=idle)
-            if transport.clock == "device":   # periods between frames, compute without the wait
+            if transport.clock == Clock.DEVICE:   # periods between frames, compute without the wait
                 self.pipeline.on_sample = self.loop.mark_sample
             transport.on_fault = self._on_transport_fault
             # the first sample now, before any tick: state() is a reading from the start
@@ -139,13 +139,13 @@ class Device:
 
     # -- life cycle -----------------------------------------------------------
     @property
-    def clock(self) -> str:
-        """"host", "virtual" (lock-step), "device" or "callback"."""
-        return self.transport.clock
+    def clock(self) -> Clock:
+        """The transport's clock: Clock.HOST, VIRTUAL (lock-step), DEVICE or CALLBACK (a str)."""
+        return Clock(self.transport.clock)
 
     @property
     def lockstep(self) -> bool:
-        return self.transport.clock == "virtual"
+        return self.transport.clock == Clock.VIRTUAL
 
     def start(self) -> "Device":
         """Start the servo loop (no-op in lock-step, where ``run`` drives time)."""
@@ -153,10 +153,10 @@ class Device:
             self._check_open("start()")
             if self._started:
                 return self
-            clock = self.transport.clock
-            if clock in ("host", "device"):
+            clock = self.clock
+            if clock in (Clock.HOST, Clock.DEVICE):
                 self.loop.start_thread(clock)
-            elif clock == "callback":
+            elif clock is Clock.CALLBACK:
                 tick = self.loop.external(self.pipeline.process)
                 try:
                     self.transport.start_clock(tick)
@@ -171,14 +171,14 @@ class Device:
         with self._lock:
             if not self._started:
                 return
-            clock = self.transport.clock
+            clock = self.clock
             try:
-                if clock == "callback":
+                if clock is Clock.CALLBACK:
                     try:
                         self.transport.stop_clock()
                     finally:
                         self.loop.stop()      # restores gc and the switch interval
-                elif clock in ("host", "device"):
+                elif clock in (Clock.HOST, Clock.DEVICE):
                     self.loop.stop()
             finally:
                 self._started = False
@@ -203,7 +203,7 @@ class Device:
                 try:      # the reads stay those at close (state, measured_*, fault, stats)
                     self._final_stats = self._live_stats()
                 except Exception as exc:  # noqa: BLE001 - a close must finish
-                    self._final_stats = {"fault": self.safety.fault, "clock": self.transport.clock,
+                    self._final_stats = {"fault": self.safety.fault, "clock": self.clock,
                                          "error": f"no statistics at close: {type(exc).__name__}: {exc}"}
                 self._closed = True
                 _open_devices.discard(self)
@@ -454,7 +454,7 @@ class Device:
         p = self.pipeline
         s.update(p.compute_stats())
         s.update(read_timeouts=p.read_timeouts, user_overruns=self.safety.user_overruns,
-                 errors=p.errors, fault=self.safety.fault, clock=self.transport.clock)
+                 errors=p.errors, fault=self.safety.fault, clock=self.clock)
         return s
 
     def info(self) -> DeviceInfo:

@@ -1,12 +1,12 @@
 """The servo clock: run one pipeline ``tick()`` per period and keep timing statistics.
 
-Four clocks (see ``transports/base.py``):
+Four clocks (``Clock``, see ``transports/base.py``):
 
-- ``start_thread("host")``: our own clock in a new thread. Absolute deadlines
+- ``start_thread(Clock.HOST)``: our own clock in a new thread. Absolute deadlines
   on ``time.perf_counter_ns``; sleep until ``spin_us`` before the deadline,
   then spin; if a tick ends one period or more past the next deadline, skip
   ahead to the next future deadline and count the skipped ticks as missed.
-- ``start_thread("device")``: the device owns the clock; the thread calls
+- ``start_thread(Clock.DEVICE)``: the device owns the clock; the thread calls
   ``tick()`` back to back and ``tick`` blocks inside the transport read.
   Periods are measured between ticks, or between ``mark_sample()`` calls when
   the tick reports when its sample arrived (then compute time excludes the wait).
@@ -50,21 +50,32 @@ import logging
 import math
 import threading
 import time
-from typing import Any, Callable, Dict, List, Optional
+import warnings
+from typing import Any, Callable, Dict, List, Optional, Union
 
 from .runtime import (_SETTINGS, SHORT_SLICE_NS, CpuLatencyRequest, _ProcessSettings,  # noqa: F401
                       _sched_name, _set_timer_slack, apply_scheduling, current_sched_name,
                       fast_switching, request_short_slice)
 from .timing import (BLOCK_SHIFT, CONTRACT_KEYS, Histogram, TimingStats,  # noqa: F401
                      histogram_blocks, histogram_percentile, histogram_percentiles, zero_histogram)
+from .transports.base import Clock
 
-__all__ = ["TimingStats", "ServoLoop", "TickWaiters", "CpuLatencyRequest", "CLOCKS",
+__all__ = ["TimingStats", "ServoLoop", "TickWaiters", "CpuLatencyRequest", "THREAD_CLOCKS",
            "CONTRACT_KEYS", "histogram_percentile", "histogram_percentiles", "histogram_blocks"]
 
 log = logging.getLogger("hapticbridge.servo")
 
-CLOCKS = ("host", "device")
+#: the clocks ``start_thread`` runs in a thread of its own (the others: run_virtual, external)
+THREAD_CLOCKS = (Clock.HOST, Clock.DEVICE)
 _NEVER = 1 << 62
+
+
+def __getattr__(name: str) -> Any:
+    if name == "CLOCKS":    # its former name, which transports/base.py gives all four clocks
+        warnings.warn("hapticbridge.servo.CLOCKS is THREAD_CLOCKS now (every clock: "
+                      "hapticbridge.transports.base.Clock)", DeprecationWarning, stacklevel=2)
+        return THREAD_CLOCKS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class TickWaiters:
@@ -182,7 +193,7 @@ class ServoLoop:
         self._external_qos: Optional[CpuLatencyRequest] = None
         self._virtual_active = False
         self._stop_requested = False
-        self._clock: Optional[str] = None
+        self._clock: Optional[Clock] = None
         self._ticks = 0
         self._errors = 0
         self.error: Optional[BaseException] = None
@@ -214,8 +225,8 @@ class ServoLoop:
         return self._ticks
 
     @property
-    def clock(self) -> Optional[str]:
-        """The clock in use: "host", "device", "virtual", "callback", or None."""
+    def clock(self) -> Optional[Clock]:
+        """The clock in use (a ``Clock``: "host", "device", "virtual", "callback"), or None."""
         return self._clock
 
     def stats(self) -> dict:
@@ -243,7 +254,7 @@ class ServoLoop:
         self._stats = fresh
 
     # -- starting and stopping ---------------------------------------------------------------
-    def _begin(self, clock: str) -> None:
+    def _begin(self, clock: Clock) -> None:
         if self.running:
             raise RuntimeError(f"servo loop {self.name!r} is already running ({self._clock} clock)")
         self._clock = clock
@@ -255,16 +266,17 @@ class ServoLoop:
         self._mark_ns = -1
         self._waiters.open()
 
-    def start_thread(self, clock: str = "host", timeout: float = 5.0) -> None:
+    def start_thread(self, clock: Union[Clock, str] = Clock.HOST, timeout: float = 5.0) -> None:
         """Run the loop in a new thread on the "host" clock (ours) or the
         "device" clock (tick blocks in the transport read). Returns once the
         thread has applied its scheduling settings."""
-        if clock not in CLOCKS:
-            raise ValueError(f"unknown clock {clock!r}; start_thread takes one of {', '.join(CLOCKS)} "
-                             f"(use run_virtual() or external() for the others)")
+        if clock not in THREAD_CLOCKS:
+            raise ValueError(f"unknown clock {clock!r}; start_thread takes one of "
+                             f"{', '.join(THREAD_CLOCKS)} (use run_virtual() or external() for the others)")
+        clock = Clock(clock)
         self._begin(clock)
         self._started.clear()
-        target = self._run_host if clock == "host" else self._run_device
+        target = self._run_host if clock is Clock.HOST else self._run_device
         self._thread = threading.Thread(target=self._thread_main, args=(target,), name=self.name,
                                         daemon=True)
         self._setup_error = None
@@ -437,8 +449,8 @@ class ServoLoop:
             raise ValueError(f"n_ticks must be an int ≥ 0, got {n_ticks!r}")
         if self.running:
             raise RuntimeError(f"servo loop {self.name!r} is already running ({self._clock} clock)")
-        if self._clock != "virtual":
-            self._begin("virtual")
+        if self._clock is not Clock.VIRTUAL:
+            self._begin(Clock.VIRTUAL)
             self._stats.mark_start(time.perf_counter_ns())
         self._stop_requested = False
         self._waiters.open()
@@ -487,7 +499,7 @@ class ServoLoop:
         returns False, which the transport maps to the vendor's "done"."""
         if fn is not None and not callable(fn):
             raise TypeError(f"external(fn): fn must be callable, got {fn!r}")
-        self._begin("callback")
+        self._begin(Clock.CALLBACK)
         _SETTINGS.enter(self.switch_interval)
         self._hold_pm_qos_for_callback()
         self._external_active = True

@@ -21,6 +21,7 @@ import importlib
 import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Any, Callable, ClassVar, Optional
 from urllib.parse import parse_qsl
 
@@ -31,9 +32,29 @@ from ..types import (DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample,
 from .options import MODEL, Option, parse_query
 
 __all__ = ["Transport", "DeviceURL", "parse_url", "REGISTRY", "register",
-           "transport_class", "known_schemes", "CLOCKS", "Option"]
+           "transport_class", "known_schemes", "Clock", "CLOCKS", "Option"]
 
-CLOCKS = ("host", "virtual", "device", "callback")
+
+
+class Clock(str, Enum):
+    """What clocks the servo loop (``Transport.clock``, ``Device.clock``, ``stats()["clock"]``).
+
+    A ``str``: ``Clock.HOST == "host"``, and JSON, ``str()`` and f-strings give the value."""
+
+    HOST = "host"
+    VIRTUAL = "virtual"
+    DEVICE = "device"
+    CALLBACK = "callback"
+
+    def __str__(self) -> str:
+        return str.__str__(self)
+
+    def __format__(self, format_spec: str) -> str:
+        return str.__format__(self, format_spec)
+
+
+#: every clock, in the order of the module docstring
+CLOCKS = tuple(Clock)
 _QUERY = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]*=[^&]*(&[A-Za-z_][A-Za-z0-9_.-]*=[^&]*)*$|^$")
 
 
@@ -142,7 +163,7 @@ class Transport(ABC):
     """
 
     scheme: ClassVar[str] = ""
-    clock: ClassVar[str] = "host"
+    clock: ClassVar[str] = Clock.HOST
     joint_units: ClassVar[str] = JOINT_COUNTS
     gimbal_units: ClassVar[str] = "counts"
     torque_units: ClassVar[str] = TORQUE_MODEL_NM

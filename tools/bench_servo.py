@@ -54,7 +54,9 @@ import vm_floor  # noqa: E402  (tools/vm_floor.py, next to this file)
 from hapticbridge.estimation import JointEstimator
 from hapticbridge.kinematics import fk_jacobian_fast
 from hapticbridge.model import OMNI
-from hapticbridge.servo import CpuLatencyRequest, ServoLoop, TimingStats
+from hapticbridge.runtime import CpuLatencyRequest
+from hapticbridge.servo import ServoLoop
+from hapticbridge.timing import TimingStats
 
 PERIOD = 0.001
 RT_PRIORITY = 50          # ServoLoop's default rt_priority: the floor monitor runs one below

@@ -3,13 +3,18 @@
 Closed-loop behaviour on the simulated OMNI is in test_control_closed_loop
 (section at the end of this file); everything is lock-step, no wall clock.
 """
+import dataclasses
+import json
 import math
 import threading
 
 import numpy as np
 import pytest
 
-from hapticbridge.control import MODE_CODES, MODES, Controller, joint_limit_violation
+import hapticbridge as hb
+from hapticbridge.control import (MODE_CODES, MODE_NAMES, MODES, CartesianForce, CartesianPosition,
+                                  Controller, Free, Hold, JointPosition, JointTorque, ServoMode,
+                                  joint_limit_violation)
 from hapticbridge.dynamics import gravity_torque
 from hapticbridge.errors import CommandError, UnreachableError
 from hapticbridge.kinematics import fk_fast, fk_jacobian_fast
@@ -53,6 +58,78 @@ def test_mode_names_and_codes():
     c.free()
     assert c.mode == "free"
     assert len(set(MODE_CODES.values())) == len(MODES)
+
+
+#: the mode codes of the state and of recordings (the file format): they never change
+RECORDED_MODE_CODES = {"free": 0, "cf": 1, "cp": 2, "jp": 3, "jf": 4, "hold": 5}
+
+
+def test_servo_modes_are_an_int_enum_of_the_recorded_codes():
+    assert {m.label: m.value for m in ServoMode} == RECORDED_MODE_CODES
+    assert dict(MODE_CODES) == RECORDED_MODE_CODES
+    assert dict(MODE_NAMES) == {c: n for n, c in RECORDED_MODE_CODES.items()}
+    with pytest.raises(TypeError):
+        MODE_CODES["cp"] = 7                  # derived from the enum: read-only
+    assert ServoMode.parse("jp") is ServoMode.JP and ServoMode.parse(ServoMode.CF) is ServoMode.CF
+    with pytest.raises(CommandError, match="unknown mode 'fly'"):
+        ServoMode.parse("fly")
+
+
+def _every_mode(c):
+    """(setter call, expected target type, mode) for each mode, in turn."""
+    yield lambda: c.free(), Free, ServoMode.FREE
+    yield lambda: c.set_cf(0.1, -0.2, 0.3), CartesianForce, ServoMode.CF
+    yield lambda: c.set_cp(*fk_fast(*Q0), q_hint=Q0), CartesianPosition, ServoMode.CP
+    yield lambda: c.set_jp(*Q0), JointPosition, ServoMode.JP
+    yield lambda: c.set_jf(0.05, -0.02, 0.01), JointTorque, ServoMode.JF
+    yield lambda: c.hold(Q0), Hold, ServoMode.HOLD
+
+
+def test_each_mode_has_its_own_typed_target_with_named_fields():
+    c = Controller()
+    for call, cls, mode in _every_mode(c):
+        call()
+        t = c.command
+        assert type(t) is cls and t.mode is mode and t.code == mode.value
+        assert c.servo_mode is mode and c.mode == mode.label and c.mode_code == mode.value
+        assert type(c.mode) is str and type(c.mode_code) is int
+        names = [f.name for f in dataclasses.fields(t)]
+        assert c.target == {"mode": mode.label, **{n: getattr(t, n) for n in names}}
+        F, tau = tick(c, Q0)
+        assert type(c.compute(list(Q0), [0.0] * 3, list(fk_fast(*Q0)), [0.0] * 3,
+                              fk_jacobian_fast(*Q0)[3:], F, tau)) is int
+    c.set_jf(0.05, -0.02, 0.01)               # a joint torque is a torque, not joint angles
+    assert (c.command.t1, c.command.t2, c.command.t3) == (0.05, -0.02, 0.01)
+    assert "q1" not in c.target and c.target["t2"] == -0.02
+    c.set_cf(0.1, -0.2, 0.3)
+    assert (c.command.fx, c.command.fy, c.command.fz) == (0.1, -0.2, 0.3) and "px" not in c.target
+    p = c.set_cp(*fk_fast(*Q0), q_hint=Q0, stiffness=(100, 200, 300), velocity=(0.01, 0, 0))
+    t = c.command
+    assert (t.px, t.py, t.pz) == p and (t.q1, t.q2, t.q3) == pytest.approx(Q0, abs=1e-9)
+    assert (t.kx, t.ky, t.kz) == (100.0, 200.0, 300.0) and (t.vx, t.vy, t.vz) == (0.01, 0.0, 0.0)
+    assert t.speed == c.max_speed and t.accel == c.max_accel
+    c.set_jp(*Q0, kp=(1.0, 2.0, 3.0))
+    assert (c.command.k1, c.command.k2, c.command.k3) == (1.0, 2.0, 3.0)
+
+
+def test_a_hold_without_a_pose_is_filled_in_by_the_first_tick_that_sees_it():
+    c = Controller()
+    c.hold()
+    t = c.command
+    assert type(t) is Hold and t.capture
+    q = (Q0[0], Q0[1] + 0.02, Q0[2])
+    tick(c, q)
+    assert c.command is t and not t.capture
+    assert (t.q1, t.q2, t.q3) == q and (t.px, t.py, t.pz) == pytest.approx(fk_fast(*q), abs=1e-15)
+
+
+def test_the_state_shows_the_mode_as_a_plain_string():
+    with hb.open("mock://?realtime=0&hand=none") as dev:
+        dev.run(0.01)
+        dev.hold()
+        st = dev.run(0.01)
+        assert type(st.mode) is str and st.mode == "hold"
+        assert json.loads(json.dumps({"mode": st.mode})) == {"mode": "hold"}
 
 
 def test_free_outputs_nothing():

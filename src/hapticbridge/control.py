@@ -84,46 +84,24 @@ outside the joint ranges likewise raise UnreachableError unless clamp=True.
 from __future__ import annotations
 
 from math import hypot, sqrt
-from typing import Optional, Sequence, Union
+from typing import Any, Optional, Sequence, Union
 
 from .dynamics import gravity_torque
 from .errors import CommandError, UnreachableError
 from .kinematics import fk_fast, ik_fast, jacobian_fast
 from .model import OMNI, DeviceModel
 from .safety import validate_scalar, validate_vector
+from .targets import (CF as _CF, CP as _CP, HOLD as _HOLD, JF as _JF, JP as _JP, MODE_CODES, MODE_NAMES,
+                      MODES, CartesianForce, CartesianPosition, Free, Hold, JointPosition, JointTorque,
+                      ServoMode, Target)
 
-__all__ = ["Controller", "MODES", "MODE_CODES", "MODE_NAMES", "gravity_torque"]
+__all__ = ["Controller", "ServoMode", "MODES", "MODE_CODES", "MODE_NAMES", "gravity_torque",
+           "Free", "CartesianForce", "CartesianPosition", "JointPosition", "JointTorque", "Hold", "Target"]
 
-MODES = ("free", "cf", "cp", "jp", "jf", "hold")
-MODE_CODES = {name: code for code, name in enumerate(MODES)}
-MODE_NAMES = dict(enumerate(MODES))
-
-_FREE, _CF, _CP, _JP, _JF, _HOLD = range(6)
-#: modes whose gravity feed-forward is on by default
-_GRAVITY_DEFAULT = (False, False, True, True, False, True)
+#: modes whose gravity feed-forward is on by default, by code
+_GRAVITY_DEFAULT = tuple(m in (ServoMode.CP, ServoMode.JP, ServoMode.HOLD) for m in ServoMode)
 
 Gains = Union[float, Sequence[float], None]
-
-
-class _Target:
-    """One command, built whole off the hot path and swapped in with one assignment.
-
-    Never changed afterwards, except that the servo thread fills in the pose
-    of a ``hold()`` without one (``capture``) the first time it sees it.
-    """
-
-    __slots__ = ("code", "name", "fx", "fy", "fz", "px", "py", "pz", "q1", "q2", "q3",
-                 "kx", "ky", "kz", "dx", "dy", "dz", "k1", "k2", "k3", "d1", "d2", "d3",
-                 "vx", "vy", "vz", "w1", "w2", "w3", "speed", "accel", "capture")
-
-    def __init__(self, code: int, **values: float) -> None:
-        self.code = code
-        self.name = MODES[code]
-        for k in self.__slots__[2:]:
-            setattr(self, k, 0.0)
-        self.capture = False
-        for k, v in values.items():
-            setattr(self, k, v)
 
 
 class Controller:
@@ -170,9 +148,10 @@ class Controller:
         #: the fastest cp ``velocity`` feed-forward accepted (m/s): ten times the tip speed guard;
         #: beyond it D·v and J⁻¹·v would only saturate the clamps (or overflow)
         self.max_feedforward_speed = 10.0 * model.max_velocity
-        self._target = _Target(_FREE)
+        #: the command: replaced whole by the setters (one assignment), read once a tick
+        self._target: Target = Free()
         # servo-thread state: the setpoint of the active target and its motion
-        self._active: Optional[_Target] = None
+        self._active: Optional[Target] = None
         self._sp = [0.0, 0.0, 0.0]      # Cartesian setpoint (m)
         self._sq = [0.0, 0.0, 0.0]      # joint setpoint (rad)
         self._spv = [0.0, 0.0, 0.0]     # its velocity (m/s)
@@ -189,23 +168,34 @@ class Controller:
     # -- reading ----------------------------------------------------------------
     @property
     def mode(self) -> str:
-        """Name of the active mode: free, cf, cp, jp, jf or hold."""
-        return self._target.name
+        """Name of the active mode: free, cf, cp, jp, jf or hold (``servo_mode.label``)."""
+        return self._target.mode.label
+
+    @property
+    def servo_mode(self) -> ServoMode:
+        """The active mode."""
+        return self._target.mode
 
     @property
     def mode_code(self) -> int:
-        """Small int of the active mode (see ``MODE_CODES``), for recordings."""
+        """Small int of the active mode (``ServoMode`` value), for recordings."""
         return self._target.code
 
     @property
-    def target(self) -> dict:
-        """The active command's parameters as a dict (SI units)."""
-        t = self._target
-        return {k: getattr(t, k) for k in _Target.__slots__}
+    def command(self) -> Target:
+        """The active command: a typed target (Free, CartesianForce, CartesianPosition,
+        JointPosition, JointTorque or Hold), to read, not to change."""
+        return self._target
 
-    def gravity_enabled(self, mode: Optional[str] = None) -> bool:
-        """Whether gravity feed-forward is applied in ``mode`` (default: the active one)."""
-        code = self._target.code if mode is None else _mode_code(mode)
+    @property
+    def target(self) -> dict:
+        """The active command's mode and fields as a dict (SI units; ``command.as_dict()``)."""
+        return self._target.as_dict()
+
+    def gravity_enabled(self, mode: Union[ServoMode, str, None] = None) -> bool:
+        """Whether gravity feed-forward is applied in ``mode`` (a ServoMode or its label;
+        default: the active one)."""
+        code = self._target.code if mode is None else ServoMode.parse(mode).value
         g = self.gravity_compensation
         return _GRAVITY_DEFAULT[code] if g is None else bool(g)
 
@@ -222,17 +212,17 @@ class Controller:
     # -- mode setters (application threads) ---------------------------------------
     def free(self) -> None:
         """No output (gravity feed-forward only if ``gravity_compensation`` is True)."""
-        self._target = _Target(_FREE)
+        self._target = Free()
 
     def set_cf(self, fx: float, fy: float, fz: float) -> None:
         """A constant tip force (N, base frame); safety clamps its norm."""
         f = validate_vector((fx, fy, fz), "servo_cf force")
-        self._target = _Target(_CF, fx=f[0], fy=f[1], fz=f[2])
+        self._target = CartesianForce(fx=f[0], fy=f[1], fz=f[2])
 
     def set_jf(self, t1: float, t2: float, t3: float) -> None:
         """Direct joint torques (N·m); safety clamps them per joint."""
         t = validate_vector((t1, t2, t3), "servo_jf torque")
-        self._target = _Target(_JF, q1=t[0], q2=t[1], q3=t[2])
+        self._target = JointTorque(t1=t[0], t2=t[1], t3=t[2])
 
     def set_cp(self, x: float, y: float, z: float, stiffness: Gains = None, damping: Gains = None,
                q_hint: Optional[Sequence[float]] = None, clamp: bool = False, *,
@@ -271,11 +261,11 @@ class Controller:
         ac = self.max_accel if accel is None else validate_scalar(accel, "servo_cp accel (m/s²)", minimum=1e-6)
         p, q = self.solve_target(p, q_hint=q_hint, clamp=clamp)
         w = _joint_velocity(q, vel, self.model)
-        self._target = _Target(_CP, px=p[0], py=p[1], pz=p[2], q1=q[0], q2=q[1], q3=q[2],
-                               kx=kx, ky=ky, kz=kz, dx=dx, dy=dy, dz=dz,
-                               k1=k1, k2=k2, k3=k3, d1=d1, d2=d2, d3=d3,
-                               vx=vel[0], vy=vel[1], vz=vel[2], w1=w[0], w2=w[1], w3=w[2],
-                               speed=sp, accel=ac)
+        self._target = CartesianPosition(px=p[0], py=p[1], pz=p[2], q1=q[0], q2=q[1], q3=q[2],
+                                         kx=kx, ky=ky, kz=kz, dx=dx, dy=dy, dz=dz,
+                                         k1=k1, k2=k2, k3=k3, d1=d1, d2=d2, d3=d3,
+                                         vx=vel[0], vy=vel[1], vz=vel[2], w1=w[0], w2=w[1], w3=w[2],
+                                         speed=sp, accel=ac)
         return p
 
     def set_jp(self, q1: float, q2: float, q3: float, kp: Gains = None, kd: Gains = None,
@@ -304,8 +294,8 @@ class Controller:
             if not clamp:
                 raise UnreachableError(f"servo_jp target {_fmt(q)} rad: {msg} (pass clamp=True to clamp it)")
             q = clamp_to_joint_limits(q, self.model)
-        self._target = _Target(_JP, q1=q[0], q2=q[1], q3=q[2], k1=k1, k2=k2, k3=k3,
-                               d1=d1, d2=d2, d3=d3, w1=w[0], w2=w[1], w3=w[2], speed=sp, accel=ac)
+        self._target = JointPosition(q1=q[0], q2=q[1], q3=q[2], k1=k1, k2=k2, k3=k3,
+                                     d1=d1, d2=d2, d3=d3, w1=w[0], w2=w[1], w3=w[2], speed=sp, accel=ac)
         return q
 
     def hold(self, q_now: Optional[Sequence[float]] = None) -> None:
@@ -313,14 +303,16 @@ class Controller:
         the joint target; ``q_now=None`` holds wherever the next tick finds the arm."""
         k, d = self.cp_stiffness, self.cp_damping
         kq, dq = self.cp_joint_stiffness, self.cp_joint_damping
-        gains = dict(kx=k, ky=k, kz=k, dx=d, dy=d, dz=d, k1=kq, k2=kq, k3=kq, d1=dq, d2=dq, d3=dq,
-                     speed=self.max_speed, accel=self.max_accel)
-        if q_now is None:
-            self._target = _Target(_HOLD, capture=True, **gains)
-            return
-        q = validate_vector(q_now, "hold pose")
-        p = fk_fast(q[0], q[1], q[2], self.model)
-        self._target = _Target(_HOLD, px=p[0], py=p[1], pz=p[2], q1=q[0], q2=q[1], q3=q[2], **gains)
+        p: Sequence[float]
+        q: Sequence[float]
+        if q_now is None:       # the pose is written in by the first tick that sees it
+            p = q = (0.0, 0.0, 0.0)
+        else:
+            q = validate_vector(q_now, "hold pose")
+            p = fk_fast(q[0], q[1], q[2], self.model)
+        self._target = Hold(px=p[0], py=p[1], pz=p[2], q1=q[0], q2=q[1], q3=q[2],
+                            kx=k, ky=k, kz=k, dx=d, dy=d, dz=d, k1=kq, k2=kq, k3=kq, d1=dq, d2=dq, d3=dq,
+                            speed=self.max_speed, accel=self.max_accel, capture=q_now is None)
 
     # -- target solving (off the hot path) -------------------------------------------
     def solve_target(self, p: Sequence[float], q_hint: Optional[Sequence[float]] = None,
@@ -366,11 +358,11 @@ class Controller:
         present modes, kept for the pipeline's contract). Plain floats only.
         """
         t = self._target                     # one read: the switch is atomic
-        code = t.code
         if t is not self._active:
             self._begin(t, q, p)
+        code = t.code                        # a plain int; comparing t.code narrows t's type
         t1 = t2 = t3 = 0.0
-        if code == _CP or code == _HOLD:
+        if t.code == _CP or t.code == _HOLD:
             sp, sq, spv, sqv = self._sp, self._sq, self._spv, self._sqv
             if self._seg_len > 0.0:
                 self._advance(t)
@@ -385,25 +377,25 @@ class Controller:
                 t1 += i1
                 t2 += i2
                 t3 += i3
+        elif t.code == _JP:
+            force_out[0] = force_out[1] = force_out[2] = 0.0
+            sq, sqv = self._sq, self._sqv
+            if self._seg_len > 0.0:
+                self._advance(t)
+            t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (sqv[0] - qd[0])
+            t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (sqv[1] - qd[1])
+            t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (sqv[2] - qd[2])
+            if self.friction_compensation and self._seg_len == 0.0:
+                i1, i2, i3 = self._integrate(sq, q)
+                t1 += i1
+                t2 += i2
+                t3 += i3
+        elif t.code == _CF:
+            force_out[0], force_out[1], force_out[2] = t.fx, t.fy, t.fz
         else:
-            if code == _CF:
-                force_out[0], force_out[1], force_out[2] = t.fx, t.fy, t.fz
-            else:
-                force_out[0] = force_out[1] = force_out[2] = 0.0
-            if code == _JP:
-                sq, sqv = self._sq, self._sqv
-                if self._seg_len > 0.0:
-                    self._advance(t)
-                t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (sqv[0] - qd[0])
-                t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (sqv[1] - qd[1])
-                t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (sqv[2] - qd[2])
-                if self.friction_compensation and self._seg_len == 0.0:
-                    i1, i2, i3 = self._integrate(sq, q)
-                    t1 += i1
-                    t2 += i2
-                    t3 += i3
-            elif code == _JF:
-                t1, t2, t3 = t.q1, t.q2, t.q3
+            force_out[0] = force_out[1] = force_out[2] = 0.0
+            if t.code == _JF:
+                t1, t2, t3 = t.t1, t.t2, t.t3
         g = self.gravity_compensation
         if _GRAVITY_DEFAULT[code] if g is None else g:
             g1, g2, g3 = gravity_torque(q[0], q[1], q[2], self.model)
@@ -423,7 +415,7 @@ class Controller:
             i[j] = c if x > c else (-c if x < -c else x)
         return i[0], i[1], i[2]
 
-    def _advance(self, t: _Target) -> None:
+    def _advance(self, t: Union[CartesianPosition, Hold, JointPosition]) -> None:
         """Move the setpoint one tick along the approach segment (trapezoidal speed)."""
         L, s, dt, a = self._seg_len, self._seg_s, self.dt, t.accel
         v = self._seg_v + a * dt
@@ -438,24 +430,23 @@ class Controller:
         sp, sq, spv, sqv, p0, q0 = self._sp, self._sq, self._spv, self._sqv, self._p0, self._q0
         if s >= L:                           # arrived: the target's own values from now on
             self._seg_len = self._seg_s = self._seg_v = 0.0
-            sp[0], sp[1], sp[2] = t.px, t.py, t.pz
+            if t.code != _JP:
+                sp[0], sp[1], sp[2] = t.px, t.py, t.pz
+                spv[0], spv[1], spv[2] = t.vx, t.vy, t.vz
             sq[0], sq[1], sq[2] = t.q1, t.q2, t.q3
-            spv[0], spv[1], spv[2] = t.vx, t.vy, t.vz
             sqv[0], sqv[1], sqv[2] = t.w1, t.w2, t.w3
             return
         self._seg_s, self._seg_v = s, v
         f, r = s / L, v / L
-        if t.code == _JP:
-            d1, d2, d3 = t.q1 - q0[0], t.q2 - q0[1], t.q3 - q0[2]
-        else:
+        if t.code != _JP:                    # the Cartesian setpoint moves along the line, ...
             dx, dy, dz = t.px - p0[0], t.py - p0[1], t.pz - p0[2]
             sp[0], sp[1], sp[2] = p0[0] + f * dx, p0[1] + f * dy, p0[2] + f * dz
             spv[0], spv[1], spv[2] = r * dx, r * dy, r * dz
-            d1, d2, d3 = t.q1 - q0[0], t.q2 - q0[1], t.q3 - q0[2]
+        d1, d2, d3 = t.q1 - q0[0], t.q2 - q0[1], t.q3 - q0[2]   # ... the joint one in proportion
         sq[0], sq[1], sq[2] = q0[0] + f * d1, q0[1] + f * d2, q0[2] + f * d3
         sqv[0], sqv[1], sqv[2] = r * d1, r * d2, r * d3
 
-    def _begin(self, t: _Target, q: Sequence[float], p: Sequence[float]) -> None:
+    def _begin(self, t: Target, q: Sequence[float], p: Sequence[float]) -> None:
         """Start following a new target: a stream step is taken at once, a far
         target gets an approach segment from the present setpoint."""
         prev = self._active
@@ -465,8 +456,8 @@ class Controller:
         ig = self._integ
         if prev is None or not (prev.code == code or (prev.code in (_CP, _HOLD) and code in (_CP, _HOLD))):
             ig[0] = ig[1] = ig[2] = 0.0                      # a change of mode: start afresh
-        if code == _CP or code == _HOLD:
-            if code == _HOLD and t.capture:  # hold where the arm is now
+        if t.code == _CP or t.code == _HOLD:
+            if t.code == _HOLD and t.capture:  # hold where the arm is now
                 t.px, t.py, t.pz = p[0], p[1], p[2]
                 t.q1, t.q2, t.q3 = q[0], q[1], q[2]
                 t.capture = False
@@ -486,7 +477,7 @@ class Controller:
                 return
             v0 = (spv[0] * dx + spv[1] * dy + spv[2] * dz) / L   # keep the speed along the new line
             p0[0], p0[1], p0[2] = sp[0], sp[1], sp[2]
-        elif code == _JP:
+        elif t.code == _JP:
             if not (self._has_joint_sp and prev is not None and prev.code in (_JP, _CP, _HOLD)):
                 sq[0], sq[1], sq[2] = q[0], q[1], q[2]
                 sqv[0] = sqv[1] = sqv[2] = 0.0
@@ -530,7 +521,7 @@ def _joint_velocity(q: Sequence[float], v: Sequence[float], model: DeviceModel) 
             (a * (e * vz - vy * h) + b * (vy * g - d * vz) + vx * co2) / det)
 
 
-def _flag(value, name: str) -> bool:
+def _flag(value: Any, name: str) -> bool:
     """A yes/no option: a bool (Python's or numpy's); CommandError for anything else, 0 and 1
     too (``clamp="no"`` would otherwise be truthy, ``clamp=1`` a number where a flag belongs)."""
     if value is True or value is False:
@@ -538,13 +529,6 @@ def _flag(value, name: str) -> bool:
     if getattr(getattr(value, "dtype", None), "kind", None) == "b" and getattr(value, "ndim", 0) == 0:
         return bool(value)
     raise CommandError(f"{name}: expected True or False, got {value!r}")
-
-
-def _mode_code(mode: str) -> int:
-    try:
-        return MODE_CODES[mode]
-    except KeyError:
-        raise CommandError(f"unknown mode {mode!r}; modes: {', '.join(MODES)}") from None
 
 
 def _fmt(v: Sequence[float]) -> str:

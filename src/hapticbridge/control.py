@@ -1,85 +1,9 @@
-"""The controller: what force and torque each servo mode asks for (SI, base frame).
+"""The controller: what tip force and joint torques each servo mode asks for (SI, base frame).
 
-Modes (``Controller.mode`` / ``mode_code``), set from any thread, effective at
-the next tick:
-
-====== ==== =================================================================
-mode   code output each tick
-====== ==== =================================================================
-free   0    nothing (F = 0, τ = 0)
-cf     1    F = F* (a constant tip force)
-cp     2    Cartesian impedance to p*: F = K·(p_s − p) + D·(v_s − v), plus a
-            joint PD to the IK solution q* of p*: τ = Kq·(q_s − q) + Dq·(q̇_s − q̇)
-jp     3    joint PD to q*: τ = Kp·(q_s − q) + Kd·(q̇_s − q̇)
-jf     4    τ = τ* (direct joint torque)
-hold   5    cp at the pose where the hold began (both parts, default gains)
-====== ==== =================================================================
-
-plus gravity feed-forward ``τ += dynamics.gravity_torque(q)`` where enabled.
-``F`` goes to ``force_out`` (N), ``τ`` to ``torque_out`` (N·m); the pipeline
-then adds the user's on_tick force, clamps (safety) and sends Jᵀ·F + τ.
-
-Approach: a far target is not a step. A new cp target within
-``approach_distance`` (5 mm) of the present setpoint is taken at once: that
-is a stream (teleoperation, trajectories), followed without added lag; pass
-its ``velocity`` to feed it forward to the damping. A farther one is reached
-by moving the setpoint (p_s, q_s) from where it is (or, entering the mode,
-from the measured pose) along a straight line with a trapezoidal speed
-profile (``max_speed``, ``max_accel``), its velocity fed forward; the joint
-setpoint moves in proportion, arriving at the IK solution with it. So a far
-target never slams the arm into the force clamp or the velocity guard. jp
-does the same in joint space (``approach_angle``, ``max_joint_speed``,
-``max_joint_accel``, measured on the joint that moves most).
-
-Why both parts in cp: the Cartesian spring gives the feel users expect
-(isotropic stiffness in the base frame); the joint PD to the IK solution
-keeps stiffness where Jᵀ·K·J is weak (near the stretched-arm singularity).
-With gravity feed-forward the remaining error is the arm's Coulomb friction
-over the total stiffness: ≈ 0.26 N / 700 N/m ≈ 0.4-0.7 mm on the simulated
-OMNI at the defaults, the same over the whole workspace (see the tests).
-There is no integral term by default (an unbounded one hunts on stiction
-and winds up against a hand). ``friction_compensation=True`` adds a
-bounded one: once the setpoint has arrived, a joint-space integrator
-(``friction_gain`` N·m/(rad·s), default 300) whose output per joint never
-exceeds the model's Coulomb torque (``model.dynamics.coulomb``), so it can
-cancel friction and no more (≈ 0.3 N at the tip at most); on the simulated
-arm it brings the error to ≈ 0.05 mm, the encoder's resolution. It
-restarts with each far target and each change of mode.
-
-Defaults (``model`` = OMNI values shown; l = (l2 + l3)/2 = 0.135 m):
-
-=========================== ============================ =========== ======
-parameter                   default                      OMNI        unit
-=========================== ============================ =========== ======
-cp stiffness K              0.5 · nominal_stiffness      350         N/m
-cp damping D                0.5 · nominal_damping        2.5         N·s/m
-cp joint stiffness Kq       0.5 · nominal_stiffness · l² 6.38        N·m/rad
-cp joint damping Dq         0.5 · nominal_damping · l²   0.0456      N·m·s/rad
-jp kp                       nominal_stiffness · l²       12.76       N·m/rad
-jp kd                       nominal_damping · l²         0.0911      N·m·s/rad
-approach_distance (cp)      0.005                        0.005       m
-max_speed, max_accel (cp)   0.25, 2.0                    0.25, 2.0   m/s, m/s²
-approach_angle (jp)         0.04                         0.04        rad
-max_joint_speed, _accel     2.0, 15.0                    2.0, 15.0   rad/s, rad/s²
-largest K accepted          4 · nominal_stiffness        2800        N/m
-largest D accepted          4 · nominal_damping          20          N·s/m
-largest cp ``velocity``     10 · model.max_velocity      20          m/s
-=========================== ============================ =========== ======
-
-So at the defaults the cp total stiffness at the home pose equals the
-device's nominal rendering stiffness, and every gain is within it. Joint
-gain limits are the Cartesian ones times l².
-
-Gravity feed-forward (``gravity_compensation``): None (default) means per
-mode, ON in cp, jp and hold (they hold poses), OFF in free, cf and jf (the
-output is exactly what was asked: free is unpowered, cf gives τ = Jᵀ·F, jf
-gives τ = τ*). True or False overrides it for every mode.
-
-Unreachable cp targets (outside the reach shell around the shoulder, or
-needing a joint outside its range) raise ``hb.UnreachableError`` naming the
-limits; ``clamp=True`` instead moves the target to the nearest reachable
-point (radially onto the shell, then joints into their ranges). jp targets
-outside the joint ranges likewise raise UnreachableError unless clamp=True.
+Modes: free, cf, cp, jp, jf and hold (``ServoMode``), each command a typed target
+(``targets.py``) set from any thread and taken at the next tick. The control
+laws, the approach to far targets, gravity and friction compensation, the
+default gains and the limits are described in docs/control.md.
 """
 from __future__ import annotations
 
@@ -110,8 +34,8 @@ class Controller:
     ``model``: the DeviceModel (gains, limits, gravity); ``dt``: servo period
     (s). ``approach_distance`` (m), ``max_speed`` (m/s), ``max_accel``
     (m/s²) and their joint-space twins shape the approach to far targets;
-    ``gravity_compensation`` None (per mode), True or False: see the module
-    doc. The default gains are attributes (``cp_stiffness``, ``jp_kp``, …).
+    ``gravity_compensation`` None (per mode), True or False: see
+    docs/control.md. The default gains are attributes (``cp_stiffness``, ``jp_kp``, …).
     Setters validate (CommandError, UnreachableError) and may be called from
     any thread; ``compute`` runs on the servo thread.
     """
@@ -130,13 +54,13 @@ class Controller:
         self.max_joint_accel = validate_scalar(max_joint_accel, "max_joint_accel", minimum=1e-6)
         self.approach_angle = validate_scalar(approach_angle, "approach_angle", minimum=0.0)
         self.gravity_compensation = gravity_compensation
-        #: opt-in stiction integrator in cp/jp/hold (see the module doc)
+        #: opt-in stiction integrator in cp/jp/hold (see docs/control.md)
         self.friction_compensation = bool(friction_compensation)
         self.friction_gain = validate_scalar(friction_gain, "friction_gain", minimum=0.0)
         lever = 0.5 * (model.l2 + model.l3)
         self.lever2 = lever * lever
         k0, d0 = model.nominal_stiffness, model.nominal_damping
-        #: defaults (see the module table)
+        #: defaults (see the table in docs/control.md)
         self.cp_stiffness = 0.5 * k0
         self.cp_damping = 0.5 * d0
         self.cp_joint_stiffness = 0.5 * k0 * self.lever2

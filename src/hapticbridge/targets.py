@@ -2,7 +2,7 @@
 
 A target is built whole by a command call (``Controller.set_cp`` …) on the
 application thread and swapped in with one assignment; the servo tick reads
-it and dispatches on its ``code``. See the controller (control.py) for what each mode does.
+it and dispatches on its ``code``. See docs/control.md for what each mode does.
 """
 from __future__ import annotations
 

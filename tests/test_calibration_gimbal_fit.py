@@ -10,29 +10,13 @@ from hapticbridge import frames
 from hapticbridge import stylus as sty
 from hapticbridge.calibration import fit_gimbal_map
 from hapticbridge.model import OMNI
-
-
-def _rot_axis(axis, angle):
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
-
-
-def rng_poses(n, seed=0, model=OMNI):
-    """Random joint and gimbal angles inside the model's ranges."""
-    rng = np.random.default_rng(seed)
-    q1 = rng.uniform(*model.waist_range, n)
-    q2 = rng.uniform(*model.shoulder_range, n)
-    q3 = q2 + rng.uniform(*model.elbow_rel_range, n)
-    g = np.stack([rng.uniform(*model.gimbal_yaw_range, n), rng.uniform(*model.gimbal_pitch_range, n),
-                  rng.uniform(*model.gimbal_roll_range, n)], axis=1)
-    return np.stack([q1, q2, q3], axis=1), g
+from pose_helpers import rng_poses, rot_axis
 
 
 def _small_rotations(n, sigma, rng):
     out = []
     for v in rng.normal(scale=sigma, size=(n, 3)):
-        out.append(_rot_axis(v, float(np.linalg.norm(v))) if np.linalg.norm(v) > 0 else np.eye(3))
+        out.append(rot_axis(v, float(np.linalg.norm(v))) if np.linalg.norm(v) > 0 else np.eye(3))
     return np.array(out)
 
 
@@ -44,7 +28,7 @@ def test_fit_gimbal_map_recovers_a_units_map_from_noisy_vendor_orientations(sign
     Q, G_true = rng_poses(60, seed=13)
     s, o = np.array(signs), np.array(offsets)
     g_vendor = frames._wrap((G_true - o) / s) + rng.normal(scale=OMNI.gimbal_rad_per_count, size=G_true.shape)
-    C = _rot_axis((0.3, -1.0, 0.5), 2.0)  # the vendor's stylus body axes: unknown to the fit
+    C = rot_axis((0.3, -1.0, 0.5), 2.0)  # the vendor's stylus body axes: unknown to the fit
     measured = sty.stylus_pose(Q, G_true).rotation @ C @ _small_rotations(60, math.radians(0.2), rng)
     fit = fit_gimbal_map(Q, g_vendor, measured)
     assert fit.signs == signs

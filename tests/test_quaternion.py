@@ -7,17 +7,12 @@ import numpy as np
 import pytest
 
 from hapticbridge import quaternion as qt
-
-
-def _rot_axis(axis, angle):
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
+from pose_helpers import rot_axis
 
 
 def _half_turns():
     axes = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (0, -1, 1), (1, -2, 3)]
-    return [_rot_axis(a, math.pi) for a in axes] + [_rot_axis(a, math.pi - 1e-9) for a in axes]
+    return [rot_axis(a, math.pi) for a in axes] + [rot_axis(a, math.pi - 1e-9) for a in axes]
 
 
 def test_quaternion_matrix_round_trip_every_branch():
@@ -40,12 +35,12 @@ def test_quaternion_matrix_round_trip_every_branch():
 def test_quaternion_known_values_w_last():
     np.testing.assert_allclose(qt.quat_from_matrix(np.eye(3)), [0, 0, 0, 1])
     s = math.sqrt(0.5)
-    np.testing.assert_allclose(qt.quat_from_matrix(_rot_axis((0, 0, 1), math.pi / 2)), [0, 0, s, s],
+    np.testing.assert_allclose(qt.quat_from_matrix(rot_axis((0, 0, 1), math.pi / 2)), [0, 0, s, s],
                                atol=1e-15)
-    np.testing.assert_allclose(qt.matrix_from_quat([s, 0, 0, s]), _rot_axis((1, 0, 0), math.pi / 2),
+    np.testing.assert_allclose(qt.matrix_from_quat([s, 0, 0, s]), rot_axis((1, 0, 0), math.pi / 2),
                                atol=1e-15)
     # not normalised: normalised first
-    np.testing.assert_allclose(qt.matrix_from_quat([0, 0, 2, 2]), _rot_axis((0, 0, 1), math.pi / 2),
+    np.testing.assert_allclose(qt.matrix_from_quat([0, 0, 2, 2]), rot_axis((0, 0, 1), math.pi / 2),
                                atol=1e-15)
 
 

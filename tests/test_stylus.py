@@ -14,6 +14,7 @@ from hapticbridge import kinematics as kin
 from hapticbridge import quaternion as qt
 from hapticbridge import stylus as sty
 from hapticbridge.model import OMNI
+from pose_helpers import rng_poses, rot_axis
 
 # --------------------------------------------------------------------------
 # An independent chain: sawSensablePhantom models/urdf/omni.urdf, as data.
@@ -42,14 +43,8 @@ BASE_FROM_URDF = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) 
 STYLUS_FROM_URDF_LINK = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
 
-def _rot_axis(axis, angle):
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
-
-
 def _rpy(r, p, y):  # URDF: R = Rz(y)·Ry(p)·Rx(r)
-    return _rot_axis((0, 0, 1), y) @ _rot_axis((0, 1, 0), p) @ _rot_axis((1, 0, 0), r)
+    return rot_axis((0, 0, 1), y) @ rot_axis((0, 1, 0), p) @ rot_axis((1, 0, 0), r)
 
 
 def _hom(R, t):
@@ -62,7 +57,7 @@ def urdf_chain(joint_values):
     """Each link's 4×4 in the URDF base, composed from the joint table."""
     T, frames = np.eye(4), {}
     for (name, xyz, rpy, axis), q in zip(URDF_JOINTS, joint_values):
-        T = T @ _hom(_rpy(*rpy), xyz) @ _hom(_rot_axis(axis, q), (0.0, 0.0, 0.0))
+        T = T @ _hom(_rpy(*rpy), xyz) @ _hom(rot_axis(axis, q), (0.0, 0.0, 0.0))
         frames[name] = T
     return frames
 
@@ -70,17 +65,6 @@ def urdf_chain(joint_values):
 def urdf_joint_values(q, g):
     q1, q2, q3 = q
     return (q1, q2, q3 - q2 - ELBOW_OFFSET, g[0], g[1], g[2])
-
-
-def rng_poses(n, seed=0, model=OMNI):
-    """Random joint and gimbal angles inside the model's ranges."""
-    rng = np.random.default_rng(seed)
-    q1 = rng.uniform(*model.waist_range, n)
-    q2 = rng.uniform(*model.shoulder_range, n)
-    q3 = q2 + rng.uniform(*model.elbow_rel_range, n)
-    g = np.stack([rng.uniform(*model.gimbal_yaw_range, n), rng.uniform(*model.gimbal_pitch_range, n),
-                  rng.uniform(*model.gimbal_roll_range, n)], axis=1)
-    return np.stack([q1, q2, q3], axis=1), g
 
 
 # --------------------------------------------------------------------------
@@ -109,7 +93,7 @@ def test_each_gimbal_joint_turns_about_the_urdf_axis():
         R1 = sty.stylus_pose(q, g + dg, URDF_MODEL).rotation
         T = urdf_chain(urdf_joint_values(q, g))[joint]
         axis = BASE_FROM_URDF @ T[:3, :3] @ np.asarray(URDF_JOINTS[3 + k][3])
-        np.testing.assert_allclose(R1 @ R0.T, _rot_axis(axis, 0.2), atol=TOL)
+        np.testing.assert_allclose(R1 @ R0.T, rot_axis(axis, 0.2), atol=TOL)
 
 
 def test_stylus_axis_at_urdf_zero_pose_points_where_the_urdf_draws_the_pen():

@@ -28,7 +28,7 @@ import sys
 
 import numpy as np
 from benchutil import batch_rate as _batch_rate
-from benchutil import per_call_us
+from benchutil import per_call_us, write_summary
 
 from hapticbridge import kinematics as kin
 from hapticbridge.model import OMNI
@@ -220,25 +220,10 @@ def main(argv=None) -> int:
     }
     print(json.dumps(result, indent=None if args.json_only else 1))
     if not args.json_only:
-        w = sys.stderr.write
-        w("\nhapticbridge kinematics benchmark (medians; ratios from this run)\n")
-        for k, v in scalar.items():
-            w(f"  {k:<34s} {v['median_us']:8.3f} µs/call\n")
-        for k, v in batch.items():
-            w(f"  {k:<44s} {v['mconf_per_s']:8.2f} M configurations/s\n")
-        if rtb_info["installed"]:
-            w(f"  roboticstoolbox {rtb_info['version']} (same arm; max |Δp| "
-              f"{rtb_info['same_arm_check']['fk_max_abs_diff_m']:.1e} m):\n")
-            for k, v in rtb_info["per_call"].items():
-                w(f"    {k:<32s} {v['median_us']:8.3f} µs/call\n")
-            for k, v in rtb_info["batch"].items():
-                w(f"    {k:<32s} {v['mconf_per_s']:8.3f} M configurations/s\n")
-        else:
-            w(f"  roboticstoolbox: not measured ({rtb_info.get('reason')})\n")
-        for k, v in ratios.items():
-            w(f"  ratio {k:<58s} {v:8.1f}×\n")
-        for k, v in targets.items():
-            w(f"  target {k:<56s} {'met' if v else 'NOT met'}\n")
+        heading = (f"roboticstoolbox {rtb_info['version']} (same arm; max |Δp| "
+                   f"{rtb_info['same_arm_check']['fk_max_abs_diff_m']:.1e} m)") if rtb_info["installed"] else ""
+        write_summary("hapticbridge kinematics benchmark", scalar, batch, "mconf_per_s", "configurations",
+                      rtb_info, heading, ratios, targets)
     return 0
 
 

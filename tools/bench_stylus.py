@@ -30,7 +30,7 @@ import sys
 
 import numpy as np
 from benchutil import batch_rate as _batch_rate
-from benchutil import per_call_us
+from benchutil import per_call_us, write_summary
 
 from hapticbridge import kinematics as kin
 from hapticbridge import stylus as sty
@@ -218,25 +218,10 @@ def main(argv=None) -> int:
     }
     print(json.dumps(result, indent=None if args.json_only else 1))
     if not args.json_only:
-        w = sys.stderr.write
-        w("\nhapticbridge stylus pose benchmark (medians; ratios from this run)\n")
-        for k, v in scalar.items():
-            w(f"  {k:<46s} {v['median_us']:8.3f} µs/call\n")
-        for k, v in batch.items():
-            w(f"  {k:<58s} {v['mposes_per_s']:8.2f} M poses/s\n")
-        if rtb_info["installed"]:
-            w(f"  roboticstoolbox {rtb_info['version']} (same chain; max |ΔR| "
-              f"{rtb_info['same_chain_check']['rotation_max_abs_diff']:.1e}):\n")
-            for k, v in rtb_info["per_call"].items():
-                w(f"    {k:<44s} {v['median_us']:8.3f} µs/call\n")
-            for k, v in rtb_info["batch"].items():
-                w(f"    {k:<44s} {v['mposes_per_s']:8.3f} M poses/s\n")
-        else:
-            w(f"  roboticstoolbox: not measured ({rtb_info.get('reason')})\n")
-        for k, v in ratios.items():
-            w(f"  ratio {k:<70s} {v:8.1f}×\n")
-        for k, v in targets.items():
-            w(f"  target {k:<40s} {'met' if v else 'NOT met'}\n")
+        heading = (f"roboticstoolbox {rtb_info['version']} (same chain; max |ΔR| "
+                   f"{rtb_info['same_chain_check']['rotation_max_abs_diff']:.1e})") if rtb_info["installed"] else ""
+        write_summary("hapticbridge stylus pose benchmark", scalar, batch, "mposes_per_s", "poses",
+                      rtb_info, heading, ratios, targets)
     return 0
 
 

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import gc
 import statistics
+import sys
 import time
 from typing import Any, Callable
 
-__all__ = ["per_call_us", "batch_rate"]
+__all__ = ["per_call_us", "batch_rate", "write_summary"]
 
 
 def per_call_us(fn: Callable[[], Any], seconds: float, block: int = 200) -> dict:
@@ -55,3 +56,33 @@ def batch_rate(fn: Callable[[], Any], n: int, seconds: float, min_reps: int = 3,
             break
     med = statistics.median(times)
     return {"n": n, "median_s": med, rate_key: n / med / 1e6, "reps": len(times)}
+
+
+def write_summary(title: str, scalar: dict, batch: dict, rate_key: str, rate_unit: str,
+                  rtb: dict, rtb_heading: str, ratios: dict, targets: dict, out=None) -> None:
+    """The human summary of a kinematics-style benchmark on stderr: per-call medians, batch
+    rates (``rate_key``, in M ``rate_unit``/s), roboticstoolbox's figures when it ran (under
+    ``rtb_heading``), the ratios and whether each target was met."""
+    w = (out or sys.stderr).write
+
+    def width(d: dict) -> int:
+        return max((len(k) for k in d), default=0)
+
+    w(f"\n{title} (medians; ratios from this run)\n")
+    for k, v in scalar.items():
+        w(f"  {k:<{width(scalar)}s} {v['median_us']:8.3f} µs/call\n")
+    for k, v in batch.items():
+        w(f"  {k:<{width(batch)}s} {v[rate_key]:8.2f} M {rate_unit}/s\n")
+    if rtb["installed"]:
+        w(f"  {rtb_heading}:\n")
+        inner = max(width(rtb["per_call"]), width(rtb["batch"]))
+        for k, v in rtb["per_call"].items():
+            w(f"    {k:<{inner}s} {v['median_us']:8.3f} µs/call\n")
+        for k, v in rtb["batch"].items():
+            w(f"    {k:<{inner}s} {v[rate_key]:8.3f} M {rate_unit}/s\n")
+    else:
+        w(f"  roboticstoolbox: not measured ({rtb.get('reason')})\n")
+    for k, v in ratios.items():
+        w(f"  ratio {k:<{width(ratios)}s} {v:8.1f}×\n")
+    for k, v in targets.items():
+        w(f"  target {k:<{width(targets)}s} {'met' if v else 'NOT met'}\n")

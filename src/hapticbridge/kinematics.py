@@ -85,14 +85,10 @@ def fk_fast(q1: float, q2: float, q3: float, model: DeviceModel = OMNI) -> tuple
 
 def jacobian_fast(q1: float, q2: float, q3: float, model: DeviceModel = OMNI) -> tuple:
     """∂(x, y, z)/∂(θ1, θ2, θ3) as a row-major 9-tuple (m/rad); plain floats."""
-    l2 = model.l2
-    l3 = model.l3
-    s1 = sin(q1)
-    c1 = cos(q1)
-    l2s2 = l2 * sin(q2)
-    l2c2 = l2 * cos(q2)
-    l3s3 = l3 * sin(q3)
-    l3c3 = l3 * cos(q3)
+    l2, l3 = model.l2, model.l3
+    s1, c1 = sin(q1), cos(q1)
+    l2s2, l2c2 = l2 * sin(q2), l2 * cos(q2)
+    l3s3, l3c3 = l3 * sin(q3), l3 * cos(q3)
     r = l2c2 + l3s3
     return (-r * s1, -c1 * l2s2, c1 * l3c3,
             r * c1, -s1 * l2s2, s1 * l3c3,
@@ -101,14 +97,10 @@ def jacobian_fast(q1: float, q2: float, q3: float, model: DeviceModel = OMNI) ->
 
 def fk_jacobian_fast(q1: float, q2: float, q3: float, model: DeviceModel = OMNI) -> tuple:
     """(x, y, z, J00, J01, …, J22): position (m) and row-major Jacobian (m/rad) in one pass."""
-    l2 = model.l2
-    l3 = model.l3
-    s1 = sin(q1)
-    c1 = cos(q1)
-    l2s2 = l2 * sin(q2)
-    l2c2 = l2 * cos(q2)
-    l3s3 = l3 * sin(q3)
-    l3c3 = l3 * cos(q3)
+    l2, l3 = model.l2, model.l3
+    s1, c1 = sin(q1), cos(q1)
+    l2s2, l2c2 = l2 * sin(q2), l2 * cos(q2)
+    l3s3, l3c3 = l3 * sin(q3), l3 * cos(q3)
     r = l2c2 + l3s3
     return (c1 * r, s1 * r, model.l1 + l2s2 - l3c3,
             -r * s1, -c1 * l2s2, c1 * l3c3,

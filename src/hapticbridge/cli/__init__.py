@@ -2,13 +2,13 @@
 
 Each module listed in ``COMMAND_MODULES`` defines ``register(subparsers)``,
 which adds its subcommands and sets ``func`` on each parser. ``func(args)``
-returns the process exit code.
+returns the process exit code. A command's handler is named ``cmd_<command>``
+(``cmd_record``; a subcommand's ``cmd_<command>_<sub>``: ``cmd_teleop_leader``).
 """
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
 from typing import Optional, Sequence
 
@@ -29,8 +29,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"hapticbridge {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        if importlib.util.find_spec(name) is None:  # a subcommand group not built yet
-            continue
         importlib.import_module(name).register(sub)
     return parser
 

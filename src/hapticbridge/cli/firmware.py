@@ -29,10 +29,10 @@ def register(subparsers) -> None:
     p.add_argument("--control", action="store_true",
                    help="read JSON commands on stdin ({\"inject\": \"drop\", \"n\": 5}, {\"status\": true}); "
                         "end when stdin closes")
-    p.set_defaults(func=_emulate)
+    p.set_defaults(func=cmd_emulate)
 
 
-def _emulate(args: argparse.Namespace) -> int:
+def cmd_emulate(args: argparse.Namespace) -> int:
     import sys
 
     from ..sim.emulator import serve_forever

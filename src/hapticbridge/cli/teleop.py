@@ -6,6 +6,7 @@ import json
 import math
 import sys
 import time
+from typing import Any, Optional, Union
 
 from .session import StatusLine, graceful, seconds, stop_requested
 
@@ -19,7 +20,7 @@ def register(sub) -> None:
                                    "contact force comes back, kept stable under delay by time-domain "
                                    "passivity. Packets are HMAC-authenticated and replay-checked.")
     tsub = p.add_subparsers(dest="teleop_command", metavar="ROLE")
-    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+    p.set_defaults(func=cmd_teleop, teleop_parser=p)
 
     lp = tsub.add_parser("leader", help="send this device's stylus to a follower, render its force")
     lp.add_argument("url", help="device URL, e.g. mock://?hand=circle or openhaptics:Default Device")
@@ -28,7 +29,7 @@ def register(sub) -> None:
                     help="local address (default 127.0.0.1, any port)")
     lp.add_argument("--max-force", type=float, default=None, help="clamp on the rendered force (N)")
     _side_options(lp)
-    lp.set_defaults(func=cmd_leader)
+    lp.set_defaults(func=cmd_teleop_leader)
 
     fp = tsub.add_parser("follower", help="track a leader with this device, send the force back")
     fp.add_argument("url", help="device URL")
@@ -45,7 +46,7 @@ def register(sub) -> None:
     fp.add_argument("--stiffness", type=float, default=None, help="tracking stiffness (N/m)")
     fp.add_argument("--damping", type=float, default=None, help="tracking damping (N·s/m)")
     _side_options(fp)
-    fp.set_defaults(func=cmd_follower)
+    fp.set_defaults(func=cmd_teleop_follower)
 
     dp = tsub.add_parser("demo", help="two simulated OMNIs: the leader's hand presses the follower "
                                       "into a wall (lock-step, prints tracking, force error, latency)")
@@ -59,7 +60,7 @@ def register(sub) -> None:
     dp.add_argument("--udp", action="store_true", help="over real UDP sockets on 127.0.0.1 (keyed)")
     dp.add_argument("--seed", type=int, default=0)
     dp.add_argument("--json", action="store_true", help="print the summary as JSON")
-    dp.set_defaults(func=cmd_demo)
+    dp.set_defaults(func=cmd_teleop_demo)
 
 
 def _side_options(p: argparse.ArgumentParser) -> None:
@@ -97,7 +98,8 @@ def _run_side(args, role: str) -> int:
         print("note: no key given; loopback only, packets are checked for integrity, not authenticity",
               file=sys.stderr)
     live = StatusLine(args.quiet)
-    side = st = None
+    side: Optional[Union[Leader, Follower]] = None
+    st: Optional[dict[str, Any]] = None
     try:
         with graceful(), hb.open(args.url, rt=args.rt) as dev:
             try:
@@ -159,11 +161,17 @@ def _status_line(side) -> str:
             f"  E_in {st['energy_in_J']:.3f} J  E_out {st['energy_out_J']:.3f} J")
 
 
-def cmd_leader(args) -> int:
+def cmd_teleop(args) -> int:
+    """``hapticbridge teleop`` without a role: its help, exit 2."""
+    args.teleop_parser.print_help()
+    return 2
+
+
+def cmd_teleop_leader(args) -> int:
     return _run_side(args, "leader")
 
 
-def cmd_follower(args) -> int:
+def cmd_teleop_follower(args) -> int:
     return _run_side(args, "follower")
 
 
@@ -183,7 +191,7 @@ def _n(x, spec: str, none: str = "-") -> str:
     return format(x, spec) if x is not None and math.isfinite(x) else none
 
 
-def cmd_demo(args) -> int:
+def cmd_teleop_demo(args) -> int:
     from ..teleop.demo import run_demo
     if args.delay < 0 or args.jitter < 0 or not (0.0 <= args.loss <= 1.0):
         print("--delay and --jitter must be >= 0 ms, --loss in 0..1", file=sys.stderr)

@@ -14,7 +14,7 @@ import math
 import time
 from bisect import bisect_left
 from itertools import accumulate
-from typing import List, Optional, Sequence
+from typing import Any, List, Optional, Sequence
 
 __all__ = ["Histogram", "TimingStats", "CONTRACT_KEYS", "BLOCK_SHIFT", "histogram_blocks",
            "zero_histogram", "histogram_percentile", "histogram_percentiles"]
@@ -140,6 +140,13 @@ class Histogram:
         return [None if v is None else v * bin_ns / 1000.0 for v in self.percentiles(ps)]
 
 
+def _part(histogram: str, part: str) -> Any:
+    """A read-only property: the ``part`` ("bins" or "blocks") of the Histogram attribute
+    ``histogram``."""
+    return property(lambda self: getattr(getattr(self, histogram), part),
+                    doc=f"{histogram}.{part} (a list of ints)")
+
+
 class TimingStats:
     """Histograms of tick period, |period − nominal| and compute time.
 
@@ -172,38 +179,15 @@ class TimingStats:
         self.idle_histogram = Histogram(max_us + 1)
         self.reset()
 
-    # the bins and block counts by their former names (tests and tools read them)
-    @property
-    def period_hist(self) -> List[int]:
-        return self.period_histogram.bins
-
-    @property
-    def period_blocks(self) -> List[int]:
-        return self.period_histogram.blocks
-
-    @property
-    def jitter_hist(self) -> List[int]:
-        return self.jitter_histogram.bins
-
-    @property
-    def jitter_blocks(self) -> List[int]:
-        return self.jitter_histogram.blocks
-
-    @property
-    def compute_hist(self) -> List[int]:
-        return self.compute_histogram.bins
-
-    @property
-    def compute_blocks(self) -> List[int]:
-        return self.compute_histogram.blocks
-
-    @property
-    def idle_hist(self) -> List[int]:
-        return self.idle_histogram.bins
-
-    @property
-    def idle_blocks(self) -> List[int]:
-        return self.idle_histogram.blocks
+    # the bins and block counts under their former names (tests and tools read them)
+    period_hist = _part("period_histogram", "bins")
+    period_blocks = _part("period_histogram", "blocks")
+    jitter_hist = _part("jitter_histogram", "bins")
+    jitter_blocks = _part("jitter_histogram", "blocks")
+    compute_hist = _part("compute_histogram", "bins")
+    compute_blocks = _part("compute_histogram", "blocks")
+    idle_hist = _part("idle_histogram", "bins")
+    idle_blocks = _part("idle_histogram", "blocks")
 
     def reset(self) -> None:
         """Forget everything recorded (histograms are zeroed in place, in short pieces)."""

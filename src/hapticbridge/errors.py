@@ -1,4 +1,11 @@
-"""The exceptions hapticbridge raises. All derive from HapticBridgeError."""
+"""The exceptions hapticbridge raises. All derive from HapticBridgeError.
+
+Most keep a built-in base too, so that ``except ValueError`` / ``OSError`` /
+``RuntimeError`` still catches them. A few that belong to one part live beside
+it and derive from these: ``protocol``'s frame errors, the OpenHaptics library's
+``HDError`` family, ``teleop.link.TeleopSecurityError``. tests/test_errors.py
+checks that every exception class of the package is a HapticBridgeError.
+"""
 from __future__ import annotations
 
 __all__ = [

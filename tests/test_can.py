@@ -12,7 +12,7 @@ import pytest
 
 import hapticbridge as hb
 from hapticbridge import protocol as P
-from hapticbridge.errors import CommandError, DeviceLost
+from hapticbridge.errors import DeviceLost, URLError
 from hapticbridge.transports.base import parse_url
 from hapticbridge.transports.can import CanTransport
 from link_helpers import pump
@@ -149,7 +149,7 @@ def test_every_frame_on_the_bus_decodes_with_the_dbc(channel):
 
 def test_bad_can_urls_are_refused():
     for url in ("can:virtual", "can:virtual:x?node=16", "can:virtual:x?scale=0"):
-        with pytest.raises(CommandError):
+        with pytest.raises(URLError):
             CanTransport(parse_url(url))
 
 

@@ -93,12 +93,12 @@ def test_a_missing_port_is_a_transport_error():
 
 
 @pytest.mark.parametrize("url, error", [
-    ("serial:", CommandError),
-    ("serial:/dev/ttyACM0?scale=0", CommandError),
-    ("serial:/dev/ttyACM0?scale=200", CommandError),
-    ("serial:/dev/ttyACM0?link_timeout=-1", CommandError),
+    ("serial:", URLError),
+    ("serial:/dev/ttyACM0?scale=0", URLError),
+    ("serial:/dev/ttyACM0?scale=200", URLError),
+    ("serial:/dev/ttyACM0?link_timeout=-1", URLError),
     ("serial:/dev/ttyACM0?baud=fast", URLError),
-    ("serial:/dev/ttyACM0?watchdog_ms=-5", CommandError),
+    ("serial:/dev/ttyACM0?watchdog_ms=-5", URLError),
 ])
 def test_bad_options_are_refused(url, error):
     with pytest.raises(error):

@@ -19,7 +19,7 @@ import numpy as np
 
 from .calibration import Calibration
 from .control import Controller
-from .errors import CommandError, DeviceLost, FaultError, HapticBridgeError
+from .errors import CommandError, DeviceLost, FaultError, HapticBridgeError, URLError
 from .estimation import JointEstimator
 from .model import OMNI, TOUCH, DeviceModel
 from .pipeline import Pipeline
@@ -84,7 +84,7 @@ def _model_from(url_model: Optional[str], model: Optional[DeviceModel]) -> Devic
     try:
         return MODELS[url_model.lower()]
     except KeyError:
-        raise CommandError(f"unknown device model {url_model!r}; known: {', '.join(MODELS)}") from None
+        raise URLError(f"unknown device model {url_model!r}; known: {', '.join(MODELS)}") from None
 
 
 class Device:

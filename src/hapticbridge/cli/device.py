@@ -6,7 +6,7 @@ import json
 import math
 import sys
 import time
-from typing import Optional
+from typing import Any, Optional
 
 DEMO_URL = "mock://"
 
@@ -34,6 +34,9 @@ def register(sub) -> None:
     p = sub.add_parser("info", help="open a device and print what it is and where the stylus is")
     p.add_argument("url", nargs="?", default=DEMO_URL)
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--options", action="store_true",
+                   help="list the query options of the URL's scheme (name, type, default, meaning) "
+                        "and check the URL's own, without opening the device (e.g. serial:)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("run", help="run the servo loop on a device with a live status line (Ctrl-C stops)")
@@ -207,8 +210,32 @@ def cmd_demo(args) -> int:
     return 1 if st.fault else 0
 
 
+def _url_options(args) -> int:
+    """``info --options URL``: the scheme's declared options; the URL's own are checked."""
+    from ..transports.base import parse_url, transport_class
+    from ..transports.options import options_text
+    url = parse_url(args.url)
+    cls = transport_class(url.scheme)
+    values = cls.parse_options(url)          # a URLError for an unknown or ill-typed option
+    given = {k: values[k] for k in url.params if k in values}
+    if args.json:
+        print(json.dumps({"scheme": url.scheme, "options": [
+            {"name": o.name, "type": o.type_name, "default": o.default, "default_text": o.default_str,
+             "range": o.range_str, "doc": o.doc} for o in cls.options], "given": given},
+            indent=2, default=str))
+        return 0
+    print(f"{url.scheme}: options ({url.scheme}:…?name=value&…)")
+    print(options_text(cls))
+    if given:
+        print("  this URL: " + ", ".join(f"{k}={v!r}" for k, v in given.items()))
+    return 0
+
+
 def cmd_info(args) -> int:
+    if args.options:
+        return _url_options(args)
     import hapticbridge as hb
+    out: dict[str, Any]
     with hb.open(args.url) as dev:
         dev.run(0.05)
         info, st, model = dev.info(), dev.state(), dev.model

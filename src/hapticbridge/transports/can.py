@@ -23,10 +23,12 @@ are only counted (``foreign_host_frames``).
 from __future__ import annotations
 
 import time
+from typing import Any, Optional
 
 from .. import protocol as P
-from ..errors import CommandError, DeviceLost, TransportError
+from ..errors import DeviceLost, TransportError, URLError
 from ..types import DeviceInfo
+from .options import Option
 from .serial import FirmwareTransport
 
 __all__ = ["CanTransport"]
@@ -42,21 +44,26 @@ class CanTransport(FirmwareTransport):
     seq_bits = 8
     time_bits = 24
 
+    options = FirmwareTransport.options + (
+        Option("node", int, 1, "the device's node, added to every base arbitration ID", low=0,
+               high=P.CAN_NODE_MASK),
+        Option("bitrate", int, None, "the bus bitrate (bit/s), passed to python-can", low=1,
+               default_text="the interface's"),
+    )
+
     def __init__(self, url, model=None) -> None:
         super().__init__(url, model)
         iface, _, channel = url.path.partition(":")
         if not iface or not channel:
-            raise CommandError(f"{url.text!r}: expected can:<interface>:<channel>?node=N, "
-                               f"e.g. can:virtual:omni0 or can:socketcan:can0")
+            raise URLError(f"{url.text!r}: expected can:<interface>:<channel>?node=N, "
+                           f"e.g. can:virtual:omni0 or can:socketcan:can0")
         self.interface, self.channel = iface, channel
-        self.node = url.get("node", 1, int)
-        if not 0 <= self.node <= P.CAN_NODE_MASK:
-            raise CommandError(f"{url.text!r}: node must be 0..15, got {self.node}")
-        self.bitrate = url.get("bitrate", None, int)
-        self._bus = None
+        self.node: int = self.opts["node"]
+        self.bitrate: Optional[int] = self.opts["bitrate"]
+        self._bus: Optional[Any] = None          # a python-can Bus while open
         self._decoder = P.CanDecoder(self.node)
         self._cmd_id = P.CAN_BASE["COMMAND"] + self.node
-        self._Message = None
+        self._Message: Any = None                # python-can's Message class (while open)
         self.foreign_host_frames = 0   # host frames for our node from another sender
         self._foreign_commands = 0     # of which COMMAND or CONFIG (another host drives our node)
 

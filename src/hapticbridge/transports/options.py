@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Optional, Sequence
 
 from ..errors import URLError
+from ..model import MODELS
 
 if TYPE_CHECKING:
     from .base import Transport
@@ -130,8 +131,8 @@ def _url_form(value: Any) -> str:
     return str(value)
 
 
-#: the device model presets ``?model=`` names (``hb.open`` resolves them: device.MODELS)
-MODEL_NAMES = ("omni", "touch")
+#: the device model presets ``?model=`` names (``hb.open`` resolves them)
+MODEL_NAMES = tuple(MODELS)
 #: ``model=``: every transport takes it
 MODEL = Option("model", str, "omni", "the device model preset (hb.open resolves it)",
                choices=MODEL_NAMES)
@@ -169,12 +170,19 @@ def options_text(cls: "type[Transport]") -> str:
                      for r in rows)
 
 
-def options_markdown(schemes: Iterable[str]) -> str:
-    """The README's URL-options table: one row per option of each scheme."""
+def options_markdown(schemes: Sequence[str]) -> str:
+    """The README's URL-options table: one row per option, the schemes that declare the
+    same option in one row ("every scheme" for those all of them take), in ``schemes`` order."""
     from .base import transport_class
-    lines = ["| scheme | option | type | default | meaning |", "|---|---|---|---|---|"]
+    where: dict[Option, list[str]] = {}
     for scheme in schemes:
-        for name, typ, default, doc in _rows(transport_class(scheme)):
-            cells = (f"`{scheme}:`", f"`{name}`", typ, default, doc)
-            lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+        for o in transport_class(scheme).options:
+            where.setdefault(o, []).append(scheme)
+    rows = sorted(where.items(), key=lambda kv: len(kv[1]) == len(schemes))   # stable: "every" last
+    lines = ["| scheme | option | type | default | meaning |", "|---|---|---|---|---|"]
+    for o, found in rows:
+        names = "every scheme" if len(found) == len(schemes) else " ".join(f"`{s}:`" for s in found)
+        doc = o.doc + (f"; {o.range_str}" if o.range_str else "")
+        cells = (names, f"`{o.name}`", o.type_name, o.default_str, doc)
+        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return "\n".join(lines)

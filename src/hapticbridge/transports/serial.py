@@ -50,12 +50,13 @@ import math
 import os
 import select
 import time
-from typing import Optional
+from typing import ClassVar, Optional
 
 from .. import protocol as P
 from ..errors import CommandError, DeviceFault, DeviceLost, TransportError, URLError
 from ..types import DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample, TORQUE_COUNTS
 from .base import Transport
+from .options import MODEL, Option
 
 __all__ = ["FirmwareTransport", "SerialTransport"]
 
@@ -91,23 +92,29 @@ class FirmwareTransport(Transport):
     torque_units = TORQUE_COUNTS
     seq_bits = 32
     time_bits = 32
+    #: the options of both links (serial: adds baud, can: node and bitrate)
+    options: ClassVar[tuple[Option, ...]] = (
+        Option("rate", int, None, "the state stream's rate (Hz), which clocks the servo loop", low=1,
+               default_text="the servo rate"),
+        Option("watchdog_ms", float, P.DEFAULT_WATCHDOG_US / 1000, "the firmware's command watchdog "
+                                                                   "(ms)", low=0.0),
+        Option("link_timeout", float, 0.02, "seconds of silence before the link counts as lost",
+               low=0.0, low_exclusive=True),
+        Option("scale", int, P.DEFAULT_TORQUE_SCALE, "µN·m per motor count", low=1, high=127),
+        Option("connect_timeout", float, 2.0, "seconds to wait for the device's HELLO", low=0.0),
+        MODEL,
+    )
 
     def __init__(self, url, model=None) -> None:
         from ..model import OMNI
         super().__init__(url, model or OMNI)
-        g = url.get
-        self._rate_opt = g("rate", None, int)
+        o = self.opts
+        self._rate_opt: Optional[int] = o["rate"]
         self.url_rate_hz = None if self._rate_opt is None else float(self._rate_opt)  # the servo's too
-        self.watchdog_us = int(round(g("watchdog_ms", P.DEFAULT_WATCHDOG_US / 1000, float) * 1000))
-        self.link_timeout = g("link_timeout", 0.02, float)
-        self.scale = g("scale", P.DEFAULT_TORQUE_SCALE, int)
-        self.connect_timeout = g("connect_timeout", 2.0, float)
-        if not 1 <= self.scale <= 127:
-            raise CommandError(f"{url.text!r}: scale must be 1..127 µN·m per count, got {self.scale}")
-        if not (math.isfinite(self.link_timeout) and self.link_timeout > 0):
-            raise CommandError(f"{url.text!r}: link_timeout must be positive seconds")
-        if self.watchdog_us < 0:
-            raise CommandError(f"{url.text!r}: watchdog_ms must be ≥ 0")
+        self.watchdog_us = int(round(o["watchdog_ms"] * 1000))
+        self.link_timeout: float = o["link_timeout"]
+        self.scale: int = o["scale"]
+        self.connect_timeout: float = o["connect_timeout"]
         self._t_us = 0                          # newest device time (µs), unwrapped
         self._t_origin: Optional[int] = None    # device µs that reads as t = 0 (first frame)
         self.hello: Optional[P.Hello] = None
@@ -134,7 +141,7 @@ class FirmwareTransport(Transport):
         self._clearing: Optional[tuple] = None   # (what acknowledges it: "config"/"hello", deadline)
         self._lost_since: Optional[float] = None
         self._last_reopen = 0.0
-        self._raise_once: Optional[Exception] = None
+        self._raise_once: Optional[TransportError] = None
         self._hb_counter = 0
         self._hb_sent = 0.0
         self.heartbeat_rtts: list = []        # HEARTBEAT round trips (s), see send_heartbeat()
@@ -687,14 +694,16 @@ class SerialTransport(FirmwareTransport):
     """The firmware protocol over pyserial (any port or pyserial URL), ``baud`` default 2 Mbaud."""
 
     scheme = "serial"
+    options = FirmwareTransport.options + (
+        Option("baud", int, 2_000_000, "the line's baud rate (a USB CDC device ignores it)", low=1),)
 
     def __init__(self, url, model=None) -> None:
         super().__init__(url, model)
         if not url.path:
-            raise CommandError(f"{url.text!r}: give a port, e.g. serial:/dev/ttyACM0 or "
-                               f"serial:socket://host:port")
+            raise URLError(f"{url.text!r}: give a port, e.g. serial:/dev/ttyACM0 or "
+                           f"serial:socket://host:port")
         self.port = url.path
-        self.baud = url.get("baud", 2_000_000, int)
+        self.baud: int = self.opts["baud"]
         self._ser = None
         self._fd = None
         self._wfd: Optional[int] = None

@@ -1,11 +1,11 @@
 """Kinematics of the OMNI arm: FK, transform, Jacobian, IK, limits; SI units, base frame.
 
-Conventions (README "Units and frames"): base frame z up along the waist
-axis, x from it toward the user, y to the user's right; lengths in metres,
-angles in radians. θ1 waist, θ2 shoulder (upper arm's elevation), θ3 the
-ABSOLUTE elbow angle: the forearm points along (sin θ3, −cos θ3) in the
-arm's plane, whatever θ2 is (the parallelogram keeps it so). At
-q = (0, 0, 0) the tip is at (l2, 0, l1 − l3).
+Conventions (README "Units and frames"; the formulas and where they come
+from: docs/device.md): base frame z up along the waist axis, x from it toward
+the user, y to the user's right; lengths in metres, angles in radians. θ1
+waist, θ2 shoulder (upper arm's elevation), θ3 the ABSOLUTE elbow angle: the
+forearm points along (sin θ3, −cos θ3) in the arm's plane, whatever θ2 is
+(the parallelogram keeps it so). At q = (0, 0, 0) the tip is at (l2, 0, l1 − l3).
 
 Two layers:
 

@@ -21,19 +21,18 @@ assumes the arm is held in its reset pose), ``priority=N`` (0..65535).
 """
 from __future__ import annotations
 
-import atexit
 import collections
 import contextlib
 import locale
 import math
 import threading
 import time
-import weakref
 from ctypes import c_double, c_int, c_long
 from enum import IntEnum
 from typing import Any, Callable, NamedTuple, Optional
 from urllib.parse import parse_qsl, unquote
 
+from .. import cleanup
 from ..errors import CommandError, TransportError, URLError
 from ..model import DeviceModel, OMNI
 from ..openhaptics import hdapi as hd
@@ -69,17 +68,6 @@ _ANGLE_SANE = 10.0
 _TORQUE_SANE = 1.0e5
 #: callbacks the vendor's scheduler holds, kept alive here (never collected while scheduled)
 _SCHEDULED: dict[int, object] = {}
-#: open transports, closed at interpreter exit (forces off, scheduler stopped, device disabled)
-_OPEN: "weakref.WeakSet[OpenHapticsTransport]" = weakref.WeakSet()
-
-
-@atexit.register
-def _close_all() -> None:
-    for t in list(_OPEN):
-        try:
-            t.close()
-        except Exception:  # noqa: BLE001 - exiting anyway
-            pass
 
 
 class _ServoCalls(NamedTuple):
@@ -242,7 +230,8 @@ class OpenHapticsTransport(Transport):
             self._scheduler_held = True
             self._check_calibration()
             self.is_open = True
-            _OPEN.add(self)
+            # closed at interpreter exit (forces off, scheduler stopped, device disabled)
+            cleanup.track(self, "transport", OpenHapticsTransport.close)
             self._t0 = time.perf_counter()
             self.read(RawSample())      # one frame, or a clear error now rather than later
         except BaseException:
@@ -284,7 +273,7 @@ class OpenHapticsTransport(Transport):
                 self._collect(lib.drain(), "hdDisableDevice")
                 self.handle = None
                 self.is_open = False
-                _OPEN.discard(self)
+                cleanup.untrack(self)
 
     def _collect(self, errors: list, call: str) -> None:
         if errors and self.lib is not None:

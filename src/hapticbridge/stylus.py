@@ -107,7 +107,6 @@ def stylus_rotation_fast(q1: float, q2: float, q3: float, yaw: float, pitch: flo
             s3 * ay - c3 * ax, s3 * by - c3 * bx, s3 * cyy - c3 * cx)
 
 
-
 def stylus_quaternion_fast(q1: float, q2: float, q3: float, yaw: float, pitch: float, roll: float,
                            model: DeviceModel = OMNI) -> tuple[float, float, float, float]:
     """Stylus orientation (x, y, z, w) in the base frame; plain floats (the pipeline's call)."""
@@ -142,7 +141,6 @@ def stylus_pose_fast(q1: float, q2: float, q3: float, yaw: float, pitch: float, 
     return (x, y, z, qx, qy, qz, qw, x + L * r02, y + L * r12, z + L * r22)
 
 
-
 # --------------------------------------------------------------------------
 # array API (validating; (3,) or (N, 3))
 # --------------------------------------------------------------------------
@@ -172,7 +170,6 @@ class StylusPose(NamedTuple):
         T[..., :3, 3] = self.position
         T[..., 3, 3] = 1.0
         return T
-
 
 
 def stylus_pose(q, gimbal, model: DeviceModel = OMNI) -> StylusPose:
@@ -250,7 +247,6 @@ def _pose_chunk(qa, ga, model, R, p, quat, pen) -> None:
     _quat_from_rows(*rows, out=quat)
 
 
-
 def stylus_angular_jacobian(q, gimbal, model: DeviceModel = OMNI) -> np.ndarray:
     """∂ω/∂(θ̇1, θ̇2, θ̇3, yaẘ, pitch̊, roll̊): the stylus's angular velocity Jacobian (base frame).
 
@@ -288,7 +284,6 @@ def stylus_angular_velocity(q, qd, gimbal, gimbal_rate, model: DeviceModel = OMN
     return np.einsum("...ij,...j->...i", J, np.broadcast_to(rates, J.shape[:-2] + (6,)))
 
 
-
 # -- gimbal ranges ------------------------------------------------------------
 def _yaw_into_range(yaw, lo: float):
     """Yaw shifted by whole turns into [lo, lo + 2π) (the URDF's yaw range is given past 2π)."""
@@ -322,7 +317,6 @@ def clamp_gimbal(gimbal, model: DeviceModel = OMNI) -> np.ndarray:
     g[..., 1] = np.clip(g[..., 1], plo, phi)
     g[..., 2] = np.clip(g[..., 2], rlo, rhi)
     return g
-
 
 
 def __getattr__(name: str) -> Any:

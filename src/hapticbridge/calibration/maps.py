@@ -105,7 +105,6 @@ def _unit_defaults(model: DeviceModel, joint_units: str, gimbal_units: str, torq
     return {"joints": dict(joints), "gimbal": dict(gimbal), "torque": dict(torque)}
 
 
-
 class Calibration:
     """Raw transport units ↔ model units for one device (see the module docstring).
 

@@ -163,7 +163,8 @@ class Transport(ABC):
     """
 
     scheme: ClassVar[str] = ""
-    clock: ClassVar[str] = Clock.HOST
+    #: a Clock (or its value); a transport whose clock its URL picks sets it per instance (mock://)
+    clock: str = Clock.HOST
     joint_units: ClassVar[str] = JOINT_COUNTS
     gimbal_units: ClassVar[str] = "counts"
     torque_units: ClassVar[str] = TORQUE_MODEL_NM

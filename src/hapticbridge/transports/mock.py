@@ -43,7 +43,7 @@ from ..model import OMNI, DeviceModel
 from ..sim.hand import HAND_NAMES as HANDS, hand_by_name
 from ..sim.omni import DEFAULT_Q0, SimulatedOmni
 from ..types import DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample, TORQUE_MODEL_NM
-from .base import DeviceURL, Transport
+from .base import Clock, DeviceURL, Transport
 from .options import MODEL, Option, floats
 
 __all__ = ["MockTransport", "HANDS"]
@@ -76,7 +76,7 @@ class MockTransport(Transport):
         super().__init__(url, model)
         o = self.opts
         self.realtime: bool = o["realtime"]
-        self.clock = "host" if self.realtime else "virtual"
+        self.clock = Clock.HOST if self.realtime else Clock.VIRTUAL
         self.seed: int = o["seed"]
         self.hand_name: str = o["hand"]
         try:

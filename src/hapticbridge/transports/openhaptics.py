@@ -39,7 +39,7 @@ from ..openhaptics import hdapi as hd
 from ..openhaptics.hdapi import CalibrationNeeded, HDDeviceError, HDError, HDSafetyError
 from ..types import (DeviceInfo, JOINT_VENDOR_RAD, MotorCommand, RawSample,
                      TORQUE_VENDOR_MNM)
-from .base import DeviceURL, Transport
+from .base import Clock, DeviceURL, Transport
 from .options import MODEL, Option
 
 __all__ = ["OpenHapticsTransport", "JointSource"]
@@ -111,7 +111,7 @@ class OpenHapticsTransport(Transport):
     """
 
     scheme = "openhaptics"
-    clock = "callback"
+    clock = Clock.CALLBACK
     rate_clock = "the vendor's scheduler"
     joint_units = JOINT_VENDOR_RAD
     gimbal_units = "vendor_rad"

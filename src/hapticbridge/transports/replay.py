@@ -37,7 +37,7 @@ from typing import Optional
 from ..errors import DeviceLost, TransportError, URLError
 from ..model import OMNI, DeviceModel
 from ..types import DeviceInfo, MotorCommand, RawSample
-from .base import DeviceURL, Transport
+from .base import Clock, DeviceURL, Transport
 from .options import MODEL, Option
 
 __all__ = ["ReplayTransport", "END_OF_RECORDING"]
@@ -49,7 +49,7 @@ class ReplayTransport(Transport):
     """Plays the raw readings of a hapticbridge MCAP recording back as RawSamples."""
 
     scheme = "replay"
-    clock = "host"
+    clock = Clock.HOST
     options = (
         Option("realtime", bool, True, "1: the recorded timing (times speed), host clock; "
                                        "0: lock-step, one recorded tick a read"),
@@ -66,7 +66,7 @@ class ReplayTransport(Transport):
         self.realtime: bool = self.opts["realtime"]
         self.speed: float = self.opts["speed"]
         self.loop: bool = self.opts["loop"]
-        self.clock = "host" if self.realtime else "virtual"
+        self.clock = Clock.HOST if self.realtime else Clock.VIRTUAL
         self._load()
         self.index = 0
         self.finished = False

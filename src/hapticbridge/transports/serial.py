@@ -55,7 +55,7 @@ from typing import ClassVar, Optional
 from .. import protocol as P
 from ..errors import CommandError, DeviceFault, DeviceLost, TransportError, URLError
 from ..types import DeviceInfo, JOINT_COUNTS, MotorCommand, RawSample, TORQUE_COUNTS
-from .base import Transport
+from .base import Clock, Transport
 from .options import MODEL, Option
 
 __all__ = ["FirmwareTransport", "SerialTransport"]
@@ -85,7 +85,7 @@ class FirmwareTransport(Transport):
     ``_poll(timeout) -> list of messages`` (raising DeviceLost on I/O errors).
     """
 
-    clock = "device"
+    clock = Clock.DEVICE
     rate_clock = "the device's frames"
     joint_units = JOINT_COUNTS
     gimbal_units = "counts"

@@ -212,11 +212,11 @@ _REFUSED = [
 #: the pure reads: frozen at close, still readable (lab scripts check ``d.fault`` after the with)
 _READS = ("state", "measured_js", "measured_jv", "measured_jf", "measured_cp", "measured_cv",
           "measured_cf", "measured_pose", "stats")
-_PROPERTIES = ("fault", "buttons")
+_PROPERTIES = ("fault", "buttons", "time")
 
 
 #: what a closed device still does besides the reads: the clean-ups and its identity
-_STILL_FINE = {"close", "stop", "info", "remove_tap", "clock", "lockstep"}
+_STILL_FINE = {"close", "stop", "info", "remove_tap", "clock", "lockstep", "simulator"}
 
 
 def _assert_closed_everywhere(dev, tmp_path, before):
@@ -248,7 +248,7 @@ def _assert_closed_everywhere(dev, tmp_path, before):
     pos, quat = dev.measured_pose()
     np.testing.assert_array_equal(pos, before.position)
     np.testing.assert_allclose(quat, before.orientation, atol=1e-12)
-    assert dev.fault == before.fault and dev.buttons == before.buttons
+    assert dev.fault == before.fault and dev.buttons == before.buttons and dev.time == before.t
     s = dev.stats()
     assert s["ticks"] == before.tick and s["fault"] == before.fault
     assert dev.stats()["ticks"] == s["ticks"] and dev.state().t == st.t          # frozen

@@ -30,6 +30,9 @@ class TickSource:
         self.force, self.torque = [0.0] * 3, [0.0] * 3
         self.fault_code = self.mode_code = 0
 
+    raw_gimbal = property(lambda self: self.sample.gimbal)   # as the TickView taps receive
+    status = property(lambda self: self.sample.status)
+
     def advance(self) -> None:
         self.tick += 1
         k = self.tick

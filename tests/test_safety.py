@@ -438,8 +438,9 @@ def test_every_tick_after_a_latch_writes_enable_false_and_zero(trigger, code):
     disabled with zero torque, while the controller and on_tick still ask for a force."""
     with hb.open("mock://?realtime=0&hand=none") as dev:
         seen = []
-        dev.pipeline.add_tap(lambda p: seen.append((p.tick, p.safety.faulted, p.cmd.enable,
-                                                    tuple(p.cmd.values))))
+        p = dev.pipeline       # its command written (a tap gets the read-only view)
+        dev.add_tap(lambda v: seen.append((v.tick, p.safety.faulted, p.cmd.enable,
+                                           tuple(p.cmd.values))))
         dev.run(0.01)
         dev.hold()                               # the controller pushes against gravity
         dev.run(0.2)

@@ -92,7 +92,7 @@ def _time_calls(fn, arg, n: int, batches: int) -> float:
 def bench_tap(n: int) -> dict:
     with hb.open("mock://?realtime=0&hand=circle") as dev:
         dev.run(0.2)
-        p = dev.pipeline
+        p = dev.pipeline.observer     # what taps receive: the read-only TickView
         ring = SharedRing(1 << 14)
         try:
             tap = ring.make_tap()

@@ -7,36 +7,34 @@ thread-safe and a context manager that always leaves zero force on exit.
 """
 from __future__ import annotations
 
-import atexit
 import inspect
 import math
 import threading
 import time
-import weakref
-from typing import Callable, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Callable, NoReturn, Optional, Sequence, Union
 
 import numpy as np
 
 from .calibration import Calibration
 from .control import Controller
-from .errors import CommandError, DeviceLost, FaultError, HapticBridgeError, URLError
+from . import cleanup
+from .errors import CommandError, DeviceLost, HapticBridgeError, URLError
 from .estimation import JointEstimator
-from .model import OMNI, TOUCH, DeviceModel
+from .model import MODELS, OMNI, DeviceModel
 from .pipeline import Pipeline
-from .safety import Safety
+from .safety import FaultKind, Safety
 from .servo import ServoLoop
 from .transports.base import Clock, Transport, parse_url, transport_class
-from .types import DeviceInfo, DeviceState
+from .types import DeviceInfo, DeviceState, _ro
+from .view import (CP_ACCEPTED, JP_ACCEPTED, ServoView, TickView, check_options, command_cf,
+                   command_cp, command_jf, command_jp)
 
-__all__ = ["Device", "open_device", "MODELS"]
+if TYPE_CHECKING:
+    import os
 
-MODELS = {"omni": OMNI, "touch": TOUCH}
+    from .interface import DeviceInterface
 
-#: the keyword options servo_cp / servo_jp pass on to Controller.set_cp / set_jp
-_CP_OPTIONS = tuple(n for n, p in inspect.signature(Controller.set_cp).parameters.items()
-                    if p.kind is p.KEYWORD_ONLY)
-_JP_OPTIONS = ("clamp",) + tuple(n for n, p in inspect.signature(Controller.set_jp).parameters.items()
-                                 if p.kind is p.KEYWORD_ONLY)
+__all__ = ["Device", "open_device", "MODELS", "ServoView", "TickView"]
 
 
 def closed_error(url: str, call: str) -> HapticBridgeError:
@@ -45,35 +43,11 @@ def closed_error(url: str, call: str) -> HapticBridgeError:
                              f"open it again with hb.open)")
 
 
-def check_options(call: str, options: dict, accepted: Sequence[str]) -> None:
-    """CommandError naming the unknown keyword options of ``call`` and the accepted ones."""
-    unknown = sorted(k for k in options if k not in accepted)
-    if unknown:
-        raise CommandError(f"{call}: unknown option(s) {', '.join(unknown)}; "
-                           f"it takes {', '.join(accepted)}")
-
 def record_options() -> tuple:
     """The keyword options of ``record()`` (the Recorder's; imported when first asked)."""
     from .record import Recorder
     return tuple(n for n, p in inspect.signature(Recorder).parameters.items() if p.kind is p.KEYWORD_ONLY)
 
-
-_open_devices: "weakref.WeakSet[Device]" = weakref.WeakSet()
-
-
-@atexit.register
-def _zero_all_at_exit() -> None:  # pragma: no cover - runs at interpreter exit
-    for dev in list(_open_devices):
-        try:
-            dev.close()
-        except Exception:
-            pass
-
-
-def _ro(values) -> np.ndarray:
-    a = np.array(values, dtype=float)
-    a.setflags(write=False)
-    return a
 
 
 def _model_from(url_model: Optional[str], model: Optional[DeviceModel]) -> DeviceModel:
@@ -135,7 +109,7 @@ class Device:
         self._lock = threading.RLock()
         self._started = False
         self._closed = False
-        _open_devices.add(self)
+        cleanup.track(self, "device", Device.close)    # closed (force zeroed) at interpreter exit
 
     # -- life cycle -----------------------------------------------------------
     @property
@@ -157,7 +131,7 @@ class Device:
             if clock in (Clock.HOST, Clock.DEVICE):
                 self.loop.start_thread(clock)
             elif clock is Clock.CALLBACK:
-                tick = self.loop.external(self.pipeline.process)
+                tick: Callable[..., Any] = self.loop.external(self.pipeline.process)
                 try:
                     self.transport.start_clock(tick)
                 except BaseException:
@@ -206,7 +180,7 @@ class Device:
                     self._final_stats = {"fault": self.safety.fault, "clock": self.clock,
                                          "error": f"no statistics at close: {type(exc).__name__}: {exc}"}
                 self._closed = True
-                _open_devices.discard(self)
+                cleanup.untrack(self)
                 self.transport.close()
 
     def __enter__(self) -> "Device":
@@ -256,17 +230,7 @@ class Device:
             if now > t_wall and p.t > t_dev:
                 speed = (p.t - t_dev) / (now - t_wall)
             watch(now)
-        with p.tick_event:
-            p.waiting += 1          # the servo thread notifies only while someone waits
-            try:
-                while p.t < t_end - 0.5 * self.period:
-                    now = time.monotonic()
-                    if now > wall_deadline:
-                        break
-                    watch(now)
-                    p.tick_event.wait(0.05)
-            finally:
-                p.waiting -= 1
+        p.wait_until(t_end, wall_deadline, watch)
         return self.state()
 
     def _progress_watch(self) -> Callable[[float], None]:
@@ -347,6 +311,19 @@ class Device:
         return int(self.pipeline.buttons)
 
     @property
+    def time(self) -> float:
+        """Device time of the latest tick (s); once closed, at close. Cheap: a clock for
+        code beside the loop (a teleop link's device-time impairment, a progress line)."""
+        return float(self.pipeline.t)
+
+    @property
+    def simulator(self) -> Any:
+        """The simulated arm behind a ``mock://`` device (its physics: ``tip_position()``,
+        ``tip_velocity()``, ``set_hand(hand)``, ``external_force``), for demos and tests;
+        None for a real device or a replay."""
+        return getattr(self.transport, "sim", None)
+
+    @property
     def fault(self) -> Optional[str]:
         """The latched fault, or None."""
         return self.safety.fault
@@ -354,25 +331,14 @@ class Device:
     def clear_fault(self) -> None:
         """Clear a latched fault; the device comes back in ``free`` mode (zero force)."""
         self._check_open("clear_fault()")
-        with self.pipeline.lock:
-            self.controller.free()
-            self.transport.clear_fault()
-            self.safety.clear()
-            self.pipeline.fault_code = 0
-            self.pipeline.stale = 0
+        self.pipeline.clear_fault()
 
     # -- commanding -----------------------------------------------------------
-    def _command(self, call: str) -> None:
-        self._check_open(call)
-        if self.safety.faulted:
-            raise FaultError(f"device is in a latched fault ({self.safety.fault}); "
-                             f"output stays zero until clear_fault()")
-
+    # the commands' checks and calls are view.py's command_*, shared with the ServoView
     def servo_cf(self, force: Sequence[float]) -> None:
         """Command a tip force (N, base frame), clamped to the device's limit."""
-        self._command("servo_cf()")
-        f = self.safety.validate_vector(force, "servo_cf force")
-        self.controller.set_cf(*f)
+        self._check_open("servo_cf()")
+        command_cf(self.controller, self.safety, force)
 
     def servo_cp(self, position: Sequence[float], stiffness: Optional[float] = None,
                  damping: Optional[float] = None, clamp: bool = False, **options) -> None:
@@ -385,29 +351,23 @@ class Device:
         ``Controller.set_cp``: ``velocity`` (m/s feed-forward), ``speed`` and
         ``accel`` (approach limits), ``joint_stiffness``, ``joint_damping``; another
         option raises CommandError naming the accepted ones."""
-        self._command("servo_cp()")
-        check_options("servo_cp", options, ("stiffness", "damping", "clamp") + _CP_OPTIONS)
-        p = self.safety.validate_vector(position, "servo_cp position")
+        self._check_open("servo_cp()")
         with self.pipeline.lock:   # the present angles pick θ1 on the base axis (none before a reading)
             hint = tuple(self.pipeline.q) if self.pipeline.measured else None
-        self.controller.set_cp(*p, stiffness=stiffness, damping=damping, q_hint=hint, clamp=clamp,
-                               **options)
+        command_cp(self.controller, self.safety, position, hint, stiffness, damping, clamp, options)
 
     def servo_jp(self, q: Sequence[float], kp: Optional[float] = None, kd: Optional[float] = None,
                  **options) -> None:
         """Joint PD to the angles ``q`` (rad; θ3 absolute); ``kp`` N·m/rad, ``kd`` N·m·s/rad.
         Further ``options`` go to ``Controller.set_jp`` (``clamp``, ``velocity``, ``speed``, ``accel``);
         another option raises CommandError naming the accepted ones."""
-        self._command("servo_jp()")
-        check_options("servo_jp", options, ("kp", "kd") + _JP_OPTIONS)
-        v = self.safety.validate_vector(q, "servo_jp angles")
-        self.controller.set_jp(*v, kp=kp, kd=kd, **options)
+        self._check_open("servo_jp()")
+        command_jp(self.controller, self.safety, q, kp, kd, options)
 
     def servo_jf(self, torque: Sequence[float]) -> None:
         """Command joint torques directly (N·m), clamped to the motor limits."""
-        self._command("servo_jf()")
-        t = self.safety.validate_vector(torque, "servo_jf torque")
-        self.controller.set_jf(*t)
+        self._check_open("servo_jf()")
+        command_jf(self.controller, self.safety, torque)
 
     def free(self) -> None:
         """No force: the stylus moves freely."""
@@ -421,11 +381,14 @@ class Device:
             q = tuple(self.pipeline.q) if self.pipeline.tick else None
         self.controller.hold(q)
 
-    def on_tick(self, fn: Optional[Callable]) -> None:
+    def on_tick(self, fn: Optional[Callable[[ServoView], Any]]) -> None:
         """Call ``fn(view)`` every tick on the servo thread; it returns a tip
         force (3 finite real numbers, N, base frame: a list, tuple or array) added
         to the command, or None. An exception, anything else returned (a str, a
-        dict, NaN…) or repeated overruns latch a fault.
+        dict, NaN…) or repeated overruns latch a fault. ``view`` (a ServoView)
+        reads the tick (the fields of DeviceState, live lists valid during the
+        call) and commands: ``view.servo_cf/servo_cp/servo_jp/servo_jf/hold/free``
+        are effective this tick (the Device's checks, FaultError while faulted).
         ``None`` removes the callback (also on a closed device: a clean-up)."""
         if fn is not None:
             self._check_open("on_tick()")
@@ -433,12 +396,14 @@ class Device:
                 raise CommandError(f"on_tick takes a callable or None, got {fn!r}")
         self.pipeline.user_fn = fn
 
-    def add_tap(self, fn: Callable[[Pipeline], None]) -> None:
-        """Observe every tick (after the output is written): ``fn(pipeline)``."""
+    def add_tap(self, fn: Callable[[TickView], Any]) -> None:
+        """Observe every tick on the servo thread, after its output is written:
+        ``fn(view)``, ``view`` the read-only TickView (no commands; live lists valid
+        during the call). An exception is counted in stats()["errors"], never stops the servo."""
         self._check_open("add_tap()")
         self.pipeline.add_tap(fn)
 
-    def remove_tap(self, fn: Callable[[Pipeline], None]) -> None:
+    def remove_tap(self, fn: Callable[[TickView], Any]) -> None:
         """Stop calling ``fn`` (also on a closed device: a clean-up)."""
         self.pipeline.remove_tap(fn)
 
@@ -468,12 +433,10 @@ class Device:
         return Recorder(self, path, **options)
 
     def _on_transport_fault(self, exc: BaseException) -> None:
-        from .safety import FAULT_CODES
-        self.safety.latch(FAULT_CODES["device"], f"device fault: {type(exc).__name__}: {exc}")
+        self.safety.latch(FaultKind.DEVICE, f"device fault: {type(exc).__name__}: {exc}")
 
     def _on_loop_error(self, exc: BaseException) -> bool:
-        from .safety import FAULT_CODES
-        self.safety.latch(FAULT_CODES["internal"], f"servo loop error: {type(exc).__name__}: {exc}")
+        self.safety.latch(FaultKind.INTERNAL, f"servo loop error: {type(exc).__name__}: {exc}")
         try:
             self.pipeline.zero_output()
         except Exception:  # noqa: BLE001
@@ -486,25 +449,33 @@ class Device:
 
 
 def open_device(url: str = "mock://", *, model: Optional[DeviceModel] = None,
-                calibration=None, rate_hz: Optional[float] = None, estimator: str = "steady",
-                rt: bool = False, cpu: Optional[int] = None, process: bool = False,
-                max_force: Optional[float] = None, **options) -> "Device":
+                calibration: Union[Calibration, str, "os.PathLike[str]", None] = None,
+                rate_hz: Optional[float] = None, estimator: str = "steady", rt: bool = False,
+                cpu: Optional[int] = None, process: bool = False, max_force: Optional[float] = None,
+                start_timeout: Optional[float] = None, **unknown: NoReturn) -> "DeviceInterface":
     """Open the device at ``url`` (see the README for schemes and options).
 
-    ``rate_hz``: the servo rate (Hz); default the URL's own (``openhaptics:?rate=500``), else 1000.
-
-    ``calibration`` is a Calibration or a path to a JSON/TOML calibration
-    file; ``process=True`` runs the servo loop in its own process.
+    ``model``: the DeviceModel (default the URL's ``model=``, else the OMNI);
+    ``rate_hz``: the servo rate (Hz); default the URL's own (``openhaptics:?rate=500``), else 1000;
+    ``calibration``: a Calibration or a path to a JSON/TOML calibration file;
+    ``estimator``: the joint estimator's mode; ``rt``, ``cpu``: SCHED_FIFO and the CPU of the
+    servo thread; ``max_force`` (N): below the model's limit; ``process=True`` runs the servo
+    loop in its own process (``start_timeout`` s to wait for it, default 30). An unknown
+    keyword is a CommandError (and a type checker's error: ``**unknown`` takes nothing).
+    Returns a Device (thread mode) or a ProcessDevice: both are DeviceInterfaces.
     """
     if process:
         from .process_device import ProcessDevice
+        extra: dict = {} if start_timeout is None else {"start_timeout": start_timeout}
         return ProcessDevice(url, model=model, calibration=calibration, rate_hz=rate_hz,
-                             estimator=estimator, rt=rt, cpu=cpu, max_force=max_force, **options)
+                             estimator=estimator, rt=rt, cpu=cpu, max_force=max_force, **extra,
+                             **unknown)
     parsed = parse_url(url)
     mdl = _model_from(parsed.get("model"), model)
     transport = transport_class(parsed.scheme)(parsed, mdl)
-    if options:
-        raise CommandError(f"unknown option(s) for open(): {', '.join(sorted(options))}")
+    bad = sorted(unknown) + ([] if start_timeout is None else ["start_timeout"])  # process mode's
+    if bad:
+        raise CommandError(f"unknown option(s) for open(): {', '.join(sorted(bad))}")
     cal = calibration
     if cal is not None and not isinstance(cal, Calibration):
         cal = Calibration.for_transport(transport, path=cal)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from typing import Optional
+from typing import Any, Optional
 
 __all__ = ["LiveView", "DEFAULT_PORT"]
 
@@ -77,7 +77,7 @@ class LiveView:
         self.dev, self.host, self.requested_port = dev, host, port
         self.rate_hz = float(rate_hz)
         self.name = name
-        self.server = None
+        self.server: Any = None         # foxglove's WebSocketServer once started
         self.published = 0
         self.error: Optional[BaseException] = None
         self._stop = threading.Event()

@@ -3,14 +3,16 @@
 
 Everything here runs on the servo thread 1000 times a second, so it is plain
 floats on preallocated lists: nothing allocated in a tick outlives it. The
-per-tick values are public attributes, updated in place (SI, base frame), so
-that taps (the recorder, the live view) can read them without copies.
+per-tick values are attributes updated in place (SI, base frame); the code
+beside the tick sees them through the servo-thread views of view.py: ``on_tick``
+callbacks get a ServoView (reads, and commands effective this tick), taps a
+read-only TickView (the recorder, the teleop I/O wake-up), neither the Pipeline.
 """
 from __future__ import annotations
 
 import threading
 from math import nan
-from time import perf_counter_ns
+from time import monotonic, perf_counter_ns
 from typing import Callable, Optional
 
 from .calibration import Calibration
@@ -19,45 +21,19 @@ from .errors import DeviceFault, DeviceLost
 from .estimation import JointEstimator
 from .kinematics import fk_jacobian_fast
 from .model import DeviceModel
-from .safety import FAULT_CODES, Safety
+from .safety import FaultKind, Safety
 from .timing import Histogram
 from .transports.base import Transport
 from .types import MotorCommand, RawSample
 
-__all__ = ["Pipeline", "TickView"]
+__all__ = ["Pipeline", "TickView", "ServoView"]
 
 #: the bridge's own per-tick work is histogrammed in 0.1 µs bins up to 1 ms
 _BIN_NS = 100
 _BINS = 10000
 
 from .stylus import stylus_quaternion_continuous
-
-class TickView:
-    """What ``on_tick`` callbacks receive: the live per-tick values (SI, base frame).
-
-    The attributes are the pipeline's own lists, valid during the call only:
-    copy what you keep (``list(view.position)``). Names match DeviceState.
-    """
-
-    __slots__ = ("_p",)
-
-    def __init__(self, pipeline: "Pipeline") -> None:
-        self._p = pipeline
-
-    t = property(lambda self: self._p.t, doc="device time (s)")
-    tick = property(lambda self: self._p.tick, doc="tick number")
-    q = property(lambda self: self._p.q, doc="joint angles (rad)")
-    qd = property(lambda self: self._p.qd, doc="joint velocities (rad/s)")
-    position = property(lambda self: self._p.p, doc="tip position (m, base frame)")
-    velocity = property(lambda self: self._p.v, doc="tip velocity (m/s, base frame)")
-    gimbal = property(lambda self: self._p.gimbal, doc="gimbal yaw, pitch, roll (rad)")
-    orientation = property(lambda self: self._p.quat, doc="stylus quaternion (x, y, z, w)")
-    buttons = property(lambda self: self._p.buttons, doc="button bitmask")
-    force = property(lambda self: self._p.force, doc="force commanded by the controller so far (N)")
-    torque = property(lambda self: self._p.torque, doc="joint torques sent at the previous tick (N·m)")
-    raw = property(lambda self: self._p.raw, doc="raw joint readings (transport units)")
-    mode = property(lambda self: self._p.controller.mode, doc="active command mode")
-    fault = property(lambda self: self._p.safety.fault, doc="latched fault or None")
+from .view import ServoView, TickView
 
 
 class Pipeline:
@@ -81,7 +57,7 @@ class Pipeline:
         self.lock = threading.RLock()
         self._acquire, self._release = self.lock.acquire, self.lock.release   # the tick's: no ``with``
         self.tick_event = threading.Condition(self.lock)
-        self.waiting = 0        # threads waiting on tick_event (Device.run)
+        self.waiting = 0        # threads waiting on tick_event (wait_until)
         # per-tick values, updated in place
         self.t = 0.0
         self.tick = 0
@@ -108,7 +84,9 @@ class Pipeline:
         self.cmd = MotorCommand()
         self.taps: tuple = ()   # replaced whole by add_tap/remove_tap: safe to iterate
         self.user_fn: Optional[Callable] = None
-        self.view = TickView(self)
+        self.commanded = False  # set by the ServoView's commands: recompute this tick's output
+        self.view = ServoView(self)          # what on_tick callbacks get
+        self.observer = TickView(self)       # what taps get (read-only)
         self.initialised = False
         #: whether the state holds a reading of the device (``prime`` at open, or a tick); until
         #: then the joint and tip values are NaN, never zeros that look like a pose
@@ -179,7 +157,7 @@ class Pipeline:
             self._read = self._read_primed
         return True
 
-    def _read_primed(self, sample: RawSample, timeout) -> bool:
+    def _read_primed(self, sample: RawSample, timeout: Optional[float] = None) -> bool:
         """Lock-step: the first tick's read is the sample ``prime`` read at open."""
         self._read = self.transport.read
         return sample.fresh
@@ -190,9 +168,9 @@ class Pipeline:
         try:
             return read(sample, self.read_timeout)
         except DeviceLost as exc:
-            self._fault_io("link_lost", exc)
+            self._fault_io(FaultKind.LINK_LOST, exc)
         except Exception as exc:  # noqa: BLE001 - any transport failure is a fault, never silent
-            self._fault_io("transport", exc)
+            self._fault_io(FaultKind.TRANSPORT, exc)
         return None
 
     # -- the tick -------------------------------------------------------------
@@ -218,7 +196,7 @@ class Pipeline:
             try:
                 self.transport.write(cmd)
             except Exception as exc:  # noqa: BLE001
-                self._fault_io("transport", exc)
+                self._fault_io(FaultKind.TRANSPORT, exc)
         return True
 
     def between_ticks(self) -> None:
@@ -227,7 +205,7 @@ class Pipeline:
         try:
             self.transport.between_ticks()
         except Exception as exc:  # noqa: BLE001 - any transport failure is a fault, never silent
-            self._fault_io("transport", exc)
+            self._fault_io(FaultKind.TRANSPORT, exc)
 
     def process(self, sample: RawSample, cmd: MotorCommand) -> None:
         """Turn one RawSample into one MotorCommand (vendor units both).
@@ -245,7 +223,7 @@ class Pipeline:
                 elif self.stale_limit:
                     self.stale += 1
                     if self.stale >= self.stale_limit and not safety.faulted:
-                        safety.latch(FAULT_CODES["link_lost"],
+                        safety.latch(FaultKind.LINK_LOST,
                                      f"link lost: no fresh sample for {self.stale} ticks")
                 t_prev = self.t
                 self.t = t = sample.t
@@ -278,7 +256,10 @@ class Pipeline:
                 safety.check_state(p, v)
                 self.mode_code = self.controller.compute(q, qd, p, v, J, force, extra)
                 if self.user_fn is not None:
+                    self.commanded = False
                     user = safety.guard_user(self.user_fn, self.view)
+                    if self.commanded:   # the callback commanded (ServoView): effective this tick
+                        self.mode_code = self.controller.compute(q, qd, p, v, J, force, extra)
                     if user is not None:   # None: no force, an overrun (dropped) or a fault (latched)
                         f0 = force[0] + user[0]
                         f1 = force[1] + user[1]
@@ -314,9 +295,12 @@ class Pipeline:
                 self.tick_event.notify_all()
         finally:
             self._release()
-        for tap in self.taps:   # a tuple, replaced (never mutated) by add/remove_tap
+        taps = self.taps        # a tuple, replaced (never mutated) by add/remove_tap
+        if taps:
+            self._sync_observer()
+        for tap in taps:
             try:
-                tap(self)
+                tap(self.observer)
             except Exception as exc:  # noqa: BLE001 - a tap never stops the servo
                 self.errors += 1
                 self.last_error = exc
@@ -326,7 +310,7 @@ class Pipeline:
         KeyboardInterrupt are re-raised once the output is zero."""
         self.errors += 1
         self.last_error = exc
-        self.safety.latch(FAULT_CODES["internal"], f"internal error in the tick: {type(exc).__name__}: {exc}")
+        self.safety.latch(FaultKind.INTERNAL, f"internal error in the tick: {type(exc).__name__}: {exc}")
         self.fault_code = self.safety.fault_code
         f, tq = self.force, self.torque
         f[0] = f[1] = f[2] = tq[0] = tq[1] = tq[2] = 0.0
@@ -337,14 +321,14 @@ class Pipeline:
             self.tick_event.notify_all()
             raise exc
 
-    def _fault_io(self, kind: str, exc: BaseException) -> None:
-        label = kind.replace('_', ' ')
+    def _fault_io(self, kind: FaultKind, exc: BaseException) -> None:
+        label = kind.label.replace('_', ' ')
         if isinstance(exc, DeviceFault):   # the firmware's own fault (overcurrent, encoder…)
-            kind, label = "device", "firmware fault"
+            kind, label = FaultKind.DEVICE, "firmware fault"
         with self.lock:
             self.errors += 1
             self.last_error = exc
-            self.safety.latch(FAULT_CODES[kind], f"{label}: {exc}")
+            self.safety.latch(kind, f"{label}: {exc}")
             self.fault_code = self.safety.fault_code
             f, t = self.force, self.torque
             f[0] = f[1] = f[2] = t[0] = t[1] = t[2] = 0.0
@@ -362,14 +346,60 @@ class Pipeline:
         values = self.compute_histogram.percentiles_us((0.5, 0.99, 0.999))
         return {f"pipeline_{key}_us": v for key, v in zip(("p50", "p99", "p999"), values)}
 
-    def add_tap(self, fn: Callable[["Pipeline"], None]) -> None:
-        """Call ``fn(pipeline)`` after every tick (copy-on-write: safe from any thread)."""
+    def add_tap(self, fn: Callable[[TickView], None]) -> None:
+        """Call ``fn(view)`` after every tick, the output written (``view`` the read-only
+        TickView; copy-on-write: safe from any thread)."""
         with self.lock:
             self.taps = self.taps + (fn,)
 
-    def remove_tap(self, fn: Callable[["Pipeline"], None]) -> None:
+    def remove_tap(self, fn: Callable[[TickView], None]) -> None:
         with self.lock:
             self.taps = tuple(t for t in self.taps if t is not fn)
+
+    def _sync_observer(self) -> None:
+        """The observers' read-only view takes this tick's scalars (its lists are live)."""
+        o = self.observer
+        o.t = self.t
+        o.tick = self.tick
+        o.seq = self.seq
+        o.buttons = self.buttons
+        o.fault_code = self.fault_code
+        o.mode_code = self.mode_code
+        o.status = self.sample.status
+
+    def observe(self, fn: Callable[[TickView], None]) -> None:
+        """Call ``fn(view)`` now, outside a tick (at open, at close), with the read-only
+        view of the latest state, as a tap would see it."""
+        with self.lock:
+            self._sync_observer()
+            fn(self.observer)
+
+    def wait_until(self, t_end: float, wall_deadline: float, watch: Callable[[float], None]) -> None:
+        """Block the calling thread until device time reaches ``t_end`` (s, half a period's
+        tolerance) or the monotonic clock ``wall_deadline``, notified by the ticks meanwhile
+        (only while someone waits: a notification costs the servo thread a wake-up);
+        ``watch(now)`` is called at least every 50 ms and may raise."""
+        with self.tick_event:
+            self.waiting += 1
+            try:
+                while self.t < t_end - 0.5 * self.transport.period:
+                    now = monotonic()
+                    if now > wall_deadline:
+                        break
+                    watch(now)
+                    self.tick_event.wait(0.05)
+            finally:
+                self.waiting -= 1
+
+    def clear_fault(self) -> None:
+        """Clear a latched fault (transport and safety) between ticks; the controller
+        comes back in ``free`` mode (zero force) and the stale-sample count restarts."""
+        with self.lock:
+            self.controller.free()
+            self.transport.clear_fault()
+            self.safety.clear()
+            self.fault_code = 0
+            self.stale = 0
 
     def zero_output(self) -> None:
         """Write one zero, motors-off command (used on stop and close)."""

@@ -13,7 +13,6 @@ of an importable module by reference.
 """
 from __future__ import annotations
 
-import atexit
 import os
 import pickle
 import signal
@@ -23,27 +22,42 @@ import subprocess
 import sys
 import threading
 import time
-import weakref
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
+from . import cleanup
 from .control import MODE_NAMES
 from .device import check_options, closed_error, record_options
 from .errors import CommandError, DeviceLost, HapticBridgeError
-from .safety import quick_vector
+from .model import DeviceModel
+from .recording.layout import FIELDS
 from .recording.ring import untrack_shared_memory
+from .safety import quick_vector
 from .stylus import stylus_quaternion_continuous
-from .types import DeviceInfo, DeviceState
+from .types import DeviceInfo, DeviceState, _ro
 
 __all__ = ["ProcessDevice"]
 
-# seq, t, tick, q3, qd3, p3, v3, gimbal3, buttons, force3, torque3, raw3, fault_code, mode_code
-# (the stylus orientation is computed by the reader from q and the gimbal: not on the servo's clock)
-_FIELDS = 1 + 1 + 1 + 3 * 5 + 1 + 3 + 3 + 3 + 1 + 1
-_LAYOUT = struct.Struct(f"<{_FIELDS}d")
+# The state block: a seqlock counter (a double), then the recorded quantities of
+# recording/layout.FIELDS that the state needs, in that order, all doubles. Not shared: the
+# stylus orientation (the reader computes it from q and the gimbal: not on the servo's clock),
+# the host clock, and the sample's raw details (seq, raw gimbal, status) that no read returns.
+_NOT_SHARED = ("seq", "raw_gimbal", "orientation", "status", "host_t")
+_SHARED = tuple(f for f in FIELDS if f.name not in _NOT_SHARED)
+_LAYOUT = struct.Struct("<d" + "".join("d" * f.n for f in _SHARED))
+_AT: dict[str, slice] = {}           # each quantity's place in the unpacked block
+_i = 1
+for _f in _SHARED:
+    _AT[_f.name] = slice(_i, _i + _f.n)
+    _i += _f.n
+del _i, _f
+_T, _TICK, _BUTTONS = _AT["t"].start, _AT["tick"].start, _AT["buttons"].start
+_FAULT, _MODE = _AT["fault_code"].start, _AT["mode_code"].start
+_Q, _QD, _P, _V = _AT["q"], _AT["qd"], _AT["position"], _AT["velocity"]
+_G, _F, _TQ, _RAW = _AT["gimbal"], _AT["force"], _AT["torque"], _AT["raw"]
 
 # A SIGTERM while the parent lives is a whole-group stop (systemd, ``docker stop``): the parent
 # is stopping too and will close the servo process over the socket, so it keeps serving and
@@ -53,31 +67,24 @@ _TERM_GRACE = 2.0
 _STOP_NOW = signal.SIGUSR1
 
 
-def _ro(a) -> np.ndarray:
-    arr = np.array(a, dtype=float)
-    arr.setflags(write=False)
-    return arr
+def _publisher_code() -> str:
+    """The tap's source, written from ``_SHARED`` (one pack_into of the TickView's fields in
+    block order: no loop, no allocation that outlives the call)."""
+    values = ", ".join(f"*v.{f.name}" if f.n > 1 else f"v.{f.name}" for f in _SHARED)
+    return ("def publish(v):\n"
+            "    s = state[0] + 1\n"
+            "    counter(buf, 0, s)\n"                   # odd: write in progress
+            f"    pack(buf, 0, s, {values})\n"
+            "    state[0] = s + 1\n"
+            "    counter(buf, 0, s + 1)\n")              # even: consistent
 
 
-class _Publisher:
-    """The child's tap: writes the tick into shared memory (one pack_into per tick)."""
-
-    def __init__(self, buf) -> None:
-        self.buf = buf
-        self.seq = 0
-        self.pack = _LAYOUT.pack_into
-        self.counter = struct.Struct("<d").pack_into
-
-    def __call__(self, p) -> None:
-        s = self.seq + 1
-        self.counter(self.buf, 0, float(s))          # odd: write in progress
-        q, qd, pp, v, g, f, tq, r = p.q, p.qd, p.p, p.v, p.gimbal, p.force, p.torque, p.raw
-        self.pack(self.buf, 0, float(s), p.t, float(p.tick), q[0], q[1], q[2], qd[0], qd[1], qd[2],
-                  pp[0], pp[1], pp[2], v[0], v[1], v[2], g[0], g[1], g[2],
-                  float(p.buttons), f[0], f[1], f[2], tq[0], tq[1], tq[2], r[0], r[1], r[2],
-                  float(p.fault_code), float(p.mode_code))
-        self.seq = s + 1
-        self.counter(self.buf, 0, float(s + 1))      # even: consistent
+def _publisher(buf: Any) -> Callable[[Any], None]:
+    """The child's tap: writes the tick's TickView into the shared block ``buf``."""
+    scope = {"buf": buf, "state": [0], "pack": _LAYOUT.pack_into,
+             "counter": struct.Struct("<d").pack_into}
+    exec(_publisher_code(), scope)      # noqa: S102 - our own source, from the layout
+    return scope["publish"]
 
 
 def _portable(exc: BaseException) -> BaseException:
@@ -132,8 +139,8 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the application's to handle
     shm = shared_memory.SharedMemory(name=shm_name)
     untrack_shared_memory(shm)       # the parent owns (and unlinks) the block
-    dev = None
-    pub = None
+    dev: Any = None     # the servo process's Device (thread mode)
+    pub: Any = None
     try:
         try:
             dev = open_device(url, **options)
@@ -142,9 +149,10 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
         except BaseException as exc:  # report the open error to the parent
             conn.send((0, "error", _portable(exc)))
             return
-        pub = _Publisher(shm.buf)
+        assert shm.buf is not None
+        pub = _publisher(shm.buf)
         dev.add_tap(pub)
-        pub(dev.pipeline)
+        dev.pipeline.observe(pub)     # the state at open
         conn.send((0, "ok", dev.info()))
         recorders: dict = {}
         while True:
@@ -165,9 +173,10 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
                 continue
             if name == "close":       # the reads at close go back with the reply (frozen there)
                 dev.close()
-                pub(dev.pipeline)     # the state at close (force and torque zeroed), as in thread mode
+                dev.pipeline.observe(pub)   # the state at close (force, torque zeroed), as in thread mode
                 conn.send((rid, "ok", {"fault": dev.fault, "stats": dev.stats()}))
                 break
+            result: Any
             try:
                 if name == "record_start":          # the Recorder lives beside the pipeline
                     rec = dev.record(*args, **kwargs).start()
@@ -203,23 +212,12 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
         shm.close()
 
 
-_live_devices: "weakref.WeakSet[ProcessDevice]" = weakref.WeakSet()
-
-
-@atexit.register
-def _close_all_at_exit() -> None:  # pragma: no cover - runs at interpreter exit
-    for dev in list(_live_devices):
-        try:
-            dev.close()
-        except Exception:  # noqa: BLE001
-            pass
-
-
 class ProcessDevice:
     """A Device whose servo loop runs in a child process (``hb.open(url, process=True)``)."""
 
     def __init__(self, url: str, start_timeout: float = 30.0, **options) -> None:
         self._shm = shared_memory.SharedMemory(create=True, size=_LAYOUT.size)
+        assert self._shm.buf is not None
         self._shm.buf[:_LAYOUT.size] = bytes(_LAYOUT.size)
         parent_sock, child_sock = socket.socketpair()
         self._conn = Connection(parent_sock.detach())
@@ -254,7 +252,6 @@ class ProcessDevice:
             self._kill()
             raise value
         self._info: DeviceInfo = value
-        self.model = options.get("model")
         self._quat = [0.0, 0.0, 0.0, 1.0]
         self._quat_lock = threading.Lock()
         try:
@@ -262,7 +259,8 @@ class ProcessDevice:
         except BaseException:
             self._kill()
             raise
-        _live_devices.add(self)
+        self.model: DeviceModel = self._model
+        cleanup.track(self, "device", ProcessDevice.close)   # closed at interpreter exit
 
     # -- plumbing -------------------------------------------------------------
     def _call(self, name: str, *args, **kwargs):
@@ -296,6 +294,7 @@ class ProcessDevice:
     def _read_block(self) -> tuple:
         """The state block, consistent (the seqlock's counter even and unchanged)."""
         buf = self._shm.buf
+        assert buf is not None      # None only after the block is closed
         for _ in range(1000):
             v = _LAYOUT.unpack_from(buf, 0)
             if int(v[0]) % 2 == 0 and struct.unpack_from("<d", buf, 0)[0] == v[0]:
@@ -307,7 +306,9 @@ class ProcessDevice:
         """The stylus quaternion of a snapshot, from its joint and gimbal angles (continuous
         with the previous reading, like Pipeline.quat)."""
         with self._quat_lock:
-            return _ro(stylus_quaternion_continuous(self._quat, v[3], v[4], v[5], v[15], v[16], v[17],
+            q, g = _Q.start, _G.start
+            return _ro(stylus_quaternion_continuous(self._quat, v[q], v[q + 1], v[q + 2],
+                                                    v[g], v[g + 1], v[g + 2],
                                                     self._model))
 
     def _kill(self) -> None:
@@ -341,7 +342,7 @@ class ProcessDevice:
             if self._closed:
                 return
             self._closed = True
-            _live_devices.discard(self)
+            cleanup.untrack(self)
             try:
                 self._conn.send((-1, "close", pickle.dumps(((), {}))))
                 deadline = time.monotonic() + 10
@@ -367,8 +368,8 @@ class ProcessDevice:
             self._frozen = self._read_block()
         except Exception:  # noqa: BLE001 - stuck mid-write: the reads raise the closed error
             self._frozen = None
-        if "fault" not in self._final and self._frozen is not None and self._frozen[28]:
-            self._final["fault"] = (f"fault code {int(self._frozen[28])} (the servo process gave "
+        if "fault" not in self._final and self._frozen is not None and self._frozen[_FAULT]:
+            self._final["fault"] = (f"fault code {int(self._frozen[_FAULT])} (the servo process gave "
                                     f"no final state at close)")
 
     def __enter__(self) -> "ProcessDevice":
@@ -386,8 +387,18 @@ class ProcessDevice:
         return self._info.clock == "virtual"
 
     @property
+    def time(self) -> float:
+        """Device time of the latest tick (s, from shared memory); once closed, at close."""
+        return float(self._snapshot("time")[_T])
+
+    @property
+    def simulator(self) -> None:
+        """None: a ``mock://`` device's simulated arm lives in the servo process."""
+        return None
+
+    @property
     def buttons(self) -> int:
-        return int(self._snapshot("buttons")[18])
+        return int(self._snapshot("buttons")[_BUTTONS])
 
     def run(self, seconds: float) -> DeviceState:
         """Lock-step: the child runs the ticks. Otherwise the parent watches device time in
@@ -400,16 +411,16 @@ class ProcessDevice:
         if not (isinstance(seconds, (int, float)) and seconds >= 0 and seconds == seconds):
             raise CommandError(f"run() takes a finite, non-negative number of seconds, got {seconds!r}")
         self.start()
-        t_end = self._snapshot()[1] + seconds
+        t_end = self._snapshot()[_T] + seconds
         deadline = time.monotonic() + 2.0 * seconds + 2.0
         last_tick, last_progress = -1, time.monotonic()
         while True:
             v = self._snapshot()
             now = time.monotonic()
-            if v[1] >= t_end - 0.0005 or now > deadline:
+            if v[_T] >= t_end - 0.0005 or now > deadline:
                 break
-            if v[2] != last_tick:
-                last_tick, last_progress = v[2], now
+            if v[_TICK] != last_tick:
+                last_tick, last_progress = v[_TICK], now
             elif now - last_progress > 1.0:
                 raise DeviceLost(f"no servo tick for 1 s while running {self.url!r} (fault: {self.fault})")
             if self._proc.poll() is not None:
@@ -423,36 +434,37 @@ class ProcessDevice:
         fault = None
         if self._closed:
             fault = self._final.get("fault")
-        elif v[28]:
+        elif v[_FAULT]:
             fault = self._call("attribute", "fault")
-        mode = MODE_NAMES.get(int(v[29]), str(int(v[29])))
-        measured = v[3] == v[3]      # NaN joint angles: no reading yet (see Pipeline.prime)
-        return DeviceState(t=v[1], tick=int(v[2]), q=_ro(v[3:6]), qd=_ro(v[6:9]), position=_ro(v[9:12]),
-                           velocity=_ro(v[12:15]), gimbal=_ro(v[15:18]), orientation=self._orientation(v),
-                           buttons=int(v[18]), force=_ro(v[19:22]), torque=_ro(v[22:25]),
-                           raw=_ro(v[25:28]), fault=fault, mode=mode, measured=measured)
+        mode = MODE_NAMES.get(int(v[_MODE]), str(int(v[_MODE])))
+        measured = v[_Q.start] == v[_Q.start]      # NaN joint angles: no reading yet (see Pipeline.prime)
+        return DeviceState(t=v[_T], tick=int(v[_TICK]), q=_ro(v[_Q]), qd=_ro(v[_QD]),
+                           position=_ro(v[_P]), velocity=_ro(v[_V]), gimbal=_ro(v[_G]),
+                           orientation=self._orientation(v), buttons=int(v[_BUTTONS]),
+                           force=_ro(v[_F]), torque=_ro(v[_TQ]), raw=_ro(v[_RAW]), fault=fault,
+                           mode=mode, measured=measured)
 
     def measured_js(self) -> np.ndarray:
-        return _ro(self._snapshot("measured_js()")[3:6])
+        return _ro(self._snapshot("measured_js()")[_Q])
 
     def measured_jv(self) -> np.ndarray:
-        return _ro(self._snapshot("measured_jv()")[6:9])
+        return _ro(self._snapshot("measured_jv()")[_QD])
 
     def measured_cp(self) -> np.ndarray:
-        return _ro(self._snapshot("measured_cp()")[9:12])
+        return _ro(self._snapshot("measured_cp()")[_P])
 
     def measured_cv(self) -> np.ndarray:
-        return _ro(self._snapshot("measured_cv()")[12:15])
+        return _ro(self._snapshot("measured_cv()")[_V])
 
     def measured_pose(self) -> tuple[np.ndarray, np.ndarray]:
         v = self._snapshot("measured_pose()")
-        return _ro(v[9:12]), self._orientation(v)
+        return _ro(v[_P]), self._orientation(v)
 
     def measured_jf(self) -> np.ndarray:
-        return _ro(self._snapshot("measured_jf()")[22:25])
+        return _ro(self._snapshot("measured_jf()")[_TQ])
 
     def measured_cf(self) -> np.ndarray:
-        return _ro(self._snapshot("measured_cf()")[19:22])
+        return _ro(self._snapshot("measured_cf()")[_F])
 
     @property
     def fault(self) -> Optional[str]:
@@ -574,11 +586,11 @@ class _RemoteRecording:
     def poll(self) -> dict:
         return self.dev._call("record_poll", self.key)
 
-    def stop(self, **options) -> dict:
+    def stop(self, **options: Any) -> dict:
         if self.key is not None:
             key, self.key = self.key, None
             self.summary = self.dev._call("record_stop", key, **options)
-        return self.summary
+        return dict(self.summary or {})
 
     def __enter__(self) -> "_RemoteRecording":
         return self.start()

@@ -85,7 +85,8 @@ class MotorCommand:
         return f"MotorCommand(values={self.values}, enable={self.enable}, seq={self.seq})"
 
 
-def _ro(a) -> np.ndarray:
+def _ro(a: object) -> np.ndarray:
+    """A read-only float array of ``a`` (the public API's vectors: a state cannot be edited)."""
     arr = np.array(a, dtype=float)
     arr.setflags(write=False)
     return arr

@@ -141,7 +141,7 @@ def _mb(n: int) -> str:
 
 def _progress(rec, dev) -> str:
     s = rec.poll()
-    line = (f"recording {s.get('path', '')}: t={dev.pipeline.t:8.2f} s  ticks={s.get('ticks', 0)}  "
+    line = (f"recording {s.get('path', '')}: t={dev.time:8.2f} s  ticks={s.get('ticks', 0)}  "
             f"saved={s.get('saved', 0)}  dropped={s.get('dropped', 0)}  {_mb(s.get('bytes', 0))}")
     if s.get("error"):
         line += f"  ERROR: {s['error']}"

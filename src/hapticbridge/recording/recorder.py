@@ -14,7 +14,6 @@ A failing write (disk full…) stops the recording with a RecordingError on
 """
 from __future__ import annotations
 
-import atexit
 import dataclasses
 import json
 import os
@@ -23,27 +22,20 @@ import sys
 import threading
 import time
 import warnings
-import weakref
-from typing import Optional, Union
+from typing import Any, Optional, Union
 
+from .. import cleanup
 from .reader import RecordingError
 from .ring import SharedRing
 
 __all__ = ["Recorder", "device_metadata"]
 
-_active: "weakref.WeakSet[Recorder]" = weakref.WeakSet()
+
+def _stop_at_exit(rec: Any) -> None:   # cleanup's closer: a recording's end at interpreter exit
+    rec.stop(raise_on_error=False)
 
 
-@atexit.register
-def _stop_all_at_exit() -> None:  # pragma: no cover - interpreter shutdown
-    for rec in list(_active):
-        try:
-            rec.stop(raise_on_error=False)
-        except Exception:  # noqa: BLE001
-            pass
-
-
-def _jsonable(obj):
+def _jsonable(obj: Any) -> Any:
     """Best effort plain-JSON form of metadata values."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         obj = dataclasses.asdict(obj)
@@ -64,11 +56,10 @@ def _jsonable(obj):
         return repr(obj)
 
 
-def device_metadata(dev) -> dict:
+def device_metadata(dev: Any) -> dict:
     """The MCAP metadata records describing ``dev`` (device, model, calibration, layout)."""
     from .. import __version__
-    p = dev.pipeline
-    transport = getattr(p, "transport", None) or getattr(dev, "transport", None)
+    transport = getattr(dev, "transport", None)
     info = _jsonable(dev.info())
     rate = getattr(dev, "rate_hz", None) or (1.0 / dev.period if getattr(dev, "period", None) else 1000.0)
     device = {
@@ -79,7 +70,7 @@ def device_metadata(dev) -> dict:
         "gimbal_units": getattr(transport, "gimbal_units", ""),
         "torque_units": getattr(transport, "torque_units", ""),
         "clock": getattr(transport, "clock", ""),
-        "estimator": getattr(getattr(p, "estimator", None), "mode", ""),
+        "estimator": getattr(getattr(dev, "estimator", None), "mode", ""),
     }
     for k, v in info.items():
         device[k] = v
@@ -120,12 +111,12 @@ class Recorder:
     ``start_timeout`` seconds to wait for the writer process.
     """
 
-    def __init__(self, dev, path: Union[str, os.PathLike], *, capacity: int = 16384,
+    def __init__(self, dev: Any, path: Union[str, "os.PathLike[str]"], *, capacity: int = 16384,
                  viz_every: int = 10, compression: str = "zstd", flush_interval: float = 0.5,
                  max_file_bytes: Optional[int] = None, start_timeout: float = 60.0,
                  chunk_size: int = 4 << 20) -> None:
-        if not hasattr(dev, "pipeline"):
-            raise TypeError(f"Recorder needs a Device (with .pipeline), got {dev!r}")
+        if not hasattr(dev, "add_tap"):
+            raise TypeError(f"Recorder needs a Device (thread mode, with add_tap), got {dev!r}")
         if not (isinstance(flush_interval, (int, float)) and 0.01 <= flush_interval <= 1.0):
             raise ValueError(f"flush_interval must be between 0.01 and 1 s, got {flush_interval!r}")
         if max_file_bytes is not None and (not isinstance(max_file_bytes, int) or max_file_bytes < 4096):
@@ -146,9 +137,9 @@ class Recorder:
         self.start_timeout = start_timeout
         self.chunk_size = chunk_size
         self.ring: Optional[SharedRing] = None
-        self.proc = None
-        self._conn = None
-        self._tap = None
+        self.proc: Optional[subprocess.Popen] = None
+        self._conn: Any = None
+        self._tap: Any = None
         self._lock_fd: Optional[int] = None
         self._lock = threading.Lock()
         self.summary: Optional[dict] = None
@@ -168,8 +159,8 @@ class Recorder:
             except BaseException:
                 os.close(lock_fd)
                 raise
-            p = self.dev.pipeline
-            sink_options = dict(metadata=meta, epoch_ns=time.time_ns(), t0=float(p.t),
+            t0 = float(self.dev.time)
+            sink_options = dict(metadata=meta, epoch_ns=time.time_ns(), t0=t0,
                                 viz_every=self.viz_every, compression=self.compression,
                                 chunk_size=self.chunk_size)
             cfg = {"ring": ring.name, "capacity": self.capacity, "path": os.path.abspath(self.path),
@@ -188,6 +179,7 @@ class Recorder:
                 os.close(lock_fd)
                 ring.close()
                 raise
+            assert proc.stdin is not None      # stdin=PIPE
             try:
                 proc.stdin.write((json.dumps(cfg, allow_nan=True) + "\n").encode())
                 proc.stdin.flush()
@@ -210,9 +202,9 @@ class Recorder:
             parent_conn = proc.stdin
             self.ring, self.proc, self._conn, self._lock_fd = ring, proc, parent_conn, lock_fd
             self._tap = ring.make_tap()
-            self.started_at_tick = int(p.tick)
+            self.started_at_tick = int(self.dev.state().tick)
             self.dev.add_tap(self._tap)
-            _active.add(self)
+            cleanup.track(self, "recording", _stop_at_exit)
             return self
 
     def _remove_tap(self) -> None:
@@ -231,8 +223,10 @@ class Recorder:
         out = {"status": status, "ticks": ring.head, "saved": ring.saved, "dropped": ring.dropped,
                "backlog": ring.head - ring.saved - ring.dropped, "bytes": ring.file_bytes,
                "chunks": ring.flushes, "path": self.path}
-        if status == "error" or (self.proc is not None and self.proc.poll() is not None and status != "finished"):
-            self.error = ring.error or f"the writer process died (exit code {self.proc.returncode})"
+        proc = self.proc
+        if status == "error" or (proc is not None and proc.poll() is not None and status != "finished"):
+            code = proc.returncode if proc is not None else None
+            self.error = ring.error or f"the writer process died (exit code {code})"
             out["error"] = self.error
             self._remove_tap()
         return out
@@ -257,6 +251,7 @@ class Recorder:
                     raise RecordingError(self.error)
                 return dict(self.summary or {})
             ring, proc = self.ring, self.proc
+            assert proc is not None             # set with the ring in start()
             self._remove_tap()
             try:
                 stats = _jsonable(self.dev.stats())
@@ -293,7 +288,7 @@ class Recorder:
             if self._lock_fd is not None:
                 os.close(self._lock_fd)
             self.ring = self.proc = self._conn = self._lock_fd = None
-            _active.discard(self)
+            cleanup.untrack(self)
         if self.summary["dropped"]:
             warnings.warn(f"recording {self.path}: {self.summary['dropped']} tick(s) lost to ring "
                           f"overflow (the writer fell behind; raise capacity=)", RuntimeWarning, stacklevel=2)

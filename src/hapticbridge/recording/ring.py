@@ -122,7 +122,7 @@ class SharedRing:
 
     # -- the servo side -----------------------------------------------------------
     def make_tap(self) -> Callable:
-        """A ``tap(pipeline)`` for ``pipeline.taps``: packs the tick's values
+        """A ``tap(view)`` for ``Device.add_tap`` (a TickView): packs the tick's values
         (see layout.FIELDS) into the next slot and publishes the head.
         One pack_into, no allocation that outlives the call."""
         pack = SLOT_STRUCT.pack_into
@@ -134,10 +134,9 @@ class SharedRing:
 
         def tap(p) -> None:
             nonlocal n
-            s = p.sample
             pack(buf, HEADER_SIZE + (n % mask_cap) * SLOT_SIZE, n,
-                 p.t, p.tick, p.seq, *p.raw, *s.gimbal, *p.q, *p.qd, *p.p, *p.v, *p.gimbal,
-                 *p.quat, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, s.status, clock())
+                 p.t, p.tick, p.seq, *p.raw, *p.raw_gimbal, *p.q, *p.qd, *p.p, *p.v, *p.gimbal,
+                 *p.quat, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, p.status, clock())
             n += 1
             pack_head(buf, 0, n)
 

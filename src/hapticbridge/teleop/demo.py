@@ -64,8 +64,8 @@ class TeleopRig:
         devs = (self.leader_dev, self.follower_dev)
         for d in devs:
             d.run(0.002)
-        clock_l = lambda: self.leader_dev.pipeline.t      # noqa: E731 - device time
-        clock_f = lambda: self.follower_dev.pipeline.t    # noqa: E731
+        clock_l = lambda: self.leader_dev.time      # noqa: E731 - device time (s)
+        clock_f = lambda: self.follower_dev.time    # noqa: E731
         imp = dict(delay=delay / 2.0, jitter=jitter, loss=loss, reorder=reorder, duplicate=duplicate)
         imp_l = Impairment(seed=seed * 2 + 11, **imp)
         imp_f = Impairment(seed=seed * 2 + 12, **imp)
@@ -85,8 +85,8 @@ class TeleopRig:
         self.follower = Follower(self.follower_dev, self.follower_link, mapping=mapping, clutch=clutch,
                                  passivity=passivity, stiffness=stiffness, timeout=timeout,
                                  **(follower_options or {}))
-        self.leader_p0 = tuple(self.leader_dev.transport.sim.tip_position())
-        self.follower_p0 = tuple(self.follower_dev.transport.sim.tip_position())
+        self.leader_p0 = tuple(self.leader_sim.tip_position())
+        self.follower_p0 = tuple(self.follower_sim.tip_position())
         self.wall = None
         if wall is not None:
             fz = self.follower_p0[2] - WALL_DEPTH
@@ -97,11 +97,11 @@ class TeleopRig:
 
     @property
     def leader_sim(self):
-        return self.leader_dev.transport.sim
+        return self.leader_dev.simulator
 
     @property
     def follower_sim(self):
-        return self.follower_dev.transport.sim
+        return self.follower_dev.simulator
 
     def step(self) -> None:
         """One servo tick of each device: the leader first, then the follower."""
@@ -213,6 +213,7 @@ def run_demo(*, seconds: float = 6.0, delay: float = 0.0, jitter: float = 0.0, l
     t0 = time.perf_counter()
     with TeleopRig(delay=delay, jitter=jitter, loss=loss, passivity=passivity, seed=seed, udp=udp,
                    wall=wall if path == "press" else None, **rig) as r:
+        hand: "RecordedHand | CircleHand"
         if path == "press":
             hand = press_path(r.leader_p0, seconds=seconds)
         elif path == "circle":

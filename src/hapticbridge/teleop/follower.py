@@ -23,8 +23,10 @@ lock-step the tick pumps the same slots itself (``io="tick"``).
 from __future__ import annotations
 
 from math import sqrt
-from typing import Optional
+from typing import Any, Optional
 
+from ..errors import FaultError
+from ..view import ServoView
 from .io import LinkIO
 from .link import Link
 from .mapping import Clutch, WorkspaceMapping
@@ -52,8 +54,8 @@ class Follower:
     ``timeout`` (s); ``io``: "auto", "thread" or "tick" (see io.py).
     """
 
-    def __init__(self, dev, link: Link, *, mapping: Optional[WorkspaceMapping] = None,
-                 clutch=1, stiffness: Optional[float] = None, damping: Optional[float] = None,
+    def __init__(self, dev: Any, link: Link, *, mapping: Optional[WorkspaceMapping] = None,
+                 clutch: Any = 1, stiffness: Optional[float] = None, damping: Optional[float] = None,
                  passivity: bool = True, timeout: float = 0.05, feedback: str = "controller",
                  io: str = "auto") -> None:
         if feedback not in ("spring", "controller"):
@@ -66,7 +68,7 @@ class Follower:
         self.dev = dev
         self.link = link
         self.io = LinkIO(link, mode=io, lockstep=bool(getattr(dev, "lockstep", False)))
-        self._tap = None
+        self._tap: Any = None
         self.mapping = mapping or WorkspaceMapping()
         self.clutch = clutch if isinstance(clutch, Clutch) else Clutch(clutch)
         ctl = dev.controller
@@ -89,7 +91,7 @@ class Follower:
         self.link_up = False
         self.link_losses = 0
         self.ticks = 0
-        self._session = None
+        self._session: Any = None
         self._ref_set = False
         self._streaming = False
 
@@ -112,8 +114,10 @@ class Follower:
         self.io.stop()
         self.dev.hold()
 
-    def tick(self, view) -> None:
-        """The on_tick callback (servo thread)."""
+    def tick(self, view: ServoView) -> None:
+        """The on_tick callback (servo thread): it streams the reference through the view,
+        for the next tick (``next_tick=True``: the passivity step and the feedback are
+        computed from this tick's force; refused while a fault is latched)."""
         io, pc, mp = self.io, self.passivity, self.mapping
         pkt = io.take()
         if pkt is not None:
@@ -157,17 +161,20 @@ class Follower:
             dx, dy, dz = pc.step(wx, wy, wz, fx, fy, fz)
             limited = dx != wx or dy != wy or dz != wz
             vel = (0.0, 0.0, 0.0) if limited else mp.velocity(lv[0], lv[1], lv[2])
-            used = self.dev.controller.set_cp(ref[0] + dx, ref[1] + dy, ref[2] + dz,
-                                              stiffness=self.stiffness, damping=self.damping,
-                                              joint_stiffness=0.0, joint_damping=0.0,
-                                              q_hint=(view.q[0], view.q[1], view.q[2]),
-                                              clamp=True, velocity=vel)
+            try:
+                used = view.servo_cp((ref[0] + dx, ref[1] + dy, ref[2] + dz), self.stiffness,
+                                     self.damping, True, joint_stiffness=0.0, joint_damping=0.0,
+                                     velocity=vel, next_tick=True)
+            except FaultError:                # latched: output zero, the reference moves on
+                used = (ref[0] + dx, ref[1] + dy, ref[2] + dz)
             ref[0], ref[1], ref[2] = used
             self._streaming = True
         elif self._streaming:                 # holding: the reference stays, nothing fed forward
-            self.dev.controller.set_cp(ref[0], ref[1], ref[2], stiffness=self.stiffness, damping=self.damping,
-                                       joint_stiffness=0.0, joint_damping=0.0,
-                                       q_hint=(view.q[0], view.q[1], view.q[2]), clamp=True)
+            try:
+                view.servo_cp(ref, self.stiffness, self.damping, True, joint_stiffness=0.0,
+                              joint_damping=0.0, next_tick=True)
+            except FaultError:
+                pass
             self._streaming = False
         bx, by, bz = mp.force(fx, fy, fz)
         fb = self.feedback

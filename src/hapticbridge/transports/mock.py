@@ -1,10 +1,9 @@
 """``mock://``: the simulated OMNI (sim/omni.py) served as a transport.
 
-URL options (all optional)::
+URL options: ``MockTransport.options`` (``hapticbridge info --options mock:``), e.g.
+``mock://?realtime=0&seed=3&hand=circle&q0=0,0.35,0.35``.
 
-    mock://?realtime=0&seed=3&hand=circle&q0=0,0.35,0.35&substeps=8&tremor=0.02&encoder_noise=0.5
-
-- ``realtime`` (default 1): 1 = host clock: between ticks (the servo loop's
+- ``realtime=1`` (the default), host clock: between ticks (the servo loop's
   ``between_ticks`` hook, outside the timed tick) the simulation advances one
   period with the torque just written, as a real device's time passes while
   the host waits; each ``read`` then catches up to the wall-clock time since
@@ -13,19 +12,13 @@ URL options (all optional)::
   written keeps acting, as on a device without a command watchdog (the
   firmware protocol's device switches its motors off after its 10 ms watchdog
   and the serial host latches a fault); the physics stays in fixed sub-steps
-  however long the catch-up;
-  0 = virtual clock (lock-step): each ``read`` advances exactly one servo
-  period; a run is a pure function of the seed and the commands.
-- ``seed`` (default 0): seeds the gimbal potentiometer noise and hand tremor.
-- ``hand`` (default ``still``): ``still`` holds the stylus where it starts
-  (like a user resting a hand on the pen: gravity sags it a few mm), ``circle``
-  (2 cm radius, 0.5 Hz, horizontal) or ``figure8`` (3 cm, 0.25 Hz, horizontal)
-  about the start point, ``none`` releases it (it falls onto its stops).
-- ``q0`` (default 0,0.35,0.35): start joint angles θ1,θ2,θ3 (rad, θ3 absolute).
-- ``substeps`` (default 8) physics sub-steps per servo period.
-- ``tremor`` (default 0.02): RMS of the hand's seeded ~10 Hz tremor (N).
-- ``encoder_noise`` (default 0) and ``gimbal_noise`` (default 0.5): seeded RMS
-  noise of the encoders and potentiometers (counts).
+  however long the catch-up.
+- ``realtime=0``, virtual clock (lock-step): each ``read`` advances exactly one
+  servo period; a run is a pure function of the seed and the commands.
+- ``hand``: ``still`` holds the stylus where it starts (like a user resting a
+  hand on the pen: gravity sags it a few mm), ``circle`` (2 cm radius, 0.5 Hz,
+  horizontal) or ``figure8`` (3 cm, 0.25 Hz, horizontal) about the start point,
+  ``none`` releases it (it falls onto its stops).
 - ``model`` (e.g. ``touch``): the device model preset, resolved by ``hb.open``.
 
 Units at this edge: joints and gimbal in counts (the encoders and

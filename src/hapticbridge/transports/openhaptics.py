@@ -1,6 +1,6 @@
 """``openhaptics:<device name>?lib=<libHD>``: the vendor's driver through the HD API.
 
-The vendor's scheduler owns the clock (``clock = "callback"``): one
+The vendor's scheduler owns the clock (``Clock.CALLBACK``): one
 asynchronous callback per device, at the scheduler rate, makes its device
 current, frames it (hdBeginFrame/hdEndFrame), reads joint angles, gimbal
 angles and buttons into a RawSample, runs the bridge's tick and writes the
@@ -8,16 +8,11 @@ joint torques. Units at this edge are the vendor's: joint and gimbal angles
 in vendor radians (j0..j2, j2 absolute; θ1 = −j0, θ2 = j1, θ3 = j2), torques
 in mN·m with vendor signs (calibration.py converts).
 
-URL options: ``lib=PATH`` (else $HAPTICBRIDGE_LIBHD, else the usual names),
-``rate=HZ`` (the scheduler's rate, which clocks the servo loop: ``hb.open``
-runs the servo at it unless given another ``rate_hz``, which is refused; the
-driver refuses rates the device does not support), ``joints=auto|
-angles|encoders`` (auto: joint angles, falling back to encoder values on a
-frame whose angles are unusable), ``cpr=N`` (encoder counts per revolution for
-that fallback; default the model's), ``calibration_timeout=S`` (seconds to wait
-for the stylus to be docked when the device needs the inkwell; default 0),
-``calibrate=auto|reset`` (``reset`` allows the encoder-reset style, which
-assumes the arm is held in its reset pose), ``priority=N`` (0..65535).
+URL options: ``OpenHapticsTransport.options`` (``hapticbridge info --options
+openhaptics:``). ``rate=`` is the scheduler's rate, which clocks the servo loop:
+``hb.open`` runs the servo at it and refuses another ``rate_hz``; the driver
+refuses rates the device does not support. The callback's joint source
+(``joints=``) is a :class:`JointSource`.
 """
 from __future__ import annotations
 

@@ -3,11 +3,9 @@
     serial:/dev/ttyACM0?baud=2000000        a device path (USB CDC ignores baud)
     serial:socket://127.0.0.1:5000          any pyserial URL (socket://, loop://, …)
 
-Query options (both ``serial:`` and ``can:``): ``rate`` state stream rate (Hz;
-the servo loop, a tick a frame, runs at it; default: the servo rate), ``watchdog_ms`` firmware watchdog (default 10),
-``link_timeout`` seconds of silence before the link counts as lost (default
-0.02), ``scale`` µN·m per motor count (default 20), ``connect_timeout``
-seconds to wait for the device's HELLO (default 2).
+Query options: ``FirmwareTransport.options`` (both ``serial:`` and ``can:``; serial
+adds ``baud``), listed by ``hapticbridge info --options serial:``. ``rate`` is the
+state stream's rate, and so the servo loop's (a tick a frame).
 
 Device clock: ``read`` blocks until the next STATE frame. Silence longer than
 ``link_timeout`` raises DeviceLost (the facade latches a fault and zeroes

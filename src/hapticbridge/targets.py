@@ -42,7 +42,7 @@ class ServoMode(IntEnum):
     @property
     def label(self) -> str:
         """The mode's name as states and JSON show it ("free", "cf", "cp", "jp", "jf", "hold")."""
-        return self.name.lower()
+        return MODES[self._value_]     # a tuple read: Enum.name is slow, and states read this
 
     @classmethod
     def parse(cls, mode: Union["ServoMode", str]) -> "ServoMode":
@@ -55,8 +55,9 @@ class ServoMode(IntEnum):
             raise CommandError(f"unknown mode {mode!r}; modes: {', '.join(MODES)}") from None
 
 
-#: the mode labels in code order
-MODES: tuple = tuple(m.label for m in ServoMode)
+#: the mode labels in code order (the codes are 0, 1, … in order)
+MODES: tuple = tuple(m.name.lower() for m in ServoMode)
+assert [m.value for m in ServoMode] == list(range(len(MODES)))
 #: label → code (plain ints), read-only
 MODE_CODES: Mapping[str, int] = MappingProxyType({m.label: m.value for m in ServoMode})
 #: code → label, read-only

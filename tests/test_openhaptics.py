@@ -22,7 +22,7 @@ from hapticbridge.errors import DeviceLost, TransportError, URLError
 from hapticbridge.openhaptics import hdapi as hd
 from hapticbridge.openhaptics.standin import SOURCE, StandIn
 from hapticbridge.transports.base import parse_url
-from hapticbridge.transports.openhaptics import OpenHapticsTransport
+from hapticbridge.transports.openhaptics import JointSource, OpenHapticsTransport
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the stand-in builds with a POSIX cc")
 
@@ -475,6 +475,27 @@ def test_joints_angles_only_never_enables_forces_on_garbage(open_t, si):
     assert not any(s.fresh for s in rec.samples)
     assert not si.is_enabled(0, hd.HD_FORCE_OUTPUT)
     assert si.applied_torque(0) == (0.0, 0.0, 0.0)
+
+
+def test_joints_encoders_reads_every_frame_from_the_encoders(open_t, si):
+    pose = (0.25, 0.6, 0.9)
+    si.set_joint_angles(0, pose)
+    si.set_garbage_joint_angles(0, True)                        # never read in this mode
+    t = open_t(query="joints=encoders")
+    rec = Recorder()
+    t.start_clock(rec)
+    assert wait_until(lambda: rec.n >= 20)
+    t.stop_clock()
+    assert all(s.fresh for s in rec.samples)
+    assert rec.samples[-1].joints == pytest.approx(pose, abs=2 * math.pi / 15000)
+    assert t.encoder_frames == t.frames >= 20
+    assert t._source is JointSource.ENCODERS and t.joint_source_active == "encoders"
+
+
+def test_the_joint_sources_are_the_joints_options_words():
+    opt = next(o for o in OpenHapticsTransport.options if o.name == "joints")
+    assert opt.choices == tuple(s.name.lower() for s in JointSource)
+    assert [JointSource.named(w) for w in opt.choices] == list(JointSource)
 
 
 def test_two_devices_update_independently(open_t, si):

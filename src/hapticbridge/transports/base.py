@@ -72,22 +72,11 @@ class DeviceURL:
     params: dict[str, str] = field(default_factory=dict)
 
     def get(self, key: str, default: Any = None, type: Callable[[str], Any] = str) -> Any:
-        """A query parameter converted with ``type``; a clear error if it does not convert."""
+        """A query parameter converted with ``type`` as an :class:`Option` converts it (a
+        transport reads its declared ones from ``Transport.opts``); URLError if it does not."""
         if key not in self.params:
             return default
-        raw = self.params[key]
-        try:
-            if type is bool:
-                low = raw.strip().lower()
-                if low in ("1", "true", "yes", "on"):
-                    return True
-                if low in ("0", "false", "no", "off"):
-                    return False
-                raise ValueError(raw)
-            return type(raw)
-        except (TypeError, ValueError):
-            raise URLError(f"{self.text!r}: parameter {key}={raw!r} is not a valid "
-                           f"{getattr(type, '__name__', type)}") from None
+        return Option(key, type, default, "").parse(self.params[key], self.text)
 
 
 def parse_url(url: str) -> DeviceURL:

@@ -102,7 +102,7 @@ class Option:
                 raise ValueError(raw)
         except (TypeError, ValueError):
             raise URLError(f"{url_text!r}: {self.name}={raw!r} is not a valid {self.type_name}"
-                           f" ({self.doc})") from None
+                           + (f" ({self.doc})" if self.doc else "")) from None
         if self.choices:
             word = str(value).strip().lower()
             if word not in self.choices:
@@ -113,7 +113,7 @@ class Option:
         if (lo is not None and (value < lo or (self.low_exclusive and value == lo))) or \
                 (hi is not None and value > hi):
             raise URLError(f"{url_text!r}: {self.name}={raw!r} is out of range: {self.name} must be "
-                           f"{self.range_str} ({self.doc})")
+                           f"{self.range_str}" + (f" ({self.doc})" if self.doc else ""))
         return value
 
 

@@ -53,7 +53,7 @@ class Wall:
 
 def attach_wall(dev, wall: Wall):
     """Let ``wall`` act on the simulated arm of ``dev`` (a mock:// device). Returns the tap."""
-    sim = getattr(dev.transport, "sim", None)
+    sim = getattr(dev, "simulator", None)      # the facade's (None: not a mock:// device)
     if sim is None:
         raise ValueError("attach_wall needs a simulated device (mock://)")
 

@@ -31,10 +31,22 @@ from ..types import DeviceInfo
 from .options import Option
 from .serial import FirmwareTransport
 
-__all__ = ["CanTransport"]
+__all__ = ["CanTransport", "open_bus"]
 
-#: frames a host sends; the host ignores them if it hears another host's
-_HOST_FRAMES = ("COMMAND", "CONFIG", "HEARTBEAT_HOST", "GET_INFO")
+
+def open_bus(interface: str, channel: str, bitrate: Optional[int] = None) -> Any:
+    """A python-can bus (``can.Bus``) on ``interface``:``channel``, as the host and the emulator
+    open it (a ``virtual`` bus does not hear its own frames); DeviceLost if it cannot open."""
+    import can
+    kw: dict[str, Any] = {"interface": interface, "channel": channel}
+    if bitrate:
+        kw["bitrate"] = bitrate
+    if interface == "virtual":
+        kw["receive_own_messages"] = False
+    try:
+        return can.Bus(**kw)
+    except Exception as exc:  # noqa: BLE001 - python-can raises many types
+        raise DeviceLost(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
 
 
 class CanTransport(FirmwareTransport):
@@ -69,15 +81,7 @@ class CanTransport(FirmwareTransport):
 
     def _open_link(self) -> None:
         import can
-        kw = {"interface": self.interface, "channel": self.channel}
-        if self.bitrate:
-            kw["bitrate"] = self.bitrate
-        if self.interface == "virtual":
-            kw["receive_own_messages"] = False
-        try:
-            self._bus = can.Bus(**kw)
-        except Exception as exc:  # noqa: BLE001 - python-can raises many types
-            raise DeviceLost(f"cannot open CAN bus {self.interface}:{self.channel}: {exc}") from exc
+        self._bus = open_bus(self.interface, self.channel, self.bitrate)
         self._Message = can.Message
         self._decoder = P.CanDecoder(self.node)
 
@@ -103,8 +107,7 @@ class CanTransport(FirmwareTransport):
             self._send_frame(arb, data)
 
     def _send_command(self, seq, m1, m2, m3, enable) -> None:
-        data = P.CAN_COMMAND.pack(seq & 0xFF, (0x80 if enable else 0) | self.scale, m1, m2, m3)
-        self._send_frame(self._cmd_id, data)
+        self._send_frame(self._cmd_id, P.can_encode_command(seq, m1, m2, m3, self.scale, enable))
 
     def _poll(self, timeout: float) -> list:
         bus = self._bus
@@ -118,7 +121,7 @@ class CanTransport(FirmwareTransport):
                 if not (m.is_error_frame or m.is_remote_frame):
                     msg = dec.feed(m.arbitration_id, bytes(m.data))
                     if msg is not None:
-                        if dec.last not in _HOST_FRAMES:
+                        if dec.last not in P.CAN_FROM_HOST:   # a host's frame: another host
                             out.append(msg)
                         elif getattr(m, "is_rx", True):     # not our own frame echoed back
                             self._foreign(dec.last)

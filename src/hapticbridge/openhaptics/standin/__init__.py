@@ -116,15 +116,17 @@ class StandIn:
     def set_joint_angles(self, dev: int, j: Sequence[float]) -> None:
         self.dll.standin_set_joint_angles(dev, _D3(*j))
 
-    def joint_angles(self, dev: int = 0) -> tuple[float, float, float]:
+    def _read3(self, fn, dev: int) -> tuple[float, float, float]:
+        """Three doubles a hook ``fn(dev, double[3])`` copies out."""
         out = _D3()
-        self.dll.standin_get_joint_angles(dev, out)
-        return tuple(out)
+        fn(dev, out)
+        return out[0], out[1], out[2]
+
+    def joint_angles(self, dev: int = 0) -> tuple[float, float, float]:
+        return self._read3(self.dll.standin_get_joint_angles, dev)
 
     def joint_velocities(self, dev: int = 0) -> tuple[float, float, float]:
-        out = _D3()
-        self.dll.standin_get_joint_velocities(dev, out)
-        return tuple(out)
+        return self._read3(self.dll.standin_get_joint_velocities, dev)
 
     def set_path(self, dev: int, centre: Sequence[float], amp: Sequence[float],
                  freq_hz: Sequence[float]) -> None:
@@ -161,15 +163,11 @@ class StandIn:
 
     def last_torque(self, dev: int = 0) -> tuple[float, float, float]:
         """Joint torques (mN·m) commanded in the device's last frame."""
-        out = _D3()
-        self.dll.standin_get_last_torque(dev, out)
-        return tuple(out)
+        return self._read3(self.dll.standin_get_last_torque, dev)
 
     def applied_torque(self, dev: int = 0) -> tuple[float, float, float]:
         """What the simulated motors apply (0 with force output off; clamped)."""
-        out = _D3()
-        self.dll.standin_get_applied_torque(dev, out)
-        return tuple(out)
+        return self._read3(self.dll.standin_get_applied_torque, dev)
 
     def is_enabled(self, dev: int, cap: int) -> bool:
         return self.dll.standin_is_enabled(dev, cap) == 1

@@ -28,6 +28,7 @@
 #include <locale.h>
 #include <math.h>
 #include <pthread.h>
+#include <stddef.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
@@ -914,23 +915,19 @@ EXPORT int standin_set_joint_angles(int i, const double *j)
     return 0;
 }
 
-EXPORT int standin_get_joint_angles(int i, double *out)
+/* A test hook's read of one of a device's double[3] fields, under the device lock. */
+static int hook_read3(int i, size_t offset, double *out)
 {
     Device *d = hook_dev(i); if (!d) return -1;
     pthread_mutex_lock(&dev_lock);
-    memcpy(out, d->j, sizeof(d->j));
+    memcpy(out, (const char *)d + offset, 3 * sizeof(double));
     pthread_mutex_unlock(&dev_lock);
     return 0;
 }
 
-EXPORT int standin_get_joint_velocities(int i, double *out)
-{
-    Device *d = hook_dev(i); if (!d) return -1;
-    pthread_mutex_lock(&dev_lock);
-    memcpy(out, d->jd, sizeof(d->jd));
-    pthread_mutex_unlock(&dev_lock);
-    return 0;
-}
+EXPORT int standin_get_joint_angles(int i, double *out) { return hook_read3(i, offsetof(Device, j), out); }
+
+EXPORT int standin_get_joint_velocities(int i, double *out) { return hook_read3(i, offsetof(Device, jd), out); }
 
 /* Scripted path: j_k(t) = centre_k + amp_k * sin(2 pi freq_k t), t from now. */
 EXPORT int standin_set_path(int i, const double *centre, const double *amp, const double *freq)
@@ -999,23 +996,9 @@ EXPORT void standin_fail_init(unsigned code, int internal) { fail_init_code = co
  * misreads its configuration under decimal-comma locales). */
 EXPORT const char *standin_init_locale(void) { return init_locale; }
 
-EXPORT int standin_get_last_torque(int i, double *out)
-{
-    Device *d = hook_dev(i); if (!d) return -1;
-    pthread_mutex_lock(&dev_lock);
-    memcpy(out, d->last_torque, sizeof(d->last_torque));
-    pthread_mutex_unlock(&dev_lock);
-    return 0;
-}
+EXPORT int standin_get_last_torque(int i, double *out) { return hook_read3(i, offsetof(Device, last_torque), out); }
 
-EXPORT int standin_get_applied_torque(int i, double *out)
-{
-    Device *d = hook_dev(i); if (!d) return -1;
-    pthread_mutex_lock(&dev_lock);
-    memcpy(out, d->applied, sizeof(d->applied));
-    pthread_mutex_unlock(&dev_lock);
-    return 0;
-}
+EXPORT int standin_get_applied_torque(int i, double *out) { return hook_read3(i, offsetof(Device, applied), out); }
 
 EXPORT int standin_is_enabled(int i, unsigned cap)
 {

@@ -16,11 +16,9 @@ import sys
 
 from .. import kinematics as kin
 from ..errors import UnreachableError
-from ..model import OMNI, TOUCH, DeviceModel
+from ..model import MODELS, DeviceModel
 
 __all__ = ["register", "MODELS"]
-
-MODELS: dict[str, DeviceModel] = {"omni": OMNI, "touch": TOUCH}
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:

@@ -211,6 +211,34 @@ def test_bad_emulator_urls_and_faults_are_refused(emu):
         emu.inject("explode")
 
 
+def test_the_emulator_names_its_models_from_the_one_models_table():
+    """model.MODELS is the one table of models by name: the device facade, the kin CLI and
+    the emulator all use it (each had its own copy)."""
+    from hapticbridge import device, model
+    from hapticbridge.cli import kin
+    assert device.MODELS is model.MODELS and kin.MODELS is model.MODELS
+    for name, m in model.MODELS.items():
+        with hb.emulate("pty", process=False, model=name.upper()) as e:
+            assert e.core.model is m
+    from hapticbridge.errors import URLError
+    with pytest.raises(URLError, match="omni, touch"):
+        hb.emulate("pty", process=False, model="falcon")
+
+
+def test_the_split_modules_keep_the_old_import_path():
+    """The firmware logic, the links and the child process are modules of their own; every
+    name hapticbridge.sim.emulator exported is still importable there, the same object."""
+    from hapticbridge.sim import emulator, emulator_process, firmware, links
+    assert emulator.FirmwareCore is firmware.FirmwareCore
+    assert emulator.EmulatorProcess is emulator_process.EmulatorProcess
+    assert emulator.serve_forever is emulator_process.serve_forever
+    for name in ("emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KINDS", "HANDS",
+                 "serve_forever"):
+        assert name in emulator.__all__ and hasattr(emulator, name)
+    with hb.emulate("pty", process=False) as e:
+        assert isinstance(e.link, links.SerialLink) and isinstance(e.link.stream, links.ByteLink)
+
+
 def test_a_simulated_hand_moves_the_stylus_in_a_child_process():
     with hb.emulate("pty", hand="circle", seed=1) as e:
         t = connect(e.url)
@@ -227,7 +255,7 @@ def test_a_simulated_hand_moves_the_stylus_in_a_child_process():
 
 # -- the firmware thread's schedule, in virtual time -----------------------------------------
 class _VirtualLink:
-    """A byte link on a virtual clock: ``wait`` advances it by the timeout plus the wake-up's
+    """A byte stream on a virtual clock: ``wait`` advances it by the timeout plus the wake-up's
     lateness (``late_ns`` pops the next one, default 30 µs); ``send`` keeps the frames."""
 
     def __init__(self, clock: list, late_ns: list, stop, frames: int) -> None:
@@ -251,6 +279,9 @@ class _VirtualLink:
         if len(self.states) >= self.frames:
             self.stop.set()
         return True
+
+    def unplug(self, down: bool) -> None:
+        self.down = down
 
     def close(self) -> None:
         pass
@@ -277,7 +308,9 @@ def test_the_firmware_schedule_is_absolute_and_a_late_wake_skips_no_frame(monkey
         clock[0] += max(int(seconds * 1e9), 0) + 50_000
 
     late = [30_000] * 5 + [2_500_000]          # the 6th wake-up comes 2.5 ms late
-    emu.link = link = _VirtualLink(clock, late, emu._stop, frames=12)
+    from hapticbridge.sim.links import SerialLink
+    link = _VirtualLink(clock, late, emu._stop, frames=12)
+    emu.link = SerialLink(link, url="virtual")        # the serial framing over the virtual stream
     monkeypatch.setattr(time, "sleep", no_sleep)
     emu.core.boot(clock[0])
     emu._loop(emu.core, [], perf)

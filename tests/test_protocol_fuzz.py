@@ -256,7 +256,7 @@ def test_can_state_round_trips(state, node):
 def test_firmware_drives_motors_only_from_valid_commands(chunks):
     """Garbage between command frames, as the firmware emulator's receive path sees it:
     the motors end up at the last valid command, whatever the garbage was."""
-    from hapticbridge.sim.emulator import FirmwareCore
+    from hapticbridge.sim.firmware import FirmwareCore
     core = FirmwareCore(seed=0)
     dec = P.FrameDecoder()
     out = []

@@ -110,6 +110,7 @@ class Hand:
 
     def set_gimbal_path(self, gimbal_path: GimbalPath) -> "Hand":
         """Twist the pen: None, fixed (yaw, pitch, roll) in rad, or a function of t. Returns self."""
+        self._gimbal: Union[None, Vec3, Callable[[float], Optional[Sequence[float]]]]
         if gimbal_path is None or callable(gimbal_path):
             self._gimbal = gimbal_path
         else:
@@ -327,7 +328,7 @@ class RecordedHand(Hand):
                 raise ValueError(f"times must increase strictly: times[{i}]={t} after {ts[i - 1]}")
         self.times, self.positions, self.loop = ts, ps, bool(loop)
         self.duration = ts[-1] - ts[0]
-        self.gimbals = None
+        self.gimbals: Optional[list[Vec3]] = None
         if gimbals is not None:
             gs = [_vec3(g, f"gimbals[{i}]") for i, g in enumerate(gimbals)]
             if len(gs) != len(ts):
@@ -368,6 +369,7 @@ class RecordedHand(Hand):
     def _recorded_gimbal(self, t: float) -> Vec3:
         t = self._local(t)
         gs, ts = self.gimbals, self.times
+        assert gs is not None               # set_gimbal_path(self._recorded_gimbal) only with gimbals
         i = self._segment(t)
         if i < 0:
             return gs[0]

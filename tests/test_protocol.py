@@ -117,6 +117,41 @@ def test_streaming_decoder_splits_joins_and_resynchronises():
     assert dec.feed(b"\x00" + P.encode(msgs[3])) == [msgs[3]]
 
 
+def test_message_ids_are_an_int_enum_with_the_wire_values():
+    assert {m.name: int(m) for m in P.MsgId} == {"HELLO": 1, "STATE": 2, "COMMAND": 3, "HEARTBEAT": 4,
+                                                  "FAULT": 5, "CONFIG": 6, "GET_INFO": 7}
+    assert P.STATE is P.MsgId.STATE and P.STATE == 2 and isinstance(P.STATE, int)
+    for name, cls in TYPES.items():
+        assert P.message_name(cls(*[0] * len(cls._fields))) == name
+        assert P.encode_payload(cls(*[1] * len(cls._fields)))[0] == P.MsgId[name]
+
+
+def test_records_are_typed_named_tuples():
+    """Each record declares its fields' types (editors and mypy check them); decoded records
+    carry plain ints (and COMMAND's enable a bool), never enum members."""
+    import typing
+    for cls in TYPES.values():
+        hints = typing.get_type_hints(cls)
+        assert list(hints) == list(cls._fields)
+        assert all(t is (bool if f == "enable" else int) for f, t in hints.items()), cls
+    state = P.decode_frame(P.encode(P.State(1, 2, 3, 4, 5, 6, 7, 8, 9, 0)))
+    assert type(state) is P.State and all(type(v) is int for v in state)
+    cmd = P.decode_frame(P.encode(P.Command(1, 2, 3, 4, 20, True)))
+    assert type(cmd.enable) is bool and type(cmd.scale) is int
+
+
+def test_the_can_frame_tables_match_the_dbc():
+    """One CAN mapping: who sends each frame (P.CAN_FROM_HOST, used by the host transport and
+    the emulator's link alike), its ID and its length are those of firmware_protocol/omni.dbc."""
+    assert P.CAN_FROM_HOST | P.CAN_FROM_DEVICE == set(P.CAN_BASE) == set(P.CAN_LENGTH)
+    assert not P.CAN_FROM_HOST & P.CAN_FROM_DEVICE
+    for m in DB.messages:
+        assert m.frame_id == P.CAN_BASE[m.name] + 1 and m.length == P.CAN_LENGTH[m.name], m.name
+        assert m.senders == ["HOST" if m.name in P.CAN_FROM_HOST else "OMNI"], m.name
+    assert P.can_encode_command(300, 1, -2, 3, 20, True) == \
+        P.can_encode(P.Command(300, 1, -2, 3, 20, True))[0][1]
+
+
 def test_unwrap_extends_wrapping_counters():
     assert P.unwrap(250, 3, 8) == 259
     assert P.unwrap(259, 255, 8) == 255

@@ -98,47 +98,46 @@ def can_vectors() -> dict:
             "vectors": vecs}
 
 
-# -- the DBC: (frame, sender, [(signal, start bit, bits, signed, unit, comment)]) ------
+# -- the DBC: (frame, [(signal, start bit, bits, signed, unit, comment)]); the sender, the
+# ID and the length are the protocol's (P.CAN_FROM_HOST, P.CAN_BASE, P.CAN_LENGTH) ------
 DBC_FRAMES = [
-    ("FAULT", "OMNI", [("code", 0, 16, False, "", "fault code"), ("detail", 16, 32, False, "", "")]),
-    ("COMMAND", "HOST", [("seq", 0, 8, False, "", "low byte of the state seq echoed"),
-                         ("scale", 8, 7, False, "uNm/count", "torque scale"),
-                         ("enable", 15, 1, False, "", "1 = motors on"),
-                         ("motor1", 16, 16, True, "counts", ""), ("motor2", 32, 16, True, "counts", ""),
-                         ("motor3", 48, 16, True, "counts", "")]),
-    ("STATE_A", "OMNI", [("seq", 0, 8, False, "", ""), ("enc1", 8, 24, True, "counts", "waist"),
-                         ("enc2", 32, 24, True, "counts", "shoulder"),
-                         ("buttons", 56, 8, False, "", "")]),
-    ("STATE_B", "OMNI", [("seq", 0, 8, False, "", ""), ("enc3", 8, 24, True, "counts", "elbow"),
-                         ("gimbal1", 32, 16, False, "counts", ""), ("gimbal2", 48, 16, False, "counts", "")]),
-    ("STATE_C", "OMNI", [("seq", 0, 8, False, "", ""), ("gimbal3", 8, 16, False, "counts", ""),
-                         ("t_us", 24, 24, False, "us", "device time mod 2^24"),
-                         ("status", 48, 8, False, "", "status flags")]),
-    ("CONFIG", "HOST", [("rate_hz", 0, 16, False, "Hz", ""), ("watchdog_us", 16, 32, False, "us", ""),
-                        ("flags", 48, 8, False, "", "bit0 clear fault")]),
-    ("CONFIG_ACK", "OMNI", [("rate_hz", 0, 16, False, "Hz", ""), ("watchdog_us", 16, 32, False, "us", ""),
-                            ("flags", 48, 8, False, "", "")]),
-    ("HELLO_A", "OMNI", [("major", 0, 8, False, "", ""), ("minor", 8, 8, False, "", ""),
-                         ("model", 16, 8, False, "", "1 OMNI, 2 TOUCH"),
-                         ("capabilities", 24, 8, False, "", ""),
-                         ("counts_per_rev", 32, 32, False, "counts", "")]),
-    ("HELLO_B", "OMNI", [("serial", 0, 32, False, "", "serial number")]),
-    ("GET_INFO", "HOST", []),
-    ("HEARTBEAT", "OMNI", [("counter", 0, 32, False, "", ""), ("status", 32, 8, False, "", "")]),
-    ("HEARTBEAT_HOST", "HOST", [("counter", 0, 32, False, "", ""), ("status", 32, 8, False, "", "")]),
+    ("FAULT", [("code", 0, 16, False, "", "fault code"), ("detail", 16, 32, False, "", "")]),
+    ("COMMAND", [("seq", 0, 8, False, "", "low byte of the state seq echoed"),
+                 ("scale", 8, 7, False, "uNm/count", "torque scale"),
+                 ("enable", 15, 1, False, "", "1 = motors on"),
+                 ("motor1", 16, 16, True, "counts", ""), ("motor2", 32, 16, True, "counts", ""),
+                 ("motor3", 48, 16, True, "counts", "")]),
+    ("STATE_A", [("seq", 0, 8, False, "", ""), ("enc1", 8, 24, True, "counts", "waist"),
+                 ("enc2", 32, 24, True, "counts", "shoulder"),
+                 ("buttons", 56, 8, False, "", "")]),
+    ("STATE_B", [("seq", 0, 8, False, "", ""), ("enc3", 8, 24, True, "counts", "elbow"),
+                 ("gimbal1", 32, 16, False, "counts", ""), ("gimbal2", 48, 16, False, "counts", "")]),
+    ("STATE_C", [("seq", 0, 8, False, "", ""), ("gimbal3", 8, 16, False, "counts", ""),
+                 ("t_us", 24, 24, False, "us", "device time mod 2^24"),
+                 ("status", 48, 8, False, "", "status flags")]),
+    ("CONFIG", [("rate_hz", 0, 16, False, "Hz", ""), ("watchdog_us", 16, 32, False, "us", ""),
+                ("flags", 48, 8, False, "", "bit0 clear fault")]),
+    ("CONFIG_ACK", [("rate_hz", 0, 16, False, "Hz", ""), ("watchdog_us", 16, 32, False, "us", ""),
+                    ("flags", 48, 8, False, "", "")]),
+    ("HELLO_A", [("major", 0, 8, False, "", ""), ("minor", 8, 8, False, "", ""),
+                 ("model", 16, 8, False, "", "1 OMNI, 2 TOUCH"),
+                 ("capabilities", 24, 8, False, "", ""),
+                 ("counts_per_rev", 32, 32, False, "counts", "")]),
+    ("HELLO_B", [("serial", 0, 32, False, "", "serial number")]),
+    ("GET_INFO", []),
+    ("HEARTBEAT", [("counter", 0, 32, False, "", ""), ("status", 32, 8, False, "", "")]),
+    ("HEARTBEAT_HOST", [("counter", 0, 32, False, "", ""), ("status", 32, 8, False, "", "")]),
 ]
-DBC_LENGTHS = {"FAULT": 6, "COMMAND": 8, "STATE_A": 8, "STATE_B": 8, "STATE_C": 7, "CONFIG": 7,
-               "CONFIG_ACK": 7, "HELLO_A": 8, "HELLO_B": 4, "GET_INFO": 0, "HEARTBEAT": 5,
-               "HEARTBEAT_HOST": 5}
 
 
 def dbc_text(node: int = 1) -> str:
     lines = [f'VERSION "hapticbridge firmware protocol {P.PROTOCOL_VERSION} node {node}"', "",
              "NS_ :", "    CM_", "", "BS_:", "", "BU_: HOST OMNI", ""]
     comments = []
-    for name, sender, sigs in DBC_FRAMES:
+    for name, sigs in DBC_FRAMES:
         fid = P.CAN_BASE[name] + node
-        lines.append(f"BO_ {fid} {name}: {DBC_LENGTHS[name]} {sender}")
+        sender = "HOST" if name in P.CAN_FROM_HOST else "OMNI"
+        lines.append(f"BO_ {fid} {name}: {P.CAN_LENGTH[name]} {sender}")
         receiver = "HOST" if sender == "OMNI" else "OMNI"
         for sname, start, bits, signed, unit, comment in sigs:
             if signed:

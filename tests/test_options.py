@@ -63,6 +63,16 @@ def test_ill_typed_or_out_of_range_options_are_a_url_error(url):
         build(url)
 
 
+def test_process_mode_refuses_a_bad_option_before_its_process_starts(monkeypatch):
+    import hapticbridge.process_device as pd
+
+    def no_process(*args, **kwargs):
+        raise AssertionError("the servo process was started for a bad URL")
+    monkeypatch.setattr(pd, "ProcessDevice", no_process)
+    with pytest.raises(URLError, match="colour"):
+        hb.open("mock://?realtime=0&colour=red", process=True)
+
+
 def test_a_bad_model_in_the_url_is_a_url_error_at_open():
     with pytest.raises(URLError, match="banana"):
         hb.open("mock://?realtime=0&model=banana")

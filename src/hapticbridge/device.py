@@ -465,6 +465,8 @@ def open_device(url: str = "mock://", *, model: Optional[DeviceModel] = None,
     Returns a Device (thread mode) or a ProcessDevice: both are DeviceInterfaces.
     """
     if process:
+        parsed = parse_url(url)       # a bad URL or option: URLError before the servo process starts
+        transport_class(parsed.scheme).parse_options(parsed)
         from .process_device import ProcessDevice
         extra: dict = {} if start_timeout is None else {"start_timeout": start_timeout}
         return ProcessDevice(url, model=model, calibration=calibration, rate_hz=rate_hz,

@@ -7,7 +7,10 @@
         sim.step(0.001, (0.0, 0.0, 0.0))     # one servo tick, motor torques in N·m
 
 Independent of any transport: ``mock://`` (transports/mock.py) and the
-firmware emulator (sim/emulator.py) both serve it.
+firmware emulator both serve it. The emulator's parts: the firmware logic
+(sim/firmware.py), its links and their framing (sim/links.py), the firmware
+thread and ``hb.emulate`` (sim/emulator.py), the child process and its JSON
+control (sim/emulator_process.py).
 """
 from .hand import (CircleHand, FigureEightHand, Hand, NoHand, PressHand, RecordedHand, StillHand,
                    press)

@@ -46,7 +46,7 @@ class Option:
     without case). ``low``/``high``: the inclusive bounds of a number
     (``low_exclusive``: ``low`` itself is refused). ``default`` is the value when the
     option is absent; ``default_text`` says it in words when it is not a
-    constant (None: "the servo rate").
+    constant (a None default that means "the servo rate").
     """
 
     name: str
@@ -85,6 +85,11 @@ class Option:
         if hi is not None:
             return f"≤ {_url_form(hi)}"
         return ""
+
+    @property
+    def meaning(self) -> str:
+        """The doc and the range: what ``info --options`` and the README say of it."""
+        return self.doc + (f"; {self.range_str}" if self.range_str else "")
 
     def parse(self, raw: str, url_text: str) -> Any:
         """The typed value of ``?name=raw``; URLError naming the URL, option and expectation."""
@@ -154,17 +159,10 @@ def parse_query(options: Sequence[Option], params: Mapping[str, str], url_text: 
             for name, o in known.items()}
 
 
-def _rows(cls: "type[Transport]") -> list[tuple[str, str, str, str]]:
-    out = []
-    for o in cls.options:
-        doc = o.doc + (f"; {o.range_str}" if o.range_str else "")
-        out.append((o.name, o.type_name, o.default_str, doc))
-    return out
-
-
 def options_text(cls: "type[Transport]") -> str:
     """The options of a transport class as aligned plain-text lines (``info --options``)."""
-    rows = [("option", "type", "default", "meaning")] + _rows(cls)
+    rows = [("option", "type", "default", "meaning")] + [
+        (o.name, o.type_name, o.default_str, o.meaning) for o in cls.options]
     widths = [max(len(r[k]) for r in rows) for k in range(3)]
     return "\n".join(f"  {r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}".rstrip()
                      for r in rows)
@@ -182,7 +180,6 @@ def options_markdown(schemes: Sequence[str]) -> str:
     lines = ["| scheme | option | type | default | meaning |", "|---|---|---|---|---|"]
     for o, found in rows:
         names = "every scheme" if len(found) == len(schemes) else " ".join(f"`{s}:`" for s in found)
-        doc = o.doc + (f"; {o.range_str}" if o.range_str else "")
-        cells = (names, f"`{o.name}`", o.type_name, o.default_str, doc)
+        cells = (names, f"`{o.name}`", o.type_name, o.default_str, o.meaning)
         lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return "\n".join(lines)

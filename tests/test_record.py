@@ -1,6 +1,7 @@
 """Recording end to end on the simulated OMNI: every tick, crash safety, full disk."""
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -68,9 +69,18 @@ def test_foxglove_topics_and_the_standard_reader(tmp_path):
     assert [tf[-1].translation.x, tf[-1].translation.y, tf[-1].translation.z] == last.tolist()
 
 
+def _shared_memory_of(pid: int) -> set[str]:
+    """The /dev/shm files process ``pid`` maps (its recording ring)."""
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            files = [ln.split(None, 5)[-1].strip() for ln in f]
+    except OSError:
+        return set()
+    return {name for name in files if name.startswith("/dev/shm/psm_")}
+
+
 def test_sigkill_leaves_a_readable_file_missing_at_most_the_last_second(tmp_path):
     path = tmp_path / "k.mcap"
-    shm_before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
     proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "record", "mock://", "-o", str(path),
                              "--duration", "60"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                             start_new_session=True, text=True)
@@ -87,16 +97,16 @@ def test_sigkill_leaves_a_readable_file_missing_at_most_the_last_second(tmp_path
                 if lines >= 3 and reported > 1500:
                     break
         assert reported > 1500, "the recording did not make progress"
-        os.killpg(proc.pid, signal.SIGKILL)          # the CLI process and its writer process
     finally:
+        rings = _shared_memory_of(proc.pid)      # its ring, not another test's (pytest-xdist)
         if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+            os.killpg(proc.pid, signal.SIGKILL)      # the CLI process and its writer process
         proc.wait()
         proc.stderr.close()
         # SIGKILL to every process involved leaves nobody to free the ring: the test does
-        for name in set(os.listdir("/dev/shm")) - shm_before if shm_before is not None else ():
-            if name.startswith("psm_"):
-                os.unlink(os.path.join("/dev/shm", name))
+        for ring in rings:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(ring)
     r = record.load(path)
     assert r.truncated
     assert r.gaps == 0 and r.tick[0] == r.tick.min()

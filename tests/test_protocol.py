@@ -117,6 +117,23 @@ def test_streaming_decoder_splits_joins_and_resynchronises():
     assert dec.feed(b"\x00" + P.encode(msgs[3])) == [msgs[3]]
 
 
+#: every name protocol.py exported before it became a package (messages, serial, can)
+OLD_NAMES = """PROTOCOL_MAJOR PROTOCOL_MINOR PROTOCOL_VERSION HELLO STATE COMMAND HEARTBEAT FAULT CONFIG
+GET_INFO Hello State Command Heartbeat Fault Config GetInfo Message MODEL_UNKNOWN MODEL_OMNI MODEL_TOUCH
+MODEL_NAMES CAP_GIMBAL CAP_BUTTONS CAP_INKWELL CAP_FAULT_INJECTION STATUS_MOTORS_ON STATUS_WATCHDOG
+STATUS_FAULT STATUS_BOOT STATUS_OVERRUN FAULT_WATCHDOG FAULT_OVERCURRENT FAULT_OVERTEMP FAULT_ENCODER
+FAULT_BAD_CONFIG FAULT_BAD_COMMAND FAULT_REBOOT FAULT_NAMES fault_text CONFIG_CLEAR_FAULT DEFAULT_RATE_HZ
+DEFAULT_WATCHDOG_US DEFAULT_TORQUE_SCALE MAX_FRAME crc16 encode_payload decode_payload encode_frame
+decode_frame encode encode_state encode_command FrameError ProtocolVersionError check_version
+FrameDecoder CAN_BASE CAN_NODE_MASK CAN_COMMAND can_encode CanDecoder unwrap message_name
+iter_frames""".split()
+
+
+def test_every_name_of_the_old_module_is_importable_from_the_package():
+    missing = [n for n in OLD_NAMES if n not in P.__all__ or not hasattr(P, n)]
+    assert missing == [] and len(set(P.__all__)) == len(P.__all__)
+
+
 def test_message_ids_are_an_int_enum_with_the_wire_values():
     assert {m.name: int(m) for m in P.MsgId} == {"HELLO": 1, "STATE": 2, "COMMAND": 3, "HEARTBEAT": 4,
                                                   "FAULT": 5, "CONFIG": 6, "GET_INFO": 7}

@@ -376,6 +376,7 @@ def _disabled_and_zero(cmd):
     return cmd.enable is False and list(cmd.values) == [0.0, 0.0, 0.0]
 
 
+@pytest.mark.slow    # the stand-in library is built with the C compiler
 @pytest.mark.skipif(__import__("sys").platform == "win32", reason="the stand-in builds with a POSIX cc")
 def test_a_callback_clock_fed_stale_samples_latches_link_lost_and_disables(standin_libpath):
     """The vendor scheduler calls the tick whether or not the device updated: 20 ticks in a row

@@ -30,10 +30,13 @@ _crc = binascii.crc_hqx
 _cobs_encode = _cobs.encode
 _cobs_decode = _cobs.decode
 _CobsError = _cobs.DecodeError
-# the decoder's hot path compares plain ints and calls the records' _make directly
+# the decoder's hot path compares plain ints and calls the records' _make directly; it calls
+# BODY.get through a name bound here (a method call on an imported name would bind a new
+# method object per call: CPython compiles it as an attribute load, not a method call)
 _COMMAND = int(COMMAND)
 _CONFIG = int(CONFIG)
 _MAKE = {mid: cls._make for mid, cls in TYPES.items()}
+_body_struct = BODY.get
 
 
 def crc16(data: bytes) -> int:
@@ -98,7 +101,7 @@ def decode_payload(payload: bytes) -> Message:
     if not payload:
         raise FrameError("length", "empty payload")
     mid = payload[0]
-    st = BODY.get(mid)
+    st = _body_struct(mid)
     if st is None:
         raise FrameError("unknown", f"unknown message ID 0x{mid:02x}")
     if len(payload) - 1 != st.size:

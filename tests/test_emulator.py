@@ -205,6 +205,11 @@ def test_bad_emulator_urls_and_faults_are_refused(emu):
     for url in ("", "usb:0", "tcp:127.0.0.1:notaport", "can:virtual"):
         with pytest.raises(URLError):
             hb.emulate(url, process=False)
+    # the CAN emulator's bus options are the can: transport's (node, bitrate), checked alike
+    for url, match in (("can:virtual:x?node=16", "node"), ("can:virtual:x?bar=2", "unknown option"),
+                       ("can:virtual:x?bitrate=fast", "bitrate")):
+        with pytest.raises(URLError, match=match):
+            hb.emulate(url, process=False)
     with pytest.raises(URLError, match="virtual"):
         hb.emulate("can:virtual:x", process=True)
     with pytest.raises(ValueError, match="unknown fault"):

@@ -250,14 +250,18 @@ class CanLink:
 
     def __init__(self, url: str) -> None:
         from ..transports.base import parse_url
-        from ..transports.can import open_bus
+        from ..transports.can import CanTransport, open_bus
+        from ..transports.options import parse_query
         parsed = parse_url(url)
         iface, _, channel = parsed.path.partition(":")
         if not iface or not channel:
             raise URLError(f"emulator URL {url!r}: expected can:<interface>:<channel>?node=N")
-        self.node: int = parsed.get("node", 1, int)
-        self.bitrate: Optional[int] = parsed.get("bitrate", None, int)
-        self.decoder = P.CanDecoder(self.node)    # refuses a node outside 0..15
+        # the bus options are the host transport's, declared once: refused (URLError) alike
+        schema = [o for o in CanTransport.options if o.name in ("node", "bitrate")]
+        opts = parse_query(schema, parsed.params, url, "the CAN emulator")
+        self.node: int = opts["node"]
+        self.bitrate: Optional[int] = opts["bitrate"]
+        self.decoder = P.CanDecoder(self.node)
         self.bus = open_bus(iface, channel, self.bitrate)
         import can
         self._msg = can.Message

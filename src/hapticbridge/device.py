@@ -254,7 +254,8 @@ class Device:
         the state at close (force and torque zeroed)."""
         p = self.pipeline
         with p.lock:   # copy plain floats under the lock; build arrays after releasing it
-            t, tick, buttons, fault, mode = p.t, p.tick, p.buttons, self.safety.fault, self.controller.mode
+            o = p.observer      # the tick's scalars
+            t, tick, buttons, fault, mode = o.t, o.tick, o.buttons, self.safety.fault, self.controller.mode
             measured = p.measured
             q, qd, pos, vel, g, f, tq, quat, raw = (tuple(p.q), tuple(p.qd), tuple(p.p), tuple(p.v),
                                                     tuple(p.gimbal), tuple(p.force), tuple(p.torque),
@@ -308,13 +309,13 @@ class Device:
     @property
     def buttons(self) -> int:
         """The stylus buttons of the latest tick (bitmask)."""
-        return int(self.pipeline.buttons)
+        return int(self.pipeline.observer.buttons)
 
     @property
     def time(self) -> float:
         """Device time of the latest tick (s); once closed, at close. Cheap: a clock for
         code beside the loop (a teleop link's device-time impairment, a progress line)."""
-        return float(self.pipeline.t)
+        return float(self.pipeline.observer.t)
 
     @property
     def simulator(self) -> Any:

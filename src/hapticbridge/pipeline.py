@@ -13,7 +13,7 @@ from __future__ import annotations
 import threading
 from math import nan
 from time import monotonic, perf_counter_ns
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 from .calibration import Calibration
 from .control import Controller
@@ -34,6 +34,12 @@ _BINS = 10000
 
 from .stylus import stylus_quaternion_continuous
 from .view import ServoView, TickView
+
+
+def _scalar(name: str, doc: str) -> Any:
+    """A Pipeline attribute kept in its TickView ``observer`` (one place for the tick's scalars)."""
+    return property(lambda self: getattr(self.observer, name),
+                    lambda self, value: setattr(self.observer, name, value), doc=doc)
 
 
 class Pipeline:
@@ -58,10 +64,8 @@ class Pipeline:
         self._acquire, self._release = self.lock.acquire, self.lock.release   # the tick's: no ``with``
         self.tick_event = threading.Condition(self.lock)
         self.waiting = 0        # threads waiting on tick_event (wait_until)
-        # per-tick values, updated in place
-        self.t = 0.0
-        self.tick = 0
-        self.seq = -1
+        # per-tick values, updated in place (the scalars t, tick, seq, buttons, fault_code and
+        # mode_code live in ``observer``, the taps' TickView, written there by the tick)
         self.raw = [0.0, 0.0, 0.0]
         self.q = estimator.q
         self.qd = estimator.qd
@@ -72,21 +76,18 @@ class Pipeline:
         self._quat = [0.0, 0.0, 0.0, 1.0]
         self._quat_of = 0       # the tick it was computed for (none yet: 0, 0, 0, 1)
         self._calls = 0         # ticks processed (the orientation's cache key)
-        self.buttons = 0
         self.force = [0.0, 0.0, 0.0]
         self.force_requested = [0.0, 0.0, 0.0]   # controller + on_tick, before the safety clamp
         self.torque = [0.0, 0.0, 0.0]
         self.extra_torque = [0.0, 0.0, 0.0]
-        self.fault_code = 0
-        self.mode_code = 0
         # bookkeeping
         self.sample = RawSample()
         self.cmd = MotorCommand()
         self.taps: tuple = ()   # replaced whole by add_tap/remove_tap: safe to iterate
         self.user_fn: Optional[Callable] = None
         self.commanded = False  # set by the ServoView's commands: recompute this tick's output
+        self.observer = TickView(self)       # what taps get (read-only): holds the tick's scalars
         self.view = ServoView(self)          # what on_tick callbacks get
-        self.observer = TickView(self)       # what taps get (read-only)
         self.initialised = False
         #: whether the state holds a reading of the device (``prime`` at open, or a tick); until
         #: then the joint and tip values are NaN, never zeros that look like a pose
@@ -99,6 +100,14 @@ class Pipeline:
         #: histogram of process() durations: the bridge's compute, without transport I/O
         self.compute_histogram = Histogram(_BINS + 1, bin_ns=_BIN_NS, rounded=False)
         self.on_sample: Optional[Callable[[], None]] = None   # device clocks: the servo's mark_sample
+
+    # the tick's scalars, kept in ``observer`` (read and written here off the hot path)
+    t = _scalar("t", "device time of the latest tick (s)")
+    tick = _scalar("tick", "ticks processed")
+    seq = _scalar("seq", "transport sequence number of the latest sample (-1: none)")
+    buttons = _scalar("buttons", "button bitmask of the latest tick")
+    fault_code = _scalar("fault_code", "latched fault code written by the latest tick (0: none)")
+    mode_code = _scalar("mode_code", "the controller mode code that ran at the latest tick")
 
     @property
     def quat(self) -> list:
@@ -214,6 +223,7 @@ class Pipeline:
         misses, so the stages are inline here and call each module once
         (calibration in and out, estimator, kinematics, safety, controller)."""
         start = perf_counter_ns()
+        o = self.observer       # the tick's scalars: written here, read by the views
         self._acquire()
         try:
             try:
@@ -225,10 +235,11 @@ class Pipeline:
                     if self.stale >= self.stale_limit and not safety.faulted:
                         safety.latch(FaultKind.LINK_LOST,
                                      f"link lost: no fresh sample for {self.stale} ticks")
-                t_prev = self.t
-                self.t = t = sample.t
-                self.seq = sample.seq
-                self.buttons = sample.buttons
+                t_prev = o.t
+                o.t = t = sample.t
+                o.seq = sample.seq
+                o.buttons = sample.buttons
+                o.status = sample.status
                 # calibration: raw readings → model joint and gimbal angles (rad)
                 q1, q2, q3 = cal.read_sample(sample, self.raw, self.gimbal)
                 self._calls += 1        # the orientation (``quat``) is computed when read
@@ -254,12 +265,12 @@ class Pipeline:
                 # guards, controller, the user's tick
                 force, extra = self.force, self.extra_torque
                 safety.check_state(p, v)
-                self.mode_code = self.controller.compute(q, qd, p, v, J, force, extra)
+                o.mode_code = self.controller.compute(q, qd, p, v, J, force, extra)
                 if self.user_fn is not None:
                     self.commanded = False
                     user = safety.guard_user(self.user_fn, self.view)
                     if self.commanded:   # the callback commanded (ServoView): effective this tick
-                        self.mode_code = self.controller.compute(q, qd, p, v, J, force, extra)
+                        o.mode_code = self.controller.compute(q, qd, p, v, J, force, extra)
                     if user is not None:   # None: no force, an overrun (dropped) or a fault (latched)
                         f0 = force[0] + user[0]
                         f1 = force[1] + user[1]
@@ -286,21 +297,18 @@ class Pipeline:
                     cmd.zero()
                     cmd.enable = False
                 cmd.seq = sample.seq
-                self.fault_code = safety.fault_code
+                o.fault_code = safety.fault_code
             except BaseException as exc:  # noqa: BLE001 - a bug must zero the output, not kill the loop
                 self._internal_fault(exc, cmd)
-            self.tick += 1
+            o.tick += 1
             self.compute_histogram.record(perf_counter_ns() - start)
             if self.waiting:
                 self.tick_event.notify_all()
         finally:
             self._release()
-        taps = self.taps        # a tuple, replaced (never mutated) by add/remove_tap
-        if taps:
-            self._sync_observer()
-        for tap in taps:
+        for tap in self.taps:   # a tuple, replaced (never mutated) by add/remove_tap
             try:
-                tap(self.observer)
+                tap(o)
             except Exception as exc:  # noqa: BLE001 - a tap never stops the servo
                 self.errors += 1
                 self.last_error = exc
@@ -356,22 +364,10 @@ class Pipeline:
         with self.lock:
             self.taps = tuple(t for t in self.taps if t is not fn)
 
-    def _sync_observer(self) -> None:
-        """The observers' read-only view takes this tick's scalars (its lists are live)."""
-        o = self.observer
-        o.t = self.t
-        o.tick = self.tick
-        o.seq = self.seq
-        o.buttons = self.buttons
-        o.fault_code = self.fault_code
-        o.mode_code = self.mode_code
-        o.status = self.sample.status
-
     def observe(self, fn: Callable[[TickView], None]) -> None:
         """Call ``fn(view)`` now, outside a tick (at open, at close), with the read-only
         view of the latest state, as a tap would see it."""
         with self.lock:
-            self._sync_observer()
             fn(self.observer)
 
     def wait_until(self, t_end: float, wall_deadline: float, watch: Callable[[float], None]) -> None:
@@ -379,10 +375,11 @@ class Pipeline:
         tolerance) or the monotonic clock ``wall_deadline``, notified by the ticks meanwhile
         (only while someone waits: a notification costs the servo thread a wake-up);
         ``watch(now)`` is called at least every 50 ms and may raise."""
+        o = self.observer
         with self.tick_event:
             self.waiting += 1
             try:
-                while self.t < t_end - 0.5 * self.transport.period:
+                while o.t < t_end - 0.5 * self.transport.period:
                     now = monotonic()
                     if now > wall_deadline:
                         break

@@ -140,8 +140,8 @@ class _Lists:
 
 class TickView(_Lists):
     """The read-only view of a tick that observers (taps) get after the output is written:
-    no command methods. Its scalars are copied from the pipeline once a tick, before the taps
-    run (only while there are taps); see the module docstring."""
+    no command methods. It is where the pipeline keeps the tick's scalars (written by the
+    tick itself: nothing copied); see the module docstring."""
 
     __slots__ = {
         "t": "device time (s)", "tick": "tick number (as DeviceState.tick)",
@@ -159,12 +159,16 @@ class TickView(_Lists):
 class ServoView(_Lists):
     """The view ``on_tick`` callbacks receive: the tick's values and commands effective this tick."""
 
-    __slots__ = ()
+    __slots__ = {"_s": "the tick's scalars (the pipeline's TickView)"}
 
-    t = property(lambda self: self._p.t, doc="device time (s)")
-    tick = property(lambda self: self._p.tick, doc="tick number (the ticks before this one)")
-    seq = property(lambda self: self._p.seq, doc="transport sequence number of the sample (-1: none)")
-    buttons = property(lambda self: self._p.buttons, doc="button bitmask")
+    def __init__(self, pipeline: "Pipeline") -> None:
+        super().__init__(pipeline)
+        self._s = pipeline.observer
+
+    t = property(lambda self: self._s.t, doc="device time (s)")
+    tick = property(lambda self: self._s.tick, doc="tick number (the ticks before this one)")
+    seq = property(lambda self: self._s.seq, doc="transport sequence number of the sample (-1: none)")
+    buttons = property(lambda self: self._s.buttons, doc="button bitmask")
 
     # each command: effective this tick, or with ``next_tick=True`` from the next tick on (the
     # target is set, this tick's output stays that of the previous target: a command computed

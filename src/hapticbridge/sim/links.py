@@ -213,9 +213,10 @@ class SerialLink:
         data = self.stream.recv()
         if not data:
             return _NOTHING
-        out: list[P.Message] = []
+        out = self.decoder.feed(data)   # a new list each call: ours to extend
+        data = self.stream.recv()
         while data:
-            out.extend(self.decoder.feed(data))
+            out += self.decoder.feed(data)
             data = self.stream.recv()
         return out
 

@@ -106,6 +106,20 @@ def test_view_commands_refuse_while_faulted_and_unknown_options():
         assert errors and "unknown option(s) bogus" in errors[0]
 
 
+def _cf_at_tick_20(view):
+    if view.tick == 20:
+        view.servo_cf((0.0, 0.0, 0.7))
+
+
+def test_view_commands_in_process_mode_run_in_the_servo_process():
+    with hb.open(LOCKSTEP, process=True) as dev:
+        dev.on_tick(_cf_at_tick_20)
+        dev.run(0.03)
+        st = dev.state()
+        assert st.mode == "cf" and st.fault is None
+        np.testing.assert_allclose(st.force, (0.0, 0.0, 0.7))
+
+
 def test_servo_cp_from_the_view_returns_the_target_and_holds_it():
     with hb.open(LOCKSTEP) as dev:
         dev.run(0.05)

@@ -141,7 +141,8 @@ class _Lists:
 class TickView(_Lists):
     """The read-only view of a tick that observers (taps) get after the output is written:
     no command methods. It is where the pipeline keeps the tick's scalars (written by the
-    tick itself: nothing copied); see the module docstring."""
+    tick itself: nothing copied), so read it, never write it: a written attribute or list
+    element is what the device then reports. See the module docstring."""
 
     __slots__ = {
         "t": "device time (s)", "tick": "tick number (as DeviceState.tick)",

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Callable, Optional, Union
 from .. import protocol as P
 from ..errors import URLError
 from ..model import MODELS, DeviceModel
-from ..servo import CpuLatencyRequest, _set_timer_slack, fast_switching, request_short_slice
+from ..runtime import CpuLatencyRequest, fast_switching, request_short_slice, set_timer_slack
 from .emulator_process import EmulatorProcess, serve_forever
 from .firmware import MAX_RATE_HZ, FirmwareCore
 from .hand import HAND_NAMES as HANDS
@@ -50,7 +50,7 @@ _TIMER_SLACK_NS = 1000      # the firmware thread's sleeps end within 1 µs of t
 
 def _thread_timer_slack(ns: int) -> Optional[int]:
     """Linux: set the calling thread's timer slack to ``ns`` and read it back (ns); None elsewhere."""
-    if not _set_timer_slack(ns):
+    if not set_timer_slack(ns):
         return None
     import ctypes
     return int(ctypes.CDLL(None, use_errno=True).prctl(30, 0, 0, 0, 0))   # PR_GET_TIMERSLACK
@@ -83,9 +83,9 @@ class Emulator:
         self.rt = bool(rt)              # opt-in SCHED_FIFO for the firmware thread (benchmarks)
         self.rt_active = False
         self.rt_error: Optional[str] = None
-        self.pm_qos_active = False      # rt also holds a PM QoS request (see servo.CpuLatencyRequest)
+        self.pm_qos_active = False      # rt also holds a PM QoS request (see runtime.CpuLatencyRequest)
         self.timer_slack_ns: Optional[int] = None   # the firmware thread's, once it runs (Linux)
-        self.short_slice = False        # the firmware thread got a short EEVDF slice (servo.request_short_slice)
+        self.short_slice = False        # the firmware thread got a short EEVDF slice (runtime.request_short_slice)
         self._lock = threading.Lock()
         self._faults = {"drop": 0, "corrupt": 0, "delay_n": 0}
         self._delay_ns = 0

@@ -56,7 +56,7 @@ class ServoMode(IntEnum):
 
 
 #: the mode labels in code order (the codes are 0, 1, … in order)
-MODES: tuple = tuple(m.name.lower() for m in ServoMode)
+MODES: tuple[str, ...] = tuple(m.name.lower() for m in ServoMode)
 assert [m.value for m in ServoMode] == list(range(len(MODES)))
 #: label → code (plain ints), read-only
 MODE_CODES: Mapping[str, int] = MappingProxyType({m.label: m.value for m in ServoMode})

@@ -12,7 +12,7 @@ velocity 3, effort 5; Timestamp seconds 1, nanos 2.
 from __future__ import annotations
 
 import struct
-from typing import Sequence
+from typing import Sequence, Tuple
 
 __all__ = ["timestamp", "pose_in_frame", "frame_transform", "joint_states", "JOINT_NAMES"]
 
@@ -32,15 +32,17 @@ def _ld(tag: int, payload: bytes) -> bytes:
     return bytes((tag,)) + _varint(len(payload)) + payload
 
 
-_sec_cache = [-1, b""]
+_sec_cache: Tuple[int, bytes] = (-1, b"")   # (second, its encoded field): one a second
 
 
 def timestamp(log_time_ns: int) -> bytes:
     """The encoded ``timestamp = 1`` field (google.protobuf.Timestamp) of a log time (ns)."""
+    global _sec_cache
     sec, nsec = divmod(log_time_ns, 1_000_000_000)
-    if sec != _sec_cache[0]:
-        _sec_cache[0], _sec_cache[1] = sec, b"\x08" + _varint(sec)
-    body = _sec_cache[1] + b"\x10" + _varint(nsec)
+    cached = _sec_cache
+    if sec != cached[0]:
+        cached = _sec_cache = (sec, b"\x08" + _varint(sec))
+    body = cached[1] + b"\x10" + _varint(nsec)
     return b"\x0a" + bytes((len(body),)) + body
 
 

@@ -75,7 +75,8 @@ def plot_recording(rec: Recording, out: Union[str, os.PathLike], *, title: str =
     if len(per):
         lo, hi = np.percentile(per, [0.0, 99.9])
         span = max(hi - lo, 20.0)
-        ax.hist(per, bins=np.linspace(lo - 0.1 * span, hi + 0.1 * span, 80), color="steelblue", log=True)
+        ax.hist(per, bins=np.linspace(lo - 0.1 * span, hi + 0.1 * span, 80).tolist(), color="steelblue",
+                log=True)
         ax.axvline(np.median(per), color="k", lw=1, label=f"median {np.median(per):.1f} µs")
     lines = [f"{k}: {timing[k]:.1f}" if isinstance(timing.get(k), float) else f"{k}: {timing[k]}"
              for k in ("rate_hz", "period_p50_us", "period_p99_us", "period_p999_us", "period_max_us", "missed")

@@ -14,7 +14,7 @@ import json
 import os
 import warnings
 from dataclasses import dataclass, field
-from typing import BinaryIO, Iterator, Union
+from typing import Any, BinaryIO, Dict, Iterator, Union
 
 import numpy as np
 
@@ -195,7 +195,7 @@ def load(path: Union[str, os.PathLike]) -> Recording:
         arr = decode_states(b"".join(chunks), len(chunks))
     except ValueError as exc:
         raise RecordingError(f"{path}: {exc}") from exc
-    cols = {fd.name: np.array(arr[fd.name]) for fd in FIELDS}
+    cols: Dict[str, Any] = {fd.name: np.array(arr[fd.name]) for fd in FIELDS}   # the columns
     for fd in FIELDS:
         if fd.kind != "f8":
             cols[fd.name] = cols[fd.name].astype(np.int64)

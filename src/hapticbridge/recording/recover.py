@@ -4,7 +4,7 @@ fails its CRC is left out and counted, and the copy goes on after it)."""
 from __future__ import annotations
 
 import os
-from typing import Optional, Union
+from typing import Any, Dict, List, Optional, Union
 
 from .reader import RecordingError, iter_records
 
@@ -24,7 +24,9 @@ def recover(src: Union[str, os.PathLike], dst: Optional[Union[str, os.PathLike]]
     dst = os.fspath(dst) if dst is not None else os.path.splitext(src)[0] + "-recovered.mcap"
     if os.path.abspath(src) == os.path.abspath(dst):
         raise RecordingError("recover: write to a different file than the one being read")
-    schema_ids, channel_ids, buffered = {}, {}, []
+    schema_ids: Dict[int, int] = {}
+    channel_ids: Dict[int, int] = {}
+    buffered: List[Any] = []
     counts = {"messages": 0, "channels": 0, "metadata": 0}
     truncated = True
     damaged: list = []

@@ -43,7 +43,8 @@ def untrack_shared_memory(shm: shared_memory.SharedMemory) -> None:
     when that process exits (Python < 3.13 registers attachers too)."""
     try:
         from multiprocessing import resource_tracker
-        resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
+        # the private name is the one registered (with its "/" on POSIX); shm.name drops it
+        resource_tracker.unregister(getattr(shm, "_name"), "shared_memory")  # noqa: B009
     except Exception:  # noqa: BLE001 - best effort; only affects clean-up warnings
         pass
 
@@ -63,7 +64,6 @@ class SharedRing:
         if name is None:
             self.shm = shared_memory.SharedMemory(create=True, size=size)
             self.owner = True
-            self.shm.buf[:HEADER_SIZE] = bytes(HEADER_SIZE)
         else:
             self.shm = shared_memory.SharedMemory(name=name)
             self.owner = False
@@ -71,7 +71,11 @@ class SharedRing:
             if self.shm.size < size:
                 raise ValueError(f"shared memory {name!r} is {self.shm.size} bytes, expected {size}")
         self.name = self.shm.name
-        self.buf = self.shm.buf
+        buf = self.shm.buf
+        assert buf is not None   # None only after shm.close()
+        self.buf: memoryview = buf
+        if self.owner:
+            buf[:HEADER_SIZE] = bytes(HEADER_SIZE)
         self.slots = np.ndarray((capacity,), dtype=SLOT_DTYPE, buffer=self.buf, offset=HEADER_SIZE)
         self.tail = 0  # reader side: next index to read
 
@@ -181,7 +185,7 @@ class SharedRing:
 
     def close(self) -> None:
         """Detach (and free the block if this side created it)."""
-        self.slots = None  # release the numpy view before closing the mapping
+        self.slots = np.empty(0, dtype=SLOT_DTYPE)  # release the view before closing the mapping
         try:
             self.buf.release()
         except (AttributeError, BufferError, ValueError):

@@ -12,7 +12,7 @@ from __future__ import annotations
 import heapq
 import random
 from math import isfinite
-from typing import Optional
+from typing import Optional, Union
 
 __all__ = ["Impairment"]
 
@@ -62,7 +62,7 @@ class Impairment:
         self._order += 1
         heapq.heappush(self._queue, (when, self._order, data))
 
-    def submit(self, data: bytes, now: float) -> None:
+    def submit(self, data: Union[bytes, bytearray], now: float) -> None:
         """Schedule ``data`` (copied) for delivery, sent at time ``now``."""
         self.submitted += 1
         rnd = self._rng.random

@@ -38,9 +38,10 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Optional
+from typing import Any, Optional, Tuple
 
 from .link import Link, UdpEndpoint
+from .packet import Packet
 
 __all__ = ["LinkIO", "MAX_BATCH", "FLOOD_BATCH", "IO_MODES"]
 
@@ -53,7 +54,9 @@ MAX_BATCH = 32
 FLOOD_BATCH = 8
 IO_MODES = ("auto", "thread", "tick")
 WAKES = ("tap", "cadence")
-_NO_RX = (0, None, None, -float("inf"))
+#: the received slot: (packets taken so far, newest packet, its remote session, last_rx)
+_RxSlot = Tuple[int, Optional[Packet], Optional[int], float]
+_NO_RX: _RxSlot = (0, None, None, -float("inf"))
 
 
 class LinkIO:
@@ -90,10 +93,10 @@ class LinkIO:
         self.idle_timeout = float(idle_timeout)
         self.wake = wake
         self._clock = link.clock
-        self._rx = _NO_RX            # (n, packet, remote_session, last_rx): the received slot
+        self._rx: _RxSlot = _NO_RX   # (n, packet, remote_session, last_rx): the received slot
         self._taken = 0
-        self._tx = None              # the posted state (a tuple), or None
-        self._sent = None            # the last one sent
+        self._tx: Optional[Tuple[Any, ...]] = None   # the posted state, or None
+        self._sent: Optional[Tuple[Any, ...]] = None   # the last one sent
         self.session: Optional[int] = None   # the remote session of the packet last taken
         self.last_rx = -float("inf")         # link clock at its arrival
         self.polls = 0                       # Link.poll calls

@@ -13,7 +13,7 @@ thread on a UDP link with a device on its own clock, the tick itself in lock-ste
 from __future__ import annotations
 
 from math import sqrt
-from typing import Optional
+from typing import Any, Callable, Optional
 
 from .io import LinkIO
 from .link import Link
@@ -45,7 +45,7 @@ class Leader:
         self.dev = dev
         self.link = link
         self.io = LinkIO(link, mode=io, lockstep=bool(getattr(dev, "lockstep", False)))
-        self._tap = None
+        self._tap: Optional[Callable[[Any], None]] = None
         self.timeout = float(timeout)
         self.fade = float(fade)
         self.dt = dev.period
@@ -74,7 +74,7 @@ class Leader:
         self.link_up = False
         self.link_losses = 0
         self.ticks = 0
-        self._session = None
+        self._session: Optional[int] = None
         self._attached = False
 
     def attach(self) -> "Leader":

@@ -65,7 +65,7 @@ import socket
 import struct
 import sys
 import time
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 from ..errors import HapticBridgeError
 from .handshake import HANDSHAKE_INTERVAL, HANDSHAKE_SIZE, KIND_HELLO, NONCE_SIZE, HandshakeCodec
@@ -199,7 +199,7 @@ class UdpEndpoint:
     def recv(self, max_datagrams: Optional[int] = None) -> list:
         """The waiting datagrams as (data, (host, port)), at most ``max_datagrams`` (None: all);
         ``full`` then says whether it stopped there (more may be waiting)."""
-        out = []
+        out: List[Tuple[bytes, Tuple[Any, ...]]] = []
         recvfrom, size = self.sock.recvfrom, PACKET_SIZE + 64
         n = -1 if max_datagrams is None else int(max_datagrams)
         while len(out) != n:
@@ -386,7 +386,7 @@ class Link:
         self._sent_t = [0.0] * _RING
         self.last_rtt: Optional[float] = None
         self.last_one_way_wall: Optional[float] = None
-        if self.fixed_peer:
+        if self.peer is not None:              # fixed_peer
             self._tie(self.peer)               # only the peer's datagrams reach this socket
 
     # -- the socket's peer ---------------------------------------------------------------
@@ -439,15 +439,15 @@ class Link:
         self.echo_seq, self._echo_at = 0, now
         self.sessions += 1
 
-    def _hello_due(self, now: float) -> None:
-        """Leader: start a handshake if none is under way; (re)send its HELLO when due."""
-        if self._hs_nonce is None:
+    def _hello_due(self, now: float, peer: tuple) -> None:
+        """Leader: start a handshake if none is under way; (re)send its HELLO to ``peer`` when due."""
+        if self._hs_nonce is None or self._hello is None:   # both set and cleared together
             self._hs_nonce = os.urandom(NONCE_SIZE)
             self._hello = self.handshake.hello(self._hs_nonce)
             self._hello_at = -float("inf")
         if now - self._hello_at >= self.handshake_interval:
             self._hello_at = now
-            self._send_handshake(self._hello, self.peer, now)
+            self._send_handshake(self._hello, peer, now)
 
     def _send_handshake(self, data: bytes, addr: tuple, now: float) -> None:
         """Through the impairment to the peer; to another address delayed by its delay only."""
@@ -471,7 +471,7 @@ class Link:
         wait = getattr(self.endpoint, "wait", None)
         while not self.established:
             if self.kind == KIND_LEADER and self.peer is not None:
-                self._hello_due(self.clock())
+                self._hello_due(self.clock(), self.peer)
             self.poll()
             if self.established:
                 break
@@ -494,9 +494,9 @@ class Link:
             return False
         if self.kind == KIND_LEADER and (self.session is None or self._hs_nonce is not None
                                          or now - self._heard > self.session_timeout):
-            self._hello_due(now)       # the first handshake, or a new one after silence
-        codec = self._tx
-        if codec is None:
+            self._hello_due(now, self.peer)   # the first handshake, or a new one after silence
+        codec, session = self._tx, self.session   # set together by _set_session
+        if codec is None or session is None:
             return False
         self.seq += 1
         seq = self.seq
@@ -504,7 +504,7 @@ class Link:
         self._sent_seq[i], self._sent_t[i] = seq, now
         age = now - self._echo_at if self.echo_seq else 0.0
         p, o, v, f = position, orientation, velocity, force
-        data = codec.encode(self.kind, self.session, seq, time.monotonic(), float(t_device),
+        data = codec.encode(self.kind, session, seq, time.monotonic(), float(t_device),
                             p[0], p[1], p[2], o[0], o[1], o[2], o[3], v[0], v[1], v[2],
                             f[0], f[1], f[2], float(energy_in), int(buttons), int(flags),
                             self.echo_seq, age)
@@ -568,9 +568,8 @@ class Link:
     def _on_state(self, data, addr: tuple, now: float) -> Optional[Packet]:
         sid = _SESSION_ID.unpack_from(data, 4)[0]
         pend = None
-        if sid == self.session:        # the usual case: decode() checks magic and version
-            codec = self._rx
-        else:
+        codec = self._rx
+        if sid != self.session or codec is None:   # else the usual case: decode() checks magic, version
             if data[:2] != MAGIC:
                 self._drop("malformed", "bad magic: not a hapticbridge teleop packet")
                 return None

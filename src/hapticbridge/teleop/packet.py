@@ -44,7 +44,7 @@ import struct
 from dataclasses import dataclass
 from math import isfinite
 from pathlib import Path
-from typing import Optional, Union
+from typing import Optional, Tuple, Union
 
 from ..errors import PacketError
 

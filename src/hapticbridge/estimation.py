@@ -252,7 +252,7 @@ class JointEstimator:
             raise ValueError(f"{name} must have 3 values, got {len(vals)}")
         if not all(math.isfinite(v) for v in vals):
             raise ValueError(f"{name} must be finite, got {vals}")
-        return vals  # type: ignore[return-value]
+        return vals
 
     def update(self, q1: float, q2: float, q3: float, dt: Optional[float] = None) -> None:
         """Fold in one measurement of the three joint angles (rad).

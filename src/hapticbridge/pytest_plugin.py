@@ -17,7 +17,7 @@ marked ``omni_lockstep`` or scripting the hand are skipped with the reason).
 """
 from __future__ import annotations
 
-from typing import Iterator
+from typing import Any, Callable, Iterator, List
 
 import pytest
 
@@ -85,13 +85,13 @@ def omni_realtime(request) -> Iterator[SimulatedOmniHarness]:
 
 
 @pytest.fixture
-def omni_factory(request):
+def omni_factory(request: pytest.FixtureRequest) -> Iterator[Callable[..., SimulatedOmniHarness]]:
     """Make several devices: ``leader = omni_factory("leader")``; each gets its own seed
     (derived from ``--omni-seed`` and its name) and is closed, zero force checked, at teardown."""
     base = request.config.getoption("--omni-seed")
     made: list[SimulatedOmniHarness] = []
 
-    def make(name: str = "", *, realtime: bool = False, **options) -> SimulatedOmniHarness:
+    def make(name: str = "", *, realtime: bool = False, **options: Any) -> SimulatedOmniHarness:
         seed = base * 1000 + len(made)
         url = f"mock://?seed={seed}&hand=none" + ("" if realtime else "&realtime=0")
         h = SimulatedOmniHarness(seed=seed, url=url, **options)
@@ -102,7 +102,7 @@ def omni_factory(request):
     try:
         yield make
     finally:
-        errors = []
+        errors: List[str] = []
         for h in made:
             try:
                 _teardown(h)

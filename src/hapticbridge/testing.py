@@ -16,12 +16,15 @@ Units: SI in the base frame (m, s, N), as everywhere in hapticbridge.
 from __future__ import annotations
 
 import math
-from typing import Callable, Optional, Sequence, Union
+from typing import TYPE_CHECKING, Callable, Optional, Sequence, Union
 
 import numpy as np
 
 import hapticbridge as hb
 from .errors import NotSimulated
+
+if TYPE_CHECKING:
+    from .sim.hand import Hand
 
 __all__ = ["SimulatedOmniHarness", "Trace", "NotSimulated", "plane", "sphere",
            "assert_outside", "assert_force_below", "assert_force_follows",
@@ -82,6 +85,22 @@ class Trace:
 Surface = Callable[[np.ndarray], np.ndarray]
 
 
+class _Described:
+    """A surface function with a ``description`` for assertion messages."""
+
+    __slots__ = ("distance", "description")
+
+    def __init__(self, distance: Surface, description: str) -> None:
+        self.distance = distance
+        self.description = description
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        return self.distance(p)
+
+    def __repr__(self) -> str:
+        return f"<surface: {self.description}>"
+
+
 def plane(point: Sequence[float], normal: Sequence[float]) -> Surface:
     """The half-space on the ``normal`` side of the plane through ``point`` is outside (m)."""
     n = np.asarray(normal, dtype=float)
@@ -90,8 +109,7 @@ def plane(point: Sequence[float], normal: Sequence[float]) -> Surface:
 
     def distance(p: np.ndarray) -> np.ndarray:
         return (np.asarray(p) - p0) @ n
-    distance.description = f"plane through {_v(p0)} with normal {_v(n)}"
-    return distance
+    return _Described(distance, f"plane through {_v(p0)} with normal {_v(n)}")
 
 
 def sphere(center: Sequence[float], radius: float) -> Surface:
@@ -100,8 +118,7 @@ def sphere(center: Sequence[float], radius: float) -> Surface:
 
     def distance(p: np.ndarray) -> np.ndarray:
         return np.linalg.norm(np.asarray(p) - c, axis=-1) - radius
-    distance.description = f"sphere at {_v(c)} of radius {radius} m"
-    return distance
+    return _Described(distance, f"sphere at {_v(c)} of radius {radius} m")
 
 
 # -- assertions ----------------------------------------------------------------
@@ -205,10 +222,12 @@ class SimulatedOmniHarness:
 
     def __init__(self, seed: int = 0, url: Optional[str] = None, **open_options) -> None:
         self.seed = seed
+        #: a label for messages (``omni_factory`` sets the name it was made with)
+        self.name = ""
         self.url = url or f"mock://?realtime=0&seed={seed}&hand=none"
         self.device = hb.open(self.url, **open_options)
         self.sim = getattr(self.device.transport, "sim", None)
-        self._hand = None
+        self._hand: Optional[Hand] = None
         #: called with the message instead of raising NotSimulated (the pytest plugin skips)
         self.on_not_simulated: Optional[Callable[[str], None]] = None
 

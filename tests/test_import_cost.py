@@ -12,6 +12,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.slow   # every test here starts a fresh interpreter
+
 #: heavy modules none of which ``hb.open('mock://')`` or ``info mock://`` needs
 HEAVY = ("scipy", "filterpy", "matplotlib", "mcap", "foxglove", "cryptography", "serial", "can")
 

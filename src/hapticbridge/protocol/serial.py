@@ -37,6 +37,7 @@ _COMMAND = int(COMMAND)
 _CONFIG = int(CONFIG)
 _MAKE = {mid: cls._make for mid, cls in TYPES.items()}
 _body_struct = BODY.get
+_ID = {cls: int(mid) for cls, mid in IDS.items()}    # record class → plain int ID (encode side)
 
 
 def crc16(data: bytes) -> int:
@@ -47,7 +48,7 @@ def crc16(data: bytes) -> int:
 def encode_payload(msg: Message) -> bytes:
     """The unframed payload ``msg_id ‖ body`` of a message (validated)."""
     try:
-        mid = IDS[type(msg)]
+        mid = _ID[type(msg)]
     except KeyError:
         raise CommandError(f"not a protocol message: {msg!r}") from None
     validate(msg)

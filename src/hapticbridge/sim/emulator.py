@@ -33,7 +33,7 @@ from ..model import MODELS, DeviceModel
 from ..runtime import CpuLatencyRequest, fast_switching, request_short_slice, set_timer_slack
 from .emulator_process import EmulatorProcess, serve_forever
 from .firmware import MAX_RATE_HZ, FirmwareCore
-from .hand import HAND_NAMES as HANDS
+from .hand import HAND_NAMES as HANDS   # the simulated user's hand (as mock://?hand=); "none": nobody
 from .links import Link, open_link
 
 if TYPE_CHECKING:
@@ -43,7 +43,6 @@ __all__ = ["emulate", "Emulator", "EmulatorProcess", "FirmwareCore", "FAULT_KIND
 
 FAULT_KINDS = ("drop", "corrupt", "garbage", "delay", "stall", "reboot", "unplug",
                "seq_jump", "hello", "fault")
-#: the simulated user's hand (as mock://?hand=): HANDS; "none": the arm on a bench, nobody holding it
 _CATCH_UP_NS = 250_000_000  # late by more than this, the emulator skips ticks instead
 _TIMER_SLACK_NS = 1000      # the firmware thread's sleeps end within 1 µs of their time (Linux: 50 µs)
 
@@ -85,7 +84,7 @@ class Emulator:
         self.rt_error: Optional[str] = None
         self.pm_qos_active = False      # rt also holds a PM QoS request (see runtime.CpuLatencyRequest)
         self.timer_slack_ns: Optional[int] = None   # the firmware thread's, once it runs (Linux)
-        self.short_slice = False        # the firmware thread got a short EEVDF slice (runtime.request_short_slice)
+        self.short_slice = False        # the firmware thread got a short EEVDF slice (runtime)
         self._lock = threading.Lock()
         self._faults = {"drop": 0, "corrupt": 0, "delay_n": 0}
         self._delay_ns = 0
@@ -175,7 +174,6 @@ class Emulator:
 
     # -- the firmware main loop ---------------------------------------------------
     def _send(self, msgs: list[P.Message], now: int) -> None:
-        link = self.link
         for m in msgs:
             is_state = type(m) is P.State
             corrupt = False

@@ -43,7 +43,7 @@ import hashlib
 import hmac
 import struct
 
-from .packet import MAC_SIZE, MAGIC, MIN_KEY_BYTES, VERSION, PacketError
+from .packet import MAC_SIZE, MAGIC, MIN_KEY_BYTES, VERSION, PacketError, verify_datagram
 
 __all__ = ["KIND_HELLO", "KIND_REPLY", "HANDSHAKE_FORMAT", "HANDSHAKE_SIZE", "NONCE_SIZE",
            "HANDSHAKE_INTERVAL", "HANDSHAKE_INFO", "SESSION_INFO", "HandshakeCodec", "hkdf_sha256"]
@@ -106,16 +106,7 @@ class HandshakeCodec:
 
         Raises PacketError: ``malformed`` (size, magic, kind, fields),
         ``bad_version`` or ``unauthenticated`` (not made with this key)."""
-        n = len(data)
-        if n != HANDSHAKE_SIZE:
-            raise PacketError("malformed", f"a teleop handshake is {HANDSHAKE_SIZE} bytes, got {n}")
-        mv = memoryview(data)
-        if bytes(mv[:2]) != MAGIC:
-            raise PacketError("malformed", "bad magic: not a hapticbridge teleop handshake")
-        if mv[2] != VERSION:
-            raise PacketError("bad_version", f"handshake version {mv[2]}, this end speaks {VERSION}")
-        if not hmac.compare_digest(self._mac(mv[:BODY_SIZE]), bytes(mv[BODY_SIZE:])):
-            raise PacketError("unauthenticated", "the handshake's HMAC does not match the key")
+        mv = verify_datagram(data, HANDSHAKE_SIZE, "handshake", self._mac)
         _, _, kind, session, nl, nf = _BODY.unpack_from(mv, 0)
         if kind == KIND_HELLO:
             if session != 0 or nf != _ZERO_NONCE:

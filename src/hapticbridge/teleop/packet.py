@@ -44,13 +44,13 @@ import struct
 from dataclasses import dataclass
 from math import isfinite
 from pathlib import Path
-from typing import Optional, Tuple, Union
+from typing import Callable, Optional, Tuple, Union
 
 from ..errors import PacketError
 
 __all__ = ["VERSION", "MAGIC", "KIND_LEADER", "KIND_FOLLOWER", "PACKET_FORMAT", "PACKET_SIZE",
            "MAC_SIZE", "FLAG_ENGAGED", "FLAG_HOLDING", "FLAG_PASSIVITY", "KEY_ENV", "MIN_KEY_BYTES",
-           "LOOPBACK_KEY", "Packet", "PacketCodec", "PacketError", "load_key"]
+           "LOOPBACK_KEY", "Packet", "PacketCodec", "PacketError", "load_key", "verify_datagram"]
 
 #: 2: per-session keys from a handshake (1: the pre-shared key itself, replayable across sessions)
 VERSION = 2
@@ -78,6 +78,25 @@ MIN_KEY_BYTES = 16
 #: the key a loopback-only link uses when none is given: integrity against
 #: corrupt datagrams, NOT authentication (anyone on the host knows it)
 LOOPBACK_KEY = b"hapticbridge-teleop-loopback-only"
+
+
+def verify_datagram(data: Union[bytes, bytearray, memoryview], size: int, what: str,
+                    mac: Callable[[memoryview], bytes]) -> memoryview:
+    """Check a datagram's size (bytes), magic, version and trailing MAC (``mac`` of the body);
+    return a view of it. ``what`` names it in the messages ("packet", "handshake").
+    Raises PacketError ``malformed``, ``bad_version`` or ``unauthenticated``."""
+    n = len(data)
+    if n != size:
+        raise PacketError("malformed", f"a teleop {what} is {size} bytes, got {n}")
+    mv = memoryview(data)
+    if bytes(mv[:2]) != MAGIC:
+        raise PacketError("malformed", f"bad magic: not a hapticbridge teleop {what}")
+    if mv[2] != VERSION:
+        raise PacketError("bad_version", f"{what} version {mv[2]}, this end speaks {VERSION}")
+    body = size - MAC_SIZE
+    if not hmac.compare_digest(mac(mv[:body]), bytes(mv[body:])):
+        raise PacketError("unauthenticated", f"the {what}'s HMAC does not match the key")
+    return mv
 
 
 @dataclass(slots=True)
@@ -138,16 +157,7 @@ class PacketCodec:
         """Verify and decode one datagram; raises PacketError with a reason:
         ``malformed`` (size, magic, non-finite values, unknown kind),
         ``bad_version`` or ``unauthenticated`` (the MAC does not match)."""
-        n = len(data)
-        if n != PACKET_SIZE:
-            raise PacketError("malformed", f"a teleop packet is {PACKET_SIZE} bytes, got {n}")
-        mv = memoryview(data)
-        if bytes(mv[:2]) != MAGIC:
-            raise PacketError("malformed", "bad magic: not a hapticbridge teleop packet")
-        if mv[2] != VERSION:
-            raise PacketError("bad_version", f"packet version {mv[2]}, this end speaks {VERSION}")
-        if not hmac.compare_digest(self._mac(mv[:BODY_SIZE]), bytes(mv[BODY_SIZE:])):
-            raise PacketError("unauthenticated", "the packet's HMAC does not match the key")
+        mv = verify_datagram(data, PACKET_SIZE, "packet", self._mac)
         f = _BODY.unpack_from(mv, 0)
         kind = f[2]
         if kind not in KINDS:

@@ -59,12 +59,15 @@ def test_bench_import_reports_json_and_the_heavy_modules():
     """tools/bench_import.py runs (one round) and says which heavy modules each case loaded;
     its timings are figures, not asserted."""
     import pathlib
-    tool = pathlib.Path(__file__).resolve().parents[1] / "tools" / "bench_import.py"
-    p = subprocess.run([sys.executable, str(tool), "--runs", "1", "--warmup", "0"],
+    root = pathlib.Path(__file__).resolve().parents[1]
+    p = subprocess.run([sys.executable, str(root / "tools" / "bench_import.py"), "--runs", "1",
+                        "--warmup", "0", "--ref-src", str(root / "src")],   # this tree as its own ref
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     report = json.loads(p.stdout)
-    assert set(report["cases"]) == {"baseline", "import", "open-mock", "cli-info"}
+    assert set(report["cases"]) == {"baseline", "import", "open-mock", "cli-info",
+                                    "ref-import", "ref-open-mock", "ref-cli-info"}
+    assert report["cli_info_excess_vs_ref"] > 0
     for case in report["cases"].values():
         assert case["median_s"] > 0 and len(case["samples_s"]) == 1
         assert case["heavy_loaded"] == []

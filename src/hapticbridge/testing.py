@@ -226,7 +226,7 @@ class SimulatedOmniHarness:
         self.name = ""
         self.url = url or f"mock://?realtime=0&seed={seed}&hand=none"
         self.device = hb.open(self.url, **open_options)
-        self.sim = getattr(self.device.transport, "sim", None)
+        self.sim = self.device.simulator   # None unless the device is simulated
         self._hand: Optional[Hand] = None
         #: called with the message instead of raising NotSimulated (the pytest plugin skips)
         self.on_not_simulated: Optional[Callable[[str], None]] = None

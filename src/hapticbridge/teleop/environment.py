@@ -11,7 +11,7 @@ simulator. The follower's controller does not know the wall is there.
 from __future__ import annotations
 
 from math import isfinite, sqrt
-from typing import Sequence
+from typing import Any, Sequence
 
 __all__ = ["Wall", "attach_wall"]
 
@@ -57,7 +57,7 @@ def attach_wall(dev, wall: Wall):
     if sim is None:
         raise ValueError("attach_wall needs a simulated device (mock://)")
 
-    def tap(_pipeline) -> None:
+    def tap(_view: Any) -> None:   # a tap: gets the tick's read-only view
         f = wall.force(sim.tip_position(), sim.tip_velocity())
         wall.force_now = f
         sim.external_force = f

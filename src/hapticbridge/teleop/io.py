@@ -133,7 +133,7 @@ class LinkIO:
         if not self.threaded:
             self._send(tx)          # the I/O thread is woken by kick(), a tap after the tick
 
-    def kick(self, _pipeline=None) -> None:
+    def kick(self, _view: Any = None) -> None:
         """Wake the I/O thread (a servo tap: after the tick's output is written)."""
         if self._bell.locked():
             try:

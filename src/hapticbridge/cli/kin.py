@@ -42,7 +42,7 @@ def register(subparsers) -> None:
                    help="gimbal angles (rad, or deg with --deg; with --vendor the OpenHaptics "
                         "gimbal angles g0 g1 g2): also print the full stylus pose")
     _add_common(p)
-    p.set_defaults(func=run_fk)
+    p.set_defaults(func=cmd_fk)
 
     p = subparsers.add_parser(
         "ik", help="inverse kinematics: tip position → joint angles",
@@ -60,7 +60,7 @@ def register(subparsers) -> None:
     p.add_argument("--limits", action="store_true",
                    help="also fail (exit 1) when the solution lies outside the joint limits")
     _add_common(p)
-    p.set_defaults(func=run_ik)
+    p.set_defaults(func=cmd_ik)
 
 
 def _bad_input(values, what: str) -> int:
@@ -101,7 +101,7 @@ def _print_human(rep: dict) -> None:
           f"{rep['singularity_distance_m'] * 1000:.3f} mm from the nearest singularity")
 
 
-def run_fk(args: argparse.Namespace) -> int:
+def cmd_fk(args: argparse.Namespace) -> int:
     q = [args.q1, args.q2, args.q3]
     if not all(math.isfinite(v) for v in q):
         return _bad_input(q, "joint angles")
@@ -149,7 +149,7 @@ def _print_stylus(rep: dict) -> None:
     print(f"pen        x={px:+.6f}  y={py:+.6f}  z={pz:+.6f} m   (base frame)")
 
 
-def run_ik(args: argparse.Namespace) -> int:
+def cmd_ik(args: argparse.Namespace) -> int:
     p = [args.x, args.y, args.z]
     if not all(math.isfinite(v) for v in p):
         return _bad_input(p, "coordinates")

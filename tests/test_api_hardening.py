@@ -269,7 +269,7 @@ def test_every_call_on_a_closed_device_raises_the_one_closed_error(tmp_path):
     dev.remove_tap(lambda p: None)       # a clean-up: fine on a closed device
 
 
-@pytest.mark.parametrize("process", [False, True], ids=["thread", "process"])
+@pytest.mark.parametrize("process", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["thread", "process"])
 def test_a_lab_script_reads_the_fault_and_stats_after_the_with_block(process):
     """``with hb.open(...) as d: ...`` then ``if d.fault:`` / ``d.stats()``: the fault
     latched before close, and the statistics at close, stay readable."""
@@ -324,6 +324,7 @@ def test_a_flag_is_a_bool_not_a_number():
         assert dev.run(0.005).fault is None
 
 
+@pytest.mark.slow
 def test_process_mode_same_options_vectors_and_closed_errors(tmp_path):
     dev = hb.open(LOCKSTEP, process=True)
     try:
@@ -410,6 +411,7 @@ def test_right_after_open_on_the_host_clock_too():
         assert st.fault is None and st.tick > 0
 
 
+@pytest.mark.slow
 def test_a_lockstep_replay_starts_at_its_first_recorded_tick_and_loses_none(tmp_path):
     path = tmp_path / "s.mcap"
     with hb.open("mock://?realtime=0&hand=circle&seed=2") as dev, dev.record(path):

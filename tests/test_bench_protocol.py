@@ -7,6 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow   # each runs tools/bench_protocol.py
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

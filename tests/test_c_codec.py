@@ -14,7 +14,8 @@ from hapticbridge import protocol as P
 
 C_DIR = Path(__file__).resolve().parent.parent / "firmware_protocol" / "c"
 CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler on this machine")
+pytestmark = [pytest.mark.skipif(CC is None, reason="no C compiler on this machine"),
+              pytest.mark.slow]   # each compiles C with the system compiler
 
 
 @pytest.fixture(scope="module")

@@ -213,6 +213,7 @@ def _load_in_child(path) -> str:
     return r.stdout.strip()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, content, where", [
     ("key.toml", "joints" + ".a" * _PARTS + " = 1\n", "line 1, column 1"),
     ("spaced.toml", "\n\njoints" + " . a" * _PARTS + " = 1\n", "line 3, column "),
@@ -230,6 +231,7 @@ def test_a_dotted_key_of_100000_parts_is_refused_before_parsing(tmp_path, name, 
     assert len(out) < 400 + len(str(f))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, content", [
     # every quote opens a string that never closes: the pre-check tokenizer rescanned the rest
     # of the file from each quote (quadratic: minutes for 200 KB)

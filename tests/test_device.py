@@ -199,6 +199,7 @@ def _push_up(view):  # module level: picklable for the servo process
     return (0.0, 0.0, 0.4)
 
 
+@pytest.mark.slow
 def test_process_mode_serves_the_same_api():
     with hb.open(LOCKSTEP, process=True) as dev:
         st = dev.run(0.2)
@@ -214,6 +215,7 @@ def test_process_mode_serves_the_same_api():
         assert dev.stats()["process"] is True
 
 
+@pytest.mark.slow
 def test_process_mode_state_matches_thread_mode_field_by_field():
     """Lock-step is deterministic: the same ticks in the servo process and in this one
     give the same state, every field (the shared-memory layout and the orientation,
@@ -239,6 +241,7 @@ def test_process_mode_state_matches_thread_mode_field_by_field():
     assert np.linalg.norm(a.force) > 0.3 and np.linalg.norm(a.torque) > 0.0
 
 
+@pytest.mark.slow
 def test_process_mode_records_in_the_servo_process(tmp_path):
     from hapticbridge.record import load
     out = tmp_path / "proc.mcap"

@@ -72,6 +72,7 @@ def test_the_check_catches_a_drift():
     assert len(drift(Lacking)) == len(MEMBERS) - len(ATTRIBUTES)
 
 
+@pytest.mark.slow
 def test_both_modes_are_device_interfaces_with_a_model():
     with hb.open("mock://?realtime=0") as dev:
         assert isinstance(dev, DeviceInterface) and isinstance(dev, hb.Device)
@@ -96,6 +97,7 @@ def test_open_has_the_full_keyword_signature():
         hb.open("mock://?realtime=0", start_timeout=5.0)       # process mode's only
 
 
+@pytest.mark.slow
 def test_device_and_the_views_are_exported_without_importing_the_device_at_import():
     assert hb.Device is Device and hb.DeviceInterface is DeviceInterface
     from hapticbridge.view import ServoView, TickView

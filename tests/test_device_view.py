@@ -111,6 +111,7 @@ def _cf_at_tick_20(view):
         view.servo_cf((0.0, 0.0, 0.7))
 
 
+@pytest.mark.slow
 def test_view_commands_in_process_mode_run_in_the_servo_process():
     with hb.open(LOCKSTEP, process=True) as dev:
         dev.on_tick(_cf_at_tick_20)
@@ -170,6 +171,7 @@ def test_on_tick_view_reads_what_the_state_says():
         np.testing.assert_allclose(quat, st.orientation, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_device_time_and_simulator_through_the_facade():
     with hb.open(LOCKSTEP) as dev:
         dev.run(0.05)
@@ -185,6 +187,7 @@ def test_one_read_only_array_helper():
     assert device._ro is types._ro and process_device._ro is types._ro
 
 
+@pytest.mark.slow
 def test_the_process_block_is_the_recorded_layout():
     """One list: the shared state block holds recording/layout.FIELDS (minus what the reads
     never return) in that order; process and thread mode read the same state."""
@@ -203,6 +206,7 @@ def test_the_process_block_is_the_recorded_layout():
             np.testing.assert_array_equal(getattr(sa, name), getattr(sb, name), err_msg=name)
 
 
+@pytest.mark.slow
 def test_one_exit_registry_closes_recordings_then_devices_then_transports():
     with hb.open(LOCKSTEP) as dev:
         assert any(d is dev for d in cleanup._live["device"])

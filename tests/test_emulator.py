@@ -32,6 +32,7 @@ def connect(url: str, **opts):
     return t
 
 
+@pytest.mark.slow
 def test_cli_prints_the_url_first(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "emulate", "pty", "--seconds", "0.2"],
                             stdout=subprocess.PIPE, text=True)
@@ -244,6 +245,7 @@ def test_the_split_modules_keep_the_old_import_path():
         assert isinstance(e.link, links.SerialLink) and isinstance(e.link.stream, links.ByteLink)
 
 
+@pytest.mark.slow
 def test_a_simulated_hand_moves_the_stylus_in_a_child_process():
     with hb.emulate("pty", hand="circle", seed=1) as e:
         t = connect(e.url)
@@ -343,6 +345,7 @@ def _when_set(emu, key: str, timeout: float = 10.0):
     return value
 
 
+@pytest.mark.slow
 def test_the_firmware_thread_asks_for_a_1us_timer_slack():
     """Its sleeps end within 1 µs of when they should (Linux's default slack: 50 µs, eaten
     out of the spin before each deadline); status() reports what the thread read back."""
@@ -401,6 +404,7 @@ def test_a_short_slice_keeps_the_policy_and_the_nice_value():
     assert out == {"ok": True, "nice": 5, "policy": os.SCHED_OTHER, "slice": 100_000}
 
 
+@pytest.mark.slow
 def test_the_firmware_thread_and_the_device_clocked_servo_thread_ask_for_a_short_slice():
     """Each wakes once a frame to run a fraction of a period; on a busy machine, behind a
     CPU-bound task's slice (1.4 ms on 2 CPUs), a wake-up a period late let the next frame

@@ -63,6 +63,7 @@ def test_rts_smoothing_refuses_bad_input():
         rts_smooth(np.arange(5.0), q)
 
 
+@pytest.mark.slow
 def test_cli_record_export_plot(tmp_path, capsys):
     mcap = tmp_path / "c.mcap"
     assert main(["record", "mock://?realtime=0", "-o", str(mcap), "--duration", "0.5", "--quiet",
@@ -84,6 +85,7 @@ def test_cli_record_export_plot(tmp_path, capsys):
     assert (tmp_path / "noext.png").exists() and not (tmp_path / "noext").exists()
 
 
+@pytest.mark.slow
 def test_cli_reports_bad_files(tmp_path, capsys):
     (tmp_path / "junk.mcap").write_bytes(b"nope")
     assert main(["export", str(tmp_path / "junk.mcap"), "--csv", str(tmp_path / "x.csv")]) == 1
@@ -94,6 +96,7 @@ def test_cli_reports_bad_files(tmp_path, capsys):
     assert "disk full" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_demo_records_by_default_and_names_its_files(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(["demo", "--lockstep", "--seconds", "0.3", "--quiet"]) == 0

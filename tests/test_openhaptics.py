@@ -181,6 +181,7 @@ def test_missing_library_says_what_was_tried_and_how_to_install(tmp_path, monkey
     assert "libHD_not_installed_here.so" in tried and f"${hd.ENV_VAR}" in tried
 
 
+@pytest.mark.slow
 def test_not_an_hd_library_is_refused():
     with pytest.raises(hd.LibraryNotFoundError, match="missing hdInitDevice"):
         hd.load_library(ctypes.util.find_library("m") or "libm.so.6")
@@ -572,6 +573,7 @@ def test_blocking_calls_from_inside_the_tick_are_refused(open_t, si):
     assert "inside the servo callback" in str(t.callback_error)
 
 
+@pytest.mark.slow
 def test_an_exception_at_top_level_still_closes_the_device(libpath):
     """Interpreter exit (here: an uncaught exception) zeroes forces, stops the
     scheduler and disables the device."""

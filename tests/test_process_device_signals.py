@@ -12,8 +12,12 @@ import textwrap
 import time
 from typing import Iterator
 
+import pytest
+
 import hapticbridge as hb
 from cli_helpers import spawn, stop, wait_for
+
+pytestmark = pytest.mark.slow   # servo processes, scripts in child interpreters
 
 MOCK = "mock://?hand=none"
 

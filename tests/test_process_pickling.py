@@ -6,6 +6,10 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
+pytestmark = pytest.mark.slow   # a script in a child interpreter
+
 SCRIPT = textwrap.dedent('''
     import math
     import threading

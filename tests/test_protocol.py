@@ -223,6 +223,7 @@ def test_can_refuses_counts_beyond_int24_and_bad_nodes():
         P.can_encode(P.GetInfo(), node=16)
 
 
+@pytest.mark.slow
 def test_generated_files_are_up_to_date():
     r = subprocess.run([sys.executable, str(ROOT / "tools" / "gen_vectors.py"), "--check"],
                        capture_output=True, text=True)

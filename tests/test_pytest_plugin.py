@@ -5,6 +5,8 @@ import json
 
 import pytest
 
+pytestmark = pytest.mark.slow   # nested pytest runs (pytester, in subprocesses)
+
 pytest_plugins = ["pytester"]
 
 USER_SUITE = '''

@@ -16,6 +16,7 @@ from hapticbridge import record
 from hapticbridge.record import RecordingError
 
 
+@pytest.mark.slow
 def test_lockstep_recording_holds_every_tick_equal_to_state(tmp_path):
     path = tmp_path / "s.mcap"
     states = []
@@ -48,6 +49,7 @@ def test_lockstep_recording_holds_every_tick_equal_to_state(tmp_path):
     assert meta["recording"]["ticks_saved"] == 30_000 and meta["recording"]["ticks_dropped"] == 0
 
 
+@pytest.mark.slow
 def test_foxglove_topics_and_the_standard_reader(tmp_path):
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
@@ -79,6 +81,7 @@ def _shared_memory_of(pid: int) -> set[str]:
     return {name for name in files if name.startswith("/dev/shm/psm_")}
 
 
+@pytest.mark.slow
 def test_sigkill_leaves_a_readable_file_missing_at_most_the_last_second(tmp_path):
     path = tmp_path / "k.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "record", "mock://", "-o", str(path),
@@ -134,6 +137,7 @@ def test_sigkill_leaves_a_readable_file_missing_at_most_the_last_second(tmp_path
     assert fixed.metadata["device"] == r.metadata["device"]
 
 
+@pytest.mark.slow
 def test_a_failing_disk_stops_the_recording_not_the_servo_loop(tmp_path):
     with hb.open("mock://?realtime=0") as dev:
         rec = dev.record(tmp_path / "f.mcap", max_file_bytes=60_000)
@@ -154,6 +158,7 @@ def test_a_failing_disk_stops_the_recording_not_the_servo_loop(tmp_path):
             rec.stop()
 
 
+@pytest.mark.slow
 def test_no_space_left_is_a_clear_error_at_start():
     with hb.open("mock://?realtime=0") as dev:
         with pytest.raises(RecordingError, match="disk full"):
@@ -176,6 +181,7 @@ def test_bad_paths_and_options_are_refused(tmp_path):
             dev.record(tmp_path / "a.mcap", viz_every=-1)
 
 
+@pytest.mark.slow
 def test_ring_overflow_is_counted_warned_and_written_down(tmp_path):
     path = tmp_path / "o.mcap"
     with hb.open("mock://?realtime=0") as dev:
@@ -193,6 +199,7 @@ def test_ring_overflow_is_counted_warned_and_written_down(tmp_path):
     assert np.all(np.diff(r.tick) >= 1)
 
 
+@pytest.mark.slow
 def test_the_writer_finishes_the_file_when_its_owner_dies(tmp_path):
     path = tmp_path / "orphan.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "hapticbridge", "record", "mock://", "-o", str(path)],
@@ -219,6 +226,7 @@ def test_the_writer_finishes_the_file_when_its_owner_dies(tmp_path):
     assert rec.metadata["recording"]["ticks_saved"] == len(rec)
 
 
+@pytest.mark.slow
 def test_recording_does_not_change_what_the_loop_computes(tmp_path):
     def session(record_to=None):
         with hb.open("mock://?realtime=0&hand=circle&seed=2") as dev:

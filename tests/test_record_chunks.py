@@ -6,6 +6,8 @@ import pytest
 
 import hapticbridge as hb
 
+pytestmark = pytest.mark.slow   # recordings: a writer process each
+
 
 def _state_messages_per_chunk(path) -> list[int]:
     """The /omni/state message count of every chunk, from the file's chunk indexes."""

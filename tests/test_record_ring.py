@@ -70,6 +70,7 @@ def ring():
     r.close()
 
 
+@pytest.mark.slow
 def test_tap_packs_every_field_of_the_tick(ring):
     src, tap = TickSource(), ring.make_tap()
     want = []

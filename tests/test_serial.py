@@ -210,6 +210,7 @@ def test_a_loopback_url_is_not_mistaken_for_a_device():
         t.open()                      # it hears only its own GET_INFO echoed back
 
 
+@pytest.mark.slow
 def test_a_descheduled_write_is_not_a_write_timeout(monkeypatch):
     """pyserial's write() raised 'Write timeout' after a complete write when the thread
     lost the CPU for write_timeout inside it (a loaded machine): the host took it for a

@@ -381,6 +381,7 @@ def test_recorded_hand_drives_the_simulation():
     np.testing.assert_allclose(sim.tip_position(), path[-1], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_a_recorded_session_replays_on_the_simulator(tmp_path):
     """Record a session on mock:// (circle, pen twist, a button press), replay it as a hand."""
     import hapticbridge as hb

@@ -6,6 +6,8 @@ import signal
 import subprocess
 import sys
 
+import pytest
+
 from hapticbridge.cli import main
 
 
@@ -32,6 +34,7 @@ def test_a_public_address_without_a_key_is_refused(capsys, monkeypatch):
     assert main(["teleop", "demo", "--loss", "2"]) == 2
 
 
+@pytest.mark.slow
 def test_leader_and_follower_processes_over_udp(tmp_path):
     """A real follower and leader process exchange authenticated packets both ways.
 
@@ -89,6 +92,7 @@ def test_a_short_demo_reports_no_nan(capsys):
     assert r["tracking_rms_mm"] is not None and r["force_rms_error_N"] is None
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_demo_with_its_summary_exit_0():
     from cli_helpers import spawn, stop, wait_for
     proc = spawn(["teleop", "demo", "--seconds", "600"])

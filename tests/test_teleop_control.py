@@ -360,6 +360,7 @@ def test_the_servo_tick_never_calls_the_link_and_a_slow_network_stack_costs_it_n
         assert rig.follower.status()["accepted"] > 50
 
 
+@pytest.mark.slow
 def test_a_flood_of_garbage_is_dropped_and_counted_off_the_servo_thread():
     """A burst of datagrams (the right size and magic, a wrong MAC; short junk) at a follower
     waiting for its leader: no fault, every datagram is read and dropped (never accepted) or
@@ -404,6 +405,7 @@ def test_a_flood_of_garbage_is_dropped_and_counted_off_the_servo_thread():
         assert polls.n > 0 and servo not in polls.threads
 
 
+@pytest.mark.slow
 def test_a_flood_from_another_port_after_the_lock_is_refused_by_the_kernel(udp_pair):
     """Once the sides have each other, their sockets are connected to the peer: a flood from
     another local port (wrong MACs, junk) at both is dropped by the kernel before it is queued

@@ -694,6 +694,7 @@ def test_loopback_without_a_key_runs_the_same_handshake_with_the_loopback_key():
     assert keyed.drops["unauthenticated"] == 1                      # the loopback key is not a key
 
 
+@pytest.mark.slow
 def test_importing_the_package_does_not_import_cryptography():
     import subprocess
     import sys

@@ -6,6 +6,8 @@ import pytest
 
 import hapticbridge as hb
 
+pytestmark = pytest.mark.slow   # the firmware emulator in a child process
+
 LOADED = "watchdog_ms=100&link_timeout=0.25"     # the README's options for a busy machine
 
 

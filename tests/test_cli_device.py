@@ -33,8 +33,8 @@ def session(tmp_path_factory):
 @pytest.mark.parametrize("argv", [
     ["demo", "--lockstep", "--seconds", "0"], ["demo", "--seconds", "-1"], ["demo", "--seconds", "nan"],
     ["run", "mock://?realtime=0", "--seconds", "-1"], ["run", "--seconds", "0"],
-    ["record", "mock://?realtime=0", "-o", "x.mcap", "--duration", "0"],
-    ["record", "mock://?realtime=0", "-o", "x.mcap", "--duration", "inf"],
+    ["record", "mock://?realtime=0", "-o", "x.mcap", "--seconds", "0"],
+    ["record", "mock://?realtime=0", "-o", "x.mcap", "--seconds", "inf"],
     ["teleop", "follower", "mock://?realtime=0", "--seconds", "0"],
     ["teleop", "demo", "--seconds", "-2"], ["emulate", "pty", "--seconds", "0"]])
 def test_durations_that_are_not_positive_are_refused(argv, capsys, tmp_path, monkeypatch):
@@ -46,6 +46,7 @@ def test_durations_that_are_not_positive_are_refused(argv, capsys, tmp_path, mon
     assert not (tmp_path / "x.mcap").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seconds", ["0.0005", "0.001"])
 def test_a_demo_shorter_than_a_tick_runs_one_tick_and_says_so(seconds, tmp_path):
     """It hung at 100 % CPU (0.0005) or crashed formatting missing statistics (0.001)."""
@@ -82,6 +83,7 @@ def test_the_status_line_reads_the_statistics_only_when_it_is_shown(monkeypatch,
 
 
 # -- the demo's summary is the run's ----------------------------------------------------
+@pytest.mark.slow
 def test_demo_summary_agrees_with_its_recording(tmp_path):
     """On the host clock: nothing the loop does after the run (the recording's close, the
     plot) may enter the summary; its ticks, contact and deepest penetration are the file's."""
@@ -123,6 +125,7 @@ def test_a_replay_that_reaches_its_end_ends_normally(session, options, extra, ca
     assert got["state"]["fault"] is None and got["ended"].startswith("end of the recording")
 
 
+@pytest.mark.slow
 def test_a_replay_in_its_own_process_ends_the_same_way(session, capsys):
     path, rec = session
     assert main(["run", f"replay:{path}?realtime=0", "--process", "--seconds", "5", "--quiet"]) == 0
@@ -155,6 +158,7 @@ def test_a_looped_replay_on_the_host_clock_starts_again_at_the_top(session):
 
 
 # -- SIGTERM ------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_sigterm_stops_run_as_ctrl_c_does():
     proc = spawn(["run", "mock://"])
     wait_for(proc, "t=")                  # the loop runs
@@ -164,6 +168,7 @@ def test_sigterm_stops_run_as_ctrl_c_does():
     assert "leaked" not in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_sigterm_during_a_demo_finishes_its_recording(tmp_path):
     out_file = tmp_path / "t.mcap"
     proc = spawn(["demo", "--seconds", "600", "-o", str(out_file), "--json"])
@@ -176,6 +181,7 @@ def test_sigterm_during_a_demo_finishes_its_recording(tmp_path):
     assert "leaked" not in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_a_lockstep_demo_without_a_fault(tmp_path):
     """A lock-step run ticks in the main thread: Ctrl-C must stop it between steps, not be
     raised inside the wall's on_tick (which latched a KeyboardInterrupt fault and exit 1)."""
@@ -206,6 +212,7 @@ def test_ctrl_c_inside_a_command_loop_asks_it_to_stop_instead_of_raising():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+@pytest.mark.slow
 def test_the_zero_tick_recording_of_an_early_stop_is_not_plotted(tmp_path, capsys):
     """A session stopped before its first tick: its file is finished, the plot step says why
     there is no plot instead of crashing."""

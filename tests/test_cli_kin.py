@@ -82,6 +82,7 @@ def test_model_option(capsys):
     assert json.loads(out)["model"] == TOUCH.name
 
 
+@pytest.mark.slow
 def test_the_module_entry_point_runs():
     res = subprocess.run([sys.executable, "-m", "hapticbridge", "ik", "0.15", "0.02", "0.05", "--json"],
                          capture_output=True, text=True, timeout=60)

@@ -30,38 +30,40 @@ def busy_port():
 @pytest.fixture(scope="module")
 def mcap(tmp_path_factory):
     path = tmp_path_factory.mktemp("rec") / "s.mcap"
-    assert main(["record", "mock://?realtime=0", "-o", str(path), "--duration", "0.2", "--quiet"]) == 0
+    assert main(["record", "mock://?realtime=0", "-o", str(path), "--seconds", "0.2", "--quiet"]) == 0
     return path
 
 
 # -- what record -o may overwrite ---------------------------------------------------------
+@pytest.mark.slow
 def test_record_never_overwrites_a_file_that_is_not_a_recording(tmp_path, capsys):
     script = tmp_path / "analysis.py"
     script.write_text("print('my work')\n")
-    assert main(["record", "mock://?realtime=0", "-o", str(script), "--duration", "0.05", "--quiet"]) == 1
+    assert main(["record", "mock://?realtime=0", "-o", str(script), "--seconds", "0.05", "--quiet"]) == 1
     assert "not an MCAP recording" in one_line(capsys.readouterr().err)
     assert script.read_text() == "print('my work')\n"
     assert main(["demo", "--lockstep", "--seconds", "0.05", "--quiet", "-o", str(script)]) == 1
     assert "--force" in one_line(capsys.readouterr().err)
     assert script.read_text() == "print('my work')\n"
     # told to: it does
-    assert main(["record", "mock://?realtime=0", "-o", str(script), "--duration", "0.05", "--quiet",
+    assert main(["record", "mock://?realtime=0", "-o", str(script), "--seconds", "0.05", "--quiet",
                  "--force"]) == 0
     assert len(record.load(script)) == 50
     # a recording (or an empty file) is replaced without asking
-    assert main(["record", "mock://?realtime=0", "-o", str(script), "--duration", "0.07", "--quiet"]) == 0
+    assert main(["record", "mock://?realtime=0", "-o", str(script), "--seconds", "0.07", "--quiet"]) == 0
     assert len(record.load(script)) == 70
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
-    assert main(["record", "mock://?realtime=0", "-o", str(empty), "--duration", "0.01", "--quiet"]) == 0
+    assert main(["record", "mock://?realtime=0", "-o", str(empty), "--seconds", "0.01", "--quiet"]) == 0
 
 
+@pytest.mark.slow
 def test_a_second_recording_of_the_same_file_is_refused(tmp_path, capsys):
     path = tmp_path / "shared.mcap"
     first = spawn(["record", "mock://", "-o", str(path)])
     try:
         wait_for(first, "ticks=")
-        assert main(["record", "mock://?realtime=0", "-o", str(path), "--duration", "0.1", "--quiet"]) == 1
+        assert main(["record", "mock://?realtime=0", "-o", str(path), "--seconds", "0.1", "--quiet"]) == 1
         assert "being recorded by another process" in one_line(capsys.readouterr().err)
         assert main(["demo", "--lockstep", "--seconds", "0.1", "--quiet", "-o", str(path)]) == 1
         assert "being recorded by another process" in capsys.readouterr().err
@@ -73,6 +75,7 @@ def test_a_second_recording_of_the_same_file_is_refused(tmp_path, capsys):
     assert not r.truncated and len(r) == saved > 0 and r.gaps == 0
 
 
+@pytest.mark.slow
 def test_two_demos_in_one_folder_one_runs_one_is_refused(tmp_path):
     first = spawn(["demo", "--seconds", "600", "--json"], cwd=tmp_path)
     try:
@@ -95,14 +98,17 @@ def _file_size_limit(nbytes: int):
     return limit
 
 
-@pytest.mark.parametrize("limit", [6_500_000, 6_540_000])
+@pytest.mark.slow
+@pytest.mark.parametrize("limit", [6_500_000, 6_780_000])
 def test_a_full_disk_reports_the_ticks_the_file_holds(tmp_path, limit):
     """The limit (RLIMIT_FSIZE, inherited by the writer process) is above the 5 MB
     shared-memory ring and below the recording; the last line counts what is readable,
-    whether the write failed inside a chunk or in the records after a whole one."""
+    whether the write failed inside a chunk (6.5 MB) or in the message indexes after a
+    whole one (6.78 MB: the 16th chunk of 1000 ticks ends at 6.774 MB). Uncompressed, so
+    the file fills in about 16 000 ticks instead of the 90 000 of zstd."""
     path = tmp_path / "full.mcap"
-    res = run_cli(["record", "mock://?realtime=0", "-o", str(path), "--duration", "200", "--quiet"],
-                  timeout=300, preexec_fn=_file_size_limit(limit))
+    res = run_cli(["record", "mock://?realtime=0", "-o", str(path), "--seconds", "200", "--quiet",
+                   "--compression", "none"], timeout=300, preexec_fn=_file_size_limit(limit))
     assert res.returncode == 1
     assert "file size limit reached" in res.stderr and "Traceback" not in res.stderr
     reported = int(res.stdout.split(":")[1].split()[0])
@@ -111,6 +117,7 @@ def test_a_full_disk_reports_the_ticks_the_file_holds(tmp_path, limit):
 
 
 # -- one line, not a traceback --------------------------------------------------------------
+@pytest.mark.slow
 def test_output_into_a_missing_folder_isone_line(mcap, tmp_path, capsys):
     missing = tmp_path / "no" / "such"
     assert main(["export", str(mcap), "--csv", str(missing / "x.csv")]) == 1
@@ -119,9 +126,9 @@ def test_output_into_a_missing_folder_isone_line(mcap, tmp_path, capsys):
     one_line(capsys.readouterr().err)
     assert main(["plot", str(mcap), "-o", str(missing / "x.png")]) == 1
     assert "no folder" in one_line(capsys.readouterr().err)
-    assert main(["record", "mock://?realtime=0", "-o", str(missing / "x.mcap"), "--duration", "0.1"]) == 1
+    assert main(["record", "mock://?realtime=0", "-o", str(missing / "x.mcap"), "--seconds", "0.1"]) == 1
     one_line(capsys.readouterr().err)
-    assert main(["record", "mock://?realtime=0", "-o", str(tmp_path / "y.mcap"), "--duration", "0.1",
+    assert main(["record", "mock://?realtime=0", "-o", str(tmp_path / "y.mcap"), "--seconds", "0.1",
                  "--plot", str(missing / "y.png")]) == 1
     one_line(capsys.readouterr().err)
     assert not missing.exists() and not (tmp_path / "y.mcap").exists()
@@ -129,7 +136,7 @@ def test_output_into_a_missing_folder_isone_line(mcap, tmp_path, capsys):
 
 @pytest.mark.parametrize("argv", [["run", "mock://?realtime=0", "--seconds", "0.1"],
                                   ["demo", "--lockstep", "--seconds", "0.1", "-o", "live.mcap"],
-                                  ["record", "mock://?realtime=0", "-o", "live.mcap", "--duration", "0.1"]])
+                                  ["record", "mock://?realtime=0", "-o", "live.mcap", "--seconds", "0.1"]])
 def test_live_on_a_busy_port_is_one_line_and_leaves_no_file(argv, busy_port, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(argv + ["--live", "--live-port", str(busy_port)]) == 1
@@ -145,6 +152,7 @@ def test_emulate_on_a_busy_or_impossible_port_isone_line(busy_port, capsys):
 
 
 # -- SIGTERM ---------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("group", [False, True], ids=["process", "process group"])
 def test_sigterm_finishes_the_recording_and_exits_0(tmp_path, group):
     """``docker stop`` signals the command; systemd signals every process of the unit, the

@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 import signal
 
+import pytest
+
 from hapticbridge.cli import main
 
 from cli_helpers import spawn, stop, wait_for
@@ -19,6 +21,7 @@ def test_the_status_line_is_whole_lines_on_a_non_terminal(capsys):
     assert status and all("accepted" in ln for ln in status)
 
 
+@pytest.mark.slow
 def test_sigterm_stops_a_side_with_its_summary():
     proc = spawn(["teleop", "follower", "mock://?hand=none", "--listen", "127.0.0.1:0", "--json"])
     wait_for(proc, "teleop follower on 127.0.0.1:")

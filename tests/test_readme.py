@@ -38,8 +38,8 @@ RUN = {
     "hapticbridge ik 180 -15 80 --mm": "test_kinematics_from_the_shell",
     "hapticbridge ik 0.4 0 0.1 --clamp --json": "test_kinematics_from_the_shell",
     "hapticbridge fk 0 15 20 --deg --gimbal 360 0 0": "test_kinematics_from_the_shell",
-    "hapticbridge record mock:// -o session.mcap --duration 30 --live":
-        "recording fixture: lock-step `mock://?realtime=0`, `--duration 0.5`, the live view on "
+    "hapticbridge record mock:// -o session.mcap --seconds 30 --live":
+        "recording fixture: lock-step `mock://?realtime=0`, `--seconds 0.5`, the live view on "
         "a free port (`--live-port 0`)",
     "hapticbridge plot session.mcap -o session.png": "test_plot",
     "hapticbridge export session.mcap --csv session.csv [--smooth]":
@@ -74,7 +74,7 @@ RUN = {
 
 #: not run here, and why
 EXCLUDED = {
-    "pip install -e '.[test]' && python -m pytest -q": "this suite itself",
+    "pip install -e '.[test]' && python -m pytest -q -n auto": "this suite itself (.ci/run runs it)",
     'export HAPTICBRIDGE_TELEOP_KEY=$(python -c "import secrets; print(secrets.token_hex(32))")':
         "a shell variable for the leader/follower pair below",
     "hapticbridge teleop follower mock:// --listen 127.0.0.1:47000 --clutch-button 0":
@@ -201,6 +201,15 @@ def test_every_readme_command_and_block_is_run_or_excluded():
         assert re.match(r"\w+", note).group() in globals(), (command, note)
 
 
+def test_ci_runs_the_readme_test_command():
+    """.ci/run installs the test extra and runs the README's test command, word for word."""
+    command = next(c for c in EXCLUDED if "python -m pytest" in c)
+    install, run = (part.strip() for part in command.split("&&"))
+    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8").splitlines()
+    assert run in ci, f".ci/run does not run the README's test command `{run}`"
+    assert any(ln.strip().endswith(install.split(None, 2)[-1]) for ln in ci if "pip install" in ln)
+
+
 def test_a_new_command_or_block_is_caught():
     text = _readme()
     for added, named in (("\n\n    hapticbridge frobnicate --now   # new\n", "hapticbridge frobnicate --now"),
@@ -253,6 +262,7 @@ def _hb(command: str, cwd: Path, rc: int = 0, **replace: str) -> subprocess.Comp
 _PY_BLOCKS = [(n, code) for n, code in _python_blocks(_readme()) if _first_line(code) not in EXCLUDED_BLOCKS]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("code", [c for _, c in _PY_BLOCKS], ids=[f"line{n}" for n, _ in _PY_BLOCKS])
 def test_python_block_runs(code, tmp_path):
     prelude = PRELUDES.get(_first_line(code), "")
@@ -264,6 +274,7 @@ def test_python_block_runs(code, tmp_path):
         assert settled < 0.001, proc.stdout
 
 
+@pytest.mark.slow
 def test_the_demo(tmp_path):
     out = _hb("pip install . && hapticbridge demo", tmp_path,
               **{"pip install . && hapticbridge demo": "hapticbridge demo --lockstep --seconds 0.5"})
@@ -273,6 +284,7 @@ def test_the_demo(tmp_path):
     assert (tmp_path / "hapticbridge-demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_kinematics_from_the_shell(tmp_path):
     from hapticbridge import kinematics as kin
     x, y, z = kin.fk([0.1, 0.4, 0.9])
@@ -293,8 +305,8 @@ def test_kinematics_from_the_shell(tmp_path):
 def recording(tmp_path_factory) -> Path:
     """The README's `record` command, shortened: a folder holding session.mcap."""
     d = tmp_path_factory.mktemp("readme-recording")
-    out = _hb("hapticbridge record mock:// -o session.mcap --duration 30 --live", d,
-              **{"mock://": "mock://?realtime=0", "--duration 30": "--duration 0.5",
+    out = _hb("hapticbridge record mock:// -o session.mcap --seconds 30 --live", d,
+              **{"mock://": "mock://?realtime=0", "--seconds 30": "--seconds 0.5",
                  "--live": "--live --live-port 0"})
     assert "wrote session.mcap: 500 ticks, 0 dropped" in out.stdout + out.stderr
     return d
@@ -305,6 +317,7 @@ def test_record(recording):
     assert len(record.load(recording / "session.mcap")) == 500
 
 
+@pytest.mark.slow
 def test_plot(recording):
     _hb("hapticbridge plot session.mcap -o session.png", recording)
     assert (recording / "session.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -333,6 +346,7 @@ def _readme_columns(text: str) -> set[str]:
     return names
 
 
+@pytest.mark.slow
 def test_export(recording):
     _hb("hapticbridge export session.mcap --csv session.csv [--smooth]", recording,
         **{"[--smooth]": "--smooth"})
@@ -347,6 +361,7 @@ def test_export(recording):
         assert len(z["t_s"]) == 500
 
 
+@pytest.mark.slow
 def test_replay_through_the_pipeline(recording):
     # the README: "run stops at the end of the recording, says "end of the recording …", exit code 0"
     out = _hb('hapticbridge run "replay:session.mcap?realtime=0" --seconds 30', recording, rc=0)
@@ -397,6 +412,7 @@ class _Background:
         self.proc.stderr.close()
 
 
+@pytest.mark.slow
 def test_emulator_on_a_pty(tmp_path):
     with _Background("hapticbridge emulate pty --hand circle", tmp_path) as emu:
         url = emu.first_line()
@@ -409,6 +425,7 @@ def test_emulator_on_a_pty(tmp_path):
         assert rc == 0 and "Traceback" not in err, err
 
 
+@pytest.mark.slow
 def test_emulator_on_tcp(tmp_path):
     with _Background("hapticbridge emulate tcp:127.0.0.1:0", tmp_path) as emu:
         url = emu.first_line()
@@ -420,6 +437,7 @@ def test_emulator_on_tcp(tmp_path):
         assert rc == 0 and "Traceback" not in err, err
 
 
+@pytest.mark.slow
 def test_teleop_demo(tmp_path):
     cmd = "hapticbridge teleop demo [--delay 200] [--no-passivity] [--jitter 5 --loss 0.05] [--json]"
     out = _hb(cmd, tmp_path, **{"demo [": "demo --seconds 1.5 [", "[": "", "]": ""})
@@ -428,6 +446,7 @@ def test_teleop_demo(tmp_path):
     assert res["seconds"] > 1.4
 
 
+@pytest.mark.slow
 def test_benchmarks_offer_the_documented_flags(tmp_path):
     lines = _shell_lines(_readme())
     procs = {}

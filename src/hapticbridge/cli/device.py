@@ -85,7 +85,7 @@ def _replay_end(dev) -> Optional[str]:
     whether or not the link-lost fault that follows the last tick has latched yet."""
     from ..transports.replay import END_OF_RECORDING
     tr = getattr(dev, "transport", None)
-    if getattr(tr, "scheme", "") == "replay" and tr.finished:
+    if tr is not None and getattr(tr, "scheme", "") == "replay" and tr.finished:
         return tr.end_message
     fault = dev.fault or ""
     return fault[fault.index(END_OF_RECORDING):] if END_OF_RECORDING in fault else None

@@ -26,8 +26,9 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", required=True,
                    help="the .mcap file to write (an existing file that is not a recording: only with --force)")
     p.add_argument("--force", action="store_true", help="overwrite the output even if it is not an MCAP recording")
-    p.add_argument("--duration", type=seconds, default=None,
+    p.add_argument("--seconds", type=seconds, default=None,
                    help="stop after this much device time (s; whole servo ticks, at least one)")
+    p.add_argument("--duration", type=seconds, dest="seconds", help=argparse.SUPPRESS)  # the old name
     p.add_argument("--hold", action="store_true", help="hold the present pose instead of free")
     p.add_argument("--plot", metavar="PNG", default=None, help="also write the summary plot here")
     p.add_argument("--viz-every", type=int, default=10,
@@ -171,7 +172,7 @@ def cmd_record(args) -> int:
             print(f"record: {exc}", file=sys.stderr)
             return 1
         try:
-            run_for(dev, args.duration, lambda: live.show(lambda: _progress(rec, dev)),
+            run_for(dev, args.seconds, lambda: live.show(lambda: _progress(rec, dev)),
                     room=lambda: 0.0 if rec.poll().get("error") else float("inf"))   # disk full…
         except Stopped as exc:
             print(f"record: {exc}", file=sys.stderr)

@@ -1,7 +1,7 @@
 """What every long-running subcommand (demo, run, record, teleop sides) shares.
 
-- ``seconds(text)``: the argparse type of ``--seconds``/``--duration`` (a
-  positive, finite number of seconds; anything else is refused, exit 2);
+- ``seconds(text)``: the argparse type of ``--seconds`` (a positive, finite
+  number of seconds; anything else is refused, exit 2);
 - ``StatusLine``: a status line refreshed in place on a terminal, a line a
   second otherwise; the line is a callable, evaluated only when it is shown;
 - ``run_for(dev, seconds, each)``: run whole servo ticks (at least one) of

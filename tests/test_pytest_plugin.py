@@ -7,6 +7,10 @@ import pytest
 
 pytestmark = pytest.mark.slow   # nested pytest runs (pytester, in subprocesses)
 
+#: the nested runs' options: no cache, and no hypothesis plugin (nothing here uses it; its import
+#: is 0.6 s of every nested run)
+NESTED = ("-q", "-p", "no:cacheprovider", "-p", "no:hypothesispytest")
+
 pytest_plugins = ["pytester"]
 
 USER_SUITE = '''
@@ -82,7 +86,7 @@ def test_emulator(omni_emulator):
 
 def test_a_user_suite_using_every_fixture_passes(pytester):
     pytester.makepyfile(test_user=USER_SUITE)
-    result = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(*NESTED)
     result.assert_outcomes(passed=7)
 
 
@@ -110,7 +114,7 @@ def test_goes_through_the_floor(omni):
         omni.run(0.5)
     assert_outside(tr, plane((0, 0, omni.measured_cp()[2] + 0.01), (0, 0, 1)))
 ''')
-    result = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(*NESTED)
     result.assert_outcomes(failed=3)
     result.stdout.fnmatch_lines(["*the force requested reached 2.500 N > 1.000 N at t = *",
                                  "*the force requested reached 10.000 N > 3.300 N*",
@@ -136,7 +140,7 @@ def test_after():
     assert all(v == 0.0 for v in dev.transport.last_command_values)
     assert dev.transport.sim.applied_torque == (0.0, 0.0, 0.0)
 ''')
-    result = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(*NESTED)
     result.assert_outcomes(failed=1, passed=1)
     result.stdout.fnmatch_lines(["*the application under test crashed*"])
 
@@ -157,7 +161,7 @@ def test_the_seed_option_makes_two_runs_identical(pytester, monkeypatch):
     for i, seed in enumerate((5, 5, 6)):
         out = pytester.path / f"out{i}.json"
         monkeypatch.setenv("OUT", str(out))
-        pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider", f"--omni-seed={seed}").assert_outcomes(passed=1)
+        pytester.runpytest_subprocess(*NESTED, f"--omni-seed={seed}").assert_outcomes(passed=1)
         outs.append(json.loads(out.read_text()))
     assert outs[0] == outs[1]
     assert outs[0] != outs[2]
@@ -177,7 +181,7 @@ def test_lockstep_only(omni):
 def test_scripting(omni):
     omni.press(1.0)
 ''')
-    result = pytester.runpytest_subprocess("-q", "-rs", "-p", "no:cacheprovider", "--omni-url=mock://?seed=1")
+    result = pytester.runpytest_subprocess(*NESTED, "-rs", "--omni-url=mock://?seed=1")
     # mock:// on the wall clock is simulated, so scripting still works there
     result.assert_outcomes(passed=2, skipped=1)
     result.stdout.fnmatch_lines(["*needs the lock-step simulated OMNI; --omni-url=mock://?seed=1*"])
@@ -188,7 +192,7 @@ def test_the_plugin_can_be_turned_off(pytester):
 def test_uses_omni(omni):
     pass
 ''')
-    result = pytester.runpytest_subprocess("-q", "-p", "no:hapticbridge", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(*NESTED, "-p", "no:hapticbridge")
     result.assert_outcomes(errors=1)
     result.stdout.fnmatch_lines(["*fixture 'omni' not found*"])
 
@@ -199,10 +203,10 @@ def test_the_readme_example_passes(pytester):
     block = readme.split("<!-- example: user test -->", 1)[1].split("<!-- end example -->", 1)[0]
     code = block.split("```python", 1)[1].split("```", 1)[0]
     pytester.makepyfile(test_my_floor=code)
-    pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider").assert_outcomes(passed=1)
+    pytester.runpytest_subprocess(*NESTED).assert_outcomes(passed=1)
     # and it can fail: without the application's floor the pen goes through
     pytester.makepyfile(test_my_floor=code.replace("omni.on_tick(floor)", "pass"))
-    result = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(*NESTED)
     result.assert_outcomes(failed=1)
     result.stdout.fnmatch_lines(["*mm into plane through (0.0, 0.0, 0.05) with normal (0.0, 0.0, 1.0)*"])
 
@@ -216,6 +220,6 @@ def test_forgets_to_zero(omni):
     omni.device.pipeline.zero_output = lambda: None     # a broken close path
     omni.device.stop = lambda: None
 ''')
-    result = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(*NESTED)
     result.assert_outcomes(passed=1, errors=1)
     result.stdout.fnmatch_lines(["*the motors were left at*"])

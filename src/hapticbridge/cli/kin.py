@@ -116,7 +116,7 @@ def cmd_fk(args: argparse.Namespace) -> int:
             return _bad_input(g, "gimbal angles")
         g = [math.radians(v) for v in g] if args.deg else list(g)
         if args.vendor:
-            from ..stylus import vendor_gimbal_to_model
+            from ..frames import vendor_gimbal_to_model
             rep["vendor_gimbal_rad"] = g
             g0, g1, g2 = g
             g = list(vendor_gimbal_to_model(g0, g1, g2, MODELS[args.model]))

@@ -73,6 +73,7 @@ def test_the_check_catches_a_drift():
 
 
 @pytest.mark.slow
+@pytest.mark.slow
 def test_both_modes_are_device_interfaces_with_a_model():
     with hb.open("mock://?realtime=0") as dev:
         assert isinstance(dev, DeviceInterface) and isinstance(dev, hb.Device)
@@ -97,6 +98,7 @@ def test_open_has_the_full_keyword_signature():
         hb.open("mock://?realtime=0", start_timeout=5.0)       # process mode's only
 
 
+@pytest.mark.slow
 @pytest.mark.slow
 def test_device_and_the_views_are_exported_without_importing_the_device_at_import():
     assert hb.Device is Device and hb.DeviceInterface is DeviceInterface

@@ -112,6 +112,7 @@ def _cf_at_tick_20(view):
 
 
 @pytest.mark.slow
+@pytest.mark.slow
 def test_view_commands_in_process_mode_run_in_the_servo_process():
     with hb.open(LOCKSTEP, process=True) as dev:
         dev.on_tick(_cf_at_tick_20)
@@ -172,6 +173,7 @@ def test_on_tick_view_reads_what_the_state_says():
 
 
 @pytest.mark.slow
+@pytest.mark.slow
 def test_device_time_and_simulator_through_the_facade():
     with hb.open(LOCKSTEP) as dev:
         dev.run(0.05)
@@ -187,6 +189,7 @@ def test_one_read_only_array_helper():
     assert device._ro is types._ro and process_device._ro is types._ro
 
 
+@pytest.mark.slow
 @pytest.mark.slow
 def test_the_process_block_is_the_recorded_layout():
     """One list: the shared state block holds recording/layout.FIELDS (minus what the reads
@@ -206,6 +209,7 @@ def test_the_process_block_is_the_recorded_layout():
             np.testing.assert_array_equal(getattr(sa, name), getattr(sb, name), err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.slow
 def test_one_exit_registry_closes_recordings_then_devices_then_transports():
     with hb.open(LOCKSTEP) as dev:

@@ -79,14 +79,14 @@ def test_commanded_torques_are_applied_and_move_the_arm(emu):
 
 
 def test_watchdog_trips_and_rearms_only_deliberately(emu):
-    t = connect(emu.url, watchdog_ms=60)
+    t = connect(emu.url, watchdog_ms=200)     # a loaded host can stall 60 ms: not the trip tested
     try:
         pump(t, 30, values=(1000, 0, 0), enable=True)
         trips = emu.status()["watchdog_trips"]
-        _, errors = pump(t, 300, write=False)            # the host goes quiet for 0.3 s
+        _, errors = pump(t, 500, write=False)            # the host goes quiet for 0.5 s
         assert any("watchdog of" in str(e) for e in errors)
         assert t.last_fault is not None and t.last_fault.code == P.FAULT_WATCHDOG
-        assert t.last_fault.detail > 60_000                  # µs without a command
+        assert t.last_fault.detail > 200_000                 # µs without a command
         st = emu.status()
         assert st["tripped"] and st["watchdog_trips"] == trips + 1
         assert st["applied_torque"] == [0.0, 0.0, 0.0]

@@ -307,6 +307,39 @@ def test_wait_ticks():
     assert late == [False]                                    # woken by stop, not by the timeout
 
 
+def test_a_device_clock_counts_misses_by_device_time_not_by_arrival_gaps():
+    """A device-clocked tick marks each sample with its device time: misses are the device
+    periods no tick served. Samples that arrive 10 ms apart but 1 ms apart in device time
+    (a device that ran late, or a burst served back to back) miss nothing; a sample two
+    periods after the one before misses one. Before, every arrival gap of 1.5 periods or
+    more counted as misses (here ~9 a gap), although each frame was served."""
+    frames: queue.Queue = queue.Queue()
+
+    def tick():
+        try:
+            t = frames.get(timeout=0.02)
+        except queue.Empty:
+            return                       # a read timeout: a tick without a sample
+        loop.mark_sample(t)
+
+    loop = ServoLoop(tick, PERIOD)
+    loop.start_thread("device")
+    try:
+        for i in range(5):               # device time 0 … 4 ms, 10 ms apart on arrival
+            frames.put(i * PERIOD)
+            time.sleep(0.01)
+        for t in (5, 6, 7):              # a burst
+            frames.put(t * PERIOD)
+        frames.put(9 * PERIOD)           # frame 8 never served
+        guard = time.monotonic() + 10
+        while not frames.empty() and time.monotonic() < guard:
+            time.sleep(0.01)
+        time.sleep(0.05)
+    finally:
+        loop.stop()
+    assert loop.stats()["missed"] == 1
+
+
 def test_tick_waiters_wake_in_order_and_every_one_on_close():
     """The waiter heap alone, with a counter the test moves (no clock, no timing)."""
     w = TickWaiters()

@@ -99,7 +99,7 @@ class Pipeline:
         self.last_error: Optional[BaseException] = None
         #: histogram of process() durations: the bridge's compute, without transport I/O
         self.compute_histogram = Histogram(_BINS + 1, bin_ns=_BIN_NS, rounded=False)
-        self.on_sample: Optional[Callable[[], None]] = None   # device clocks: the servo's mark_sample
+        self.on_sample: Optional[Callable[[float], None]] = None   # device clocks: the servo's mark_sample
 
     # the tick's scalars, kept in ``observer`` (read and written here off the hot path)
     t = _scalar("t", "device time of the latest tick (s)")
@@ -198,7 +198,7 @@ class Pipeline:
             if self.transport.clock == "device":
                 return False
         if self.on_sample is not None:
-            self.on_sample()
+            self.on_sample(sample.t)
         try:
             self.process(sample, cmd)
         finally:   # also when process re-raises SystemExit/KeyboardInterrupt: cmd is zero then

@@ -201,6 +201,8 @@ class ServoLoop:
                                          "rt_error": None, "pm_qos": False}
         self._mark_ns = -1
         self._last_ns = -1
+        self._mark_t = -1.0                 # the marked sample's device time (s), -1: none
+        self._last_t = -1.0
         self._lock = threading.Lock()       # guards _external_active
         self._waiters = TickWaiters()
         self._started = threading.Event()
@@ -251,6 +253,7 @@ class ServoLoop:
         fresh = TimingStats(max_us=old.max_us, period=self.period)
         fresh.mark_start(time.perf_counter_ns())
         self._last_ns = -1
+        self._last_t = -1.0
         self._stats = fresh
 
     # -- starting and stopping ---------------------------------------------------------------
@@ -264,6 +267,7 @@ class ServoLoop:
         self._stats.reset()
         self._last_ns = -1
         self._mark_ns = -1
+        self._last_t = self._mark_t = -1.0
         self._waiters.open()
 
     def start_thread(self, clock: Union[Clock, str] = Clock.HOST, timeout: float = 5.0) -> None:
@@ -404,6 +408,7 @@ class ServoLoop:
         while not self._stop_requested:
             t0 = pc()
             self._mark_ns = -1
+            self._mark_t = -1.0
             try:
                 tick()
             except Exception as exc:
@@ -411,11 +416,15 @@ class ServoLoop:
                     break
             self._record_external(t0, pc())
 
-    def mark_sample(self) -> None:
+    def mark_sample(self, device_t: float = -1.0) -> None:
         """Device/callback clocks: call from the tick right after the sample
         arrived; periods are then measured between samples and compute time
-        runs from the sample to the end of the tick (excluding the wait)."""
+        runs from the sample to the end of the tick (excluding the wait).
+        ``device_t``: the sample's device time (s, ≥ 0), when it has one: misses
+        are then the device periods between samples that no tick served (a burst
+        served back to back after a late wake-up misses none), not gaps in arrival."""
         self._mark_ns = time.perf_counter_ns()
+        self._mark_t = device_t
 
     def _record_external(self, t0: int, t1: int) -> None:
         """Record a tick of a foreign clock: period between samples, misses from gaps."""
@@ -424,13 +433,21 @@ class ServoLoop:
             t0 = mark
         last = self._last_ns
         stats = self._stats
+        mark_t = self._mark_t
         if last >= 0:
             period_ns = t0 - last
             nominal = self._period_ns
-            if period_ns * 2 > 3 * nominal:      # a gap of ≥ 1.5 periods: frames were missed
+            if self._last_t >= 0.0:     # samples carry device time: the next one tells the misses
+                if mark_t >= 0.0:
+                    gap = int((mark_t - self._last_t) * 1e9 / nominal + 0.5)
+                    if gap > 1:
+                        stats.missed += gap - 1
+            elif period_ns * 2 > 3 * nominal:    # a gap of ≥ 1.5 periods: frames were missed
                 stats.missed += (period_ns + nominal // 2) // nominal - 1
         else:
             period_ns = -1
+        if mark_t >= 0.0:
+            self._last_t = mark_t
         stats.record(period_ns, t1 - t0)
         stats.end_ns = t1
         self._last_ns = t0

@@ -99,7 +99,6 @@ def test_open_has_the_full_keyword_signature():
 
 
 @pytest.mark.slow
-@pytest.mark.slow
 def test_device_and_the_views_are_exported_without_importing_the_device_at_import():
     assert hb.Device is Device and hb.DeviceInterface is DeviceInterface
     from hapticbridge.view import ServoView, TickView
@@ -107,3 +106,15 @@ def test_device_and_the_views_are_exported_without_importing_the_device_at_impor
     code = "import sys, hapticbridge; print('hapticbridge.device' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == "False", out.stderr
+
+
+@pytest.mark.slow
+def test_the_command_limits_are_one_facade_call_in_thread_and_process_mode():
+    """The teleop leader and follower read the device's limits through the facade (they
+    reached into dev.controller and dev.safety, which a ProcessDevice does not have)."""
+    with hb.open("mock://?realtime=0", max_force=2.0) as dev:
+        here = dev.limits
+    with hb.open("mock://?realtime=0", max_force=2.0, process=True) as dev:
+        there = dev.limits
+    assert here == there and isinstance(there, hb.Limits)
+    assert here.max_force == 2.0 and here.max_stiffness > 0.0 and here.max_damping > 0.0

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, Literal, NoReturn, Optional, Union, overl
 from .errors import (CommandError, DeviceLost, FaultError, HapticBridgeError, RecordingError,
                      TransportError, UnreachableError, URLError)
 from .model import OMNI, TOUCH, DeviceModel
-from .types import DeviceInfo, DeviceState
+from .types import DeviceInfo, DeviceState, Limits
 
 if TYPE_CHECKING:
     import os
@@ -28,7 +28,7 @@ if TYPE_CHECKING:
 __version__ = "0.1.0"
 
 __all__ = ["open", "emulate", "Device", "DeviceInterface", "ServoView", "TickView",
-           "DeviceModel", "OMNI", "TOUCH", "DeviceState", "DeviceInfo",
+           "DeviceModel", "OMNI", "TOUCH", "DeviceState", "DeviceInfo", "Limits",
            "HapticBridgeError", "UnreachableError", "URLError", "TransportError",
            "DeviceLost", "FaultError", "CommandError", "RecordingError", "__version__"]
 

@@ -25,7 +25,7 @@ from .pipeline import Pipeline
 from .safety import FaultKind, Safety
 from .servo import ServoLoop
 from .transports.base import Clock, Transport, parse_url, transport_class
-from .types import DeviceInfo, DeviceState, _ro
+from .types import DeviceInfo, DeviceState, Limits, _ro
 from .view import (CP_ACCEPTED, JP_ACCEPTED, ServoView, TickView, check_options, command_cf,
                    command_cp, command_jf, command_jp)
 
@@ -316,6 +316,13 @@ class Device:
         """Device time of the latest tick (s); once closed, at close. Cheap: a clock for
         code beside the loop (a teleop link's device-time impairment, a progress line)."""
         return float(self.pipeline.observer.t)
+
+    @property
+    def limits(self) -> Limits:
+        """The command limits: max_force (N, every force is clamped to it), max_stiffness
+        (N/m) and max_damping (N·s/m), the largest gains servo_cp takes."""
+        ctl = self.controller
+        return Limits(float(self.safety.max_force), float(ctl.max_stiffness), float(ctl.max_damping))
 
     @property
     def simulator(self) -> Any:

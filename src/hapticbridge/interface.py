@@ -14,7 +14,7 @@ from typing import Any, Callable, Optional, Protocol, Sequence, runtime_checkabl
 import numpy as np
 
 from .model import DeviceModel
-from .types import DeviceInfo, DeviceState
+from .types import DeviceInfo, DeviceState, Limits
 
 __all__ = ["DeviceInterface", "MEMBERS"]
 
@@ -125,6 +125,10 @@ class DeviceInterface(Protocol):
 
     def record(self, path: Any, **options: Any) -> Any:
         """Record every tick to an MCAP file (a context manager)."""
+
+    @property
+    def limits(self) -> Limits:
+        """The command limits: max_force (N), max_stiffness (N/m), max_damping (N·s/m)."""
 
     @property
     def simulator(self) -> Any:

@@ -37,7 +37,7 @@ from .recording.layout import FIELDS
 from .recording.ring import untrack_shared_memory
 from .safety import quick_vector
 from .stylus import stylus_quaternion_continuous
-from .types import DeviceInfo, DeviceState, _ro
+from .types import DeviceInfo, DeviceState, Limits, _ro
 
 __all__ = ["ProcessDevice"]
 
@@ -256,6 +256,7 @@ class ProcessDevice:
         self._quat_lock = threading.Lock()
         try:
             self._model = self._call("attribute", "model")     # the resolved DeviceModel
+            self._limits: Limits = self._call("attribute", "limits")
         except BaseException:
             self._kill()
             raise
@@ -390,6 +391,12 @@ class ProcessDevice:
     def time(self) -> float:
         """Device time of the latest tick (s, from shared memory); once closed, at close."""
         return float(self._snapshot("time")[_T])
+
+    @property
+    def limits(self) -> Limits:
+        """The command limits (the servo process's): max_force (N), max_stiffness (N/m),
+        max_damping (N·s/m)."""
+        return self._limits
 
     @property
     def simulator(self) -> None:

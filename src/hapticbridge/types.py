@@ -7,11 +7,11 @@ DeviceState is the immutable snapshot the public API hands out.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 
-__all__ = ["RawSample", "MotorCommand", "DeviceState", "DeviceInfo",
+__all__ = ["RawSample", "MotorCommand", "DeviceState", "DeviceInfo", "Limits",
            "JOINT_COUNTS", "JOINT_VENDOR_RAD", "JOINT_MODEL_RAD",
            "TORQUE_MODEL_NM", "TORQUE_VENDOR_MNM", "TORQUE_COUNTS"]
 
@@ -23,6 +23,14 @@ JOINT_MODEL_RAD = "model_rad"    # already model angles θ1..θ3 (replay)
 TORQUE_MODEL_NM = "model_Nm"     # model joint torques τ1..τ3 (N·m)
 TORQUE_VENDOR_MNM = "vendor_mNm"  # OpenHaptics joint torques (mN·m, vendor signs)
 TORQUE_COUNTS = "counts"         # integer motor units, scaled by the calibration
+
+
+class Limits(NamedTuple):
+    """A device's command limits: the tip force norm (N) every force is clamped to, and the
+    largest Cartesian stiffness (N/m) and damping (N·s/m) servo_cp and the controllers take."""
+    max_force: float
+    max_stiffness: float
+    max_damping: float
 
 
 class RawSample:

@@ -152,7 +152,7 @@ def cmd_demo(args) -> int:
         return 1
     live = StatusLine(args.quiet)
     with graceful(), _open(url, args) as dev:
-        sim = getattr(dev.transport, "sim", None)
+        sim = dev.simulator
         if sim is None:
             print(f"demo: {url} is not a simulated device; the demo needs mock://", file=sys.stderr)
             return 2

@@ -71,15 +71,15 @@ class Follower:
         self._tap: Any = None
         self.mapping = mapping or WorkspaceMapping()
         self.clutch = clutch if isinstance(clutch, Clutch) else Clutch(clutch)
-        ctl = dev.controller
+        limits = dev.limits
         self.stiffness = dev.model.nominal_stiffness if stiffness is None else float(stiffness)
         self.damping = DEFAULT_DAMPING if damping is None else float(damping)
-        for name, v, hi in (("stiffness (N/m)", self.stiffness, ctl.max_stiffness),
-                            ("damping (N·s/m)", self.damping, ctl.max_damping)):
+        for name, v, hi in (("stiffness (N/m)", self.stiffness, limits.max_stiffness),
+                            ("damping (N·s/m)", self.damping, limits.max_damping)):
             if not (0.0 <= v <= hi):
                 raise ValueError(f"follower {name} must be in [0, {hi}], got {v!r}")
         self.timeout = float(timeout)
-        self.max_force = float(dev.safety.max_force)
+        self.max_force = float(limits.max_force)
         self.passivity = FollowerPassivity(passivity, gain=self.mapping.power_gain)
         self.reference = [0.0, 0.0, 0.0]      # m, the position target streamed to servo_cp
         self.target = [0.0, 0.0, 0.0]         # m, the mapped leader position

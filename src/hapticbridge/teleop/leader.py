@@ -49,7 +49,7 @@ class Leader:
         self.timeout = float(timeout)
         self.fade = float(fade)
         self.dt = dev.period
-        self.max_force = float(dev.safety.max_force if max_force is None else max_force)
+        self.max_force = float(dev.limits.max_force if max_force is None else max_force)
         if not self.max_force >= 0.0:
             raise ValueError(f"max_force must be >= 0 N, got {max_force!r}")
         self.passivity = LeaderPassivity(passivity, max_damping=max_damping)

@@ -1,4 +1,4 @@
-"""Issue 14, "API and files" items 10-13: what the public API does with odd input.
+"""What the public API does with odd input.
 
 10. an ``on_tick`` result is a force only when it is 3 finite real numbers (a
     list, tuple or array of shape (3,)); anything else latches bad_user_force;

@@ -1,4 +1,4 @@
-"""The firmware link under faults (issue 14, items 1-4): sequence jumps and stale
+"""The firmware link under faults: sequence jumps and stale
 frames, a HELLO of another version mid-stream, the firmware's own faults, and a
 second host on one port or one CAN node. Over a real pty (the emulator in a child
 process, or a scripted device on os.openpty) and python-can's virtual bus."""

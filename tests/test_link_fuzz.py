@@ -1,4 +1,4 @@
-"""Fuzzing the host's firmware-link state machine (issue 14, fuzz suite).
+"""Fuzzing the host's firmware-link state machine.
 
 hypothesis drives a scripted device behind the real host: the Device facade's
 own pipeline tick over a FirmwareTransport whose link is an in-memory byte pipe

@@ -93,7 +93,7 @@ def test_bad_replay_urls_are_clear(tmp_path, session):
         hb.open(f"replay:{path}?model=touch")
 
 
-# -- a looped replay across the wrap (issue 13 item 8) -------------------------------------
+# -- a looped replay across the wrap ----------------------------------------------------------
 @pytest.fixture(scope="module")
 def circle(tmp_path_factory):
     """1 s of the simulated OMNI under a hand moving in a circle, lock-step, from its first tick."""

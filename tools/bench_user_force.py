@@ -7,7 +7,7 @@ two references measured in the same run, interleaved (A/B/C per round,
 medians over rounds, and the least disturbed round):
 
 - ``call``: the bare ``fn(None)`` call, the floor every guard pays;
-- ``old``: the check before issue 14 item 10 (unpack three, ``float()`` each,
+- ``old``: the earlier check (unpack three, ``float()`` each,
   ``isfinite`` each; it let ``"123"``, bytes, dicts and sets through), kept
   here as the baseline.
 

@@ -216,7 +216,7 @@ _PROPERTIES = ("fault", "buttons", "time")
 
 
 #: what a closed device still does besides the reads: the clean-ups and its identity
-_STILL_FINE = {"close", "stop", "info", "remove_tap", "clock", "lockstep", "simulator"}
+_STILL_FINE = {"close", "stop", "info", "remove_tap", "clock", "lockstep", "simulator", "limits"}
 
 
 def _assert_closed_everywhere(dev, tmp_path, before):
@@ -232,6 +232,7 @@ def _assert_closed_everywhere(dev, tmp_path, before):
             getattr(dev, name)(*args)
         assert type(ei.value) is HapticBridgeError and name in str(ei.value)
     assert not (tmp_path / "x.mcap").exists()
+    assert dev.limits.max_force > 0.0              # the device's identity stays readable
     # the reads give the state at close: the last tick, its pose, the force zeroed
     st = dev.state()
     assert st.tick == before.tick and st.t == before.t and st.fault == before.fault

@@ -153,12 +153,13 @@ class PtyDevice:
         with self._lock:
             os.write(self.master, data)
 
-    def state(self, seq, status=0):
+    def state(self, seq, status=0, t_us=None):
         """STATE number ``seq`` (t = seq ms, encoders say which frame it is). Returns once the
         host's end can read it: the pty hands bytes over asynchronously, so frames written
         back to back could otherwise reach the host's reads split at any point (the tests that
         write a burst need it whole; the host does not read while the test writes)."""
-        data = P.encode(P.State(seq & 0xFFFFFFFF, (seq * 1000) & 0xFFFFFFFF, seq % 1000, 7, 0,
+        t_us = seq * 1000 if t_us is None else t_us
+        data = P.encode(P.State(seq & 0xFFFFFFFF, t_us & 0xFFFFFFFF, seq % 1000, 7, 0,
                                 2048, 2048, 2048, 0, status))
         before = self._readable()
         self.write(data)
@@ -257,6 +258,31 @@ def test_a_burst_of_frames_is_served_in_order(ptydev, burst, want, skipped):
         assert t.link_stats()["skipped"] == skipped
         assert t.link_stats()["lost"] == (1 if burst == (11, 13) else 0)
         assert BURST == 4
+    finally:
+        t.close()
+
+
+def test_a_resync_drops_a_burst_of_the_old_stream_even_when_its_seq_continues(ptydev):
+    """A burst of the old stream is unread when a new sequence (device time 5 s back) takes
+    over, and the new sequence's seq happens to continue the old one's: the burst's frame
+    is not served (its time would be the old stream's), the first frame served after it is
+    the new sequence's, flagged as a discontinuity, and time never runs backwards."""
+    t = _host(ptydev.path)
+    s = RawSample()
+    try:
+        for seq in range(5, 10):
+            ptydev.state(seq)
+            assert t.read(s, 0.5)
+        ptydev.state(10)
+        ptydev.state(11)                          # a burst, unread
+        for k, seq in enumerate((10, 11, 12)):    # a new sequence: time 5 s back, seq 12 = 11 + 1
+            ptydev.state(seq, t_us=(10 + k) * 1000 - 5_000_000)
+        before = (s.seq, s.t)
+        got = [(s.seq, s.t, s.discontinuity) for _ in range(3) if t.read(s, 0.05)]
+        assert t.link_stats()["resyncs"] == 1
+        assert got and got[0][2], got                 # the resync frame comes first, flagged
+        seqs, times = [before[0]] + [g[0] for g in got], [before[1]] + [g[1] for g in got]
+        assert all(b > a for a, b in zip(seqs, seqs[1:])) and all(b > a for a, b in zip(times, times[1:]))
     finally:
         t.close()
 

@@ -529,6 +529,7 @@ class ServoLoop:
             if self._stop_requested or not self._external_active:
                 return False
             self._mark_ns = -1
+            self._mark_t = -1.0
             t0 = pc()
             try:
                 tick(*args)

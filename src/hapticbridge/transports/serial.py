@@ -457,6 +457,9 @@ class FirmwareTransport(Transport):
                 # resynchronise: host time goes on by the host's elapsed time (≥ one period)
                 self.resyncs += 1
                 self._cand = None
+                if self._held:        # a burst of the old stream is not news (its seq may
+                    self.skipped += len(self._held)     # even continue into the new one's)
+                    self._held.clear()
                 bridge = max(self._period_us, (now - self._last_rx) * 1e6)
                 self._t_origin += ct - self._t_us - int(bridge)
                 self._t_us = ct

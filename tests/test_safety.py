@@ -258,7 +258,7 @@ def test_box_workspace_and_count_mode():
 
 # -- the user callback guard ----------------------------------------------------
 def test_guard_user_passes_forces_and_none():
-    s = Safety()
+    s = Safety(user_budget_s=1.0)     # a budget no descheduled call overruns (the budget's tests are below)
     assert s.guard_user(lambda st: (0.1, 0.2, 0.3), None) == (0.1, 0.2, 0.3)
     assert s.guard_user(lambda st: np.array([1, 2, 3]), None) == (1.0, 2.0, 3.0)
     assert s.guard_user(lambda st: None, None) is None
@@ -282,7 +282,7 @@ def test_guard_user_exception_latches_with_type_and_message():
 
 @pytest.mark.parametrize("out", [(1.0, 2.0), "abc", (1.0, float("nan"), 0.0), 3.0, (1, 2, "x")])
 def test_guard_user_bad_force_latches(out):
-    s = Safety()
+    s = Safety(user_budget_s=1.0)     # an overrun under load would drop the tick before the check
     assert s.guard_user(lambda st: out, None) is None
     assert s.fault_code == FAULT_CODES["bad_user_force"]
 

@@ -48,8 +48,8 @@ RUN = {
         "test_replay_through_the_pipeline (of the 0.5 s recording)",
     "hapticbridge emulate pty --hand circle": "test_emulator_on_a_pty",
     "hapticbridge run serial:/dev/pts/N --seconds 5":
-        "test_emulator_on_a_pty: the printed device, with the README's loaded-machine options "
-        "(?watchdog_ms=100&link_timeout=0.25), --seconds 0.5",
+        "test_emulator_on_a_pty: the printed device, with watchdog and link timeout of 1 s "
+        "(the README's loaded-machine options, widened for a CI machine's stalls), --seconds 0.5",
     "hapticbridge emulate tcp:127.0.0.1:0": "test_emulator_on_tcp (and `info` on the URL it prints)",
     "hapticbridge teleop demo [--delay 200] [--no-passivity] [--jitter 5 --loss 0.05] [--json]":
         "test_teleop_demo: every option at once, --seconds 1.5 (6 s otherwise)",
@@ -417,8 +417,11 @@ def test_emulator_on_a_pty(tmp_path):
     with _Background("hapticbridge emulate pty --hand circle", tmp_path) as emu:
         url = emu.first_line()
         assert re.fullmatch(r"serial:/dev/pts/\d+", url), url
+        # the README's loaded-machine options (100 ms, 0.25 s) trip, rightly, when a loaded CI
+        # machine stalls a process longer (170 ms seen beside a burner and a parallel suite):
+        # this test is about the command, so it gives the stalls room
         out = _hb("hapticbridge run serial:/dev/pts/N --seconds 5", tmp_path,
-                  **{"serial:/dev/pts/N": f"{url}?watchdog_ms=100&link_timeout=0.25",
+                  **{"serial:/dev/pts/N": f"{url}?watchdog_ms=1000&link_timeout=1",
                      "--seconds 5": "--seconds 0.5"})
         assert "run:" in out.stdout and "FAULT" not in out.stdout
         rc, err = emu.stop()

@@ -63,6 +63,7 @@ RUN = {
         "test_benchmarks_offer_the_documented_flags",
     "python tools/bench_api.py --quick": "test_benchmarks_offer_the_documented_flags",
     "python tools/bench_cli.py --rounds 5 --seconds 6": "test_benchmarks_offer_the_documented_flags",
+    "python tools/bench_import.py --runs 15": "test_benchmarks_offer_the_documented_flags",
     "python tools/bench_protocol.py --quick": "test_benchmarks_offer_the_documented_flags "
                                               "(and tests/test_bench_protocol.py runs it shortened)",
     "python tools/bench_openhaptics.py --seconds 5": "test_benchmarks_offer_the_documented_flags",

@@ -12,7 +12,7 @@ import pytest
 
 import hapticbridge as hb
 from hapticbridge import protocol as P
-from hapticbridge.errors import DeviceLost, URLError
+from hapticbridge.errors import DeviceLost, TransportError, URLError
 from hapticbridge.transports.base import parse_url
 from hapticbridge.transports.can import CanTransport
 from link_helpers import pump
@@ -151,6 +151,12 @@ def test_bad_can_urls_are_refused():
     for url in ("can:virtual", "can:virtual:x?node=16", "can:virtual:x?scale=0"):
         with pytest.raises(URLError):
             CanTransport(parse_url(url))
+
+
+def test_no_device_on_the_bus_is_a_clear_error_naming_the_bitrate(channel):
+    with pytest.raises(TransportError, match=r"no HELLO .* \(at this bitrate\)\?") as ei:
+        _open(f"can:virtual:{channel}", connect_timeout=0.2)
+    assert "baud" not in str(ei.value)
 
 
 def test_the_device_facade_runs_over_can(channel):

@@ -65,6 +65,9 @@ def test_run_rounds_to_whole_ticks(capsys):
     assert out.startswith("run: 1 ticks") and "stopped" not in out
     assert main(["run", "mock://?realtime=0", "--seconds", "0.0126", "--quiet", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["stats"]["ticks"] == 13
+    # --hold's first ticks (reading the pose to hold) are part of --seconds, not 10 more
+    assert main(["run", "mock://?realtime=0", "--seconds", "0.5", "--hold", "--quiet", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["stats"]["ticks"] == 500
 
 
 # -- the status line -----------------------------------------------------------------

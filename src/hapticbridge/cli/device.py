@@ -265,12 +265,15 @@ def cmd_run(args) -> int:
     live = StatusLine(args.quiet)
     with graceful(), _open(args.url, args) as dev:
         view = start_live(dev, args)   # before the first tick (its first start holds the GIL ~2 ms)
-        if args.hold:
+        seconds = args.seconds
+        if args.hold:          # its first ticks are part of --seconds (the pose to hold is read)
             dev.run(0.01)
             dev.hold()
+            if seconds is not None:
+                seconds = max(dev.period, seconds - dev.state().t)
         stalled = None
         try:
-            run_for(dev, args.seconds, lambda: live.show(lambda: _status(dev)), room=_replay_room(dev))
+            run_for(dev, seconds, lambda: live.show(lambda: _status(dev)), room=_replay_room(dev))
         except Stopped as exc:   # reported as the fault or the replay's end if either is why
             stalled = None if dev.fault else str(exc)
         dev.stop()

@@ -53,6 +53,7 @@ class CanTransport(FirmwareTransport):
     """The firmware protocol over a python-can bus, one device node."""
 
     scheme = "can"
+    line_rate = "bitrate"
     seq_bits = 8
     time_bits = 24
 

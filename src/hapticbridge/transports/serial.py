@@ -85,6 +85,8 @@ class FirmwareTransport(Transport):
 
     clock = Clock.DEVICE
     rate_clock = "the device's frames"
+    #: the link's speed setting, as an error message names it
+    line_rate: ClassVar[str] = "line rate"
     joint_units = JOINT_COUNTS
     gimbal_units = "counts"
     torque_units = TORQUE_COUNTS
@@ -217,7 +219,7 @@ class FirmwareTransport(Transport):
                 raise TransportError(
                     f"no {'HELLO' if self.hello is None else 'CONFIG acknowledgement'} from the "
                     f"device at {self.url.text!r} within {self.connect_timeout:g} s: is it running "
-                    f"hapticbridge firmware protocol {P.PROTOCOL_MAJOR}.x (at this baud rate)?")
+                    f"hapticbridge firmware protocol {P.PROTOCOL_MAJOR}.x (at this {self.line_rate})?")
             if now >= next_ask:
                 if self.hello is None:
                     self._send(P.GetInfo())
@@ -695,6 +697,7 @@ class SerialTransport(FirmwareTransport):
     """The firmware protocol over pyserial (any port or pyserial URL), ``baud`` default 2 Mbaud."""
 
     scheme = "serial"
+    line_rate = "baud rate"
     options = FirmwareTransport.options + (
         Option("baud", int, 2_000_000, "the line's baud rate (a USB CDC device ignores it)", low=1),)
 

@@ -286,26 +286,17 @@ class Controller:
             self._begin(t, q, p)
         code = t.code                        # a plain int; comparing t.code narrows t's type
         t1 = t2 = t3 = 0.0
-        if t.code == _CP or t.code == _HOLD:
-            sp, sq, spv, sqv = self._sp, self._sq, self._spv, self._sqv
-            if self._seg_len > 0.0:
-                self._advance(t)
-            force_out[0] = t.kx * (sp[0] - p[0]) + t.dx * (spv[0] - v[0])
-            force_out[1] = t.ky * (sp[1] - p[1]) + t.dy * (spv[1] - v[1])
-            force_out[2] = t.kz * (sp[2] - p[2]) + t.dz * (spv[2] - v[2])
-            t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (sqv[0] - qd[0])
-            t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (sqv[1] - qd[1])
-            t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (sqv[2] - qd[2])
-            if self.friction_compensation and self._seg_len == 0.0:
-                i1, i2, i3 = self._integrate(sq, q)
-                t1 += i1
-                t2 += i2
-                t3 += i3
-        elif t.code == _JP:
-            force_out[0] = force_out[1] = force_out[2] = 0.0
+        if t.code == _CP or t.code == _HOLD or t.code == _JP:
             sq, sqv = self._sq, self._sqv
             if self._seg_len > 0.0:
                 self._advance(t)
+            if t.code == _JP:                # joint PD alone
+                force_out[0] = force_out[1] = force_out[2] = 0.0
+            else:                            # Cartesian PD, with the joint PD beside it
+                sp, spv = self._sp, self._spv
+                force_out[0] = t.kx * (sp[0] - p[0]) + t.dx * (spv[0] - v[0])
+                force_out[1] = t.ky * (sp[1] - p[1]) + t.dy * (spv[1] - v[1])
+                force_out[2] = t.kz * (sp[2] - p[2]) + t.dz * (spv[2] - v[2])
             t1 = t.k1 * (sq[0] - q[0]) + t.d1 * (sqv[0] - qd[0])
             t2 = t.k2 * (sq[1] - q[1]) + t.d2 * (sqv[1] - qd[1])
             t3 = t.k3 * (sq[2] - q[2]) + t.d3 * (sqv[2] - qd[2])

@@ -83,6 +83,9 @@ EXCLUDED = {
         "follower over UDP",
     'hapticbridge teleop leader "mock://?hand=circle" --peer 127.0.0.1:47000':
         "see the follower",
+    "hapticbridge serve mock:// --listen tcp/127.0.0.1:7447":
+        "a long-running server on a fixed port; tests/test_cli_serve.py runs it on a free port with "
+        "--seconds and subscribes to it with the plain zenoh API",
 }
 
 #: code blocks that are not run here, by their first line

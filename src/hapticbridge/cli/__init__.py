@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "hapticbridge.cli.firmware",   # emulate
     "hapticbridge.cli.recording",  # record, export, plot
     "hapticbridge.cli.teleop",     # teleop leader/follower/demo
+    "hapticbridge.cli.net",        # serve
 ]
 
 

@@ -22,6 +22,7 @@ __all__ = [
     "CalibrationNeeded",
     "PacketError",
     "NotSimulated",
+    "NotLocal",
 ]
 
 
@@ -92,3 +93,8 @@ class PacketError(HapticBridgeError, ValueError):
 
 class NotSimulated(HapticBridgeError, RuntimeError):
     """A scripting call (hand, buttons, virtual time) on a device that is not simulated."""
+
+
+class NotLocal(HapticBridgeError, RuntimeError):
+    """A call that only the process owning the device can make (``on_tick``, ``serve``) on a
+    device opened over the network (``hb.open("zenoh:...")``); the message says what to do."""

@@ -10,33 +10,45 @@ from typing import Any, Optional, Union
 
 from .session import StatusLine, graceful, seconds, stop_requested
 
+LINKS = ("udp", "zenoh")
+#: the options that belong to one link only: (dest, flag)
+_ZENOH_ONLY = (("connect", "--connect"), ("namespace", "--namespace"), ("domain", "--domain"),
+               ("tls_ca", "--tls-ca"), ("tls_cert", "--tls-cert"), ("tls_key", "--tls-key"),
+               ("zenoh_config", "--zenoh-config"))
+_UDP_ONLY = (("peer", "--peer"), ("key_file", "--key-file"), ("delay", "--delay"), ("jitter", "--jitter"),
+             ("loss", "--loss"))
 KEY_HELP = ("pre-shared key file (hex or text, >= 16 bytes); default $HAPTICBRIDGE_TELEOP_KEY; "
             "required for any non-loopback address")
 
 
 def register(sub) -> None:
     p = sub.add_parser("teleop", help="bilateral teleoperation: leader, follower, or a two-OMNI demo",
-                       description="A leader stylus drives a follower device over UDP; the follower's "
-                                   "contact force comes back, kept stable under delay by time-domain "
-                                   "passivity. Packets are HMAC-authenticated and replay-checked.")
+                       description="A leader stylus drives a follower device over UDP (or Eclipse Zenoh: "
+                                   "--link zenoh); the follower's contact force comes back, kept stable "
+                                   "under delay by time-domain passivity. UDP packets are HMAC-authenticated "
+                                   "and replay-checked; over Zenoh, security is Zenoh's mutual TLS "
+                                   "(--tls-ca/--tls-cert/--tls-key).")
     tsub = p.add_subparsers(dest="teleop_command", metavar="ROLE")
     p.set_defaults(func=cmd_teleop, teleop_parser=p)
 
     lp = tsub.add_parser("leader", help="send this device's stylus to a follower, render its force")
     lp.add_argument("url", help="device URL, e.g. mock://?hand=circle or openhaptics:Default Device")
-    lp.add_argument("--peer", required=True, metavar="HOST:PORT", help="the follower's address")
-    lp.add_argument("--listen", default="127.0.0.1:0", metavar="HOST:PORT",
-                    help="local address (default 127.0.0.1, any port)")
+    lp.add_argument("--peer", default=None, metavar="HOST:PORT",
+                    help="the follower's address (UDP: required)")
+    lp.add_argument("--listen", default=None, metavar="HOST:PORT|ENDPOINT",
+                    help="local address (UDP; default 127.0.0.1, any port); with --link zenoh: a Zenoh "
+                         "endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     lp.add_argument("--max-force", type=float, default=None, help="clamp on the rendered force (N)")
     _side_options(lp)
     lp.set_defaults(func=cmd_teleop_leader)
 
     fp = tsub.add_parser("follower", help="track a leader with this device, send the force back")
     fp.add_argument("url", help="device URL")
-    fp.add_argument("--listen", default="127.0.0.1:47000", metavar="HOST:PORT",
-                    help="address to listen on (default 127.0.0.1:47000)")
+    fp.add_argument("--listen", default=None, metavar="HOST:PORT|ENDPOINT",
+                    help="address to listen on (UDP; default 127.0.0.1:47000); with --link zenoh: a Zenoh "
+                         "endpoint, e.g. tcp/127.0.0.1:7447")
     fp.add_argument("--peer", default=None, metavar="HOST:PORT",
-                    help="accept only this leader (default: lock onto the first authenticated one)")
+                    help="accept only this leader (UDP; default: lock onto the first authenticated one)")
     fp.add_argument("--scale", type=float, default=1.0, help="position scale, follower m per leader m")
     fp.add_argument("--force-scale", type=float, default=1.0, help="force scale, leader N per follower N")
     fp.add_argument("--rotate", default="0,0,0", metavar="R,P,Y",
@@ -64,6 +76,19 @@ def register(sub) -> None:
 
 
 def _side_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--link", choices=LINKS, default="udp",
+                   help="udp: the hand-made authenticated UDP link (direct LAN use, default); zenoh: over "
+                        "Eclipse Zenoh (keys hapticbridge/<domain>/teleop/<namespace>/leader|follower)")
+    z = p.add_argument_group("--link zenoh")
+    z.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    z.add_argument("--namespace", default=None, help="the pair's namespace (default /omni)")
+    z.add_argument("--domain", type=int, default=None, help="domain id in the keys (default $ROS_DOMAIN_ID or 0)")
+    z.add_argument("--tls-ca", default=None, metavar="PEM", help="CA certificate: mutual TLS with --tls-cert/--tls-key "
+                                                               "(tls/HOST:PORT endpoints; required off the loopback)")
+    z.add_argument("--tls-cert", default=None, metavar="PEM", help="this side's certificate (signed by the CA)")
+    z.add_argument("--tls-key", default=None, metavar="PEM", help="this side's private key")
+    z.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file, applied first")
     p.add_argument("--key-file", default=None, help=KEY_HELP)
     p.add_argument("--no-passivity", action="store_true", help="turn the passivity controller off")
     p.add_argument("--timeout", type=float, default=50.0, metavar="MS",
@@ -85,17 +110,43 @@ def _impairment(args):
     return Impairment(delay=args.delay / 1e3, jitter=args.jitter / 1e3, loss=args.loss)
 
 
+def _open_link(args, role: str):
+    """The side's link from the command line: UDP (``open_link``) or Zenoh (``ZenohLink``)."""
+    from ..teleop import open_link
+    link_kind = getattr(args, "link", "udp")
+    wrong = _UDP_ONLY if link_kind == "zenoh" else _ZENOH_ONLY
+    given = [flag for dest, flag in wrong if getattr(args, dest, None) not in (None, 0.0)]
+    if given:
+        raise ValueError(f"{', '.join(given)} {'is' if len(given) == 1 else 'are'} not an option of "
+                         f"--link {link_kind}")
+    if link_kind == "udp":
+        listen = args.listen or ("127.0.0.1:0" if role == "leader" else "127.0.0.1:47000")
+        return open_link(role, listen=listen, peer=args.peer, key_file=args.key_file,
+                         impairment=_impairment(args))
+    from ..net.session import NetOptions, endpoints
+    from ..teleop.zenoh_link import ZenohLink
+    opts = NetOptions.from_env(listen=endpoints([args.listen] if args.listen else []),
+                               connect=endpoints(args.connect), namespace=args.namespace, domain=args.domain,
+                               tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
+                               config_file=args.zenoh_config)
+    if not (opts.listen or opts.connect or opts.config_file):
+        raise ValueError("--link zenoh needs --listen or --connect ENDPOINT (e.g. tcp/127.0.0.1:7447)")
+    return ZenohLink(role, options=opts)
+
+
 def _run_side(args, role: str) -> int:
     import hapticbridge as hb
-    from ..teleop import Follower, Leader, TeleopSecurityError, WorkspaceMapping, open_link
+    from ..teleop import Follower, Leader, TeleopSecurityError, WorkspaceMapping
+    zenoh = getattr(args, "link", "udp") == "zenoh"
     try:
-        link = open_link(role, listen=args.listen, peer=args.peer, key_file=args.key_file,
-                         impairment=_impairment(args))
+        link = _open_link(args, role)
     except (TeleopSecurityError, ValueError, OSError) as exc:
         print(f"hapticbridge teleop {role}: {exc}", file=sys.stderr)
         return 2
     if not link.authenticated:
-        print("note: no key given; loopback only, packets are checked for integrity, not authenticity",
+        print("note: no TLS; loopback only (off the machine: tls/ endpoints with --tls-ca/--tls-cert/--tls-key)"
+              if zenoh else
+              "note: no key given; loopback only, packets are checked for integrity, not authenticity",
               file=sys.stderr)
     live = StatusLine(args.quiet)
     side: Optional[Union[Leader, Follower]] = None
@@ -114,9 +165,12 @@ def _run_side(args, role: str) -> int:
                                     stiffness=args.stiffness, damping=args.damping,
                                     passivity=not args.no_passivity, timeout=args.timeout / 1e3)
                 side.attach()
-                print(f"teleop {role} on {link.address[0]}:{link.address[1]}"
-                      + (f" → {link.peer[0]}:{link.peer[1]}" if link.peer else " (waiting for a leader)"),
-                      file=sys.stderr, flush=True)
+                if zenoh:
+                    print(f"teleop {role} over zenoh: {link.describe()}", file=sys.stderr, flush=True)
+                else:
+                    print(f"teleop {role} on {link.address[0]}:{link.address[1]}"
+                          + (f" → {link.peer[0]}:{link.peer[1]}" if link.peer else " (waiting for a leader)"),
+                          file=sys.stderr, flush=True)
                 t_end = None if args.seconds is None else time.monotonic() + args.seconds
                 while (t_end is None or time.monotonic() < t_end) and not stop_requested():
                     dev.run(0.25)

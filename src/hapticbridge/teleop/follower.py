@@ -18,12 +18,13 @@ it re-engages anchored, without a jump.
 The tick never calls the Link: it takes the newest leader packet from, and
 posts its own state to, a ``LinkIO`` (io.py); on a UDP link with a device on
 its own clock an I/O thread does the network work (``io="thread"``), in
-lock-step the tick pumps the same slots itself (``io="tick"``).
+lock-step the tick pumps the same slots itself (``io="tick"``). Over Zenoh a
+``ZenohLink`` (zenoh_link.py) is that servo side itself: an I/O thread publishes.
 """
 from __future__ import annotations
 
 from math import sqrt
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional, Union
 
 from ..errors import FaultError
 from ..view import ServoView
@@ -33,6 +34,9 @@ from .mapping import Clutch, WorkspaceMapping
 from .packet import FLAG_ENGAGED, FLAG_HOLDING, FLAG_PASSIVITY, KIND_FOLLOWER
 from .passivity import FollowerPassivity
 
+if TYPE_CHECKING:
+    from .zenoh_link import ZenohLink
+
 __all__ = ["Follower", "DEFAULT_DAMPING"]
 
 #: N·s/m: the follower's Cartesian damping by default; more damps the follower but is felt
@@ -41,7 +45,8 @@ DEFAULT_DAMPING = 2.0
 
 
 class Follower:
-    """Track the leader at the other end of ``link`` (a follower-kind Link) with ``dev``.
+    """Track the leader at the other end of ``link`` (a follower-kind Link, or a
+    ``ZenohLink("follower", ...)``: zenoh_link.py) with ``dev``.
 
     ``mapping``: a WorkspaceMapping (default identity, re-anchored at the
     first engagement); ``clutch``: a Clutch or a button mask (0: always
@@ -54,7 +59,7 @@ class Follower:
     ``timeout`` (s); ``io``: "auto", "thread" or "tick" (see io.py).
     """
 
-    def __init__(self, dev: Any, link: Link, *, mapping: Optional[WorkspaceMapping] = None,
+    def __init__(self, dev: Any, link: "Union[Link, ZenohLink]", *, mapping: Optional[WorkspaceMapping] = None,
                  clutch: Any = 1, stiffness: Optional[float] = None, damping: Optional[float] = None,
                  passivity: bool = True, timeout: float = 0.05, feedback: str = "controller",
                  io: str = "auto") -> None:
@@ -67,7 +72,6 @@ class Follower:
             raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
         self.dev = dev
         self.link = link
-        self.io = LinkIO(link, mode=io, lockstep=bool(getattr(dev, "lockstep", False)))
         self._tap: Any = None
         self.mapping = mapping or WorkspaceMapping()
         self.clutch = clutch if isinstance(clutch, Clutch) else Clutch(clutch)
@@ -81,6 +85,11 @@ class Follower:
         self.timeout = float(timeout)
         self.max_force = float(limits.max_force)
         self.passivity = FollowerPassivity(passivity, gain=self.mapping.power_gain)
+        lockstep = bool(getattr(dev, "lockstep", False))
+        # a UDP Link goes through a LinkIO; a ZenohLink is its own servo side (zenoh_link.py)
+        self.io: "Union[LinkIO, ZenohLink]" = (
+            LinkIO(link, mode=io, lockstep=lockstep) if isinstance(link, Link)
+            else link.servo_io(mode=io, lockstep=lockstep, passivity=self.passivity))
         self.reference = [0.0, 0.0, 0.0]      # m, the position target streamed to servo_cp
         self.target = [0.0, 0.0, 0.0]         # m, the mapped leader position
         self.leader_position = [0.0, 0.0, 0.0]

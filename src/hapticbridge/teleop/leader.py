@@ -8,23 +8,28 @@ feedback force: already mapped into this frame and scaled by the follower
 Link loss: after ``timeout`` s of silence the force ramps to zero over
 ``fade`` s; when packets return it ramps back the same way (no jump).
 The tick never calls the Link: it goes through a ``LinkIO`` (io.py), an I/O
-thread on a UDP link with a device on its own clock, the tick itself in lock-step.
+thread on a UDP link with a device on its own clock, the tick itself in lock-step;
+over Zenoh a ``ZenohLink`` (zenoh_link.py) is that servo side itself.
 """
 from __future__ import annotations
 
 from math import sqrt
-from typing import Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional, Union
 
 from .io import LinkIO
 from .link import Link
 from .packet import FLAG_ENGAGED, FLAG_PASSIVITY, KIND_LEADER
 from .passivity import LeaderPassivity
 
+if TYPE_CHECKING:
+    from .zenoh_link import ZenohLink
+
 __all__ = ["Leader"]
 
 
 class Leader:
-    """Drive a follower from ``dev``'s stylus over ``link`` (a leader-kind Link).
+    """Drive a follower from ``dev``'s stylus over ``link`` (a leader-kind Link, or a
+    ``ZenohLink("leader", ...)``: zenoh_link.py).
 
     ``passivity`` (default on): the TDPA controller on the force port;
     ``timeout`` (s, default 0.05): silence after which the link counts as lost;
@@ -34,7 +39,7 @@ class Leader:
     "thread" or "tick" (see io.py).
     """
 
-    def __init__(self, dev, link: Link, *, passivity: bool = True, timeout: float = 0.05,
+    def __init__(self, dev, link: "Union[Link, ZenohLink]", *, passivity: bool = True, timeout: float = 0.05,
                  fade: float = 0.05, max_force: Optional[float] = None, max_damping: float = 10.0,
                  damping: float = 0.0, filter_hz: Optional[float] = None, io: str = "auto") -> None:
         if link.kind != KIND_LEADER:
@@ -44,7 +49,6 @@ class Leader:
                 raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
         self.dev = dev
         self.link = link
-        self.io = LinkIO(link, mode=io, lockstep=bool(getattr(dev, "lockstep", False)))
         self._tap: Optional[Callable[[Any], None]] = None
         self.timeout = float(timeout)
         self.fade = float(fade)
@@ -53,6 +57,11 @@ class Leader:
         if not self.max_force >= 0.0:
             raise ValueError(f"max_force must be >= 0 N, got {max_force!r}")
         self.passivity = LeaderPassivity(passivity, max_damping=max_damping)
+        lockstep = bool(getattr(dev, "lockstep", False))
+        # a UDP Link goes through a LinkIO; a ZenohLink is its own servo side (zenoh_link.py)
+        self.io: "Union[LinkIO, ZenohLink]" = (
+            LinkIO(link, mode=io, lockstep=lockstep) if isinstance(link, Link)
+            else link.servo_io(mode=io, lockstep=lockstep, passivity=self.passivity))
         if not (damping >= 0.0 and damping < float("inf")):
             raise ValueError(f"damping must be a finite N·s/m >= 0, got {damping!r}")
         self.damping = float(damping)

@@ -207,7 +207,7 @@ def test_unknown_servo_options_are_a_command_error_naming_the_accepted_ones():
 _REFUSED = [
     ("start", ()), ("run", (0.001,)), ("clear_fault", ()), ("servo_cf", ((0.0, 0.0, 0.1),)),
     ("servo_cp", ((0.17, 0.0, 0.05),)), ("servo_jp", ((0.0, 0.35, 0.35),)), ("servo_jf", ((0.0, 0.0, 0.0),)),
-    ("free", ()), ("hold", ()), ("on_tick", (lambda view: None,)),
+    ("free", ()), ("hold", ()), ("on_tick", (lambda view: None,)), ("serve", ()),
 ]
 #: the pure reads: frozen at close, still readable (lab scripts check ``d.fault`` after the with)
 _READS = ("state", "measured_js", "measured_jv", "measured_jf", "measured_cp", "measured_cv",

@@ -109,6 +109,7 @@ class Device:
         self._lock = threading.RLock()
         self._started = False
         self._closed = False
+        self._servers: list = []     # net.server.Server instances serving this device (closed first)
         cleanup.track(self, "device", Device.close)    # closed (force zeroed) at interpreter exit
 
     # -- life cycle -----------------------------------------------------------
@@ -167,6 +168,11 @@ class Device:
         with self._lock:
             if self._closed:
                 return
+            for server in list(self._servers):   # remote commanders first: they stop commanding
+                try:
+                    server.close()
+                except Exception:  # noqa: BLE001 - a close must finish
+                    pass
             try:
                 self.stop()
                 try:
@@ -439,6 +445,24 @@ class Device:
         from .record import Recorder
         check_options("record", options, record_options())
         return Recorder(self, path, **options)
+
+    def serve(self, *, listen: Sequence[str] = (), connect: Sequence[str] = (), namespace: str = "/omni",
+              domain: Optional[int] = None, zenoh_config: Optional[str] = None,
+              tls_ca: Optional[str] = None, tls_cert: Optional[str] = None, tls_key: Optional[str] = None,
+              rate: Optional[float] = None, decimation: Optional[dict] = None,
+              command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
+              node_name: str = "hapticbridge", commands: bool = True) -> Any:
+        """Serve this device on Zenoh (the CRTK topics in ROS 2 form, the native state stream,
+        remote commands with a watchdog): a ``net.server.Server``, closed with the device.
+        ``listen``/``connect``: Zenoh endpoints; ``rate`` (Hz) or ``decimation`` ({topic: n}):
+        fewer samples than the servo rate; ``command_timeout`` (s): a remote servo_* stream
+        silent this long is ramped to zero force over ``ramp`` (s), then freed. See docs/network.md."""
+        self._check_open("serve()")
+        from .net.server import serve_device
+        return serve_device(self, listen=listen, connect=connect, namespace=namespace, domain=domain,
+                            zenoh_config=zenoh_config, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key,
+                            rate=rate, decimation=decimation, command_timeout=command_timeout, ramp=ramp,
+                            node_name=node_name, commands=commands)
 
     def _on_transport_fault(self, exc: BaseException) -> None:
         self.safety.latch(FaultKind.DEVICE, f"device fault: {type(exc).__name__}: {exc}")

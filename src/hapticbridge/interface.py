@@ -126,6 +126,14 @@ class DeviceInterface(Protocol):
     def record(self, path: Any, **options: Any) -> Any:
         """Record every tick to an MCAP file (a context manager)."""
 
+    def serve(self, *, listen: Sequence[str] = (), connect: Sequence[str] = (), namespace: str = "/omni",
+              domain: Optional[int] = None, zenoh_config: Optional[str] = None,
+              tls_ca: Optional[str] = None, tls_cert: Optional[str] = None, tls_key: Optional[str] = None,
+              rate: Optional[float] = None, decimation: Optional[dict] = None,
+              command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
+              node_name: str = "hapticbridge", commands: bool = True) -> Any:
+        """Serve the device on Zenoh (CRTK topics in ROS 2 form, remote commands); a Server."""
+
     @property
     def limits(self) -> Limits:
         """The command limits: max_force (N), max_stiffness (N/m), max_damping (N·s/m)."""

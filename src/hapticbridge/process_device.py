@@ -155,6 +155,7 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
         dev.pipeline.observe(pub)     # the state at open
         conn.send((0, "ok", dev.info()))
         recorders: dict = {}
+        servers: dict = {}
         while True:
             try:
                 rid, name, payload = conn.recv()
@@ -186,6 +187,16 @@ def _child_main(url: str, options: dict, shm_name: str, conn) -> None:
                     result = recorders.pop(args[0]).stop(**kwargs)
                 elif name == "record_poll":
                     result = recorders[args[0]].poll()
+                elif name == "serve_start":         # the Server lives beside the pipeline too
+                    srv = dev.serve(*args, **kwargs)
+                    servers[id(srv)] = srv
+                    result = (id(srv), srv.endpoints)
+                elif name == "serve_status":
+                    result = servers[args[0]].status()
+                elif name == "serve_stop":
+                    srv = servers.pop(args[0])
+                    srv.close()
+                    result = srv.status()
                 elif name == "attribute":
                     result = getattr(dev, args[0])
                 else:
@@ -538,6 +549,29 @@ class ProcessDevice:
             raise closed_error(self.url, "record()")
         check_options("record", options, record_options())
         return _RemoteRecording(self, os.path.abspath(os.fspath(path)), options)
+
+    def serve(self, *, listen: Sequence[str] = (), connect: Sequence[str] = (), namespace: str = "/omni",
+              domain: Optional[int] = None, zenoh_config: Optional[str] = None,
+              tls_ca: Optional[str] = None, tls_cert: Optional[str] = None, tls_key: Optional[str] = None,
+              rate: Optional[float] = None, decimation: Optional[dict] = None,
+              command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
+              node_name: str = "hapticbridge", commands: bool = True) -> Any:
+        """Serve the device on Zenoh from the servo process (as ``Device.serve``; the Zenoh
+        session and its I/O thread live there, beside the pipeline): a handle with
+        ``endpoints``, ``status()`` and ``close()``, closed with the device."""
+        import os
+        from .net.server import ServerProxy
+        if self._closed:
+            raise closed_error(self.url, "serve()")
+        cfg = None if zenoh_config is None else os.path.abspath(os.fspath(zenoh_config))
+        tls = [None if f is None else os.path.abspath(os.fspath(f)) for f in (tls_ca, tls_cert, tls_key)]
+        key, endpoints = self._call("serve_start", listen=tuple(listen), connect=tuple(connect),
+                                    namespace=namespace, domain=domain, zenoh_config=cfg,
+                                    tls_ca=tls[0], tls_cert=tls[1], tls_key=tls[2], rate=rate,
+                                    decimation=None if decimation is None else dict(decimation),
+                                    command_timeout=command_timeout, ramp=ramp, node_name=node_name,
+                                    commands=commands)
+        return ServerProxy(self._call, key, endpoints, lambda: self._closed)
 
     def __repr__(self) -> str:
         return f"<ProcessDevice {self.url!r} pid={self._proc.pid}>"

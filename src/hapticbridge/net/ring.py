@@ -1,0 +1,108 @@
+"""The servo tick's side of serving: a preallocated in-process ring of tick records.
+
+One writer (a tap on the servo thread), one reader (the server's I/O thread).
+Each slot is one ``recording.layout.SLOT_STRUCT`` record, packed by one
+``pack_into`` per tick, with ``index`` = the tick number (``TickView.tick``) and
+``host_t`` = the wall clock (``time.time()``, s) of the tick: exactly the bytes
+of the native ``hapticbridge/<domain>/<ns>/state`` stream. The slot of tick
+``n`` is ``n % capacity``; a reader that fell more than ``capacity`` ticks behind
+finds a row whose index is not the one it wants and counts it dropped, never
+blocks the tick. After packing, the tap wakes the I/O thread as teleop/io.py's
+``kick`` does (a lock release, after the tick's output is written).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Callable, Optional
+
+from ..recording.layout import FIELDS, SLOT_SIZE, SLOT_STRUCT
+
+__all__ = ["TickRing", "ROW", "ROW_SIZE"]
+
+ROW_SIZE = SLOT_SIZE
+
+#: each field's place in a row unpacked by SLOT_STRUCT (index 0 is the row's index = tick)
+ROW: dict[str, slice] = {}
+_i = 1
+for _f in FIELDS:
+    ROW[_f.name] = slice(_i, _i + _f.n)
+    _i += _f.n
+del _i, _f
+
+
+class TickRing:
+    """``capacity`` rows of SLOT_STRUCT in one bytearray (allocated once).
+
+    ``make_tap()`` gives the servo thread's tap; the reader calls ``wait(timeout)``
+    then ``read(n)`` for each tick from its last one up to ``head``."""
+
+    def __init__(self, capacity: int = 4096, *, clock: Callable[[], float] = time.time) -> None:
+        if not isinstance(capacity, int) or capacity < 16:
+            raise ValueError(f"ring capacity must be an int >= 16 rows, got {capacity!r}")
+        self.capacity = capacity
+        self.buf = bytearray(capacity * ROW_SIZE)
+        self.view = memoryview(self.buf)
+        self.clock = clock
+        #: one past the newest tick written (0: none yet); written by the tap only
+        self.head = 0
+        #: the first tick written (None: none yet)
+        self.first: Optional[int] = None
+        self.bell = threading.Lock()      # a binary semaphore: locked = the reader is idle
+        self.bell.acquire()
+
+    def make_tap(self) -> Callable[[Any], None]:
+        """A ``tap(view)`` for ``Device.add_tap``: packs the TickView into the tick's row
+        (one pack_into, nothing allocated that outlives the call) and wakes the reader."""
+        pack = SLOT_STRUCT.pack_into
+        buf = self.buf
+        cap = self.capacity
+        size = ROW_SIZE
+        clock = self.clock
+        bell = self.bell
+        locked, release = bell.locked, bell.release
+        ring = self
+
+        def tap(p: Any) -> None:
+            n = p.tick
+            pack(buf, (n % cap) * size, n,
+                 p.t, n, p.seq, *p.raw, *p.raw_gimbal, *p.q, *p.qd, *p.p, *p.v, *p.gimbal,
+                 *p.quat, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, p.status, clock())
+            if ring.first is None:
+                ring.first = n
+            ring.head = n + 1
+            if locked():
+                try:
+                    release()
+                except RuntimeError:      # released meanwhile (close)
+                    pass
+
+        return tap
+
+    def wake(self) -> None:
+        """Wake the reader (close)."""
+        if self.bell.locked():
+            try:
+                self.bell.release()
+            except RuntimeError:
+                pass
+
+    def wait(self, timeout: float) -> None:
+        """The reader: block until the next tap (or ``timeout`` s)."""
+        self.bell.acquire(True, timeout)
+
+    def read(self, n: int) -> Optional[bytes]:
+        """The row of tick ``n`` (its 320 bytes), or None when it was overwritten (the reader
+        fell ``capacity`` ticks behind) or never written."""
+        off = (n % self.capacity) * ROW_SIZE
+        raw = bytes(self.view[off:off + ROW_SIZE])    # one copy (the GIL: never half a pack)
+        if int.from_bytes(raw[:8], "little", signed=True) != n:
+            return None
+        return raw
+
+    def close(self) -> None:
+        self.wake()
+        try:
+            self.view.release()
+        except (BufferError, ValueError):
+            pass

@@ -1,0 +1,684 @@
+"""``Device.serve``: the servo loop's ticks published on Zenoh, remote commands taken.
+
+What a served device puts on the network (keys in net/ros2.py's rmw_zenoh form,
+``<ns>`` the namespace without its leading slash):
+
+- the CRTK topics measured_js, measured_cp, measured_cv, measured_cf, buttons
+  (CDR, net/cdr.py) and operating_state (a JSON String: at each change, at least
+  every 100 ms), each sample's attachment carrying sequence_number = the tick and
+  source_timestamp = the tick's wall clock (ns), the header stamp the same time;
+- ``hapticbridge/<domain>/<ns>/state``: the tick's 320-byte ring record
+  (recording.layout.SLOT_STRUCT, index = tick, host_t = wall clock);
+- queryables ``hapticbridge/<domain>/<ns>/info`` and ``.../stats`` (JSON);
+- the rmw_zenoh liveliness tokens of one node and of each publisher and subscription.
+
+It takes servo_cf, servo_cp, servo_jp, state_command (CRTK, CDR) and the native
+``.../command`` JSON stream, decoded and validated in the Zenoh callback and applied
+through the device's own command methods (effective at the start of the next tick;
+clamps and faults as for local commands). A bad or refused message is counted in
+``status()["command_errors"]`` (its text in ``last_command_error``), never applied,
+never raised here.
+
+The servo thread never calls Zenoh: a tap packs each tick into a preallocated ring
+(net/ring.py) and wakes the I/O thread after the tick; the I/O thread publishes every
+row since its last wake (a row overwritten before it was read is counted in
+``dropped``) and runs the remote commander's watchdog: a servo_* stream silent for
+more than ``command_timeout`` s is ramped to zero force over ``ramp`` s (servo_cf:
+the force scaled; servo_cp / servo_jp: the gains scaled, through the same command
+methods), then ``free()``; operating_state then says commander "silent".
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import threading
+import time
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+from ..errors import CommandError, HapticBridgeError
+from .ring import ROW, TickRing
+from .session import NetError, NetOptions, open_session
+
+__all__ = ["Server", "ServerProxy", "OUT_TOPICS", "IN_TOPICS", "NATIVE_OPS", "STATE_COMMANDS",
+           "native_key", "serve_device"]
+
+#: the CRTK topics published (net/ros2.TOPICS "out") and taken ("in")
+OUT_TOPICS = ("measured_js", "measured_cp", "measured_cv", "measured_cf", "buttons", "operating_state")
+IN_TOPICS = ("servo_cf", "servo_cp", "servo_jp", "state_command")
+#: what ``decimation`` may name: the CRTK topics at the tick rate and the native state stream
+DECIMATED = ("measured_js", "measured_cp", "measured_cv", "measured_cf", "buttons", "state")
+#: the native command stream's operations (each the device's method of that name)
+NATIVE_OPS = ("servo_cf", "servo_cp", "servo_jp", "servo_jf", "free", "hold", "clear_fault")
+#: the streamed commands the watchdog keeps alive (or ramps down)
+STREAMS = ("servo_cf", "servo_cp", "servo_jp", "servo_jf")
+STATE_COMMANDS = ("free", "hold", "clear_fault")
+#: operating_state is re-published at least this often (s) when nothing changes
+STATE_PERIOD = 0.1
+#: the I/O thread's longest sleep (s) when no tick wakes it (device stopped, lock-step idle)
+IDLE = 0.005
+_NS = 1_000_000_000
+
+
+def native_key(domain: int, namespace: str, what: str) -> str:
+    """``hapticbridge/<domain>/<ns>/<what>``: the bridge's own keys (outside the rmw key space)."""
+    return f"hapticbridge/{domain}/{namespace.strip('/')}/{what}"
+
+
+def _finite(x: Any, name: str, *, minimum: float = 0.0, allow_none: bool = False) -> Optional[float]:
+    if x is None and allow_none:
+        return None
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x < minimum:
+        raise CommandError(f"serve(): {name} must be a finite number >= {minimum:g}, got {x!r}")
+    return float(x)
+
+
+def _scaled(gain: Any, default: float, scale: float) -> Any:
+    """A gain (a number, three, or None for ``default``) times ``scale``."""
+    if gain is None:
+        return default * scale
+    if isinstance(gain, (list, tuple)):
+        return [float(g) * scale for g in gain]
+    return float(gain) * scale
+
+
+class _Topic:
+    """One CRTK publisher: its key, zenoh publisher, gid, decimation."""
+
+    __slots__ = ("name", "key", "pub", "gid", "every", "token_key")
+
+    def __init__(self, name: str, key: str, pub: Any, gid: bytes, every: int, token_key: str) -> None:
+        self.name, self.key, self.pub, self.gid, self.every, self.token_key = name, key, pub, gid, every, token_key
+
+
+class Server:
+    """A device served on Zenoh (``dev.serve(...)``); see the module doc. ``close()``
+    (idempotent, also a context manager's exit, and the device's own close) stops
+    publishing, undeclares everything and frees a remote commander's force.
+
+    ``endpoints``: the locators the session listens on (real ports: with a port 0
+    endpoint the session's admin space, read-only, is switched on to tell it)."""
+
+    def __init__(self, dev: Any, *, listen: Sequence[str] = (), connect: Sequence[str] = (),
+                 namespace: str = "/omni", domain: Optional[int] = None,
+                 zenoh_config: Optional[str] = None, tls_ca: Optional[str] = None,
+                 tls_cert: Optional[str] = None, tls_key: Optional[str] = None,
+                 rate: Optional[float] = None, decimation: Optional[Mapping[str, int]] = None,
+                 command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
+                 node_name: str = "hapticbridge", commands: bool = True,
+                 ring_capacity: int = 4096, url: Optional[str] = None) -> None:
+        from . import cdr, ros2
+        self._cdr, self._ros2 = cdr, ros2
+        self.dev = dev
+        servo_rate = float(getattr(dev, "rate_hz", 1000.0))
+        # -- the options (CommandError / NetError before anything opens) --
+        if isinstance(listen, str) or isinstance(connect, str):
+            raise CommandError("serve(): listen and connect take a sequence of endpoints, "
+                               "e.g. listen=('tcp/127.0.0.1:7447',)")
+        every = {name: 1 for name in DECIMATED}
+        if rate is not None:
+            r = _finite(rate, "rate (Hz)", minimum=1e-9)
+            assert r is not None
+            if r <= 0.0:
+                raise CommandError(f"serve(): rate must be > 0 Hz, got {rate!r}")
+            n = max(1, int(round(servo_rate / r)))
+            every = {name: n for name in DECIMATED}
+        for name, n in dict(decimation or {}).items():
+            if name not in every:
+                raise CommandError(f"serve(): decimation names an unknown topic {name!r}; "
+                                   f"it takes {', '.join(DECIMATED)}")
+            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+                raise CommandError(f"serve(): decimation[{name!r}] must be an int >= 1 "
+                                   f"(publish every n-th tick), got {n!r}")
+            every[name] = n
+        self.command_timeout = _finite(command_timeout, "command_timeout (s)", minimum=1e-4,
+                                       allow_none=True)
+        ramp_s = _finite(ramp, "ramp (s)")
+        assert ramp_s is not None
+        self.ramp = ramp_s
+        if not isinstance(node_name, str) or not node_name or "/" in node_name:
+            raise CommandError(f"serve(): node_name must be a plain ROS node name, got {node_name!r}")
+        self.node_name = node_name
+        self.commands_enabled = bool(commands)
+        listen_t, connect_t = tuple(listen), tuple(connect)
+        port0 = any(ep.rsplit(":", 1)[-1] == "0" for ep in listen_t)
+        extra = (("adminspace/enabled", True),) if port0 else ()
+        cfg = os.fspath(zenoh_config) if zenoh_config is not None else None
+        self.options = NetOptions.from_env(listen=listen_t, connect=connect_t, namespace=namespace,
+                                           domain=domain, tls_ca=tls_ca, tls_cert=tls_cert,
+                                           tls_key=tls_key, config_file=cfg, extra=extra)
+        self.namespace = self.options.namespace
+        self.domain = self.options.domain
+        self.every = every
+        self.url = url if url is not None else _device_url(dev)
+        # -- counters (status) --
+        self.published = 0
+        self.dropped = 0
+        self.commands = 0
+        self.command_errors = 0
+        self.last_command_error: Optional[str] = None
+        self.io_error: Optional[str] = None
+        self.commander = "none"      # "none" | "remote" | "silent"
+        self.message: Optional[str] = None
+        self._last_cmd = -math.inf   # monotonic time of the last accepted remote command
+        self._stream: Optional[tuple] = None   # (op, args, kwargs) of the remote servo_* stream
+        self._ramp_start: Optional[float] = None
+        self._cmd_lock = threading.RLock()
+        self._closed = False
+        self._close_lock = threading.Lock()
+        self._tokens: list = []
+        self._subs: list = []
+        self._queryables: list = []
+        self._topics: dict[str, _Topic] = {}
+        self._state_pub: Any = None
+        self._state_gid = b""
+        self._thread: Optional[threading.Thread] = None
+        self._stop = False
+        self._tap: Optional[Callable] = None
+        self.ring = TickRing(ring_capacity)
+        # -- the session and its declarations --
+        self.session = open_session(self.options)
+        try:
+            self._declare()
+            self.endpoints: tuple[str, ...] = self._resolve_endpoints(port0)
+            self._thread = threading.Thread(target=self._run, name="hapticbridge-serve-io", daemon=True)
+            self._thread.start()
+            self._tap = self.ring.make_tap()
+            dev.add_tap(self._tap)
+        except BaseException:
+            self._teardown()
+            raise
+
+    # -- declarations ---------------------------------------------------------------
+    def _declare(self) -> None:
+        import zenoh
+        ros2, s = self._ros2, self.session
+        dom, ns, node = self.domain, self.namespace, self.node_name
+        zid = str(s.zid())
+        qos = ros2.qos_string()
+        liv = s.liveliness()
+        self._tokens.append(liv.declare_token(ros2.node_token(dom, zid, 0, ns, node)))
+        eid = 0
+        for name in OUT_TOPICS:
+            ros_type = ros2.TOPICS[name][0]
+            tname = ros2.topic_name(ns, name)
+            key = ros2.topic_key(dom, tname, ros_type)
+            eid += 1
+            tok = ros2.entity_token(dom, zid, 0, eid, "MP", ns, node, tname, ros_type, qos)
+            pub = s.declare_publisher(key, encoding=zenoh.Encoding("application/cdr"))
+            gid = hashlib.sha256(tok.encode()).digest()[:16]
+            self._topics[name] = _Topic(name, key, pub, gid, self.every.get(name, 1), tok)
+            self._tokens.append(liv.declare_token(tok))
+        skey = native_key(dom, ns, "state")
+        self._state_pub = s.declare_publisher(skey)
+        self._state_gid = hashlib.sha256(f"{zid}/{skey}".encode()).digest()[:16]
+        if self.commands_enabled:
+            handlers = {"servo_cf": self._on_servo_cf, "servo_cp": self._on_servo_cp,
+                        "servo_jp": self._on_servo_jp, "state_command": self._on_state_command}
+            for name in IN_TOPICS:
+                ros_type = ros2.TOPICS[name][0]
+                tname = ros2.topic_name(ns, name)
+                key = ros2.topic_key(dom, tname, ros_type)
+                eid += 1
+                tok = ros2.entity_token(dom, zid, 0, eid, "MS", ns, node, tname, ros_type, qos)
+                self._subs.append(s.declare_subscriber(key, self._guarded(name, handlers[name])))
+                self._tokens.append(liv.declare_token(tok))
+            self._subs.append(s.declare_subscriber(native_key(dom, ns, "command"),
+                                                   self._guarded("command", self._on_native)))
+        self._queryables.append(s.declare_queryable(native_key(dom, ns, "info"), self._on_info))
+        self._queryables.append(s.declare_queryable(native_key(dom, ns, "stats"), self._on_stats))
+
+    def _resolve_endpoints(self, port0: bool) -> tuple[str, ...]:
+        """The listening locators: the admin space's (real ports) when a port was 0, else as
+        configured (the options' listen endpoints, or the config file's)."""
+        if port0:
+            zid = str(self.session.zid())
+            for reply in self.session.get(f"@/{zid}/{self.options.mode}", timeout=2.0):
+                if reply.ok is not None:
+                    try:
+                        locs = json.loads(reply.ok.payload.to_string()).get("locators") or []
+                    except (ValueError, AttributeError):
+                        continue
+                    if locs:
+                        return tuple(str(x) for x in locs)
+            raise NetError("serve(): the session gave no listening locator for a port-0 endpoint; "
+                           "pass an explicit port (listen=('tcp/127.0.0.1:7447',))")
+        if self.options.listen:
+            return tuple(self.options.listen)
+        try:
+            eps = json.loads(self.options_config_json("listen/endpoints"))
+        except Exception:  # noqa: BLE001 - no config: nothing listens
+            return ()
+        if isinstance(eps, dict):      # per-mode form {"peer": [...], "router": [...]}
+            eps = eps.get(self.options.mode, [])
+        return tuple(str(e) for e in eps or ())
+
+    def options_config_json(self, key: str) -> str:
+        from .session import build_config
+        return str(build_config(self.options).get_json(key))
+
+    # -- commands (zenoh callback threads) -----------------------------------------------
+    def _guarded(self, what: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        def callback(sample: Any) -> None:
+            try:
+                fn(sample)
+            except Exception as exc:  # noqa: BLE001 - a bad message is counted, never raised
+                self._refused(what, exc)
+        return callback
+
+    def _refused(self, what: str, exc: BaseException) -> None:
+        with self._cmd_lock:
+            self.command_errors += 1
+            self.last_command_error = f"{what}: {type(exc).__name__}: {exc}"
+
+    def _apply(self, op: str, args: tuple = (), kwargs: Optional[dict] = None) -> None:
+        """Apply one remote command through the device's own method (raises when refused)."""
+        kwargs = kwargs or {}
+        with self._cmd_lock:
+            if self._closed:
+                return
+            getattr(self.dev, op)(*args, **kwargs)
+            self.commands += 1
+            self._last_cmd = time.monotonic()
+            self._stream = (op, args, kwargs) if op in STREAMS else None
+            self._ramp_start = None
+            self.commander = "remote"
+            self.message = None
+
+    def _payload(self, sample: Any) -> bytes:
+        return bytes(sample.payload.to_bytes())
+
+    def _frame(self, frame_id: str, what: str) -> None:
+        base = self._ros2.BASE_FRAME
+        if frame_id not in ("", base):
+            raise CommandError(f"{what}: frame_id {frame_id!r} is not the bridge's base frame {base!r} "
+                               f"(no transform here: command in {base!r})")
+
+    def _on_servo_cf(self, sample: Any) -> None:
+        _, frame, force, _torque = self._cdr.decode_wrench_stamped(self._payload(sample))
+        self._frame(frame, "servo_cf")
+        self._apply("servo_cf", ([float(f) for f in force],))
+
+    def _on_servo_cp(self, sample: Any) -> None:
+        _, frame, p, _quat = self._cdr.decode_pose_stamped(self._payload(sample))
+        self._frame(frame, "servo_cp")
+        self._apply("servo_cp", ([float(x) for x in p],))
+
+    def _on_servo_jp(self, sample: Any) -> None:
+        _, _frame, got_names, got_position, _vel, _eff = self._cdr.decode_joint_state(self._payload(sample))
+        joints = self._ros2.JOINT_NAMES
+        names = list(got_names)
+        position = [float(x) for x in got_position]
+        if names:
+            if sorted(names) != sorted(joints) or len(names) != len(position):
+                raise CommandError(f"servo_jp: joint names {names} are not {list(joints)}")
+            position = [position[names.index(j)] for j in joints]
+        if len(position) != len(joints):
+            raise CommandError(f"servo_jp: {len(position)} joint positions, the device has {len(joints)}")
+        self._apply("servo_jp", (position,))
+
+    def _on_state_command(self, sample: Any) -> None:
+        text = self._cdr.decode_string(self._payload(sample)).strip()
+        if text not in STATE_COMMANDS:
+            raise CommandError(f"state_command: {text[:40]!r} is not one of {', '.join(STATE_COMMANDS)}")
+        self._apply(text)
+
+    def _on_native(self, sample: Any) -> None:
+        raw = self._payload(sample)
+        if len(raw) > 65536:
+            raise CommandError(f"command: {len(raw)} bytes is too long for a command")
+        try:
+            msg = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError) as exc:
+            raise CommandError(f"command: not JSON ({exc})") from None
+        if not isinstance(msg, dict):
+            raise CommandError("command: the payload must be a JSON object {op, args, kwargs, n}")
+        op = msg.get("op")
+        args = msg.get("args", [])
+        kwargs = msg.get("kwargs", {})
+        if op not in NATIVE_OPS:
+            raise CommandError(f"command: op {op!r} is not one of {', '.join(NATIVE_OPS)}")
+        if not isinstance(args, list) or not isinstance(kwargs, dict):
+            raise CommandError("command: args must be a list and kwargs an object")
+        self._apply(op, tuple(args), {str(k): v for k, v in kwargs.items()})
+
+    # -- the watchdog (I/O thread) --------------------------------------------------------
+    def _watchdog(self, now: float) -> None:
+        timeout = self.command_timeout
+        if timeout is None or self._stream is None:
+            return
+        with self._cmd_lock:
+            stream = self._stream
+            if stream is None or now - self._last_cmd <= timeout or self._closed:
+                return
+            if self._ramp_start is None:
+                self._ramp_start = now
+                self.commander = "silent"
+                self.message = (f"remote commander silent for more than {timeout * 1000:g} ms: "
+                                f"force ramped to zero over {self.ramp * 1000:g} ms, then free")
+            frac = 1.0 - (now - self._ramp_start) / self.ramp if self.ramp > 0 else 0.0
+            try:
+                if frac <= 0.0:
+                    self._stream = None
+                    self._ramp_start = None
+                    self.dev.free()
+                else:
+                    self._ramped(stream, frac)
+            except Exception as exc:  # noqa: BLE001 - faulted / closed: the output is zero anyway
+                self._stream = None
+                self._ramp_start = None
+                try:
+                    self.dev.free()
+                except Exception:  # noqa: BLE001
+                    pass
+                self.last_command_error = f"watchdog: {type(exc).__name__}: {exc}"
+
+    def _ramped(self, stream: tuple, frac: float) -> None:
+        """The stream's last command with its force (cf, jf) or gains (cp, jp) scaled by ``frac``."""
+        op, args, kwargs = stream
+        dev = self.dev
+        if op in ("servo_cf", "servo_jf"):
+            getattr(dev, op)([float(x) * frac for x in args[0]])
+            return
+        ctl = getattr(dev, "controller", None)
+        kw = dict(kwargs)
+        names: tuple[str, ...]
+        if op == "servo_cp":
+            names = ("stiffness", "damping", "clamp")
+            for i, a in enumerate(args[1:4]):
+                kw.setdefault(names[i], a)
+            defaults = {"stiffness": getattr(ctl, "cp_stiffness", 0.0), "damping": getattr(ctl, "cp_damping", 0.0),
+                        "joint_stiffness": getattr(ctl, "cp_joint_stiffness", 0.0),
+                        "joint_damping": getattr(ctl, "cp_joint_damping", 0.0)}
+        else:
+            names = ("kp", "kd")
+            for i, a in enumerate(args[1:3]):
+                kw.setdefault(names[i], a)
+            defaults = {"kp": getattr(ctl, "jp_kp", 0.0), "kd": getattr(ctl, "jp_kd", 0.0)}
+        for name, default in defaults.items():
+            kw[name] = _scaled(kw.get(name), default, frac)
+        getattr(dev, op)(args[0], **kw)
+
+    # -- publishing (I/O thread) ------------------------------------------------------------
+    def _run(self) -> None:
+        import zenoh.ext  # noqa: F401 - loaded here, once, not in the first publish
+        ring = self.ring
+        cdr, ros2 = self._cdr, self._ros2
+        unpack = _unpack
+        topics = self._topics
+        t_js, t_cp, t_cv = topics["measured_js"], topics["measured_cp"], topics["measured_cv"]
+        t_cf, t_bt, t_os = topics["measured_cf"], topics["buttons"], topics["operating_state"]
+        every_state = self.every["state"]
+        state_put, state_gid = self._state_pub.put, self._state_gid
+        att = ros2.encode_attachment
+        names = ros2.JOINT_NAMES
+        zero3 = (0.0, 0.0, 0.0)
+        Q, QD, P, V, OR, F, TQ = (ROW["q"], ROW["qd"], ROW["position"], ROW["velocity"],
+                                  ROW["orientation"], ROW["force"], ROW["torque"])
+        T, BT, FC, MC, HT = (ROW["t"].start, ROW["buttons"].start, ROW["fault_code"].start,
+                             ROW["mode_code"].start, ROW["host_t"].start)
+        enc_js, enc_cp, enc_tw = cdr.encode_joint_state, cdr.encode_pose_stamped, cdr.encode_twist_stamped
+        enc_wr, enc_joy = cdr.encode_wrench_stamped, cdr.encode_joy
+        next_n: Optional[int] = None
+        os_key: Optional[tuple] = None
+        os_bytes = b""
+        os_last = -math.inf
+        os_tick, os_ns = 0, 0
+        try:
+            while not self._stop:
+                ring.wait(IDLE)
+                if self._stop:
+                    break
+                head = ring.head
+                if next_n is None and ring.first is not None:
+                    next_n = ring.first
+                if next_n is not None:
+                    if head - next_n > ring.capacity:     # overwritten already
+                        self.dropped += head - ring.capacity - next_n
+                        next_n = head - ring.capacity
+                    while next_n < head and not self._stop:
+                        n = next_n
+                        next_n += 1
+                        raw = ring.read(n)
+                        if raw is None:
+                            self.dropped += 1
+                            continue
+                        v = unpack(raw)
+                        ns = int(v[HT] * 1e9)
+                        put = 0
+                        if n % t_js.every == 0:
+                            t_js.pub.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n, ns, t_js.gid))
+                            put += 1
+                        if n % t_cp.every == 0:
+                            t_cp.pub.put(enc_cp(ns, v[P], v[OR]), attachment=att(n, ns, t_cp.gid))
+                            put += 1
+                        if n % t_cv.every == 0:
+                            t_cv.pub.put(enc_tw(ns, v[V], zero3), attachment=att(n, ns, t_cv.gid))
+                            put += 1
+                        if n % t_cf.every == 0:
+                            t_cf.pub.put(enc_wr(ns, v[F], zero3), attachment=att(n, ns, t_cf.gid))
+                            put += 1
+                        if n % t_bt.every == 0:
+                            b = int(v[BT])
+                            t_bt.pub.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att(n, ns, t_bt.gid))
+                            put += 1
+                        if n % every_state == 0:
+                            state_put(raw, attachment=att(n, ns, state_gid))
+                            put += 1
+                        key = (int(v[FC]), int(v[MC]), self.commander, self.message)
+                        if key != os_key:
+                            os_key = key
+                            os_bytes = cdr.encode_string(self._operating_state(key, v[T], n))
+                            os_last = -math.inf
+                            os_tick, os_ns = n, ns
+                        now = time.monotonic()
+                        if now - os_last >= STATE_PERIOD:
+                            t_os.pub.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
+                            os_last = now
+                            put += 1
+                        self.published += put
+                now = time.monotonic()
+                self._watchdog(now)
+                if os_key is not None and (self.commander, self.message) != os_key[2:]:
+                    os_key = (os_key[0], os_key[1], self.commander, self.message)
+                    os_bytes = cdr.encode_string(self._operating_state(os_key, self.dev.time, os_tick))
+                    os_last = -math.inf
+                if os_key is not None and now - os_last >= STATE_PERIOD:
+                    t_os.pub.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
+                    os_last = now
+                    self.published += 1
+        except BaseException as exc:  # noqa: BLE001 - kept for status(); the subscribers see silence
+            self.io_error = f"{type(exc).__name__}: {exc}"
+
+    def _operating_state(self, key: tuple, t: float, tick: int) -> str:
+        from ..control import MODE_NAMES
+        fault_code, mode_code, commander, message = key
+        fault = None
+        if fault_code:
+            try:
+                fault = self.dev.fault
+            except Exception:  # noqa: BLE001 - closing
+                fault = None
+            if fault is None:
+                fault = f"fault code {fault_code}"
+        return json.dumps({"state": "FAULT" if fault_code else "ENABLED",
+                           "mode": MODE_NAMES.get(mode_code, str(mode_code)), "fault": fault,
+                           "commander": commander, "message": message, "t": t, "tick": tick})
+
+    # -- queryables (zenoh callback threads) -------------------------------------------------
+    def info_dict(self) -> dict:
+        """The ``info`` queryable's reply (see net_contract: device identity, model, limits…)."""
+        from .. import __version__
+        dev = self.dev
+        info = dev.info()
+        lim = dev.limits
+        return {"info": info.as_dict(), "model": dev.model.name,
+                "limits": {"max_force": lim.max_force, "max_stiffness": lim.max_stiffness,
+                           "max_damping": lim.max_damping},
+                "period": float(getattr(dev, "period", 0.001)), "clock": str(dev.clock),
+                "url": self.url, "command_timeout": self.command_timeout,
+                "decimation": dict(self.every), "version": __version__}
+
+    def _on_info(self, query: Any) -> None:
+        try:
+            query.reply(query.key_expr, json.dumps(self.info_dict(), default=str))
+        except Exception as exc:  # noqa: BLE001 - never raised in a zenoh thread
+            self._query_failed(query, exc)
+
+    def _on_stats(self, query: Any) -> None:
+        try:
+            s = dict(self.dev.stats())
+            s["serve"] = self.status()
+            query.reply(query.key_expr, json.dumps(s, default=str))
+        except Exception as exc:  # noqa: BLE001
+            self._query_failed(query, exc)
+
+    @staticmethod
+    def _query_failed(query: Any, exc: BaseException) -> None:
+        try:
+            query.reply_err(f"{type(exc).__name__}: {exc}")
+        except Exception:  # noqa: BLE001
+            pass
+
+    # -- status and life cycle ----------------------------------------------------------------
+    def status(self) -> dict:
+        """Counters for display (any thread): samples published, ring rows dropped, remote
+        commands applied and refused, the commander ("none", "remote", "silent"), the age of
+        the last remote command (s, None before one), the I/O thread's error, the endpoints."""
+        age = time.monotonic() - self._last_cmd
+        return {"published": self.published, "dropped": self.dropped, "commands": self.commands,
+                "command_errors": self.command_errors, "last_command_error": self.last_command_error,
+                "commander": self.commander, "message": self.message,
+                "last_command_age": age if math.isfinite(age) else None,
+                "io_error": self.io_error, "endpoints": list(getattr(self, "endpoints", ())),
+                "closed": self._closed}
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Stop publishing, undeclare the tokens, subscribers and queryables, close the
+        session; a remote commander's stream still active is ended with ``free()``. Idempotent."""
+        with self._close_lock:
+            if self._closed:
+                return
+            with self._cmd_lock:
+                self._closed = True
+                stream = self._stream
+                self._stream = None
+            if stream is not None:
+                try:
+                    self.dev.free()
+                except Exception:  # noqa: BLE001 - the device may be closing
+                    pass
+            self._teardown()
+
+    def _teardown(self) -> None:
+        self._closed = True
+        if self._tap is not None:
+            try:
+                self.dev.remove_tap(self._tap)
+            except Exception:  # noqa: BLE001
+                pass
+        self._stop = True
+        self.ring.wake()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        for group in (self._subs, self._queryables, self._tokens):
+            for ent in group:
+                try:
+                    ent.undeclare()
+                except Exception:  # noqa: BLE001 - the session may be gone
+                    pass
+            group.clear()
+        for t in self._topics.values():
+            try:
+                t.pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        if self._state_pub is not None:
+            try:
+                self._state_pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        try:
+            self.session.close()
+        except Exception:  # noqa: BLE001
+            pass
+        detach = getattr(self.dev, "_servers", None)
+        if isinstance(detach, list) and self in detach:
+            detach.remove(self)
+
+    def __enter__(self) -> "Server":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._closed else ", ".join(self.endpoints) or "no listener"
+        return f"<Server {self.namespace} domain={self.domain} {state}>"
+
+
+def _device_url(dev: Any) -> str:
+    try:
+        return str(dev.transport.url.text)
+    except AttributeError:
+        return str(getattr(dev, "url", ""))
+
+
+from ..recording.layout import SLOT_STRUCT as _SLOT  # noqa: E402
+
+_unpack = _SLOT.unpack
+
+
+def serve_device(dev: Any, **options: Any) -> Server:
+    """``Device.serve``: a Server of ``dev`` (a thread-mode Device), closed with it."""
+    server = Server(dev, **options)
+    servers = getattr(dev, "_servers", None)
+    if isinstance(servers, list):
+        servers.append(server)
+    return server
+
+
+class ServerProxy:
+    """``ProcessDevice.serve``: the Server runs in the servo process; this handle asks it
+    (``status()``, ``close()``) over the device's request pipe. Closed with the device."""
+
+    def __init__(self, call: Callable[..., Any], key: int, endpoints: Sequence[str],
+                 is_closed: Callable[[], bool]) -> None:
+        self._call, self._key = call, key
+        self.endpoints: tuple[str, ...] = tuple(endpoints)
+        self._is_closed = is_closed
+        self._closed = False
+        self._final: dict = {}
+
+    @property
+    def closed(self) -> bool:
+        return self._closed or self._is_closed()
+
+    def status(self) -> dict:
+        if self.closed:
+            return dict(self._final, closed=True)
+        return dict(self._call("serve_status", self._key))
+
+    def close(self) -> None:
+        if self.closed:
+            self._closed = True
+            return
+        self._closed = True
+        try:
+            self._final = dict(self._call("serve_stop", self._key))
+        except HapticBridgeError:   # the device closed meanwhile: its servers with it
+            pass
+
+    def __enter__(self) -> "ServerProxy":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"<Server (servo process) {', '.join(self.endpoints) or 'no listener'}>"

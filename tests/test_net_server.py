@@ -1,0 +1,427 @@
+"""dev.serve(): the CRTK topics on Zenoh as ROS 2 reads them, remote commands, the watchdog.
+
+Loopback only (tcp/127.0.0.1, free ports, multicast scouting off: net.session's
+defaults); every wait has a deadline; nothing asserts a rate or a latency. Payloads
+are read and written with rosbags (the reference CDR), keys and tokens with net.ros2.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import sys
+import threading
+import time
+import tracemalloc
+
+import numpy as np
+import pytest
+
+import hapticbridge as hb
+from hapticbridge.errors import CommandError
+from hapticbridge.net import ros2
+from hapticbridge.net.ring import TickRing
+from hapticbridge.net.server import IN_TOPICS, OUT_TOPICS, native_key
+from hapticbridge.net.session import NetOptions, free_port, open_session
+from hapticbridge.recording.layout import SLOT_STRUCT
+
+DEADLINE = 5.0
+
+
+@pytest.fixture(scope="module")
+def typestore():
+    from rosbags.typesys import Stores, get_typestore
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def key(topic: str, ns: str = "/omni", domain: int = 0) -> str:
+    return ros2.topic_key(domain, ros2.topic_name(ns, topic), ros2.TOPICS[topic][0])
+
+
+def wait_for(cond, what: str, deadline: float = DEADLINE):
+    end = time.monotonic() + deadline
+    while time.monotonic() < end:
+        value = cond()
+        if value:
+            return value
+        time.sleep(0.005)
+    raise AssertionError(f"timed out after {deadline} s waiting for {what}")
+
+
+class Collector:
+    """A plain-zenoh subscriber keeping (sequence_number, source_timestamp, payload) of each sample."""
+
+    def __init__(self, session, keyexpr: str) -> None:
+        self.samples: list = []
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(keyexpr, self._on)
+
+    def _on(self, sample) -> None:
+        seq, ts, _gid = ros2.decode_attachment(sample.attachment)
+        with self.lock:
+            self.samples.append((seq, ts, bytes(sample.payload.to_bytes())))
+
+    def snapshot(self) -> list:
+        with self.lock:
+            return list(self.samples)
+
+
+@contextlib.contextmanager
+def served(url: str = "mock://", *, start: bool = True, process: bool = False, **serve_kw):
+    """A device serving on a free loopback port, and a client session connected to it."""
+    port = free_port()
+    dev = hb.open(url, process=process)
+    client = None
+    try:
+        srv = dev.serve(listen=(f"tcp/127.0.0.1:{port}",), **serve_kw)
+        client = open_session(NetOptions(connect=(f"tcp/127.0.0.1:{port}",)))
+        if start:
+            dev.start()
+        yield dev, srv, client
+    finally:
+        if client is not None:
+            client.close()
+        dev.close()
+
+
+def linked(client, topic: str = "measured_cp") -> Collector:
+    """Subscribe ``topic`` and wait for its first sample (the link is up then)."""
+    col = Collector(client, key(topic))
+    wait_for(col.snapshot, f"the first {topic} sample")
+    return col
+
+
+def gapless(seqs: list, step: int = 1) -> bool:
+    return all(b - a == step for a, b in zip(seqs, seqs[1:]))
+
+
+def test_measured_cp_every_sample_in_order_decoding_to_the_device_state(typestore):
+    with served() as (dev, srv, client):
+        cp = linked(client)
+        wall0 = time.time()
+        states = []
+        end = time.monotonic() + 2.5
+        while time.monotonic() < end:
+            states.append(dev.state())
+            time.sleep(0.1)
+        tick_end = dev.state().tick
+        wait_for(lambda: cp.snapshot()[-1][0] >= tick_end, "the samples up to the last state read")
+        samples = cp.snapshot()
+        seqs = [s[0] for s in samples]
+        assert gapless(seqs), f"gaps in measured_cp sequence numbers: {sorted(set(range(seqs[0], seqs[-1])) - set(seqs))[:10]}"
+        assert seqs[-1] - seqs[0] > 100
+        by_tick = {s[0]: s for s in samples}
+        checked = 0
+        for st in states:
+            if st.tick not in by_tick:
+                continue
+            seq, ts, payload = by_tick[st.tick]
+            msg = typestore.deserialize_cdr(payload, "geometry_msgs/msg/PoseStamped")
+            assert msg.header.frame_id == ros2.BASE_FRAME == "base"
+            p, o = msg.pose.position, msg.pose.orientation
+            assert (p.x, p.y, p.z) == tuple(st.position)            # m, exactly the state's floats
+            assert np.allclose((o.x, o.y, o.z, o.w), st.orientation, atol=1e-12)
+            assert 0.05 < math.hypot(p.x, p.y, p.z) < 0.5            # metres, not millimetres
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            assert stamp == ts                                        # header.stamp = source_timestamp
+            assert abs(ts / 1e9 - wall0) < 60                         # the wall clock (time.time)
+            checked += 1
+        assert checked >= 5
+        assert srv.status()["io_error"] is None
+
+
+def test_the_other_topics_decode_to_the_same_tick(typestore):
+    with served() as (dev, srv, client):
+        cols = {t: Collector(client, key(t)) for t in ("measured_js", "measured_cv", "measured_cf", "buttons")}
+        state = Collector(client, native_key(0, "/omni", "state"))
+        linked(client)
+        wait_for(lambda: all(c.snapshot() for c in cols.values()) and state.snapshot(), "every topic")
+        st = dev.state()
+        wait_for(lambda: all(c.snapshot()[-1][0] >= st.tick for c in cols.values())
+                 and state.snapshot()[-1][0] >= st.tick, "the state's tick on every topic")
+        at = {t: {s[0]: s[2] for s in c.snapshot()} for t, c in cols.items()}
+        rows = {s[0]: s[2] for s in state.snapshot()}
+        js = typestore.deserialize_cdr(at["measured_js"][st.tick], "sensor_msgs/msg/JointState")
+        assert list(js.name) == list(ros2.JOINT_NAMES)
+        assert tuple(js.position) == tuple(st.q) and tuple(js.velocity) == tuple(st.qd)
+        assert tuple(js.effort) == tuple(st.torque)
+        cv = typestore.deserialize_cdr(at["measured_cv"][st.tick], "geometry_msgs/msg/TwistStamped")
+        assert (cv.twist.linear.x, cv.twist.linear.y, cv.twist.linear.z) == tuple(st.velocity)
+        assert (cv.twist.angular.x, cv.twist.angular.y, cv.twist.angular.z) == (0.0, 0.0, 0.0)
+        cf = typestore.deserialize_cdr(at["measured_cf"][st.tick], "geometry_msgs/msg/WrenchStamped")
+        assert (cf.wrench.force.x, cf.wrench.force.y, cf.wrench.force.z) == tuple(st.force)
+        joy = typestore.deserialize_cdr(at["buttons"][st.tick], "sensor_msgs/msg/Joy")
+        assert list(joy.buttons) == [st.buttons & 1, (st.buttons >> 1) & 1] and len(joy.axes) == 0
+        row = SLOT_STRUCT.unpack(rows[st.tick])           # the native stream: the ring record
+        assert len(rows[st.tick]) == SLOT_STRUCT.size == 320
+        assert row[0] == row[2] == st.tick and row[1] == st.t
+        assert abs(row[-1] - time.time()) < 60            # host_t: the serving host's wall clock
+
+
+def test_decimation_and_rate():
+    with served(decimation={"measured_cp": 5}, rate=250.0) as (dev, srv, client):
+        cp = linked(client)
+        js = linked(client, "measured_js")
+        wait_for(lambda: len(cp.snapshot()) > 20 and len(js.snapshot()) > 20, "a few decimated samples")
+        seqs = [s[0] for s in cp.snapshot()]
+        assert all(s % 5 == 0 for s in seqs) and gapless(seqs, 5)
+        jseqs = [s[0] for s in js.snapshot()]
+        assert all(s % 4 == 0 for s in jseqs) and gapless(jseqs, 4)     # 1000 Hz / 250 Hz
+
+
+def test_bad_options_are_refused_before_anything_opens():
+    with hb.open("mock://?realtime=0") as dev:
+        with pytest.raises(CommandError, match="unknown topic 'measured_xx'"):
+            dev.serve(decimation={"measured_xx": 2})
+        with pytest.raises(CommandError, match="int >= 1"):
+            dev.serve(decimation={"measured_cp": 0})
+        with pytest.raises(CommandError, match="rate"):
+            dev.serve(rate=float("nan"))
+        with pytest.raises(CommandError, match="command_timeout"):
+            dev.serve(command_timeout=-1.0)
+        with pytest.raises(CommandError, match="sequence of endpoints"):
+            dev.serve(listen="tcp/127.0.0.1:7447")
+        assert dev.pipeline.taps == ()
+
+
+def wrench(typestore, force, frame: str = "base") -> bytes:
+    M = typestore.types
+    V = M["geometry_msgs/msg/Vector3"]
+    ns = time.time_ns()
+    hdr = M["std_msgs/msg/Header"](stamp=M["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                                   frame_id=frame)
+    msg = M["geometry_msgs/msg/WrenchStamped"](header=hdr, wrench=M["geometry_msgs/msg/Wrench"](
+        force=V(*map(float, force)), torque=V(0.0, 0.0, 0.0)))
+    return bytes(typestore.serialize_cdr(msg, "geometry_msgs/msg/WrenchStamped"))
+
+
+def test_a_wrench_on_servo_cf_moves_the_device_as_a_local_servo_cf(typestore):
+    force = (1.5, 0.0, 0.0)
+    url = "mock://?hand=none&realtime=0"
+    with hb.open(url) as local:                      # the reference: servo_cf called here
+        p0 = local.measured_cp()
+        local.servo_cf(force)
+        local.run(0.3)
+        moved_local = local.measured_cp() - p0
+        cf_local = local.measured_cf()
+    with served(url, start=False, command_timeout=30.0) as (dev, srv, client):
+        cf = Collector(client, key("measured_cf"))
+        pub = client.declare_publisher(key("servo_cf"))
+        p0 = dev.measured_cp()
+
+        def applied():
+            pub.put(wrench(typestore, force))
+            return dev.state().mode == "cf" or time.sleep(0.02)
+        wait_for(applied, "the remote servo_cf applied")
+        assert srv.status()["commands"] >= 1 and srv.status()["commander"] == "remote"
+        dev.run(0.3)                                  # lock-step: the same ticks as the local run
+        assert np.array_equal(dev.measured_cp() - p0, moved_local)
+        assert np.array_equal(dev.measured_cf(), cf_local) and dev.state().force.tolist() == list(force)
+        assert moved_local[0] > 0.01                  # it did move, along +x
+        last = dev.state().tick
+
+        def seen():
+            got = [s for s in cf.snapshot() if s[0] == last]
+            return got[0] if got else None
+        sample = wait_for(seen, "measured_cf of the last tick")
+        msg = typestore.deserialize_cdr(sample[2], "geometry_msgs/msg/WrenchStamped")
+        assert (msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z) == force
+
+
+def test_silence_ramps_the_force_to_zero_and_operating_state_says_so(typestore):
+    with served("mock://?hand=none") as (dev, srv, client):
+        states = Collector(client, key("operating_state"))
+        wait_for(states.snapshot, "operating_state")
+        pub = client.declare_publisher(key("servo_cf"))
+
+        def applied():
+            pub.put(wrench(typestore, (0.0, 0.0, 1.0)))
+            time.sleep(0.005)
+            return dev.measured_cf()[2] == 1.0
+        wait_for(applied, "the force applied")
+        # silence: the watchdog ramps the force to zero, then free
+        wait_for(lambda: dev.state().mode == "free" and not dev.measured_cf().any(), "the force zeroed")
+        assert srv.status()["commander"] == "silent"
+
+        def says_silent():
+            for _seq, _ts, payload in reversed(states.snapshot()):
+                doc = json.loads(typestore.deserialize_cdr(payload, "std_msgs/msg/String").data)
+                return doc if doc["commander"] == "silent" else None
+        doc = wait_for(says_silent, "operating_state commander silent")
+        assert doc["state"] == "ENABLED" and doc["mode"] == "free" and doc["fault"] is None
+        assert "silent" in doc["message"] and "ramped to zero" in doc["message"]
+        # a new command resumes
+        wait_for(applied, "the force applied again")
+        assert srv.status()["commander"] == "remote" and srv.status()["message"] is None
+
+
+def test_bad_payloads_are_counted_and_ignored(typestore):
+    with served() as (dev, srv, client):
+        linked(client)
+        pubs = {t: client.declare_publisher(key(t)) for t in ("servo_cf", "servo_cp", "servo_jp", "state_command")}
+        native = client.declare_publisher(native_key(0, "/omni", "command"))
+        bad = [(pubs["servo_cf"], b"\x00\x01\x00\x00garbage"),
+               (pubs["servo_cf"], wrench(typestore, (float("nan"), 0.0, 0.0))),
+               (pubs["servo_cf"], wrench(typestore, (1.0, 0.0, 0.0), frame="world")),
+               (pubs["servo_cp"], b""),
+               (pubs["servo_jp"], b"\x00\x01\x00\x00"),
+               (pubs["state_command"], bytes(typestore.serialize_cdr(
+                   typestore.types["std_msgs/msg/String"](data="explode"), "std_msgs/msg/String"))),
+               (native, b"{not json"),
+               (native, json.dumps({"op": "close", "args": []}).encode()),
+               (native, json.dumps({"op": "servo_cp", "args": [[9.0, 9.0, 9.0]]}).encode()),   # unreachable
+               (native, json.dumps({"op": "servo_cf", "args": [[1, 2]]}).encode())]
+        for pub, payload in bad:
+            pub.put(payload)
+        wait_for(lambda: srv.status()["command_errors"] >= len(bad), "every bad message counted")
+        st = srv.status()
+        assert st["command_errors"] == len(bad) and st["commands"] == 0 and st["commander"] == "none"
+        assert st["last_command_error"] and st["io_error"] is None
+        assert dev.state().mode == "free" and not dev.measured_cf().any()
+        # the server still works: a good native command is applied
+        native.put(json.dumps({"op": "servo_cp", "args": [list(dev.measured_cp())],
+                               "kwargs": {"stiffness": 100.0}, "n": 1}).encode())
+        wait_for(lambda: dev.state().mode == "cp", "the good command applied")
+        assert srv.status()["commands"] == 1
+
+
+def test_a_latched_fault_shows_in_operating_state_and_refuses_commands(typestore):
+    with served() as (dev, srv, client):
+        states = Collector(client, key("operating_state"))
+        linked(client)
+
+        def boom(view):
+            raise RuntimeError("test fault")
+        dev.on_tick(boom)
+        wait_for(lambda: dev.fault, "the fault latched")
+
+        def faulted():
+            for _seq, _ts, payload in reversed(states.snapshot()):
+                doc = json.loads(typestore.deserialize_cdr(payload, "std_msgs/msg/String").data)
+                return doc if doc["state"] == "FAULT" else None
+        doc = wait_for(faulted, "operating_state FAULT")
+        assert "test fault" in doc["fault"] and doc["fault"] == dev.fault
+        client.put(key("servo_cf"), wrench(typestore, (0.5, 0.0, 0.0)))
+        wait_for(lambda: srv.status()["command_errors"] == 1, "the refused command counted")
+        assert "FaultError" in srv.status()["last_command_error"] and not dev.measured_cf().any()
+
+
+def test_queryables_info_and_stats():
+    with served(command_timeout=0.08) as (dev, srv, client):
+        linked(client)
+        replies = list(client.get(native_key(0, "/omni", "info"), timeout=DEADLINE))
+        info = json.loads(replies[0].ok.payload.to_string())
+        assert info["model"] == "OMNI" and info["info"]["transport"] == "mock"
+        assert info["limits"]["max_force"] == dev.limits.max_force
+        assert info["period"] == 0.001 and info["clock"] == "host" and info["command_timeout"] == 0.08
+        assert info["url"] == "mock://" and info["version"] == hb.__version__
+        replies = list(client.get(native_key(0, "/omni", "stats"), timeout=DEADLINE))
+        stats = json.loads(replies[0].ok.payload.to_string())
+        assert stats["serve"]["published"] > 0 and stats["serve"]["endpoints"] == list(srv.endpoints)
+        assert stats["fault"] is None and stats["clock"] == "host"
+
+
+def test_liveliness_tokens_of_the_node_publishers_and_subscriptions():
+    with served(start=False, node_name="omni_bridge") as (dev, srv, client):
+        zid = str(srv.session.zid())
+
+        def tokens():
+            found = [ros2.parse_token(str(r.ok.key_expr))
+                     for r in client.liveliness().get("@ros2_lv/**", timeout=2.0) if r.ok is not None]
+            mine = [t for t in found if t["session_id"] == zid]
+            return mine if len(mine) == 1 + len(OUT_TOPICS) + len(IN_TOPICS) else None
+        toks = wait_for(tokens, "the liveliness tokens")
+        nodes = [t for t in toks if t["kind"] == "NN"]
+        assert len(nodes) == 1 and nodes[0]["node_name"] == "omni_bridge" and nodes[0]["namespace"] == "/omni"
+        pubs = {t["topic"]: t for t in toks if t["kind"] == "MP"}
+        subs = {t["topic"]: t for t in toks if t["kind"] == "MS"}
+        assert set(pubs) == {f"/omni/{t}" for t in OUT_TOPICS}
+        assert set(subs) == {f"/omni/{t}" for t in IN_TOPICS}
+        for topic, t in list(pubs.items()) + list(subs.items()):
+            ros_type = ros2.TOPICS[topic.rsplit("/", 1)[1]][0]
+            assert t["ros_type"] == ros_type and t["hash"] == ros2.type_hash(ros_type)
+            assert t["node_name"] == "omni_bridge" and t["namespace"] == "/omni" and t["domain"] == 0
+        assert len({t["entity_id"] for t in toks if t["kind"] != "NN"}) == len(OUT_TOPICS) + len(IN_TOPICS)
+        srv.close()
+        srv.close()                                   # idempotent
+
+        def gone():
+            return not [r for r in client.liveliness().get("@ros2_lv/**", timeout=1.0)
+                        if r.ok is not None and zid in str(r.ok.key_expr)]
+        wait_for(gone, "the tokens undeclared")
+        assert srv.status()["closed"] and dev.pipeline.taps == ()
+
+
+def test_port_zero_tells_the_real_port_and_closes_with_the_device():
+    dev = hb.open("mock://")
+    try:
+        srv = dev.serve(listen=("tcp/127.0.0.1:0",))
+        (ep,) = srv.endpoints
+        assert ep.startswith("tcp/127.0.0.1:") and int(ep.rsplit(":", 1)[1]) > 0
+        client = open_session(NetOptions(connect=srv.endpoints))
+        try:
+            dev.start()
+            linked(client)
+        finally:
+            client.close()
+    finally:
+        dev.close()
+    assert srv.closed and srv.status()["closed"]
+
+
+def test_the_tap_allocates_nothing_that_outlives_it():
+    """The servo thread's share of serving: one pack_into into the preallocated ring."""
+    with hb.open("mock://?realtime=0") as dev:
+        dev.run(0.01)
+        ring = TickRing(64)
+        tap = ring.make_tap()
+        view = dev.pipeline.observer
+        base = view.tick
+        for i in range(100):                      # warm up (the quaternion cache, the ints)
+            tap(view)
+        blocks = sys.getallocatedblocks()
+        tracemalloc.start()
+        try:
+            before = tracemalloc.take_snapshot()
+            for i in range(5000):
+                tap(view)
+            after = tracemalloc.take_snapshot()
+        finally:
+            tracemalloc.stop()
+        grown = sum(d.size_diff for d in after.compare_to(before, "filename")
+                    if d.traceback[0].filename.endswith(("net/ring.py", "pipeline.py", "view.py")))
+        assert grown <= 0, after.compare_to(before, "lineno")[:5]
+        assert sys.getallocatedblocks() - blocks < 200
+        row = ring.read(base)
+        assert row is not None and SLOT_STRUCT.unpack(row)[0] == base
+
+
+def test_the_ring_counts_what_it_overwrote():
+    with hb.open("mock://?realtime=0") as dev:
+        ring = TickRing(16)
+        tap = ring.make_tap()
+        dev.add_tap(tap)
+        dev.run(0.04)                                 # 40 ticks into 16 rows
+        assert ring.head == dev.state().tick + 1       # the row of tick n is n's (TickView.tick)
+        newest = ring.head - 1
+        assert ring.read(newest) is not None and ring.read(newest - 16) is None
+        assert SLOT_STRUCT.unpack(ring.read(newest))[2] == newest
+        dev.remove_tap(tap)
+
+
+@pytest.mark.slow
+def test_process_device_serves_from_its_servo_process(typestore):
+    with served(process=True) as (dev, srv, client):
+        cp = linked(client)
+        wait_for(lambda: len(cp.snapshot()) > 200, "a few hundred samples")
+        seqs = [s[0] for s in cp.snapshot()]
+        assert gapless(seqs)
+        msg = typestore.deserialize_cdr(cp.snapshot()[-1][2], "geometry_msgs/msg/PoseStamped")
+        assert msg.header.frame_id == "base" and 0.05 < msg.pose.position.x < 0.5
+        st = srv.status()
+        assert st["published"] > 0 and st["io_error"] is None
+        client.put(key("servo_cf"), wrench(typestore, (0.0, 0.0, 0.5)))
+        wait_for(lambda: srv.status()["commands"] == 1, "the command taken in the servo process")
+        dev.close()
+        assert srv.closed
+        srv.close()

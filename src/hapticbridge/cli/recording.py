@@ -25,6 +25,12 @@ def register(sub) -> None:
     p.add_argument("url", help="device URL, e.g. mock:// or serial:/dev/ttyACM0")
     p.add_argument("-o", "--output", required=True,
                    help="the .mcap file to write (an existing file that is not a recording: only with --force)")
+    p.add_argument("--profile", choices=("default", "ros2"), default="default",
+                   help="default: hapticbridge.OmniState every tick + Foxglove topics; ros2: the CRTK topics "
+                        "(measured_js/cp/cv/cf, buttons, operating_state) as ROS 2 CDR messages, one each per "
+                        "tick, that ros2 bag info / play read (Jazzy or later)")
+    p.add_argument("--namespace", default=None,
+                   help="--profile ros2: the topics' namespace (default /omni)")
     p.add_argument("--force", action="store_true", help="overwrite the output even if it is not an MCAP recording")
     p.add_argument("--seconds", type=seconds, default=None,
                    help="stop after this much device time (s; whole servo ticks, at least one)")
@@ -32,7 +38,8 @@ def register(sub) -> None:
     p.add_argument("--hold", action="store_true", help="hold the present pose instead of free")
     p.add_argument("--plot", metavar="PNG", default=None, help="also write the summary plot here")
     p.add_argument("--viz-every", type=int, default=10,
-                   help="ticks between Foxglove pose/tf/joint messages (default 10; /omni/state has every tick)")
+                   help="ticks between Foxglove pose/tf/joint messages (default 10; /omni/state has every tick; "
+                        "not with --profile ros2)")
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     p.add_argument("--rt", action="store_true", help="SCHED_FIFO for the servo thread when permitted")
     p.add_argument("--cpu", type=int, default=None, help="pin the servo thread to this CPU")
@@ -152,6 +159,17 @@ def _progress(rec, dev) -> str:
 def cmd_record(args) -> int:
     import hapticbridge as hb
     from ..record import Recorder, RecordingError
+    if args.namespace is not None and args.profile != "ros2":
+        print("record: --namespace applies to --profile ros2 (the default profile's topics are fixed)",
+              file=sys.stderr)
+        return 2
+    if args.namespace is not None:
+        from ..recording.ros2 import check_namespace
+        try:
+            check_namespace(args.namespace)
+        except ValueError as exc:
+            print(f"record: {exc}", file=sys.stderr)
+            return 2
     if not check_target(args, "record", "output"):
         return 1
     if args.plot and not _output_folder(args.plot, "record"):
@@ -163,7 +181,8 @@ def cmd_record(args) -> int:
         if args.hold:
             dev.hold()
         view = start_live(dev, args)   # first: a busy port leaves no file behind
-        rec = Recorder(dev, args.output, viz_every=args.viz_every, compression=args.compression)
+        options = dict(profile="ros2", namespace=args.namespace) if args.profile == "ros2" else {}
+        rec = Recorder(dev, args.output, viz_every=args.viz_every, compression=args.compression, **options)
         try:
             rec.start()
         except RecordingError as exc:

@@ -134,7 +134,8 @@ def iter_records(f: BinaryIO, damaged: list) -> Iterator:
 
 
 def load(path: Union[str, os.PathLike]) -> Recording:
-    """Load a recording (``/omni/state`` of a hapticbridge MCAP file) into arrays.
+    """Load a recording (``/omni/state`` of a hapticbridge MCAP file, or the CRTK topics of
+    a ``profile="ros2"`` one: recording/ros2.load_ros2) into arrays.
 
     Robust to a truncated tail: returns every complete chunk before it and
     sets ``truncated``. A chunk that fails its CRC is skipped (its ticks are
@@ -142,7 +143,7 @@ def load(path: Union[str, os.PathLike]) -> Recording:
     (RecordingDamagedWarning). Raises RecordingError if the file is not MCAP
     or holds no ``/omni/state`` channel.
     """
-    from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
+    from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 
     path = os.fspath(path)
     try:
@@ -154,9 +155,13 @@ def load(path: Union[str, os.PathLike]) -> Recording:
     metadata: dict = {}
     truncated = True
     damaged: list = []
+    ros2 = False
     with f:
         try:
             for rec in iter_records(f, damaged):
+                if isinstance(rec, Header) and rec.profile == "ros2":
+                    ros2 = True          # a ROS 2 form recording (recording/ros2.py)
+                    break
                 if isinstance(rec, Message):
                     if rec.channel_id == state_cid:
                         chunks.append(rec.data)
@@ -181,6 +186,9 @@ def load(path: Union[str, os.PathLike]) -> Recording:
         except Exception as exc:  # noqa: BLE001 - a torn tail: keep what was complete
             if not schemas and state_cid is None and not metadata:
                 raise RecordingError(f"{path} is not a readable MCAP file: {type(exc).__name__}: {exc}") from exc
+    if ros2:
+        from .ros2 import load_ros2
+        return load_ros2(path)
     if damaged:
         warnings.warn(f"{path}: {len(damaged)} damaged part(s) skipped: {damaged[0]}"
                       + (" (and more: Recording.damaged)" if len(damaged) > 1 else ""),

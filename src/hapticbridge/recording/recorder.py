@@ -108,13 +108,18 @@ class Recorder:
     (10; 0 = none; ``/omni/state`` always has every tick); ``compression``
     "zstd" | "lz4" | "none"; ``flush_interval`` seconds between chunk closes
     (≤ 1); ``max_file_bytes`` stop with an error past this size;
-    ``start_timeout`` seconds to wait for the writer process.
+    ``start_timeout`` seconds to wait for the writer process; ``profile``
+    "default" (the topics above) or "ros2" (the CRTK topics as ROS 2 CDR
+    messages that ``ros2 bag info/play`` read, under ``namespace``, default
+    "/omni"; ``viz_every`` does not apply: see recording/ros2.py).
     """
 
     def __init__(self, dev: Any, path: Union[str, "os.PathLike[str]"], *, capacity: int = 16384,
                  viz_every: int = 10, compression: str = "zstd", flush_interval: float = 0.5,
                  max_file_bytes: Optional[int] = None, start_timeout: float = 60.0,
-                 chunk_size: int = 4 << 20) -> None:
+                 chunk_size: int = 4 << 20, profile: str = "default",
+                 namespace: Optional[str] = None) -> None:
+        from .ros2 import DEFAULT_NAMESPACE, check_namespace, check_profile
         if not hasattr(dev, "add_tap"):
             raise TypeError(f"Recorder needs a Device (thread mode, with add_tap), got {dev!r}")
         if not (isinstance(flush_interval, (int, float)) and 0.01 <= flush_interval <= 1.0):
@@ -125,6 +130,11 @@ class Recorder:
             raise ValueError(f"compression must be one of zstd, lz4, none, got {compression!r}")
         if not isinstance(viz_every, int) or viz_every < 0:
             raise ValueError(f"viz_every must be an int >= 0 (0: no Foxglove topics), got {viz_every!r}")
+        self.profile = check_profile(profile)
+        if namespace is not None and self.profile != "ros2":
+            raise ValueError(f"namespace applies to profile='ros2' (the default profile's topics are "
+                             f"fixed), got namespace={namespace!r} with profile={profile!r}")
+        self.namespace = check_namespace(DEFAULT_NAMESPACE if namespace is None else namespace)
         self.dev = dev
         self.path = os.fspath(path)
         if os.path.isdir(self.path):
@@ -161,8 +171,11 @@ class Recorder:
                 raise
             t0 = float(self.dev.time)
             sink_options = dict(metadata=meta, epoch_ns=time.time_ns(), t0=t0,
-                                viz_every=self.viz_every, compression=self.compression,
-                                chunk_size=self.chunk_size)
+                                compression=self.compression, chunk_size=self.chunk_size)
+            if self.profile == "ros2":
+                sink_options.update(profile="ros2", namespace=self.namespace, host_t0=time.perf_counter())
+            else:
+                sink_options.update(viz_every=self.viz_every)
             cfg = {"ring": ring.name, "capacity": self.capacity, "path": os.path.abspath(self.path),
                    "sink_options": sink_options, "flush_interval": self.flush_interval,
                    "max_file_bytes": self.max_file_bytes, "owner_pid": os.getpid()}

@@ -273,6 +273,16 @@ def _describe(exc: BaseException, path: str) -> str:
     return f"recording to {path} failed: {type(exc).__name__}: {exc}"
 
 
+def make_sink(path: str, sink_options: dict):
+    """The sink of the options' ``profile``: "default" (McapSink) or "ros2" (ros2.Ros2Sink)."""
+    options = dict(sink_options)
+    profile = options.pop("profile", "default")
+    if profile == "ros2":
+        from .ros2 import Ros2Sink
+        return Ros2Sink(path, **options)
+    return McapSink(path, **options)
+
+
 def writer_main(ring_name: str, capacity: int, path: str, sink_options: dict, final_source=None,
                 flush_interval: float = 0.5, poll_interval: float = 0.01,
                 max_file_bytes: Optional[int] = None, owner_pid: Optional[int] = None,
@@ -297,7 +307,7 @@ def writer_main(ring_name: str, capacity: int, path: str, sink_options: dict, fi
             import signal
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
             resource.setrlimit(resource.RLIMIT_FSIZE, (int(max_file_bytes), resource.RLIM_INFINITY))
-        sink = McapSink(path, **sink_options)
+        sink = make_sink(path, sink_options)
         ring.set_status("running")
         last_flush = time.monotonic()
         unflushed = 0

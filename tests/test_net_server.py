@@ -22,7 +22,7 @@ from hapticbridge.errors import CommandError
 from hapticbridge.net import ros2
 from hapticbridge.net.ring import TickRing
 from hapticbridge.net.server import IN_TOPICS, OUT_TOPICS, native_key
-from hapticbridge.net.session import NetOptions, free_port, open_session
+from hapticbridge.net.session import NetError, NetOptions, free_port, open_session
 from hapticbridge.recording.layout import SLOT_STRUCT
 
 DEADLINE = 5.0
@@ -181,7 +181,11 @@ def test_bad_options_are_refused_before_anything_opens():
             dev.serve(command_timeout=-1.0)
         with pytest.raises(CommandError, match="sequence of endpoints"):
             dev.serve(listen="tcp/127.0.0.1:7447")
-        assert dev.pipeline.taps == ()
+        with pytest.raises(NetError):      # plaintext off this machine: refused before it listens
+            dev.serve(listen=(f"tcp/0.0.0.0:{free_port()}",))
+        with pytest.raises(NetError, match="command_subjects"):    # access control needs mutual TLS
+            dev.serve(listen=(f"tcp/127.0.0.1:{free_port()}",), command_subjects=("commander",))
+        assert dev.pipeline.taps == () and dev._servers == []
 
 
 def wrench(typestore, force, frame: str = "base") -> bytes:
@@ -246,8 +250,8 @@ def test_silence_ramps_the_force_to_zero_and_operating_state_says_so(typestore):
         def says_silent():
             for _seq, _ts, payload in reversed(states.snapshot()):
                 doc = json.loads(typestore.deserialize_cdr(payload, "std_msgs/msg/String").data)
-                return doc if doc["commander"] == "silent" else None
-        doc = wait_for(says_silent, "operating_state commander silent")
+                return doc if doc["commander"] == "silent" and doc["mode"] == "free" else None
+        doc = wait_for(says_silent, "operating_state commander silent, mode free")   # cf while ramping
         assert doc["state"] == "ENABLED" and doc["mode"] == "free" and doc["fault"] is None
         assert "silent" in doc["message"] and "ramped to zero" in doc["message"]
         # a new command resumes

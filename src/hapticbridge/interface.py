@@ -131,7 +131,8 @@ class DeviceInterface(Protocol):
               tls_ca: Optional[str] = None, tls_cert: Optional[str] = None, tls_key: Optional[str] = None,
               rate: Optional[float] = None, decimation: Optional[dict] = None,
               command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
-              node_name: str = "hapticbridge", commands: bool = True) -> Any:
+              node_name: str = "hapticbridge", commands: bool = True, insecure: bool = False,
+              command_subjects: Sequence[str] = ()) -> Any:
         """Serve the device on Zenoh (CRTK topics in ROS 2 form, remote commands); a Server."""
 
     @property

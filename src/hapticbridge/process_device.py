@@ -555,7 +555,8 @@ class ProcessDevice:
               tls_ca: Optional[str] = None, tls_cert: Optional[str] = None, tls_key: Optional[str] = None,
               rate: Optional[float] = None, decimation: Optional[dict] = None,
               command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
-              node_name: str = "hapticbridge", commands: bool = True) -> Any:
+              node_name: str = "hapticbridge", commands: bool = True, insecure: bool = False,
+              command_subjects: Sequence[str] = ()) -> Any:
         """Serve the device on Zenoh from the servo process (as ``Device.serve``; the Zenoh
         session and its I/O thread live there, beside the pipeline): a handle with
         ``endpoints``, ``status()`` and ``close()``, closed with the device."""
@@ -570,7 +571,8 @@ class ProcessDevice:
                                     tls_ca=tls[0], tls_cert=tls[1], tls_key=tls[2], rate=rate,
                                     decimation=None if decimation is None else dict(decimation),
                                     command_timeout=command_timeout, ramp=ramp, node_name=node_name,
-                                    commands=commands)
+                                    commands=commands, insecure=insecure,
+                                    command_subjects=tuple(command_subjects))
         return ServerProxy(self._call, key, endpoints, lambda: self._closed)
 
     def __repr__(self) -> str:

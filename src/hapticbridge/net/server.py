@@ -39,7 +39,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 from ..errors import CommandError, HapticBridgeError
 from .ring import ROW, TickRing
-from .session import NetError, NetOptions, open_session
+from .session import NetError, NetOptions, build_config, open_session, parse_endpoint
 
 __all__ = ["Server", "ServerProxy", "OUT_TOPICS", "IN_TOPICS", "NATIVE_OPS", "STATE_COMMANDS",
            "native_key", "serve_device"]
@@ -106,8 +106,9 @@ class Server:
                  tls_cert: Optional[str] = None, tls_key: Optional[str] = None,
                  rate: Optional[float] = None, decimation: Optional[Mapping[str, int]] = None,
                  command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
-                 node_name: str = "hapticbridge", commands: bool = True,
-                 ring_capacity: int = 4096, url: Optional[str] = None) -> None:
+                 node_name: str = "hapticbridge", commands: bool = True, insecure: bool = False,
+                 command_subjects: Sequence[str] = (), ring_capacity: int = 4096,
+                 url: Optional[str] = None) -> None:
         from . import cdr, ros2
         self._cdr, self._ros2 = cdr, ros2
         self.dev = dev
@@ -141,13 +142,18 @@ class Server:
             raise CommandError(f"serve(): node_name must be a plain ROS node name, got {node_name!r}")
         self.node_name = node_name
         self.commands_enabled = bool(commands)
-        listen_t, connect_t = tuple(listen), tuple(connect)
-        port0 = any(ep.rsplit(":", 1)[-1] == "0" for ep in listen_t)
-        extra = (("adminspace/enabled", True),) if port0 else ()
+        if isinstance(command_subjects, str):
+            raise CommandError("serve(): command_subjects takes a sequence of certificate common names")
         cfg = os.fspath(zenoh_config) if zenoh_config is not None else None
-        self.options = NetOptions.from_env(listen=listen_t, connect=connect_t, namespace=namespace,
-                                           domain=domain, tls_ca=tls_ca, tls_cert=tls_cert,
-                                           tls_key=tls_key, config_file=cfg, extra=extra)
+        options = NetOptions.from_env(listen=tuple(listen), connect=tuple(connect), namespace=namespace,
+                                      domain=domain, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key,
+                                      config_file=cfg, insecure=bool(insecure),
+                                      command_subjects=tuple(command_subjects))
+        configured = _listen_endpoints(options)
+        port0 = any(parse_endpoint(ep)[2] == 0 for ep in configured)
+        if port0:      # the real port is only told by the session's admin space (read-only)
+            options = options.with_(extra=options.extra + (("adminspace/enabled", True),))
+        self.options = options
         self.namespace = self.options.namespace
         self.domain = self.options.domain
         self.every = every
@@ -181,7 +187,7 @@ class Server:
         self.session = open_session(self.options)
         try:
             self._declare()
-            self.endpoints: tuple[str, ...] = self._resolve_endpoints(port0)
+            self.endpoints: tuple[str, ...] = self._resolve_endpoints(port0, configured)
             self._thread = threading.Thread(target=self._run, name="hapticbridge-serve-io", daemon=True)
             self._thread.start()
             self._tap = self.ring.make_tap()
@@ -229,7 +235,7 @@ class Server:
         self._queryables.append(s.declare_queryable(native_key(dom, ns, "info"), self._on_info))
         self._queryables.append(s.declare_queryable(native_key(dom, ns, "stats"), self._on_stats))
 
-    def _resolve_endpoints(self, port0: bool) -> tuple[str, ...]:
+    def _resolve_endpoints(self, port0: bool, configured: tuple[str, ...]) -> tuple[str, ...]:
         """The listening locators: the admin space's (real ports) when a port was 0, else as
         configured (the options' listen endpoints, or the config file's)."""
         if port0:
@@ -244,19 +250,7 @@ class Server:
                         return tuple(str(x) for x in locs)
             raise NetError("serve(): the session gave no listening locator for a port-0 endpoint; "
                            "pass an explicit port (listen=('tcp/127.0.0.1:7447',))")
-        if self.options.listen:
-            return tuple(self.options.listen)
-        try:
-            eps = json.loads(self.options_config_json("listen/endpoints"))
-        except Exception:  # noqa: BLE001 - no config: nothing listens
-            return ()
-        if isinstance(eps, dict):      # per-mode form {"peer": [...], "router": [...]}
-            eps = eps.get(self.options.mode, [])
-        return tuple(str(e) for e in eps or ())
-
-    def options_config_json(self, key: str) -> str:
-        from .session import build_config
-        return str(build_config(self.options).get_json(key))
+        return configured
 
     # -- commands (zenoh callback threads) -----------------------------------------------
     def _guarded(self, what: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
@@ -620,6 +614,16 @@ class Server:
     def __repr__(self) -> str:
         state = "closed" if self._closed else ", ".join(self.endpoints) or "no listener"
         return f"<Server {self.namespace} domain={self.domain} {state}>"
+
+
+def _listen_endpoints(options: NetOptions) -> tuple[str, ...]:
+    """The endpoints a session of ``options`` listens on: the options' own, else the config file's."""
+    if options.listen or not options.config_file:
+        return tuple(options.listen)
+    eps = json.loads(build_config(options).get_json("listen/endpoints"))
+    if isinstance(eps, dict):      # the per-mode form {"peer": [...], "router": [...]}
+        eps = eps.get(options.mode, [])
+    return tuple(str(e) for e in eps or ())
 
 
 def _device_url(dev: Any) -> str:

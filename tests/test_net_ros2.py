@@ -192,18 +192,32 @@ def test_tokens_refuse_bad_fields():
 GID = bytes(range(0xA0, 0xB0))
 
 
-def test_attachment_round_trip():
+@pytest.mark.parametrize("labeled", [False, True])
+def test_attachment_round_trip(labeled):
     for seq, t in ((0, 0), (1, 1_765_000_000_123_456_789), ((1 << 63) - 1, -(1 << 63))):
-        assert ros2.decode_attachment(ros2.encode_attachment(seq, t, GID)) == (seq, t, GID)
+        assert ros2.decode_attachment(ros2.encode_attachment(seq, t, GID, labeled=labeled)) == (seq, t, GID)
     zenoh = pytest.importorskip("zenoh")
-    a = ros2.encode_attachment(5, 6, GID)
+    a = ros2.encode_attachment(5, 6, GID, labeled=labeled)
     assert isinstance(a, bytes)
     assert ros2.decode_attachment(zenoh.ZBytes(a)) == (5, 6, GID)
+    np = pytest.importorskip("numpy")
+    assert ros2.decode_attachment(ros2.encode_attachment(np.int64(5), np.uint64(6), bytearray(GID),
+                                                         labeled=labeled)) == (5, 6, GID)
 
 
-def test_attachment_byte_layout():
+def test_attachment_byte_layout_of_todays_jazzy():
+    """rmw_zenoh on Jazzy from 0.2.4 (rmw_zenoh #605, the backport of #601), Kilted, rolling:
+    int64, int64, then the gid as zenoh-cpp writes a std::array<uint8_t, 16> (a sequence:
+    LEB128 length 16 + bytes). The facts file describes the older labeled layout (below); the
+    package wins, so this is the default."""
     a = ros2.encode_attachment(1234, 5678, GID)
+    assert a == struct.pack("<qq", 1234, 5678) + b"\x10" + GID
+    assert len(a) == 33
+
+
+def test_attachment_byte_layout_of_the_facts_file_jazzy_before_0_2_4():
     # zenoh-ext: a string is its LEB128 length + UTF-8; an int64 is 8 bytes LE; a buffer is length + bytes
+    a = ros2.encode_attachment(1234, 5678, GID, labeled=True)
     expected = (b"\x0f" + b"sequence_number" + struct.pack("<q", 1234)
                 + b"\x10" + b"source_timestamp" + struct.pack("<q", 5678)
                 + b"\x0a" + b"source_gid" + b"\x10" + GID)
@@ -217,14 +231,23 @@ def test_attachment_refuses_bad_values_and_bytes():
     with pytest.raises(ros2.Ros2Error, match="int64"):
         ros2.encode_attachment(1 << 63, 2, GID)
     with pytest.raises(ros2.Ros2Error, match="int64"):
-        ros2.encode_attachment(1, 2.5, GID)
-    good = ros2.encode_attachment(1, 2, GID)
-    for bad in (b"", good[:-1], good + b"\x00", good.replace(b"source_gid", b"source_gie"),
-                good.replace(b"\x10" + GID, b"\x04" + GID[:4])):
-        with pytest.raises(ros2.Ros2Error):
-            ros2.decode_attachment(bad)
+        ros2.encode_attachment(1, 2.5, GID)         # not quietly 2
+    with pytest.raises(ros2.Ros2Error, match="int64"):
+        ros2.encode_attachment(True, 2, GID)
+    for labeled in (False, True):
+        good = ros2.encode_attachment(1, 2, GID, labeled=labeled)
+        for bad in (b"", good[:-1], good + b"\x00", good.replace(b"\x10" + GID, b"\x04" + GID[:4])):
+            with pytest.raises(ros2.Ros2Error):
+                ros2.decode_attachment(bad)
+    labeled = ros2.encode_attachment(1, 2, GID, labeled=True)
+    with pytest.raises(ros2.Ros2Error, match="keys"):
+        ros2.decode_attachment(labeled.replace(b"source_gid", b"source_gie"))
+    with pytest.raises(ros2.Ros2Error, match="malformed"):
+        ros2.decode_attachment(labeled.replace(b"\x0fsequence", b"\x0f\xff\xfequence"))   # not UTF-8
     with pytest.raises(ros2.Ros2Error, match="no attachment"):
         ros2.decode_attachment(None)
+    with pytest.raises(ros2.Ros2Error, match="bytes"):
+        ros2.decode_attachment(12.5)
 
 
 @pytest.mark.slow

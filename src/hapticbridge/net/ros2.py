@@ -9,7 +9,8 @@ What a ROS 2 node on ``rmw_zenoh`` needs to see the bridge as one of its own:
   subscription (``MS``) (``node_token``, ``entity_token``, ``parse_token``), with names
   mangled ``/`` -> ``%`` (``mangle``) and the compact QoS string (``qos_string``);
 - the attachment of every sample: sequence number, source timestamp (ns) and the
-  publisher's 16-byte gid in the zenoh-ext serialization (``encode_attachment``).
+  publisher's 16-byte gid in the zenoh-ext serialization (``encode_attachment``; the
+  layout of today's Jazzy rmw_zenoh, which differs from the facts file's: see there).
 
 Sources: the facts file (../shared/ros2-zenoh.md) and ros2/rmw_zenoh's own
 ``liveliness_utils.cpp`` / ``qos.cpp`` / ``attachment_helpers.cpp``. Where the
@@ -23,6 +24,7 @@ first attachment call (both cached).
 from __future__ import annotations
 
 import functools
+import operator
 import os
 import re
 from typing import Any, Optional
@@ -76,8 +78,6 @@ _NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
 _TYPE_RE = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)/([a-z]+)/([A-Za-z_][A-Za-z0-9_]*)")
 _DDS_RE = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)::([a-z]+)::dds_::([A-Za-z_][A-Za-z0-9_]*)_")
 _INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
-# 1+15 "sequence_number", 8, 1+16 "source_timestamp", 8, 1+10 "source_gid", 1+16 gid
-_ATTACHMENT_LEN = 77
 
 
 class Ros2Error(HapticBridgeError, ValueError):
@@ -345,47 +345,92 @@ def parse_token(key: str) -> dict:
 
 
 # ---------------------------------------------------------------------------- sample attachment
+#
+# rmw_zenoh has changed this layout twice with Zenoh 1.x, which is why it lives in one place:
+# - Jazzy 0.2.0-0.2.3 (and the facts file): the zenoh-ext serialization of the strings and
+#   values one after another: "sequence_number", int64, "source_timestamp", int64,
+#   "source_gid", 16 bytes (77 bytes) -- ``labeled=True`` here;
+# - Jazzy 0.2.4 on (April 2025, rmw_zenoh #605, the backport of rolling's #601 "Change
+#   serialization format in attachment_helpers.cpp"), Kilted and rolling: the same values
+#   without the key strings: int64, int64, the gid as a std::array<uint8_t, 16>, which
+#   zenoh-cpp writes as a sequence (LEB128 length 16 + the bytes) (33 bytes).
+# The facts file says the first; the package (today's Jazzy rmw_zenoh) says the second, and
+# a current Jazzy subscriber refuses the first (it reads the "sequence_number" string as
+# two int64 and then finds no 16-byte sequence). The package wins: the default is the
+# current layout; ``labeled=True`` writes the old one for a Jazzy node older than 0.2.4;
+# ``decode_attachment`` reads both (they differ in size).
+
+_ATT_POSITIONAL_LEN = 33      # 8 + 8 + 1 + 16
+_ATT_LABELED_LEN = 77         # 1+15 "sequence_number", 8, 1+16 "source_timestamp", 8, 1+10 "source_gid", 1+16
+
+
+_EXT: list = []     # zenoh.ext once loaded (a plain list lookup on the per-sample path)
+
 
 @functools.lru_cache(maxsize=1)
 def _zext() -> Any:
     import zenoh
     import zenoh.ext
+    _EXT[:] = [zenoh.ext]
     return zenoh, zenoh.ext
 
 
-@functools.lru_cache(maxsize=1)
-def _attachment_type() -> Any:
+@functools.lru_cache(maxsize=2)
+def _attachment_type(labeled: bool) -> Any:
     _, ext = _zext()
     generic: Any = tuple
-    return generic[str, ext.Int64, str, ext.Int64, str, bytes]
+    if labeled:
+        return generic[str, ext.Int64, str, ext.Int64, str, bytes]
+    return generic[ext.Int64, ext.Int64, bytes]
 
 
-def encode_attachment(seq: int, source_timestamp_ns: int, gid: bytes) -> bytes:
-    """The attachment rmw_zenoh (Jazzy, Zenoh 1.x) puts on every sample: the zenoh-ext
-    serialization of ``"sequence_number"``, int64 ``seq``, ``"source_timestamp"``, int64
-    ``source_timestamp_ns`` (wall clock, ns), ``"source_gid"``, the 16-byte ``gid``
-    (length-prefixed), one after another.
+def _as_int(value: Any, what: str) -> int:
+    if isinstance(value, bool):
+        raise Ros2Error(f"{what} must be an int64, not {value!r}")
+    try:
+        return operator.index(value)
+    except TypeError:
+        raise Ros2Error(f"{what} must be an int64, not {value!r}") from None
 
-    THE one place this layout lives: rmw_zenoh has changed it before (key/value strings
-    before Zenoh 1.0; the newest rolling drops the key strings) and may again. The
-    binding's tuple serialization is the elements concatenated (no count), which is
-    exactly "one after another" (a list would be refused: mixed types)."""
-    if isinstance(seq, bool) or not isinstance(seq, int) or not _INT64_MIN <= seq <= _INT64_MAX:
+
+def encode_attachment(seq: int, source_timestamp_ns: int, gid: bytes, *, labeled: bool = False) -> bytes:
+    """The attachment rmw_zenoh puts on every sample, in the zenoh-ext serialization:
+    int64 ``seq``, int64 ``source_timestamp_ns`` (wall clock, ns), the publisher's 16-byte
+    ``gid`` (length-prefixed), one after another: the layout of rmw_zenoh on Jazzy from 0.2.4
+    (and Kilted, rolling). ``labeled=True``: each value preceded by its name
+    (``"sequence_number"``, ``"source_timestamp"``, ``"source_gid"``), the layout of Jazzy
+    0.2.0-0.2.3 that the facts file describes.
+
+    THE one place this layout lives (rmw_zenoh has changed it before). The binding's tuple
+    serialization is its elements concatenated (no count): exactly "one after another" (a
+    list would be refused: mixed types)."""
+    ext = _EXT[0] if _EXT else _zext()[1]
+    # exact integers (an Int64(2.5) would quietly be 2; numpy integers are fine), int64 range,
+    # 16 bytes: cheap checks, this runs for every sample the server publishes
+    if type(seq) is not int:
+        seq = _as_int(seq, "sequence_number")
+    if type(source_timestamp_ns) is not int:
+        source_timestamp_ns = _as_int(source_timestamp_ns, "source_timestamp (ns)")
+    if not _INT64_MIN <= seq <= _INT64_MAX:
         raise Ros2Error(f"sequence_number must be an int64, not {seq!r}")
-    if isinstance(source_timestamp_ns, bool) or not isinstance(source_timestamp_ns, int) \
-            or not _INT64_MIN <= source_timestamp_ns <= _INT64_MAX:
+    if not _INT64_MIN <= source_timestamp_ns <= _INT64_MAX:
         raise Ros2Error(f"source_timestamp must be an int64 (ns), not {source_timestamp_ns!r}")
-    if not isinstance(gid, (bytes, bytearray, memoryview)) or len(gid) != 16:
+    if type(gid) is not bytes:
+        if not isinstance(gid, (bytearray, memoryview)):
+            raise Ros2Error(f"source_gid is 16 bytes, not {gid!r}")
+        gid = bytes(gid)
+    if len(gid) != 16:
         raise Ros2Error(f"source_gid is 16 bytes, not {gid!r}")
-    _, ext = _zext()
-    return ext.z_serialize(("sequence_number", ext.Int64(seq),
-                            "source_timestamp", ext.Int64(source_timestamp_ns),
-                            "source_gid", bytes(gid))).to_bytes()
+    if labeled:
+        return ext.z_serialize(("sequence_number", ext.Int64(seq),
+                                "source_timestamp", ext.Int64(source_timestamp_ns),
+                                "source_gid", gid)).to_bytes()
+    return ext.z_serialize((ext.Int64(seq), ext.Int64(source_timestamp_ns), gid)).to_bytes()
 
 
 def decode_attachment(data: Any) -> tuple[int, int, bytes]:
-    """``(sequence_number, source_timestamp_ns, gid)`` from a sample attachment
-    (``bytes`` or ``zenoh.ZBytes``) made as ``encode_attachment`` makes it; Ros2Error otherwise."""
+    """``(sequence_number, source_timestamp_ns, gid)`` from a sample attachment (``bytes`` or
+    ``zenoh.ZBytes``) in either layout ``encode_attachment`` writes; Ros2Error otherwise."""
     zenoh, ext = _zext()
     if data is None:
         raise Ros2Error("the sample has no attachment (rmw_zenoh puts sequence_number, "
@@ -394,19 +439,25 @@ def decode_attachment(data: Any) -> tuple[int, int, bytes]:
         raw = data.to_bytes() if isinstance(data, zenoh.ZBytes) else bytes(data)
     except TypeError:
         raise Ros2Error(f"a sample attachment is bytes, not {type(data).__name__}") from None
-    if len(raw) != _ATTACHMENT_LEN:     # z_deserialize ignores trailing bytes: the size is fixed
-        raise Ros2Error(f"a sample attachment is {_ATTACHMENT_LEN} bytes ('sequence_number', int64, "
-                        f"'source_timestamp', int64, 'source_gid', 16 bytes), this one {len(raw)}")
+    # z_deserialize ignores trailing bytes: each layout has one size, checked first
+    if len(raw) not in (_ATT_POSITIONAL_LEN, _ATT_LABELED_LEN):
+        raise Ros2Error(f"a sample attachment is {_ATT_POSITIONAL_LEN} bytes (int64 sequence_number, "
+                        f"int64 source_timestamp, 16-byte source_gid) or {_ATT_LABELED_LEN} (the same "
+                        f"with their names, rmw_zenoh Jazzy < 0.2.4); this one is {len(raw)}")
+    labeled = len(raw) == _ATT_LABELED_LEN
     try:
-        zb = zenoh.ZBytes(raw)
-        k1, seq, k2, ts, k3, gid = ext.z_deserialize(_attachment_type(), zb)
-    except Exception as exc:   # ZDeserializeError, a short buffer, bad UTF-8 ...
-        raise Ros2Error(f"malformed sample attachment ({exc}); expected the zenoh-ext "
-                        f"serialization of 'sequence_number', int64, 'source_timestamp', "
-                        f"int64, 'source_gid', 16 bytes") from None
-    if (k1, k2, k3) != ("sequence_number", "source_timestamp", "source_gid"):
-        raise Ros2Error(f"sample attachment keys {(k1, k2, k3)!r}, expected "
-                        f"('sequence_number', 'source_timestamp', 'source_gid')")
+        values = ext.z_deserialize(_attachment_type(labeled), zenoh.ZBytes(raw))
+    except Exception as exc:   # ZDeserializeError, bad UTF-8 ...
+        raise Ros2Error(f"malformed sample attachment ({exc}): expected the zenoh-ext "
+                        f"serialization of int64 sequence_number, int64 source_timestamp, "
+                        f"16-byte source_gid{' with their names' if labeled else ''}") from None
+    if labeled:
+        k1, seq, k2, ts, k3, gid = values
+        if (k1, k2, k3) != ("sequence_number", "source_timestamp", "source_gid"):
+            raise Ros2Error(f"sample attachment keys {(k1, k2, k3)!r}, expected "
+                            f"('sequence_number', 'source_timestamp', 'source_gid')")
+    else:
+        seq, ts, gid = values
     if len(gid) != 16:
         raise Ros2Error(f"source_gid in the attachment is {len(gid)} bytes, expected 16")
     return int(seq), int(ts), bytes(gid)

@@ -1,0 +1,263 @@
+"""Mutual TLS and access control with Zenoh's own TLS (net/session.py), on loopback.
+
+Certificates are made per module by tests/netcerts.py (a test CA, leaves it signs, a rogue CA
+with its own leaf). A refused peer is shown refused by what it cannot do within a deadline
+(receive the server's samples, deliver its own, count the server among its peers), after a
+peer with a good certificate has shown that the listener works."""
+from __future__ import annotations
+
+import json
+import time
+import uuid
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+pytest.importorskip("cryptography")
+
+from hapticbridge.net.session import NetError, NetOptions, build_config, command_keys, free_port, open_session  # noqa: E402
+
+from netcerts import make_ca, make_leaf, make_pki  # noqa: E402
+
+DEADLINE = 5.0     # s: for something that must happen
+QUIET = 1.0        # s: for something that must not (a good link forms in ~50 ms)
+
+
+def get(cfg, key):
+    return json.loads(cfg.get_json(key))
+
+
+def wait_for(cond, timeout=DEADLINE, step=None):
+    """Poll ``cond`` (calling ``step`` first each time) until true or ``timeout`` s pass."""
+    end = time.monotonic() + timeout
+    while True:
+        if step is not None:
+            step()
+        if cond():
+            return True
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    return make_pki(tmp_path_factory.mktemp("pki"))
+
+
+def mtls(leaf, **kw):
+    return NetOptions(tls_ca=leaf.ca, tls_cert=leaf.cert, tls_key=leaf.key, **kw)
+
+
+class Listener:
+    """A TLS-listening session that publishes ``<key>/out`` on demand and records ``<key>/in``."""
+
+    def __init__(self, options, key):
+        self.session = open_session(options)
+        self.key = key
+        self.got = []
+        self.sub = self.session.declare_subscriber(f"{key}/in", lambda s: self.got.append(s.payload.to_bytes()))
+        self.pub = self.session.declare_publisher(f"{key}/out")
+
+    def close(self):
+        self.session.close()
+
+
+def exchange(listener, options, timeout):
+    """Open a peer with ``options``; for up to ``timeout`` s both sides publish. Returns
+    (what the listener received, what the peer received, the peer's peer ids)."""
+    peer = open_session(options)
+    try:
+        seen = []
+        peer.declare_subscriber(f"{listener.key}/out", lambda s: seen.append(s.payload.to_bytes()))
+        pub = peer.declare_publisher(f"{listener.key}/in")
+        tag = uuid.uuid4().hex.encode()
+        listener.got.clear()
+
+        def step():
+            pub.put(tag)
+            listener.pub.put(b"state")
+
+        wait_for(lambda: tag in listener.got and seen, timeout, step)
+        return [g for g in listener.got if g == tag], seen, list(peer.info.peers_zid())
+    finally:
+        peer.close()
+
+
+@pytest.fixture(scope="module")
+def server(pki):
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    lst = Listener(mtls(pki.server, listen=(ep,)), f"hbtls/{uuid.uuid4().hex[:8]}")
+    lst.endpoint = ep
+    lst.port = port
+    try:
+        yield lst
+    finally:
+        lst.close()
+
+
+def test_two_sessions_with_the_test_cas_certificates_exchange_samples_over_tls(pki, server):
+    for host in ("127.0.0.1", "localhost"):
+        got, seen, peers = exchange(server, mtls(pki.client, connect=(f"tls/{host}:{server.port}",)), DEADLINE)
+        assert got and seen, host
+        assert str(server.session.info.zid()) in {str(z) for z in peers}
+
+
+def test_a_peer_with_a_rogue_cas_certificate_cannot_connect(pki, server):
+    assert exchange(server, mtls(pki.client, connect=(server.endpoint,)), DEADLINE)[0]   # the listener works
+    for options in (mtls(pki.rogue, connect=(server.endpoint,)),                      # trusts its own CA
+                    NetOptions(tls_ca=pki.ca, tls_cert=pki.rogue.cert, tls_key=pki.rogue.key,
+                               connect=(server.endpoint,))):                          # trusts ours, not signed by it
+        got, seen, peers = exchange(server, options, QUIET)
+        assert (got, seen, peers) == ([], [], [])
+
+
+def test_a_peer_with_no_certificate_cannot_connect(pki, server):
+    # a TLS client that trusts the test CA (so it would accept the server) but proves nothing itself
+    options = NetOptions(connect=(server.endpoint,),
+                         extra=(("transport/link/tls/root_ca_certificate", pki.ca),))
+    assert exchange(server, options, QUIET) == ([], [], [])
+
+
+def test_a_plain_tcp_connect_to_a_tls_listener_gets_nothing(server):
+    assert exchange(server, NetOptions(connect=(f"tcp/127.0.0.1:{server.port}",)), QUIET) == ([], [], [])
+
+
+def test_the_connected_hosts_name_must_be_in_the_certificates_subject_alt_name(tmp_path):
+    """rustls checks the endpoint's host against the SAN: an IP entry for tls/127.0.0.1, a DNS
+    entry for tls/localhost; tls_verify_name=False (verify_name_on_connect) checks only the CA."""
+    ca, ca_cert, ca_key = make_ca(tmp_path, "san-ca")
+    dns_only = make_leaf(tmp_path, "dns-only", ca, ca_cert, ca_key, ips=())
+    client = make_leaf(tmp_path, "client", ca, ca_cert, ca_key)
+    port = free_port()
+    lst = Listener(mtls(dns_only, listen=(f"tls/127.0.0.1:{port}",)), "hbtls/san")
+    try:
+        assert exchange(lst, mtls(client, connect=(f"tls/localhost:{port}",)), DEADLINE)[0]
+        assert exchange(lst, mtls(client, connect=(f"tls/127.0.0.1:{port}",)), QUIET) == ([], [], [])
+        assert exchange(lst, mtls(client, connect=(f"tls/127.0.0.1:{port}",), tls_verify_name=False),
+                        DEADLINE)[0]
+    finally:
+        lst.close()
+
+
+def test_tls_options_reach_zenohs_config(pki):
+    cfg = build_config(mtls(pki.server, listen=("tls/127.0.0.1:7447",)))
+    tls = get(cfg, "transport/link/tls")
+    assert tls["root_ca_certificate"] == pki.ca and tls["enable_mtls"] is True
+    assert (tls["listen_certificate"], tls["listen_private_key"]) == (pki.server.cert, pki.server.key)
+    assert (tls["connect_certificate"], tls["connect_private_key"]) == (pki.server.cert, pki.server.key)
+    assert tls["verify_name_on_connect"] is True and tls["close_link_on_expiration"] is True
+    assert get(cfg, "transport/link/protocols") is None     # loopback: nothing restricted
+
+
+# -- off this machine ------------------------------------------------------------------------
+
+def test_off_the_machine_mutual_tls_is_accepted_and_limits_the_link_protocols_to_tls(pki):
+    cfg = build_config(mtls(pki.server, listen=("tls/0.0.0.0:7447",), connect=("tls/192.0.2.7:7447",)))
+    assert get(cfg, "transport/link/protocols") == ["tls"]   # gossip cannot open a plaintext link later
+
+
+@pytest.mark.parametrize("kw, why", [
+    ({"listen": ("tls/0.0.0.0:7447", "tcp/127.0.0.1:7448")}, "tcp/127.0.0.1:7448 is not TLS"),
+    ({"listen": ("tls/0.0.0.0:7447",), "extra": (("transport/link/tls/enable_mtls", False),)},
+     "without mutual authentication"),
+    ({"listen": ("tls/0.0.0.0:7447",), "extra": (("transport/link/protocols", ["tls", "tcp"]),)},
+     "protocols allows tcp"),
+])
+def test_off_the_machine_anything_short_of_mutual_tls_is_refused(pki, kw, why):
+    with pytest.raises(NetError, match=why):
+        build_config(mtls(pki.server, **kw))
+
+
+def test_tls_without_certificates_off_the_machine_is_refused():
+    with pytest.raises(NetError, match="no CA to authenticate peers"):
+        build_config(NetOptions(listen=("tls/0.0.0.0:7447",)))
+
+
+# -- the certificate files -------------------------------------------------------------------
+
+def test_tls_files_are_checked_before_any_session(pki, tmp_path):
+    with pytest.raises(NetError, match="is not the key of tls_cert"):
+        NetOptions(tls_ca=pki.ca, tls_cert=pki.server.cert, tls_key=pki.client.key)
+    with pytest.raises(NetError, match="tls_cert .*not a PEM certificate"):
+        NetOptions(tls_ca=pki.ca, tls_cert=pki.server.key, tls_key=pki.server.key)
+    with pytest.raises(NetError, match="tls_key .*not a PEM private key"):
+        NetOptions(tls_ca=pki.ca, tls_cert=pki.server.cert, tls_key=pki.server.cert)
+    garbage = tmp_path / "garbage.pem"
+    garbage.write_text("hello")
+    with pytest.raises(NetError, match="tls_ca .*(not a PEM|no PEM)"):
+        NetOptions(tls_ca=str(garbage), tls_cert=pki.server.cert, tls_key=pki.server.key)
+    ca, ca_cert, ca_key = make_ca(tmp_path, "files-ca")
+    old = make_leaf(tmp_path, "old", ca, ca_cert, ca_key, expired=True)
+    with pytest.raises(NetError, match="expired on"):
+        NetOptions(tls_ca=ca, tls_cert=old.cert, tls_key=old.key)
+    locked = make_leaf(tmp_path, "locked", ca, ca_cert, ca_key, password=b"secret")
+    with pytest.raises(NetError, match="encrypted"):
+        NetOptions(tls_ca=ca, tls_cert=locked.cert, tls_key=locked.key)
+
+
+# -- access control: who may command ---------------------------------------------------------
+
+def test_command_subjects_let_only_those_common_names_publish_commands(tmp_path):
+    """Zenoh's access control on the serving session: a commander's puts on the command keys
+    arrive; an authenticated observer's do not, though it reads the state; a loopback tcp peer
+    (no certificate, no common name) cannot command either."""
+    ca, ca_cert, ca_key = make_ca(tmp_path, "acl-ca")
+    srv = make_leaf(tmp_path, "server", ca, ca_cert, ca_key)
+    operator = make_leaf(tmp_path, "operator", ca, ca_cert, ca_key, common_name="operator")
+    observer = make_leaf(tmp_path, "observer", ca, ca_cert, ca_key, common_name="observer")
+    tls_port, tcp_port = free_port(), free_port()
+    session = open_session(NetOptions(tls_ca=ca, tls_cert=srv.cert, tls_key=srv.key, domain=0, namespace="/omni",
+                                      listen=(f"tls/127.0.0.1:{tls_port}", f"tcp/127.0.0.1:{tcp_port}"),
+                                      command_subjects=("operator",)))
+    keys = [k.replace("/**", "/geometry_msgs::msg::dds_::WrenchStamped_/RIHS01_0") for k in command_keys(0, "/omni")]
+    got: list = []
+    try:
+        for k in command_keys(0, "/omni"):
+            session.declare_subscriber(k, lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+        state = session.declare_publisher("hapticbridge/0/omni/state")
+
+        def attempt(options, timeout):
+            peer = open_session(options)
+            try:
+                seen: list = []
+                peer.declare_subscriber("hapticbridge/0/omni/state", lambda s: seen.append(1))
+                pubs = [peer.declare_publisher(k) for k in keys]
+                tag = uuid.uuid4().hex.encode()
+
+                def step():
+                    for p in pubs:
+                        p.put(tag)
+                    state.put(b"s")
+
+                wait_for(lambda: len({k for k, v in got if v == tag}) == len(keys) and seen, timeout, step)
+                return {k for k, v in got if v == tag}, bool(seen)
+            finally:
+                peer.close()
+
+        allowed, saw = attempt(NetOptions(tls_ca=ca, tls_cert=operator.cert, tls_key=operator.key,
+                                          connect=(f"tls/127.0.0.1:{tls_port}",)), DEADLINE)
+        assert allowed == set(keys) and saw
+        for options in (NetOptions(tls_ca=ca, tls_cert=observer.cert, tls_key=observer.key,
+                                   connect=(f"tls/127.0.0.1:{tls_port}",)),
+                        NetOptions(connect=(f"tcp/127.0.0.1:{tcp_port}",))):
+            delivered, saw = attempt(options, QUIET)
+            assert delivered == set() and saw      # reads the state, commands nothing
+    finally:
+        session.close()
+
+
+def test_command_subjects_and_a_config_files_access_control_do_not_mix(pki, tmp_path):
+    path = tmp_path / "acl.json5"
+    path.write_text('{ access_control: { enabled: true, default_permission: "allow" } }')
+    with pytest.raises(NetError, match="not both"):
+        build_config(mtls(pki.server, config_file=str(path), command_subjects=("operator",)))
+
+
+def test_command_subjects_build_zenohs_access_control_for_the_domain_and_namespace(pki):
+    acl = get(build_config(mtls(pki.server, domain=3, namespace="/lab/omni", command_subjects=("op1", "op2"))),
+              "access_control")
+    assert acl["enabled"] is True
+    assert {tuple(r["key_exprs"]) for r in acl["rules"]} == {command_keys(3, "/lab/omni")}
+    assert [s.get("cert_common_names") for s in acl["subjects"]] == [None, ["op1", "op2"]]

@@ -112,7 +112,7 @@ def test_endpoints_helper_splits_commas_and_repeats():
     assert endpoints(None) == ()
 
 
-@pytest.mark.parametrize("ns", ["omni", "/omni/", "//omni", "/a//b", ""])
+@pytest.mark.parametrize("ns", ["omni", "/omni/", "//omni", "/a//b", "", "/**", "/om*", "/a$b", "/a#b", "/a?b"])
 def test_a_bad_namespace_is_refused(ns):
     with pytest.raises(NetError, match="namespace"):
         NetOptions(namespace=ns)
@@ -264,11 +264,21 @@ def test_loopback_needs_no_tls(ep):
 
 def test_command_keys_cover_the_ros_command_topics_and_the_native_key():
     assert command_keys(0, "/omni") == ("0/omni/servo_cf/**", "0/omni/servo_cp/**", "0/omni/servo_jp/**",
-                                        "0/omni/state_command/**", "hapticbridge/0/omni/command")
+                                        "0/omni/state_command/**", "hapticbridge/0/omni/command",
+                                        "hapticbridge/0/teleop/omni/**")
     assert command_keys(7, "/lab/omni")[0] == "7/lab/omni/servo_cf/**"
     ros2 = pytest.importorskip("hapticbridge.net.ros2")
     inbound = {t for t, (_, direction) in ros2.TOPICS.items() if direction == "in"}
-    assert {k.split("/")[2] for k in command_keys(0, "/omni")[:-1]} == inbound
+    assert {k.split("/")[2] for k in command_keys(0, "/omni")[:-2]} == inbound
+    ke = zenoh.KeyExpr
+    for k in command_keys(0, "/omni"):
+        ke(k)                                               # each a valid key expression
+    assert ke("hapticbridge/0/omni/command").intersects(ke(command_keys(0, "/omni")[4]))
+    teleop = pytest.importorskip("hapticbridge.teleop.zenoh_link")
+    for role in ("leader", "follower"):
+        assert ke(command_keys(0, "/omni")[5]).includes(ke(teleop.teleop_key(0, "/omni", role)))
+    servo_cf = ros2.topic_key(0, "/omni/servo_cf", "geometry_msgs/msg/WrenchStamped")
+    assert ke(command_keys(0, "/omni")[0]).includes(ke(servo_cf))
 
 
 def test_command_subjects_need_mutual_tls():

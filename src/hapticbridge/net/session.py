@@ -94,13 +94,14 @@ def _local(ep: str) -> bool:
 
 
 def command_keys(domain: int, namespace: str) -> tuple[str, ...]:
-    """The key expressions that command a device served under ``namespace`` in ``domain``: the
-    ROS 2 command topics (``servo_cf``, ``servo_cp``, ``servo_jp``, ``state_command``; any type
-    and hash) and the bridge-native command key. What ``command_subjects`` protects."""
+    """The key expressions that command a device under ``namespace`` in ``domain``: the ROS 2
+    command topics (``servo_cf``, ``servo_cp``, ``servo_jp``, ``state_command``; any type and
+    hash), the bridge-native command key, and the teleop keys (a leader's state moves a
+    follower, a follower's force pushes a leader). What ``command_subjects`` protects."""
     ns = namespace.strip("/")
-    base = f"{domain}/{ns}" if ns else f"{domain}"
-    native = f"hapticbridge/{domain}/{ns}/command" if ns else f"hapticbridge/{domain}/command"
-    return tuple(f"{base}/{t}/**" for t in COMMAND_TOPICS) + (native,)
+    part = f"{ns}/" if ns else ""
+    return (tuple(f"{domain}/{part}{t}/**" for t in COMMAND_TOPICS)
+            + (f"hapticbridge/{domain}/{part}command", f"hapticbridge/{domain}/teleop/{part}**"))
 
 
 def _domain_from_env() -> int:
@@ -161,8 +162,10 @@ class NetOptions:
         if isinstance(self.domain, bool) or not isinstance(self.domain, int) or not 0 <= self.domain <= 232:
             raise NetError(f"ROS 2 domain id must be an int in 0..232, got {self.domain!r}")
         ns = self.namespace
-        if not isinstance(ns, str) or not ns.startswith("/") or (ns.endswith("/") and ns != "/") or "//" in ns:
-            raise NetError(f"namespace must look like /omni (a leading slash, no trailing one), got {ns!r}")
+        if (not isinstance(ns, str) or not ns.startswith("/") or (ns.endswith("/") and ns != "/") or "//" in ns
+                or any(c in ns for c in "*$#?")):
+            raise NetError(f"namespace must look like /omni (a leading slash, no trailing one, no Zenoh "
+                           f"wildcards * $ # ?), got {ns!r}")
         for ep in self.listen + self.connect:
             parse_endpoint(ep)
         tls = (self.tls_ca, self.tls_cert, self.tls_key)

@@ -261,17 +261,59 @@ def _only_cdr_error(data: bytes) -> None:
             pass
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=200))
 def test_fuzz_random_bytes_raise_only_cdr_error(data):
     _only_cdr_error(data)
     _only_cdr_error(b"\x00\x01\x00\x00" + data)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.sampled_from(_SAMPLES), st.integers(0, 200), st.integers(0, 199), st.integers(0, 255))
 def test_fuzz_truncated_and_flipped_messages_raise_only_cdr_error(sample, cut, where, value):
     _only_cdr_error(sample[:cut])
     flipped = bytearray(sample)
     flipped[where % len(flipped)] = value
     _only_cdr_error(bytes(flipped))
+
+
+# ---------------------------------------------------------------------------- properties against rosbags
+
+_finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+_f32 = st.floats(allow_nan=False, allow_infinity=False, width=32)
+_stamps = st.integers(0, (1 << 31) * 1_000_000_000 - 1)
+_frames = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=40)
+_names = st.lists(st.from_regex(r"[a-z_][a-z0-9_]{0,12}", fullmatch=True), max_size=6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(t=_stamps, p=st.tuples(_finite, _finite, _finite), q=st.tuples(_finite, _finite, _finite, _finite),
+       f=st.tuples(_finite, _finite, _finite))
+def test_property_encoders_equal_rosbags(ts, t, p, q, f):
+    assert cdr.encode_pose_stamped(t, p, q) == _ser(ts, _pose(ts, t, p, q))
+    assert cdr.encode_wrench_stamped(t, f, p) == _ser(ts, _wrench(ts, t, f, p))
+    assert cdr.encode_twist_stamped(t, p, f) == _ser(ts, _twist(ts, t, p, f))
+    assert cdr.encode_joint_state(t, JOINT_NAMES, p, f, p) == _ser(ts, _js(ts, t, JOINT_NAMES, p, f, p))
+
+
+@settings(max_examples=40, deadline=None)
+@given(t=_stamps, frame=_frames, names=_names, data=st.data())
+def test_property_decoders_read_any_rosbags_joint_state(ts, t, frame, names, data):
+    n = len(names)
+    arr = st.one_of(st.just(()), st.tuples(*[_finite] * n)) if n else st.just(())
+    pos, vel, eff = data.draw(arr), data.draw(arr), data.draw(arr)
+    b = _ser(ts, _js(ts, t, names, pos, vel, eff, frame))
+    assert cdr.decode_joint_state(b) == (t, frame, tuple(names), pos, vel, eff)
+    assert cdr.encode_joint_state(t, names, pos, vel, eff) == _ser(ts, _js(ts, t, names, pos, vel, eff))
+
+
+@settings(max_examples=40, deadline=None)
+@given(t=_stamps, frame=_frames, axes=st.lists(_f32, max_size=8),
+       buttons=st.lists(st.integers(-(1 << 31), (1 << 31) - 1), max_size=8),
+       p=st.tuples(_finite, _finite, _finite), q=st.tuples(_finite, _finite, _finite, _finite))
+def test_property_decoders_read_rosbags_joy_and_poses_of_any_frame(ts, t, frame, axes, buttons, p, q):
+    assert cdr.decode_joy(_ser(ts, _joy(ts, t, axes, buttons, frame))) == \
+        (t, frame, tuple(axes), tuple(buttons))
+    assert cdr.encode_joy(t, axes, buttons) == _ser(ts, _joy(ts, t, axes, buttons))
+    assert cdr.decode_pose_stamped(_ser(ts, _pose(ts, t, p, q, frame))) == (t, frame, p, q)
+    assert cdr.decode_wrench_stamped(_ser(ts, _wrench(ts, t, p, q[:3], frame))) == (t, frame, p, q[:3])

@@ -167,6 +167,27 @@ def test_a_public_rmw_zenoh_token_parses():
     assert ros2.parse_qos(f["qos"])["depth"] == 7
 
 
+def test_zenoh_accepts_every_key_and_token_as_a_key_expression():
+    zenoh = pytest.importorskip("zenoh")
+    qos = ros2.qos_string(best_effort=True, depth=5)
+    for ns in ("", "/omni", "/lab/left/omni"):
+        zenoh.KeyExpr(ros2.node_token(0, ZID, 0, ns, "hapticbridge", enclave="/lab"))
+        for topic, (ros_type, direction) in ros2.TOPICS.items():
+            full = ros2.topic_name(ns, topic)
+            zenoh.KeyExpr(ros2.topic_key(0, full, ros_type))
+            kind = "MP" if direction == "out" else "MS"
+            zenoh.KeyExpr(ros2.entity_token(0, ZID, 0, 5, kind, ns, "hapticbridge", full, ros_type, qos))
+
+
+def test_service_tokens_of_other_nodes_parse():
+    # what a ROS 2 graph also holds: every node's parameter services (kind SS)
+    key = (f"@ros2_lv/0/{ZID}/0/3/SS/%/%/talker/%talker%get_parameters/"
+           "rcl_interfaces::srv::dds_::GetParameters_/RIHS01_" + "0" * 64 + "/::,:,:,:,,")
+    f = ros2.parse_token(key)
+    assert f["kind"] == "SS" and f["topic"] == "/talker/get_parameters"
+    assert f["ros_type"] == "rcl_interfaces/srv/GetParameters"
+
+
 def test_tokens_refuse_bad_fields():
     with pytest.raises(ros2.Ros2Error, match="kind"):
         ros2.entity_token(0, ZID, 0, 1, "NN", "/omni", "hb", "/omni/x", "std_msgs/msg/String", "::,:,:,:,,")

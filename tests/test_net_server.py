@@ -259,6 +259,37 @@ def test_silence_ramps_the_force_to_zero_and_operating_state_says_so(typestore):
         assert srv.status()["commander"] == "remote" and srv.status()["message"] is None
 
 
+def test_a_local_command_after_the_remote_went_quiet_is_left_alone(typestore):
+    with served("mock://?hand=none") as (dev, srv, client):
+        linked(client)
+        pub = client.declare_publisher(key("servo_cf"))
+
+        def applied():
+            pub.put(wrench(typestore, (0.0, 0.0, 0.8)))
+            time.sleep(0.005)
+            return dev.measured_cf()[2] == 0.8
+        wait_for(applied, "the remote force applied")
+        dev.servo_cf((0.0, 0.0, 0.3))                # the application takes over locally
+        wait_for(lambda: srv.status()["commander"] != "remote", "the watchdog noticing the silence")
+        time.sleep(0.1)                              # past timeout + ramp
+        assert dev.state().mode == "cf" and dev.measured_cf()[2] == 0.3   # not ramped, not freed
+        assert srv.status()["commander"] == "none" and "locally" in srv.status()["message"]
+
+
+def test_ros2dds_keys_for_zenoh_bridge_ros2dds(typestore):
+    with served(ros2dds=True) as (dev, srv, client):
+        plain = Collector(client, "omni/measured_cp")          # the bridge's key: no domain, type, hash
+        linked(client)
+        wait_for(lambda: len(plain.snapshot()) > 10, "samples on the plain key")
+        seqs = [s[0] for s in plain.snapshot()]
+        assert gapless(seqs)
+        msg = typestore.deserialize_cdr(plain.snapshot()[-1][2], "geometry_msgs/msg/PoseStamped")
+        assert msg.header.frame_id == "base"
+        client.put("omni/servo_cf", wrench(typestore, (0.0, 0.0, 0.4)))
+        wait_for(lambda: dev.measured_cf().tolist() == [0.0, 0.0, 0.4], "servo_cf on the plain key applied")
+        assert srv.status()["commands"] == 1
+
+
 def test_bad_payloads_are_counted_and_ignored(typestore):
     with served() as (dev, srv, client):
         linked(client)

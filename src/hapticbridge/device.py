@@ -452,21 +452,23 @@ class Device:
               rate: Optional[float] = None, decimation: Optional[dict] = None,
               command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
               node_name: str = "hapticbridge", commands: bool = True, insecure: bool = False,
-              command_subjects: Sequence[str] = ()) -> Any:
+              command_subjects: Sequence[str] = (), ros2dds: bool = False) -> Any:
         """Serve this device on Zenoh (the CRTK topics in ROS 2 form, the native state stream,
         remote commands with a watchdog): a ``net.server.Server``, closed with the device.
         ``listen``/``connect``: Zenoh endpoints; ``rate`` (Hz) or ``decimation`` ({topic: n}):
         fewer samples than the servo rate; ``command_timeout`` (s): a remote servo_* stream
         silent this long is ramped to zero force over ``ramp`` (s), then freed; ``insecure``: allow
         plaintext links off this machine; ``command_subjects``: the TLS certificate common names
-        allowed to command (Zenoh access control). See docs/network.md."""
+        allowed to command (Zenoh access control); ``ros2dds``: also publish and take the CRTK
+        topics on the plain keys zenoh-bridge-ros2dds routes (``omni/measured_cp``), for a
+        DDS-based ROS 2 behind that bridge. See docs/network.md."""
         self._check_open("serve()")
         from .net.server import serve_device
         return serve_device(self, listen=listen, connect=connect, namespace=namespace, domain=domain,
                             zenoh_config=zenoh_config, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key,
                             rate=rate, decimation=decimation, command_timeout=command_timeout, ramp=ramp,
                             node_name=node_name, commands=commands, insecure=insecure,
-                            command_subjects=tuple(command_subjects))
+                            command_subjects=tuple(command_subjects), ros2dds=ros2dds)
 
     def _on_transport_fault(self, exc: BaseException) -> None:
         self.safety.latch(FaultKind.DEVICE, f"device fault: {type(exc).__name__}: {exc}")

@@ -132,7 +132,7 @@ class DeviceInterface(Protocol):
               rate: Optional[float] = None, decimation: Optional[dict] = None,
               command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
               node_name: str = "hapticbridge", commands: bool = True, insecure: bool = False,
-              command_subjects: Sequence[str] = ()) -> Any:
+              command_subjects: Sequence[str] = (), ros2dds: bool = False) -> Any:
         """Serve the device on Zenoh (CRTK topics in ROS 2 form, remote commands); a Server."""
 
     @property

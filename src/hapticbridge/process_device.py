@@ -556,7 +556,7 @@ class ProcessDevice:
               rate: Optional[float] = None, decimation: Optional[dict] = None,
               command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
               node_name: str = "hapticbridge", commands: bool = True, insecure: bool = False,
-              command_subjects: Sequence[str] = ()) -> Any:
+              command_subjects: Sequence[str] = (), ros2dds: bool = False) -> Any:
         """Serve the device on Zenoh from the servo process (as ``Device.serve``; the Zenoh
         session and its I/O thread live there, beside the pipeline): a handle with
         ``endpoints``, ``status()`` and ``close()``, closed with the device."""
@@ -572,7 +572,7 @@ class ProcessDevice:
                                     decimation=None if decimation is None else dict(decimation),
                                     command_timeout=command_timeout, ramp=ramp, node_name=node_name,
                                     commands=commands, insecure=insecure,
-                                    command_subjects=tuple(command_subjects))
+                                    command_subjects=tuple(command_subjects), ros2dds=ros2dds)
         return ServerProxy(self._call, key, endpoints, lambda: self._closed)
 
     def __repr__(self) -> str:

@@ -61,6 +61,13 @@ IDLE = 0.005
 _NS = 1_000_000_000
 
 
+def ros2dds_key(namespace: str, topic: str) -> str:
+    """``<ns>/<topic>``: the key zenoh-bridge-ros2dds routes a DDS topic on (no domain, type or
+    hash; its ros2_name_to_key_expr), used when serving with ``ros2dds=True``."""
+    ns = namespace.strip("/")
+    return f"{ns}/{topic}" if ns else topic
+
+
 def native_key(domain: int, namespace: str, what: str) -> str:
     """``hapticbridge/<domain>/<ns>/<what>``: the bridge's own keys (outside the rmw key space)."""
     return f"hapticbridge/{domain}/{namespace.strip('/')}/{what}"
@@ -84,12 +91,22 @@ def _scaled(gain: Any, default: float, scale: float) -> Any:
 
 
 class _Topic:
-    """One CRTK publisher: its key, zenoh publisher, gid, decimation."""
+    """One CRTK topic published: its key, zenoh publishers (the rmw_zenoh key's, and the
+    zenoh-bridge-ros2dds key's when asked), gid, decimation; ``put(payload, attachment)``."""
 
-    __slots__ = ("name", "key", "pub", "gid", "every", "token_key")
+    __slots__ = ("name", "key", "pubs", "gid", "every", "token_key", "put")
 
-    def __init__(self, name: str, key: str, pub: Any, gid: bytes, every: int, token_key: str) -> None:
-        self.name, self.key, self.pub, self.gid, self.every, self.token_key = name, key, pub, gid, every, token_key
+    def __init__(self, name: str, key: str, pubs: tuple, gid: bytes, every: int, token_key: str) -> None:
+        self.name, self.key, self.pubs, self.gid, self.every, self.token_key = name, key, pubs, gid, every, token_key
+        if len(pubs) == 1:
+            self.put = pubs[0].put
+        else:
+            puts = tuple(p.put for p in pubs)
+
+            def put(payload: bytes, attachment: bytes) -> None:
+                for fn in puts:
+                    fn(payload, attachment=attachment)
+            self.put = put
 
 
 class Server:
@@ -107,8 +124,8 @@ class Server:
                  rate: Optional[float] = None, decimation: Optional[Mapping[str, int]] = None,
                  command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
                  node_name: str = "hapticbridge", commands: bool = True, insecure: bool = False,
-                 command_subjects: Sequence[str] = (), ring_capacity: int = 4096,
-                 url: Optional[str] = None) -> None:
+                 command_subjects: Sequence[str] = (), ros2dds: bool = False,
+                 ring_capacity: int = 4096, url: Optional[str] = None) -> None:
         from . import cdr, ros2
         self._cdr, self._ros2 = cdr, ros2
         self.dev = dev
@@ -142,6 +159,7 @@ class Server:
             raise CommandError(f"serve(): node_name must be a plain ROS node name, got {node_name!r}")
         self.node_name = node_name
         self.commands_enabled = bool(commands)
+        self.ros2dds = bool(ros2dds)
         if isinstance(command_subjects, str):
             raise CommandError("serve(): command_subjects takes a sequence of certificate common names")
         cfg = os.fspath(zenoh_config) if zenoh_config is not None else None
@@ -165,10 +183,12 @@ class Server:
         self.command_errors = 0
         self.last_command_error: Optional[str] = None
         self.io_error: Optional[str] = None
+        self.io_cpu_s = 0.0          # CPU time of the I/O thread so far (s)
         self.commander = "none"      # "none" | "remote" | "silent"
         self.message: Optional[str] = None
         self._last_cmd = -math.inf   # monotonic time of the last accepted remote command
         self._stream: Optional[tuple] = None   # (op, args, kwargs) of the remote servo_* stream
+        self._target: Any = None     # the controller's command our last remote or ramp command set
         self._ramp_start: Optional[float] = None
         self._cmd_lock = threading.RLock()
         self._closed = False
@@ -212,9 +232,12 @@ class Server:
             key = ros2.topic_key(dom, tname, ros_type)
             eid += 1
             tok = ros2.entity_token(dom, zid, 0, eid, "MP", ns, node, tname, ros_type, qos)
-            pub = s.declare_publisher(key, encoding=zenoh.Encoding("application/cdr"))
+            cdr_enc = zenoh.Encoding("application/cdr")
+            pubs: tuple = (s.declare_publisher(key, encoding=cdr_enc),)
+            if self.ros2dds:
+                pubs += (s.declare_publisher(ros2dds_key(ns, name), encoding=cdr_enc),)
             gid = hashlib.sha256(tok.encode()).digest()[:16]
-            self._topics[name] = _Topic(name, key, pub, gid, self.every.get(name, 1), tok)
+            self._topics[name] = _Topic(name, key, pubs, gid, self.every.get(name, 1), tok)
             self._tokens.append(liv.declare_token(tok))
         skey = native_key(dom, ns, "state")
         self._state_pub = s.declare_publisher(skey)
@@ -229,6 +252,9 @@ class Server:
                 eid += 1
                 tok = ros2.entity_token(dom, zid, 0, eid, "MS", ns, node, tname, ros_type, qos)
                 self._subs.append(s.declare_subscriber(key, self._guarded(name, handlers[name])))
+                if self.ros2dds:
+                    self._subs.append(s.declare_subscriber(ros2dds_key(ns, name),
+                                                           self._guarded(name, handlers[name])))
                 self._tokens.append(liv.declare_token(tok))
             self._subs.append(s.declare_subscriber(native_key(dom, ns, "command"),
                                                    self._guarded("command", self._on_native)))
@@ -273,6 +299,7 @@ class Server:
             if self._closed:
                 return
             getattr(self.dev, op)(*args, **kwargs)
+            self._target = self._command()
             self.commands += 1
             self._last_cmd = time.monotonic()
             self._stream = (op, args, kwargs) if op in STREAMS else None
@@ -338,6 +365,15 @@ class Server:
         self._apply(op, tuple(args), {str(k): v for k, v in kwargs.items()})
 
     # -- the watchdog (I/O thread) --------------------------------------------------------
+    def _command(self) -> Any:
+        """The device controller's active command (a target object; None when not readable)."""
+        return getattr(getattr(self.dev, "controller", None), "command", None)
+
+    def _ours(self) -> bool:
+        """Whether the active command is still the one the remote stream (or its ramp) set:
+        a local command since then (or a fault's free) takes the device from the watchdog."""
+        return self._target is None or self._command() is self._target
+
     def _watchdog(self, now: float) -> None:
         timeout = self.command_timeout
         if timeout is None or self._stream is None:
@@ -345,6 +381,12 @@ class Server:
         with self._cmd_lock:
             stream = self._stream
             if stream is None or now - self._last_cmd <= timeout or self._closed:
+                return
+            if not self._ours():          # commanded locally meanwhile: not ours to ramp down
+                self._stream = None
+                self._ramp_start = None
+                self.commander = "none"
+                self.message = "remote commander silent; the device was commanded locally since"
                 return
             if self._ramp_start is None:
                 self._ramp_start = now
@@ -359,6 +401,7 @@ class Server:
                     self.dev.free()
                 else:
                     self._ramped(stream, frac)
+                    self._target = self._command()
             except Exception as exc:  # noqa: BLE001 - faulted / closed: the output is zero anyway
                 self._stream = None
                 self._ramp_start = None
@@ -419,6 +462,8 @@ class Server:
         os_bytes = b""
         os_last = -math.inf
         os_tick, os_ns = 0, 0
+        last_t, last_n, last_ns = 0.0, 0, 0
+        thread_time = time.thread_time
         try:
             while not self._stop:
                 ring.wait(IDLE)
@@ -442,20 +487,20 @@ class Server:
                         ns = int(v[HT] * 1e9)
                         put = 0
                         if n % t_js.every == 0:
-                            t_js.pub.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n, ns, t_js.gid))
+                            t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n, ns, t_js.gid))
                             put += 1
                         if n % t_cp.every == 0:
-                            t_cp.pub.put(enc_cp(ns, v[P], v[OR]), attachment=att(n, ns, t_cp.gid))
+                            t_cp.put(enc_cp(ns, v[P], v[OR]), attachment=att(n, ns, t_cp.gid))
                             put += 1
                         if n % t_cv.every == 0:
-                            t_cv.pub.put(enc_tw(ns, v[V], zero3), attachment=att(n, ns, t_cv.gid))
+                            t_cv.put(enc_tw(ns, v[V], zero3), attachment=att(n, ns, t_cv.gid))
                             put += 1
                         if n % t_cf.every == 0:
-                            t_cf.pub.put(enc_wr(ns, v[F], zero3), attachment=att(n, ns, t_cf.gid))
+                            t_cf.put(enc_wr(ns, v[F], zero3), attachment=att(n, ns, t_cf.gid))
                             put += 1
                         if n % t_bt.every == 0:
                             b = int(v[BT])
-                            t_bt.pub.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att(n, ns, t_bt.gid))
+                            t_bt.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att(n, ns, t_bt.gid))
                             put += 1
                         if n % every_state == 0:
                             state_put(raw, attachment=att(n, ns, state_gid))
@@ -466,9 +511,10 @@ class Server:
                             os_bytes = cdr.encode_string(self._operating_state(key, v[T], n))
                             os_last = -math.inf
                             os_tick, os_ns = n, ns
+                        last_t, last_n, last_ns = v[T], n, ns
                         now = time.monotonic()
                         if now - os_last >= STATE_PERIOD:
-                            t_os.pub.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
+                            t_os.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
                             os_last = now
                             put += 1
                         self.published += put
@@ -476,12 +522,14 @@ class Server:
                 self._watchdog(now)
                 if os_key is not None and (self.commander, self.message) != os_key[2:]:
                     os_key = (os_key[0], os_key[1], self.commander, self.message)
-                    os_bytes = cdr.encode_string(self._operating_state(os_key, self.dev.time, os_tick))
+                    os_bytes = cdr.encode_string(self._operating_state(os_key, last_t, last_n))
+                    os_tick, os_ns = last_n, last_ns
                     os_last = -math.inf
                 if os_key is not None and now - os_last >= STATE_PERIOD:
-                    t_os.pub.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
+                    t_os.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
                     os_last = now
                     self.published += 1
+                self.io_cpu_s = thread_time()
         except BaseException as exc:  # noqa: BLE001 - kept for status(); the subscribers see silence
             self.io_error = f"{type(exc).__name__}: {exc}"
 
@@ -545,7 +593,7 @@ class Server:
                 "command_errors": self.command_errors, "last_command_error": self.last_command_error,
                 "commander": self.commander, "message": self.message,
                 "last_command_age": age if math.isfinite(age) else None,
-                "io_error": self.io_error, "endpoints": list(getattr(self, "endpoints", ())),
+                "io_error": self.io_error, "io_cpu_s": self.io_cpu_s, "endpoints": list(getattr(self, "endpoints", ())),
                 "closed": self._closed}
 
     @property
@@ -560,7 +608,7 @@ class Server:
                 return
             with self._cmd_lock:
                 self._closed = True
-                stream = self._stream
+                stream = self._stream if self._ours() else None
                 self._stream = None
             if stream is not None:
                 try:
@@ -588,10 +636,11 @@ class Server:
                     pass
             group.clear()
         for t in self._topics.values():
-            try:
-                t.pub.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+            for pub in t.pubs:
+                try:
+                    pub.undeclare()
+                except Exception:  # noqa: BLE001
+                    pass
         if self._state_pub is not None:
             try:
                 self._state_pub.undeclare()

@@ -199,7 +199,7 @@ def test_decoders_refuse_malformed_messages_with_a_clear_message(ts):
     with pytest.raises(cdr.CdrError, match="after the message's end"):
         cdr.decode_wrench_stamped(good + bytes(8))
     assert cdr.decode_wrench_stamped(good + bytes(3))[2] == (1.0, 2.0, 3.0)   # alignment padding
-    with pytest.raises(cdr.CdrError, match="big-endian"):
+    with pytest.raises(cdr.CdrError, match="longer than"):     # LE bytes read as big endian
         cdr.decode_wrench_stamped(b"\x00\x00\x00\x00" + good[4:])
     with pytest.raises(cdr.CdrError, match="CDR encapsulation header"):
         cdr.decode_wrench_stamped(b"\x07\x01\x00\x00" + good[4:])
@@ -231,6 +231,21 @@ def test_decoders_refuse_malformed_messages_with_a_clear_message(ts):
     struct.pack_into("<I", huge, 4 + 20, 0xFFFFFFFF)       # the buttons count
     with pytest.raises(cdr.CdrError, match="more than"):
         cdr.decode_joy(bytes(huge))
+
+
+def test_decoders_read_big_endian_cdr_as_rosbags_writes_it(ts):
+    def be(msg):
+        return bytes(ts.serialize_cdr(msg, msg.__msgtype__, little_endian=False))
+    t = 42_000_000_007
+    b = be(_pose(ts, t, P, Q, "world"))
+    assert b[:4] == b"\x00\x00\x00\x00"
+    assert cdr.decode_pose_stamped(b) == (t, "world", P, Q)
+    assert cdr.decode_wrench_stamped(be(_wrench(ts, t, (1.0, 2.0, 3.0), (4.0, 5.0, 6.0)))) == \
+        (t, BASE_FRAME, (1.0, 2.0, 3.0), (4.0, 5.0, 6.0))
+    assert cdr.decode_joint_state(be(_js(ts, t, ("a", "bb"), (1.0, 2.0), (), (3.0, 4.0)))) == \
+        (t, BASE_FRAME, ("a", "bb"), (1.0, 2.0), (), (3.0, 4.0))
+    assert cdr.decode_joy(be(_joy(ts, t, (0.5,), (1, 0)))) == (t, BASE_FRAME, (0.5,), (1, 0))
+    assert cdr.decode_string(be(ts.types["std_msgs/msg/String"](data="hold"))) == "hold"
 
 
 def test_decoders_take_zenoh_zbytes():
@@ -266,6 +281,7 @@ def _only_cdr_error(data: bytes) -> None:
 def test_fuzz_random_bytes_raise_only_cdr_error(data):
     _only_cdr_error(data)
     _only_cdr_error(b"\x00\x01\x00\x00" + data)
+    _only_cdr_error(b"\x00\x00\x00\x00" + data)
 
 
 @settings(max_examples=300, deadline=None)

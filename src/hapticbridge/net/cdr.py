@@ -6,7 +6,7 @@ other shapes compile once and are cached), byte-identical to rosbags'
 ``Typestore.serialize_cdr`` of the same message (tests/test_net_cdr.py checks).
 
 Decoders read what any ROS 2 node sends (any frame_id, any array length within
-bounds) and validate it: the header, the size (a truncated message, more than 3 bytes
+bounds; big-endian CDR too, as rosbags writes it) and validate it: the header, the size (a truncated message, more than 3 bytes
 of trailing padding), string lengths (``MAX_STRING``) and their NUL, array lengths
 (``MAX_ARRAY``; JointState arrays as long as its names), finite numbers, nanosec
 < 1e9. Anything else raises ``CdrError`` with what is wrong and where.
@@ -205,8 +205,10 @@ def encode_string(text: str) -> bytes:
 
 # ---------------------------------------------------------------------------- decoders
 
-_U32 = struct.Struct("<I")
-_STAMP = struct.Struct("<iI")
+# (little, big endian): the representation identifier's second byte is 1 for CDR_LE, 0 for CDR_BE
+_U32 = (struct.Struct(">I"), struct.Struct("<I"))
+_STAMP = (struct.Struct(">iI"), struct.Struct("<iI"))
+_ENDIAN = (">", "<")
 
 
 def _payload(data: Any, what: str) -> bytes:
@@ -220,20 +222,18 @@ def _payload(data: Any, what: str) -> bytes:
         raise CdrError(f"{what}: {len(data)} bytes, shorter than the 4-byte CDR header")
     if data[0] != 0 or data[1] not in (0, 1):
         raise CdrError(f"{what}: not a CDR encapsulation header ({data[:4].hex(' ')}; "
-                       f"expected 00 01 00 00)")
-    if data[1] == 0:
-        raise CdrError(f"{what}: big-endian CDR (header {data[:4].hex(' ')}) is not supported; "
-                       f"send little endian (00 01 00 00)")
+                       f"expected 00 01 00 00, or 00 00 00 00 for big endian)")
     return data
 
 
 class _Reader:
     """Reads a CDR payload; offsets are absolute, alignment relative to byte 4."""
 
-    __slots__ = ("data", "pos", "what")
+    __slots__ = ("data", "pos", "what", "le")
 
     def __init__(self, data: bytes, what: str) -> None:
         self.data, self.pos, self.what = data, 4, what
+        self.le = data[1]          # 1: little endian (what ROS 2 sends), 0: big endian
 
     def _need(self, n: int, field: str) -> None:
         if self.pos + n > len(self.data):
@@ -246,13 +246,13 @@ class _Reader:
     def u32(self, field: str) -> int:
         self.align(4)
         self._need(4, field)
-        (v,) = _U32.unpack_from(self.data, self.pos)
+        (v,) = _U32[self.le].unpack_from(self.data, self.pos)
         self.pos += 4
         return int(v)
 
     def stamp(self) -> int:
         self._need(8, "header.stamp")
-        sec, nsec = _STAMP.unpack_from(self.data, self.pos)
+        sec, nsec = _STAMP[self.le].unpack_from(self.data, self.pos)
         self.pos += 8
         if nsec >= _NS:
             raise CdrError(f"{self.what}: header.stamp.nanosec {nsec} is not below 1e9")
@@ -286,7 +286,7 @@ class _Reader:
         size = 8 if code == "d" else 4
         self.align(size)
         self._need(n * size, field)
-        vals = struct.unpack_from(f"<{n}{code}", self.data, self.pos)
+        vals = struct.unpack_from(f"{_ENDIAN[self.le]}{n}{code}", self.data, self.pos)
         self.pos += n * size
         if code != "i" and not all(map(_isfinite, vals)):
             raise CdrError(f"{self.what}: {field} has a NaN or infinite value: {list(vals)}")

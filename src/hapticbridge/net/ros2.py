@@ -192,7 +192,10 @@ def qos_string(*, best_effort: bool = False, depth: Optional[int] = None,
     rmw_zenoh compares each field with its own defaults (qos.cpp) and writes the rmw enum
     value (reliability best effort 2, durability transient local 1) where they differ. The
     facts file says an empty depth means 10; rmw_zenoh's qos.cpp says 42 (and public tokens
-    show ``::,10:,:,:,,`` for a depth-10 rclcpp publisher): the code is followed."""
+    show ``::,10:,:,:,,`` for a depth-10 rclcpp publisher): the code is followed. The
+    October 2024 rmw_zenoh snapshot at hand has transient local as its default durability;
+    the Jazzy line's qos.cpp has volatile (and public tokens write transient local as ``1``,
+    e.g. /rosout's ``:1:,1000:,:10,0:,,``): the Jazzy line is followed."""
     if depth is not None and (isinstance(depth, bool) or not isinstance(depth, int) or depth < 1):
         raise Ros2Error(f"a QoS history depth is a positive integer (or None: the default), not {depth!r}")
     rel = "2" if best_effort else ""
@@ -346,7 +349,9 @@ def parse_token(key: str) -> dict:
 
 # ---------------------------------------------------------------------------- sample attachment
 #
-# rmw_zenoh has changed this layout twice with Zenoh 1.x, which is why it lives in one place:
+# rmw_zenoh has changed this layout several times, which is why it lives in one place (the
+# October 2024 snapshot at hand predates Zenoh 1.0: a key/value map with decimal strings;
+# not what any Jazzy release with Zenoh 1.x reads). With Zenoh 1.x:
 # - Jazzy 0.2.0-0.2.3 (and the facts file): the zenoh-ext serialization of the strings and
 #   values one after another: "sequence_number", int64, "source_timestamp", int64,
 #   "source_gid", 16 bytes (77 bytes) -- ``labeled=True`` here;

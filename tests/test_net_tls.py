@@ -261,3 +261,28 @@ def test_command_subjects_build_zenohs_access_control_for_the_domain_and_namespa
     assert acl["enabled"] is True
     assert {tuple(r["key_exprs"]) for r in acl["rules"]} == {command_keys(3, "/lab/omni")}
     assert [s.get("cert_common_names") for s in acl["subjects"]] == [None, ["op1", "op2"]]
+
+
+def test_the_documented_access_control_file_is_what_command_subjects_builds(pki, tmp_path):
+    """docs/network.md's access_control example (for --zenoh-config) equals command_subjects'
+    section for domain 0, /omni, common name "operator", up to the ids."""
+    import pathlib
+    import re
+    doc = (pathlib.Path(__file__).resolve().parents[1] / "docs" / "network.md").read_text()
+    block = re.search(r"<!-- access-control-example -->\n```json5\n(.*?)```", doc, re.S)
+    assert block, "docs/network.md lost its access-control example"
+    path = tmp_path / "acl.json5"
+    path.write_text(block.group(1))
+    from_file = get(build_config(mtls(pki.server, config_file=str(path))), "access_control")
+    built = get(build_config(mtls(pki.server, domain=0, command_subjects=("operator",))), "access_control")
+
+    def shape(acl):
+        rules = sorted((r["permission"], tuple(r["messages"]), tuple(r["flows"]), tuple(r["key_exprs"]))
+                       for r in acl["rules"])
+        perm = {r["id"]: r["permission"] for r in acl["rules"]}
+        cns = {s["id"]: tuple(s.get("cert_common_names") or ()) for s in acl["subjects"]}
+        policies = sorted((tuple(perm[r] for r in p["rules"]), tuple(cns[s] for s in p["subjects"]))
+                          for p in acl["policies"])
+        return acl["enabled"], acl["default_permission"], rules, policies
+
+    assert shape(from_file) == shape(built)

@@ -1,0 +1,344 @@
+"""hb.open("zenoh:/omni?connect=..."): a served device with the local API (net/remote.py).
+
+A realtime ``mock://`` device is served in this process (``dev.serve(listen=...)`` on a
+free loopback port, multicast scouting off) and opened again as a RemoteDevice: the
+same API behaviour as a local device where it applies. Every wait has a deadline;
+nothing asserts a rate or a latency.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+
+import numpy as np
+import pytest
+
+import hapticbridge as hb
+from hapticbridge import kinematics as kin
+from hapticbridge.errors import NotLocal, TransportError
+from hapticbridge.net.remote import RemoteDevice
+from hapticbridge.net.session import free_port
+from hapticbridge.safety import FaultKind
+from hapticbridge.sim.hand import StillHand
+
+DEADLINE = 5.0
+#: the served device's command watchdog (s): longer than the contract's 50 ms default, so that
+#: a loaded test machine's scheduling stalls cannot make the keepalive look late
+WATCHDOG = 0.2
+
+
+def wait_for(cond, what: str, deadline: float = DEADLINE):
+    end = time.monotonic() + deadline
+    while time.monotonic() < end:
+        value = cond()
+        if value:
+            return value
+        time.sleep(0.005)
+    raise AssertionError(f"timed out after {deadline} s waiting for {what}")
+
+
+@contextlib.contextmanager
+def serving(url: str = "mock://?hand=none&seed=7", **serve_kw):
+    """A realtime device served on a free loopback port: (device, server, remote URL)."""
+    port = free_port()
+    dev = hb.open(url)
+    try:
+        serve_kw.setdefault("command_timeout", WATCHDOG)
+        srv = dev.serve(listen=(f"tcp/127.0.0.1:{port}",), **serve_kw)
+        dev.start()
+        yield dev, srv, f"zenoh:/omni?connect=tcp/127.0.0.1:{port}"
+    finally:
+        dev.close()
+
+
+@pytest.fixture(scope="module")
+def served():
+    with serving() as s:
+        yield s
+
+
+@pytest.fixture
+def remote(served):
+    dev, srv, url = served
+    if dev.fault:
+        dev.clear_fault()
+    dev.free()
+    r = hb.open(url)
+    try:
+        yield r
+    finally:
+        r.close()
+        if dev.fault:
+            dev.clear_fault()
+        dev.free()
+        if dev.simulator is not None:
+            dev.simulator.set_hand(None)
+
+
+def test_open_gives_a_remote_device_interface(remote, served):
+    dev, _, url = served
+    assert isinstance(remote, RemoteDevice) and isinstance(remote, hb.DeviceInterface)
+    assert remote.model is dev.model is hb.OMNI
+    assert remote.limits == dev.limits
+    assert remote.clock == "host" and not remote.lockstep and remote.simulator is None
+    assert remote.rate_hz == pytest.approx(dev.rate_hz) and remote.period == pytest.approx(dev.period)
+    info = remote.info()
+    assert (info.transport, info.url, info.model, info.clock) == ("zenoh", url, "OMNI", "host")
+    assert info.serial == dev.info().serial and info.extra["served_url"] == "mock://?hand=none&seed=7"
+    assert remote.start() is remote
+
+
+def test_state_is_one_tick_with_every_field(remote):
+    st = remote.state()
+    assert isinstance(st, hb.DeviceState)
+    assert isinstance(st.t, float) and isinstance(st.tick, int) and st.tick > 0
+    for name, n in (("q", 3), ("qd", 3), ("position", 3), ("velocity", 3), ("gimbal", 3), ("force", 3),
+                    ("torque", 3), ("orientation", 4), ("raw", 3)):
+        a = getattr(st, name)
+        assert isinstance(a, np.ndarray) and a.shape == (n,) and a.dtype == float, name
+        with pytest.raises(ValueError):
+            a[0] = 1.0                                   # read-only, as a local state
+    assert isinstance(st.buttons, int) and st.fault is None and st.mode == "free" and st.measured
+    # one consistent tick: the position is the forward kinematics of that tick's angles
+    np.testing.assert_allclose(st.position, kin.fk(st.q), atol=1e-12)
+    assert math.isclose(float(np.linalg.norm(st.orientation)), 1.0, rel_tol=1e-9)
+    pos, quat = remote.measured_pose()
+    assert pos.shape == (3,) and quat.shape == (4,)
+    for read in (remote.measured_js, remote.measured_jv, remote.measured_jf, remote.measured_cp,
+                 remote.measured_cv, remote.measured_cf):
+        assert read().shape == (3,)
+    assert isinstance(remote.buttons, int) and isinstance(remote.time, float)
+
+
+def test_run_waits_for_the_served_device_time(remote):
+    t0 = remote.state().t
+    st = remote.run(0.2)
+    assert st.t >= t0 + 0.2 - remote.period
+    assert remote.time >= st.t
+    with pytest.raises(hb.CommandError):
+        remote.run(-1.0)
+    with pytest.raises(hb.CommandError):
+        remote.run(math.nan)
+
+
+def test_servo_cf_moves_the_device_and_measured_cf_reports_it(remote, served):
+    dev = served[0]
+    p0 = remote.run(0.05).position
+    dev.simulator.set_hand(StillHand(p0, stiffness=300.0, damping=5.0))
+    remote.servo_cf([0.0, 0.0, 1.5])
+    wait_for(lambda: remote.state().mode == "cf", "the remote command applied")
+    st = wait_for(lambda: (lambda s: s if s.position[2] > p0[2] + 0.002 else None)(remote.state()),
+                  "the tip pushed up (1.5 N against a 300 N/m hand: ~5 mm)")
+    np.testing.assert_allclose(remote.measured_cf(), [0.0, 0.0, 1.5], atol=1e-12)
+    np.testing.assert_allclose(st.force, [0.0, 0.0, 1.5], atol=1e-12)
+    assert dev.state().mode == "cf"
+    # over the limit: clamped by the serving side's safety, as locally
+    remote.servo_cf([0.0, 0.0, 50.0])
+    wait_for(lambda: abs(np.linalg.norm(remote.measured_cf()) - dev.limits.max_force) < 1e-9,
+             "the force clamped to max_force")
+
+
+def test_servo_cp_to_a_reachable_point_gets_there(remote):
+    goal = remote.run(0.05).position + np.array([0.02, 0.01, 0.02])
+    remote.servo_cp(goal)
+    wait_for(lambda: np.linalg.norm(remote.measured_cp() - goal) < 1.5e-3, "the tip at the target")
+    assert remote.state().mode == "cp" and remote.fault is None
+
+
+def test_hold_holds_and_free_frees(remote, served):
+    dev = served[0]
+    goal = remote.run(0.05).position + np.array([0.0, 0.02, 0.01])
+    remote.servo_cp(goal)
+    wait_for(lambda: np.linalg.norm(remote.measured_cp() - goal) < 1.5e-3, "the tip at the target")
+    remote.hold()
+    wait_for(lambda: remote.state().mode == "hold", "hold applied")
+    held = remote.measured_cp()
+    remote.run(0.5)                                   # no keepalive for hold: it is not a stream
+    assert remote.state().mode == "hold"
+    assert np.linalg.norm(remote.measured_cp() - held) < 1.5e-3
+    remote.free()
+    wait_for(lambda: remote.state().mode == "free", "free applied")
+    st = remote.run(0.02)
+    np.testing.assert_array_equal(st.force, [0.0, 0.0, 0.0])
+    assert dev.state().mode == "free"
+
+
+@pytest.mark.parametrize("bad", [[math.nan, 0, 0], [0, math.inf, 0], [1, 2], "abc", [[1, 2, 3]], None])
+def test_bad_commands_raise_the_local_errors_and_send_nothing(remote, served, bad):
+    srv = served[1]
+    remote.servo_cf([0.1, 0.0, 0.0])
+    wait_for(lambda: remote.state().mode == "cf", "the first command applied")
+    sent = remote.stats()["link"]["commands_sent"]
+    for cmd in (remote.servo_cf, remote.servo_cp, remote.servo_jp, remote.servo_jf):
+        with pytest.raises(hb.CommandError):
+            cmd(bad)
+    assert remote.stats()["link"]["commands_sent"] == sent
+    remote.run(0.05)
+    np.testing.assert_allclose(remote.state().force, [0.1, 0.0, 0.0], atol=1e-12)
+    assert srv.status()["last_command_error"] is None
+
+
+def test_options_gains_and_reachability_are_checked_here(remote, served):
+    srv = served[1]
+    with pytest.raises(hb.UnreachableError):
+        remote.servo_cp([1.0, 0.0, 0.135])
+    with pytest.raises(hb.UnreachableError):
+        remote.servo_jp([3.0, 0.0, 0.0])
+    with pytest.raises(hb.CommandError, match="colour"):
+        remote.servo_cp(remote.measured_cp(), colour="red")
+    with pytest.raises(hb.CommandError):
+        remote.servo_cp(remote.measured_cp(), stiffness=1e9)
+    with pytest.raises(hb.CommandError):
+        remote.servo_cp(remote.measured_cp(), clamp=1)
+    assert remote.stats()["link"]["commands_sent"] == 0
+    # clamp=True projects it (as locally), and options reach the serving device
+    remote.servo_cp([1.0, 0.0, 0.135], clamp=True, stiffness=200.0, speed=0.1)
+    wait_for(lambda: remote.state().mode == "cp", "the clamped target applied")
+    assert srv.status()["last_command_error"] is None
+
+
+def test_a_fault_latched_on_the_server_shows_remotely_and_refuses_commands(remote, served):
+    dev = served[0]
+    remote.servo_cf([0.0, 0.0, 0.5])
+    wait_for(lambda: remote.state().mode == "cf", "the command applied")
+    dev.safety.latch(FaultKind.INTERNAL, "a test fault on the serving side")
+    wait_for(lambda: remote.fault, "the fault seen remotely")
+    wait_for(lambda: "a test fault on the serving side" in (remote.fault or ""), "the fault's text")
+    st = remote.state()
+    assert st.fault and "test fault" in st.fault
+    np.testing.assert_array_equal(st.force, [0.0, 0.0, 0.0])
+    for cmd in (remote.servo_cf, remote.servo_cp, remote.servo_jp, remote.servo_jf):
+        with pytest.raises(hb.FaultError, match="latched fault"):
+            cmd(remote.measured_cp() if cmd == remote.servo_cp else [0.0, 0.0, 0.0])
+    remote.clear_fault()
+    assert remote.fault is None and dev.fault is None
+    assert remote.state().mode == "free"              # back in free mode, as locally
+    remote.servo_cf([0.0, 0.0, 0.2])                  # and commands work again
+    wait_for(lambda: remote.state().mode == "cf", "a command after clear_fault")
+
+
+def test_keepalive_keeps_the_command_past_the_watchdog(remote, served):
+    srv = served[1]
+    remote.servo_cf([0.0, 0.0, 0.3])
+    wait_for(lambda: remote.state().mode == "cf", "the command applied")
+    remote.run(3 * WATCHDOG)
+    assert remote.state().mode == "cf" and srv.status()["commander"] == "remote"
+    assert remote.stats()["link"]["keepalives_sent"] > 0
+    remote.free()
+    assert srv.status()["commander"] in ("remote", "none")   # freed, not timed out
+
+
+def test_without_keepalive_the_server_watchdog_ramps_to_free(served):
+    dev, srv, url = served
+    with hb.open(url + "&keepalive=0") as r:
+        r.servo_cf([0.0, 0.0, 0.3])
+        wait_for(lambda: srv.status()["commander"] == "silent", "the watchdog")
+        wait_for(lambda: r.state().mode == "free", "the force ramped to zero, then free")
+        assert r.stats()["link"]["keepalives_sent"] == 0
+
+
+def test_on_tick_and_serve_are_local_only(remote):
+    with pytest.raises(NotLocal, match="on_tick runs on the servo thread") as ei:
+        remote.on_tick(lambda view: None)
+    assert isinstance(ei.value, RuntimeError) and "state()" in str(ei.value)
+    remote.on_tick(None)                               # removing nothing: a no-op
+    with pytest.raises(NotLocal, match="already served"):
+        remote.serve(listen=("tcp/127.0.0.1:0",))
+
+
+def test_stats_are_the_servers_with_link_figures(remote, served):
+    remote.run(0.2)
+    s = remote.stats()
+    for key in ("ticks", "rate_hz", "period_p99_us", "missed", "serve"):
+        assert key in s, key
+    assert s["serve"]["endpoints"] and s["fault"] is None
+    link = s["link"]
+    assert link["received"] > 0 and isinstance(link["lost"], int) and link["lost"] >= 0
+    for key in ("latency_p50_us", "latency_p99_us", "latency_max_us"):
+        assert isinstance(link[key], float) and link[key] >= 0.0, key
+    assert link["latency_p50_us"] <= link["latency_p99_us"] <= link["latency_max_us"]
+
+
+@pytest.mark.slow
+def test_record_writes_the_received_stream(remote, tmp_path):
+    from hapticbridge import record
+    path = tmp_path / "remote.mcap"
+    with remote.record(path) as rec:
+        remote.run(0.3)
+    assert rec.summary["status"] == "finished" and rec.summary["saved"] > 0
+    got = record.load(path)
+    assert len(got.t) == rec.summary["saved"]
+    assert np.all(np.diff(got.tick) > 0) and np.all(np.diff(got.t) > 0)
+    np.testing.assert_allclose(got.position, [kin.fk(q) for q in got.q], atol=1e-12)
+    assert got.metadata["device"]["transport"] == "zenoh"
+    with pytest.raises(hb.CommandError, match="unknown option"):
+        remote.record(tmp_path / "x.mcap", colour="red")
+
+
+def test_closed_remote_device_gives_a_clear_error_and_keeps_its_last_reads(served):
+    r = hb.open(served[2])
+    r.servo_cf([0.0, 0.0, 0.2])
+    wait_for(lambda: r.state().mode == "cf", "the command applied")
+    r.close()
+    r.close()                                          # idempotent
+    wait_for(lambda: served[0].state().mode == "free", "closing freed what it commanded")
+    for call in (lambda: r.servo_cf([0, 0, 0]), lambda: r.run(0.1), r.hold, r.free, r.clear_fault,
+                 lambda: r.record("x.mcap")):
+        with pytest.raises(hb.HapticBridgeError, match="the device is closed"):
+            call()
+    st = r.state()                                     # the state at close, as a local device
+    assert st.tick > 0 and r.stats()["link"]["received"] > 0 and r.fault is None
+
+
+def test_the_server_closing_is_device_lost_after_the_timeout():
+    with serving() as (dev, srv, url):
+        r = hb.open(url + "&timeout=0.5")
+        try:
+            r.run(0.05)
+            srv.close()
+            t0 = time.monotonic()
+            with pytest.raises(hb.DeviceLost, match="link_lost"):
+                r.run(30.0)
+            assert time.monotonic() - t0 < 10.0
+            assert "link_lost" in r.fault
+            with pytest.raises(hb.DeviceLost):
+                r.state()
+            with pytest.raises(hb.DeviceLost):
+                r.servo_cf([0.0, 0.0, 0.1])
+            assert "link_lost" in r.stats()["fault"]
+        finally:
+            r.close()
+        assert "link_lost" in r.fault                  # kept at close
+
+
+def test_url_and_open_options_are_checked():
+    with pytest.raises(hb.URLError, match="connect=ENDPOINT"):
+        hb.open("zenoh:/omni")
+    with pytest.raises(hb.URLError, match="colour"):
+        hb.open("zenoh:/omni?connect=tcp/127.0.0.1:7447&colour=red")
+    with pytest.raises(hb.URLError, match="timeout"):
+        hb.open("zenoh:/omni?connect=tcp/127.0.0.1:7447&timeout=0")
+    with pytest.raises(hb.URLError):
+        hb.open("zenoh:/omni?connect=tcp127.0.0.1")
+    with pytest.raises(hb.CommandError, match="rt=True: an option of the process that serves"):
+        hb.open("zenoh:/omni?connect=tcp/127.0.0.1:7447", rt=True)
+    with pytest.raises(hb.CommandError, match="unknown option"):
+        hb.open("zenoh:/omni?connect=tcp/127.0.0.1:7447", bogus=1)
+
+
+def test_nothing_served_there_is_a_transport_error_within_the_timeout():
+    t0 = time.monotonic()
+    with pytest.raises(TransportError, match="no state"):
+        hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{free_port()}&timeout=0.2")
+    assert time.monotonic() - t0 < 10.0
+
+
+def test_info_options_lists_the_zenoh_options(capsys):
+    from hapticbridge.cli import main
+    from hapticbridge.transports.options import ZENOH_OPTIONS
+    assert main(["info", "--options", "zenoh:/omni?timeout=2"]) == 0
+    out = capsys.readouterr().out
+    rows = {ln.split()[0]: ln for ln in out.splitlines()[2:] if ln.startswith("  ") and ln.split()}
+    assert [n for n in rows if n != "this"] == [o.name for o in ZENOH_OPTIONS]
+    assert "timeout=2.0" in out

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from .base import Transport
 
 __all__ = ["Option", "parse_query", "floats", "options_text", "options_markdown", "MODEL",
-           "MODEL_NAMES"]
+           "MODEL_NAMES", "ZENOH_OPTIONS"]
 
 
 def floats(n: int) -> Callable[[str], tuple[float, ...]]:
@@ -141,6 +141,25 @@ MODEL_NAMES = tuple(MODELS)
 #: ``model=``: every transport takes it
 MODEL = Option("model", str, "omni", "the device model preset (hb.open resolves it)",
                choices=MODEL_NAMES)
+
+#: ``zenoh:/NAMESPACE?…``: a device served by another process over Zenoh (net/remote.py's
+#: RemoteDevice; not a transport, so not in the transports' table): its options
+ZENOH_OPTIONS: tuple[Option, ...] = (
+    Option("connect", str, "", "Zenoh endpoint(s) of the serving process, comma-separated (tcp/HOST:PORT, "
+           "tls/HOST:PORT)"),
+    Option("listen", str, "", "Zenoh endpoint(s) to listen on instead, comma-separated (the server connects)"),
+    Option("domain", int, None, "the ROS 2 domain id", low=0, high=232, default_text="$ROS_DOMAIN_ID, else 0"),
+    Option("mode", str, "peer", "the Zenoh session's mode", choices=("peer", "client", "router")),
+    Option("tls-ca", str, None, "CA certificate (PEM) for mutual TLS (with tls-cert and tls-key)"),
+    Option("tls-cert", str, None, "this side's certificate (PEM) for mutual TLS"),
+    Option("tls-key", str, None, "this side's private key (PEM, unencrypted) for mutual TLS"),
+    Option("zenoh-config", str, None, "a Zenoh JSON5 config file, applied first (the other options override it)"),
+    Option("insecure", bool, False, "allow a link off this machine that is not mutual TLS (a logged warning)"),
+    Option("timeout", float, 5.0, "seconds for the first state and each query; a stream silent this long is a "
+           "lost device (DeviceLost)", low=0.0, high=3600.0, low_exclusive=True),
+    Option("keepalive", float, 200.0, "Hz at which the active servo command is re-published, so the server's "
+           "command watchdog only fires when this process or the link is gone (0: never)", low=0.0, high=10000.0),
+)
 
 
 def parse_query(options: Sequence[Option], params: Mapping[str, str], url_text: str,

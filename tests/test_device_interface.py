@@ -11,11 +11,12 @@ import pytest
 import hapticbridge as hb
 from hapticbridge.device import Device
 from hapticbridge.interface import MEMBERS, DeviceInterface
+from hapticbridge.net.remote import RemoteDevice
 from hapticbridge.process_device import ProcessDevice
 
 #: public members beyond the interface, declared: thread mode's taps (a tap cannot cross
-#: to the servo process) and nothing else
-EXTRAS = {Device: {"add_tap", "remove_tap"}, ProcessDevice: set()}
+#: to the servo process), a remote device's taps on the received stream, and nothing else
+EXTRAS = {Device: {"add_tap", "remove_tap"}, ProcessDevice: set(), RemoteDevice: {"add_tap", "remove_tap"}}
 #: instance attributes of the interface (not on the class)
 ATTRIBUTES = {"model"}
 
@@ -47,7 +48,7 @@ def drift(cls: type) -> list[str]:
     return problems
 
 
-@pytest.mark.parametrize("cls", [Device, ProcessDevice])
+@pytest.mark.parametrize("cls", [Device, ProcessDevice, RemoteDevice])
 def test_each_implementation_matches_the_interface(cls):
     assert drift(cls) == []
 

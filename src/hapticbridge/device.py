@@ -501,7 +501,14 @@ def open_device(url: str = "mock://", *, model: Optional[DeviceModel] = None,
     loop in its own process (``start_timeout`` s to wait for it, default 30). An unknown
     keyword is a CommandError (and a type checker's error: ``**unknown`` takes nothing).
     Returns a Device (thread mode) or a ProcessDevice: both are DeviceInterfaces.
+    ``zenoh:/NAMESPACE?connect=ENDPOINT`` opens a device served by another process
+    (hapticbridge.net.remote.RemoteDevice, also a DeviceInterface; only ``model`` applies).
     """
+    if isinstance(url, str) and url.strip().lower().startswith("zenoh:"):
+        from .net.remote import open_remote       # zenoh loads when its session opens
+        return open_remote(url, model=model, calibration=calibration, rate_hz=rate_hz, estimator=estimator,
+                           rt=rt, cpu=cpu, process=process, max_force=max_force,
+                           start_timeout=start_timeout, **unknown)
     if process:
         parsed = parse_url(url)       # a bad URL or option: URLError before the servo process starts
         transport_class(parsed.scheme).parse_options(parsed)

@@ -214,8 +214,13 @@ def _url_options(args) -> int:
     """``info --options URL``: the scheme's declared options; the URL's own are checked."""
     from ..transports.base import parse_url, transport_class
     from ..transports.options import options_text
-    url = parse_url(args.url)
-    cls = transport_class(url.scheme)
+    from ..net.remote import RemoteScheme, is_remote_url, parse_remote_url
+    cls: Any
+    if is_remote_url(args.url):              # a device served elsewhere: zenoh:/NAMESPACE?…
+        url, cls = parse_remote_url(args.url), RemoteScheme
+    else:
+        url = parse_url(args.url)
+        cls = transport_class(url.scheme)
     values = cls.parse_options(url)          # a URLError for an unknown or ill-typed option
     given = {k: values[k] for k in url.params if k in values}
     if args.json:

@@ -36,7 +36,7 @@ def recover(src: Union[str, os.PathLike], dst: Optional[Union[str, os.PathLike]]
         raise RecordingError(f"cannot open recording {src}: {exc.strerror or exc}") from exc
     with fin, open(dst, "wb") as fout:
         w = Writer(fout)
-        w.start(profile="", library="hapticbridge recover")
+        w.start(profile=_profile(fin), library="hapticbridge recover")   # "ros2" stays ros2
         try:
             for rec in iter_records(fin, damaged):
                 if isinstance(rec, Message):
@@ -67,3 +67,15 @@ def recover(src: Union[str, os.PathLike], dst: Optional[Union[str, os.PathLike]]
             counts["metadata"] += 1
         w.finish()
     return dict(counts, source=src, output=dst, truncated=truncated, damaged=damaged)
+
+
+def _profile(f: Any) -> str:
+    """The MCAP profile of the file ``f`` (its Header record; "" when unreadable); rewinds."""
+    from mcap.records import Header
+    from mcap.stream_reader import StreamReader
+    try:
+        first = next(iter(StreamReader(f).records), None)
+    except Exception:  # noqa: BLE001 - not MCAP: the copy below says so
+        first = None
+    f.seek(0)
+    return first.profile if isinstance(first, Header) else ""

@@ -26,8 +26,11 @@ tick spacing, so a lock-step run plays back at its device rate and a real-time r
 the host's scheduling jitter. ``header.stamp`` equals the log time: the server stamps with
 the wall clock of the tick; a recording keeps that wall-clock origin and the device-time
 spacing, so with ``ros2 bag play --clock`` and ``use_sim_time`` the stamps sit on the
-replayed clock (tf lookups and time synchronisers work). The MCAP ``sequence`` of every
-message is the tick number (modulo 2³²; rosbag2 ignores it), ``publish_time`` the log time.
+replayed clock (tf lookups and time synchronisers work); device time since boot would sit
+decades before any ROS clock, the host's clock of each tick would put the host's scheduling
+jitter between stamp and replay clock. The MCAP ``sequence`` of every message is the tick
+number (modulo 2³²; rosbag2 ignores it); ``publish_time`` is the host's clock at the tick
+(the wall clock at the start plus the host's monotonic time since: load's ``host_t``).
 
 The writer encodes with net/cdr's fixed-layout encoders (a batch a flush; rosbags' own
 serializer is 50 µs a message, too slow for 6 kHz of messages on a loaded machine).

@@ -52,6 +52,15 @@ def register(sub) -> None:
     p.add_argument("--tls-ca", metavar="PEM", default=None, help="mutual TLS: the CA that signs the peers")
     p.add_argument("--tls-cert", metavar="PEM", default=None, help="mutual TLS: this side's certificate")
     p.add_argument("--tls-key", metavar="PEM", default=None, help="mutual TLS: this side's private key")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow links off this machine that are not mutually authenticated TLS (refused "
+                        "otherwise): anyone who reaches the port reads the device and commands its force")
+    p.add_argument("--command-subject", action="append", default=[], metavar="CN",
+                   help="with TLS: only peers whose certificate has this common name may command the "
+                        "device (repeatable; Zenoh access control; anyone authenticated still reads)")
+    p.add_argument("--ros2dds", action="store_true",
+                   help="also publish and take the CRTK topics on the keys zenoh-bridge-ros2dds routes "
+                        "(omni/measured_cp ...), for a DDS-based ROS 2 behind that bridge")
     p.add_argument("--rate", type=_hz, default=None, metavar="HZ",
                    help="publish rate of the measured topics (Hz; default every servo tick; the servo "
                         "rate itself is the URL's)")
@@ -149,17 +158,19 @@ def _banner(args, server: Any, domain: int) -> list[str]:
                  + (f"   (ROS_DOMAIN_ID={domain})" if domain else ""))
     lines.append(f"           with a Zenoh router (ros2 run rmw_zenoh_cpp rmw_zenohd) that reaches {where}; "
                  "see docs/network.md")
+    if args.ros2dds:
+        lines.append(f"  DDS ROS 2: zenoh-bridge-ros2dds -e {_reachable(where) if '/' in where else where}, then "
+                     f"ros2 topic echo {ns}/measured_cp geometry_msgs/msg/PoseStamped")
     return lines
 
 
 def _warnings(args) -> list[str]:
-    out = []
-    plain = [ep for ep in args.listen if not ep.startswith(("tls/", "quic/")) and not _loopback(ep)]
-    if plain and args.tls_ca is None and args.zenoh_config is None:
-        out.append(f"serve: warning: {', '.join(plain)} listens beyond this machine without TLS: anyone who "
-                   "reaches it can read the device and command its force; use tls/ endpoints with "
-                   "--tls-ca/--tls-cert/--tls-key (docs/network.md, Security)")
-    return out
+    """What --insecure let through (the session refuses it otherwise)."""
+    plain = [ep for ep in args.listen + args.connect if not ep.startswith(("tls/", "quic/")) and not _loopback(ep)]
+    if plain and args.insecure:
+        return [f"serve: warning: --insecure: {', '.join(plain)} reaches beyond this machine without mutual TLS: "
+                "anyone who reaches it can read the device and command its force (docs/network.md, Security)"]
+    return []
 
 
 def _serve_extra(server: Any) -> str:
@@ -182,31 +193,43 @@ def _status_of(server: Any, fallback: Optional[dict]) -> dict:
 
 
 def cmd_serve(args) -> int:
-    from ..net.session import NetError, NetOptions
+    from ..net.session import NetError, NetOptions, build_config
     tls = (args.tls_ca, args.tls_cert, args.tls_key)
     if any(tls) and not all(tls):
         print("hapticbridge serve: error: --tls-ca, --tls-cert and --tls-key go together "
               "(mutual TLS needs all three)", file=sys.stderr)
         return 2
-    listen = list(args.listen) or ([] if args.connect or args.zenoh_config else [DEFAULT_LISTEN])
+    defaulted = not (args.listen or args.connect or args.zenoh_config)
+    listen = list(args.listen) or ([DEFAULT_LISTEN] if defaulted else [])
     args.listen = listen
     domain = _env_domain() if args.domain is None else args.domain
     for flag, path in (("--zenoh-config", args.zenoh_config), ("--tls-ca", args.tls_ca),
                        ("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key)):
         if path is not None and not os.path.isfile(path):
             raise NetError(f"{flag}: no such file: {path}")
-    # the options checked before the device opens: a missing file is an error, nothing started
-    NetOptions(listen=tuple(listen), connect=tuple(args.connect), domain=domain, namespace=args.namespace,
-               tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key, config_file=args.zenoh_config)
+    # the options checked before the device opens (a missing file, plaintext off this machine
+    # without --insecure, a bad config file: an error, nothing opened)
+    build_config(NetOptions(listen=tuple(listen), connect=tuple(args.connect), domain=domain,
+                            namespace=args.namespace, tls_ca=args.tls_ca, tls_cert=args.tls_cert,
+                            tls_key=args.tls_key, config_file=args.zenoh_config,
+                            command_subjects=tuple(args.command_subject), insecure=args.insecure))
     for w in _warnings(args):
         print(w, file=sys.stderr)
     out = sys.stderr if args.json else sys.stdout
     live = StatusLine(args.quiet)
     with graceful(), _open(args.url, args) as dev:
-        server = dev.serve(listen=tuple(listen), connect=tuple(args.connect), namespace=args.namespace,
-                           domain=domain, zenoh_config=args.zenoh_config, tls_ca=args.tls_ca,
-                           tls_cert=args.tls_cert, tls_key=args.tls_key, rate=args.rate,
-                           command_timeout=args.command_timeout)
+        try:
+            server = dev.serve(listen=tuple(listen), connect=tuple(args.connect), namespace=args.namespace,
+                               domain=domain, zenoh_config=args.zenoh_config, tls_ca=args.tls_ca,
+                               tls_cert=args.tls_cert, tls_key=args.tls_key, rate=args.rate,
+                               command_timeout=args.command_timeout, insecure=args.insecure,
+                               command_subjects=tuple(args.command_subject), ros2dds=args.ros2dds)
+        except NetError as exc:
+            if defaulted and "in use" in str(exc):
+                raise NetError(f"{exc} (serve listens on {DEFAULT_LISTEN} when given no endpoint; a Zenoh "
+                               f"router such as rmw_zenohd may hold it: --connect {DEFAULT_LISTEN} joins "
+                               "it, --listen tcp/127.0.0.1:PORT takes another port)") from exc
+            raise
         stalled = None
         last: Optional[dict] = None
         try:

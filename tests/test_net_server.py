@@ -91,6 +91,13 @@ def linked(client, topic: str = "measured_cp") -> Collector:
     return col
 
 
+def publisher(client, keyexpr: str):
+    """A plain-zenoh publisher, once the server's subscriber matches it (a put then arrives)."""
+    pub = client.declare_publisher(keyexpr)
+    wait_for(lambda: pub.matching_status.matching, f"a subscriber on {keyexpr}")
+    return pub
+
+
 def gapless(seqs: list, step: int = 1) -> bool:
     return all(b - a == step for a, b in zip(seqs, seqs[1:]))
 
@@ -210,14 +217,11 @@ def test_a_wrench_on_servo_cf_moves_the_device_as_a_local_servo_cf(typestore):
         cf_local = local.measured_cf()
     with served(url, start=False, command_timeout=30.0) as (dev, srv, client):
         cf = Collector(client, key("measured_cf"))
-        pub = client.declare_publisher(key("servo_cf"))
+        pub = publisher(client, key("servo_cf"))
         p0 = dev.measured_cp()
-
-        def applied():
-            pub.put(wrench(typestore, force))
-            return dev.state().mode == "cf" or time.sleep(0.02)
-        wait_for(applied, "the remote servo_cf applied")
-        assert srv.status()["commands"] >= 1 and srv.status()["commander"] == "remote"
+        pub.put(wrench(typestore, force))
+        wait_for(lambda: dev.state().mode == "cf", "the remote servo_cf applied")
+        assert srv.status()["commands"] == 1 and srv.status()["commander"] == "remote"
         dev.run(0.3)                                  # lock-step: the same ticks as the local run
         assert np.array_equal(dev.measured_cp() - p0, moved_local)
         assert np.array_equal(dev.measured_cf(), cf_local) and dev.state().force.tolist() == list(force)
@@ -259,16 +263,63 @@ def test_silence_ramps_the_force_to_zero_and_operating_state_says_so(typestore):
         assert srv.status()["commander"] == "remote" and srv.status()["message"] is None
 
 
+def test_a_remote_force_is_clamped_as_a_local_one(typestore):
+    with served("mock://?realtime=0", start=False, command_timeout=30.0) as (dev, srv, client):
+        publisher(client, key("servo_cf")).put(wrench(typestore, (50.0, 0.0, 0.0)))
+        wait_for(lambda: dev.state().mode == "cf", "the remote servo_cf applied")
+        dev.run(0.002)
+        assert math.isclose(float(np.linalg.norm(dev.measured_cf())), dev.limits.max_force)
+
+
+def joint_state(typestore, q, names=ros2.JOINT_NAMES) -> bytes:
+    M = typestore.types
+    hdr = M["std_msgs/msg/Header"](stamp=M["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="")
+    msg = M["sensor_msgs/msg/JointState"](header=hdr, name=list(names), position=np.array(q, float),
+                                          velocity=np.array([], float), effort=np.array([], float))
+    return bytes(typestore.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+
+
+def test_silent_cp_and_jp_streams_have_their_gains_ramped_down_then_free(typestore):
+    """servo_cp (native, stiffness 200 N/m) and servo_jp (CRTK JointState, names reordered):
+    after the timeout the gains fall through values between the commanded ones and 0, then free."""
+    with served("mock://", ramp=0.4) as (dev, srv, client):
+        linked(client)
+        native = publisher(client, native_key(0, "/omni", "command"))
+        native.put(json.dumps({"op": "servo_cp", "args": [list(dev.measured_cp())],
+                               "kwargs": {"stiffness": 200.0, "damping": 2.0}, "n": 1}).encode())
+        wait_for(lambda: dev.state().mode == "cp", "servo_cp applied")
+        seen = set()
+
+        def ramped_then_free():
+            cmd = dev.controller.command
+            if cmd.mode.label == "cp":
+                seen.add(cmd.kx)
+            return dev.state().mode == "free"
+        wait_for(ramped_then_free, "the cp stream ramped down and freed")
+        assert any(0.0 < k < 200.0 for k in seen) and srv.status()["last_command_error"] is None
+        q = list(dev.measured_js())
+        publisher(client, key("servo_jp")).put(joint_state(typestore, [q[2], q[0], q[1]],
+                                                           names=("elbow", "waist", "shoulder")))
+        wait_for(lambda: dev.state().mode == "jp", "servo_jp applied")
+        jp = dev.controller.command
+        assert (jp.q1, jp.q2, jp.q3) == tuple(q)                     # by name, not by order
+        kp0, seen = jp.k1, set()
+
+        def jp_ramped_then_free():
+            cmd = dev.controller.command
+            if cmd.mode.label == "jp":
+                seen.add(cmd.k1)
+            return dev.state().mode == "free"
+        wait_for(jp_ramped_then_free, "the jp stream ramped down and freed")
+        assert any(0.0 < k < kp0 for k in seen) and srv.status()["last_command_error"] is None
+        assert srv.status()["commander"] == "silent" and srv.status()["command_errors"] == 0
+
+
 def test_a_local_command_after_the_remote_went_quiet_is_left_alone(typestore):
     with served("mock://?hand=none") as (dev, srv, client):
         linked(client)
-        pub = client.declare_publisher(key("servo_cf"))
-
-        def applied():
-            pub.put(wrench(typestore, (0.0, 0.0, 0.8)))
-            time.sleep(0.005)
-            return dev.measured_cf()[2] == 0.8
-        wait_for(applied, "the remote force applied")
+        publisher(client, key("servo_cf")).put(wrench(typestore, (0.0, 0.0, 0.8)))
+        wait_for(lambda: dev.measured_cf()[2] == 0.8, "the remote force applied")
         dev.servo_cf((0.0, 0.0, 0.3))                # the application takes over locally
         wait_for(lambda: srv.status()["commander"] != "remote", "the watchdog noticing the silence")
         time.sleep(0.1)                              # past timeout + ramp
@@ -279,13 +330,12 @@ def test_a_local_command_after_the_remote_went_quiet_is_left_alone(typestore):
 def test_ros2dds_keys_for_zenoh_bridge_ros2dds(typestore):
     with served(ros2dds=True) as (dev, srv, client):
         plain = Collector(client, "omni/measured_cp")          # the bridge's key: no domain, type, hash
-        linked(client)
         wait_for(lambda: len(plain.snapshot()) > 10, "samples on the plain key")
         seqs = [s[0] for s in plain.snapshot()]
         assert gapless(seqs)
         msg = typestore.deserialize_cdr(plain.snapshot()[-1][2], "geometry_msgs/msg/PoseStamped")
         assert msg.header.frame_id == "base"
-        client.put("omni/servo_cf", wrench(typestore, (0.0, 0.0, 0.4)))
+        publisher(client, "omni/servo_cf").put(wrench(typestore, (0.0, 0.0, 0.4)))
         wait_for(lambda: dev.measured_cf().tolist() == [0.0, 0.0, 0.4], "servo_cf on the plain key applied")
         assert srv.status()["commands"] == 1
 
@@ -293,8 +343,8 @@ def test_ros2dds_keys_for_zenoh_bridge_ros2dds(typestore):
 def test_bad_payloads_are_counted_and_ignored(typestore):
     with served() as (dev, srv, client):
         linked(client)
-        pubs = {t: client.declare_publisher(key(t)) for t in ("servo_cf", "servo_cp", "servo_jp", "state_command")}
-        native = client.declare_publisher(native_key(0, "/omni", "command"))
+        pubs = {t: publisher(client, key(t)) for t in ("servo_cf", "servo_cp", "servo_jp", "state_command")}
+        native = publisher(client, native_key(0, "/omni", "command"))
         bad = [(pubs["servo_cf"], b"\x00\x01\x00\x00garbage"),
                (pubs["servo_cf"], wrench(typestore, (float("nan"), 0.0, 0.0))),
                (pubs["servo_cf"], wrench(typestore, (1.0, 0.0, 0.0), frame="world")),
@@ -336,7 +386,7 @@ def test_a_latched_fault_shows_in_operating_state_and_refuses_commands(typestore
                 return doc if doc["state"] == "FAULT" else None
         doc = wait_for(faulted, "operating_state FAULT")
         assert "test fault" in doc["fault"] and doc["fault"] == dev.fault
-        client.put(key("servo_cf"), wrench(typestore, (0.5, 0.0, 0.0)))
+        publisher(client, key("servo_cf")).put(wrench(typestore, (0.5, 0.0, 0.0)))
         wait_for(lambda: srv.status()["command_errors"] == 1, "the refused command counted")
         assert "FaultError" in srv.status()["last_command_error"] and not dev.measured_cf().any()
 
@@ -455,7 +505,7 @@ def test_process_device_serves_from_its_servo_process(typestore):
         assert msg.header.frame_id == "base" and 0.05 < msg.pose.position.x < 0.5
         st = srv.status()
         assert st["published"] > 0 and st["io_error"] is None
-        client.put(key("servo_cf"), wrench(typestore, (0.0, 0.0, 0.5)))
+        publisher(client, key("servo_cf")).put(wrench(typestore, (0.0, 0.0, 0.5)))
         wait_for(lambda: srv.status()["commands"] == 1, "the command taken in the servo process")
         dev.close()
         assert srv.closed

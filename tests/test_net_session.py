@@ -263,22 +263,30 @@ def test_loopback_needs_no_tls(ep):
 
 
 def test_command_keys_cover_the_ros_command_topics_and_the_native_key():
-    assert command_keys(0, "/omni") == ("0/omni/servo_cf/**", "0/omni/servo_cp/**", "0/omni/servo_jp/**",
-                                        "0/omni/state_command/**", "hapticbridge/0/omni/command",
-                                        "hapticbridge/0/teleop/omni/**")
+    keys = command_keys(0, "/omni")
+    assert keys == ("0/omni/servo_cf/**", "0/omni/servo_cp/**", "0/omni/servo_jp/**", "0/omni/state_command/**",
+                    "omni/servo_cf/**", "omni/servo_cp/**", "omni/servo_jp/**", "omni/state_command/**",
+                    "hapticbridge/0/omni/command", "hapticbridge/0/teleop/omni/**")
     assert command_keys(7, "/lab/omni")[0] == "7/lab/omni/servo_cf/**"
     ros2 = pytest.importorskip("hapticbridge.net.ros2")
     inbound = {t for t, (_, direction) in ros2.TOPICS.items() if direction == "in"}
-    assert {k.split("/")[2] for k in command_keys(0, "/omni")[:-2]} == inbound
-    ke = zenoh.KeyExpr
-    for k in command_keys(0, "/omni"):
-        ke(k)                                               # each a valid key expression
-    assert ke("hapticbridge/0/omni/command").intersects(ke(command_keys(0, "/omni")[4]))
+    assert {k.split("/")[2] for k in keys[:4]} == inbound == {k.split("/")[1] for k in keys[4:8]}
+
+    def covered(key):
+        return any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key)) for k in keys)
+
+    for topic in inbound:                              # rmw_zenoh's key, as the server declares it
+        assert covered(ros2.topic_key(0, f"/omni/{topic}", ros2.TOPICS[topic][0]))
+    server = pytest.importorskip("hapticbridge.net.server")
+    assert covered(server.native_key(0, "/omni", "command"))
+    for topic in inbound:                              # zenoh-bridge-ros2dds' plain key
+        assert covered(server.ros2dds_key("/omni", topic))
     teleop = pytest.importorskip("hapticbridge.teleop.zenoh_link")
     for role in ("leader", "follower"):
-        assert ke(command_keys(0, "/omni")[5]).includes(ke(teleop.teleop_key(0, "/omni", role)))
-    servo_cf = ros2.topic_key(0, "/omni/servo_cf", "geometry_msgs/msg/WrenchStamped")
-    assert ke(command_keys(0, "/omni")[0]).includes(ke(servo_cf))
+        assert covered(teleop.teleop_key(0, "/omni", role))
+    for out in ("hapticbridge/0/omni/state", "hapticbridge/0/omni/info", "omni/measured_cp",
+                ros2.topic_key(0, "/omni/measured_cp", "geometry_msgs/msg/PoseStamped")):
+        assert not covered(out)                        # reading stays open
 
 
 def test_command_subjects_need_mutual_tls():

@@ -95,12 +95,15 @@ def _local(ep: str) -> bool:
 
 def command_keys(domain: int, namespace: str) -> tuple[str, ...]:
     """The key expressions that command a device under ``namespace`` in ``domain``: the ROS 2
-    command topics (``servo_cf``, ``servo_cp``, ``servo_jp``, ``state_command``; any type and
-    hash), the bridge-native command key, and the teleop keys (a leader's state moves a
-    follower, a follower's force pushes a leader). What ``command_subjects`` protects."""
+    command topics (``servo_cf``, ``servo_cp``, ``servo_jp``, ``state_command``) on rmw_zenoh's
+    keys (any type and hash) and on zenoh-bridge-ros2dds' plain ``<ns>/<topic>`` keys (what
+    ``serve(ros2dds=True)`` takes), the bridge-native command key, and the teleop keys (a
+    leader's state moves a follower, a follower's force pushes a leader). What
+    ``command_subjects`` protects."""
     ns = namespace.strip("/")
     part = f"{ns}/" if ns else ""
     return (tuple(f"{domain}/{part}{t}/**" for t in COMMAND_TOPICS)
+            + tuple(f"{part}{t}/**" for t in COMMAND_TOPICS)
             + (f"hapticbridge/{domain}/{part}command", f"hapticbridge/{domain}/teleop/{part}**"))
 
 

@@ -380,13 +380,14 @@ def _zext() -> Any:
     return zenoh, zenoh.ext
 
 
-@functools.lru_cache(maxsize=2)
-def _attachment_type(labeled: bool) -> Any:
-    _, ext = _zext()
+_ATT_TYPES: list = []     # ZBytes, the two tuple types, z_deserialize: looked up once
+
+
+def _load_attachment_types() -> None:
+    zenoh, ext = _zext()
     generic: Any = tuple
-    if labeled:
-        return generic[str, ext.Int64, str, ext.Int64, str, bytes]
-    return generic[ext.Int64, ext.Int64, bytes]
+    _ATT_TYPES[:] = [zenoh.ZBytes, generic[ext.Int64, ext.Int64, bytes],
+                     generic[str, ext.Int64, str, ext.Int64, str, bytes], ext.z_deserialize]
 
 
 def _as_int(value: Any, what: str) -> int:
@@ -436,33 +437,39 @@ def encode_attachment(seq: int, source_timestamp_ns: int, gid: bytes, *, labeled
 def decode_attachment(data: Any) -> tuple[int, int, bytes]:
     """``(sequence_number, source_timestamp_ns, gid)`` from a sample attachment (``bytes`` or
     ``zenoh.ZBytes``) in either layout ``encode_attachment`` writes; Ros2Error otherwise."""
-    zenoh, ext = _zext()
-    if data is None:
-        raise Ros2Error("the sample has no attachment (rmw_zenoh puts sequence_number, "
-                        "source_timestamp, source_gid on every sample)")
-    try:
-        raw = data.to_bytes() if isinstance(data, zenoh.ZBytes) else bytes(data)
-    except TypeError:
-        raise Ros2Error(f"a sample attachment is bytes, not {type(data).__name__}") from None
+    if not _ATT_TYPES:
+        _load_attachment_types()
+    zbytes_type, positional, labeled_type, z_deserialize = _ATT_TYPES
+    if type(data) is not zbytes_type:
+        if data is None:
+            raise Ros2Error("the sample has no attachment (rmw_zenoh puts sequence_number, "
+                            "source_timestamp, source_gid on every sample)")
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise Ros2Error(f"a sample attachment is bytes, not {type(data).__name__}")
+        data = zbytes_type(bytes(data))
     # z_deserialize ignores trailing bytes: each layout has one size, checked first
-    if len(raw) not in (_ATT_POSITIONAL_LEN, _ATT_LABELED_LEN):
-        raise Ros2Error(f"a sample attachment is {_ATT_POSITIONAL_LEN} bytes (int64 sequence_number, "
-                        f"int64 source_timestamp, 16-byte source_gid) or {_ATT_LABELED_LEN} (the same "
-                        f"with their names, rmw_zenoh Jazzy < 0.2.4); this one is {len(raw)}")
-    labeled = len(raw) == _ATT_LABELED_LEN
-    try:
-        values = ext.z_deserialize(_attachment_type(labeled), zenoh.ZBytes(raw))
-    except Exception as exc:   # ZDeserializeError, bad UTF-8 ...
-        raise Ros2Error(f"malformed sample attachment ({exc}): expected the zenoh-ext "
-                        f"serialization of int64 sequence_number, int64 source_timestamp, "
-                        f"16-byte source_gid{' with their names' if labeled else ''}") from None
-    if labeled:
-        k1, seq, k2, ts, k3, gid = values
+    size = len(data)
+    if size == _ATT_POSITIONAL_LEN:
+        try:
+            seq, ts, gid = z_deserialize(positional, data)
+        except Exception as exc:   # noqa: BLE001 - ZDeserializeError and the like
+            raise Ros2Error(f"malformed sample attachment ({exc}): expected the zenoh-ext "
+                            f"serialization of int64 sequence_number, int64 source_timestamp, "
+                            f"16-byte source_gid") from None
+    elif size == _ATT_LABELED_LEN:
+        try:
+            k1, seq, k2, ts, k3, gid = z_deserialize(labeled_type, data)
+        except Exception as exc:   # noqa: BLE001 - ZDeserializeError, bad UTF-8 ...
+            raise Ros2Error(f"malformed sample attachment ({exc}): expected the zenoh-ext "
+                            f"serialization of 'sequence_number', int64, 'source_timestamp', "
+                            f"int64, 'source_gid', 16 bytes") from None
         if (k1, k2, k3) != ("sequence_number", "source_timestamp", "source_gid"):
             raise Ros2Error(f"sample attachment keys {(k1, k2, k3)!r}, expected "
                             f"('sequence_number', 'source_timestamp', 'source_gid')")
     else:
-        seq, ts, gid = values
+        raise Ros2Error(f"a sample attachment is {_ATT_POSITIONAL_LEN} bytes (int64 sequence_number, "
+                        f"int64 source_timestamp, 16-byte source_gid) or {_ATT_LABELED_LEN} (the same "
+                        f"with their names, rmw_zenoh Jazzy < 0.2.4); this one is {size}")
     if len(gid) != 16:
         raise Ros2Error(f"source_gid in the attachment is {len(gid)} bytes, expected 16")
-    return int(seq), int(ts), bytes(gid)
+    return int(seq), int(ts), gid

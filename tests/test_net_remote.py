@@ -241,7 +241,7 @@ def test_without_keepalive_the_server_watchdog_ramps_to_free(served):
 def test_on_tick_and_serve_are_local_only(remote):
     with pytest.raises(NotLocal, match="on_tick runs on the servo thread") as ei:
         remote.on_tick(lambda view: None)
-    assert isinstance(ei.value, RuntimeError) and "state()" in str(ei.value)
+    assert isinstance(ei.value, RuntimeError) and "state()" in str(ei.value) and hb.NotLocal is NotLocal
     remote.on_tick(None)                               # removing nothing: a no-op
     with pytest.raises(NotLocal, match="already served"):
         remote.serve(listen=("tcp/127.0.0.1:0",))

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Literal, NoReturn, Optional, Union, overload
 
-from .errors import (CommandError, DeviceLost, FaultError, HapticBridgeError, RecordingError,
+from .errors import (CommandError, DeviceLost, FaultError, HapticBridgeError, NotLocal, RecordingError,
                      TransportError, UnreachableError, URLError)
 from .model import OMNI, TOUCH, DeviceModel
 from .types import DeviceInfo, DeviceState, Limits
@@ -30,7 +30,7 @@ __version__ = "0.1.0"
 __all__ = ["open", "emulate", "Device", "DeviceInterface", "ServoView", "TickView",
            "DeviceModel", "OMNI", "TOUCH", "DeviceState", "DeviceInfo", "Limits",
            "HapticBridgeError", "UnreachableError", "URLError", "TransportError",
-           "DeviceLost", "FaultError", "CommandError", "RecordingError", "__version__"]
+           "DeviceLost", "FaultError", "CommandError", "RecordingError", "NotLocal", "__version__"]
 
 # imported when first used (``hb.Device``), so that ``import hapticbridge`` stays light
 _LAZY = {"Device": ".device", "DeviceInterface": ".interface", "ServoView": ".view",
@@ -78,7 +78,8 @@ def open(url: str = "mock://", *, model: Optional[DeviceModel] = None,
     """Open a device by URL and return a ``Device`` (a context manager; with
     ``process=True`` a ProcessDevice, the same DeviceInterface).
 
-    ``mock://`` is the simulated OMNI; see the README for every scheme and option,
+    ``mock://`` is the simulated OMNI; ``zenoh:/omni?connect=tcp/HOST:PORT`` a device served by
+    another process (``hapticbridge serve``); see the README for every scheme and option,
     and ``hapticbridge.device.open_device`` for the keywords (an unknown one is a CommandError).
     """
     from .device import open_device

@@ -209,6 +209,7 @@ def encode_string(text: str) -> bytes:
 _U32 = (struct.Struct(">I"), struct.Struct("<I"))
 _STAMP = (struct.Struct(">iI"), struct.Struct("<iI"))
 _ENDIAN = (">", "<")
+_ARRAYS: dict = {}     # (little endian, n, code) -> struct.Struct (n <= MAX_ARRAY: bounded)
 
 
 def _payload(data: Any, what: str) -> bytes:
@@ -286,7 +287,11 @@ class _Reader:
         size = 8 if code == "d" else 4
         self.align(size)
         self._need(n * size, field)
-        vals = struct.unpack_from(f"{_ENDIAN[self.le]}{n}{code}", self.data, self.pos)
+        key = (self.le, n, code)
+        st = _ARRAYS.get(key)
+        if st is None:
+            st = _ARRAYS[key] = struct.Struct(f"{_ENDIAN[self.le]}{n}{code}")
+        vals = st.unpack_from(self.data, self.pos)
         self.pos += n * size
         if code != "i" and not all(map(_isfinite, vals)):
             raise CdrError(f"{self.what}: {field} has a NaN or infinite value: {list(vals)}")

@@ -407,6 +407,10 @@ def encode_attachment(seq: int, source_timestamp_ns: int, gid: bytes, *, labeled
     (``"sequence_number"``, ``"source_timestamp"``, ``"source_gid"``), the layout of Jazzy
     0.2.0-0.2.3 that the facts file describes.
 
+    A ROS 2 subscriber on rmw_zenoh reads ``seq`` as the publisher's (the ``gid``'s) message
+    counter: a jump of k > 1 counts k - 1 lost messages (a MESSAGE_LOST event; ``ros2 topic
+    echo`` prints "A message was lost"), so on a ROS topic it counts that topic's messages.
+
     THE one place this layout lives (rmw_zenoh has changed it before). The binding's tuple
     serialization is its elements concatenated (no count): exactly "one after another" (a
     list would be refused: mixed types)."""

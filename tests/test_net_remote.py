@@ -312,6 +312,22 @@ def test_the_server_closing_is_device_lost_after_the_timeout():
         assert "link_lost" in r.fault                  # kept at close
 
 
+def test_a_server_that_leaves_is_device_lost_before_the_timeout():
+    """Its liveliness token goes with it: a silent stream is then lost at once, not after 60 s."""
+    with serving() as (dev, srv, url):
+        r = hb.open(url + "&timeout=60")
+        try:
+            r.run(0.05)
+            srv.close()
+            t0 = time.monotonic()
+            with pytest.raises(hb.DeviceLost, match="'hapticbridge' .* left"):
+                r.run(120.0)
+            assert time.monotonic() - t0 < 30.0
+            assert "liveliness token is gone" in r.fault
+        finally:
+            r.close()
+
+
 def test_url_and_open_options_are_checked():
     with pytest.raises(hb.URLError, match="connect=ENDPOINT"):
         hb.open("zenoh:/omni")

@@ -50,6 +50,9 @@ __all__ = ["RemoteDevice", "RemoteScheme", "open_remote", "is_remote_url", "pars
 SCHEME = "zenoh"
 #: the one-way latencies stats()["link"] takes its percentiles over (the last this many samples)
 LATENCY_WINDOW = 16384
+#: once the serving node's liveliness token is gone, this much silence (s) is a lost device
+#: (not ``timeout``: the server said it left, or its link closed)
+GONE_SILENCE = 0.25
 
 # -- the slot's layout: where each field sits in SLOT_STRUCT.unpack's tuple (index first) -----
 _AT: dict[str, slice] = {}
@@ -224,6 +227,7 @@ class RemoteDevice:
         self._latency = np.zeros(LATENCY_WINDOW)     # one-way latencies (s), a circular window
         self._n_latency = 0
         self._opstate: dict = {}
+        self._gone: Optional[tuple[float, str]] = None   # (when, node name): a node token deleted
         self._taps: tuple = ()
         self._view = _StreamView()
         # commands (the calling threads and the keepalive thread)
@@ -278,6 +282,11 @@ class RemoteDevice:
         op_key = (f"{self.domain}/{topic_name(self.namespace, 'operating_state').lstrip('/')}/"
                   f"{dds_type_name(TOPICS['operating_state'][0])}/*")
         self._entities.append(s.declare_subscriber(op_key, self._on_opstate))
+        # the serving node's liveliness token (rmw_zenoh's NN token in this namespace): its
+        # departure (a closed server, a closed link) makes a silent stream a lost device at once
+        from .ros2 import ADMIN_SPACE, mangle
+        lv_key = f"{ADMIN_SPACE}/{self.domain}/*/*/*/NN/*/{mangle(self.namespace)}/*"
+        self._entities.append(s.liveliness().declare_subscriber(lv_key, self._on_node))
         self._pub = s.declare_publisher(self._key("command"), congestion_control=zenoh.CongestionControl.BLOCK,
                                         express=True)
         self._entities.append(self._pub)
@@ -396,6 +405,11 @@ class RemoteDevice:
         if v[_T] >= self._wake_at:
             self._wake.set()
 
+    def _on_node(self, sample: Any) -> None:
+        import zenoh
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._gone = (time.monotonic(), str(sample.key_expr).rsplit("/", 1)[-1])
+
     def _on_opstate(self, sample: Any) -> None:
         try:
             from .cdr import decode_string
@@ -444,6 +458,15 @@ class RemoteDevice:
     def _lost_message(self) -> Optional[str]:
         """The link-lost text while the stream has been silent for ``timeout`` s, else None."""
         silent = self._silence()
+        gone = self._gone
+        if gone is not None:
+            quick = min(self.timeout, GONE_SILENCE)
+            if self._last_rx > gone[0] + quick:      # the stream went on: another node left
+                self._gone = None
+            elif silent > quick:
+                return (f"link_lost: the serving node {gone[1]!r} of {self.url!r} left (its liveliness token "
+                        f"is gone) and no state came for {silent:.2f} s: the serving process, its server "
+                        f"or the link closed")
         if silent <= self.timeout:
             return None
         return (f"link_lost: no state from {self.url!r} for {silent:.1f} s (timeout {self.timeout:g} s): the "

@@ -325,3 +325,35 @@ def test_cli_record_profile_ros2_writes_a_file_the_readers_accept(tmp_path, caps
     assert "not a ROS 2 namespace" in capsys.readouterr().err
     assert not (tmp_path / "b.mcap").exists()
 
+
+
+@pytest.mark.slow
+def test_cli_records_a_remote_device_in_ros2_form(tmp_path, capsys):
+    """`hapticbridge record zenoh:/omni?connect=... --profile ros2`: a device served on a free
+    loopback port, recorded from the received stream."""
+    from hapticbridge import kinematics as kin
+    from hapticbridge.cli import main
+    from hapticbridge.net.session import free_port
+    port = free_port()
+    path = tmp_path / "remote.mcap"
+    dev = hb.open("mock://?hand=circle&seed=3")
+    try:
+        dev.serve(listen=(f"tcp/127.0.0.1:{port}",))
+        dev.start()
+        assert main(["record", f"zenoh:/omni?connect=tcp/127.0.0.1:{port}", "--profile", "ros2",
+                     "-o", str(path), "--seconds", "0.2", "--quiet"]) == 0
+    finally:
+        dev.close()
+    assert "ticks" in capsys.readouterr().out
+    rec = record.load(path)
+    assert len(rec) > 0 and np.all(np.diff(rec.tick) > 0) and np.all(np.diff(rec.t) > 0)
+    np.testing.assert_allclose(rec.position, [kin.fk(q) for q in rec.q], atol=1e-12)
+    assert rec.metadata["device"]["transport"] == "zenoh"
+
+
+def test_replay_refuses_a_ros2_recording_by_name(tmp_path):
+    """A ros2-profile file has no raw readings: replay says so instead of feeding NaN angles."""
+    path = tmp_path / "s.mcap"
+    _chunked(path, _slots(20), 20)
+    with pytest.raises(hb.TransportError, match="ROS 2 form recording .* no raw readings"):
+        hb.open(f"replay:{path}?realtime=0")

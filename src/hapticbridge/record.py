@@ -13,6 +13,11 @@ tick, every field), ``/omni/pose`` (foxglove.PoseInFrame), ``/tf``
 (foxglove.FrameTransform base → stylus), ``/omni/joints``
 (foxglove.JointStates); metadata: device, model, calibration, layout,
 servo_timing, recording. SI units, base frame.
+
+``dev.record(path, profile="ros2")`` writes instead the CRTK topics (``/omni/measured_js``,
+``measured_cp``, ``measured_cv``, ``measured_cf``, ``buttons``, ``operating_state``) as ROS 2
+CDR messages that ``ros2 bag info`` / ``ros2 bag play`` read; ``load`` reads both
+(recording/ros2.py).
 """
 from __future__ import annotations
 

@@ -83,6 +83,10 @@ class ReplayTransport(Transport):
             raise TransportError(f"replay: {exc}") from exc
         if len(rec) == 0:
             raise TransportError(f"replay: {self.path} holds no ticks")
+        if "hapticbridge_ros2" in rec.metadata:      # recording/ros2.py: CRTK topics, no raw readings
+            raise TransportError(f"replay: {self.path} is a ROS 2 form recording (profile ros2): it holds no "
+                                 f"raw readings to play through the pipeline; replay a default-profile "
+                                 f"recording, or play this one with ros2 bag play")
         dev = rec.metadata.get("device", {})
         for attr in ("joint_units", "gimbal_units", "torque_units"):
             units = dev.get(attr)

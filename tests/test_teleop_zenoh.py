@@ -20,7 +20,7 @@ import pytest
 import hapticbridge as hb
 from hapticbridge.net.session import NetError, NetOptions, free_port, open_session
 from hapticbridge.sim.hand import RecordedHand
-from hapticbridge.teleop import Follower, Leader, TeleopSecurityError, ZenohLink
+from hapticbridge.teleop import Follower, Leader, ZenohLink
 from hapticbridge.teleop.environment import Wall, attach_wall
 from hapticbridge.teleop.packet import FLAG_ENGAGED, FLAG_HOLDING, KIND_FOLLOWER, KIND_LEADER
 from hapticbridge.teleop.zenoh_link import STATE_FORMAT, STATE_SIZE, decode_state, encode_state, teleop_key
@@ -249,6 +249,48 @@ def test_stale_replayed_and_foreign_samples_from_a_plain_publisher_are_dropped_a
         fl.close()
 
 
+def test_over_mutual_tls_and_only_from_the_named_certificate(tmp_path):
+    """Security is Zenoh's: a follower on a tls/ endpoint takes a leader that proves a certificate
+    of the CA; with command_subjects, Zenoh's access control lets only that certificate's common
+    name publish leader states to it (the follower's own states still reach the leader)."""
+    from netcerts import make_pki
+    pki = make_pki(tmp_path)
+    srv, cli = pki.server, pki.client
+    links = []
+
+    def side(role, ep, leaf, **kw):
+        link = ZenohLink(role, namespace=ns, tls_ca=pki.ca, tls_cert=leaf.cert, tls_key=leaf.key,
+                         **({"listen": ep} if role == "follower" else {"connect": ep}), **kw)
+        links.append(link)
+        return link
+
+    def exchange(ll, fl):
+        ll.send(0.0, (0.1, 0.2, 0.3), energy_in=0.1)
+        fl.send(0.0, (0.0, 0.0, 0.0), force=(0.0, 0.0, 1.0))
+        time.sleep(0.002)
+
+    try:
+        ns = _namespace()
+        ep = f"tls/127.0.0.1:{free_port()}"
+        fl = side("follower", ep, srv, command_subjects=(cli.common_name,))
+        ll = side("leader", ep, cli)
+        assert fl.authenticated and ll.authenticated
+        assert _until(lambda: exchange(ll, fl) or (fl.counters["accepted"] > 5 and ll.counters["accepted"] > 5))
+        assert fl.latest.position == (0.1, 0.2, 0.3) and ll.latest.force == (0.0, 0.0, 1.0)
+        # a follower that names another certificate: the client's leader states never get in
+        ns = _namespace()
+        ep2 = f"tls/127.0.0.1:{free_port()}"
+        fl2 = side("follower", ep2, srv, command_subjects=("somebody-else",))
+        ll2 = side("leader", ep2, cli)
+        assert _until(lambda: exchange(ll2, fl2) or ll2.counters["accepted"] > 20)   # the link is up
+        for _ in range(20):
+            exchange(ll2, fl2)
+        assert ll2.counters["sent"] > 40 and fl2.counters["received"] == 0
+    finally:
+        for link in links:
+            link.close()
+
+
 def test_the_payload_is_the_documented_little_endian_struct():
     data = encode_state(KIND_FOLLOWER, 0x1122334455667788, 7, 12.5, 3.25, (0.1, 0.2, 0.3), (0.0, 0.0, 0.6, 0.8),
                         (1.0, 2.0, 3.0), (-4.0, 5.0, -6.0), 0.75, 0.5, 3, 5, 6, 0.001)
@@ -266,9 +308,10 @@ def test_the_payload_is_the_documented_little_endian_struct():
 
 
 def test_refusals():
-    with pytest.raises(TeleopSecurityError, match="without TLS"):
+    # plaintext off this machine: refused by net.session before anything is opened
+    with pytest.raises(NetError, match="without mutual TLS"):
         ZenohLink("leader", connect="tcp/192.0.2.1:7447")       # TEST-NET: never contacted
-    with pytest.raises(TeleopSecurityError):
+    with pytest.raises(NetError, match="without mutual TLS"):
         ZenohLink("follower", listen="tcp/0.0.0.0:7447")
     with pytest.raises(NetError):
         ZenohLink("follower", listen=_endpoint(), namespace="/a*b")
@@ -292,7 +335,7 @@ def test_cli_refuses_the_other_links_options(capsys):
              (["teleop", "follower", url, "--connect", _endpoint()], "not an option of --link udp"),
              (["teleop", "leader", url, "--link", "zenoh", "--connect", _endpoint(), "--key-file", "k"],
               "not an option of --link zenoh"),
-             (["teleop", "follower", url, "--link", "zenoh", "--listen", "tcp/0.0.0.0:7447"], "without TLS"),
+             (["teleop", "follower", url, "--link", "zenoh", "--listen", "tcp/0.0.0.0:7447"], "without mutual TLS"),
              (["teleop", "leader", url], "needs a peer")]
     for argv, text in cases:
         assert main(argv + ["--seconds", "0.1"]) == 2, argv

@@ -14,7 +14,8 @@ LINKS = ("udp", "zenoh")
 #: the options that belong to one link only: (dest, flag)
 _ZENOH_ONLY = (("connect", "--connect"), ("namespace", "--namespace"), ("domain", "--domain"),
                ("tls_ca", "--tls-ca"), ("tls_cert", "--tls-cert"), ("tls_key", "--tls-key"),
-               ("zenoh_config", "--zenoh-config"))
+               ("zenoh_config", "--zenoh-config"), ("command_subject", "--command-subject"),
+               ("insecure", "--insecure"))
 _UDP_ONLY = (("peer", "--peer"), ("key_file", "--key-file"), ("delay", "--delay"), ("jitter", "--jitter"),
              ("loss", "--loss"))
 KEY_HELP = ("pre-shared key file (hex or text, >= 16 bytes); default $HAPTICBRIDGE_TELEOP_KEY; "
@@ -89,6 +90,11 @@ def _side_options(p: argparse.ArgumentParser) -> None:
     z.add_argument("--tls-cert", default=None, metavar="PEM", help="this side's certificate (signed by the CA)")
     z.add_argument("--tls-key", default=None, metavar="PEM", help="this side's private key")
     z.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file, applied first")
+    z.add_argument("--command-subject", action="append", default=None, metavar="CN",
+                   help="take the other side's states only from a peer whose certificate has this common name "
+                        "(Zenoh access control; needs the TLS flags; repeatable)")
+    z.add_argument("--insecure", action="store_true", default=None,
+                   help="allow plaintext links off this machine (anyone who reaches them can move the follower)")
     p.add_argument("--key-file", default=None, help=KEY_HELP)
     p.add_argument("--no-passivity", action="store_true", help="turn the passivity controller off")
     p.add_argument("--timeout", type=float, default=50.0, metavar="MS",
@@ -128,7 +134,8 @@ def _open_link(args, role: str):
     opts = NetOptions.from_env(listen=endpoints([args.listen] if args.listen else []),
                                connect=endpoints(args.connect), namespace=args.namespace, domain=args.domain,
                                tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
-                               config_file=args.zenoh_config)
+                               config_file=args.zenoh_config, insecure=args.insecure,
+                               command_subjects=tuple(args.command_subject or ()))
     if not (opts.listen or opts.connect or opts.config_file):
         raise ValueError("--link zenoh needs --listen or --connect ENDPOINT (e.g. tcp/127.0.0.1:7447)")
     return ZenohLink(role, options=opts)
@@ -144,7 +151,8 @@ def _run_side(args, role: str) -> int:
         print(f"hapticbridge teleop {role}: {exc}", file=sys.stderr)
         return 2
     if not link.authenticated:
-        print("note: no TLS; loopback only (off the machine: tls/ endpoints with --tls-ca/--tls-cert/--tls-key)"
+        print("note: no TLS" + (" (--insecure)" if args.insecure else
+                                "; loopback only (off the machine: tls/ endpoints with --tls-ca/--tls-cert/--tls-key)")
               if zenoh else
               "note: no key given; loopback only, packets are checked for integrity, not authenticity",
               file=sys.stderr)

@@ -69,10 +69,11 @@ Security: no MAC of ours. Off the machine the link is Zenoh's TLS with
 mutual authentication (``tls/HOST:PORT`` endpoints and ``tls_ca``, ``tls_cert``,
 ``tls_key``), which also makes a replay of captured traffic impossible; the
 checks above keep a restarted or duplicated publisher from confusing the
-sides. A plain (``tcp/``, ``udp/``) endpoint on a non-loopback address is
-refused (``TeleopSecurityError``) unless TLS is configured, or a Zenoh config
-file is given (its own authentication and access control are then the
-user's choice). The UDP link (link.py) stays for direct LAN use.
+sides. ``net.session`` refuses a session that reaches off this machine over
+anything else (``NetError``) unless ``insecure=True``; ``command_subjects``
+(certificate common names) lets Zenoh's access control take the teleop keys'
+samples only from those peers (``net.session.command_keys``). The UDP link
+(link.py) stays for direct LAN use.
 """
 from __future__ import annotations
 
@@ -86,7 +87,7 @@ from math import isfinite
 from typing import Any, Callable, Optional, Sequence, Tuple, Union
 
 from ..errors import PacketError
-from .link import DROP_REASONS, TeleopSecurityError, is_loopback
+from .link import DROP_REASONS
 from .packet import KIND_FOLLOWER, KIND_LEADER
 
 __all__ = ["ZenohLink", "ZenohState", "STATE_FORMAT", "STATE_SIZE", "VERSION", "MAGIC", "IO_MODES",
@@ -177,40 +178,14 @@ def decode_state(data: Union[bytes, bytearray, memoryview]) -> ZenohState:
                       echo_age=f[25], version=f[1])
 
 
-def _endpoint_host(ep: str) -> Tuple[str, str]:
-    """(protocol, host) of a Zenoh endpoint ``proto/host:port[#config]``."""
-    proto, _, rest = ep.partition("/")
-    rest = rest.split("#", 1)[0].split("?", 1)[0]
-    if rest.startswith("["):
-        host = rest[1:rest.find("]")] if "]" in rest else rest[1:]
-    else:
-        host = rest.rsplit(":", 1)[0] if ":" in rest else rest
-    return proto.lower(), host
-
-
-def check_endpoints(options: Any) -> None:
-    """Refuse a plain (not TLS/QUIC) endpoint on a non-loopback address when no TLS is
-    configured and no Zenoh config file is given (TeleopSecurityError)."""
-    if options.tls or options.config_file:
-        return
-    for ep in tuple(options.listen) + tuple(options.connect):
-        proto, host = _endpoint_host(ep)
-        if proto in ("tls", "quic"):
-            continue
-        if not (host and (is_loopback(host))):
-            raise TeleopSecurityError(
-                f"refusing the zenoh endpoint {ep!r} off the loopback without TLS: use a tls/HOST:PORT "
-                f"endpoint with --tls-ca/--tls-cert/--tls-key (mutual TLS), or a --zenoh-config file "
-                f"that sets up Zenoh's authentication")
-
-
 class ZenohLink:
     """One side of a teleop link over Zenoh, with the servo side's interface of ``LinkIO``.
 
     ``role``: "leader" (publishes leader states, takes follower states) or
     "follower". Reaching the network: ``options`` (a ``net.session.NetOptions``),
     or ``listen``/``connect`` endpoints, ``namespace``, ``domain``, ``mode``,
-    ``tls_ca``/``tls_cert``/``tls_key``, ``config_file`` to build one; or an
+    ``tls_ca``/``tls_cert``/``tls_key``, ``config_file``, ``insecure``,
+    ``command_subjects`` (see net/session.py) to build one; or an
     open ``session`` (then ``namespace``/``domain`` name the keys and the
     session stays the caller's). ``session_timeout`` (s): the silence of the
     current sender after which another sender session (a restarted peer) is
@@ -224,7 +199,8 @@ class ZenohLink:
                  listen: Union[str, Sequence[str]] = (), connect: Union[str, Sequence[str]] = (),
                  namespace: Optional[str] = None, domain: Optional[int] = None, zenoh_mode: str = "peer",
                  tls_ca: Optional[str] = None, tls_cert: Optional[str] = None, tls_key: Optional[str] = None,
-                 config_file: Optional[str] = None, session_timeout: float = 1.0, io: str = "auto",
+                 config_file: Optional[str] = None, insecure: bool = False,
+                 command_subjects: Sequence[str] = (), session_timeout: float = 1.0, io: str = "auto",
                  idle_timeout: float = 0.002, clock: Callable[[], float] = time.monotonic) -> None:
         from ..net.session import NetOptions, endpoints, open_session
         if role not in ROLES:
@@ -238,7 +214,8 @@ class ZenohLink:
             kw: dict = dict(listen=endpoints([listen] if isinstance(listen, str) else listen),
                             connect=endpoints([connect] if isinstance(connect, str) else connect),
                             mode=zenoh_mode, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key,
-                            config_file=config_file, domain=domain)
+                            config_file=config_file, domain=domain, insecure=bool(insecure),
+                            command_subjects=tuple(command_subjects))
             if namespace is not None:
                 kw["namespace"] = namespace
             options = NetOptions.from_env(**kw)
@@ -252,8 +229,6 @@ class ZenohLink:
         other = "follower" if role == "leader" else "leader"
         self.key = teleop_key(options.domain, options.namespace, role)
         self.peer_key = teleop_key(options.domain, options.namespace, other)
-        if session is None:
-            check_endpoints(options)
         self.authenticated = bool(options.tls) if session is None else False
         self.mode = "tick" if io == "tick" else "thread"
         self.threaded = self.mode == "thread"

@@ -184,6 +184,8 @@ class Server:
         self.last_command_error: Optional[str] = None
         self.io_error: Optional[str] = None
         self.io_cpu_s = 0.0          # CPU time of the I/O thread so far (s)
+        self.publish_errors = 0      # rows whose publishing raised (the I/O thread went on)
+        self.last_publish_error: Optional[str] = None
         self.commander = "none"      # "none" | "remote" | "silent"
         self.message: Optional[str] = None
         self._last_cmd = -math.inf   # monotonic time of the last accepted remote command
@@ -483,41 +485,47 @@ class Server:
                         if raw is None:
                             self.dropped += 1
                             continue
-                        v = unpack(raw)
-                        ns = int(v[HT] * 1e9)
-                        put = 0
-                        if n % t_js.every == 0:
-                            t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n, ns, t_js.gid))
-                            put += 1
-                        if n % t_cp.every == 0:
-                            t_cp.put(enc_cp(ns, v[P], v[OR]), attachment=att(n, ns, t_cp.gid))
-                            put += 1
-                        if n % t_cv.every == 0:
-                            t_cv.put(enc_tw(ns, v[V], zero3), attachment=att(n, ns, t_cv.gid))
-                            put += 1
-                        if n % t_cf.every == 0:
-                            t_cf.put(enc_wr(ns, v[F], zero3), attachment=att(n, ns, t_cf.gid))
-                            put += 1
-                        if n % t_bt.every == 0:
-                            b = int(v[BT])
-                            t_bt.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att(n, ns, t_bt.gid))
-                            put += 1
-                        if n % every_state == 0:
-                            state_put(raw, attachment=att(n, ns, state_gid))
-                            put += 1
-                        key = (int(v[FC]), int(v[MC]), self.commander, self.message)
-                        if key != os_key:
-                            os_key = key
-                            os_bytes = cdr.encode_string(self._operating_state(key, v[T], n))
-                            os_last = -math.inf
-                            os_tick, os_ns = n, ns
-                        last_t, last_n, last_ns = v[T], n, ns
-                        now = time.monotonic()
-                        if now - os_last >= STATE_PERIOD:
-                            t_os.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
-                            os_last = now
-                            put += 1
-                        self.published += put
+                        try:
+                            v = unpack(raw)
+                            ns = int(v[HT] * 1e9)
+                            put = 0
+                            if n % t_js.every == 0:
+                                t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n, ns, t_js.gid))
+                                put += 1
+                            if n % t_cp.every == 0:
+                                t_cp.put(enc_cp(ns, v[P], v[OR]), attachment=att(n, ns, t_cp.gid))
+                                put += 1
+                            if n % t_cv.every == 0:
+                                t_cv.put(enc_tw(ns, v[V], zero3), attachment=att(n, ns, t_cv.gid))
+                                put += 1
+                            if n % t_cf.every == 0:
+                                t_cf.put(enc_wr(ns, v[F], zero3), attachment=att(n, ns, t_cf.gid))
+                                put += 1
+                            if n % t_bt.every == 0:
+                                b = int(v[BT])
+                                t_bt.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att(n, ns, t_bt.gid))
+                                put += 1
+                            if n % every_state == 0:
+                                state_put(raw, attachment=att(n, ns, state_gid))
+                                put += 1
+                            key = (int(v[FC]), int(v[MC]), self.commander, self.message)
+                            if key != os_key:
+                                os_key = key
+                                os_bytes = cdr.encode_string(self._operating_state(key, v[T], n))
+                                os_last = -math.inf
+                                os_tick, os_ns = n, ns
+                            last_t, last_n, last_ns = v[T], n, ns
+                            now = time.monotonic()
+                            if now - os_last >= STATE_PERIOD:
+                                t_os.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
+                                os_last = now
+                                put += 1
+                            self.published += put
+                            if n & 31 == 0:       # a long backlog does not hold up the watchdog
+                                self._watchdog(now)
+                        except Exception as exc:  # noqa: BLE001 - a put that failed: counted, the stream goes on
+                            self.publish_errors += 1
+                            self.last_publish_error = f"{type(exc).__name__}: {exc}"
                 now = time.monotonic()
                 self._watchdog(now)
                 if os_key is not None and (self.commander, self.message) != os_key[2:]:
@@ -532,6 +540,13 @@ class Server:
                 self.io_cpu_s = thread_time()
         except BaseException as exc:  # noqa: BLE001 - kept for status(); the subscribers see silence
             self.io_error = f"{type(exc).__name__}: {exc}"
+            with self._cmd_lock:        # no watchdog any more: a remote stream in force ends here
+                stream, self._stream = self._stream, None
+                if stream is not None and self._ours():
+                    try:
+                        self.dev.free()
+                    except Exception:  # noqa: BLE001
+                        pass
 
     def _operating_state(self, key: tuple, t: float, tick: int) -> str:
         from ..control import MODE_NAMES
@@ -593,6 +608,7 @@ class Server:
                 "command_errors": self.command_errors, "last_command_error": self.last_command_error,
                 "commander": self.commander, "message": self.message,
                 "last_command_age": age if math.isfinite(age) else None,
+                "publish_errors": self.publish_errors, "last_publish_error": self.last_publish_error,
                 "io_error": self.io_error, "io_cpu_s": self.io_cpu_s, "endpoints": list(getattr(self, "endpoints", ())),
                 "closed": self._closed}
 

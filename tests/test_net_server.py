@@ -165,15 +165,31 @@ def test_the_other_topics_decode_to_the_same_tick(typestore):
         assert abs(row[-1] - time.time()) < 60            # host_t: the serving host's wall clock
 
 
-def test_decimation_and_rate():
+def test_decimation_and_rate(typestore):
     with served(decimation={"measured_cp": 5}, rate=250.0) as (dev, srv, client):
+        state = Collector(client, native_key(0, "/omni", "state"))
         cp = linked(client)
         js = linked(client, "measured_js")
-        wait_for(lambda: len(cp.snapshot()) > 20 and len(js.snapshot()) > 20, "a few decimated samples")
-        seqs = [s[0] for s in cp.snapshot()]
-        assert all(s % 5 == 0 for s in seqs) and gapless(seqs, 5)
-        jseqs = [s[0] for s in js.snapshot()]
-        assert all(s % 4 == 0 for s in jseqs) and gapless(jseqs, 4)     # 1000 Hz / 250 Hz
+        wait_for(lambda: len(cp.snapshot()) > 20 and len(js.snapshot()) > 20 and len(state.snapshot()) > 20,
+                 "a few decimated samples")
+        # a CRTK topic's sequence_number counts its own messages (rmw_zenoh: a gap is a lost
+        # message): the tick // n of every n-th tick; the native state stream's is the tick
+        for col in (cp, js):                              # decimation 5; 1000 Hz / 250 Hz: every 4th
+            assert gapless([s[0] for s in col.snapshot()])
+        rows = [SLOT_STRUCT.unpack(s[2]) for s in state.snapshot()]
+        assert all(s[0] == r[0] == r[2] and r[2] % 4 == 0 for s, r in zip(state.snapshot(), rows))
+        assert gapless([s[0] for s in state.snapshot()], 4)
+        stamps = [typestore.deserialize_cdr(s[2], "geometry_msgs/msg/PoseStamped").header.stamp
+                  for s in cp.snapshot()[-3:]]
+        assert len({(t.sec, t.nanosec) for t in stamps}) == 3
+
+
+def test_the_root_namespace():
+    with served(namespace="/") as (dev, srv, client):
+        cp = Collector(client, key("measured_cp", ns="/"))
+        state = Collector(client, "hapticbridge/0/state")
+        wait_for(lambda: cp.snapshot() and state.snapshot(), "samples under the root namespace")
+        assert key("measured_cp", ns="/").startswith("0/measured_cp/")
 
 
 def test_bad_options_are_refused_before_anything_opens():

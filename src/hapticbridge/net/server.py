@@ -69,8 +69,10 @@ def ros2dds_key(namespace: str, topic: str) -> str:
 
 
 def native_key(domain: int, namespace: str, what: str) -> str:
-    """``hapticbridge/<domain>/<ns>/<what>``: the bridge's own keys (outside the rmw key space)."""
-    return f"hapticbridge/{domain}/{namespace.strip('/')}/{what}"
+    """``hapticbridge/<domain>/<ns>/<what>``: the bridge's own keys (outside the rmw key space);
+    the root namespace ``/`` gives ``hapticbridge/<domain>/<what>`` (as session.command_keys)."""
+    ns = namespace.strip("/")
+    return f"hapticbridge/{domain}/{ns}/{what}" if ns else f"hapticbridge/{domain}/{what}"
 
 
 def _finite(x: Any, name: str, *, minimum: float = 0.0, allow_none: bool = False) -> Optional[float]:
@@ -463,7 +465,8 @@ class Server:
         os_key: Optional[tuple] = None
         os_bytes = b""
         os_last = -math.inf
-        os_tick, os_ns = 0, 0
+        os_ns = 0
+        os_seq = 0              # operating_state's own message counter (rmw_zenoh: a gap = a lost message)
         last_t, last_n, last_ns = 0.0, 0, 0
         thread_time = time.thread_time
         try:
@@ -490,20 +493,20 @@ class Server:
                             ns = int(v[HT] * 1e9)
                             put = 0
                             if n % t_js.every == 0:
-                                t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n, ns, t_js.gid))
+                                t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n // t_js.every, ns, t_js.gid))
                                 put += 1
                             if n % t_cp.every == 0:
-                                t_cp.put(enc_cp(ns, v[P], v[OR]), attachment=att(n, ns, t_cp.gid))
+                                t_cp.put(enc_cp(ns, v[P], v[OR]), attachment=att(n // t_cp.every, ns, t_cp.gid))
                                 put += 1
                             if n % t_cv.every == 0:
-                                t_cv.put(enc_tw(ns, v[V], zero3), attachment=att(n, ns, t_cv.gid))
+                                t_cv.put(enc_tw(ns, v[V], zero3), attachment=att(n // t_cv.every, ns, t_cv.gid))
                                 put += 1
                             if n % t_cf.every == 0:
-                                t_cf.put(enc_wr(ns, v[F], zero3), attachment=att(n, ns, t_cf.gid))
+                                t_cf.put(enc_wr(ns, v[F], zero3), attachment=att(n // t_cf.every, ns, t_cf.gid))
                                 put += 1
                             if n % t_bt.every == 0:
                                 b = int(v[BT])
-                                t_bt.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att(n, ns, t_bt.gid))
+                                t_bt.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att(n // t_bt.every, ns, t_bt.gid))
                                 put += 1
                             if n % every_state == 0:
                                 state_put(raw, attachment=att(n, ns, state_gid))
@@ -513,11 +516,12 @@ class Server:
                                 os_key = key
                                 os_bytes = cdr.encode_string(self._operating_state(key, v[T], n))
                                 os_last = -math.inf
-                                os_tick, os_ns = n, ns
+                                os_ns = ns
                             last_t, last_n, last_ns = v[T], n, ns
                             now = time.monotonic()
                             if now - os_last >= STATE_PERIOD:
-                                t_os.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
+                                os_seq += 1
+                                t_os.put(os_bytes, attachment=att(os_seq, os_ns, t_os.gid))
                                 os_last = now
                                 put += 1
                             self.published += put
@@ -531,10 +535,11 @@ class Server:
                 if os_key is not None and (self.commander, self.message) != os_key[2:]:
                     os_key = (os_key[0], os_key[1], self.commander, self.message)
                     os_bytes = cdr.encode_string(self._operating_state(os_key, last_t, last_n))
-                    os_tick, os_ns = last_n, last_ns
+                    os_ns = last_ns
                     os_last = -math.inf
                 if os_key is not None and now - os_last >= STATE_PERIOD:
-                    t_os.put(os_bytes, attachment=att(os_tick, os_ns, t_os.gid))
+                    os_seq += 1
+                    t_os.put(os_bytes, attachment=att(os_seq, os_ns, t_os.gid))
                     os_last = now
                     self.published += 1
                 self.io_cpu_s = thread_time()

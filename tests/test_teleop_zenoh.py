@@ -324,6 +324,9 @@ def test_refusals():
         with hb.open("mock://?realtime=0") as dev:
             with pytest.raises(ValueError, match="leader-kind"):
                 Leader(dev, link)
+        with hb.open("mock://?hand=none") as dev:        # a real-time servo thread never calls zenoh
+            with pytest.raises(ValueError, match="lock-step"):
+                Follower(dev, link, io="tick")
     finally:
         link.close()
 

@@ -296,6 +296,9 @@ class ZenohLink:
         if mode != "auto":
             self.mode = mode
             self.threaded = mode == "thread"
+        if self.mode == "tick" and not lockstep:
+            raise ValueError("io='tick' publishes from inside the servo tick: for lock-step devices only "
+                             "(a real-time servo thread never calls zenoh; use 'auto' or 'thread')")
         self._energy = passivity
         return self
 

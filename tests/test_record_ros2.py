@@ -183,7 +183,7 @@ def _slots(n, start_tick=5000):
         slots[name] = rng.normal(size=(n, 3))
     slots["orientation"] = rng.normal(size=(n, 4))
     slots["buttons"] = np.arange(n) % 4
-    slots["fault_code"] = np.arange(n) % 11
+    slots["fault_code"] = np.arange(n) % 12          # 11: a code without a name
     slots["mode_code"] = np.arange(n) % 6
     return slots
 
@@ -357,3 +357,54 @@ def test_replay_refuses_a_ros2_recording_by_name(tmp_path):
     _chunked(path, _slots(20), 20)
     with pytest.raises(hb.TransportError, match="ROS 2 form recording .* no raw readings"):
         hb.open(f"replay:{path}?realtime=0")
+
+
+
+def _foreign(path, typestore, js_frame="base", buttons=(1, 0, 1)):
+    """Two ticks of the six topics written by mcap-ros2-support's own encoder (not net/cdr),
+    marked as a hapticbridge ros2 recording: what load reads message by message."""
+    from mcap_ros2.writer import Writer
+
+    def hdr(ns, frame="base"):
+        return {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": frame}
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.add_metadata("hapticbridge_ros2", {"profile": '"ros2"', "namespace": '"/omni"',
+                                             "epoch_ns": str(10**18), "host_t0": "0.0"})
+        sch = {rel: w.register_msgdef(t, typestore.generate_msgdef(t, ros_version=2)[0]) for rel, t in TYPES.items()}
+        for k in range(2):
+            ns = 10**18 + k * 10**6
+            v = [0.1 * (k + 1), 0.2, 0.3]
+            msgs = {"measured_js": {"header": hdr(ns, js_frame), "name": ["waist", "shoulder", "elbow"],
+                                    "position": v, "velocity": v, "effort": v},
+                    "measured_cp": {"header": hdr(ns), "pose": {"position": dict(zip("xyz", v)),
+                                                                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0,
+                                                                                "w": 1.0}}},
+                    "measured_cv": {"header": hdr(ns), "twist": {"linear": dict(zip("xyz", v)),
+                                                                 "angular": dict(zip("xyz", v))}},
+                    "measured_cf": {"header": hdr(ns), "wrench": {"force": dict(zip("xyz", v)),
+                                                                  "torque": dict(zip("xyz", v))}},
+                    "buttons": {"header": hdr(ns), "axes": [], "buttons": list(buttons)},
+                    "operating_state": {"data": json.dumps({"state": "ENABLED", "mode": "free", "fault": None,
+                                                            "t": 0.001 * k, "tick": 7 + k})}}
+            for rel, m in msgs.items():
+                w.write_message("/omni/" + rel, sch[rel], m, log_time=ns, publish_time=ns, sequence=7 + k)
+        w.finish()
+
+
+def test_another_writers_messages_load_message_by_message(tmp_path, typestore):
+    path = tmp_path / "f.mcap"
+    _foreign(path, typestore)
+    rec = record.load(path)
+    assert rec.tick.tolist() == [7, 8] and rec.t.tolist() == [0.0, 0.001]
+    np.testing.assert_array_equal(rec.q, [[0.1, 0.2, 0.3], [0.2, 0.2, 0.3]])
+    np.testing.assert_array_equal(rec.orientation, [[0, 0, 0, 1]] * 2)
+    assert rec.buttons.tolist() == [5, 5]            # three buttons: 1, 0, 1
+
+
+def test_a_message_in_another_frame_is_refused_by_name(tmp_path, typestore):
+    path = tmp_path / "w.mcap"
+    _foreign(path, typestore, js_frame="world")
+    with pytest.raises(RecordingError, match="measured_js has frame_id 'world', expected 'base'"):
+        record.load(path)

@@ -454,7 +454,7 @@ def load_ros2(path: Union[str, os.PathLike]) -> Any:
     def decode(rel: str, fn: Any) -> list:
         out = []
         lst, idx = rows[rel], seqs.get(rel)
-        for k, m in enumerate(keep):
+        for m in keep:
             data = m[3] if idx is None else lst[idx[m[0]]][3]
             try:
                 out.append(fn(data))
@@ -463,30 +463,40 @@ def load_ros2(path: Union[str, os.PathLike]) -> Any:
                                      f"sequence {m[0]} does not decode: {exc}") from None
         return out
 
-    js = decode("measured_js", cdr.decode_joint_state)
-    cp = decode("measured_cp", cdr.decode_pose_stamped)
-    cv = decode("measured_cv", cdr.decode_twist_stamped)
-    cf = decode("measured_cf", cdr.decode_wrench_stamped)
-    bt = decode("buttons", cdr.decode_joy)
+    # the numbers of each topic as an (n, k) array: the fixed layout this module writes,
+    # read with numpy in one go; any other form message by message (validating, clear errors)
+    fixed = _fixed_layouts()
+    plain = {"measured_js": (cdr.decode_joint_state, lambda m: (*m[3], *m[4], *m[5]), 9),
+             "measured_cp": (cdr.decode_pose_stamped, lambda m: (*m[2], *m[3]), 7),
+             "measured_cv": (cdr.decode_twist_stamped, lambda m: (*m[2], *m[3]), 6),
+             "measured_cf": (cdr.decode_wrench_stamped, lambda m: (*m[2], *m[3]), 6),
+             "buttons": (cdr.decode_joy, lambda m: (sum(1 << i for i, b in enumerate(m[3]) if b),), 1)}
+    num: dict = {}
+    for rel, (fn, values, width) in plain.items():
+        lst, idx = rows[rel], seqs[rel]
+        datas = [lst[idx[m[0]]][3] for m in keep]
+        arr = _read_fixed(datas, *fixed[rel])
+        if arr is None:
+            decoded = decode(rel, fn)
+            bad = next((m[1] for m in decoded if m[1] != ros2.BASE_FRAME), None)
+            if bad is not None:
+                raise RecordingError(f"{path}: {ros2.topic_name(namespace, rel)} has frame_id {bad!r}, "
+                                     f"expected {ros2.BASE_FRAME!r}")
+            rows_ = [values(m) for m in decoded]
+            if any(len(r) != width for r in rows_):
+                raise RecordingError(f"{path}: {ros2.topic_name(namespace, rel)} messages without the "
+                                     f"{width} values each of a hapticbridge recording has")
+            arr = np.array(rows_, dtype=np.float64).reshape(n, width)
+        num[rel] = arr
     st = decode("operating_state", cdr.decode_string)
-    for rel, lst in (("measured_js", js), ("measured_cp", cp), ("measured_cv", cv), ("measured_cf", cf),
-                     ("buttons", bt)):
-        bad = next((m[1] for m in lst if m[1] != ros2.BASE_FRAME), None)
-        if bad is not None:
-            raise RecordingError(f"{path}: {ros2.topic_name(namespace, rel)} has frame_id {bad!r}, "
-                                 f"expected {ros2.BASE_FRAME!r}")
-    if any(len(m[3]) != 3 or len(m[4]) != 3 or len(m[5]) != 3 for m in js):
-        raise RecordingError(f"{path}: measured_js messages without 3 positions, velocities and efforts")
-
-    def vec(lst: list, k: int, w: int) -> np.ndarray:
-        return np.array([m[k] for m in lst], dtype=np.float64).reshape(n, w)
+    js, cp, cv, cf = num["measured_js"], num["measured_cp"], num["measured_cv"], num["measured_cf"]
 
     states = []
     for k, text in enumerate(st):
         try:
             d = json.loads(text)
             fault = d.get("fault")
-            fc = 0 if fault is None else FAULT_CODES.get(fault, -1)
+            fc = 0 if fault is None else FAULT_CODES.get(fault, _code(fault))
             states.append((float(d["t"]), int(d["tick"]), fc, MODE_CODES.get(d["mode"], -1)))
         except (ValueError, KeyError, TypeError) as exc:
             raise RecordingError(f"{path}: operating_state of tick sequence {keep[k][0]} is not the "
@@ -496,10 +506,10 @@ def load_ros2(path: Union[str, os.PathLike]) -> Any:
     cols: dict = {
         "t": sarr[:, 0].copy(), "tick": sarr[:, 1].astype(np.int64),
         "seq": np.full(n, -1, dtype=np.int64), "raw": nan3.copy(), "raw_gimbal": nan3.copy(),
-        "q": vec(js, 3, 3), "qd": vec(js, 4, 3), "position": vec(cp, 2, 3), "velocity": vec(cv, 2, 3),
-        "gimbal": nan3.copy(), "orientation": vec(cp, 3, 4),
-        "buttons": np.array([sum((1 << i) for i, b in enumerate(m[3]) if b) for m in bt], dtype=np.int64),
-        "force": vec(cf, 2, 3), "torque": vec(js, 5, 3),
+        "q": js[:, 0:3].copy(), "qd": js[:, 3:6].copy(), "position": cp[:, 0:3].copy(),
+        "velocity": cv[:, 0:3].copy(), "gimbal": nan3.copy(), "orientation": cp[:, 3:7].copy(),
+        "buttons": num["buttons"][:, 0].astype(np.int64),
+        "force": cf[:, 0:3].copy(), "torque": js[:, 6:9].copy(),
         "fault_code": sarr[:, 2].astype(np.int64), "mode_code": sarr[:, 3].astype(np.int64),
         "status": np.full(n, -1, dtype=np.int64),
         "host_t": host_t0 + (np.array([m[2] for m in keep], dtype=np.int64) - epoch_ns) / 1e9,
@@ -508,3 +518,60 @@ def load_ros2(path: Union[str, os.PathLike]) -> Any:
     return Recording(path=path, log_time=np.array([m[1] for m in keep], dtype=np.int64),
                      sequence=np.array([m[0] for m in keep], dtype=np.int64), metadata=metadata,
                      truncated=truncated, damaged=damaged, **cols)
+
+
+def _code(fault: str) -> int:
+    """The code of a fault the writer named ``"fault code N"`` (a code without a name); -1
+    for any other text."""
+    head, _, num = str(fault).rpartition(" ")
+    return int(num) if head == "fault code" and num.isdigit() else -1
+
+
+def _fixed_layouts() -> dict:
+    """Per numeric topic: (template message, byte offsets of its values, value dtype) of the
+    fixed layout the writer produces (frame BASE_FRAME, JOINT_NAMES, empty axes, 2 buttons),
+    found by encoding marker values with net/cdr's own encoders (never a hand-made layout)."""
+    import struct
+
+    from ..net import cdr, ros2
+    mk = [1234.5 + i for i in range(9)]
+    ints = [0x1234567, 0x2345678]
+    probes: dict[str, tuple[bytes, list, str]] = {
+        "measured_js": (cdr.encode_joint_state(0, ros2.JOINT_NAMES, mk[0:3], mk[3:6], mk[6:9]), mk, "<f8"),
+        "measured_cp": (cdr.encode_pose_stamped(0, mk[0:3], mk[3:7]), mk[:7], "<f8"),
+        "measured_cv": (cdr.encode_twist_stamped(0, mk[0:3], mk[3:6]), mk[:6], "<f8"),
+        "measured_cf": (cdr.encode_wrench_stamped(0, mk[0:3], mk[3:6]), mk[:6], "<f8"),
+        "buttons": (cdr.encode_joy(0, (), ints), ints, "<i4"),
+    }
+    out = {}
+    for rel, (data, markers, dt) in probes.items():
+        code = "<d" if dt == "<f8" else "<i"
+        offsets = [data.index(struct.pack(code, v)) for v in markers]
+        out[rel] = (data, offsets, dt)
+    return out
+
+
+def _read_fixed(datas: list, template: bytes, offsets: list, dt: str) -> Optional[np.ndarray]:
+    """``datas`` (messages) in the template's fixed layout → (n, k) float array of the values
+    at ``offsets`` (buttons: the bitmask, (n, 1)); None when any message differs from the
+    template outside its stamp and values, or a value is not finite / not 0 or 1."""
+    size, n = len(template), len(datas)
+    if any(len(d) != size for d in datas):
+        return None
+    buf = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(n, size)
+    width = np.dtype(dt).itemsize
+    varying = np.zeros(size, dtype=bool)
+    varying[4:12] = True                       # header.stamp: sec, nanosec
+    for off in offsets:
+        varying[off:off + width] = True
+    tmpl = np.frombuffer(template, dtype=np.uint8)
+    if n and not np.array_equal(buf[:, ~varying], np.broadcast_to(tmpl[~varying], (n, int((~varying).sum())))):
+        return None
+    cols = [np.ascontiguousarray(buf[:, off:off + width]).view(dt)[:, 0] for off in offsets]
+    if dt == "<i4":
+        b = np.stack(cols, axis=1).astype(np.int64) if n else np.zeros((0, len(cols)), np.int64)
+        if not np.isin(b, (0, 1)).all():
+            return None
+        return (b * (1 << np.arange(len(cols)))).sum(axis=1, keepdims=True).astype(np.float64)
+    arr = np.stack(cols, axis=1) if n else np.zeros((0, len(cols)))
+    return arr if np.isfinite(arr).all() else None

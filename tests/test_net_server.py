@@ -206,6 +206,8 @@ def test_bad_options_are_refused_before_anything_opens():
             dev.serve(listen="tcp/127.0.0.1:7447")
         with pytest.raises(NetError):      # plaintext off this machine: refused before it listens
             dev.serve(listen=(f"tcp/0.0.0.0:{free_port()}",))
+        with pytest.raises(NetError, match="port-0 endpoint off this machine"):
+            dev.serve(listen=("tcp/0.0.0.0:0",), insecure=True)
         with pytest.raises(NetError, match="command_subjects"):    # access control needs mutual TLS
             dev.serve(listen=(f"tcp/127.0.0.1:{free_port()}",), command_subjects=("commander",))
         assert dev.pipeline.taps == () and dev._servers == []

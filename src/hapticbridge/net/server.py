@@ -39,7 +39,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 from ..errors import CommandError, HapticBridgeError
 from .ring import ROW, TickRing
-from .session import NetError, NetOptions, build_config, open_session, parse_endpoint
+from .session import NetError, NetOptions, build_config, is_loopback, open_session, parse_endpoint
 
 __all__ = ["Server", "ServerProxy", "OUT_TOPICS", "IN_TOPICS", "NATIVE_OPS", "STATE_COMMANDS",
            "native_key", "serve_device"]
@@ -172,6 +172,12 @@ class Server:
         configured = _listen_endpoints(options)
         port0 = any(parse_endpoint(ep)[2] == 0 for ep in configured)
         if port0:      # the real port is only told by the session's admin space (read-only)
+            off = [ep for ep in configured
+                   if parse_endpoint(ep)[2] == 0 and not is_loopback(parse_endpoint(ep)[1])]
+            if off:    # peers could read that admin space (the session's config, its links)
+                raise NetError(f"serve(): a port-0 endpoint off this machine ({', '.join(off)}): give its "
+                               f"port (a free port is told through Zenoh's admin space, which peers "
+                               f"could then read; on loopback that is only local processes)")
             options = options.with_(extra=options.extra + (("adminspace/enabled", True),))
         self.options = options
         self.namespace = self.options.namespace

@@ -358,3 +358,24 @@ def test_info_options_lists_the_zenoh_options(capsys):
     rows = {ln.split()[0]: ln for ln in out.splitlines()[2:] if ln.startswith("  ") and ln.split()}
     assert [n for n in rows if n != "this"] == [o.name for o in ZENOH_OPTIONS]
     assert "timeout=2.0" in out
+
+
+def test_a_served_device_that_stops_ticking_is_not_lost_but_run_says_so():
+    """operating_state keeps coming while the served device does not tick: state() is the
+    last tick (no DeviceLost), and run() tells that no tick comes although the server answers."""
+    with serving() as (dev, srv, url):
+        r = hb.open(url + "&timeout=0.5")
+        try:
+            r.run(0.05)
+            dev.stop()
+            time.sleep(0.3)
+            last = r.time                                  # the last tick received
+            time.sleep(1.0)                                # twice the timeout without a tick
+            assert r.state().t == last and r.fault is None
+            with pytest.raises(hb.DeviceLost, match="although its server answers"):
+                r.run(5.0)
+            dev.start()
+            st = r.run(0.1)                                # ticking again: run works again
+            assert st.t > last
+        finally:
+            r.close()

@@ -14,9 +14,10 @@ options, the model's reachability, a latched fault seen in the stream), so a bad
 one raises the same exception a local device raises. The active servo command is
 re-published at ``keepalive`` Hz (default 200) from an I/O thread: the server's
 watchdog (50 ms by default) ramps the force to zero only when this process or the
-link is gone. ``on_tick`` and ``serve`` are local-only (``NotLocal``). A stream
-silent for ``timeout`` seconds is a lost device: ``state()``/``run()`` raise
-DeviceLost and ``fault`` says so.
+link is gone. ``on_tick`` and ``serve`` are local-only (``NotLocal``). A server
+silent for ``timeout`` seconds (no tick and no operating_state, which it re-publishes
+every 100 ms), or silent for 0.25 s once its node's liveliness token is gone, is a
+lost device: ``state()``/``run()`` raise DeviceLost and ``fault`` says so.
 
 Units: SI in the serving device's base frame (m, m/s, rad, rad/s, N, N·m, s).
 """
@@ -218,6 +219,7 @@ class RemoteDevice:
         self._rx_lock = threading.Lock()
         self._last: Optional[tuple] = None
         self._last_rx = 0.0             # monotonic time of the last sample
+        self._last_heard = 0.0          # ... of the last sample or operating_state (the link's pulse)
         self._first = threading.Event()
         self._wake = threading.Event()
         self._wake_at = math.inf        # run(): the device time that wakes it
@@ -390,7 +392,7 @@ class RemoteDevice:
             self._tick = tick
             self._received += 1
             self._last = v
-            self._last_rx = time.monotonic()
+            self._last_rx = self._last_heard = time.monotonic()
             taps = self._taps
             if taps:
                 view = self._view
@@ -418,6 +420,7 @@ class RemoteDevice:
             return
         if isinstance(state, dict):
             self._opstate = state
+            self._last_heard = time.monotonic()   # every 100 ms at least, ticking or not
 
     def _keepalive_loop(self) -> None:
         """Re-publish the active servo command every 1/keepalive s while there is one."""
@@ -453,15 +456,18 @@ class RemoteDevice:
 
     # -- the stream, read --------------------------------------------------------------
     def _silence(self) -> float:
-        return time.monotonic() - self._last_rx
+        """Seconds since the server was last heard (a tick, or operating_state: the server
+        re-publishes it at least every 100 ms, also while its device does not tick)."""
+        return time.monotonic() - self._last_heard
 
     def _lost_message(self) -> Optional[str]:
-        """The link-lost text while the stream has been silent for ``timeout`` s, else None."""
+        """The link-lost text once the server has been silent for ``timeout`` s (or for
+        GONE_SILENCE after its node's token went), else None."""
         silent = self._silence()
         gone = self._gone
         if gone is not None:
             quick = min(self.timeout, GONE_SILENCE)
-            if self._last_rx > gone[0] + quick:      # the stream went on: another node left
+            if self._last_heard > gone[0] + quick:   # the server went on: another node left
                 self._gone = None
             elif silent > quick:
                 return (f"link_lost: the serving node {gone[1]!r} of {self.url!r} left (its liveliness token "
@@ -469,7 +475,7 @@ class RemoteDevice:
                         f"or the link closed")
         if silent <= self.timeout:
             return None
-        return (f"link_lost: no state from {self.url!r} for {silent:.1f} s (timeout {self.timeout:g} s): the "
+        return (f"link_lost: nothing from {self.url!r} for {silent:.1f} s (timeout {self.timeout:g} s): the "
                 f"serving process or the link is gone")
 
     def _sample(self, call: str) -> tuple:
@@ -570,8 +576,9 @@ class RemoteDevice:
 
     def run(self, seconds: float) -> DeviceState:
         """Block until the served device's time has advanced by ``seconds`` (as the stream tells);
-        DeviceLost when the stream stops for ``timeout`` s; at most 2·seconds + timeout of wall
-        time. Returns the state at the end."""
+        DeviceLost when the server is lost, or when no tick comes for ``timeout`` s while it is
+        still served (stopped, or a lock-step device its owner does not run); at most
+        2·seconds + timeout of wall time. Returns the state at the end."""
         if not (isinstance(seconds, (int, float)) and not isinstance(seconds, bool)
                 and math.isfinite(seconds) and seconds >= 0):
             raise CommandError(f"run() takes a finite, non-negative number of seconds, got {seconds!r}")
@@ -580,12 +587,19 @@ class RemoteDevice:
         deadline = time.monotonic() + 2.0 * seconds + self.timeout
         self._wake.clear()
         self._wake_at = t_end
+        started = time.monotonic()
         try:
             while True:
                 v = self._sample("run()")
-                if v[_T] >= t_end or time.monotonic() > deadline:
+                now = time.monotonic()
+                if v[_T] >= t_end or now > deadline:
                     break
-                self._wake.wait(min(0.1, max(0.0, deadline - time.monotonic())))
+                idle = now - max(started, self._last_rx)
+                if idle > self.timeout:
+                    raise DeviceLost(f"run(): no tick of the device served at {self.url!r} for "
+                                     f"{idle:.1f} s although its server answers: it is stopped, "
+                                     f"or a lock-step device its owner is not running (fault: {self.fault})")
+                self._wake.wait(min(0.1, max(0.0, deadline - now)))
                 self._check_open("run()")
         finally:
             self._wake_at = math.inf
@@ -793,7 +807,7 @@ class RemoteDevice:
                        latency_max_us=round(float(window.max()) * 1e6, 1), latency_samples=int(n))
         else:
             out.update(latency_p50_us=None, latency_p99_us=None, latency_max_us=None, latency_samples=0)
-        out.update(age_s=round(self._silence(), 4), commands_sent=self._sent, keepalives_sent=self._keepalives,
+        out.update(age_s=round(time.monotonic() - self._last_rx, 4), commands_sent=self._sent, keepalives_sent=self._keepalives,
                    keepalive_errors=self._ka_errors, keepalive_hz=self.keepalive_hz,
                    commander=self._opstate.get("commander"), message=self._opstate.get("message"))
         return out

@@ -71,6 +71,7 @@ RUN = {
     "python tools/bench_teleop_cli.py sessions": "test_benchmarks_offer_the_documented_flags",
     "python tools/bench_teleop_cli.py flood": "test_benchmarks_offer_the_documented_flags",
     "python tools/vm_floor.py --seconds 10 --cpu 1": "test_benchmarks_offer_the_documented_flags",
+    "python tools/bench_zenoh.py --seconds 60": "test_benchmarks_offer_the_documented_flags",
 }
 
 #: not run here, and why

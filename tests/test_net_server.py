@@ -407,6 +407,22 @@ def test_a_latched_fault_shows_in_operating_state_and_refuses_commands(typestore
         publisher(client, key("servo_cf")).put(wrench(typestore, (0.5, 0.0, 0.0)))
         wait_for(lambda: srv.status()["command_errors"] == 1, "the refused command counted")
         assert "FaultError" in srv.status()["last_command_error"] and not dev.measured_cf().any()
+        # state_command: clear_fault, hold, free (the device's own methods)
+        dev.on_tick(None)
+        states_pub = publisher(client, key("state_command"))
+
+        def text(word: str) -> bytes:
+            return bytes(typestore.serialize_cdr(typestore.types["std_msgs/msg/String"](data=word),
+                                                 "std_msgs/msg/String"))
+        states_pub.put(text("clear_fault"))
+        wait_for(lambda: dev.fault is None, "the fault cleared remotely")
+        wait_for(lambda: any(json.loads(typestore.deserialize_cdr(p, "std_msgs/msg/String").data)["state"]
+                             == "ENABLED" for _s, _t, p in states.snapshot()[-3:]), "operating_state ENABLED")
+        states_pub.put(text("hold"))
+        wait_for(lambda: dev.state().mode == "hold", "hold")
+        states_pub.put(text("free"))
+        wait_for(lambda: dev.state().mode == "free", "free")
+        assert srv.status()["commands"] == 3 and srv.status()["command_errors"] == 1
 
 
 def test_queryables_info_and_stats():

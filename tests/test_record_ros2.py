@@ -408,3 +408,22 @@ def test_a_message_in_another_frame_is_refused_by_name(tmp_path, typestore):
     _foreign(path, typestore, js_frame="world")
     with pytest.raises(RecordingError, match="measured_js has frame_id 'world', expected 'base'"):
         record.load(path)
+
+
+@pytest.mark.slow
+def test_a_full_disk_stops_with_an_error_and_counts_what_the_file_holds(tmp_path):
+    path = tmp_path / "full.mcap"
+    with hb.open("mock://?realtime=0") as dev:
+        rec = dev.record(path, profile="ros2", max_file_bytes=2_000_000, compression="none")
+        rec.start()
+        try:
+            for _ in range(100):                  # 10 s of ticks: ~7 MB uncompressed
+                dev.run(0.1)
+                if rec.poll().get("error"):
+                    break
+        finally:
+            with pytest.raises(RecordingError, match="file size limit reached"):
+                rec.stop()
+    assert rec.summary["status"] == "error" and 0 < rec.summary["saved"] < rec.summary["ticks"]
+    got = record.load(path)
+    assert got.truncated and len(got) == rec.summary["saved"] and got.gaps == 0

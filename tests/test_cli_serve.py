@@ -158,10 +158,13 @@ def test_json_summary_names_what_was_served():
     assert "ros2 topic echo /arm/measured_cp" in r.stderr and "ROS_DOMAIN_ID=7" in r.stderr
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_sigterm_and_ctrl_c_stop_cleanly_with_a_summary(sig):
+@pytest.mark.parametrize("sig, process", [(signal.SIGTERM, False), (signal.SIGINT, False), (signal.SIGTERM, True)],
+                         ids=["sigterm", "ctrl-c", "sigterm-process-mode"])
+def test_sigterm_and_ctrl_c_stop_cleanly_with_a_summary(sig, process):
+    """Also in process mode (the server in the servo process). While it serves, serving the
+    served device again (``serve zenoh:...``) is refused in one line: serve it where it is opened."""
     ep = _endpoint()
-    proc = spawn(["serve", "mock://", "--listen", ep, "--json", "--quiet"])
+    proc = spawn(["serve", "mock://", "--listen", ep, "--json", "--quiet", *(["--process"] if process else [])])
     try:
         err = _Lines(proc.stderr)
         err.until("listening on")
@@ -172,6 +175,11 @@ def test_sigterm_and_ctrl_c_stop_cleanly_with_a_summary(sig):
             _wait(lambda: len(got) >= 5, "measured_js samples")   # it is serving
         finally:
             s.close()
+        if sig == signal.SIGINT:
+            again = run_cli(["serve", f"zenoh:/omni?connect={ep}", "--listen", _endpoint(), "--seconds", "0.1"],
+                            timeout=60)
+            assert again.returncode == 1 and "already served" in again.stderr, again.stderr
+            assert len(again.stderr.strip().splitlines()) == 1 and "listening on" not in again.stdout
         proc.send_signal(sig)
         out, _ = proc.communicate(timeout=DEADLINE + 10)
     finally:

@@ -45,7 +45,9 @@ def serving(url: str = "mock://?hand=none&seed=7", **serve_kw):
     dev = hb.open(url)
     try:
         serve_kw.setdefault("command_timeout", WATCHDOG)
-        srv = dev.serve(listen=(f"tcp/127.0.0.1:{port}",), **serve_kw)
+        if "connect" not in serve_kw:
+            serve_kw["listen"] = (f"tcp/127.0.0.1:{port}",)
+        srv = dev.serve(**serve_kw)
         dev.start()
         yield dev, srv, f"zenoh:/omni?connect=tcp/127.0.0.1:{port}"
     finally:
@@ -87,6 +89,8 @@ def test_open_gives_a_remote_device_interface(remote, served):
     assert (info.transport, info.url, info.model, info.clock) == ("zenoh", url, "OMNI", "host")
     assert info.serial == dev.info().serial and info.extra["served_url"] == "mock://?hand=none&seed=7"
     assert remote.start() is remote
+    with pytest.raises(hb.CommandError, match="differs from the served device's"):
+        hb.open(url, model=hb.TOUCH)
 
 
 def test_state_is_one_tick_with_every_field(remote):
@@ -326,6 +330,18 @@ def test_a_server_that_leaves_is_device_lost_before_the_timeout():
             assert "liveliness token is gone" in r.fault
         finally:
             r.close()
+
+
+def test_a_remote_listening_for_a_server_in_another_namespace_and_domain():
+    """The server connects to the remote (listen=), under /lab/arm in ROS domain 3."""
+    port = free_port()
+    with serving(namespace="/lab/arm", domain=3, connect=(f"tcp/127.0.0.1:{port}",)) as (dev, srv, _):
+        with hb.open(f"zenoh:/lab/arm?listen=tcp/127.0.0.1:{port}&domain=3&timeout=10") as r:
+            assert r.info().extra["namespace"] == "/lab/arm" and r.info().extra["domain"] == 3
+            r.servo_cf([0.0, 0.0, 0.4])
+            wait_for(lambda: dev.state().mode == "cf", "the command through the other namespace")
+        with pytest.raises(TransportError, match="no state"):     # nothing served as /omni there
+            hb.open(f"zenoh:/omni?listen=tcp/127.0.0.1:{port}&domain=3&timeout=0.5")
 
 
 def test_url_and_open_options_are_checked():

@@ -170,10 +170,11 @@ class Recorder:
                 os.close(lock_fd)
                 raise
             t0 = float(self.dev.time)
-            sink_options = dict(metadata=meta, epoch_ns=time.time_ns(), t0=t0,
+            epoch_ns, host_t0 = time.time_ns(), time.perf_counter()   # the wall clock ~ the tap's clock
+            sink_options = dict(metadata=meta, epoch_ns=epoch_ns, t0=t0,
                                 compression=self.compression, chunk_size=self.chunk_size)
             if self.profile == "ros2":
-                sink_options.update(profile="ros2", namespace=self.namespace, host_t0=time.perf_counter())
+                sink_options.update(profile="ros2", namespace=self.namespace, host_t0=host_t0)
             else:
                 sink_options.update(viz_every=self.viz_every)
             cfg = {"ring": ring.name, "capacity": self.capacity, "path": os.path.abspath(self.path),

@@ -244,7 +244,6 @@ class RemoteDevice:
         # life cycle
         self._lock = threading.RLock()
         self._closed = False
-        self._lost_reported: Optional[str] = None
         self._final: dict = {}
         self._server_stats: dict = {}
         self._session: Any = None
@@ -523,12 +522,15 @@ class RemoteDevice:
         return self
 
     def stop(self) -> None:
-        """Stop commanding: ``free()`` if this process commanded the device, keepalive off (the
-        serving loop runs on); a no-op once closed."""
-        if self._closed:
+        """Stop commanding: ``free`` sent if this process commanded the device, keepalive off
+        (the serving loop runs on); never raises (a lost link: nothing more to stop); a no-op
+        once closed."""
+        if self._closed or not self._commanded:
             return
-        if self._commanded:
-            self.free()
+        try:
+            self._publish("free", (), {}, keep=False)
+        except Exception:  # noqa: BLE001 - a closed session: the server's watchdog frees it
+            self._active = None
 
     def close(self) -> None:
         """Free the device if this process commanded it, stop the keepalive, close the Zenoh

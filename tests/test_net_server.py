@@ -488,6 +488,20 @@ def test_port_zero_tells_the_real_port_and_closes_with_the_device():
     assert srv.closed and srv.status()["closed"]
 
 
+def test_a_zenoh_config_file_with_a_port_zero_router_listener(tmp_path):
+    cfg = tmp_path / "zenoh.json5"
+    cfg.write_text('{ mode: "router", listen: { endpoints: ["tcp/127.0.0.1:0"] } }\n')
+    with hb.open("mock://") as dev, dev.serve(zenoh_config=str(cfg)) as srv:
+        (ep,) = srv.endpoints
+        assert ep.startswith("tcp/127.0.0.1:") and not ep.endswith(":0")
+        client = open_session(NetOptions(connect=srv.endpoints))
+        try:
+            dev.start()
+            linked(client)
+        finally:
+            client.close()
+
+
 def test_the_tap_allocates_nothing_that_outlives_it():
     """The servo thread's share of serving: one pack_into into the preallocated ring."""
     with hb.open("mock://?realtime=0") as dev:

@@ -276,7 +276,7 @@ class Server:
         configured (the options' listen endpoints, or the config file's)."""
         if port0:
             zid = str(self.session.zid())
-            for reply in self.session.get(f"@/{zid}/{self.options.mode}", timeout=2.0):
+            for reply in self.session.get(f"@/{zid}/*", timeout=2.0):     # peer, router or client
                 if reply.ok is not None:
                     try:
                         locs = json.loads(reply.ok.payload.to_string()).get("locators") or []

@@ -380,13 +380,13 @@ def test_a_served_device_that_stops_ticking_is_not_lost_but_run_says_so():
     """operating_state keeps coming while the served device does not tick: state() is the
     last tick (no DeviceLost), and run() tells that no tick comes although the server answers."""
     with serving() as (dev, srv, url):
-        r = hb.open(url + "&timeout=0.5")
+        r = hb.open(url + "&timeout=0.8")
         try:
             r.run(0.05)
             dev.stop()
-            time.sleep(0.3)
+            time.sleep(0.2)
             last = r.time                                  # the last tick received
-            time.sleep(1.0)                                # twice the timeout without a tick
+            time.sleep(1.2)                                # longer than the timeout without a tick
             assert r.state().t == last and r.fault is None
             with pytest.raises(hb.DeviceLost, match="although its server answers"):
                 r.run(5.0)

@@ -229,7 +229,8 @@ def test_keepalive_keeps_the_command_past_the_watchdog(remote, served):
     remote.run(3 * WATCHDOG)
     assert remote.state().mode == "cf" and srv.status()["commander"] == "remote"
     assert remote.stats()["link"]["keepalives_sent"] > 0
-    remote.free()
+    remote.stop()                                      # as a local stop: free when it returns
+    assert remote.state().mode == "free" and remote.stats()["link"]["keepalives_sent"] > 0
     assert srv.status()["commander"] in ("remote", "none")   # freed, not timed out
 
 
@@ -395,3 +396,18 @@ def test_a_served_device_that_stops_ticking_is_not_lost_but_run_says_so():
             assert st.t > last
         finally:
             r.close()
+
+
+def test_the_command_line_takes_the_url(served, capsys):
+    import json
+
+    from hapticbridge.cli import main
+    url = served[2]
+    assert main(["info", url, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["info"]["transport"] == "zenoh" and out["info"]["model"] == "OMNI" and out["rate_hz"] > 0
+    assert main(["run", url, "--seconds", "0.2", "--hold", "--quiet", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    # as with a local device, the command's stop at the end frees what it held
+    assert out["state"]["mode"] == "free" and out["state"]["fault"] is None and out["stats"]["link"]["received"]
+    assert served[0].state().mode == "free" and out["state"]["t"] > 0.2

@@ -37,7 +37,7 @@ from ..errors import CommandError, DeviceLost, FaultError, HapticBridgeError, No
 from ..model import MODELS, DeviceModel
 from ..recording.layout import FIELDS, SLOT_SIZE, SLOT_STRUCT
 from ..safety import FAULT_NAMES, validate_vector
-from ..targets import MODE_NAMES
+from ..targets import MODE_CODES, MODE_NAMES
 from ..transports.base import DeviceURL
 from ..transports.options import ZENOH_OPTIONS, parse_query
 from ..types import DeviceInfo, DeviceState, Limits, _ro
@@ -67,6 +67,7 @@ _BUTTONS, _FAULT, _MODE, _STATUS = (_AT["buttons"].start, _AT["fault_code"].star
 _Q, _QD, _P, _V, _G, _QUAT = _AT["q"], _AT["qd"], _AT["position"], _AT["velocity"], _AT["gimbal"], _AT["orientation"]
 _F, _TQ, _RAW, _RAWG = _AT["force"], _AT["torque"], _AT["raw"], _AT["raw_gimbal"]
 _unpack = SLOT_STRUCT.unpack
+_FREE = MODE_CODES["free"]
 
 
 def is_remote_url(url: Any) -> bool:
@@ -531,6 +532,20 @@ class RemoteDevice:
             self._publish("free", (), {}, keep=False)
         except Exception:  # noqa: BLE001 - a closed session: the server's watchdog frees it
             self._active = None
+            return
+        # as a local stop, done when it returns: the stream shows the free mode (bounded wait)
+        self._wait_stream(lambda v: v[_MODE] == _FREE, min(self.timeout, 1.0))
+
+    def _wait_stream(self, done: Callable[[tuple], bool], seconds: float) -> bool:
+        """Wait up to ``seconds`` for a received tick for which ``done(tick)``; whether one came."""
+        deadline = time.monotonic() + seconds
+        while True:
+            v = self._last
+            if v is not None and done(v):
+                return True
+            if time.monotonic() >= deadline or self._closed:
+                return False
+            time.sleep(0.001)
 
     def close(self) -> None:
         """Free the device if this process commanded it, stop the keepalive, close the Zenoh
@@ -687,12 +702,7 @@ class RemoteDevice:
         self._check_open("clear_fault()")
         self._sample("clear_fault()")
         self._publish("clear_fault", (), {}, keep=False)
-        deadline = time.monotonic() + self.timeout
-        while time.monotonic() < deadline:
-            v = self._last
-            if v is not None and not v[_FAULT]:
-                return
-            time.sleep(0.002)
+        self._wait_stream(lambda v: not v[_FAULT], self.timeout)
 
     # -- commanding -------------------------------------------------------------------------
     def _refuse_if_faulted(self, call: str) -> tuple:

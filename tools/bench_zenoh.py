@@ -24,7 +24,11 @@ windows of the tick's compute p50/p99, the pipeline's p50/p99 and the period p99
 
 ``fanout``: the serving process with 0, 1, 4 and 16 subscriber processes (``--fanout``) on
 measured_cp and measured_js: each subscriber's losses (tick gaps) and samples, and the CPU
-seconds per second of the serving process over the window (utime + stime from /proc).
+seconds per second of the serving process (and its servo process with ``--process``) over the
+window (utime + stime from /proc), against ``hapticbridge run`` of the same device.
+
+``--process``: the served device in process mode (``serve --process``: the server's I/O thread
+in the servo process); the cost part then opens a process-mode device a window.
 
 JSON on stdout, a human summary on stderr. Not a test: run it on a quiet machine, e.g.
 
@@ -80,14 +84,27 @@ def key(topic: str, domain: int = 0) -> str:
     return ros2.topic_key(domain, ros2.topic_name(NS, topic), ros2.TOPICS[topic][0])
 
 
-def cpu_seconds(pid: int) -> Optional[float]:
-    """utime + stime (s) of a live process (Linux /proc), None elsewhere."""
+def _stat(pid: int) -> Optional[list]:
     try:
         with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
+            return f.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
         return None
+
+
+def cpu_seconds(pid: int) -> Optional[float]:
+    """utime + stime (s) of a live process and its live child processes (a process-mode servo
+    process; Linux /proc), None elsewhere."""
+    fields = _stat(pid)
+    if fields is None:
+        return None
+    ticks = int(fields[11]) + int(fields[12])
+    for name in os.listdir("/proc"):
+        if name.isdigit() and int(name) != pid:
+            f = _stat(int(name))
+            if f is not None and f[1] == str(pid):        # its parent is pid
+                ticks += int(f[11]) + int(f[12])
+    return ticks / os.sysconf("SC_CLK_TCK")
 
 
 class Served:
@@ -179,7 +196,7 @@ class Tally:
 # -- 1: one-way latency ----------------------------------------------------------------------
 def part_latency(a) -> dict:
     from hapticbridge.net import cdr
-    with Served(a.url) as srv:
+    with Served(a.url, a.serve_args) as srv:
         s = session(connect=(srv.endpoint,))
         tally = Tally()
         try:
@@ -226,7 +243,7 @@ def part_roundtrip(a) -> dict:
             got.append((t_pub, ts, now))
             matched.set()
 
-    with Served(a.url) as srv:
+    with Served(a.url, a.serve_args) as srv:
         s = session(connect=(srv.endpoint,))
         try:
             sub = s.declare_subscriber(key("measured_cf"), on_cf)
@@ -315,14 +332,19 @@ def part_cost(a) -> dict:
     try:
         if not _ready(sub):
             raise SystemExit(f"cost: the subscriber process did not start: {sub.stderr.read()[-800:]}")
-        with hb.open(a.url) as dev:
-            dev.run(0.3)
+        shared = None if a.process else hb.open(a.url, rt=a.rt)   # process mode: a device a window
+        fault = None
+        try:
+            if shared is not None:
+                shared.run(0.3)
             for i in range(2 * a.cost_rounds):
                 on = (i % 4) in (1, 2)               # ABBA: off, on, on, off, ...
+                dev = shared if shared is not None else hb.open(a.url, process=True, rt=a.rt)
                 server = dev.serve(connect=(listen,)) if on else None
                 try:
                     dev.run(0.3)                     # settle (the link, the first samples)
-                    dev.loop.reset_stats()
+                    if shared is not None:
+                        dev.loop.reset_stats()
                     before = server.status()["published"] if server else 0
                     dev.run(a.cost_window)
                     st = dev.stats()
@@ -331,13 +353,18 @@ def part_cost(a) -> dict:
                         s = server.status()
                         w.update(published=s["published"] - before, dropped=s.get("dropped"))
                     wins.append(w)
+                    fault = fault or dev.fault
                 finally:
                     if server is not None:
                         server.close()
-            fault = dev.fault
+                    if shared is None:
+                        dev.close()
+        finally:
+            if shared is not None:
+                shared.close()
     finally:
         got = _finish(sub)
-    out: dict = {"rounds": a.cost_rounds, "window_s": a.cost_window, "fault": fault, "windows": wins,
+    out: dict = {"rounds": a.cost_rounds, "window_s": a.cost_window, "process": a.process, "fault": fault, "windows": wins,
                  "subscriber": got}
     for name, on in (("on", True), ("off", False)):
         for k in keys:
@@ -363,12 +390,12 @@ def _cpu_window(proc: subprocess.Popen, settle: float, seconds: float) -> tuple:
 
 def part_fanout(a) -> dict:
     # the control: the same device run without serving (`hapticbridge run`), the same window
-    with Served(a.url, command="run") as bare:
+    with Served(a.url, a.serve_args, command="run") as bare:
         base_cpu, _ = _cpu_window(bare.proc, a.warmup + 1.0, a.fanout_seconds)
         bare.stop()
     cases = []
     for n in a.fanout:
-        with Served(a.url) as srv:
+        with Served(a.url, a.serve_args) as srv:
             subs = [_subscriber_proc(srv.endpoint, "connect", [key("measured_cp"), key("measured_js")])
                     for _ in range(n)]
             try:
@@ -475,12 +502,16 @@ def main(argv: Optional[list] = None) -> int:
     ap.add_argument("--warmup", type=float, default=1.0, help="seconds after the first sample before measuring")
     ap.add_argument("--url", default="mock://", help="the served device (default mock://, real time, 1 kHz)")
     ap.add_argument("--parts", default=",".join(PARTS), help=f"which parts (default {','.join(PARTS)})")
+    ap.add_argument("--process", action="store_true",
+                    help="serve in process mode (serve --process; the cost part opens the device with process=True)")
+    ap.add_argument("--rt", action="store_true", help="SCHED_FIFO for the served servo thread when permitted (serve --rt)")
     a = ap.parse_args(argv)
     a.rt_seconds = a.rt_seconds or min(20.0, a.seconds)
     a.cost_rounds = a.cost_rounds or (6 if a.seconds >= 10 else 2)
     a.cost_window = a.cost_window or min(3.0, a.seconds)
     a.fanout_seconds = a.fanout_seconds or min(10.0, a.seconds)
     a.fanout = [int(x) for x in a.fanout.split(",") if x.strip()]
+    a.serve_args = tuple(f for f, on in (("--process", a.process), ("--rt", a.rt)) if on)
     parts = [p.strip() for p in a.parts.split(",") if p.strip()]
     bad = [p for p in parts if p not in PARTS]
     if bad:

@@ -104,24 +104,47 @@ def test_two_sessions_with_the_test_cas_certificates_exchange_samples_over_tls(p
         assert str(server.session.info.zid()) in {str(z) for z in peers}
 
 
-def test_a_peer_with_a_rogue_cas_certificate_cannot_connect(pki, server):
+def refused(listener, cases, timeout):
+    """Open one peer per (name, options) at once; for ``timeout`` s each publishes and the listener
+    publishes. Returns {name: (what the listener got from it, what it received, its peer ids)}."""
+    peers = {}
+    try:
+        for name, options in cases:
+            peer = open_session(options)
+            seen: list = []
+            peer.declare_subscriber(f"{listener.key}/out", lambda s, seen=seen: seen.append(1))
+            peers[name] = (peer, peer.declare_publisher(f"{listener.key}/in"), name.encode(), seen)
+        listener.got.clear()
+
+        def step():
+            for _, pub, tag, _ in peers.values():
+                pub.put(tag)
+            listener.pub.put(b"state")
+
+        wait_for(lambda: False, timeout, step)
+        return {name: ([g for g in listener.got if g == tag], seen, list(peer.info.peers_zid()))
+                for name, (peer, _, tag, seen) in peers.items()}
+    finally:
+        for peer, *_ in peers.values():
+            peer.close()
+
+
+def test_peers_without_a_certificate_of_the_test_ca_cannot_connect(pki, server):
+    """A rogue CA's certificate (trusting its own CA, or ours), no certificate at all (a TLS client
+    that trusts our CA, so it would accept the server, but proves nothing), and a plain tcp/
+    connect to the tls/ port: none receives the server's samples, delivers its own, or links."""
     assert exchange(server, mtls(pki.client, connect=(server.endpoint,)), DEADLINE)[0]   # the listener works
-    for options in (mtls(pki.rogue, connect=(server.endpoint,)),                      # trusts its own CA
-                    NetOptions(tls_ca=pki.ca, tls_cert=pki.rogue.cert, tls_key=pki.rogue.key,
-                               connect=(server.endpoint,))):                          # trusts ours, not signed by it
-        got, seen, peers = exchange(server, options, QUIET)
-        assert (got, seen, peers) == ([], [], [])
-
-
-def test_a_peer_with_no_certificate_cannot_connect(pki, server):
-    # a TLS client that trusts the test CA (so it would accept the server) but proves nothing itself
-    options = NetOptions(connect=(server.endpoint,),
-                         extra=(("transport/link/tls/root_ca_certificate", pki.ca),))
-    assert exchange(server, options, QUIET) == ([], [], [])
-
-
-def test_a_plain_tcp_connect_to_a_tls_listener_gets_nothing(server):
-    assert exchange(server, NetOptions(connect=(f"tcp/127.0.0.1:{server.port}",)), QUIET) == ([], [], [])
+    cases = [
+        ("rogue", mtls(pki.rogue, connect=(server.endpoint,))),
+        ("rogue-trusting-our-ca", NetOptions(tls_ca=pki.ca, tls_cert=pki.rogue.cert, tls_key=pki.rogue.key,
+                                             connect=(server.endpoint,))),
+        ("no-certificate", NetOptions(connect=(server.endpoint,),
+                                      extra=(("transport/link/tls/root_ca_certificate", pki.ca),))),
+        ("plain-tcp", NetOptions(connect=(f"tcp/127.0.0.1:{server.port}",))),
+    ]
+    results = refused(server, cases, QUIET)
+    assert results == {name: ([], [], []) for name, _ in cases}
+    assert list(server.session.info.peers_zid()) == []
 
 
 def test_the_connected_hosts_name_must_be_in_the_certificates_subject_alt_name(tmp_path):
@@ -218,7 +241,9 @@ def test_command_subjects_let_only_those_common_names_publish_commands(tmp_path)
             session.declare_subscriber(k, lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
         state = session.declare_publisher("hapticbridge/0/omni/state")
 
-        def attempt(options, timeout):
+        def attempt(options, commander):
+            """The keys the peer's commands arrived on: once it reads the state (it is linked),
+            until all arrive (a commander) or for QUIET s more (anyone else)."""
             peer = open_session(options)
             try:
                 seen: list = []
@@ -231,19 +256,24 @@ def test_command_subjects_let_only_those_common_names_publish_commands(tmp_path)
                         p.put(tag)
                     state.put(b"s")
 
-                wait_for(lambda: len({k for k, v in got if v == tag}) == len(keys) and seen, timeout, step)
-                return {k for k, v in got if v == tag}, bool(seen)
+                def arrived():
+                    return {k for k, v in got if v == tag}
+
+                assert wait_for(lambda: seen, DEADLINE, step), "the peer never read the state"
+                if commander:
+                    wait_for(lambda: arrived() == set(keys), DEADLINE, step)
+                else:
+                    wait_for(lambda: arrived(), QUIET, step)
+                return arrived()
             finally:
                 peer.close()
 
-        allowed, saw = attempt(NetOptions(tls_ca=ca, tls_cert=operator.cert, tls_key=operator.key,
-                                          connect=(f"tls/127.0.0.1:{tls_port}",)), DEADLINE)
-        assert allowed == set(keys) and saw
+        assert attempt(NetOptions(tls_ca=ca, tls_cert=operator.cert, tls_key=operator.key,
+                                  connect=(f"tls/127.0.0.1:{tls_port}",)), True) == set(keys)
         for options in (NetOptions(tls_ca=ca, tls_cert=observer.cert, tls_key=observer.key,
                                    connect=(f"tls/127.0.0.1:{tls_port}",)),
                         NetOptions(connect=(f"tcp/127.0.0.1:{tcp_port}",))):
-            delivered, saw = attempt(options, QUIET)
-            assert delivered == set() and saw      # reads the state, commands nothing
+            assert attempt(options, False) == set()      # reads the state, commands nothing
     finally:
         session.close()
 
@@ -286,3 +316,128 @@ def test_the_documented_access_control_file_is_what_command_subjects_builds(pki,
         return acl["enabled"], acl["default_permission"], rules, policies
 
     assert shape(from_file) == shape(built)
+
+
+# -- a served device over TLS: who can command it ----------------------------------------------
+
+def served_over_tls(pki, **serve_kw):
+    """A mock device (real time, no hand) served on a tls/127.0.0.1 listener, and that endpoint."""
+    import hapticbridge as hb
+    port = free_port()
+    dev = hb.open("mock://?hand=none")
+    try:
+        srv = dev.serve(listen=(f"tls/127.0.0.1:{port}",), tls_ca=pki.ca, tls_cert=pki.server.cert,
+                        tls_key=pki.server.key, command_timeout=30.0, **serve_kw)
+        dev.start()
+    except BaseException:
+        dev.close()
+        raise
+    return dev, srv, f"tls/127.0.0.1:{port}"
+
+
+def command_attempt(options, topic_keys, payloads, timeout, until, linked=False):
+    """Open a peer for each of ``options`` (one NetOptions or a list) at once; each publishes every
+    payload on its key every 20 ms for up to ``timeout`` s or until ``until()`` (``linked``: from
+    the moment every peer has seen a measured_cp sample, within DEADLINE). Returns, per peer,
+    whether it saw a measured_cp sample (one bool for one NetOptions)."""
+    from hapticbridge.net import ros2
+    many = isinstance(options, (list, tuple))
+    peers, seen, pubs = [], [], []
+    try:
+        for o in (options if many else [options]):
+            peer = open_session(o)
+            peers.append(peer)
+            got: list = []
+            seen.append(got)
+            peer.declare_subscriber(ros2.topic_key(0, "/omni/measured_cp", "geometry_msgs/msg/PoseStamped"),
+                                    lambda s, got=got: got.append(1))
+            pubs.extend((peer.declare_publisher(k), p) for k, p in zip(topic_keys, payloads))
+
+        def step():
+            for pub, payload in pubs:
+                pub.put(payload)
+
+        if linked:
+            assert wait_for(lambda: all(seen), DEADLINE, step), "a peer never read measured_cp"
+        wait_for(until, timeout, step)
+        saw = [bool(g) for g in seen]
+        return saw if many else saw[0]
+    finally:
+        for peer in peers:
+            peer.close()
+
+
+def servo_cf_key():
+    from hapticbridge.net import ros2
+    return ros2.topic_key(0, "/omni/servo_cf", "geometry_msgs/msg/WrenchStamped")
+
+
+def test_only_an_authenticated_publishers_servo_cf_moves_a_device_served_over_tls(pki):
+    from hapticbridge.net import cdr
+    force = (0.0, 0.0, 0.5)
+    dev, srv, ep = served_over_tls(pki)
+    try:
+        payload = cdr.encode_wrench_stamped(time.time_ns(), force, (0.0, 0.0, 0.0))
+        port = ep.rsplit(":", 1)[1]
+        unauthenticated = [mtls(pki.rogue, connect=(ep,)),                                # a rogue CA's certificate
+                           NetOptions(connect=(ep,),                                      # no certificate
+                                      extra=(("transport/link/tls/root_ca_certificate", pki.ca),)),
+                           NetOptions(connect=(f"tcp/127.0.0.1:{port}",))]                # plain tcp to the TLS port
+        saw = command_attempt(unauthenticated, [servo_cf_key()], [payload], QUIET,
+                              lambda: srv.status()["commands"] > 0)
+        assert saw == [False, False, False]                                       # they read nothing
+        assert srv.status()["commands"] == 0 and srv.status()["command_errors"] == 0   # nor command
+        assert dev.state().mode != "cf" and dev.measured_cf().tolist() == [0.0, 0.0, 0.0]
+        command_attempt(mtls(pki.client, connect=(ep,)), [servo_cf_key()], [payload], DEADLINE,
+                        lambda: dev.state().mode == "cf", linked=True)
+        assert dev.state().mode == "cf" and srv.status()["commands"] >= 1
+        assert wait_for(lambda: dev.measured_cf().tolist() == list(force))
+    finally:
+        dev.close()
+
+
+def test_serve_command_subjects_let_only_the_operator_command_and_everyone_authenticated_read(tmp_path):
+    """dev.serve(command_subjects=...): an authenticated observer reads measured_cp but none of its
+    commands (rmw_zenoh key, zenoh-bridge-ros2dds plain key, the native key) is applied."""
+    from hapticbridge.net import cdr
+    ca, ca_cert, ca_key = make_ca(tmp_path, "serve-acl-ca")
+    server_leaf = make_leaf(tmp_path, "server", ca, ca_cert, ca_key)
+    operator = make_leaf(tmp_path, "operator", ca, ca_cert, ca_key)
+    observer = make_leaf(tmp_path, "observer", ca, ca_cert, ca_key)
+
+    class P:   # the pki shape served_over_tls reads
+        pass
+    p = P()
+    p.ca, p.server = ca, server_leaf
+    dev, srv, ep = served_over_tls(p, command_subjects=("operator",), ros2dds=True)
+    try:
+        wrench = cdr.encode_wrench_stamped(time.time_ns(), (0.0, 0.0, 0.5), (0.0, 0.0, 0.0))
+        native = json.dumps({"op": "servo_cf", "args": [[0.0, 0.0, 0.5]], "kwargs": {}, "n": 1}).encode()
+        keys = [servo_cf_key(), "omni/servo_cf", "hapticbridge/0/omni/command"]
+        command_attempt(mtls(observer, connect=(ep,)), keys, [wrench, wrench, native], QUIET,
+                        lambda: srv.status()["commands"] > 0, linked=True)     # it reads the device
+        assert srv.status()["commands"] == 0 and dev.state().mode != "cf"   # it commands nothing
+        for key, payload in zip(keys, [wrench, wrench, native]):
+            before = srv.status()["commands"]
+            command_attempt(mtls(operator, connect=(ep,)), [key], [payload], DEADLINE,
+                            lambda: srv.status()["commands"] > before, linked=True)
+            assert srv.status()["commands"] > before, key
+        assert dev.state().mode == "cf"
+    finally:
+        dev.close()
+
+
+def test_a_remote_device_over_tls_as_documented(pki):
+    import hapticbridge as hb
+    from hapticbridge.errors import HapticBridgeError
+    dev, srv, ep = served_over_tls(pki)
+    try:
+        def url(leaf, timeout):
+            return (f"zenoh:/omni?connect={ep}&tls-ca={leaf.ca}&tls-cert={leaf.cert}&tls-key={leaf.key}"
+                    f"&timeout={timeout}")
+        with hb.open(url(pki.client, DEADLINE)) as remote:
+            assert remote.state().tick > 0
+        with pytest.raises(HapticBridgeError, match="within"):
+            hb.open(url(pki.rogue, QUIET))
+    finally:
+        dev.close()

@@ -345,6 +345,19 @@ def test_a_remote_listening_for_a_server_in_another_namespace_and_domain():
             hb.open(f"zenoh:/omni?listen=tcp/127.0.0.1:{port}&domain=3&timeout=0.5")
 
 
+def test_a_decimated_state_stream_is_not_counted_as_lost():
+    with serving(decimation={"state": 3}) as (dev, srv, url):
+        with hb.open(url) as r:
+            ticks: list = []
+            r.add_tap(lambda view: ticks.append(view.tick))
+            r.run(0.3)
+            r.remove_tap(ticks.append)                    # not the tap: nothing removed
+            link = r.stats()["link"]
+            assert link["received"] > 10 and link["lost"] == 0
+            got = list(ticks)
+            assert got and all(b - a == 3 for a, b in zip(got, got[1:])) and got[0] % 3 == 0
+
+
 def test_url_and_open_options_are_checked():
     with pytest.raises(hb.URLError, match="connect=ENDPOINT"):
         hb.open("zenoh:/omni")

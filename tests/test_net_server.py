@@ -529,6 +529,47 @@ def test_the_tap_allocates_nothing_that_outlives_it():
         assert row is not None and SLOT_STRUCT.unpack(row)[0] == base
 
 
+def test_the_servo_thread_never_calls_zenoh():
+    """Every call the servo thread makes while serving (a profile hook on that thread only):
+    the tap's pack_into, never a zenoh function, method or module."""
+    import zenoh
+    import zenoh.ext
+    zenoh_types = {v for m in (zenoh, zenoh.ext) for v in vars(m).values() if isinstance(v, type)}
+    zenoh_files = (zenoh.__file__.rsplit("/", 1)[0],)
+    seen: dict = {"zenoh": [], "pack_into": 0, "release": 0}
+
+    def is_zenoh(fn) -> bool:
+        owner = getattr(fn, "__self__", None)
+        return (owner is zenoh or owner is zenoh.ext or type(owner) in zenoh_types
+                or (isinstance(owner, type) and owner in zenoh_types)
+                or str(getattr(fn, "__module__", "")).startswith("zenoh"))
+
+    def profile(frame, event, arg):
+        if event == "c_call":
+            if is_zenoh(arg):
+                seen["zenoh"].append(repr(arg))
+            elif getattr(arg, "__name__", "") == "pack_into":
+                seen["pack_into"] += 1
+            elif getattr(arg, "__name__", "") == "release":
+                seen["release"] += 1
+        elif event == "call" and frame.f_code.co_filename.startswith(zenoh_files):
+            seen["zenoh"].append(frame.f_code.co_name)
+
+    with served(start=False) as (dev, srv, client):
+        cp = Collector(client, key("measured_cp"))
+        threading.setprofile(profile)        # threads started from now on: the servo thread
+        try:
+            dev.start()
+        finally:
+            threading.setprofile(None)
+        wait_for(lambda: len(cp.snapshot()) > 50, "samples published while the servo thread is profiled",
+                 deadline=10.0)
+        dev.stop()
+        assert srv.status()["io_error"] is None
+    assert seen["pack_into"] > 50 and seen["release"] > 0        # the tap ran, profiled
+    assert seen["zenoh"] == []
+
+
 def test_the_ring_counts_what_it_overwrote():
     with hb.open("mock://?realtime=0") as dev:
         ring = TickRing(16)

@@ -153,13 +153,21 @@ def _banner(args, server: Any, domain: int) -> list[str]:
         lines.append(f"  connecting to {ep}")
     if endpoints:
         lines.append(f"  Python:  hb.open(\"{remote_url(ns, endpoints[0], domain, tls)}\")")
-    where = endpoints[0] if endpoints else (args.connect[0] if args.connect else "the configured endpoints")
-    lines.append(f"  ROS 2:   RMW_IMPLEMENTATION=rmw_zenoh_cpp ros2 topic echo {ns}/measured_cp"
-                 + (f"   (ROS_DOMAIN_ID={domain})" if domain else ""))
-    lines.append(f"           with a Zenoh router (ros2 run rmw_zenoh_cpp rmw_zenohd) that reaches {where}; "
-                 "see docs/network.md")
+    echo = f"  ROS 2:   RMW_IMPLEMENTATION=rmw_zenoh_cpp ros2 topic echo {ns}/measured_cp" + (
+        f"   (ROS_DOMAIN_ID={domain})" if domain else "")
+    if args.connect:
+        lines.append(f"{echo}, through the Zenoh router at {args.connect[0]}")
+    elif endpoints:
+        lines.append(f"{echo}, once the ROS side's router connects here:")
+        lines.append(f"           ZENOH_CONFIG_OVERRIDE='connect/endpoints=[\"{_reachable(endpoints[0])}\"]' "
+                     "ros2 run rmw_zenoh_cpp rmw_zenohd")
+        lines.append("           (a router already runs on this machine: serve --connect tcp/127.0.0.1:7447 "
+                     "instead; TLS and more: docs/network.md)")
+    else:
+        lines.append(f"{echo} (the endpoints of {args.zenoh_config}; docs/network.md)")
+    where = endpoints[0] if endpoints else (args.connect[0] if args.connect else "")
     if args.ros2dds:
-        lines.append(f"  DDS ROS 2: zenoh-bridge-ros2dds -e {_reachable(where) if '/' in where else where}, then "
+        lines.append(f"  DDS ROS 2: zenoh-bridge-ros2dds -e {_reachable(where) if where else 'ENDPOINT'}, then "
                      f"ros2 topic echo {ns}/measured_cp geometry_msgs/msg/PoseStamped")
     return lines
 

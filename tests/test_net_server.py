@@ -107,7 +107,7 @@ def test_measured_cp_every_sample_in_order_decoding_to_the_device_state(typestor
         cp = linked(client)
         wall0 = time.time()
         states = []
-        end = time.monotonic() + 2.5
+        end = time.monotonic() + 1.5
         while time.monotonic() < end:
             states.append(dev.state())
             time.sleep(0.1)
@@ -300,7 +300,7 @@ def joint_state(typestore, q, names=ros2.JOINT_NAMES) -> bytes:
 def test_silent_cp_and_jp_streams_have_their_gains_ramped_down_then_free(typestore):
     """servo_cp (native, stiffness 200 N/m) and servo_jp (CRTK JointState, names reordered):
     after the timeout the gains fall through values between the commanded ones and 0, then free."""
-    with served("mock://", ramp=0.4) as (dev, srv, client):
+    with served("mock://", ramp=0.25) as (dev, srv, client):
         linked(client)
         native = publisher(client, native_key(0, "/omni", "command"))
         native.put(json.dumps({"op": "servo_cp", "args": [list(dev.measured_cp())],

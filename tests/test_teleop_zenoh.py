@@ -291,6 +291,32 @@ def test_over_mutual_tls_and_only_from_the_named_certificate(tmp_path):
             link.close()
 
 
+def test_links_on_a_session_of_the_caller_leave_it_open():
+    """Both sides on one (caller's) session: Zenoh delivers a session's own samples to its own
+    subscribers, so the two exchange states; closing the links leaves the session open."""
+    ns = _namespace()
+    s = open_session(NetOptions(namespace=ns))
+    try:
+        with pytest.raises(ValueError, match="not both"):
+            ZenohLink("leader", options=NetOptions(), connect=_endpoint())
+        ll = ZenohLink("leader", session=s, namespace=ns)
+        fl = ZenohLink("follower", session=s, namespace=ns)
+        try:
+            def exchange():
+                ll.send(1.0, (0.1, 0.0, 0.0), energy_in=0.2, energy_out=0.1)
+                fl.send(1.0, (0.0, 0.1, 0.0), force=(0.0, 0.0, -1.0), energy_in=0.05)
+                time.sleep(0.002)
+                return fl.counters["accepted"] > 0 and ll.counters["accepted"] > 0
+            assert _until(exchange)
+            assert fl.latest.energy_in == 0.2 and fl.latest.energy_out == 0.1 and ll.latest.force[2] == -1.0
+        finally:
+            ll.close()
+            fl.close()
+        assert not s.is_closed()
+    finally:
+        s.close()
+
+
 def test_the_payload_is_the_documented_little_endian_struct():
     data = encode_state(KIND_FOLLOWER, 0x1122334455667788, 7, 12.5, 3.25, (0.1, 0.2, 0.3), (0.0, 0.0, 0.6, 0.8),
                         (1.0, 2.0, 3.0), (-4.0, 5.0, -6.0), 0.75, 0.5, 3, 5, 6, 0.001)

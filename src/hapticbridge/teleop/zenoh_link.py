@@ -219,6 +219,10 @@ class ZenohLink:
             if namespace is not None:
                 kw["namespace"] = namespace
             options = NetOptions.from_env(**kw)
+        elif (listen or connect or any(v is not None for v in (tls_ca, tls_cert, tls_key, config_file))
+              or insecure or command_subjects or zenoh_mode != "peer"):
+            raise ValueError("give options=NetOptions(...) or the session keywords (listen, connect, tls_*, "
+                             "config_file, insecure, command_subjects, zenoh_mode), not both")
         elif namespace is not None or domain is not None:
             options = options.with_(**{k: v for k, v in (("namespace", namespace), ("domain", domain))
                                        if v is not None})

@@ -441,18 +441,18 @@ class RemoteDevice:
             if stop.is_set():
                 break
             last = self._last
-            if last is not None and last[_FAULT]:     # faulted: the device came back in free mode
-                with self._cmd_lock:
-                    if self._active is msg:
-                        self._active = None
-                continue
-            if self._active is not msg:              # replaced or freed meanwhile: sent by its caller
-                continue
-            try:
-                self._pub.put(msg)
-                self._keepalives += 1
-            except Exception:  # noqa: BLE001 - a closed session: counted
-                self._ka_errors += 1
+            # under the commands' lock: a repeat never goes out after the command that replaced it
+            with self._cmd_lock:
+                if self._active is not msg:          # replaced or freed meanwhile
+                    continue
+                if last is not None and last[_FAULT]:    # faulted: the device came back in free mode
+                    self._active = None
+                    continue
+                try:
+                    self._pub.put(msg)
+                    self._keepalives += 1
+                except Exception:  # noqa: BLE001 - a closed session: counted
+                    self._ka_errors += 1
 
     # -- the stream, read --------------------------------------------------------------
     def _silence(self) -> float:

@@ -441,3 +441,37 @@ def test_a_remote_device_over_tls_as_documented(pki):
             hb.open(url(pki.rogue, QUIET))
     finally:
         dev.close()
+
+
+@pytest.mark.slow
+def test_the_documented_openssl_recipe_makes_certificates_that_work(tmp_path):
+    """docs/network.md's CA and certificate commands, run with bash and openssl in a scratch
+    directory: omni-host serves on tls/127.0.0.1 (its SAN has IP:127.0.0.1), operator connects,
+    and with command_subjects=("operator",) its command arrives (the common name is right)."""
+    import pathlib
+    import re
+    import shutil
+    import subprocess
+    if shutil.which("openssl") is None or shutil.which("bash") is None:
+        pytest.skip("needs openssl and bash")
+    doc = (pathlib.Path(__file__).resolve().parents[1] / "docs" / "network.md").read_text()
+    section = doc[doc.index("### Making a CA and certificates"):]
+    script = re.search(r"```\n(.*?)```", section, re.S).group(1)
+    done = subprocess.run(["bash", "-euc", script], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    d = str(tmp_path) + "/"
+    port = free_port()
+    host = open_session(NetOptions(tls_ca=d + "ca.pem", tls_cert=d + "omni-host.pem", tls_key=d + "omni-host.key",
+                                   listen=(f"tls/127.0.0.1:{port}",), command_subjects=("operator",)))
+    try:
+        got: list = []
+        host.declare_subscriber("hapticbridge/0/omni/command", lambda s: got.append(s.payload.to_bytes()))
+        peer = open_session(NetOptions(tls_ca=d + "ca.pem", tls_cert=d + "operator.pem", tls_key=d + "operator.key",
+                                       connect=(f"tls/127.0.0.1:{port}",)))
+        try:
+            pub = peer.declare_publisher("hapticbridge/0/omni/command")
+            assert wait_for(lambda: b"go" in got, DEADLINE, lambda: pub.put(b"go"))
+        finally:
+            peer.close()
+    finally:
+        host.close()

@@ -90,13 +90,13 @@ def test_serve_publishes_measured_cp_that_rosbags_decodes_and_takes_servo_cf():
     """The README's command on a free port: measured_cp samples on rmw_zenoh's key decode with
     rosbags (base frame, metres, a unit quaternion, the attachment's tick and wall-clock stamp);
     a WrenchStamped on servo_cf is a remote command, garbage on it is refused and counted; the
-    JSON summary says so; exit 0 at the end of --seconds."""
+    JSON summary says so; exit 0 on Ctrl-C."""
     from rosbags.typesys import Stores, get_typestore
 
     from hapticbridge.net import cdr, ros2
     ts = get_typestore(Stores.ROS2_JAZZY)
     ep = _endpoint()
-    proc = spawn(["serve", "mock://", "--listen", ep, "--seconds", "3", "--json", "--quiet"])
+    proc = spawn(["serve", "mock://", "--listen", ep, "--seconds", "60", "--json", "--quiet"])
     got: list = []
     try:
         err = _Lines(proc.stderr)
@@ -111,6 +111,15 @@ def test_serve_publishes_measured_cp_that_rosbags_decodes_and_takes_servo_cf():
             pub.put(cdr.encode_wrench_stamped(t, (0.0, 0.0, 0.5), (0.0, 0.0, 0.0)),
                     attachment=ros2.encode_attachment(1, t, bytes(16)))
             pub.put(b"\x00\x01\x00\x00 not a wrench")
+
+            def counted() -> bool:               # the server's stats queryable: both taken?
+                for reply in s.get("hapticbridge/0/omni/stats", timeout=2.0):
+                    if reply.ok is not None:
+                        st = json.loads(reply.ok.payload.to_string())["serve"]
+                        return st["commands"] >= 1 and st["command_errors"] >= 1
+                return False
+            _wait(counted, "the command and the refusal counted")
+            proc.send_signal(signal.SIGINT)      # Ctrl-C (--seconds is only a cap here)
             out, _ = proc.communicate(timeout=DEADLINE + 10)
         finally:
             s.close()

@@ -471,6 +471,18 @@ def test_liveliness_tokens_of_the_node_publishers_and_subscriptions():
         assert srv.status()["closed"] and dev.pipeline.taps == ()
 
 
+def test_one_server_per_namespace_and_domain_on_a_device():
+    with hb.open("mock://?realtime=0") as dev:
+        first = dev.serve(listen=(f"tcp/127.0.0.1:{free_port()}",))
+        with pytest.raises(CommandError, match="already served as /omni in domain 0"):
+            dev.serve(listen=(f"tcp/127.0.0.1:{free_port()}",))
+        with dev.serve(listen=(f"tcp/127.0.0.1:{free_port()}",), namespace="/omni2") as second:
+            assert len(dev.pipeline.taps) == 2 and second.namespace == "/omni2"
+        first.close()
+        dev.serve(listen=(f"tcp/127.0.0.1:{free_port()}",)).close()     # free again once closed
+        assert dev._servers == [] and dev.pipeline.taps == ()
+
+
 def test_port_zero_tells_the_real_port_and_closes_with_the_device():
     dev = hb.open("mock://")
     try:

@@ -182,6 +182,11 @@ class Server:
         self.options = options
         self.namespace = self.options.namespace
         self.domain = self.options.domain
+        for other in list(getattr(dev, "_servers", None) or ()):
+            if not other.closed and (other.domain, other.namespace) == (self.domain, self.namespace):
+                raise CommandError(f"serve(): this device is already served as {self.namespace} in domain "
+                                   f"{self.domain} ({', '.join(other.endpoints) or 'no listener'}); close that "
+                                   f"server first, or serve under another namespace")
         self.every = every
         self.url = url if url is not None else _device_url(dev)
         # -- counters (status) --

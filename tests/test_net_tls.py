@@ -104,13 +104,31 @@ def test_two_sessions_with_the_test_cas_certificates_exchange_samples_over_tls(p
         assert str(server.session.info.zid()) in {str(z) for z in peers}
 
 
+def open_many(options_list):
+    """Sessions for each NetOptions, opened side by side (a refused TLS link takes ~0.5 s to open)."""
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(max_workers=max(1, len(options_list))) as pool:
+        futures = [pool.submit(open_session, o) for o in options_list]
+    sessions, error = [], None
+    for f in futures:
+        try:
+            sessions.append(f.result())
+        except Exception as exc:   # noqa: BLE001 - close the others, then raise the first
+            error = error or exc
+    if error is not None:
+        for s in sessions:
+            s.close()
+        raise error
+    return sessions
+
+
 def refused(listener, cases, timeout):
     """Open one peer per (name, options) at once; for ``timeout`` s each publishes and the listener
     publishes. Returns {name: (what the listener got from it, what it received, its peer ids)}."""
     peers = {}
+    opened = open_many([o for _, o in cases])
     try:
-        for name, options in cases:
-            peer = open_session(options)
+        for (name, _), peer in zip(cases, opened):
             seen: list = []
             peer.declare_subscriber(f"{listener.key}/out", lambda s, seen=seen: seen.append(1))
             peers[name] = (peer, peer.declare_publisher(f"{listener.key}/in"), name.encode(), seen)
@@ -125,7 +143,7 @@ def refused(listener, cases, timeout):
         return {name: ([g for g in listener.got if g == tag], seen, list(peer.info.peers_zid()))
                 for name, (peer, _, tag, seen) in peers.items()}
     finally:
-        for peer, *_ in peers.values():
+        for peer in opened:
             peer.close()
 
 
@@ -342,11 +360,11 @@ def command_attempt(options, topic_keys, payloads, timeout, until, linked=False)
     whether it saw a measured_cp sample (one bool for one NetOptions)."""
     from hapticbridge.net import ros2
     many = isinstance(options, (list, tuple))
-    peers, seen, pubs = [], [], []
+    seen: list = []
+    pubs: list = []
+    peers = open_many(list(options) if many else [options])
     try:
-        for o in (options if many else [options]):
-            peer = open_session(o)
-            peers.append(peer)
+        for peer in peers:
             got: list = []
             seen.append(got)
             peer.declare_subscriber(ros2.topic_key(0, "/omni/measured_cp", "geometry_msgs/msg/PoseStamped"),

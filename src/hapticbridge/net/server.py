@@ -503,24 +503,26 @@ class Server:
                             v = unpack(raw)
                             ns = int(v[HT] * 1e9)
                             put = 0
-                            if n % t_js.every == 0:
-                                t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n // t_js.every, ns, t_js.gid))
+                            # the native stream and measured_cp first: what remote devices and
+                            # followers wait for
+                            if n % every_state == 0:
+                                state_put(raw, attachment=att(n, ns, state_gid))
                                 put += 1
                             if n % t_cp.every == 0:
                                 t_cp.put(enc_cp(ns, v[P], v[OR]), attachment=att(n // t_cp.every, ns, t_cp.gid))
                                 put += 1
-                            if n % t_cv.every == 0:
-                                t_cv.put(enc_tw(ns, v[V], zero3), attachment=att(n // t_cv.every, ns, t_cv.gid))
-                                put += 1
                             if n % t_cf.every == 0:
                                 t_cf.put(enc_wr(ns, v[F], zero3), attachment=att(n // t_cf.every, ns, t_cf.gid))
+                                put += 1
+                            if n % t_js.every == 0:
+                                t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n // t_js.every, ns, t_js.gid))
+                                put += 1
+                            if n % t_cv.every == 0:
+                                t_cv.put(enc_tw(ns, v[V], zero3), attachment=att(n // t_cv.every, ns, t_cv.gid))
                                 put += 1
                             if n % t_bt.every == 0:
                                 b = int(v[BT])
                                 t_bt.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att(n // t_bt.every, ns, t_bt.gid))
-                                put += 1
-                            if n % every_state == 0:
-                                state_put(raw, attachment=att(n, ns, state_gid))
                                 put += 1
                             key = (int(v[FC]), int(v[MC]), self.commander, self.message)
                             if key != os_key:

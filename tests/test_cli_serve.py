@@ -294,3 +294,37 @@ def test_plaintext_off_this_machine_is_refused_before_the_device_opens():
                  "--seconds", "0.1"], timeout=60)
     assert r.returncode == 1 and "listening on" not in r.stdout and "Traceback" not in r.stderr, r.stderr
 
+
+
+def test_serve_over_mutual_tls(tmp_path):
+    """--listen tls/… with --tls-ca/--tls-cert/--tls-key: a peer with a certificate of the same CA
+    receives measured_cp; the banner's hb.open URL asks for the caller's own certificate."""
+    pytest.importorskip("cryptography")
+    from hapticbridge.net.session import NetOptions, free_port, open_session
+    from netcerts import make_pki
+    pki = make_pki(tmp_path)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    proc = spawn(["serve", "mock://", "--listen", ep, "--tls-ca", pki.ca, "--tls-cert", pki.server.cert,
+                  "--tls-key", pki.server.key, "--json", "--quiet"])
+    got: list = []
+    try:
+        err = _Lines(proc.stderr)
+        err.until("listening on")
+        python = err.until("Python:")
+        assert f"connect={ep}&tls-ca=" in python and "tls-cert=" in python and "tls-key=" in python
+        s = open_session(NetOptions(connect=(ep,), tls_ca=pki.client.ca, tls_cert=pki.client.cert,
+                                    tls_key=pki.client.key))
+        try:
+            s.declare_subscriber(_key("measured_cp"), lambda smp: got.append(1))
+            _wait(lambda: len(got) >= 5, "measured_cp over TLS")
+        finally:
+            s.close()
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=DEADLINE + 10)
+    finally:
+        if proc.poll() is None:
+            kill_group(proc)
+            proc.communicate()
+    assert proc.returncode == 0, err.rest()
+    summary = json.loads(out)
+    assert summary["tls"] is True and summary["endpoints"] == [ep]

@@ -328,3 +328,21 @@ def test_serve_over_mutual_tls(tmp_path):
     assert proc.returncode == 0, err.rest()
     summary = json.loads(out)
     assert summary["tls"] is True and summary["endpoints"] == [ep]
+
+
+def test_every_serve_command_in_docs_network_parses_and_names_a_known_scheme():
+    """docs/network.md's `hapticbridge serve ...` lines are commands serve takes: the flags parse
+    and the URL's scheme exists (``omni://`` does not)."""
+    import shlex
+    from pathlib import Path
+
+    from hapticbridge.cli import build_parser
+    from hapticbridge.transports.base import parse_url, transport_class
+    text = (Path(__file__).resolve().parents[1] / "docs" / "network.md").read_text(encoding="utf-8")
+    joined = text.replace("\\\n", " ")
+    commands = [ln.strip() for ln in joined.splitlines() if ln.strip().startswith("hapticbridge serve ")]
+    assert len(commands) >= 3
+    for command in commands:
+        words = shlex.split(command, comments=True)[1:]
+        args = build_parser().parse_args(words)
+        transport_class(parse_url(args.url).scheme)          # a URLError for an unknown scheme

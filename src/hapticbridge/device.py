@@ -470,6 +470,19 @@ class Device:
                             node_name=node_name, commands=commands, insecure=insecure,
                             command_subjects=tuple(command_subjects), ros2dds=ros2dds)
 
+    # what a Server (net/server.py) reads of the controller, through the facade
+    def _active_command(self) -> Any:
+        """The controller's active command (a target object, compared by identity: the remote
+        commander's watchdog ramps down only a command the remote set)."""
+        return self.controller.command
+
+    def _default_gains(self) -> dict:
+        """servo_cp's and servo_jp's default gains (the watchdog scales them toward 0)."""
+        c = self.controller
+        return {"stiffness": c.cp_stiffness, "damping": c.cp_damping,
+                "joint_stiffness": c.cp_joint_stiffness, "joint_damping": c.cp_joint_damping,
+                "kp": c.jp_kp, "kd": c.jp_kd}
+
     def _on_transport_fault(self, exc: BaseException) -> None:
         self.safety.latch(FaultKind.DEVICE, f"device fault: {type(exc).__name__}: {exc}")
 

@@ -381,8 +381,10 @@ class Server:
 
     # -- the watchdog (I/O thread) --------------------------------------------------------
     def _command(self) -> Any:
-        """The device controller's active command (a target object; None when not readable)."""
-        return getattr(getattr(self.dev, "controller", None), "command", None)
+        """The device controller's active command (a target object, through the facade's
+        ``_active_command``; None when the device does not tell)."""
+        active = getattr(self.dev, "_active_command", None)
+        return active() if active is not None else None
 
     def _ours(self) -> bool:
         """Whether the active command is still the one the remote stream (or its ramp) set:
@@ -433,23 +435,23 @@ class Server:
         if op in ("servo_cf", "servo_jf"):
             getattr(dev, op)([float(x) * frac for x in args[0]])
             return
-        ctl = getattr(dev, "controller", None)
+        gains = getattr(dev, "_default_gains", None)
+        default = gains() if gains is not None else {}
         kw = dict(kwargs)
         names: tuple[str, ...]
+        scaled: tuple[str, ...]
         if op == "servo_cp":
             names = ("stiffness", "damping", "clamp")
             for i, a in enumerate(args[1:4]):
                 kw.setdefault(names[i], a)
-            defaults = {"stiffness": getattr(ctl, "cp_stiffness", 0.0), "damping": getattr(ctl, "cp_damping", 0.0),
-                        "joint_stiffness": getattr(ctl, "cp_joint_stiffness", 0.0),
-                        "joint_damping": getattr(ctl, "cp_joint_damping", 0.0)}
+            scaled = ("stiffness", "damping", "joint_stiffness", "joint_damping")
         else:
             names = ("kp", "kd")
             for i, a in enumerate(args[1:3]):
                 kw.setdefault(names[i], a)
-            defaults = {"kp": getattr(ctl, "jp_kp", 0.0), "kd": getattr(ctl, "jp_kd", 0.0)}
-        for name, default in defaults.items():
-            kw[name] = _scaled(kw.get(name), default, frac)
+            scaled = ("kp", "kd")
+        for name in scaled:
+            kw[name] = _scaled(kw.get(name), float(default.get(name, 0.0)), frac)
         getattr(dev, op)(args[0], **kw)
 
     # -- publishing (I/O thread) ------------------------------------------------------------

@@ -238,6 +238,15 @@ def test_tls_files_are_checked_before_any_session(pki, tmp_path):
         NetOptions(tls_ca=ca, tls_cert=locked.cert, tls_key=locked.key)
 
 
+def test_a_certificate_without_subject_alt_name_is_warned_about(tmp_path, caplog):
+    import logging
+    ca, ca_cert, ca_key = make_ca(tmp_path, "nosan-ca")
+    bare = make_leaf(tmp_path, "bare", ca, ca_cert, ca_key, dns=(), ips=())
+    with caplog.at_level(logging.WARNING, logger="hapticbridge.net"):
+        NetOptions(tls_ca=ca, tls_cert=bare.cert, tls_key=bare.key)
+    assert any("no subjectAltName" in r.getMessage() for r in caplog.records)
+
+
 # -- access control: who may command ---------------------------------------------------------
 
 def test_command_subjects_let_only_those_common_names_publish_commands(tmp_path):

@@ -281,6 +281,23 @@ def test_silence_ramps_the_force_to_zero_and_operating_state_says_so(typestore):
         assert srv.status()["commander"] == "remote" and srv.status()["message"] is None
 
 
+def test_commands_are_applied_by_the_io_thread_not_a_zenoh_thread(typestore):
+    """No Python callback runs on Zenoh's threads for a command (they would take the GIL at any
+    moment, the middle of a tick too): the server's I/O thread applies it after a tick."""
+    with served() as (dev, srv, client):
+        linked(client)
+        threads = []
+        real = dev.servo_cf
+
+        def spy(force):
+            threads.append(threading.current_thread().name)
+            real(force)
+        dev.servo_cf = spy
+        publisher(client, key("servo_cf")).put(wrench(typestore, (0.0, 0.0, 0.2)))
+        wait_for(lambda: dev.measured_cf()[2] == 0.2, "the command applied")
+        assert threads and set(threads) == {"hapticbridge-serve-io"}
+
+
 def test_a_remote_force_is_clamped_as_a_local_one(typestore):
     with served("mock://?realtime=0", start=False, command_timeout=30.0) as (dev, srv, client):
         publisher(client, key("servo_cf")).put(wrench(typestore, (50.0, 0.0, 0.0)))

@@ -13,9 +13,11 @@ What a served device puts on the network (keys in net/ros2.py's rmw_zenoh form,
 - the rmw_zenoh liveliness tokens of one node and of each publisher and subscription.
 
 It takes servo_cf, servo_cp, servo_jp, state_command (CRTK, CDR) and the native
-``.../command`` JSON stream, decoded and validated in the Zenoh callback and applied
-through the device's own command methods (effective at the start of the next tick;
-clamps and faults as for local commands). A bad or refused message is counted in
+``.../command`` JSON stream. Their samples wait in Zenoh's ring channels (no Python
+callback, so no Zenoh thread takes the GIL in the middle of a tick); the I/O thread,
+woken after each tick, decodes and validates them and applies them through the
+device's own command methods: effective at the start of the next tick, clamps and
+faults as for local commands. A bad or refused message is counted in
 ``status()["command_errors"]`` (its text in ``last_command_error``), never applied,
 never raised here.
 
@@ -56,8 +58,11 @@ STREAMS = ("servo_cf", "servo_cp", "servo_jp", "servo_jf")
 STATE_COMMANDS = ("free", "hold", "clear_fault")
 #: operating_state is re-published at least this often (s) when nothing changes
 STATE_PERIOD = 0.1
-#: the I/O thread's longest sleep (s) when no tick wakes it (device stopped, lock-step idle)
+#: the I/O thread's longest sleep (s) when no tick wakes it (device stopped, lock-step idle):
+#: also how late a command to a device without ticks is taken
 IDLE = 0.005
+#: commands kept per command key between two wakes of the I/O thread (the oldest dropped)
+COMMAND_QUEUE = 64
 _NS = 1_000_000_000
 
 
@@ -210,6 +215,7 @@ class Server:
         self._close_lock = threading.Lock()
         self._tokens: list = []
         self._subs: list = []
+        self._cmd_subs: list = []    # (try_recv, handler) of each command subscription
         self._queryables: list = []
         self._topics: dict[str, _Topic] = {}
         self._state_pub: Any = None
@@ -266,15 +272,32 @@ class Server:
                 key = ros2.topic_key(dom, tname, ros_type)
                 eid += 1
                 tok = ros2.entity_token(dom, zid, 0, eid, "MS", ns, node, tname, ros_type, qos)
-                self._subs.append(s.declare_subscriber(key, self._guarded(name, handlers[name])))
+                self._command_sub(key, name, handlers[name])
                 if self.ros2dds:
-                    self._subs.append(s.declare_subscriber(ros2dds_key(ns, name),
-                                                           self._guarded(name, handlers[name])))
+                    self._command_sub(ros2dds_key(ns, name), name, handlers[name])
                 self._tokens.append(liv.declare_token(tok))
-            self._subs.append(s.declare_subscriber(native_key(dom, ns, "command"),
-                                                   self._guarded("command", self._on_native)))
+            self._command_sub(native_key(dom, ns, "command"), "command", self._on_native)
         self._queryables.append(s.declare_queryable(native_key(dom, ns, "info"), self._on_info))
         self._queryables.append(s.declare_queryable(native_key(dom, ns, "stats"), self._on_stats))
+
+    def _command_sub(self, key: str, what: str, fn: Callable[[Any], None]) -> None:
+        """A command subscription whose samples wait in a ring channel on Zenoh's side (no
+        Python callback: a Zenoh thread never takes the GIL in the middle of a tick); the I/O
+        thread takes them after each tick (``_take_commands``), newest ``COMMAND_QUEUE`` kept."""
+        import zenoh
+        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(COMMAND_QUEUE))
+        self._subs.append(sub)
+        self._cmd_subs.append((sub.try_recv, self._guarded(what, fn)))
+
+    def _take_commands(self) -> None:
+        """Apply every command received since the last call (the I/O thread, after a tick:
+        effective at the next one)."""
+        for try_recv, handle in self._cmd_subs:
+            while True:
+                sample = try_recv()
+                if sample is None:
+                    break
+                handle(sample)
 
     def _resolve_endpoints(self, port0: bool, configured: tuple[str, ...]) -> tuple[str, ...]:
         """The listening locators: the admin space's (real ports) when a port was 0, else as
@@ -293,7 +316,7 @@ class Server:
                            "pass an explicit port (listen=('tcp/127.0.0.1:7447',))")
         return configured
 
-    # -- commands (zenoh callback threads) -----------------------------------------------
+    # -- commands (the I/O thread, from the ring channels) -----------------------------------
     def _guarded(self, what: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
         def callback(sample: Any) -> None:
             try:
@@ -487,6 +510,7 @@ class Server:
                 ring.wait(IDLE)
                 if self._stop:
                     break
+                self._take_commands()          # first: effective at the next tick
                 head = ring.head
                 if next_n is None and ring.first is not None:
                     next_n = ring.first
@@ -540,7 +564,8 @@ class Server:
                                 os_last = now
                                 put += 1
                             self.published += put
-                            if n & 31 == 0:       # a long backlog does not hold up the watchdog
+                            if n & 31 == 0:       # a long backlog holds up neither commands nor the watchdog
+                                self._take_commands()
                                 self._watchdog(now)
                         except Exception as exc:  # noqa: BLE001 - a put that failed: counted, the stream goes on
                             self.publish_errors += 1

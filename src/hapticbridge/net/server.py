@@ -5,10 +5,12 @@ What a served device puts on the network (keys in net/ros2.py's rmw_zenoh form,
 
 - the CRTK topics measured_js, measured_cp, measured_cv, measured_cf, buttons
   (CDR, net/cdr.py) and operating_state (a JSON String: at each change, at least
-  every 100 ms), each sample's attachment carrying sequence_number = the tick and
-  source_timestamp = the tick's wall clock (ns), the header stamp the same time;
+  every 100 ms), each sample's attachment carrying sequence_number = the publisher's
+  message count (the tick // n at decimation n: the tick itself at the default 1;
+  operating_state its own count) and source_timestamp = the tick's wall clock (ns),
+  the header stamp the same time;
 - ``hapticbridge/<domain>/<ns>/state``: the tick's 320-byte ring record
-  (recording.layout.SLOT_STRUCT, index = tick, host_t = wall clock);
+  (recording.layout.SLOT_STRUCT, index = tick, host_t = wall clock), sequence_number = tick;
 - queryables ``hapticbridge/<domain>/<ns>/info`` and ``.../stats`` (JSON);
 - the rmw_zenoh liveliness tokens of one node and of each publisher and subscription.
 
@@ -63,7 +65,6 @@ STATE_PERIOD = 0.1
 IDLE = 0.005
 #: commands kept per command key between two wakes of the I/O thread (the oldest dropped)
 COMMAND_QUEUE = 64
-_NS = 1_000_000_000
 
 
 def ros2dds_key(namespace: str, topic: str) -> str:

@@ -25,7 +25,7 @@ from hapticbridge.sim.hand import StillHand
 DEADLINE = 5.0
 #: the served device's command watchdog (s): longer than the contract's 50 ms default, so that
 #: a loaded test machine's scheduling stalls cannot make the keepalive look late
-WATCHDOG = 0.2
+WATCHDOG = 0.5
 
 
 def wait_for(cond, what: str, deadline: float = DEADLINE):
@@ -39,8 +39,10 @@ def wait_for(cond, what: str, deadline: float = DEADLINE):
 
 
 @contextlib.contextmanager
-def serving(url: str = "mock://?hand=none&seed=7", **serve_kw):
-    """A realtime device served on a free loopback port: (device, server, remote URL)."""
+def serving(url: str = "mock://?seed=7&tremor=0", **serve_kw):
+    """A realtime device served on a free loopback port: (device, server, remote URL). The
+    simulated hand holds the stylus still (left alone, a freed arm falls; on a loaded machine
+    its late ticks can then trip the velocity guard); a test that moves the arm lets go."""
     port = free_port()
     dev = hb.open(url)
     try:
@@ -74,8 +76,7 @@ def remote(served):
         if dev.fault:
             dev.clear_fault()
         dev.free()
-        if dev.simulator is not None:
-            dev.simulator.set_hand(None)
+        dev.simulator.set_hand(StillHand(dev.simulator.tip_position()))
 
 
 def test_open_gives_a_remote_device_interface(remote, served):
@@ -87,7 +88,7 @@ def test_open_gives_a_remote_device_interface(remote, served):
     assert remote.rate_hz == pytest.approx(dev.rate_hz) and remote.period == pytest.approx(dev.period)
     info = remote.info()
     assert (info.transport, info.url, info.model, info.clock) == ("zenoh", url, "OMNI", "host")
-    assert info.serial == dev.info().serial and info.extra["served_url"] == "mock://?hand=none&seed=7"
+    assert info.serial == dev.info().serial and info.extra["served_url"] == "mock://?seed=7&tremor=0"
     assert remote.start() is remote
     with pytest.raises(hb.CommandError, match="differs from the served device's"):
         hb.open(url, model=hb.TOUCH)
@@ -143,7 +144,8 @@ def test_servo_cf_moves_the_device_and_measured_cf_reports_it(remote, served):
              "the force clamped to max_force")
 
 
-def test_servo_cp_to_a_reachable_point_gets_there(remote):
+def test_servo_cp_to_a_reachable_point_gets_there(remote, served):
+    served[0].simulator.set_hand(None)                # nobody holds the stylus
     goal = remote.run(0.05).position + np.array([0.02, 0.01, 0.02])
     remote.servo_cp(goal)
     wait_for(lambda: np.linalg.norm(remote.measured_cp() - goal) < 1.5e-3, "the tip at the target")
@@ -153,14 +155,16 @@ def test_servo_cp_to_a_reachable_point_gets_there(remote):
 def test_hold_holds_and_free_frees(remote, served):
     dev = served[0]
     goal = remote.run(0.05).position + np.array([0.0, 0.02, 0.01])
+    dev.simulator.set_hand(None)                       # nobody holds the stylus
     remote.servo_cp(goal)
-    wait_for(lambda: np.linalg.norm(remote.measured_cp() - goal) < 1.5e-3, "the tip at the target")
+    wait_for(lambda: (lambda st: np.linalg.norm(st.position - goal) < 1.5e-3 and np.linalg.norm(st.velocity) < 0.005)
+             (remote.state()), "the tip settled at the target")
     remote.hold()
     wait_for(lambda: remote.state().mode == "hold", "hold applied")
     held = remote.measured_cp()
-    remote.run(0.5)                                   # no keepalive for hold: it is not a stream
+    remote.run(2 * WATCHDOG)                          # no keepalive for hold: it is not a stream
     assert remote.state().mode == "hold"
-    assert np.linalg.norm(remote.measured_cp() - held) < 1.5e-3
+    assert np.linalg.norm(remote.measured_cp() - held) < 3e-3    # held (free, it would fall)
     remote.free()
     wait_for(lambda: remote.state().mode == "free", "free applied")
     st = remote.run(0.02)
@@ -226,7 +230,7 @@ def test_keepalive_keeps_the_command_past_the_watchdog(remote, served):
     srv = served[1]
     remote.servo_cf([0.0, 0.0, 0.3])
     wait_for(lambda: remote.state().mode == "cf", "the command applied")
-    remote.run(3 * WATCHDOG)
+    remote.run(2 * WATCHDOG)
     assert remote.state().mode == "cf" and srv.status()["commander"] == "remote"
     assert remote.stats()["link"]["keepalives_sent"] > 0
     remote.stop()                                      # as a local stop: free when it returns

@@ -528,13 +528,24 @@ class RemoteDevice:
         once closed."""
         if self._closed or not self._commanded:
             return
+        last = self._last
+        after = (int(last[_TICK]) if last is not None else 0) + self._ticks_in_flight()
         try:
             self._publish("free", (), {}, keep=False)
         except Exception:  # noqa: BLE001 - a closed session: the server's watchdog frees it
             self._active = None
             return
-        # as a local stop, done when it returns: the stream shows the free mode (bounded wait)
-        self._wait_stream(lambda v: v[_MODE] == _FREE, min(self.timeout, 1.0))
+        # as a local stop, done when it returns (bounded): the stream shows free at a tick
+        # later than every tick that can have been under way before the free arrived
+        self._wait_stream(lambda v: v[_MODE] == _FREE and v[_TICK] >= after, min(self.timeout, 1.0))
+
+    def _ticks_in_flight(self) -> int:
+        """How many ticks the stream can still show from before a command sent now took effect:
+        a round trip at the stream's p99 one-way latency, the server's command pick-up, two ticks."""
+        with self._rx_lock:
+            n = min(self._n_latency, LATENCY_WINDOW)
+            p99 = float(np.percentile(self._latency[:n], 99.0)) if n else 0.01
+        return 2 + int(math.ceil((2.0 * max(0.0, p99) + 0.005) / self.period))
 
     def _wait_stream(self, done: Callable[[tuple], bool], seconds: float) -> bool:
         """Wait up to ``seconds`` for a received tick for which ``done(tick)``; whether one came."""
@@ -702,7 +713,7 @@ class RemoteDevice:
         self._check_open("clear_fault()")
         self._sample("clear_fault()")
         self._publish("clear_fault", (), {}, keep=False)
-        self._wait_stream(lambda v: not v[_FAULT], self.timeout)
+        self._wait_stream(lambda v: not v[_FAULT], self.timeout)    # the fault shows until cleared
 
     # -- commanding -------------------------------------------------------------------------
     def _refuse_if_faulted(self, call: str) -> tuple:

@@ -599,6 +599,22 @@ def test_the_servo_thread_never_calls_zenoh():
     assert seen["zenoh"] == []
 
 
+def test_taps_and_so_the_wake_up_run_once_the_output_is_written():
+    """The tap wakes the I/O thread: after the tick's transport.write, so the woken thread
+    taking the GIL never delays a command's write (add_tap: 'after every tick, the output written')."""
+    with hb.open("mock://?realtime=0") as dev:
+        order = []
+        write = dev.transport.write
+
+        def spy(cmd):
+            order.append("write")
+            write(cmd)
+        dev.transport.write = spy
+        dev.add_tap(lambda view: order.append("tap"))
+        dev.run(0.003)
+        assert order == ["write", "tap"] * 3
+
+
 def test_the_ring_counts_what_it_overwrote():
     with hb.open("mock://?realtime=0") as dev:
         ring = TickRing(16)

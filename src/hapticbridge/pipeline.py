@@ -200,12 +200,13 @@ class Pipeline:
         if self.on_sample is not None:
             self.on_sample(sample.t)
         try:
-            self.process(sample, cmd)
+            self.process(sample, cmd, False)
         finally:   # also when process re-raises SystemExit/KeyboardInterrupt: cmd is zero then
             try:
                 self.transport.write(cmd)
             except Exception as exc:  # noqa: BLE001
                 self._fault_io(FaultKind.TRANSPORT, exc)
+        self.run_taps()     # once the output is written: a tap's work (a wake-up) never delays it
         return True
 
     def between_ticks(self) -> None:
@@ -216,8 +217,9 @@ class Pipeline:
         except Exception as exc:  # noqa: BLE001 - any transport failure is a fault, never silent
             self._fault_io(FaultKind.TRANSPORT, exc)
 
-    def process(self, sample: RawSample, cmd: MotorCommand) -> None:
-        """Turn one RawSample into one MotorCommand (vendor units both).
+    def process(self, sample: RawSample, cmd: MotorCommand, taps: bool = True) -> None:
+        """Turn one RawSample into one MotorCommand (vendor units both), then call the
+        taps (``taps=False``: the caller does, once it has written the output: ``step``).
 
         One function on purpose: on the servo thread every call costs cache
         misses, so the stages are inline here and call each module once
@@ -306,6 +308,12 @@ class Pipeline:
                 self.tick_event.notify_all()
         finally:
             self._release()
+        if taps:
+            self.run_taps()
+
+    def run_taps(self) -> None:
+        """Call each tap with the read-only view of the tick just processed."""
+        o = self.observer
         for tap in self.taps:   # a tuple, replaced (never mutated) by add/remove_tap
             try:
                 tap(o)

@@ -428,3 +428,75 @@ def test_the_command_line_takes_the_url(served, capsys):
     # as with a local device, the command's stop at the end frees what it held
     assert out["state"]["mode"] == "free" and out["state"]["fault"] is None and out["stats"]["link"]["received"]
     assert served[0].state().mode == "free" and out["state"]["t"] > 0.2
+
+
+def test_the_contract_stream_from_any_publisher_counts_gaps_and_bad_samples():
+    """A plain zenoh session publishing the contract's keys (no Server): ticks 1-3 then 7-8
+    are 3 lost, a sample of the wrong size is counted as bad, not read; latency from the
+    attachment's source timestamp."""
+    import json
+
+    from hapticbridge.net import ros2
+    from hapticbridge.net.server import native_key
+    from hapticbridge.net.session import NetOptions, open_session
+    from hapticbridge.recording.layout import FIELDS, SLOT_STRUCT
+    port = free_port()
+    session = open_session(NetOptions(listen=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        pub = session.declare_publisher(native_key(0, "/omni", "state"))
+        info = {"info": {"url": "mock://", "transport": "mock", "model": "OMNI", "clock": "host"},
+                "model": "OMNI", "limits": {"max_force": 3.3, "max_stiffness": 2800.0, "max_damping": 20.0},
+                "period": 0.001, "clock": "host", "url": "mock://", "command_timeout": 0.05, "version": "x"}
+        q = session.declare_queryable(native_key(0, "/omni", "info"),
+                                      lambda query: query.reply(query.key_expr, json.dumps(info)))
+        q0 = [0.0, 0.35, 0.35]
+        p0 = list(kin.fk(q0))
+
+        def slot(tick: int) -> bytes:
+            values = {"t": tick * 0.001, "tick": tick, "seq": tick, "raw": [0.0] * 3, "raw_gimbal": [0.0] * 3,
+                      "q": q0, "qd": [0.0] * 3, "position": p0, "velocity": [0.0] * 3, "gimbal": [0.0] * 3,
+                      "orientation": [0.0, 0.0, 0.0, 1.0], "buttons": 1, "force": [0.0] * 3,
+                      "torque": [0.0] * 3, "fault_code": 0, "mode_code": 0, "status": 0, "host_t": time.time()}
+            flat = [tick]
+            for f in FIELDS:
+                v = values[f.name]
+                flat.extend(v if isinstance(v, list) else [v])
+            return SLOT_STRUCT.pack(*flat)
+
+        def put(tick: int, payload=None) -> None:
+            pub.put(payload if payload is not None else slot(tick),
+                    attachment=ros2.encode_attachment(tick, time.time_ns(), b"\0" * 16))
+
+        import threading
+        stop = threading.Event()
+
+        def first_ticks() -> None:          # until the remote's subscription is linked
+            while not stop.is_set():
+                put(1)
+                time.sleep(0.01)
+        feeder = threading.Thread(target=first_ticks, daemon=True)
+        feeder.start()
+        try:
+            r = hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}&keepalive=0")
+        finally:
+            stop.set()
+            feeder.join()
+        try:
+            for tick in (2, 3, 7, 8):
+                put(tick)
+            put(9, b"\0" * 17)                              # not a state slot
+            put(10)
+            wait_for(lambda: r.state().tick == 10, "the last sample")
+            link = r.stats()["link"]
+            assert link["lost"] == 3 + 1 and link["bad_samples"] == 1     # 4-6 and the bad 9
+            assert link["latency_samples"] > 0 and link["latency_max_us"] >= 0.0
+            st = r.state()
+            assert st.buttons == 1 and st.mode == "free" and st.fault is None
+            np.testing.assert_allclose(st.position, p0)
+            assert "error" in r.stats()                     # no stats queryable there: said so
+        finally:
+            r.close()
+        q.undeclare()
+        pub.undeclare()
+    finally:
+        session.close()

@@ -615,6 +615,18 @@ def test_taps_and_so_the_wake_up_run_once_the_output_is_written():
         assert order == ["write", "tap"] * 3
 
 
+def test_close_publishes_or_counts_every_tick_in_the_ring():
+    """A lock-step burst, closed at once: each tick is published or counted dropped."""
+    with hb.open("mock://?realtime=0") as dev:
+        srv = dev.serve(listen=(f"tcp/127.0.0.1:{free_port()}",))
+        dev.run(1.0)                                # 1000 ticks back to back, faster than the I/O
+        ticks = dev.state().tick
+        srv.close()
+        st = srv.status()
+        assert st["rows"] + st["dropped"] == ticks and st["rows"] > 0
+        assert st["published"] >= 6 * st["rows"]     # five CRTK topics and the native state a row
+
+
 def test_the_ring_counts_what_it_overwrote():
     with hb.open("mock://?realtime=0") as dev:
         ring = TickRing(16)

@@ -65,6 +65,9 @@ STATE_PERIOD = 0.1
 IDLE = 0.005
 #: commands kept per command key between two wakes of the I/O thread (the oldest dropped)
 COMMAND_QUEUE = 64
+#: close(): how long (s) the I/O thread may take to publish the rows still in the ring
+#: (the rest is counted in ``dropped``)
+DRAIN = 1.0
 
 
 def ros2dds_key(namespace: str, topic: str) -> str:
@@ -197,7 +200,8 @@ class Server:
         self.url = url if url is not None else _device_url(dev)
         # -- counters (status) --
         self.published = 0
-        self.dropped = 0
+        self.rows = 0                # ticks (ring rows) published
+        self.dropped = 0             # ticks never published (overwritten in the ring, or left at close)
         self.commands = 0
         self.command_errors = 0
         self.last_command_error: Optional[str] = None
@@ -507,11 +511,15 @@ class Server:
         last_t, last_n, last_ns = 0.0, 0, 0
         thread_time = time.thread_time
         try:
-            while not self._stop:
-                ring.wait(IDLE)
-                if self._stop:
-                    break
-                self._take_commands()          # first: effective at the next tick
+            drain_end = math.inf
+            while True:
+                if not self._stop:
+                    ring.wait(IDLE)
+                stopping = self._stop          # close(): publish what the ring holds, then leave
+                if stopping:
+                    drain_end = min(drain_end, time.monotonic() + DRAIN)
+                else:
+                    self._take_commands()          # first: effective at the next tick
                 head = ring.head
                 if next_n is None and ring.first is not None:
                     next_n = ring.first
@@ -519,7 +527,11 @@ class Server:
                     if head - next_n > ring.capacity:     # overwritten already
                         self.dropped += head - ring.capacity - next_n
                         next_n = head - ring.capacity
-                    while next_n < head and not self._stop:
+                    while next_n < head:
+                        if stopping and time.monotonic() > drain_end:
+                            self.dropped += head - next_n      # not published before close gave up
+                            next_n = head
+                            break
                         n = next_n
                         next_n += 1
                         raw = ring.read(n)
@@ -565,12 +577,15 @@ class Server:
                                 os_last = now
                                 put += 1
                             self.published += put
-                            if n & 31 == 0:       # a long backlog holds up neither commands nor the watchdog
-                                self._take_commands()
+                            self.rows += 1
+                            if n & 31 == 0 and not stopping:   # nor does a backlog hold up commands,
+                                self._take_commands()             # nor the watchdog
                                 self._watchdog(now)
                         except Exception as exc:  # noqa: BLE001 - a put that failed: counted, the stream goes on
                             self.publish_errors += 1
                             self.last_publish_error = f"{type(exc).__name__}: {exc}"
+                if stopping:
+                    break
                 now = time.monotonic()
                 self._watchdog(now)
                 if os_key is not None and (self.commander, self.message) != os_key[2:]:
@@ -650,7 +665,8 @@ class Server:
         commands applied and refused, the commander ("none", "remote", "silent"), the age of
         the last remote command (s, None before one), the I/O thread's error, the endpoints."""
         age = time.monotonic() - self._last_cmd
-        return {"published": self.published, "dropped": self.dropped, "commands": self.commands,
+        return {"published": self.published, "rows": self.rows, "dropped": self.dropped,
+                "commands": self.commands,
                 "command_errors": self.command_errors, "last_command_error": self.last_command_error,
                 "commander": self.commander, "message": self.message,
                 "last_command_age": age if math.isfinite(age) else None,

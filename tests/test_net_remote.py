@@ -300,27 +300,6 @@ def test_closed_remote_device_gives_a_clear_error_and_keeps_its_last_reads(serve
     assert st.tick > 0 and r.stats()["link"]["received"] > 0 and r.fault is None
 
 
-def test_the_server_closing_is_device_lost_after_the_timeout():
-    with serving() as (dev, srv, url):
-        r = hb.open(url + "&timeout=0.5")
-        try:
-            r.run(0.05)
-            srv.close()
-            t0 = time.monotonic()
-            with pytest.raises(hb.DeviceLost, match="link_lost"):
-                r.run(30.0)
-            assert time.monotonic() - t0 < 10.0
-            assert "link_lost" in r.fault
-            with pytest.raises(hb.DeviceLost):
-                r.state()
-            with pytest.raises(hb.DeviceLost):
-                r.servo_cf([0.0, 0.0, 0.1])
-            assert "link_lost" in r.stats()["fault"]
-        finally:
-            r.close()
-        assert "link_lost" in r.fault                  # kept at close
-
-
 def test_a_server_that_leaves_is_device_lost_before_the_timeout():
     """Its liveliness token goes with it: a silent stream is then lost at once, not after 60 s."""
     with serving() as (dev, srv, url):
@@ -332,9 +311,15 @@ def test_a_server_that_leaves_is_device_lost_before_the_timeout():
             with pytest.raises(hb.DeviceLost, match="'hapticbridge' .* left"):
                 r.run(120.0)
             assert time.monotonic() - t0 < 30.0
-            assert "liveliness token is gone" in r.fault
+            assert "link_lost" in r.fault and "liveliness token is gone" in r.fault
+            with pytest.raises(hb.DeviceLost):
+                r.state()
+            with pytest.raises(hb.DeviceLost):
+                r.servo_cf([0.0, 0.0, 0.1])
+            assert "link_lost" in r.stats()["fault"]
         finally:
             r.close()
+        assert "link_lost" in r.fault                  # kept at close
 
 
 def test_a_remote_listening_for_a_server_in_another_namespace_and_domain():
@@ -477,7 +462,7 @@ def test_the_contract_stream_from_any_publisher_counts_gaps_and_bad_samples():
         feeder = threading.Thread(target=first_ticks, daemon=True)
         feeder.start()
         try:
-            r = hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}&keepalive=0")
+            r = hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}&keepalive=0&timeout=1")
         finally:
             stop.set()
             feeder.join()
@@ -494,6 +479,11 @@ def test_the_contract_stream_from_any_publisher_counts_gaps_and_bad_samples():
             assert st.buttons == 1 and st.mode == "free" and st.fault is None
             np.testing.assert_allclose(st.position, p0)
             assert "error" in r.stats()                     # no stats queryable there: said so
+            # a stream that stops without its node leaving (no token here): lost after the timeout
+            t0 = time.monotonic()
+            with pytest.raises(hb.DeviceLost, match=r"nothing from .* for [0-9.]+ s \(timeout 1 s\)"):
+                r.run(60.0)
+            assert time.monotonic() - t0 < 30.0 and "link_lost" in r.fault
         finally:
             r.close()
         q.undeclare()

@@ -237,7 +237,7 @@ class RemoteDevice:
         self._cmd_lock = threading.Lock()
         self._n = 0
         self._active: Optional[bytes] = None    # the servo command the keepalive re-publishes
-        self._commanded = False
+        self._commanded = False          # a command of this process may be in force (not freed)
         self._sent = self._keepalives = self._ka_errors = 0
         self._ka_wake = threading.Event()
         self._ka_stop = threading.Event()
@@ -733,8 +733,8 @@ class RemoteDevice:
             self._active = msg if keep else None
             self._pub.put(msg)
             self._sent += 1
-            if op != "clear_fault":
-                self._commanded = True
+            if op != "clear_fault":             # whether a command of ours may be in force
+                self._commanded = op != "free"
         if keep:
             self._ka_wake.set()
 

@@ -20,7 +20,7 @@ import pytest
 import hapticbridge as hb
 from hapticbridge.errors import CommandError
 from hapticbridge.net import ros2
-from hapticbridge.net.ring import TickRing
+from hapticbridge.net.ring import ROW, TickRing
 from hapticbridge.net.server import IN_TOPICS, OUT_TOPICS, native_key
 from hapticbridge.net.session import NetError, NetOptions, free_port, open_session
 from hapticbridge.recording.layout import SLOT_STRUCT
@@ -127,7 +127,8 @@ def test_measured_cp_every_sample_in_order_decoding_to_the_device_state(typestor
             assert msg.header.frame_id == ros2.BASE_FRAME == "base"
             p, o = msg.pose.position, msg.pose.orientation
             assert (p.x, p.y, p.z) == tuple(st.position)            # m, exactly the state's floats
-            assert np.allclose((o.x, o.y, o.z, o.w), st.orientation, atol=1e-12)
+            quat = np.array((o.x, o.y, o.z, o.w))          # the same rotation (q and -q are one)
+            assert np.allclose(quat, st.orientation, atol=1e-12) or np.allclose(-quat, st.orientation, atol=1e-12)
             assert 0.05 < math.hypot(p.x, p.y, p.z) < 0.5            # metres, not millimetres
             stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             assert stamp == ts                                        # header.stamp = source_timestamp
@@ -139,7 +140,8 @@ def test_measured_cp_every_sample_in_order_decoding_to_the_device_state(typestor
 
 def test_the_other_topics_decode_to_the_same_tick(typestore):
     with served() as (dev, srv, client):
-        cols = {t: Collector(client, key(t)) for t in ("measured_js", "measured_cv", "measured_cf", "buttons")}
+        cols = {t: Collector(client, key(t))
+                for t in ("measured_js", "measured_cp", "measured_cv", "measured_cf", "buttons")}
         state = Collector(client, native_key(0, "/omni", "state"))
         linked(client)
         wait_for(lambda: all(c.snapshot() for c in cols.values()) and state.snapshot(), "every topic")
@@ -162,6 +164,10 @@ def test_the_other_topics_decode_to_the_same_tick(typestore):
         row = SLOT_STRUCT.unpack(rows[st.tick])           # the native stream: the ring record
         assert len(rows[st.tick]) == SLOT_STRUCT.size == 320
         assert row[0] == row[2] == st.tick and row[1] == st.t
+        cp = typestore.deserialize_cdr(at["measured_cp"][st.tick], "geometry_msgs/msg/PoseStamped")
+        o = cp.pose.orientation                           # filled in off the servo thread, the same
+        assert row[ROW["orientation"]] == (o.x, o.y, o.z, o.w) and math.isclose(math.hypot(*row[ROW["orientation"]]), 1.0)
+        assert row[ROW["position"]] == (cp.pose.position.x, cp.pose.position.y, cp.pose.position.z)
         assert abs(row[-1] - time.time()) < 60            # host_t: the serving host's wall clock
 
 
@@ -535,37 +541,39 @@ def test_the_tap_allocates_nothing_that_outlives_it():
     """The servo thread's share of serving: one pack_into into the preallocated ring."""
     with hb.open("mock://?realtime=0") as dev:
         dev.run(0.01)
-        ring = TickRing(64)
-        tap = ring.make_tap()
         view = dev.pipeline.observer
         base = view.tick
-        for i in range(100):                      # warm up (the quaternion cache, the ints)
-            tap(view)
-        blocks = sys.getallocatedblocks()
-        tracemalloc.start()
-        try:
-            before = tracemalloc.take_snapshot()
-            for i in range(5000):
+        for orientation in (True, False):         # the server's tap leaves the quaternion out
+            ring = TickRing(64)
+            tap = ring.make_tap(orientation)
+            for i in range(100):                  # warm up (the quaternion cache, the ints)
                 tap(view)
-            after = tracemalloc.take_snapshot()
-        finally:
-            tracemalloc.stop()
-        grown = sum(d.size_diff for d in after.compare_to(before, "filename")
-                    if d.traceback[0].filename.endswith(("net/ring.py", "pipeline.py", "view.py")))
-        assert grown <= 0, after.compare_to(before, "lineno")[:5]
-        assert sys.getallocatedblocks() - blocks < 200
-        row = ring.read(base)
-        assert row is not None and SLOT_STRUCT.unpack(row)[0] == base
+            blocks = sys.getallocatedblocks()
+            tracemalloc.start()
+            try:
+                before = tracemalloc.take_snapshot()
+                for i in range(5000):
+                    tap(view)
+                after = tracemalloc.take_snapshot()
+            finally:
+                tracemalloc.stop()
+            grown = sum(d.size_diff for d in after.compare_to(before, "filename")
+                        if d.traceback[0].filename.endswith(("net/ring.py", "pipeline.py", "view.py")))
+            assert grown <= 0, after.compare_to(before, "lineno")[:5]
+            assert sys.getallocatedblocks() - blocks < 200
+            row = ring.read(base)
+            assert row is not None and SLOT_STRUCT.unpack(row)[0] == base
+            assert math.isnan(SLOT_STRUCT.unpack(row)[ROW["orientation"].start]) != orientation
 
 
 def test_the_servo_thread_never_calls_zenoh():
     """Every call the servo thread makes while serving (a profile hook on that thread only):
-    the tap's pack_into, never a zenoh function, method or module."""
+    the tap's pack_into, never a zenoh function, method or module, nor the stylus quaternion."""
     import zenoh
     import zenoh.ext
     zenoh_types = {v for m in (zenoh, zenoh.ext) for v in vars(m).values() if isinstance(v, type)}
     zenoh_files = (zenoh.__file__.rsplit("/", 1)[0],)
-    seen: dict = {"zenoh": [], "pack_into": 0, "release": 0}
+    seen: dict = {"zenoh": [], "pack_into": 0, "release": 0, "quaternion": 0}
 
     def is_zenoh(fn) -> bool:
         owner = getattr(fn, "__self__", None)
@@ -581,8 +589,11 @@ def test_the_servo_thread_never_calls_zenoh():
                 seen["pack_into"] += 1
             elif getattr(arg, "__name__", "") == "release":
                 seen["release"] += 1
-        elif event == "call" and frame.f_code.co_filename.startswith(zenoh_files):
-            seen["zenoh"].append(frame.f_code.co_name)
+        elif event == "call":
+            if frame.f_code.co_filename.startswith(zenoh_files):
+                seen["zenoh"].append(frame.f_code.co_name)
+            elif frame.f_code.co_name == "stylus_quaternion_continuous":
+                seen["quaternion"] += 1
 
     with served(start=False) as (dev, srv, client):
         cp = Collector(client, key("measured_cp"))
@@ -597,6 +608,7 @@ def test_the_servo_thread_never_calls_zenoh():
         assert srv.status()["io_error"] is None
     assert seen["pack_into"] > 50 and seen["release"] > 0        # the tap ran, profiled
     assert seen["zenoh"] == []
+    assert seen["quaternion"] == 0          # the orientation is the I/O thread's work
 
 
 def test_taps_and_so_the_wake_up_run_once_the_output_is_written():

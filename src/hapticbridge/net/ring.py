@@ -12,13 +12,15 @@ blocks the tick. After packing, the tap wakes the I/O thread as teleop/io.py's
 """
 from __future__ import annotations
 
+import struct
 import threading
 import time
 from typing import Any, Callable, Optional
 
 from ..recording.layout import FIELDS, SLOT_SIZE, SLOT_STRUCT
+from ..stylus import stylus_quaternion_continuous
 
-__all__ = ["TickRing", "ROW", "ROW_SIZE"]
+__all__ = ["TickRing", "ROW", "ROW_SIZE", "fill_orientation"]
 
 ROW_SIZE = SLOT_SIZE
 
@@ -29,6 +31,21 @@ for _f in FIELDS:
     ROW[_f.name] = slice(_i, _i + _f.n)
     _i += _f.n
 del _i, _f
+
+
+_ORIENTATION = struct.Struct("<4d")
+_OR_AT = 8 * ROW["orientation"].start      # byte offset of the quaternion in a row
+
+
+def fill_orientation(row: bytes, quat: list, model: Any) -> tuple[bytes, tuple]:
+    """A row packed without its orientation (``make_tap(orientation=False)``) with the stylus
+    quaternion computed from its joint and gimbal angles, continuous with ``quat`` (the
+    previous one, updated in place; as Pipeline.quat). Returns (row bytes, unpacked values)."""
+    v = SLOT_STRUCT.unpack(row)
+    q, g = ROW["q"].start, ROW["gimbal"].start
+    stylus_quaternion_continuous(quat, v[q], v[q + 1], v[q + 2], v[g], v[g + 1], v[g + 2], model)
+    row = row[:_OR_AT] + _ORIENTATION.pack(*quat) + row[_OR_AT + 32:]
+    return row, SLOT_STRUCT.unpack(row)
 
 
 class TickRing:
@@ -51,9 +68,12 @@ class TickRing:
         self.bell = threading.Lock()      # a binary semaphore: locked = the reader is idle
         self.bell.acquire()
 
-    def make_tap(self) -> Callable[[Any], None]:
+    def make_tap(self, orientation: bool = True) -> Callable[[Any], None]:
         """A ``tap(view)`` for ``Device.add_tap``: packs the TickView into the tick's row
-        (one pack_into, nothing allocated that outlives the call) and wakes the reader."""
+        (one pack_into, nothing allocated that outlives the call) and wakes the reader.
+        ``orientation=False`` leaves the stylus quaternion out (NaN): computing it is most
+        of the tap's work, and the reader can do it from the row's joint and gimbal angles
+        (``fill_orientation``), off the servo thread."""
         pack = SLOT_STRUCT.pack_into
         buf = self.buf
         cap = self.capacity
@@ -62,6 +82,7 @@ class TickRing:
         bell = self.bell
         locked, release = bell.locked, bell.release
         ring = self
+        nan = float("nan")
 
         def tap(p: Any) -> None:
             n = p.tick
@@ -77,7 +98,22 @@ class TickRing:
                 except RuntimeError:      # released meanwhile (close)
                     pass
 
-        return tap
+        def tap_no_orientation(p: Any) -> None:
+            n = p.tick
+            pack(buf, (n % cap) * size, n,
+                 p.t, n, p.seq, *p.raw, *p.raw_gimbal, *p.q, *p.qd, *p.p, *p.v, *p.gimbal,
+                 nan, nan, nan, nan, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, p.status,
+                 clock())
+            if ring.first is None:
+                ring.first = n
+            ring.head = n + 1
+            if locked():
+                try:
+                    release()
+                except RuntimeError:
+                    pass
+
+        return tap if orientation else tap_no_orientation
 
     def wake(self) -> None:
         """Wake the reader (close)."""

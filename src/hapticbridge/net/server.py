@@ -42,7 +42,7 @@ import time
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 from ..errors import CommandError, HapticBridgeError
-from .ring import ROW, TickRing
+from .ring import ROW, TickRing, fill_orientation
 from .session import NetError, NetOptions, build_config, is_loopback, open_session, parse_endpoint
 
 __all__ = ["Server", "ServerProxy", "OUT_TOPICS", "IN_TOPICS", "NATIVE_OPS", "STATE_COMMANDS",
@@ -236,7 +236,7 @@ class Server:
             self.endpoints: tuple[str, ...] = self._resolve_endpoints(port0, configured)
             self._thread = threading.Thread(target=self._run, name="hapticbridge-serve-io", daemon=True)
             self._thread.start()
-            self._tap = self.ring.make_tap()
+            self._tap = self.ring.make_tap(orientation=False)     # the quaternion: _run's
             dev.add_tap(self._tap)
         except BaseException:
             self._teardown()
@@ -487,7 +487,9 @@ class Server:
         import zenoh.ext  # noqa: F401 - loaded here, once, not in the first publish
         ring = self.ring
         cdr, ros2 = self._cdr, self._ros2
-        unpack = _unpack
+        fill = fill_orientation
+        quat = [0.0, 0.0, 0.0, 1.0]     # the stylus quaternion, continuous from row to row
+        model = self.dev.model
         topics = self._topics
         t_js, t_cp, t_cv = topics["measured_js"], topics["measured_cp"], topics["measured_cv"]
         t_cf, t_bt, t_os = topics["measured_cf"], topics["buttons"], topics["operating_state"]
@@ -539,7 +541,7 @@ class Server:
                             self.dropped += 1
                             continue
                         try:
-                            v = unpack(raw)
+                            raw, v = fill(raw, quat, model)     # the orientation, off the servo thread
                             ns = int(v[HT] * 1e9)
                             put = 0
                             # the native stream and measured_cp first: what remote devices and
@@ -759,10 +761,6 @@ def _device_url(dev: Any) -> str:
     except AttributeError:
         return str(getattr(dev, "url", ""))
 
-
-from ..recording.layout import SLOT_STRUCT as _SLOT  # noqa: E402
-
-_unpack = _SLOT.unpack
 
 
 def serve_device(dev: Any, **options: Any) -> Server:

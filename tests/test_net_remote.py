@@ -285,6 +285,16 @@ def test_record_writes_the_received_stream(remote, tmp_path):
         remote.record(tmp_path / "x.mcap", colour="red")
 
 
+@pytest.mark.slow
+def test_the_record_command_records_a_remote_device(served, tmp_path):
+    from hapticbridge import record
+    from hapticbridge.cli import main
+    out = tmp_path / "cli.mcap"
+    assert main(["record", served[2], "--seconds", "0.3", "-o", str(out), "--quiet"]) == 0
+    got = record.load(out)
+    assert len(got.t) > 0 and got.t[-1] - got.t[0] > 0.2 and np.all(np.diff(got.tick) > 0)
+
+
 def test_closed_remote_device_gives_a_clear_error_and_keeps_its_last_reads(served):
     r = hb.open(served[2])
     r.servo_cf([0.0, 0.0, 0.2])

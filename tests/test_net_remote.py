@@ -370,6 +370,9 @@ def test_url_and_open_options_are_checked():
         hb.open("zenoh:/omni?connect=tcp/127.0.0.1:7447", rt=True)
     with pytest.raises(hb.CommandError, match="unknown option"):
         hb.open("zenoh:/omni?connect=tcp/127.0.0.1:7447", bogus=1)
+    from hapticbridge.net.session import NetError
+    with pytest.raises(NetError, match="without mutual TLS"):     # refused before any packet is sent
+        hb.open("zenoh:/omni?connect=tcp/192.0.2.1:7447")
 
 
 def test_nothing_served_there_is_a_transport_error_within_the_timeout():

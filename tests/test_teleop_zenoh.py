@@ -407,15 +407,18 @@ def test_importing_the_teleop_package_does_not_import_zenoh():
 @pytest.mark.slow
 def test_leader_and_follower_processes_over_zenoh():
     """``teleop follower --link zenoh --listen`` and ``teleop leader --link zenoh --connect``: traffic
-    both ways, a summary each, exit 0 (the leader after --seconds, the follower on SIGTERM)."""
+    both ways, a summary each, exit 0 (the leader after --seconds, the follower on SIGTERM).
+    Softer gains and a longer link timeout than the defaults, as in the tests above: what a
+    loaded machine does to two real-time simulated arms is not the subject here."""
     from cli_helpers import kill_group, run_cli, spawn, stop, wait_for
     ep = _endpoint()
     fol = spawn(["teleop", "follower", "mock://?hand=none", "--link", "zenoh", "--listen", ep,
-                 "--clutch-button", "0", "--quiet", "--json"])
+                 "--clutch-button", "0", "--stiffness", str(STIFFNESS), "--timeout", "500",
+                 "--quiet", "--json"])
     try:
         wait_for(fol, "teleop follower over zenoh")
         lead = run_cli(["teleop", "leader", "mock://?hand=circle", "--link", "zenoh", "--connect", ep,
-                        "--seconds", "1.0", "--json"])
+                        "--max-force", str(MAX_FORCE), "--timeout", "500", "--seconds", "1.0", "--json"])
         out, err = stop(fol, signal.SIGTERM)
     finally:
         kill_group(fol)

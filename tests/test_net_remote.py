@@ -357,6 +357,26 @@ def test_a_decimated_state_stream_is_not_counted_as_lost():
             assert got and all(b - a == 3 for a, b in zip(got, got[1:])) and got[0] % 3 == 0
 
 
+@pytest.mark.parametrize("url, namespace, params", [
+    ("zenoh:", "/omni", {}), ("zenoh:/omni", "/omni", {}), ("zenoh://omni", "/omni", {}),
+    ("zenoh:/lab/arm/?timeout=2", "/lab/arm", {"timeout": "2"}), ("zenoh:/", "/", {}),
+    ("zenoh:/omni?connect=tcp/127.0.0.1:1&connect=tcp/127.0.0.1:2",
+     "/omni", {"connect": "tcp/127.0.0.1:1,tcp/127.0.0.1:2"}),
+])
+def test_url_parsing(url, namespace, params):
+    from hapticbridge.net.remote import is_remote_url, parse_remote_url
+    u = parse_remote_url(url)
+    assert (u.scheme, u.path, u.params) == ("zenoh", namespace, params) and is_remote_url(url.upper())
+
+
+def test_the_root_namespace():
+    with serving(namespace="/") as (dev, srv, url):
+        with hb.open(url.replace("zenoh:/omni?", "zenoh:/?")) as r:
+            assert r.namespace == "/" and r.run(0.05).tick > 0
+            r.servo_cf([0.0, 0.0, 0.2])
+            wait_for(lambda: dev.state().mode == "cf", "a command under the root namespace")
+
+
 def test_url_and_open_options_are_checked():
     with pytest.raises(hb.URLError, match="connect=ENDPOINT"):
         hb.open("zenoh:/omni")

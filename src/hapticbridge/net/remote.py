@@ -77,15 +77,15 @@ def is_remote_url(url: Any) -> bool:
 
 def parse_remote_url(url: str) -> DeviceURL:
     """``zenoh:/omni?connect=tcp/127.0.0.1:7447`` → DeviceURL(scheme "zenoh", path = the
-    namespace "/omni" (``zenoh:`` alone: "/omni"), params). A repeated ``connect`` or
-    ``listen`` adds endpoints (as a comma-separated list does). URLError if malformed."""
+    namespace "/omni" (``zenoh:`` alone: "/omni"; ``zenoh:/``: the root namespace), params).
+    A repeated ``connect`` or ``listen`` adds endpoints (as a comma-separated list does).
+    URLError if malformed."""
     text = url.strip()
     scheme, _, rest = text.partition(":")
     if scheme.lower() != SCHEME:
         raise URLError(f"not a {SCHEME}: URL: {url!r}")
     path, _, query = rest.partition("?")
-    name = path.strip("/")
-    namespace = "/" + name if name else "/omni"
+    namespace = "/" + path.strip("/") if path else "/omni"       # "zenoh:/" is the root namespace
     params: dict[str, str] = {}
     try:
         pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))

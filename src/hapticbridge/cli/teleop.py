@@ -150,7 +150,7 @@ def _run_side(args, role: str) -> int:
     except (TeleopSecurityError, ValueError, OSError) as exc:
         print(f"hapticbridge teleop {role}: {exc}", file=sys.stderr)
         return 2
-    if not link.authenticated:
+    if not link.authenticated and not (zenoh and args.zenoh_config):   # a config file may set up TLS itself
         print("note: no TLS" + (" (--insecure)" if args.insecure else
                                 "; loopback only (off the machine: tls/ endpoints with --tls-ca/--tls-cert/--tls-key)")
               if zenoh else

@@ -175,6 +175,7 @@ def test_hold_holds_and_free_frees(remote, served):
 @pytest.mark.parametrize("bad", [[math.nan, 0, 0], [0, math.inf, 0], [1, 2], "abc", [[1, 2, 3]], None])
 def test_bad_commands_raise_the_local_errors_and_send_nothing(remote, served, bad):
     srv = served[1]
+    refused = srv.status()["command_errors"]
     remote.servo_cf([0.1, 0.0, 0.0])
     wait_for(lambda: remote.state().mode == "cf", "the first command applied")
     sent = remote.stats()["link"]["commands_sent"]
@@ -184,11 +185,12 @@ def test_bad_commands_raise_the_local_errors_and_send_nothing(remote, served, ba
     assert remote.stats()["link"]["commands_sent"] == sent
     remote.run(0.05)
     np.testing.assert_allclose(remote.state().force, [0.1, 0.0, 0.0], atol=1e-12)
-    assert srv.status()["last_command_error"] is None
+    assert srv.status()["command_errors"] == refused
 
 
 def test_options_gains_and_reachability_are_checked_here(remote, served):
     srv = served[1]
+    refused = srv.status()["command_errors"]
     with pytest.raises(hb.UnreachableError):
         remote.servo_cp([1.0, 0.0, 0.135])
     with pytest.raises(hb.UnreachableError):
@@ -203,7 +205,7 @@ def test_options_gains_and_reachability_are_checked_here(remote, served):
     # clamp=True projects it (as locally), and options reach the serving device
     remote.servo_cp([1.0, 0.0, 0.135], clamp=True, stiffness=200.0, speed=0.1)
     wait_for(lambda: remote.state().mode == "cp", "the clamped target applied")
-    assert srv.status()["last_command_error"] is None
+    assert srv.status()["command_errors"] == refused        # the server took what was checked here
 
 
 def test_a_fault_latched_on_the_server_shows_remotely_and_refuses_commands(remote, served):

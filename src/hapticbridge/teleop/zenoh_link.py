@@ -183,16 +183,18 @@ class ZenohLink:
 
     ``role``: "leader" (publishes leader states, takes follower states) or
     "follower". Reaching the network: ``options`` (a ``net.session.NetOptions``),
-    or ``listen``/``connect`` endpoints, ``namespace``, ``domain``, ``mode``,
-    ``tls_ca``/``tls_cert``/``tls_key``, ``config_file``, ``insecure``,
-    ``command_subjects`` (see net/session.py) to build one; or an
+    or ``listen``/``connect`` endpoints, ``namespace``, ``domain``, ``zenoh_mode``
+    (peer, client, router), ``tls_ca``/``tls_cert``/``tls_key``, ``config_file``,
+    ``insecure``, ``command_subjects`` (see net/session.py) to build one; or an
     open ``session`` (then ``namespace``/``domain`` name the keys and the
     session stays the caller's). ``session_timeout`` (s): the silence of the
     current sender after which another sender session (a restarted peer) is
-    taken. ``mode``: "auto" or "thread" (an I/O thread publishes, woken by the
-    tap ``kick``) or "tick" (``post`` publishes at once: lock-step scripts only;
+    taken. ``io``: "auto" or "thread" (an I/O thread publishes, woken by the
+    tap ``kick``) or "tick" (``post`` publishes at once: lock-step devices only;
     it calls Zenoh inside the tick). ``idle_timeout`` (s): the I/O thread's
-    longest wait. ``clock``: seconds for silence and round trips.
+    longest wait. ``clock``: seconds for silence and round trips. Without an I/O
+    thread, ``send(...)`` publishes a state and ``take()`` returns the newest one
+    received: a plain client for other programs.
     """
 
     def __init__(self, role: str, *, options: Any = None, session: Any = None,

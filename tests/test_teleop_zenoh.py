@@ -29,12 +29,12 @@ DEADLINE = 20.0     # s: only a failing wait takes this long
 #: s: the sides' link timeout where link loss is not what a test is about (a loaded 2-core
 #: machine can hold a process off the CPU for longer than the default 50 ms)
 LOOSE = 0.5
-#: N/m: the follower's tracking stiffness. After a stall a real-time simulated arm catches up in
-#: one long step under the torque of the tick before; at the model's nominal 700 N/m a stall of a
-#: few tens of ms on a loaded machine can throw the arm past the velocity guard, at 300 N/m it does not
+#: N/m and N: the follower's tracking stiffness and both devices' force clamp. After a stall a
+#: real-time simulated arm catches up in one long step under the torque of the tick before: at the
+#: model's nominal 700 N/m and 3.3 N a stall of a few tens of ms on a loaded machine threw the light
+#: arm past the velocity guard (1 run in 5 at load 10); with these, 0 in 14. What is asserted
+#: needs well under 1 N.
 STIFFNESS = 300.0
-#: N: the devices' force clamp in these tests (the OMNI's 3.3 N through a stall's long step can
-#: still fling the light arm past the guard); what is asserted needs well under 1 N
 MAX_FORCE = 1.5
 _ns = itertools.count()
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
 import signal
 import struct
 import subprocess
@@ -61,16 +62,17 @@ def _dist(a, b) -> float:
 
 
 class _Threads:
-    """Wraps a ZenohLink's ``_put`` (the one call into zenoh's publisher): the threads it ran on."""
+    """Wraps a ZenohLink method (``_put``: the one call into zenoh's publisher; ``poll``: the
+    reading of the subscription and every check of a received sample): the threads it ran on."""
 
-    def __init__(self, link: ZenohLink) -> None:
+    def __init__(self, link: ZenohLink, name: str) -> None:
         self.threads: set = set()
-        inner = link._put
+        inner = getattr(link, name)
 
-        def put(payload):
+        def wrapped(*args):
             self.threads.add(threading.get_native_id())
-            inner(payload)
-        link._put = put      # an instance attribute over the class's method
+            return inner(*args)
+        setattr(link, name, wrapped)      # an instance attribute over the class's method
 
 
 @pytest.fixture
@@ -117,7 +119,7 @@ def test_the_follower_tracks_the_leader_energy_terms_arrive_and_the_tick_never_c
     may then withhold part of a step until the leader's reported energy pays for it, which a
     leader at rest never does; that is passivity's trade, tested in lock-step elsewhere."""
     ldev, fdev, ll, fl = pair["ldev"], pair["fdev"], pair["ll"], pair["fl"]
-    tl, tf = _Threads(ll), _Threads(fl)
+    calls = [_Threads(link, name) for link in (ll, fl) for name in ("_put", "poll")]
     p0 = ldev.simulator.tip_position()
     moved = (p0[0] + 0.03, p0[1] + 0.01, p0[2])
     fol, lead = _attach(pair, passivity=False)
@@ -142,10 +144,10 @@ def test_the_follower_tracks_the_leader_energy_terms_arrive_and_the_tick_never_c
         fol.detach()
         lead.detach()
     assert fdev.fault is None and ldev.fault is None
-    # every publish was made by an I/O thread, none by a servo thread
+    # every publish and every read of the subscriptions ran on an I/O thread, none on a servo thread
     servo = {fdev.loop.native_id, ldev.loop.native_id}
-    assert None not in servo and tl.threads and tf.threads
-    assert not (tl.threads | tf.threads) & servo
+    assert None not in servo and all(c.threads for c in calls)
+    assert not set().union(*(c.threads for c in calls)) & servo
     for link in (ll, fl):
         assert sum(link.drops.values()) == 0, link.drops
 
@@ -239,7 +241,7 @@ def test_stale_replayed_and_foreign_samples_from_a_plain_publisher_are_dropped_a
             for p in payloads:
                 pub.put(p)
             sent += len(payloads)
-            assert _until(lambda: fl.counters["received"] == sent), (fl.counters, sent)
+            assert _until(lambda: fl.poll() is None and fl.counters["received"] == sent), (fl.counters, sent)
 
         A, B = 0xA, 0xB
         send(state(A, 1), state(A, 2), state(A, 3, x=0.3, energy=0.5, energy_out=0.25))
@@ -291,10 +293,12 @@ def test_over_mutual_tls_and_only_from_the_named_certificate(tmp_path):
         links.append(link)
         return link
 
-    def exchange(ll, fl):
+    def exchange(ll, fl):      # plain clients: send a state, read what came (no I/O threads)
         ll.send(0.0, (0.1, 0.2, 0.3), energy_in=0.1)
         fl.send(0.0, (0.0, 0.0, 0.0), force=(0.0, 0.0, 1.0))
         time.sleep(0.002)
+        ll.poll()
+        fl.poll()
 
     try:
         ns = _namespace()
@@ -333,6 +337,8 @@ def test_links_on_a_session_of_the_caller_leave_it_open():
                 ll.send(1.0, (0.1, 0.0, 0.0), energy_in=0.2, energy_out=0.1)
                 fl.send(1.0, (0.0, 0.1, 0.0), force=(0.0, 0.0, -1.0), energy_in=0.05)
                 time.sleep(0.002)
+                ll.poll()
+                fl.poll()
                 return fl.counters["accepted"] > 0 and ll.counters["accepted"] > 0
             assert _until(exchange)
             assert fl.latest.energy_in == 0.2 and fl.latest.energy_out == 0.1 and ll.latest.force[2] == -1.0
@@ -407,7 +413,8 @@ def test_importing_the_teleop_package_does_not_import_zenoh():
 @pytest.mark.slow
 def test_leader_and_follower_processes_over_zenoh():
     """``teleop follower --link zenoh --listen`` and ``teleop leader --link zenoh --connect``: traffic
-    both ways, a summary each, exit 0 (the leader after --seconds, the follower on SIGTERM).
+    both ways, a summary each (the leader's human one, the follower's JSON), exit 0 (the leader
+    after --seconds, the follower on SIGTERM).
     Softer gains and a longer link timeout than the defaults, as in the tests above: what a
     loaded machine does to two real-time simulated arms is not the subject here."""
     from cli_helpers import kill_group, run_cli, spawn, stop, wait_for
@@ -418,7 +425,7 @@ def test_leader_and_follower_processes_over_zenoh():
     try:
         wait_for(fol, "teleop follower over zenoh")
         lead = run_cli(["teleop", "leader", "mock://?hand=circle", "--link", "zenoh", "--connect", ep,
-                        "--max-force", str(MAX_FORCE), "--timeout", "500", "--seconds", "1.0", "--json"])
+                        "--max-force", str(MAX_FORCE), "--timeout", "500", "--seconds", "1.0"])
         out, err = stop(fol, signal.SIGTERM)
     finally:
         kill_group(fol)
@@ -426,12 +433,14 @@ def test_leader_and_follower_processes_over_zenoh():
     assert fol.returncode == 0, err
     assert "teleop leader over zenoh" in lead.stderr
     assert any(ln.startswith("link ") for ln in lead.stderr.splitlines())   # the status line
-    ls, fs = json.loads(lead.stdout), json.loads(out)
-    assert ls["link"] == fs["link"] == "zenoh"
-    assert ls["accepted"] > 0 and fs["accepted"] > 0
-    assert fs["accepted"] <= ls["sent"] and ls["accepted"] <= fs["sent"]
-    for st in (ls, fs):
-        assert sum(st[k] for k in ("malformed", "bad_version", "wrong_kind", "foreign_session",
-                                   "replayed", "stale")) == 0
-        assert st["fault"] is None
+    m = re.fullmatch(r"sent (\d+), accepted (\d+), dropped none, link losses \d+, "
+                     r"passivity dissipated [0-9.]+ J\n", lead.stdout)
+    assert m, lead.stdout
+    l_sent, l_accepted = int(m.group(1)), int(m.group(2))
+    fs = json.loads(out)
+    assert fs["link"] == "zenoh" and fs["fault"] is None
+    assert l_accepted > 0 and fs["accepted"] > 0                   # both ways
+    assert fs["accepted"] <= l_sent and l_accepted <= fs["sent"]
+    assert sum(fs[k] for k in ("malformed", "bad_version", "wrong_kind", "foreign_session",
+                               "replayed", "stale")) == 0
     assert "Traceback" not in err + lead.stderr

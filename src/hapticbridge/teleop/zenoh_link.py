@@ -17,13 +17,19 @@ Keys (``<ns>`` = the namespace without its leading slash, default ``omni``)::
     hapticbridge/<domain>/teleop/<ns>/leader     the leader's state, one sample a tick
     hapticbridge/<domain>/teleop/<ns>/follower   the follower's state and feedback force
 
-The servo tick never calls Zenoh. ``post()`` stores this tick's state as one
-tuple; the servo tap ``kick`` (run after the tick's output is written)
-releases a lock an I/O thread waits on, and that thread encodes and
-publishes it. The subscriber's callback (a Zenoh thread) checks each
-received sample and swaps the newest accepted state into a slot, an
-immutable tuple ``(n, state, sender session, arrival time)``; ``take()``
-compares ``n`` with the one it took last and allocates nothing.
+The servo tick never calls Zenoh, and no Python code of the link runs while a
+tick runs. ``post()`` stores this tick's state as one tuple; the servo tap
+``kick`` (run after the tick's output is written) releases a lock an I/O
+thread waits on, and that thread, while the servo thread sleeps until its next
+tick, encodes and publishes it, then reads the samples Zenoh's own threads
+queued meanwhile (a ring of ``RX_RING`` in Rust, no Python callback: one
+would take the GIL in the middle of ticks), checks each and swaps the newest
+accepted state into a slot, an immutable tuple ``(n, state, sender session,
+arrival time)``; ``take()`` compares ``n`` with the one it took last and
+allocates nothing. Cost, as the UDP link's I/O thread: a sample is read after
+the tick following its arrival, up to one period later. More than ``RX_RING``
+samples between two reads (a stalled process): the oldest are dropped by the
+ring, uncounted (only the newest state is acted on anyway).
 
 Payload: one fixed little-endian struct, ``STATE_FORMAT``, 180 bytes::
 
@@ -90,7 +96,7 @@ from ..errors import PacketError
 from .link import DROP_REASONS
 from .packet import KIND_FOLLOWER, KIND_LEADER
 
-__all__ = ["ZenohLink", "ZenohState", "STATE_FORMAT", "STATE_SIZE", "VERSION", "MAGIC", "IO_MODES",
+__all__ = ["ZenohLink", "ZenohState", "STATE_FORMAT", "STATE_SIZE", "VERSION", "MAGIC", "IO_MODES", "RX_RING",
            "teleop_key", "encode_state", "decode_state"]
 
 MAGIC = b"HZ"
@@ -102,6 +108,8 @@ IO_MODES = ("auto", "thread", "tick")
 ROLES = {"leader": KIND_LEADER, "follower": KIND_FOLLOWER}
 WINDOW = 64
 _RING = 1024
+#: received samples Zenoh queues between two reads of the I/O thread (the oldest dropped beyond)
+RX_RING = 64
 #: ended sender sessions remembered (their samples are never taken again)
 _ENDED = 32
 _FLOAT_FIELDS = slice(5, 22)     # t_wall .. energy_out in the unpacked tuple (echo_age: 25)
@@ -263,7 +271,7 @@ class ZenohLink:
         self._sent_t = [0.0] * _RING
         self.seq = 0
         self._buf = bytearray(STATE_SIZE)
-        self._rx_lock = threading.Lock()          # the subscriber callback's (Zenoh threads), never the tick's
+        self._rx_lock = threading.Lock()          # poll()'s: the I/O thread's or a client's, never the tick's
         # the servo side's slots (as LinkIO's)
         self._rx: _RxSlot = _NO_RX
         self._taken = 0
@@ -286,7 +294,8 @@ class ZenohLink:
             self._publisher = self.zsession.declare_publisher(
                 self.key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME,
                 express=True)
-            self._subscriber = self.zsession.declare_subscriber(self.peer_key, self._on_sample)
+            self._subscriber = self.zsession.declare_subscriber(self.peer_key,
+                                                                zenoh.handlers.RingChannel(RX_RING))
         except BaseException:
             self._close_session()
             raise
@@ -335,7 +344,10 @@ class ZenohLink:
     # -- the servo tick's side (as LinkIO's) -------------------------------------------------
     def take(self) -> Optional[ZenohState]:
         """The newest state accepted since the last call, or None (servo thread; no allocation).
-        ``session`` and ``last_rx`` are those of the state returned."""
+        ``session`` and ``last_rx`` are those of the state returned. Without a running I/O
+        thread (tick mode, a plain client) it reads the waiting samples first (``poll``)."""
+        if self._thread is None:
+            self.poll()
         rx = self._rx
         if rx[0] == self._taken:
             return None
@@ -396,21 +408,36 @@ class ZenohLink:
                     energy_in, energy_out, buttons, flags))
         return True
 
-    # -- receiving (Zenoh's threads) ------------------------------------------------------
+    # -- receiving (the I/O thread, or a client's thread) ---------------------------------
     def _drop(self, reason: str, detail: str) -> None:
         self.counters[reason] += 1
         self.last_error[reason] = detail
 
-    def _on_sample(self, sample: Any) -> None:
-        try:
-            data = sample.payload.to_bytes()
-        except Exception as exc:  # noqa: BLE001 - a payload zenoh cannot hand over
-            with self._rx_lock:
-                self.counters["received"] += 1
-                self._drop("malformed", f"unreadable payload: {exc}")
-            return
+    def poll(self) -> Optional[ZenohState]:
+        """Read the samples waiting in the subscription's ring, check each (the module doc's
+        rules; drops counted) and return the newest accepted one of this poll, or None. The
+        I/O thread calls it after each tick; a plain client (no I/O thread) calls it, or
+        ``take()``, itself. ``latest`` keeps the newest ever accepted."""
+        if self._closed:
+            return None
+        newest = None
+        recv = self._subscriber.try_recv
         with self._rx_lock:
-            self._receive(data, self._clock())
+            now = self._clock()
+            while True:
+                sample = recv()
+                if sample is None:
+                    break
+                try:
+                    data = sample.payload.to_bytes()
+                except Exception as exc:  # noqa: BLE001 - a payload zenoh cannot hand over
+                    self.counters["received"] += 1
+                    self._drop("malformed", f"unreadable payload: {exc}")
+                    continue
+                st = self._receive(data, now)
+                if st is not None:
+                    newest = st
+        return newest
 
     def _receive(self, data: bytes, now: float) -> Optional[ZenohState]:
         self.counters["received"] += 1
@@ -505,6 +532,7 @@ class ZenohLink:
                 tx = self._tx
                 if tx is not None and tx is not self._sent:
                     self._send(tx)
+                self.poll()                 # what Zenoh queued since the last wake
         except BaseException as exc:  # noqa: BLE001 - kept for status(); the peer sees silence
             self.error = exc
 

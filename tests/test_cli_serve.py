@@ -162,7 +162,8 @@ def test_json_summary_names_what_was_served():
     assert s["fault"] is None and s["io_error"] is None and s["ended"] is None
     assert s["commands"] == 0 and s["command_errors"] == 0 and s["commander"] == "none"
     assert isinstance(s["published"], int) and isinstance(s["dropped"], int)
-    assert s["published"] < 600            # --rate 100: every 10th tick (6 samples a tick otherwise)
+    assert 0 < s["published"] < 600        # --rate 100: every 10th tick (6 samples a tick otherwise)
+    assert s["rows"] + s["dropped"] == s["ticks"]      # every tick published or counted as dropped
     assert s["stats"]["ticks"] >= 500 and "published" in s["serve"]
     assert "zenoh:/arm?connect=" + ep + "&domain=7" in r.stderr       # the hb.open URL to use
     assert "ros2 topic echo /arm/measured_cp" in r.stderr and "ROS_DOMAIN_ID=7" in r.stderr

@@ -267,7 +267,7 @@ def cmd_serve(args) -> int:
         "device_time_s": round(st.t - t0, 6), "ticks": st.tick - tick0,
         "rate_hz": stats.get("rate_hz"), "period_p99_us": stats.get("period_p99_us"),
         "missed": stats.get("missed"),
-        "published": serve.get("published"), "dropped": serve.get("dropped"),
+        "published": serve.get("published"), "rows": serve.get("rows"), "dropped": serve.get("dropped"),
         "commands": serve.get("commands"), "command_errors": serve.get("command_errors"),
         "last_command_error": serve.get("last_command_error"), "commander": serve.get("commander"),
         "io_error": io_error, "fault": fault, "ended": ended or stalled,
@@ -278,7 +278,9 @@ def cmd_serve(args) -> int:
     else:
         print(f"serve: {summary['ticks']} ticks at {_num(stats.get('rate_hz'), '.1f')} Hz "
               f"({_num(stats.get('period_p99_us'), '.1f')} µs period p99, {stats.get('missed')} missed); "
-              f"published {summary['published']} samples, {summary['dropped']} dropped; "
+              f"published {summary['published']} samples"
+              + (f" of {summary['rows']} ticks" if summary["rows"] is not None else "")
+              + f", {summary['dropped']} dropped; "
               f"{summary['commands'] or 0} remote commands, {summary['command_errors'] or 0} refused"
               + (f" (last: {summary['last_command_error']})" if summary["last_command_error"] else "")
               + (f"; FAULT: {fault}" if fault else "") + (f"; I/O ERROR: {io_error}" if io_error else "")

@@ -287,23 +287,6 @@ def test_silence_ramps_the_force_to_zero_and_operating_state_says_so(typestore):
         assert srv.status()["commander"] == "remote" and srv.status()["message"] is None
 
 
-def test_commands_are_applied_by_the_io_thread_not_a_zenoh_thread(typestore):
-    """No Python callback runs on Zenoh's threads for a command (they would take the GIL at any
-    moment, the middle of a tick too): the server's I/O thread applies it after a tick."""
-    with served() as (dev, srv, client):
-        linked(client)
-        threads = []
-        real = dev.servo_cf
-
-        def spy(force):
-            threads.append(threading.current_thread().name)
-            real(force)
-        dev.servo_cf = spy
-        publisher(client, key("servo_cf")).put(wrench(typestore, (0.0, 0.0, 0.2)))
-        wait_for(lambda: dev.measured_cf()[2] == 0.2, "the command applied")
-        assert threads and set(threads) == {"hapticbridge-serve-io"}
-
-
 def test_a_remote_force_is_clamped_as_a_local_one(typestore):
     with served("mock://?realtime=0", start=False, command_timeout=30.0) as (dev, srv, client):
         publisher(client, key("servo_cf")).put(wrench(typestore, (50.0, 0.0, 0.0)))
@@ -379,6 +362,17 @@ def test_ros2dds_keys_for_zenoh_bridge_ros2dds(typestore):
         publisher(client, "omni/servo_cf").put(wrench(typestore, (0.0, 0.0, 0.4)))
         wait_for(lambda: dev.measured_cf().tolist() == [0.0, 0.0, 0.4], "servo_cf on the plain key applied")
         assert srv.status()["commands"] == 1
+
+
+def test_operating_state_is_the_heartbeat_of_a_device_without_ticks(typestore):
+    """A served device that does not tick (lock-step, not run) still says what it is, every 100 ms."""
+    with served("mock://?realtime=0", start=False) as (dev, srv, client):
+        states = Collector(client, key("operating_state"))
+        wait_for(lambda: len(states.snapshot()) >= 3, "operating_state repeated without ticks")
+        docs = [json.loads(typestore.deserialize_cdr(p, "std_msgs/msg/String").data) for _s, _t, p in states.snapshot()]
+        assert docs[-1]["state"] == "ENABLED" and docs[-1]["mode"] == "free" and docs[-1]["tick"] == 0
+        seqs = [s[0] for s in states.snapshot()]
+        assert gapless(seqs) and dev.state().tick == 0
 
 
 def test_bad_payloads_are_counted_and_ignored(typestore):

@@ -15,11 +15,9 @@ What a served device puts on the network (keys in net/ros2.py's rmw_zenoh form,
 - the rmw_zenoh liveliness tokens of one node and of each publisher and subscription.
 
 It takes servo_cf, servo_cp, servo_jp, state_command (CRTK, CDR) and the native
-``.../command`` JSON stream. Their samples wait in Zenoh's ring channels (no Python
-callback, so no Zenoh thread takes the GIL in the middle of a tick); the I/O thread,
-woken after each tick, decodes and validates them and applies them through the
-device's own command methods: effective at the start of the next tick, clamps and
-faults as for local commands. A bad or refused message is counted in
+``.../command`` JSON stream, decoded and validated in Zenoh's callback and applied
+through the device's own command methods: effective at the start of the next tick,
+clamps and faults as for local commands. A bad or refused message is counted in
 ``status()["command_errors"]`` (its text in ``last_command_error``), never applied,
 never raised here.
 
@@ -60,11 +58,8 @@ STREAMS = ("servo_cf", "servo_cp", "servo_jp", "servo_jf")
 STATE_COMMANDS = ("free", "hold", "clear_fault")
 #: operating_state is re-published at least this often (s) when nothing changes
 STATE_PERIOD = 0.1
-#: the I/O thread's longest sleep (s) when no tick wakes it (device stopped, lock-step idle):
-#: also how late a command to a device without ticks is taken
+#: the I/O thread's longest sleep (s) when no tick wakes it (device stopped, lock-step idle)
 IDLE = 0.005
-#: commands kept per command key between two wakes of the I/O thread (the oldest dropped)
-COMMAND_QUEUE = 64
 #: close(): how long (s) the I/O thread may take to publish the rows still in the ring
 #: (the rest is counted in ``dropped``)
 DRAIN = 1.0
@@ -220,7 +215,6 @@ class Server:
         self._close_lock = threading.Lock()
         self._tokens: list = []
         self._subs: list = []
-        self._cmd_subs: list = []    # (try_recv, handler) of each command subscription
         self._queryables: list = []
         self._topics: dict[str, _Topic] = {}
         self._state_pub: Any = None
@@ -286,23 +280,12 @@ class Server:
         self._queryables.append(s.declare_queryable(native_key(dom, ns, "stats"), self._on_stats))
 
     def _command_sub(self, key: str, what: str, fn: Callable[[Any], None]) -> None:
-        """A command subscription whose samples wait in a ring channel on Zenoh's side (no
-        Python callback: a Zenoh thread never takes the GIL in the middle of a tick); the I/O
-        thread takes them after each tick (``_take_commands``), newest ``COMMAND_QUEUE`` kept."""
-        import zenoh
-        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(COMMAND_QUEUE))
-        self._subs.append(sub)
-        self._cmd_subs.append((sub.try_recv, self._guarded(what, fn)))
-
-    def _take_commands(self) -> None:
-        """Apply every command received since the last call (the I/O thread, after a tick:
-        effective at the next one)."""
-        for try_recv, handle in self._cmd_subs:
-            while True:
-                sample = try_recv()
-                if sample is None:
-                    break
-                handle(sample)
+        """A command subscription: ``fn(sample)`` decodes, validates and applies it in Zenoh's
+        callback thread, so it is effective at the very next tick. (Handing the samples to the
+        I/O thread instead, through a ring channel taken after each tick, kept Zenoh's threads
+        off the GIL but cost the round trip a period: the command then waited for the tick
+        after its arrival, 1..2 periods instead of 0..1.)"""
+        self._subs.append(self.session.declare_subscriber(key, self._guarded(what, fn)))
 
     def _resolve_endpoints(self, port0: bool, configured: tuple[str, ...]) -> tuple[str, ...]:
         """The listening locators: the admin space's (real ports) when a port was 0, else as
@@ -321,7 +304,7 @@ class Server:
                            "pass an explicit port (listen=('tcp/127.0.0.1:7447',))")
         return configured
 
-    # -- commands (the I/O thread, from the ring channels) -----------------------------------
+    # -- commands (Zenoh's callback threads) -------------------------------------------------
     def _guarded(self, what: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
         def callback(sample: Any) -> None:
             try:
@@ -485,6 +468,7 @@ class Server:
     # -- publishing (I/O thread) ------------------------------------------------------------
     def _run(self) -> None:
         import zenoh.ext  # noqa: F401 - loaded here, once, not in the first publish
+        from ..control import MODE_CODES
         ring = self.ring
         cdr, ros2 = self._cdr, self._ros2
         fill = fill_orientation
@@ -505,12 +489,15 @@ class Server:
         enc_js, enc_cp, enc_tw = cdr.encode_joint_state, cdr.encode_pose_stamped, cdr.encode_twist_stamped
         enc_wr, enc_joy = cdr.encode_wrench_stamped, cdr.encode_joy
         next_n: Optional[int] = None
-        os_key: Optional[tuple] = None
-        os_bytes = b""
-        os_last = -math.inf
-        os_ns = 0
         os_seq = 0              # operating_state's own message counter (rmw_zenoh: a gap = a lost message)
-        last_t, last_n, last_ns = 0.0, 0, 0
+        os_last = -math.inf
+        # operating_state from the start, before any tick (a stopped or lock-step device too:
+        # it is what a remote device takes for the server's heartbeat)
+        st = self.dev.state()
+        os_key: tuple = (1 if st.fault else 0, MODE_CODES.get(st.mode, 0), self.commander, self.message)
+        os_bytes = cdr.encode_string(self._operating_state(os_key, st.t, st.tick))
+        os_ns = time.time_ns()
+        last_t, last_n, last_ns = st.t, st.tick, os_ns
         thread_time = time.thread_time
         try:
             drain_end = math.inf
@@ -520,8 +507,6 @@ class Server:
                 stopping = self._stop          # close(): publish what the ring holds, then leave
                 if stopping:
                     drain_end = min(drain_end, time.monotonic() + DRAIN)
-                else:
-                    self._take_commands()          # first: effective at the next tick
                 head = ring.head
                 if next_n is None and ring.first is not None:
                     next_n = ring.first
@@ -580,8 +565,7 @@ class Server:
                                 put += 1
                             self.published += put
                             self.rows += 1
-                            if n & 31 == 0 and not stopping:   # nor does a backlog hold up commands,
-                                self._take_commands()             # nor the watchdog
+                            if n & 31 == 0 and not stopping:   # a backlog does not hold up the watchdog
                                 self._watchdog(now)
                         except Exception as exc:  # noqa: BLE001 - a put that failed: counted, the stream goes on
                             self.publish_errors += 1
@@ -590,12 +574,12 @@ class Server:
                     break
                 now = time.monotonic()
                 self._watchdog(now)
-                if os_key is not None and (self.commander, self.message) != os_key[2:]:
+                if (self.commander, self.message) != os_key[2:]:
                     os_key = (os_key[0], os_key[1], self.commander, self.message)
                     os_bytes = cdr.encode_string(self._operating_state(os_key, last_t, last_n))
                     os_ns = last_ns
                     os_last = -math.inf
-                if os_key is not None and now - os_last >= STATE_PERIOD:
+                if now - os_last >= STATE_PERIOD:
                     os_seq += 1
                     t_os.put(os_bytes, attachment=att(os_seq, os_ns, t_os.gid))
                     os_last = now

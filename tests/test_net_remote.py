@@ -310,6 +310,10 @@ def test_closed_remote_device_gives_a_clear_error_and_keeps_its_last_reads(serve
             call()
     st = r.state()                                     # the state at close, as a local device
     assert st.tick > 0 and r.stats()["link"]["received"] > 0 and r.fault is None
+    import threading
+    left = [t.name for t in threading.enumerate() if t.name.startswith(("hapticbridge-remote-rx",
+                                                                        "hapticbridge-keepalive"))]
+    assert left == []                                  # its threads ended with it
 
 
 def test_a_server_that_leaves_is_device_lost_before_the_timeout():

@@ -54,6 +54,8 @@ LATENCY_WINDOW = 16384
 #: once the serving node's liveliness token is gone, this much silence (s) is a lost device
 #: (not ``timeout``: the server said it left, or its link closed)
 GONE_SILENCE = 0.25
+#: received state samples waiting for this process (1 s at 1 kHz); older ones are dropped
+STATE_QUEUE = 1024
 
 # -- the slot's layout: where each field sits in SLOT_STRUCT.unpack's tuple (index first) -----
 _AT: dict[str, slice] = {}
@@ -200,7 +202,7 @@ class RemoteDevice:
     query's wait, and the stream silence that counts as a lost device), ``keepalive`` (Hz,
     default 200). Every member of ``hb.DeviceInterface``; ``on_tick`` and ``serve`` raise
     NotLocal; ``simulator`` is None; ``add_tap``/``remove_tap`` observe the received ticks
-    (the recorder's feed), on the Zenoh receiving thread.
+    (the recorder's feed), on the device's receiving thread.
     """
 
     def __init__(self, url: str, *, model: Optional[DeviceModel] = None) -> None:
@@ -242,6 +244,7 @@ class RemoteDevice:
         self._ka_wake = threading.Event()
         self._ka_stop = threading.Event()
         self._ka_thread: Optional[threading.Thread] = None
+        self._rx_thread: Optional[threading.Thread] = None
         # life cycle
         self._lock = threading.RLock()
         self._closed = False
@@ -279,7 +282,13 @@ class RemoteDevice:
         from .ros2 import TOPICS, decode_attachment, dds_type_name, topic_name
         self._decode_attachment = decode_attachment
         s = self._session
-        self._entities.append(s.declare_subscriber(self._key("state"), self._on_state))
+        # the state stream waits in a ring channel on Zenoh's side (no Python callback at the tick
+        # rate on Zenoh's threads: its link never waits for this process's GIL); one thread here
+        # takes it; a backlog past STATE_QUEUE drops the oldest, counted as lost by the tick gap
+        state = s.declare_subscriber(self._key("state"), zenoh.handlers.RingChannel(STATE_QUEUE))
+        self._rx_thread = threading.Thread(target=self._rx_loop, args=(state.recv,), daemon=True,
+                                           name=f"hapticbridge-remote-rx {self.namespace}")
+        self._rx_thread.start()
         # operating_state: the fault's text and the commander (any type hash: rosbags not needed)
         op_key = (f"{self.domain}/{topic_name(self.namespace, 'operating_state').lstrip('/')}/"
                   f"{dds_type_name(TOPICS['operating_state'][0])}/*")
@@ -365,7 +374,17 @@ class RemoteDevice:
                 return got
             time.sleep(0.01)
 
-    # -- the zenoh threads ----------------------------------------------------------------
+    # -- the receiving threads ------------------------------------------------------------
+    def _rx_loop(self, recv: Callable[[], Any]) -> None:
+        """The state stream's thread: each sample from the ring channel, until the session closes."""
+        on_state = self._on_state
+        while True:
+            try:
+                sample = recv()
+            except Exception:  # noqa: BLE001 - the session closed: the channel is closed and empty
+                return
+            on_state(sample)
+
     def _on_state(self, sample: Any) -> None:
         data = sample.payload.to_bytes()
         if len(data) != SLOT_SIZE:
@@ -584,17 +603,20 @@ class RemoteDevice:
         if thread is not None and thread is not threading.current_thread():
             thread.join(2.0)
         self._taps = ()
-        for entity in reversed(self._entities):
+        for entity in reversed(self._entities):     # the callbacks' subscriptions, the publisher
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001
                 pass
         self._entities.clear()
-        if self._session is not None:
+        if self._session is not None:       # closing it ends the receiving thread's recv()
             try:
                 self._session.close()
             except Exception:  # noqa: BLE001
                 pass
+        rx = self._rx_thread
+        if rx is not None and rx is not threading.current_thread():
+            rx.join(2.0)
 
     def __enter__(self) -> "RemoteDevice":
         return self
@@ -801,7 +823,7 @@ class RemoteDevice:
             f"servo_jp and read state() (a stream of every tick; add_tap observes each one)")
 
     def add_tap(self, fn: Callable[[Any], Any]) -> None:
-        """Observe every received tick: ``fn(view)`` on the Zenoh receiving thread, ``view`` a
+        """Observe every received tick: ``fn(view)`` on the device's receiving thread, ``view`` a
         TickView-like read-only object (its lists valid during the call). An exception is
         counted in stats()["link"]["tap_errors"], never stops the stream."""
         self._check_open("add_tap()")

@@ -383,6 +383,14 @@ def test_the_root_namespace():
             wait_for(lambda: dev.state().mode == "cf", "a command under the root namespace")
 
 
+def test_a_served_device_that_never_ticked_is_named_so_at_open():
+    port = free_port()
+    with hb.open("mock://?realtime=0") as dev:          # lock-step, never run by its owner
+        dev.serve(listen=(f"tcp/127.0.0.1:{port}",))
+        with pytest.raises(TransportError, match="no tick within .* although its server answers"):
+            hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}&timeout=2")
+
+
 def test_url_and_open_options_are_checked():
     with pytest.raises(hb.URLError, match="connect=ENDPOINT"):
         hb.open("zenoh:/omni")

@@ -306,6 +306,11 @@ class RemoteDevice:
         if self._first.wait(self.timeout):
             return
         where = ", ".join(self._net.connect + self._net.listen) or self._net.config_file
+        if self._opstate:                   # the server answers: its device does not tick
+            raise TransportError(f"{url!r}: the device served as {self.namespace} via {where} sent no tick within "
+                                 f"{self.timeout:g} s although its server answers (operating_state: "
+                                 f"{self._opstate.get('state')}): it is stopped, or a lock-step device its owner "
+                                 f"has not run yet")
         raise TransportError(f"{url!r}: no state from a device served as {self.namespace} (domain {self.domain}) "
                              f"via {where} within {self.timeout:g} s; is it served there (`hapticbridge serve URL "
                              f"--listen ENDPOINT` or dev.serve(listen=...)) and reachable?")

@@ -246,6 +246,33 @@ def test_attachment_byte_layout_of_the_facts_file_jazzy_before_0_2_4():
     assert a.startswith(b"\x0fsequence_number") and len(a) == 77
 
 
+def test_attachment_is_byte_equal_to_zenoh_ext_for_random_values():
+    """The precompiled struct layouts (no zenoh-ext per sample) give exactly z_serialize's bytes,
+    through encode_attachment and a publisher's cached attachment_encoder alike."""
+    import random
+    ext = pytest.importorskip("zenoh.ext")
+    rnd = random.Random(16)
+    edges = [0, 1, -1, (1 << 63) - 1, -(1 << 63), 127, 128, 1 << 32]
+    for i in range(300):
+        seq = edges[i] if i < len(edges) else rnd.randint(-(1 << 63), (1 << 63) - 1)
+        ts = edges[-1 - i] if i < len(edges) else rnd.randint(-(1 << 63), (1 << 63) - 1)
+        gid = bytes(rnd.getrandbits(8) for _ in range(16))
+        positional = ext.z_serialize((ext.Int64(seq), ext.Int64(ts), gid)).to_bytes()
+        labeled = ext.z_serialize(("sequence_number", ext.Int64(seq), "source_timestamp",
+                                   ext.Int64(ts), "source_gid", gid)).to_bytes()
+        assert ros2.encode_attachment(seq, ts, gid) == positional
+        assert ros2.encode_attachment(seq, ts, gid, labeled=True) == labeled
+        assert ros2.attachment_encoder(gid)(seq, ts) == positional
+        assert ros2.attachment_encoder(bytearray(gid), labeled=True)(seq, ts) == labeled
+
+
+def test_attachment_encoder_refuses_a_bad_gid_once():
+    with pytest.raises(ros2.Ros2Error, match="source_gid"):
+        ros2.attachment_encoder(b"short")
+    with pytest.raises(ros2.Ros2Error, match="source_gid"):
+        ros2.attachment_encoder("not bytes")   # type: ignore[arg-type]
+
+
 def test_attachment_refuses_bad_values_and_bytes():
     with pytest.raises(ros2.Ros2Error, match="source_gid"):
         ros2.encode_attachment(1, 2, b"short")

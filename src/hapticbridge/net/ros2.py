@@ -19,7 +19,7 @@ Jazzy line differ, the Jazzy (Zenoh 1.x) behaviour is followed; each such place
 says so below.
 
 Nothing heavy at import: rosbags loads on the first ``type_hash`` call, zenoh on the
-first attachment call (both cached).
+first ``decode_attachment`` call (both cached; encoding needs no zenoh).
 """
 from __future__ import annotations
 
@@ -27,7 +27,8 @@ import functools
 import operator
 import os
 import re
-from typing import Any, Optional
+import struct
+from typing import Any, Callable, Optional
 
 from ..errors import HapticBridgeError
 
@@ -35,7 +36,7 @@ __all__ = [
     "BASE_FRAME", "JOINT_NAMES", "TOPICS", "ADMIN_SPACE", "DEFAULT_DEPTH", "Ros2Error",
     "dds_type_name", "type_hash", "topic_name", "topic_key", "mangle", "demangle",
     "node_token", "entity_token", "parse_token", "qos_string", "parse_qos",
-    "encode_attachment", "decode_attachment", "domain_from_env",
+    "encode_attachment", "attachment_encoder", "decode_attachment", "domain_from_env",
 ]
 
 #: header.frame_id of every message the bridge publishes: the device's base frame
@@ -369,7 +370,7 @@ _ATT_POSITIONAL_LEN = 33      # 8 + 8 + 1 + 16
 _ATT_LABELED_LEN = 77         # 1+15 "sequence_number", 8, 1+16 "source_timestamp", 8, 1+10 "source_gid", 1+16
 
 
-_EXT: list = []     # zenoh.ext once loaded (a plain list lookup on the per-sample path)
+_EXT: list = []     # zenoh.ext once loaded (decode_attachment's ZBytes and z_deserialize)
 
 
 @functools.lru_cache(maxsize=1)
@@ -378,6 +379,17 @@ def _zext() -> Any:
     import zenoh.ext
     _EXT[:] = [zenoh.ext]
     return zenoh, zenoh.ext
+
+
+# The two layouts as precompiled structs: exactly the bytes zenoh-ext's z_serialize gives
+# (an int64: 8 bytes LE; a string or a buffer: its LEB128 length, one byte here, then the
+# bytes), tested byte-equal to z_serialize. The constant parts (the gid with its length, the
+# key strings) are one "s" field each, so a publisher packs its attachment in one call.
+_ATT_POSITIONAL = struct.Struct("<qq17s")          # seq, ts, b"\x10" + gid
+_ATT_LABELED = struct.Struct("<16sq17sq28s")        # "sequence_number", seq, "source_timestamp", ts, "source_gid" gid
+_KEY_SEQ = b"\x0fsequence_number"
+_KEY_TS = b"\x10source_timestamp"
+_KEY_GID = b"\x0asource_gid"
 
 
 _ATT_TYPES: list = []     # ZBytes, the two tuple types, z_deserialize: looked up once
@@ -411,10 +423,10 @@ def encode_attachment(seq: int, source_timestamp_ns: int, gid: bytes, *, labeled
     counter: a jump of k > 1 counts k - 1 lost messages (a MESSAGE_LOST event; ``ros2 topic
     echo`` prints "A message was lost"), so on a ROS topic it counts that topic's messages.
 
-    THE one place this layout lives (rmw_zenoh has changed it before). The binding's tuple
-    serialization is its elements concatenated (no count): exactly "one after another" (a
-    list would be refused: mixed types)."""
-    ext = _EXT[0] if _EXT else _zext()[1]
+    THE one place this layout lives (rmw_zenoh has changed it before; ``attachment_encoder``
+    packs the same structs). The binding's tuple serialization is its elements concatenated
+    (no count): exactly "one after another"; it is written here with precompiled structs,
+    no zenoh-ext per call, tested byte-equal to ``zenoh.ext.z_serialize``."""
     # exact integers (an Int64(2.5) would quietly be 2; numpy integers are fine), int64 range,
     # 16 bytes: cheap checks, this runs for every sample the server publishes
     if type(seq) is not int:
@@ -425,17 +437,39 @@ def encode_attachment(seq: int, source_timestamp_ns: int, gid: bytes, *, labeled
         raise Ros2Error(f"sequence_number must be an int64, not {seq!r}")
     if not _INT64_MIN <= source_timestamp_ns <= _INT64_MAX:
         raise Ros2Error(f"source_timestamp must be an int64 (ns), not {source_timestamp_ns!r}")
+    tail = b"\x10" + _check_gid(gid)
+    if labeled:
+        return _ATT_LABELED.pack(_KEY_SEQ, seq, _KEY_TS, source_timestamp_ns, _KEY_GID + tail)
+    return _ATT_POSITIONAL.pack(seq, source_timestamp_ns, tail)
+
+
+def _check_gid(gid: Any) -> bytes:
     if type(gid) is not bytes:
         if not isinstance(gid, (bytearray, memoryview)):
             raise Ros2Error(f"source_gid is 16 bytes, not {gid!r}")
         gid = bytes(gid)
     if len(gid) != 16:
         raise Ros2Error(f"source_gid is 16 bytes, not {gid!r}")
+    return gid
+
+
+def attachment_encoder(gid: bytes, *, labeled: bool = False) -> Callable[[int, int], bytes]:
+    """``encode(seq, source_timestamp_ns) -> bytes``: ``encode_attachment`` for one publisher's
+    ``gid`` (checked here, once), its constant parts packed in advance: one ``struct`` call per
+    sample (no zenoh-ext). The values must be ints in the int64 range (a ``struct.error``
+    otherwise); ``encode_attachment`` checks them and names the field."""
+    tail = b"\x10" + _check_gid(gid)
     if labeled:
-        return ext.z_serialize(("sequence_number", ext.Int64(seq),
-                                "source_timestamp", ext.Int64(source_timestamp_ns),
-                                "source_gid", gid)).to_bytes()
-    return ext.z_serialize((ext.Int64(seq), ext.Int64(source_timestamp_ns), gid)).to_bytes()
+        pack_l, ks, kt, kg = _ATT_LABELED.pack, _KEY_SEQ, _KEY_TS, _KEY_GID + tail
+
+        def encode_labeled(seq: int, source_timestamp_ns: int) -> bytes:
+            return pack_l(ks, seq, kt, source_timestamp_ns, kg)
+        return encode_labeled
+    pack = _ATT_POSITIONAL.pack
+
+    def encode(seq: int, source_timestamp_ns: int) -> bytes:
+        return pack(seq, source_timestamp_ns, tail)
+    return encode
 
 
 def decode_attachment(data: Any) -> tuple[int, int, bytes]:

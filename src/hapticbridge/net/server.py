@@ -98,12 +98,15 @@ def _scaled(gain: Any, default: float, scale: float) -> Any:
 
 class _Topic:
     """One CRTK topic published: its key, zenoh publishers (the rmw_zenoh key's, and the
-    zenoh-bridge-ros2dds key's when asked), gid, decimation; ``put(payload, attachment)``."""
+    zenoh-bridge-ros2dds key's when asked), gid, decimation; ``put(payload, attachment)``;
+    ``att(seq, ns)``: its attachment (net/ros2.attachment_encoder: the gid packed once)."""
 
-    __slots__ = ("name", "key", "pubs", "gid", "every", "token_key", "put")
+    __slots__ = ("name", "key", "pubs", "gid", "every", "token_key", "put", "att")
 
     def __init__(self, name: str, key: str, pubs: tuple, gid: bytes, every: int, token_key: str) -> None:
+        from .ros2 import attachment_encoder
         self.name, self.key, self.pubs, self.gid, self.every, self.token_key = name, key, pubs, gid, every, token_key
+        self.att = attachment_encoder(gid)
         if len(pubs) == 1:
             self.put = pubs[0].put
         else:
@@ -467,7 +470,6 @@ class Server:
 
     # -- publishing (I/O thread) ------------------------------------------------------------
     def _run(self) -> None:
-        import zenoh.ext  # noqa: F401 - loaded here, once, not in the first publish
         from ..control import MODE_CODES
         ring = self.ring
         cdr, ros2 = self._cdr, self._ros2
@@ -478,8 +480,9 @@ class Server:
         t_js, t_cp, t_cv = topics["measured_js"], topics["measured_cp"], topics["measured_cv"]
         t_cf, t_bt, t_os = topics["measured_cf"], topics["buttons"], topics["operating_state"]
         every_state = self.every["state"]
-        state_put, state_gid = self._state_pub.put, self._state_gid
-        att = ros2.encode_attachment
+        state_put, state_att = self._state_pub.put, ros2.attachment_encoder(self._state_gid)
+        att_cp, att_cf, att_js, att_cv, att_bt, att_os = (t_cp.att, t_cf.att, t_js.att, t_cv.att,
+                                                          t_bt.att, t_os.att)
         names = ros2.JOINT_NAMES
         zero3 = (0.0, 0.0, 0.0)
         Q, QD, P, V, OR, F, TQ = (ROW["q"], ROW["qd"], ROW["position"], ROW["velocity"],
@@ -532,23 +535,23 @@ class Server:
                             # the native stream and measured_cp first: what remote devices and
                             # followers wait for
                             if n % every_state == 0:
-                                state_put(raw, attachment=att(n, ns, state_gid))
+                                state_put(raw, attachment=state_att(n, ns))
                                 put += 1
                             if n % t_cp.every == 0:
-                                t_cp.put(enc_cp(ns, v[P], v[OR]), attachment=att(n // t_cp.every, ns, t_cp.gid))
+                                t_cp.put(enc_cp(ns, v[P], v[OR]), attachment=att_cp(n // t_cp.every, ns))
                                 put += 1
                             if n % t_cf.every == 0:
-                                t_cf.put(enc_wr(ns, v[F], zero3), attachment=att(n // t_cf.every, ns, t_cf.gid))
+                                t_cf.put(enc_wr(ns, v[F], zero3), attachment=att_cf(n // t_cf.every, ns))
                                 put += 1
                             if n % t_js.every == 0:
-                                t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att(n // t_js.every, ns, t_js.gid))
+                                t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att_js(n // t_js.every, ns))
                                 put += 1
                             if n % t_cv.every == 0:
-                                t_cv.put(enc_tw(ns, v[V], zero3), attachment=att(n // t_cv.every, ns, t_cv.gid))
+                                t_cv.put(enc_tw(ns, v[V], zero3), attachment=att_cv(n // t_cv.every, ns))
                                 put += 1
                             if n % t_bt.every == 0:
                                 b = int(v[BT])
-                                t_bt.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att(n // t_bt.every, ns, t_bt.gid))
+                                t_bt.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att_bt(n // t_bt.every, ns))
                                 put += 1
                             key = (int(v[FC]), int(v[MC]), self.commander, self.message)
                             if key != os_key:
@@ -560,7 +563,7 @@ class Server:
                             now = time.monotonic()
                             if now - os_last >= STATE_PERIOD:
                                 os_seq += 1
-                                t_os.put(os_bytes, attachment=att(os_seq, os_ns, t_os.gid))
+                                t_os.put(os_bytes, attachment=att_os(os_seq, os_ns))
                                 os_last = now
                                 put += 1
                             self.published += put
@@ -581,7 +584,7 @@ class Server:
                     os_last = -math.inf
                 if now - os_last >= STATE_PERIOD:
                     os_seq += 1
-                    t_os.put(os_bytes, attachment=att(os_seq, os_ns, t_os.gid))
+                    t_os.put(os_bytes, attachment=att_os(os_seq, os_ns))
                     os_last = now
                     self.published += 1
                 self.io_cpu_s = thread_time()

@@ -502,3 +502,35 @@ def test_the_documented_openssl_recipe_makes_certificates_that_work(tmp_path):
             peer.close()
     finally:
         host.close()
+
+
+WILDCARD_COMMAND_KEYS = ["hapticbridge/0/omni/*", "hapticbridge/0/*/command", "hapticbridge/**",
+                         "0/*/servo_cf/**", "0/omni/*/geometry_msgs::msg::dds_::WrenchStamped_/**", "**"]
+
+
+@pytest.mark.parametrize("subjects", [("operator",), ()], ids=["command_subjects", "no_subjects"])
+def test_a_wildcard_put_overlapping_a_command_key_commands_nothing(tmp_path, subjects):
+    """Zenoh's access control applies a rule only to keys it includes, and a subscriber
+    receives a wildcard put that overlaps its key: the server takes a command only on its
+    exact key, so an observer's put on hapticbridge/**, ** … is dropped (and counted)."""
+    from hapticbridge.net import cdr
+    ca, ca_cert, ca_key = make_ca(tmp_path, "wild-ca")
+    server_leaf = make_leaf(tmp_path, "server", ca, ca_cert, ca_key)
+    observer = make_leaf(tmp_path, "observer", ca, ca_cert, ca_key)
+
+    class P:
+        pass
+    p = P()
+    p.ca, p.server = ca, server_leaf
+    kw = {"command_subjects": subjects} if subjects else {}
+    dev, srv, ep = served_over_tls(p, **kw)
+    try:
+        wrench = cdr.encode_wrench_stamped(time.time_ns(), (0.0, 0.0, 0.5), (0.0, 0.0, 0.0))
+        native = json.dumps({"op": "servo_cf", "args": [[0.0, 0.0, 0.5]], "kwargs": {}, "n": 1}).encode()
+        payloads = [wrench if "servo_cf" in k or "Wrench" in k else native for k in WILDCARD_COMMAND_KEYS]
+        command_attempt(mtls(observer, connect=(ep,)), WILDCARD_COMMAND_KEYS, payloads, QUIET,
+                        lambda: srv.status()["commands"] > 0, linked=True)
+        assert srv.status()["commands"] == 0, srv.status()
+        assert dev.state().mode != "cf" and dev.measured_cf().tolist() == [0.0, 0.0, 0.0]
+    finally:
+        dev.close()

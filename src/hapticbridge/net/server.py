@@ -288,7 +288,7 @@ class Server:
         I/O thread instead, through a ring channel taken after each tick, kept Zenoh's threads
         off the GIL but cost the round trip a period: the command then waited for the tick
         after its arrival, 1..2 periods instead of 0..1.)"""
-        self._subs.append(self.session.declare_subscriber(key, self._guarded(what, fn)))
+        self._subs.append(self.session.declare_subscriber(key, self._guarded(what, fn, key)))
 
     def _resolve_endpoints(self, port0: bool, configured: tuple[str, ...]) -> tuple[str, ...]:
         """The listening locators: the admin space's (real ports) when a port was 0, else as
@@ -308,9 +308,13 @@ class Server:
         return configured
 
     # -- commands (Zenoh's callback threads) -------------------------------------------------
-    def _guarded(self, what: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+    def _guarded(self, what: str, fn: Callable[[Any], None], key: str = "") -> Callable[[Any], None]:
         def callback(sample: Any) -> None:
             try:
+                # exactly the key: a wildcard put that overlaps it (hapticbridge/**) reaches this
+                # subscriber, and command_subjects' access control does not cover it
+                if key and str(sample.key_expr) != key:
+                    raise NetError(f"published on {str(sample.key_expr)!r}, not the command key {key!r}")
                 fn(sample)
             except Exception as exc:  # noqa: BLE001 - a bad message is counted, never raised
                 self._refused(what, exc)

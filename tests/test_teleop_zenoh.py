@@ -444,3 +444,34 @@ def test_leader_and_follower_processes_over_zenoh():
     assert sum(fs[k] for k in ("malformed", "bad_version", "wrong_kind", "foreign_session",
                                "replayed", "stale")) == 0
     assert "Traceback" not in err + lead.stderr
+
+
+@pytest.mark.parametrize("wild", ["hapticbridge/0/teleop/{ns}/*", "hapticbridge/**", "**"])
+def test_a_wildcard_key_leader_state_is_dropped_not_followed(wild):
+    """A put on a wildcard key overlapping the leader's (which command_subjects' access control
+    does not cover) reaches the follower's subscription: dropped as malformed, never taken."""
+    ep, ns = _endpoint(), _namespace()
+    fl = ZenohLink("follower", listen=ep, namespace=ns, session_timeout=0.3)
+    s = None
+    try:
+        s = open_session(NetOptions(connect=(ep,)))
+        pub = s.declare_publisher(teleop_key(0, ns, "leader"))
+        assert _until(lambda: pub.matching_status)           # linked: the follower's subscription is known
+        wpub = s.declare_publisher(wild.format(ns=ns.strip("/")))
+        payload = encode_state(KIND_LEADER, 0xA, 1, time.time(), 1e-3, (0.3, 0.0, 0.0), (0, 0, 0, 1),
+                               (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, 0.0, 0, FLAG_ENGAGED)
+
+        def polled():
+            wpub.put(payload)
+            fl.poll()
+            return fl.counters["malformed"] >= 3
+
+        assert _until(polled), fl.counters
+        assert fl.counters["accepted"] == 0 and fl.take() is None and fl.session is None
+        assert "not the peer's key" in fl.last_error["malformed"]
+        pub.put(payload)                                      # the exact key still works
+        assert _until(lambda: fl.poll() is not None or fl.counters["accepted"] == 1), fl.counters
+    finally:
+        if s is not None:
+            s.close()
+        fl.close()

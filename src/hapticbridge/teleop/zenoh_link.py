@@ -60,6 +60,9 @@ Payload: one fixed little-endian struct, ``STATE_FORMAT``, 180 bytes::
 Every received sample goes through, in order (drops counted by reason, as the
 UDP link's ``DROP_REASONS``; never acted on):
 
+0. the key: exactly the peer's (``malformed``): a wildcard put overlapping it
+   (``hapticbridge/**``) reaches the subscription, and Zenoh's access control
+   (``command_subjects``) applies only to the keys its rules include;
 1. size and magic (``malformed``), version (``bad_version``);
 2. kind: the other side's (``wrong_kind``);
 3. finite numbers, seq ≥ 1, session ≠ 0 (``malformed``);
@@ -430,9 +433,14 @@ class ZenohLink:
                     break
                 try:
                     data = sample.payload.to_bytes()
+                    key = str(sample.key_expr)
                 except Exception as exc:  # noqa: BLE001 - a payload zenoh cannot hand over
                     self.counters["received"] += 1
                     self._drop("malformed", f"unreadable payload: {exc}")
+                    continue
+                if key != self.peer_key:    # a wildcard put overlapping it: no access control covers it
+                    self.counters["received"] += 1
+                    self._drop("malformed", f"published on {key!r}, not the peer's key {self.peer_key!r}")
                     continue
                 st = self._receive(data, now)
                 if st is not None:

@@ -662,3 +662,96 @@ def test_process_device_serves_from_its_servo_process(typestore):
         dev.close()
         assert srv.closed
         srv.close()
+
+
+# -- the native stream's keepalive repeats (the same n), the I/O thread's death, the commander --
+def native(op: str, args: list, n: int) -> bytes:
+    return json.dumps({"op": op, "args": args, "kwargs": {}, "n": n}).encode()
+
+
+def stays(cond, what: str, seconds: float = 0.2, during=None) -> None:
+    """``cond()`` holds for ``seconds`` (``during()`` called each round, e.g. a repeat sent)."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if during is not None:
+            during()
+        assert cond(), what
+        time.sleep(0.005)
+
+
+def test_a_local_free_after_a_remote_stream_with_keepalive_stays_free():
+    port = free_port()
+    with hb.open("mock://?hand=none") as dev:
+        dev.start()
+        srv = dev.serve(listen=(f"tcp/127.0.0.1:{port}",))
+        with hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}") as r:
+            r.servo_cf([0.0, 0.0, 0.5])
+            wait_for(lambda: dev.controller.mode == "cf", "the remote force applied")
+            dev.free()                           # the local operator stops it
+            stays(lambda: dev.controller.mode == "free", "the local free stays (repeats not re-applied)")
+            assert srv.status()["repeats_ignored"] > 0 and srv.status()["commands"] == 1
+            wait_for(lambda: srv.status()["commander"] == "none", "commander none")
+            r.servo_cf([0.0, 0.0, 0.4])          # a new command (a new n) takes it again
+            wait_for(lambda: dev.controller.mode == "cf", "the new remote command applied")
+
+
+def test_a_repeat_after_the_watchdog_ramped_the_stream_down_does_not_bring_the_force_back():
+    with served("mock://?hand=none") as (dev, srv, client):
+        pub = publisher(client, native_key(0, "/omni", "command"))
+        msg = native("servo_cf", [[0.0, 0.0, 0.8]], 7)
+        pub.put(msg)
+        wait_for(lambda: dev.controller.mode == "cf", "the remote force applied")
+        # the link goes quiet: ramped down, then free
+        wait_for(lambda: dev.controller.mode == "free" and srv.status()["commander"] == "silent",
+                 "the watchdog's free")
+        # the link comes back: the keepalive repeats the same command (the same n)
+        stays(lambda: dev.controller.mode == "free", "the device stays free", during=lambda: pub.put(msg))
+        assert srv.status()["repeats_ignored"] > 0 and srv.status()["commander"] == "silent"
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.8]], 8))     # a new n resumes
+        wait_for(lambda: dev.controller.mode == "cf", "the new command applied")
+        assert srv.status()["commander"] == "remote"
+
+
+def test_an_io_thread_that_dies_frees_the_device_and_refuses_later_commands():
+    with served("mock://?hand=none") as (dev, srv, client):
+        pub = publisher(client, native_key(0, "/omni", "command"))
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.8]], 1))
+        wait_for(lambda: dev.controller.mode == "cf", "the remote force applied")
+
+        def boom(timeout):       # fault injection: the I/O thread's wait fails
+            raise RuntimeError("injected I/O thread failure")
+        srv.ring.wait = boom
+        wait_for(lambda: srv.status()["io_error"], "the I/O thread's death")
+        wait_for(lambda: dev.controller.mode == "free", "the device freed")
+        errors = srv.status()["command_errors"]
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.8]], 2))
+        wait_for(lambda: srv.status()["command_errors"] > errors, "the later command refused")
+        assert "I/O thread died" in srv.status()["last_command_error"]
+        assert dev.controller.mode == "free" and srv.status()["commands"] == 1
+        assert srv.status()["commander"] == "none"
+
+
+def test_the_commander_is_none_after_a_remote_free():
+    with served("mock://?hand=none") as (dev, srv, client):
+        pub = publisher(client, native_key(0, "/omni", "command"))
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.5]], 1))
+        wait_for(lambda: srv.status()["commander"] == "remote", "commander remote")
+        pub.put(native("free", [], 2))
+        wait_for(lambda: srv.status()["commands"] == 2, "the free applied")
+        assert srv.status()["commander"] == "none" and dev.controller.mode == "free"
+
+
+def test_the_remote_stops_its_keepalive_once_the_server_ended_the_stream():
+    port = free_port()
+    with hb.open("mock://?hand=none") as dev:
+        dev.start()
+        srv = dev.serve(listen=(f"tcp/127.0.0.1:{port}",))
+        with hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}") as r:
+            r.servo_cf([0.0, 0.0, 0.5])
+            wait_for(lambda: dev.controller.mode == "cf", "the remote force applied")
+            with r._cmd_lock:         # the keepalive held up (a link gap): the watchdog frees
+                wait_for(lambda: srv.status()["commander"] == "silent" and dev.controller.mode == "free",
+                         "the watchdog's free")
+                wait_for(lambda: r._opstate.get("commander") == "silent", "the remote told")
+            wait_for(lambda: r._active is None, "the keepalive stopped")
+            stays(lambda: dev.controller.mode == "free", "the device stays free")

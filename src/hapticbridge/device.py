@@ -107,6 +107,9 @@ class Device:
             transport.close()
             raise
         self._lock = threading.RLock()
+        # held while a command is set (local methods, and a Server's compare-and-set: its
+        # watchdog never overwrites a local command, nor takes one for the remote's)
+        self._command_lock = threading.RLock()
         self._started = False
         self._closed = False
         self._servers: list = []     # net.server.Server instances serving this device (closed first)
@@ -345,14 +348,16 @@ class Device:
     def clear_fault(self) -> None:
         """Clear a latched fault; the device comes back in ``free`` mode (zero force)."""
         self._check_open("clear_fault()")
-        self.pipeline.clear_fault()
+        with self._command_lock:
+            self.pipeline.clear_fault()
 
     # -- commanding -----------------------------------------------------------
     # the commands' checks and calls are view.py's command_*, shared with the ServoView
     def servo_cf(self, force: Sequence[float]) -> None:
         """Command a tip force (N, base frame), clamped to the device's limit."""
         self._check_open("servo_cf()")
-        command_cf(self.controller, self.safety, force)
+        with self._command_lock:
+            command_cf(self.controller, self.safety, force)
 
     def servo_cp(self, position: Sequence[float], stiffness: Optional[float] = None,
                  damping: Optional[float] = None, clamp: bool = False, **options) -> None:
@@ -368,7 +373,8 @@ class Device:
         self._check_open("servo_cp()")
         with self.pipeline.lock:   # the present angles pick θ1 on the base axis (none before a reading)
             hint = tuple(self.pipeline.q) if self.pipeline.measured else None
-        command_cp(self.controller, self.safety, position, hint, stiffness, damping, clamp, options)
+        with self._command_lock:
+            command_cp(self.controller, self.safety, position, hint, stiffness, damping, clamp, options)
 
     def servo_jp(self, q: Sequence[float], kp: Optional[float] = None, kd: Optional[float] = None,
                  **options) -> None:
@@ -376,24 +382,28 @@ class Device:
         Further ``options`` go to ``Controller.set_jp`` (``clamp``, ``velocity``, ``speed``, ``accel``);
         another option raises CommandError naming the accepted ones."""
         self._check_open("servo_jp()")
-        command_jp(self.controller, self.safety, q, kp, kd, options)
+        with self._command_lock:
+            command_jp(self.controller, self.safety, q, kp, kd, options)
 
     def servo_jf(self, torque: Sequence[float]) -> None:
         """Command joint torques directly (N·m), clamped to the motor limits."""
         self._check_open("servo_jf()")
-        command_jf(self.controller, self.safety, torque)
+        with self._command_lock:
+            command_jf(self.controller, self.safety, torque)
 
     def free(self) -> None:
         """No force: the stylus moves freely."""
         self._check_open("free()")
-        self.controller.free()
+        with self._command_lock:
+            self.controller.free()
 
     def hold(self) -> None:
         """Hold the present pose."""
         self._check_open("hold()")
         with self.pipeline.lock:   # before the first tick: wherever that tick finds the arm
             q = tuple(self.pipeline.q) if self.pipeline.tick else None
-        self.controller.hold(q)
+        with self._command_lock:
+            self.controller.hold(q)
 
     def on_tick(self, fn: Optional[Callable[[ServoView], Any]]) -> None:
         """Call ``fn(view)`` every tick on the servo thread; it returns a tip

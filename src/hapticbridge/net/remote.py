@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import threading
 import time
 from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence
@@ -54,6 +55,9 @@ LATENCY_WINDOW = 16384
 #: once the serving node's liveliness token is gone, this much silence (s) is a lost device
 #: (not ``timeout``: the server said it left, or its link closed)
 GONE_SILENCE = 0.25
+#: operating_state's commander "silent" stops the keepalive of a command sent longer ago than
+#: this (s): a "silent" from before the server took a newer command arrives within a round trip
+SILENT_MARGIN = 0.25
 #: received state samples waiting for this process (1 s at 1 kHz); older ones are dropped
 STATE_QUEUE = 1024
 
@@ -233,13 +237,16 @@ class RemoteDevice:
         self._n_latency = 0
         self._opstate: dict = {}
         self._gone: Optional[tuple[float, str]] = None   # (when, node name): a node token deleted
-        self._server_zid: Optional[str] = None    # the serving session's id (the info reply's replier)
         self._taps: tuple = ()
         self._view = _StreamView()
         # commands (the calling threads and the keepalive thread)
         self._cmd_lock = threading.Lock()
-        self._n = 0
+        # the command counter starts at random: a server takes the same payload again (the same
+        # n) for a keepalive repeat, so a new device (another process, a restart) must not
+        # replay an earlier one's first messages byte for byte
+        self._n = int.from_bytes(os.urandom(6), "big")
         self._active: Optional[bytes] = None    # the servo command the keepalive re-publishes
+        self._active_t = -math.inf       # monotonic time it was first published
         self._commanded = False          # a command of this process may be in force (not freed)
         self._sent = self._keepalives = self._ka_errors = 0
         self._ka_wake = threading.Event()
@@ -286,8 +293,7 @@ class RemoteDevice:
         # the state stream waits in a ring channel on Zenoh's side (no Python callback at the tick
         # rate on Zenoh's threads: its link never waits for this process's GIL); one thread here
         # takes it; a backlog past STATE_QUEUE drops the oldest, counted as lost by the tick gap
-        self._state_key = self._key("state")
-        state = s.declare_subscriber(self._state_key, zenoh.handlers.RingChannel(STATE_QUEUE))
+        state = s.declare_subscriber(self._key("state"), zenoh.handlers.RingChannel(STATE_QUEUE))
         self._rx_thread = threading.Thread(target=self._rx_loop, args=(state.recv,), daemon=True,
                                            name=f"hapticbridge-remote-rx {self.namespace}")
         self._rx_thread.start()
@@ -367,11 +373,7 @@ class RemoteDevice:
             for reply in replies:
                 ok = reply.ok
                 if ok is not None:
-                    got = dict(json.loads(bytes(ok.payload.to_bytes())))
-                    rid = reply.replier_id      # an EntityGlobalId (zid, eid)
-                    if leaf == "info" and rid is not None:
-                        self._server_zid = str(getattr(rid, "zid", rid)).lower()
-                    return got
+                    return dict(json.loads(bytes(ok.payload.to_bytes())))
         except Exception:  # noqa: BLE001 - a closed session, a malformed reply: no answer
             return None
         return None
@@ -398,9 +400,7 @@ class RemoteDevice:
 
     def _on_state(self, sample: Any) -> None:
         data = sample.payload.to_bytes()
-        # exactly the state key: a wildcard put overlapping it (hapticbridge/**) reaches this
-        # subscription too; and a sample whose tick is not past the newest is counted, not taken
-        if len(data) != SLOT_SIZE or str(sample.key_expr) != self._state_key:
+        if len(data) != SLOT_SIZE:
             self._bad += 1
             return
         v = _unpack(data)
@@ -421,7 +421,6 @@ class RemoteDevice:
                     self._lost += (tick - last) // self._every - 1
                 elif tick <= last:
                     self._reordered += 1
-                    return
             self._tick = tick
             self._received += 1
             self._last = v
@@ -442,20 +441,10 @@ class RemoteDevice:
 
     def _on_node(self, sample: Any) -> None:
         import zenoh
-        if sample.kind != zenoh.SampleKind.DELETE:
-            return
-        from .ros2 import parse_token
-        try:        # the serving session's node only: any other node of the namespace may leave
-            tok = parse_token(str(sample.key_expr))
-        except Exception:  # noqa: BLE001 - not a node token of ours to judge
-            return
-        if self._server_zid is not None and str(tok["session_id"]).lower() == self._server_zid:
-            self._gone = (time.monotonic(), str(tok["node_name"]))
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._gone = (time.monotonic(), str(sample.key_expr).rsplit("/", 1)[-1])
 
     def _on_opstate(self, sample: Any) -> None:
-        if "*" in str(sample.key_expr):     # a wildcard put (any type hash is taken, no wildcard)
-            self._bad += 1
-            return
         try:
             from .cdr import decode_string
             state = json.loads(decode_string(bytes(sample.payload.to_bytes())))
@@ -488,6 +477,9 @@ class RemoteDevice:
             with self._cmd_lock:
                 if self._active is not msg:          # replaced or freed meanwhile
                     continue
+                if self._stream_ended():    # the server ended it: repeats would be ignored there
+                    self._active = None
+                    continue
                 if last is not None and last[_FAULT]:    # faulted: the device came back in free mode
                     self._active = None
                     continue
@@ -502,6 +494,17 @@ class RemoteDevice:
         """Seconds since the server was last heard (a tick, or operating_state: the server
         re-publishes it at least every 100 ms, also while its device does not tick)."""
         return time.monotonic() - self._last_heard
+
+    def _stream_ended(self) -> bool:
+        """Whether the server ended the active command's stream: the link is lost (DeviceLost), or
+        operating_state says commander "silent" (its watchdog ramped it down) for a command sent
+        more than SILENT_MARGIN s ago (a "silent" sent before the server took a new command
+        arrives within one round trip of sending it). The keepalive then stops: a repeat (the
+        same ``n``) would not resume it; a new command does."""
+        if self._lost_message() is not None:
+            return True
+        return (self._opstate.get("commander") == "silent"
+                and time.monotonic() - self._active_t > SILENT_MARGIN)
 
     def _lost_message(self) -> Optional[str]:
         """The link-lost text once the server has been silent for ``timeout`` s (or for
@@ -777,6 +780,7 @@ class RemoteDevice:
             msg = json.dumps({"op": op, "args": list(args), "kwargs": kwargs, "n": self._n},
                              allow_nan=False).encode()
             self._active = msg if keep else None
+            self._active_t = time.monotonic()
             self._pub.put(msg)
             self._sent += 1
             if op != "clear_fault":             # whether a command of ours may be in force

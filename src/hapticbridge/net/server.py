@@ -31,6 +31,7 @@ methods), then ``free()``; operating_state then says commander "silent".
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -213,6 +214,10 @@ class Server:
         self._stream: Optional[tuple] = None   # (op, args, kwargs) of the remote servo_* stream
         self._target: Any = None     # the controller's command our last remote or ramp command set
         self._ramp_start: Optional[float] = None
+        self._stream_msg: Optional[bytes] = None   # the native stream's last new command (its n)
+        self.repeats = 0             # native keepalive repeats that refreshed a live stream
+        self.repeats_ignored = 0     # repeats of a stream that had ended (ramped, freed, overridden)
+        self._io_dead: Optional[str] = None   # the I/O thread's death: no watchdog, commands refused
         self._cmd_lock = threading.RLock()
         self._closed = False
         self._close_lock = threading.Lock()
@@ -325,20 +330,48 @@ class Server:
             self.command_errors += 1
             self.last_command_error = f"{what}: {type(exc).__name__}: {exc}"
 
-    def _apply(self, op: str, args: tuple = (), kwargs: Optional[dict] = None) -> None:
-        """Apply one remote command through the device's own method (raises when refused)."""
+    def _dev_lock(self) -> Any:
+        """The device's command lock (held while a command is set, local or ours), so that
+        checking the active command and setting ours is one step; a no-op without one."""
+        lock = getattr(self.dev, "_command_lock", None)
+        return lock if lock is not None else contextlib.nullcontext()
+
+    def _apply(self, op: str, args: tuple = (), kwargs: Optional[dict] = None,
+               msg: Optional[bytes] = None) -> None:
+        """Apply one remote command through the device's own method (raises when refused).
+        ``msg``: a native command's payload; the same payload again (the sender's keepalive:
+        the same ``n``) is a repeat, never applied: it only keeps its stream alive while that
+        stream is live and still the device's active command; after the stream ended (ramped
+        down, freed, commanded locally) a repeat is ignored (counted in ``repeats_ignored``)."""
         kwargs = kwargs or {}
         with self._cmd_lock:
             if self._closed:
                 return
-            getattr(self.dev, op)(*args, **kwargs)
-            self._target = self._command()
+            if self._io_dead is not None:
+                raise CommandError(f"refused: the server's I/O thread died ({self._io_dead}): no "
+                                   f"watchdog would end a remote command; close and serve again")
+            if msg is not None and msg == self._stream_msg:
+                with self._dev_lock():
+                    live = self._stream is not None and self._ramp_start is None and self._ours()
+                if live:
+                    self._last_cmd = time.monotonic()
+                    self.repeats += 1
+                else:
+                    self.repeats_ignored += 1
+                return
+            with self._dev_lock():     # no local command between ours and reading it back
+                getattr(self.dev, op)(*args, **kwargs)
+                self._target = self._command()
             self.commands += 1
             self._last_cmd = time.monotonic()
             self._stream = (op, args, kwargs) if op in STREAMS else None
+            if msg is not None and op in STREAMS:
+                self._stream_msg = msg
             self._ramp_start = None
-            self.commander = "remote"
-            self.message = None
+            # a stream is the remote's until it ends; free / hold / clear_fault leave no stream
+            # for the watchdog to keep (a remote hold holds on with no keepalive): "none"
+            self.commander = "remote" if op in STREAMS else "none"
+            self.message = None if op in STREAMS or op == "free" else f"remote {op}"
 
     def _payload(self, sample: Any) -> bytes:
         return bytes(sample.payload.to_bytes())
@@ -395,7 +428,11 @@ class Server:
             raise CommandError(f"command: op {op!r} is not one of {', '.join(NATIVE_OPS)}")
         if not isinstance(args, list) or not isinstance(kwargs, dict):
             raise CommandError("command: args must be a list and kwargs an object")
-        self._apply(op, tuple(args), {str(k): v for k, v in kwargs.items()})
+        n = msg.get("n")
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int)):
+            raise CommandError(f"command: n must be an int (the sender's counter), got {n!r}")
+        self._apply(op, tuple(args), {str(k): v for k, v in kwargs.items()},
+                    raw if n is not None else None)
 
     # -- the watchdog (I/O thread) --------------------------------------------------------
     def _command(self) -> Any:
@@ -413,7 +450,20 @@ class Server:
         timeout = self.command_timeout
         if timeout is None or self._stream is None:
             return
-        with self._cmd_lock:
+        try:
+            self._watchdog_step(now, timeout)
+        except Exception as exc:  # noqa: BLE001 - the watchdog itself failed: end the stream
+            with self._cmd_lock:
+                self._stream = None
+                self._ramp_start = None
+                self.last_command_error = f"watchdog: {type(exc).__name__}: {exc}"
+            try:
+                self.dev.free()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def _watchdog_step(self, now: float, timeout: float) -> None:
+        with self._cmd_lock, self._dev_lock():    # compare-and-set: a local command stays
             stream = self._stream
             if stream is None or now - self._last_cmd <= timeout or self._closed:
                 return
@@ -580,27 +630,43 @@ class Server:
                 if stopping:
                     break
                 now = time.monotonic()
-                self._watchdog(now)
-                if (self.commander, self.message) != os_key[2:]:
-                    os_key = (os_key[0], os_key[1], self.commander, self.message)
-                    os_bytes = cdr.encode_string(self._operating_state(os_key, last_t, last_n))
-                    os_ns = last_ns
-                    os_last = -math.inf
-                if now - os_last >= STATE_PERIOD:
-                    os_seq += 1
-                    t_os.put(os_bytes, attachment=att_os(os_seq, os_ns))
-                    os_last = now
-                    self.published += 1
+                self._watchdog(now)      # first, and whatever publishing does after it
+                try:
+                    if (self.commander, self.message) != os_key[2:]:
+                        os_key = (os_key[0], os_key[1], self.commander, self.message)
+                        os_bytes = cdr.encode_string(self._operating_state(os_key, last_t, last_n))
+                        os_ns = last_ns
+                        os_last = -math.inf
+                    if now - os_last >= STATE_PERIOD:
+                        os_seq += 1
+                        t_os.put(os_bytes, attachment=att_os(os_seq, os_ns))
+                        os_last = now
+                        self.published += 1
+                except Exception as exc:  # noqa: BLE001 - a failed put: counted, the thread goes on
+                    self.publish_errors += 1
+                    self.last_publish_error = f"operating_state: {type(exc).__name__}: {exc}"
                 self.io_cpu_s = thread_time()
         except BaseException as exc:  # noqa: BLE001 - kept for status(); the subscribers see silence
-            self.io_error = f"{type(exc).__name__}: {exc}"
-            with self._cmd_lock:        # no watchdog any more: a remote stream in force ends here
-                stream, self._stream = self._stream, None
-                if stream is not None and self._ours():
-                    try:
-                        self.dev.free()
-                    except Exception:  # noqa: BLE001
-                        pass
+            self._io_died(exc)
+
+    def _io_died(self, exc: BaseException) -> None:
+        """The I/O thread's end by an error: no watchdog any more, so later remote commands are
+        refused (counted, ``last_command_error`` says why) and a remote command in force ends."""
+        self.io_error = f"{type(exc).__name__}: {exc}"
+        with self._cmd_lock, self._dev_lock():
+            self._io_dead = self.io_error
+            stream, self._stream = self._stream, None
+            self._ramp_start = None
+            remote = stream is not None or self.commander == "remote"
+            if remote and self._ours():
+                try:
+                    self.dev.free()
+                except Exception:  # noqa: BLE001
+                    pass
+            if self.commander != "none":
+                self.commander = "none"
+                self.message = "the server's I/O thread died: remote commands refused, device freed"
+
 
     def _operating_state(self, key: tuple, t: float, tick: int) -> str:
         from ..control import MODE_NAMES
@@ -659,7 +725,7 @@ class Server:
         the last remote command (s, None before one), the I/O thread's error, the endpoints."""
         age = time.monotonic() - self._last_cmd
         return {"published": self.published, "rows": self.rows, "dropped": self.dropped,
-                "commands": self.commands,
+                "commands": self.commands, "repeats": self.repeats, "repeats_ignored": self.repeats_ignored,
                 "command_errors": self.command_errors, "last_command_error": self.last_command_error,
                 "commander": self.commander, "message": self.message,
                 "last_command_age": age if math.isfinite(age) else None,

@@ -646,6 +646,31 @@ def test_the_ring_counts_what_it_overwrote():
         dev.remove_tap(tap)
 
 
+
+def test_read_filled_is_fill_orientation_of_read_in_one_copy():
+    """The I/O thread's read: the row and its quaternion as fill_orientation gives them (the
+    row's bytes, the quaternion continuous from row to row); an overwritten row is None."""
+    from hapticbridge.net.ring import fill_orientation
+    with hb.open("mock://?realtime=0") as dev:
+        ring = TickRing(64)
+        tap = ring.make_tap(orientation=False)
+        dev.add_tap(tap)
+        dev.servo_cf([0.3, -0.2, 0.1])
+        dev.run(0.05)
+        dev.remove_tap(tap)
+        newest = ring.head - 1
+        a, b = [0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]
+        for n in range(newest - 40, newest + 1):
+            want_raw, want_v = fill_orientation(ring.read(n), a, dev.model)
+            got = ring.read_filled(n, b, dev.model)
+            assert got is not None
+            raw, v = got
+            assert raw == want_raw and b == a == list(want_v[ROW["orientation"]])
+            assert v[:ROW["orientation"].start] == want_v[:ROW["orientation"].start]
+            assert math.isclose(sum(x * x for x in b), 1.0)
+        assert ring.read_filled(newest - 64, b, dev.model) is None
+        assert ring.read_filled(newest + 1, b, dev.model) is None
+
 @pytest.mark.slow
 def test_process_device_serves_from_its_servo_process(typestore):
     with served(process=True) as (dev, srv, client):

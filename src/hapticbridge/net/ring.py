@@ -35,6 +35,9 @@ del _i, _f
 
 _ORIENTATION = struct.Struct("<4d")
 _OR_AT = 8 * ROW["orientation"].start      # byte offset of the quaternion in a row
+_UNPACK_FROM = SLOT_STRUCT.unpack_from
+_INDEX = struct.Struct("<q")
+_Q, _G = ROW["q"].start, ROW["gimbal"].start
 
 
 def fill_orientation(row: bytes, quat: list, model: Any) -> tuple[bytes, tuple]:
@@ -135,6 +138,24 @@ class TickRing:
         if int.from_bytes(raw[:8], "little", signed=True) != n:
             return None
         return raw
+
+    def read_filled(self, n: int, quat: list, model: Any) -> Optional[tuple[bytes, tuple]]:
+        """``fill_orientation(read(n), ...)`` in one unpack and one copy: the row of tick ``n``
+        unpacked in place, its stylus quaternion (continuous with ``quat``, updated in place)
+        written into the ring's row, then the row copied out. Returns (row bytes, the values
+        as unpacked: their orientation the NaN the tap wrote, ``quat`` holds it), or None
+        when the row was overwritten or never written (as ``read``)."""
+        off = (n % self.capacity) * ROW_SIZE
+        buf = self.buf
+        v = _UNPACK_FROM(buf, off)
+        if v[0] != n:
+            return None
+        stylus_quaternion_continuous(quat, v[_Q], v[_Q + 1], v[_Q + 2], v[_G], v[_G + 1], v[_G + 2], model)
+        _ORIENTATION.pack_into(buf, off + _OR_AT, quat[0], quat[1], quat[2], quat[3])
+        raw = bytes(self.view[off:off + ROW_SIZE])    # one copy (the GIL: never half a pack)
+        if raw[:8] != _INDEX.pack(n):      # overwritten meanwhile (the tap wrote tick n + capacity)
+            return None
+        return raw, v
 
     def close(self) -> None:
         self.wake()

@@ -41,7 +41,7 @@ import time
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 from ..errors import CommandError, HapticBridgeError
-from .ring import ROW, TickRing, fill_orientation
+from .ring import ROW, TickRing
 from .session import NetError, NetOptions, build_config, is_loopback, open_session, parse_endpoint
 
 __all__ = ["Server", "ServerProxy", "OUT_TOPICS", "IN_TOPICS", "NATIVE_OPS", "STATE_COMMANDS",
@@ -527,7 +527,7 @@ class Server:
         from ..control import MODE_CODES
         ring = self.ring
         cdr, ros2 = self._cdr, self._ros2
-        fill = fill_orientation
+        read = ring.read_filled
         quat = [0.0, 0.0, 0.0, 1.0]     # the stylus quaternion, continuous from row to row
         model = self.dev.model
         topics = self._topics
@@ -537,10 +537,13 @@ class Server:
         state_put, state_att = self._state_pub.put, ros2.attachment_encoder(self._state_gid)
         att_cp, att_cf, att_js, att_cv, att_bt, att_os = (t_cp.att, t_cf.att, t_js.att, t_cv.att,
                                                           t_bt.att, t_os.att)
+        put_cf, put_cp, put_js, put_cv, put_bt, put_os = (t_cf.put, t_cp.put, t_js.put, t_cv.put,
+                                                          t_bt.put, t_os.put)
+        e_cf, e_cp, e_js, e_cv, e_bt = t_cf.every, t_cp.every, t_js.every, t_cv.every, t_bt.every
         names = ros2.JOINT_NAMES
         zero3 = (0.0, 0.0, 0.0)
-        Q, QD, P, V, OR, F, TQ = (ROW["q"], ROW["qd"], ROW["position"], ROW["velocity"],
-                                  ROW["orientation"], ROW["force"], ROW["torque"])
+        Q, QD, P, V, F, TQ = (ROW["q"], ROW["qd"], ROW["position"], ROW["velocity"],
+                              ROW["force"], ROW["torque"])
         T, BT, FC, MC, HT = (ROW["t"].start, ROW["buttons"].start, ROW["fault_code"].start,
                              ROW["mode_code"].start, ROW["host_t"].start)
         enc_js, enc_cp, enc_tw = cdr.encode_joint_state, cdr.encode_pose_stamped, cdr.encode_twist_stamped
@@ -555,7 +558,9 @@ class Server:
         os_bytes = cdr.encode_string(self._operating_state(os_key, st.t, st.tick))
         os_ns = time.time_ns()
         last_t, last_n, last_ns = st.t, st.tick, os_ns
-        thread_time = time.thread_time
+        fc_seen: Any = None     # the last row's raw fault and mode codes (os_key rebuilt on a change)
+        mc_seen: Any = None
+        thread_time, monotonic = time.thread_time, time.monotonic
         try:
             drain_end = math.inf
             while True:
@@ -578,46 +583,51 @@ class Server:
                             break
                         n = next_n
                         next_n += 1
-                        raw = ring.read(n)
-                        if raw is None:
-                            self.dropped += 1
-                            continue
                         try:
-                            raw, v = fill(raw, quat, model)     # the orientation, off the servo thread
+                            got = read(n, quat, model)     # the orientation, off the servo thread
+                            if got is None:
+                                self.dropped += 1
+                                continue
+                            raw, v = got
                             ns = int(v[HT] * 1e9)
                             put = 0
-                            # the native stream and measured_cp first: what remote devices and
-                            # followers wait for
+                            # latency-critical first: measured_cf (a remote commander's round
+                            # trip waits for it) and measured_cp (followers), then the native
+                            # stream (remote devices), then the rest
+                            if n % e_cf == 0:
+                                put_cf(enc_wr(ns, v[F], zero3), attachment=att_cf(n // e_cf, ns))
+                                put += 1
+                            if n % e_cp == 0:
+                                put_cp(enc_cp(ns, v[P], quat), attachment=att_cp(n // e_cp, ns))
+                                put += 1
                             if n % every_state == 0:
                                 state_put(raw, attachment=state_att(n, ns))
                                 put += 1
-                            if n % t_cp.every == 0:
-                                t_cp.put(enc_cp(ns, v[P], v[OR]), attachment=att_cp(n // t_cp.every, ns))
+                            if n % e_js == 0:
+                                put_js(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att_js(n // e_js, ns))
                                 put += 1
-                            if n % t_cf.every == 0:
-                                t_cf.put(enc_wr(ns, v[F], zero3), attachment=att_cf(n // t_cf.every, ns))
+                            if n % e_cv == 0:
+                                put_cv(enc_tw(ns, v[V], zero3), attachment=att_cv(n // e_cv, ns))
                                 put += 1
-                            if n % t_js.every == 0:
-                                t_js.put(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att_js(n // t_js.every, ns))
-                                put += 1
-                            if n % t_cv.every == 0:
-                                t_cv.put(enc_tw(ns, v[V], zero3), attachment=att_cv(n // t_cv.every, ns))
-                                put += 1
-                            if n % t_bt.every == 0:
+                            if n % e_bt == 0:
                                 b = int(v[BT])
-                                t_bt.put(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att_bt(n // t_bt.every, ns))
+                                put_bt(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att_bt(n // e_bt, ns))
                                 put += 1
-                            key = (int(v[FC]), int(v[MC]), self.commander, self.message)
-                            if key != os_key:
-                                os_key = key
-                                os_bytes = cdr.encode_string(self._operating_state(key, v[T], n))
-                                os_last = -math.inf
-                                os_ns = ns
+                            fc, mc = v[FC], v[MC]
+                            if fc != fc_seen or mc != mc_seen or self.commander is not os_key[2] \
+                                    or self.message is not os_key[3]:
+                                fc_seen, mc_seen = fc, mc
+                                key = (int(fc), int(mc), self.commander, self.message)
+                                if key != os_key:
+                                    os_key = key
+                                    os_bytes = cdr.encode_string(self._operating_state(key, v[T], n))
+                                    os_last = -math.inf
+                                    os_ns = ns
                             last_t, last_n, last_ns = v[T], n, ns
-                            now = time.monotonic()
+                            now = monotonic()
                             if now - os_last >= STATE_PERIOD:
                                 os_seq += 1
-                                t_os.put(os_bytes, attachment=att_os(os_seq, os_ns))
+                                put_os(os_bytes, attachment=att_os(os_seq, os_ns))
                                 os_last = now
                                 put += 1
                             self.published += put

@@ -316,7 +316,10 @@ def test_command_subjects_build_zenohs_access_control_for_the_domain_and_namespa
     acl = get(build_config(mtls(pki.server, domain=3, namespace="/lab/omni", command_subjects=("op1", "op2"))),
               "access_control")
     assert acl["enabled"] is True
-    assert {tuple(r["key_exprs"]) for r in acl["rules"]} == {command_keys(3, "/lab/omni")}
+    # every key: a rule on command_keys(3, "/lab/omni") alone misses a wildcard put overlapping them
+    assert {tuple(r["key_exprs"]) for r in acl["rules"]} == {("**",)}
+    assert {(r["permission"], tuple(r["messages"]), tuple(r["flows"])) for r in acl["rules"]} == {
+        ("deny", ("put", "delete"), ("ingress",)), ("allow", ("put", "delete"), ("ingress",))}
     assert [s.get("cert_common_names") for s in acl["subjects"]] == [None, ["op1", "op2"]]
 
 
@@ -532,5 +535,64 @@ def test_a_wildcard_put_overlapping_a_command_key_commands_nothing(tmp_path, sub
                         lambda: srv.status()["commands"] > 0, linked=True)
         assert srv.status()["commands"] == 0, srv.status()
         assert dev.state().mode != "cf" and dev.measured_cf().tolist() == [0.0, 0.0, 0.0]
+    finally:
+        dev.close()
+
+
+def test_command_subjects_refuse_an_observers_wildcard_put_and_still_let_it_read(tmp_path):
+    """The access control (on every key) stops an observer's put on a wildcard key overlapping
+    the command keys before the session's subscribers; the observer still reads, queries, and
+    opens a remote device; the operator still commands."""
+    import hapticbridge as hb
+    ca, ca_cert, ca_key = make_ca(tmp_path, "acl-wild-ca")
+    srv = make_leaf(tmp_path, "server", ca, ca_cert, ca_key)
+    operator = make_leaf(tmp_path, "operator", ca, ca_cert, ca_key, common_name="operator")
+    observer = make_leaf(tmp_path, "observer", ca, ca_cert, ca_key, common_name="observer")
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    session = open_session(NetOptions(tls_ca=ca, tls_cert=srv.cert, tls_key=srv.key, domain=0, namespace="/omni",
+                                      listen=(ep,), command_subjects=("operator",)))
+    got: list = []
+    try:
+        for k in command_keys(0, "/omni"):
+            session.declare_subscriber(k, lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+        state = session.declare_publisher("hapticbridge/0/omni/state")
+        session.declare_queryable("hapticbridge/0/omni/info", lambda q: q.reply(q.key_expr, b"{}"))
+
+        def attempt(leaf, keys, until_all):
+            peer = open_session(mtls(leaf, connect=(ep,)))
+            try:
+                seen: list = []
+                peer.declare_subscriber("hapticbridge/0/omni/state", lambda s: seen.append(1))
+                pubs = [peer.declare_publisher(k) for k in keys]
+                tag = uuid.uuid4().hex.encode()
+
+                def step():
+                    for p in pubs:
+                        p.put(tag)
+                    state.put(b"s")
+
+                assert wait_for(lambda: seen, DEADLINE, step), "the peer never read the state"
+                replies = [r for r in peer.get("hapticbridge/0/omni/info", timeout=DEADLINE) if r.ok is not None]
+                assert replies, "the peer's query had no answer"
+                arrived = lambda: {k for k, v in got if v == tag}   # noqa: E731
+                wait_for(lambda: bool(arrived()), DEADLINE if until_all else QUIET, step)
+                return arrived()
+            finally:
+                peer.close()
+
+        assert attempt(observer, WILDCARD_COMMAND_KEYS, False) == set()
+        assert attempt(operator, ["hapticbridge/0/omni/command"], True) == {"hapticbridge/0/omni/command"}
+    finally:
+        session.close()
+    # a served device under command_subjects: an observer's remote device reads it
+    p = type("P", (), {})()
+    p.ca, p.server = ca, srv
+    dev, _, dep = served_over_tls(p, command_subjects=("operator",))
+    try:
+        url = (f"zenoh:/omni?connect={dep}&tls-ca={observer.ca}&tls-cert={observer.cert}&tls-key={observer.key}"
+               f"&timeout={DEADLINE}&keepalive=0")
+        with hb.open(url) as remote:
+            assert remote.state().tick > 0 and remote.info().model
     finally:
         dev.close()

@@ -13,7 +13,8 @@ scouting) is refused unless every link it can open is mutually authenticated
 TLS, or the caller says ``insecure=True`` (then a warning is logged). A remote
 force command is a safety matter: plaintext on a LAN lets anyone who reaches the
 port command the motors. ``command_subjects`` adds Zenoh's access control so
-that only those certificate common names may publish on the command keys.
+that only those certificate common names may publish into the session (the
+command keys among them); the others still read.
 """
 from __future__ import annotations
 
@@ -130,10 +131,11 @@ class NetOptions:
     the options given override it (``mode`` "peer" and ``multicast`` False, the defaults, leave
     the file's own values; the bridge never keeps Zenoh's built-in listen-everywhere default);
     ``multicast``: multicast scouting (off by default);
-    ``command_subjects``: certificate common names allowed to publish on the command keys
-    (``command_keys``), enforced by Zenoh's access control on this session; everyone else
-    may still subscribe; ``insecure``: allow links off this machine that are not mutually
-    authenticated TLS (a logged warning); ``extra``: (config key, JSON value) pairs applied
+    ``command_subjects``: certificate common names allowed to publish (put/delete) into this
+    session, the command keys (``command_keys``) among them, enforced by Zenoh's access control
+    on this session (on every key: a rule on the command keys alone misses a wildcard put
+    overlapping them); everyone else may still subscribe and query; ``insecure``: allow
+    links off this machine that are not mutually authenticated TLS (a logged warning); ``extra``: (config key, JSON value) pairs applied
     last."""
 
     listen: tuple[str, ...] = ()
@@ -265,9 +267,13 @@ def _clean(exc: BaseException) -> str:
 
 
 def _acl(options: NetOptions) -> dict:
-    """Zenoh access control: ingress put/delete on the command keys denied to every transport
-    but those whose certificate common name is one of ``options.command_subjects``."""
-    keys = list(command_keys(options.domain, options.namespace))
+    """Zenoh access control: ingress put/delete denied to every transport but those whose
+    certificate common name is one of ``options.command_subjects``, on every key (``**``):
+    Zenoh applies a rule only to a message whose key the rule's keys include, so a rule on the
+    command keys alone misses a wildcard put that overlaps them (``hapticbridge/**``), which a
+    command subscriber still receives. The commanders may put anywhere; everyone reads
+    (subscriptions, queries, replies, liveliness stay allowed)."""
+    keys = ["**"]
     msgs = ["put", "delete"]
     return {
         "enabled": True,

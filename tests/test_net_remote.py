@@ -537,3 +537,100 @@ def test_the_contract_stream_from_any_publisher_counts_gaps_and_bad_samples():
         pub.undeclare()
     finally:
         session.close()
+
+
+def test_another_nodes_token_leaving_the_namespace_is_not_the_server_leaving():
+    """Only the serving session's node token (its zid: the info reply's replier) leaving is the
+    server gone: a foreign peer's node of the same name in the namespace may come and go."""
+    from hapticbridge.net import ros2
+    with serving() as (dev, srv, url):
+        r = hb.open(url + "&timeout=60&keepalive=0")
+        try:
+            r.run(0.02)
+            # another session's node token (its zid in the key), routed by the server's session
+            key = ros2.node_token(0, "1234abcd", 0, "/omni", "hapticbridge")
+            token = srv.session.liveliness().declare_token(key)
+
+            def seen() -> bool:
+                return any(rep.ok is not None for rep in r._session.liveliness().get(key, timeout=0.5))
+            wait_for(seen, "the foreign token at the remote")
+            token.undeclare()
+            wait_for(lambda: not seen(), "the foreign token gone at the remote")
+            time.sleep(0.1)                                  # its DELETE reached the subscriber
+            assert r._gone is None                           # not taken for the server leaving
+            assert r.fault is None and r.run(0.02).tick > 0
+        finally:
+            r.close()
+
+
+def test_a_reordered_older_state_or_a_wildcard_key_state_is_counted_not_taken():
+    """A state sample whose tick is not past the newest is counted as reordered and does not
+    replace it; one put on a wildcard key overlapping the state key is a bad sample."""
+    import json
+    import threading
+
+    from hapticbridge.net import ros2
+    from hapticbridge.net.server import native_key
+    from hapticbridge.net.session import NetOptions, open_session
+    from hapticbridge.recording.layout import FIELDS, SLOT_STRUCT
+    port = free_port()
+    session = open_session(NetOptions(listen=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        pub = session.declare_publisher(native_key(0, "/omni", "state"))
+        wild = session.declare_publisher("hapticbridge/0/omni/*")
+        info = {"info": {"url": "mock://", "transport": "mock", "model": "OMNI", "clock": "host"},
+                "model": "OMNI", "limits": {"max_force": 3.3, "max_stiffness": 2800.0, "max_damping": 20.0},
+                "period": 0.001, "clock": "host", "url": "mock://", "command_timeout": 0.05, "version": "x"}
+        q = session.declare_queryable(native_key(0, "/omni", "info"),
+                                      lambda query: query.reply(query.key_expr, json.dumps(info)))
+        q0 = [0.0, 0.35, 0.35]
+        p0 = list(kin.fk(q0))
+
+        def slot(tick: int) -> bytes:
+            values = {"t": tick * 0.001, "tick": tick, "seq": tick, "raw": [0.0] * 3, "raw_gimbal": [0.0] * 3,
+                      "q": q0, "qd": [0.0] * 3, "position": p0, "velocity": [0.0] * 3, "gimbal": [0.0] * 3,
+                      "orientation": [0.0, 0.0, 0.0, 1.0], "buttons": 1, "force": [0.0] * 3,
+                      "torque": [0.0] * 3, "fault_code": 0, "mode_code": 0, "status": 0, "host_t": time.time()}
+            flat = [tick]
+            for f in FIELDS:
+                v = values[f.name]
+                flat.extend(v if isinstance(v, list) else [v])
+            return SLOT_STRUCT.pack(*flat)
+
+        def put(tick: int, publisher=pub) -> None:
+            publisher.put(slot(tick), attachment=ros2.encode_attachment(tick, time.time_ns(), b"\0" * 16))
+
+        stop = threading.Event()
+
+        def first_ticks() -> None:          # until the remote's subscription is linked
+            while not stop.is_set():
+                put(1)
+                time.sleep(0.01)
+        feeder = threading.Thread(target=first_ticks, daemon=True)
+        feeder.start()
+        try:
+            r = hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}&keepalive=0&timeout=5")
+        finally:
+            stop.set()
+            feeder.join()
+        try:
+            put(10)
+            wait_for(lambda: r.state().tick == 10, "tick 10")
+            before = r.stats()["link"]
+            put(5)                                          # older: reordered
+            put(50, wild)                                   # a wildcard key: bad
+            put(11)
+            wait_for(lambda: r.state().tick == 11, "tick 11")
+            link = r.stats()["link"]
+            assert link["reordered"] == before["reordered"] + 1
+            assert link["bad_samples"] == before["bad_samples"] + 1
+            put(6)
+            wait_for(lambda: r.stats()["link"]["reordered"] == before["reordered"] + 2, "the second reordered")
+            assert r.state().tick == 11                     # the newest stays
+        finally:
+            r.close()
+        q.undeclare()
+        pub.undeclare()
+        wild.undeclare()
+    finally:
+        session.close()

@@ -237,6 +237,7 @@ class RemoteDevice:
         self._n_latency = 0
         self._opstate: dict = {}
         self._gone: Optional[tuple[float, str]] = None   # (when, node name): a node token deleted
+        self._server_zid: Optional[str] = None    # the serving session's id (the info reply's replier)
         self._taps: tuple = ()
         self._view = _StreamView()
         # commands (the calling threads and the keepalive thread)
@@ -293,7 +294,8 @@ class RemoteDevice:
         # the state stream waits in a ring channel on Zenoh's side (no Python callback at the tick
         # rate on Zenoh's threads: its link never waits for this process's GIL); one thread here
         # takes it; a backlog past STATE_QUEUE drops the oldest, counted as lost by the tick gap
-        state = s.declare_subscriber(self._key("state"), zenoh.handlers.RingChannel(STATE_QUEUE))
+        self._state_key = self._key("state")
+        state = s.declare_subscriber(self._state_key, zenoh.handlers.RingChannel(STATE_QUEUE))
         self._rx_thread = threading.Thread(target=self._rx_loop, args=(state.recv,), daemon=True,
                                            name=f"hapticbridge-remote-rx {self.namespace}")
         self._rx_thread.start()
@@ -373,7 +375,11 @@ class RemoteDevice:
             for reply in replies:
                 ok = reply.ok
                 if ok is not None:
-                    return dict(json.loads(bytes(ok.payload.to_bytes())))
+                    got = dict(json.loads(bytes(ok.payload.to_bytes())))
+                    rid = reply.replier_id      # an EntityGlobalId (zid, eid)
+                    if leaf == "info" and rid is not None:
+                        self._server_zid = str(getattr(rid, "zid", rid)).lower()
+                    return got
         except Exception:  # noqa: BLE001 - a closed session, a malformed reply: no answer
             return None
         return None
@@ -400,7 +406,9 @@ class RemoteDevice:
 
     def _on_state(self, sample: Any) -> None:
         data = sample.payload.to_bytes()
-        if len(data) != SLOT_SIZE:
+        # exactly the state key: a wildcard put overlapping it (hapticbridge/**) reaches this
+        # subscription too; and a sample whose tick is not past the newest is counted, not taken
+        if len(data) != SLOT_SIZE or str(sample.key_expr) != self._state_key:
             self._bad += 1
             return
         v = _unpack(data)
@@ -421,6 +429,7 @@ class RemoteDevice:
                     self._lost += (tick - last) // self._every - 1
                 elif tick <= last:
                     self._reordered += 1
+                    return
             self._tick = tick
             self._received += 1
             self._last = v
@@ -441,10 +450,20 @@ class RemoteDevice:
 
     def _on_node(self, sample: Any) -> None:
         import zenoh
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self._gone = (time.monotonic(), str(sample.key_expr).rsplit("/", 1)[-1])
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        from .ros2 import parse_token
+        try:        # the serving session's node only: any other node of the namespace may leave
+            tok = parse_token(str(sample.key_expr))
+        except Exception:  # noqa: BLE001 - not a node token of ours to judge
+            return
+        if self._server_zid is not None and str(tok["session_id"]).lower() == self._server_zid:
+            self._gone = (time.monotonic(), str(tok["node_name"]))
 
     def _on_opstate(self, sample: Any) -> None:
+        if "*" in str(sample.key_expr):     # a wildcard put (any type hash is taken, no wildcard)
+            self._bad += 1
+            return
         try:
             from .cdr import decode_string
             state = json.loads(decode_string(bytes(sample.payload.to_bytes())))

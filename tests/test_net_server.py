@@ -780,3 +780,19 @@ def test_the_remote_stops_its_keepalive_once_the_server_ended_the_stream():
                 wait_for(lambda: r._opstate.get("commander") == "silent", "the remote told")
             wait_for(lambda: r._active is None, "the keepalive stopped")
             stays(lambda: dev.controller.mode == "free", "the device stays free")
+
+
+def test_a_native_repeat_does_not_keep_a_crtk_stream_that_replaced_it_alive(typestore):
+    with served("mock://?hand=none") as (dev, srv, client):
+        pub = publisher(client, native_key(0, "/omni", "command"))
+        msg = native("servo_cf", [[0.0, 0.0, 0.8]], 3)
+        pub.put(msg)
+        wait_for(lambda: dev.controller.mode == "cf", "the native force applied")
+        publisher(client, key("servo_cf")).put(wrench(typestore, (0.0, 0.0, 0.5)))
+        wait_for(lambda: dev.controller.command.fz == 0.5, "the CRTK force applied")
+
+        def repeat_until_freed():
+            pub.put(msg)             # the old native stream's keepalive goes on
+            time.sleep(0.005)
+            return dev.controller.mode == "free"
+        wait_for(repeat_until_freed, "the silent CRTK stream ramped down and freed")

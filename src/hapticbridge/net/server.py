@@ -215,6 +215,7 @@ class Server:
         self._target: Any = None     # the controller's command our last remote or ramp command set
         self._ramp_start: Optional[float] = None
         self._stream_msg: Optional[bytes] = None   # the native stream's last new command (its n)
+        self._native_live = False    # whether the stream in force is _stream_msg's
         self.repeats = 0             # native keepalive repeats that refreshed a live stream
         self.repeats_ignored = 0     # repeats of a stream that had ended (ramped, freed, overridden)
         self._io_dead: Optional[str] = None   # the I/O thread's death: no watchdog, commands refused
@@ -352,7 +353,8 @@ class Server:
                                    f"watchdog would end a remote command; close and serve again")
             if msg is not None and msg == self._stream_msg:
                 with self._dev_lock():
-                    live = self._stream is not None and self._ramp_start is None and self._ours()
+                    live = (self._native_live and self._stream is not None and self._ramp_start is None
+                            and self._ours())
                 if live:
                     self._last_cmd = time.monotonic()
                     self.repeats += 1
@@ -367,6 +369,8 @@ class Server:
             self._stream = (op, args, kwargs) if op in STREAMS else None
             if msg is not None and op in STREAMS:
                 self._stream_msg = msg
+            # the stream in force is that native message's (a CRTK one is not kept alive by it)
+            self._native_live = msg is not None and op in STREAMS
             self._ramp_start = None
             # a stream is the remote's until it ends; free / hold / clear_fault leave no stream
             # for the watchdog to keep (a remote hold holds on with no keepalive): "none"

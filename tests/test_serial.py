@@ -183,7 +183,9 @@ def test_delayed_frames_arrive_in_order_and_are_not_lost(tcp_emu):
     t = _open(tcp_emu.url)
     try:
         last = pump(t, 10)[0][-1].seq
-        before = {k: getattr(t, k) for k in ("frames", "lost", "stale", "duplicates", "out_of_sequence")}
+        # the counters and the newest used seq at one instant (a frame of a burst may be used
+        # after ``last`` was returned: counting from ``last`` took it for a lost one)
+        before = {k: getattr(t, k) for k in ("frames", "lost", "stale", "duplicates", "out_of_sequence", "_seq")}
         tcp_emu.inject("delay", seconds=0.03, n=20)
         s, c = RawSample(), MotorCommand()
         seqs, times, guard = [], [], time.monotonic() + 20
@@ -197,7 +199,7 @@ def test_delayed_frames_arrive_in_order_and_are_not_lost(tcp_emu):
         assert all(b > a for a, b in zip([last] + seqs, seqs))          # increasing, no repeat
         assert max(times) - min(times) >= 0.02       # the delay happened (30 ms, less the fastest transit)
         # each seq used once, up to the newest used (a burst's last frames may be still unserved)
-        assert t.frames - before["frames"] == t._seq - last and t._seq - seqs[-1] < BURST
+        assert t.frames - before["frames"] == t._seq - before["_seq"] and t._seq - seqs[-1] < BURST
         assert (t.lost, t.stale, t.duplicates, t.out_of_sequence) == (
             before["lost"], before["stale"], before["duplicates"], before["out_of_sequence"])
     finally:

@@ -225,8 +225,7 @@ def test_a_descheduled_write_is_not_a_write_timeout(monkeypatch):
         return clock[0]
 
     with hb.emulate("pty", seed=3) as emu:
-        t = SerialTransport(parse_url(emu.url))
-        t.open()
+        t = _open(emu.url)       # a watchdog a loaded machine's own stalls do not trip (the subject is pyserial's clock)
         try:
             monkeypatch.setattr(su.Timeout, "TIME", staticmethod(jumping))
             samples, errors = pump(t, 20, values=(100, 0, 0), enable=True)

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Optional, Tuple
+from typing import Any, Callable, Generic, Optional, Tuple, TypeVar
 
 from .link import Link, UdpEndpoint
 from .packet import Packet
@@ -55,11 +55,57 @@ FLOOD_BATCH = 8
 IO_MODES = ("auto", "thread", "tick")
 WAKES = ("tap", "cadence")
 #: the received slot: (packets taken so far, newest packet, its remote session, last_rx)
+_T = TypeVar("_T")
 _RxSlot = Tuple[int, Optional[Packet], Optional[int], float]
 _NO_RX: _RxSlot = (0, None, None, -float("inf"))
 
 
-class LinkIO:
+class ServoSlot(Generic[_T]):
+    """The servo side's received slot and wake bell, shared by ``LinkIO`` and ``ZenohLink``.
+
+    The I/O side stores ``_rx = (n, item, remote_session, last_rx)`` (a new ``n`` per item
+    accepted); the servo tick takes the newest with ``take``. Without an I/O thread
+    (``_pump_on_take``) ``take`` first reads what is waiting with ``_pump()``. ``kick``
+    releases ``_bell``, the binary semaphore the I/O thread waits on (locked = idle)."""
+
+    _rx: Tuple[int, Optional[_T], Optional[int], float]
+    _taken: int
+    _pump_on_take: bool
+    _bell: threading.Lock
+    _clock: Callable[[], float]
+    session: Optional[int]
+    last_rx: float
+
+    def _pump(self) -> Any:
+        raise NotImplementedError
+
+    def take(self) -> Optional[_T]:
+        """The newest item (packet or state) accepted since the last call, or None (servo
+        thread; no allocation). ``session`` and ``last_rx`` are those of the item returned."""
+        if self._pump_on_take:
+            self._pump()
+        rx = self._rx
+        if rx[0] == self._taken:
+            return None
+        self._taken = rx[0]
+        self.session = rx[2]
+        self.last_rx = rx[3]
+        return rx[1]
+
+    def silence(self) -> float:
+        """Seconds (link clock) since the item last taken arrived; inf before the first."""
+        return self._clock() - self.last_rx
+
+    def kick(self, _view: Any = None) -> None:
+        """Wake the I/O thread (a servo tap: after the tick's output is written)."""
+        if self._bell.locked():
+            try:
+                self._bell.release()
+            except RuntimeError:
+                pass
+
+
+class LinkIO(ServoSlot[Packet]):
     """Exchange states with the peer at the other end of ``link`` for one side's servo tick.
 
     ``mode``: "auto" (an I/O thread for a ``UdpEndpoint`` unless ``lockstep``),
@@ -105,25 +151,9 @@ class LinkIO:
         self._thread: Optional[threading.Thread] = None
         self._stop = False
         self._bell = threading.Lock()        # a binary semaphore the thread waits on: locked = idle
+        self._pump_on_take = not self.threaded   # take() reads the waiting packets itself
 
     # -- the servo tick's side -----------------------------------------------------------
-    def take(self):
-        """The newest packet accepted since the last call, or None (servo thread).
-        ``session`` and ``last_rx`` are those of the packet returned."""
-        if not self.threaded:
-            self._poll()
-        rx = self._rx
-        if rx[0] == self._taken:
-            return None
-        self._taken = rx[0]
-        self.session = rx[2]
-        self.last_rx = rx[3]
-        return rx[1]
-
-    def silence(self) -> float:
-        """Seconds (link clock) since the packet last taken arrived; inf before the first."""
-        return self._clock() - self.last_rx
-
     def post(self, t, position, velocity, force, orientation, energy_in, buttons, flags) -> None:
         """Hand over this tick's state (SI units) to be sent (servo thread)."""
         p, v, f, o = position, velocity, force, orientation
@@ -132,14 +162,6 @@ class LinkIO:
         self._tx = tx
         if not self.threaded:
             self._send(tx)          # the I/O thread is woken by kick(), a tap after the tick
-
-    def kick(self, _view: Any = None) -> None:
-        """Wake the I/O thread (a servo tap: after the tick's output is written)."""
-        if self._bell.locked():
-            try:
-                self._bell.release()
-            except RuntimeError:
-                pass
 
     # -- pumping (the I/O thread, or the tick in "tick" mode) -----------------------------
     def _send(self, tx) -> None:
@@ -157,6 +179,8 @@ class LinkIO:
             if last_rx is None:
                 last_rx = self._clock() - link.silence()
             self._rx = (self._rx[0] + 1, pkt, link.remote_session, last_rx)
+
+    _pump = _poll    # what take() calls without an I/O thread (tick mode)
 
     # -- the I/O thread --------------------------------------------------------------------
     def start(self) -> "LinkIO":

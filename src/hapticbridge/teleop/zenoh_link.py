@@ -96,6 +96,7 @@ from math import isfinite
 from typing import Any, Callable, Optional, Sequence, Tuple, Union
 
 from ..errors import PacketError
+from .io import ServoSlot
 from .link import DROP_REASONS
 from .packet import KIND_FOLLOWER, KIND_LEADER
 
@@ -189,7 +190,7 @@ def decode_state(data: Union[bytes, bytearray, memoryview]) -> ZenohState:
                       echo_age=f[25], version=f[1])
 
 
-class ZenohLink:
+class ZenohLink(ServoSlot["ZenohState"]):
     """One side of a teleop link over Zenoh, with the servo side's interface of ``LinkIO``.
 
     ``role``: "leader" (publishes leader states, takes follower states) or
@@ -285,6 +286,7 @@ class ZenohLink:
         self.polls = 0                            # I/O thread wakes
         self.error: Optional[BaseException] = None
         self._thread: Optional[threading.Thread] = None
+        self._pump_on_take = True    # take() reads the waiting samples itself (no I/O thread)
         self._stop = False
         self._bell = threading.Lock()
         self._energy: Any = None                  # a passivity port: its energy_out goes out too
@@ -345,24 +347,6 @@ class ZenohLink:
                 f"taking {self.peer_key}")
 
     # -- the servo tick's side (as LinkIO's) -------------------------------------------------
-    def take(self) -> Optional[ZenohState]:
-        """The newest state accepted since the last call, or None (servo thread; no allocation).
-        ``session`` and ``last_rx`` are those of the state returned. Without a running I/O
-        thread (tick mode, a plain client) it reads the waiting samples first (``poll``)."""
-        if self._thread is None:
-            self.poll()
-        rx = self._rx
-        if rx[0] == self._taken:
-            return None
-        self._taken = rx[0]
-        self.session = rx[2]
-        self.last_rx = rx[3]
-        return rx[1]
-
-    def silence(self) -> float:
-        """Seconds (link clock) since the state last taken arrived; inf before the first."""
-        return self._clock() - self.last_rx
-
     def post(self, t, position, velocity, force, orientation, energy_in, buttons, flags) -> None:
         """Hand over this tick's state (SI units) to be published (servo thread)."""
         p, v, f, o = position, velocity, force, orientation
@@ -372,14 +356,6 @@ class ZenohLink:
         self._tx = tx
         if not self.threaded:
             self._send(tx)
-
-    def kick(self, _view: Any = None) -> None:
-        """Wake the I/O thread (a servo tap: after the tick's output is written)."""
-        if self._bell.locked():
-            try:
-                self._bell.release()
-            except RuntimeError:
-                pass
 
     # -- publishing (the I/O thread, or the tick in "tick" mode) ----------------------------
     def _send(self, tx: Tuple[Any, ...]) -> None:
@@ -500,6 +476,8 @@ class ZenohLink:
             self._drop("stale", f"seq {seq} arrived after the newer {top}")
         return False
 
+    _pump = poll    # what take() calls without a running I/O thread (tick mode, a plain client)
+
     # -- the I/O thread -------------------------------------------------------------------
     def start(self) -> "ZenohLink":
         """Start the I/O thread (thread mode; a no-op in tick mode)."""
@@ -512,6 +490,7 @@ class ZenohLink:
             self._bell.acquire()
         self._thread = threading.Thread(target=self._run, name="hapticbridge-teleop-zenoh", daemon=True)
         self._thread.start()
+        self._pump_on_take = False
         return self
 
     def stop(self, timeout: float = 2.0) -> None:
@@ -523,6 +502,7 @@ class ZenohLink:
         self.kick()
         th.join(timeout)
         self._thread = None
+        self._pump_on_take = True
 
     @property
     def running(self) -> bool:

@@ -311,7 +311,37 @@ class _Pending:
         self.tx: Optional[PacketCodec] = None
 
 
-class Link:
+class ReplayWindow:
+    """The sequence/replay window of a receiving side (``Link``, ``zenoh_link.ZenohLink``):
+    ``top`` is the newest accepted seq, bit i of ``bitmap`` says seq ``top - i`` was accepted
+    (``WINDOW`` seqs); a refused seq is counted through the side's ``_drop``."""
+
+    top: int
+    bitmap: int
+
+    def _drop(self, reason: str, detail: str) -> None:
+        raise NotImplementedError
+
+    def _window(self, seq: int) -> bool:
+        """Whether ``seq`` is new: slide the window to it, or count it replayed/stale."""
+        top = self.top
+        if seq > top:
+            shift = seq - top
+            self.bitmap = ((self.bitmap << shift) | 1) & ((1 << WINDOW) - 1) if shift < WINDOW else 1
+            self.top = seq
+            return True
+        d = top - seq
+        if d < WINDOW and (self.bitmap >> d) & 1:
+            self._drop("replayed", f"seq {seq} was already accepted")
+        elif d >= WINDOW:
+            self._drop("stale", f"seq {seq} is older than the replay window (newest {top})")
+        else:
+            self.bitmap |= 1 << d
+            self._drop("stale", f"seq {seq} arrived after the newer {top}")
+        return False
+
+
+class Link(ReplayWindow):
     """One side of a teleop link.
 
     ``kind``: what this side sends (``KIND_LEADER`` or ``KIND_FOLLOWER``); it
@@ -654,23 +684,6 @@ class Link:
             self.counters["handshake"] += 1          # a copy of the REPLY that set up this session
         else:
             self._drop("foreign_session", "a REPLY to another HELLO (an ended handshake, a replay?)")
-
-    def _window(self, seq: int) -> bool:
-        top = self.top
-        if seq > top:
-            shift = seq - top
-            self.bitmap = ((self.bitmap << shift) | 1) & ((1 << WINDOW) - 1) if shift < WINDOW else 1
-            self.top = seq
-            return True
-        d = top - seq
-        if d < WINDOW and (self.bitmap >> d) & 1:
-            self._drop("replayed", f"seq {seq} was already accepted")
-        elif d >= WINDOW:
-            self._drop("stale", f"seq {seq} is older than the replay window (newest {top})")
-        else:
-            self.bitmap |= 1 << d
-            self._drop("stale", f"seq {seq} arrived after the newer {top}")
-        return False
 
     # -- status --------------------------------------------------------------------------
     def silence(self) -> float:

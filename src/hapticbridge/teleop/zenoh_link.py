@@ -97,7 +97,7 @@ from typing import Any, Callable, Optional, Sequence, Tuple, Union
 
 from ..errors import PacketError
 from .io import ServoSlot
-from .link import DROP_REASONS
+from .link import DROP_REASONS, WINDOW, ReplayWindow  # noqa: F401  (WINDOW: the same window as Link's)
 from .packet import KIND_FOLLOWER, KIND_LEADER
 
 __all__ = ["ZenohLink", "ZenohState", "STATE_FORMAT", "STATE_SIZE", "VERSION", "MAGIC", "IO_MODES", "RX_RING",
@@ -110,7 +110,6 @@ _STATE = struct.Struct(STATE_FORMAT)
 STATE_SIZE = _STATE.size
 IO_MODES = ("auto", "thread", "tick")
 ROLES = {"leader": KIND_LEADER, "follower": KIND_FOLLOWER}
-WINDOW = 64
 _RING = 1024
 #: received samples Zenoh queues between two reads of the I/O thread (the oldest dropped beyond)
 RX_RING = 64
@@ -190,7 +189,7 @@ def decode_state(data: Union[bytes, bytearray, memoryview]) -> ZenohState:
                       echo_age=f[25], version=f[1])
 
 
-class ZenohLink(ServoSlot["ZenohState"]):
+class ZenohLink(ServoSlot["ZenohState"], ReplayWindow):
     """One side of a teleop link over Zenoh, with the servo side's interface of ``LinkIO``.
 
     ``role``: "leader" (publishes leader states, takes follower states) or
@@ -458,23 +457,6 @@ class ZenohLink(ServoSlot["ZenohState"]):
             self.last_rtt = now - self._sent_t[e % _RING] - st.echo_age
         self._rx = (self._rx[0] + 1, st, sid, now)
         return st
-
-    def _window(self, seq: int) -> bool:
-        top = self.top
-        if seq > top:
-            shift = seq - top
-            self.bitmap = ((self.bitmap << shift) | 1) & ((1 << WINDOW) - 1) if shift < WINDOW else 1
-            self.top = seq
-            return True
-        d = top - seq
-        if d < WINDOW and (self.bitmap >> d) & 1:
-            self._drop("replayed", f"seq {seq} was already accepted")
-        elif d >= WINDOW:
-            self._drop("stale", f"seq {seq} is older than the replay window (newest {top})")
-        else:
-            self.bitmap |= 1 << d
-            self._drop("stale", f"seq {seq} arrived after the newer {top}")
-        return False
 
     _pump = poll    # what take() calls without a running I/O thread (tick mode, a plain client)
 

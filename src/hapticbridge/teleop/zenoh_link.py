@@ -98,7 +98,7 @@ from typing import Any, Callable, Optional, Sequence, Tuple, Union
 from ..errors import PacketError
 from .io import ServoSlot
 from .link import DROP_REASONS, WINDOW, ReplayWindow  # noqa: F401  (WINDOW: the same window as Link's)
-from .packet import KIND_FOLLOWER, KIND_LEADER
+from .packet import KIND_FOLLOWER, KIND_LEADER, Packet
 
 __all__ = ["ZenohLink", "ZenohState", "STATE_FORMAT", "STATE_SIZE", "VERSION", "MAGIC", "IO_MODES", "RX_RING",
            "teleop_key", "encode_state", "decode_state"]
@@ -122,26 +122,12 @@ _NO_RX: _RxSlot = (0, None, None, -float("inf"))
 
 
 @dataclass(slots=True)
-class ZenohState:
-    """One received state (SI units; see the module doc for each field). It has the
-    attribute names of a UDP ``Packet`` that the sides read, and ``energy_out``."""
+class ZenohState(Packet):
+    """One received state (SI units; see the module doc for each field): a UDP ``Packet``'s
+    fields (the attributes the sides read; ``version`` this wire's) and ``energy_out``."""
 
-    kind: int
-    session: int
-    seq: int
-    t_wall: float
-    t_device: float
-    position: Tuple[float, float, float] = (0.0, 0.0, 0.0)
-    orientation: Tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
-    velocity: Tuple[float, float, float] = (0.0, 0.0, 0.0)
-    force: Tuple[float, float, float] = (0.0, 0.0, 0.0)
-    energy_in: float = 0.0
-    energy_out: float = 0.0
-    buttons: int = 0
-    flags: int = 0
-    echo_seq: int = 0
-    echo_age: float = 0.0
     version: int = VERSION
+    energy_out: float = 0.0
 
 
 def teleop_key(domain: int, namespace: str, role: str) -> str:

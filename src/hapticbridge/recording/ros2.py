@@ -46,6 +46,7 @@ from typing import Any, Optional, Union
 import numpy as np
 
 from ..errors import RecordingError
+from .writer import _strings, file_size, log_times
 
 __all__ = ["PROFILES", "DEFAULT_NAMESPACE", "OUT_TOPICS", "META_NAME", "ROS_DISTRO",
            "check_profile", "check_namespace", "message_definition", "offered_qos_yaml",
@@ -233,10 +234,7 @@ class Ros2Sink:
 
     @property
     def bytes_written(self) -> int:
-        try:
-            return os.path.getsize(self.path)
-        except OSError:
-            return 0
+        return file_size(self.path)
 
     def write_batch(self, slots: np.ndarray) -> None:
         """Append tick records (SLOT_DTYPE array, in tick order): 6 messages a tick."""
@@ -244,10 +242,8 @@ class Ros2Sink:
         if not n:
             return
         cdr = self._cdr
-        log = self.epoch_ns + np.rint((slots["t"] - self.t0) * 1e9).astype(np.int64)
-        np.maximum(log, 0, out=log)
-        pub = self.epoch_ns + np.rint((slots["host_t"] - self.host_t0) * 1e9).astype(np.int64)
-        np.maximum(pub, 0, out=pub)
+        log = log_times(self.epoch_ns, slots["t"], self.t0)
+        pub = log_times(self.epoch_ns, slots["host_t"], self.host_t0)
         L, H, TK, T = log.tolist(), pub.tolist(), slots["tick"].tolist(), slots["t"].tolist()
         Q, QD, TQ = slots["q"].tolist(), slots["qd"].tolist(), slots["torque"].tolist()
         P, O, V = slots["position"].tolist(), slots["orientation"].tolist(), slots["velocity"].tolist()
@@ -355,10 +351,6 @@ class Ros2Sink:
 def _hash(ros_type: str) -> str:
     from ..net import ros2
     return ros2.type_hash(ros_type)
-
-
-def _strings(data: dict) -> dict:
-    return {str(k): v if isinstance(v, str) else json.dumps(v, default=str) for k, v in data.items()}
 
 
 # -- reading ------------------------------------------------------------------------------

@@ -157,10 +157,7 @@ class McapSink:
 
     @property
     def bytes_written(self) -> int:
-        try:
-            return os.path.getsize(self.path)
-        except OSError:
-            return 0
+        return file_size(self.path)
 
     def write_batch(self, slots: np.ndarray) -> None:
         """Append tick records (SLOT_DTYPE array, in tick order) as messages."""
@@ -168,8 +165,7 @@ class McapSink:
         if not n:
             return
         blob = encode_states(slots).tobytes()
-        log = self.epoch_ns + np.rint((slots["t"] - self.t0) * 1e9).astype(np.int64)
-        np.maximum(log, 0, out=log)
+        log = log_times(self.epoch_ns, slots["t"], self.t0)
         log_l = log.tolist()
         put = self._state.base.log   # the sdk's native log, without its Python type dispatch
         S = PROTO_SIZE
@@ -256,6 +252,22 @@ class McapSink:
         except Exception:  # noqa: BLE001
             pass
         self._release_logging()
+
+
+def log_times(epoch_ns: int, t: np.ndarray, t0: float) -> np.ndarray:
+    """Log times (int64 ns) of the device times ``t`` (s): ``epoch_ns + (t - t0)·1e9``,
+    rounded, never below 0 (the default and the ros2 profile)."""
+    log = epoch_ns + np.rint((t - t0) * 1e9).astype(np.int64)
+    np.maximum(log, 0, out=log)
+    return log
+
+
+def file_size(path: str) -> int:
+    """Bytes in the file at ``path`` so far; 0 if it cannot be read (a sink's ``bytes_written``)."""
+    try:
+        return os.path.getsize(path)
+    except OSError:
+        return 0
 
 
 def _strings(data: dict) -> dict:

@@ -73,6 +73,8 @@ class ServoSlot(Generic[_T]):
     _pump_on_take: bool
     _bell: threading.Lock
     _clock: Callable[[], float]
+    _thread: Optional[threading.Thread]
+    _stop: bool
     session: Optional[int]
     last_rx: float
 
@@ -101,8 +103,37 @@ class ServoSlot(Generic[_T]):
         if self._bell.locked():
             try:
                 self._bell.release()
-            except RuntimeError:
+            except RuntimeError:      # released meanwhile by another caller
                 pass
+
+    # -- the I/O thread (``_run``, the subclass's) ------------------------------------------
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def _start_io(self, name: str) -> None:
+        """Start the I/O thread ``name`` running ``_run`` (the caller checked it is not running)."""
+        self._stop = False
+        if not self._bell.locked():
+            self._bell.acquire()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _stop_io(self, timeout: float) -> bool:
+        """Stop the I/O thread and wait up to ``timeout`` (s) for it; False if none ran."""
+        th = self._thread
+        if th is None:
+            return False
+        self._stop = True
+        self.kick()
+        th.join(timeout)
+        self._thread = None
+        return True
+
+    @property
+    def running(self) -> bool:
+        """Whether the I/O thread is alive."""
+        th = self._thread
+        return th is not None and th.is_alive()
 
 
 class LinkIO(ServoSlot[Packet]):
@@ -185,37 +216,13 @@ class LinkIO(ServoSlot[Packet]):
     # -- the I/O thread --------------------------------------------------------------------
     def start(self) -> "LinkIO":
         """Start the I/O thread (thread mode; a no-op in tick mode)."""
-        if not self.threaded or self._thread is not None:
-            return self
-        self._stop = False
-        if not self._bell.locked():
-            self._bell.acquire()
-        self._thread = threading.Thread(target=self._run, name="hapticbridge-teleop-io", daemon=True)
-        self._thread.start()
+        if self.threaded and self._thread is None:
+            self._start_io("hapticbridge-teleop-io")
         return self
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the I/O thread; the Link is the caller's again. Idempotent."""
-        th = self._thread
-        if th is None:
-            return
-        self._stop = True
-        self._release()
-        th.join(timeout)
-        self._thread = None
-
-    def _release(self) -> None:
-        wake = self._bell
-        if wake.locked():
-            try:
-                wake.release()
-            except RuntimeError:      # released meanwhile by another caller
-                pass
-
-    @property
-    def running(self) -> bool:
-        th = self._thread
-        return th is not None and th.is_alive()
+        self._stop_io(timeout)
 
     @property
     def kernel_dropped(self) -> Optional[int]:

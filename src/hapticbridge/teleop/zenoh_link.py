@@ -453,29 +453,14 @@ class ZenohLink(ServoSlot["ZenohState"], ReplayWindow):
             return self
         if self._closed:
             raise RuntimeError("this ZenohLink is closed")
-        self._stop = False
-        if not self._bell.locked():
-            self._bell.acquire()
-        self._thread = threading.Thread(target=self._run, name="hapticbridge-teleop-zenoh", daemon=True)
-        self._thread.start()
+        self._start_io("hapticbridge-teleop-zenoh")
         self._pump_on_take = False
         return self
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the I/O thread (the subscription stays until ``close``). Idempotent."""
-        th = self._thread
-        if th is None:
-            return
-        self._stop = True
-        self.kick()
-        th.join(timeout)
-        self._thread = None
-        self._pump_on_take = True
-
-    @property
-    def running(self) -> bool:
-        th = self._thread
-        return th is not None and th.is_alive()
+        if self._stop_io(timeout):
+            self._pump_on_take = True
 
     def _run(self) -> None:
         acquire, timeout = self._bell.acquire, self.idle_timeout

@@ -118,3 +118,36 @@ def test_a_real_runaway_across_a_stall_still_trips_the_guard(monkeypatch):
         assert dev.safety.fault is not None and "velocity guard" in dev.safety.fault
     finally:
         dev.close()
+
+
+
+def test_a_long_gap_in_device_time_restarts_the_estimate(monkeypatch):
+    """A device-clocked link served its next frame 250 ms of device time later (a loaded CI
+    machine, the firmware at 500 Hz) and the unheld arm had fallen meanwhile: the jump was
+    folded in as if it happened in one nominal period (gaps of 0.1 s and more went in with
+    dt=None: the position estimate stayed 0.15 rad behind the arm, the next frames' innovations
+    were taken for motion), and the velocity guard latched at 3.3 m/s. The estimate now restarts
+    on the sample after such a gap, at rest, as after a discontinuity."""
+    from hapticbridge.types import MotorCommand, RawSample
+    clock = [1000.0]
+    monkeypatch.setattr(mock_module, "perf_counter", lambda: clock[0])
+    dev = hb.open("mock://?hand=none&tremor=0")
+    try:
+        tr, p = dev.transport, dev.pipeline
+        for _ in range(20):                                 # settle: the estimator primed
+            p.step()
+            clock[0] += DT
+            p.between_ticks()
+        q = tuple(tr.sim.q)
+        tr.sim.reset((q[0], q[1] - 0.15, q[2]))             # where the arm fell to during the gap
+        clock[0] += DT
+        p.between_ticks()
+        s = RawSample()
+        assert tr.read(s, 0.05)
+        s.t = p.t + 0.250                                   # the next frame: 250 ms of device time on
+        p.process(s, MotorCommand())
+        assert dev.safety.fault is None
+        assert max(abs(v) for v in p.qd) < 1.0              # rad/s: not 0.15 rad over one period
+        assert p.q[1] == pytest.approx(q[1] - 0.15, abs=0.01)
+    finally:
+        dev.close()

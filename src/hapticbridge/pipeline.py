@@ -248,10 +248,10 @@ class Pipeline:
                 # estimator; dt is the true interval (a device-clocked link hands over the
                 # newest frame after a late tick); a discontinuity (a looped replay's wrap)
                 # restarts it on this sample at rest, so the jump is not taken for motion
-                if self.initialised and not sample.discontinuity:
-                    dt = t - t_prev
-                    est.update(q1, q2, q3, dt if 0.0 < dt < 0.1 else None)
-                else:
+                dt = t - t_prev
+                if self.initialised and not sample.discontinuity and dt < 0.1:
+                    est.update(q1, q2, q3, dt if dt > 0.0 else None)
+                else:   # also after a gap of 0.1 s or more: the jump is no motion of one period
                     est.reset((q1, q2, q3))
                     self.initialised = self.measured = True
                 q, qd = est.q, est.qd

@@ -95,17 +95,24 @@ def test_stalls_of_the_servo_loop_do_not_trip_the_velocity_guard(monkeypatch, st
     assert est_max < 0.125 * OMNI.max_velocity
 
 
-def test_a_real_runaway_across_a_stall_still_trips_the_guard(monkeypatch):
-    """The arm thrown at ~3 m/s (motors off) while the loop stalls 20 ms: the guard latches."""
+def _settled_unheld(monkeypatch):
+    """A host-clock mock:// nobody holds (motors off), its clock virtual and 20 ticks run so the
+    estimator is primed: (device, the clock list to advance, its transport, its pipeline)."""
     clock = [1000.0]
     monkeypatch.setattr(mock_module, "perf_counter", lambda: clock[0])
     dev = hb.open("mock://?hand=none&tremor=0")
+    p = dev.pipeline
+    for _ in range(20):
+        p.step()
+        clock[0] += DT
+        p.between_ticks()
+    return dev, clock, dev.transport, p
+
+
+def test_a_real_runaway_across_a_stall_still_trips_the_guard(monkeypatch):
+    """The arm thrown at ~3 m/s (motors off) while the loop stalls 20 ms: the guard latches."""
+    dev, clock, tr, p = _settled_unheld(monkeypatch)
     try:
-        tr, p = dev.transport, dev.pipeline
-        for _ in range(20):                                 # settle: the estimator primed
-            p.step()
-            clock[0] += DT
-            p.between_ticks()
         assert dev.safety.fault is None
         tr.sim.reset(tr.sim.q, qd=(16.0, 0.0, 0.0))         # the waist spun: the tip at ~2.8 m/s
         speed = math.hypot(*tr.sim.tip_velocity())
@@ -129,15 +136,8 @@ def test_a_long_gap_in_device_time_restarts_the_estimate(monkeypatch):
     were taken for motion), and the velocity guard latched at 3.3 m/s. The estimate now restarts
     on the sample after such a gap, at rest, as after a discontinuity."""
     from hapticbridge.types import MotorCommand, RawSample
-    clock = [1000.0]
-    monkeypatch.setattr(mock_module, "perf_counter", lambda: clock[0])
-    dev = hb.open("mock://?hand=none&tremor=0")
+    dev, clock, tr, p = _settled_unheld(monkeypatch)
     try:
-        tr, p = dev.transport, dev.pipeline
-        for _ in range(20):                                 # settle: the estimator primed
-            p.step()
-            clock[0] += DT
-            p.between_ticks()
         q = tuple(tr.sim.q)
         tr.sim.reset((q[0], q[1] - 0.15, q[2]))             # where the arm fell to during the gap
         clock[0] += DT

@@ -122,24 +122,23 @@ def encode_pose_stamped(stamp_ns: int, p3: Sequence[float], quat_xyzw4: Sequence
         raise CdrError(f"cannot encode PoseStamped: {exc}") from None
 
 
-def encode_twist_stamped(stamp_ns: int, lin3: Sequence[float], ang3: Sequence[float]) -> bytes:
-    """geometry_msgs/TwistStamped: linear (m/s) and angular (rad/s) velocity, frame BASE_FRAME."""
+def _encode_six(kind: str, stamp_ns: int, a3: Sequence[float], b3: Sequence[float]) -> bytes:
+    """A stamped pair of 3-vectors in BASE_FRAME (TwistStamped and WrenchStamped share the layout)."""
     sec, nsec = divmod(stamp_ns, _NS)
     try:
-        return _SIX.pack(HEADER, sec, nsec, _FLEN, _FRAME,
-                         lin3[0], lin3[1], lin3[2], ang3[0], ang3[1], ang3[2])
+        return _SIX.pack(HEADER, sec, nsec, _FLEN, _FRAME, a3[0], a3[1], a3[2], b3[0], b3[1], b3[2])
     except (struct.error, TypeError, IndexError) as exc:
-        raise CdrError(f"cannot encode TwistStamped: {exc}") from None
+        raise CdrError(f"cannot encode {kind}: {exc}") from None
+
+
+def encode_twist_stamped(stamp_ns: int, lin3: Sequence[float], ang3: Sequence[float]) -> bytes:
+    """geometry_msgs/TwistStamped: linear (m/s) and angular (rad/s) velocity, frame BASE_FRAME."""
+    return _encode_six("TwistStamped", stamp_ns, lin3, ang3)
 
 
 def encode_wrench_stamped(stamp_ns: int, force3: Sequence[float], torque3: Sequence[float]) -> bytes:
     """geometry_msgs/WrenchStamped: force (N) and torque (N*m), frame BASE_FRAME."""
-    sec, nsec = divmod(stamp_ns, _NS)
-    try:
-        return _SIX.pack(HEADER, sec, nsec, _FLEN, _FRAME,
-                         force3[0], force3[1], force3[2], torque3[0], torque3[1], torque3[2])
-    except (struct.error, TypeError, IndexError) as exc:
-        raise CdrError(f"cannot encode WrenchStamped: {exc}") from None
+    return _encode_six("WrenchStamped", stamp_ns, force3, torque3)
 
 
 def encode_joint_state(stamp_ns: int, names: Sequence[str], position: Sequence[float],

@@ -430,6 +430,9 @@ def test_a_flood_from_another_port_after_the_lock_is_refused_by_the_kernel(udp_p
     assert fdev.fault is None and ldev.fault is None
     for name, side in (("follower", fol), ("leader", lead)):
         b, a = before[name], side.status()
-        assert a["received"] - b["received"] == (a["accepted"] - b["accepted"]) + (a["handshake"] - b["handshake"])
+        # every datagram ever read is an accepted state, a handshake or a counted drop (read after
+        # detach: the I/O thread stopped, the counters agree; ``before`` may be taken mid-poll), and
+        # no drop happened during the flood: not one flood datagram was read
+        assert a["received"] == a["accepted"] + a["handshake"] + sum(a[r] for r in DROP_REASONS), name
         assert all(a[r] == b[r] for r in DROP_REASONS), name
         assert a["kernel_dropped"] in (None, b["kernel_dropped"]), name

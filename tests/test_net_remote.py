@@ -18,11 +18,12 @@ import hapticbridge as hb
 from hapticbridge import kinematics as kin
 from hapticbridge.errors import NotLocal, TransportError
 from hapticbridge.net.remote import RemoteDevice
-from hapticbridge.net.session import free_port
+from hapticbridge.net.session import NetOptions, free_port, open_session
 from hapticbridge.safety import FaultKind
 from hapticbridge.sim.hand import StillHand
 
 DEADLINE = 5.0
+pytestmark = pytest.mark.slow      # a served device runs a publisher process
 #: the served device's command watchdog (s): longer than the contract's 50 ms default, so that
 #: a loaded test machine's scheduling stalls cannot make the keepalive look late
 WATCHDOG = 0.5
@@ -547,9 +548,10 @@ def test_another_nodes_token_leaving_the_namespace_is_not_the_server_leaving():
         r = hb.open(url + "&timeout=60&keepalive=0")
         try:
             r.run(0.02)
-            # another session's node token (its zid in the key), routed by the server's session
+            # another session's node token (its zid in the key), a client of the server's session (routed by it)
             key = ros2.node_token(0, "1234abcd", 0, "/omni", "hapticbridge")
-            token = srv.session.liveliness().declare_token(key)
+            other = open_session(NetOptions(mode="client", connect=tuple(srv.endpoints)))
+            token = other.liveliness().declare_token(key)
 
             def seen() -> bool:
                 return any(rep.ok is not None for rep in r._session.liveliness().get(key, timeout=0.5))
@@ -559,6 +561,7 @@ def test_another_nodes_token_leaving_the_namespace_is_not_the_server_leaving():
             time.sleep(0.1)                                  # its DELETE reached the subscriber
             assert r._gone is None                           # not taken for the server leaving
             assert r.fault is None and r.run(0.02).tick > 0
+            other.close()
         finally:
             r.close()
 

@@ -26,6 +26,7 @@ from hapticbridge.net.session import NetError, NetOptions, free_port, open_sessi
 from hapticbridge.recording.layout import SLOT_STRUCT
 
 DEADLINE = 5.0
+pytestmark = pytest.mark.slow      # each server runs a publisher process
 
 
 @pytest.fixture(scope="module")
@@ -459,7 +460,7 @@ def test_queryables_info_and_stats():
 
 def test_liveliness_tokens_of_the_node_publishers_and_subscriptions():
     with served(start=False, node_name="omni_bridge") as (dev, srv, client):
-        zid = str(srv.session.zid())
+        zid = srv.zid
 
         def tokens():
             found = [ros2.parse_token(str(r.ok.key_expr))
@@ -567,7 +568,7 @@ def test_the_servo_thread_never_calls_zenoh():
     import zenoh.ext
     zenoh_types = {v for m in (zenoh, zenoh.ext) for v in vars(m).values() if isinstance(v, type)}
     zenoh_files = (zenoh.__file__.rsplit("/", 1)[0],)
-    seen: dict = {"zenoh": [], "pack_into": 0, "release": 0, "quaternion": 0}
+    seen: dict = {"zenoh": [], "pack_into": 0, "quaternion": 0}
 
     def is_zenoh(fn) -> bool:
         owner = getattr(fn, "__self__", None)
@@ -581,8 +582,6 @@ def test_the_servo_thread_never_calls_zenoh():
                 seen["zenoh"].append(repr(arg))
             elif getattr(arg, "__name__", "") == "pack_into":
                 seen["pack_into"] += 1
-            elif getattr(arg, "__name__", "") == "release":
-                seen["release"] += 1
         elif event == "call":
             if frame.f_code.co_filename.startswith(zenoh_files):
                 seen["zenoh"].append(frame.f_code.co_name)
@@ -600,7 +599,7 @@ def test_the_servo_thread_never_calls_zenoh():
                  deadline=10.0)
         dev.stop()
         assert srv.status()["io_error"] is None
-    assert seen["pack_into"] > 50 and seen["release"] > 0        # the tap ran, profiled
+    assert seen["pack_into"] > 50                 # the tap ran, profiled
     assert seen["zenoh"] == []
     assert seen["quaternion"] == 0          # the orientation is the I/O thread's work
 
@@ -619,6 +618,74 @@ def test_taps_and_so_the_wake_up_run_once_the_output_is_written():
         dev.add_tap(lambda view: order.append("tap"))
         dev.run(0.003)
         assert order == ["write", "tap"] * 3
+
+
+def test_inputs_run_after_the_read_and_before_the_controller():
+    """pipeline.add_input: called each tick on the servo thread once the sample is read, before
+    the controller runs, so a command it sets is this tick's output (then written, then taps)."""
+    with hb.open("mock://?realtime=0&hand=none") as dev:
+        order: list = []
+        write = dev.transport.write
+
+        def spy(cmd):
+            order.append("write")
+            write(cmd)
+        dev.transport.write = spy
+        ticks = []
+
+        def take():
+            order.append("input")
+            if len(ticks) == 2:
+                dev.servo_cf([0.0, 0.0, 0.6])
+            ticks.append(1)
+        dev.pipeline.add_input(take)
+        dev.add_tap(lambda view: order.append("tap"))
+        forces = []
+        for _ in range(3):
+            dev.run(0.001)
+            forces.append(dev.state().force[2])
+        assert order == ["input", "write", "tap"] * 3
+        assert forces[:2] == [0.0, 0.0] and forces[2] == pytest.approx(0.6)
+        dev.pipeline.remove_input(take)
+        dev.run(0.002)
+        assert len(ticks) == 3
+
+
+def test_a_remote_command_in_flight_is_waited_for_so_the_next_tick_applies_it():
+    """A command the publisher process has sent but the command thread has not applied yet (here
+    a slow one: 50 ms) holds the next tick until it is (up to srv.handoff s): that tick applies it."""
+    with served("mock://?realtime=0&hand=none", start=False) as (dev, srv, client):
+        dev.run(0.002)
+        slow = srv._handlers["command"]
+
+        def slowly(payload):      # fault injection: a command thread that takes its time
+            time.sleep(0.05)
+            slow(payload)
+        srv._handlers["command"] = slowly
+        srv.handoff = 30.0
+        pub = publisher(client, native_key(0, "/omni", "command"))
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.7]], 1))
+        wait_for(lambda: srv.ring.sent == 1, "the command sent to the serving process")
+        assert srv.status()["commands"] == 0           # still on its way
+        dev.run(0.001)                                 # one tick: it waits for the command
+        assert dev.state().force[2] == pytest.approx(0.7) and srv.status()["commands"] == 1
+        st = srv.status()
+        assert st["handoff_waits"] == 1 and st["handoff_timeouts"] == 0
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.7]], 1))      # a keepalive repeat: not waited for
+        wait_for(lambda: srv.status()["repeats"] == 1, "the repeat handled")
+        assert srv.ring.sent == 1
+
+
+def test_a_command_that_never_comes_is_waited_for_once():
+    """``sent`` counted but nothing arrives (a lost message): one tick waits up to srv.handoff,
+    the next ones do not wait for the same command again."""
+    with served("mock://?realtime=0&hand=none", start=False) as (dev, srv, client):
+        srv.handoff = 0.01
+        dev.run(0.002)
+        srv.ring.count_sent()
+        dev.run(0.02)
+        st = srv.status()
+        assert st["handoff_waits"] == 1 and st["handoff_timeouts"] == 1 and st["commands"] == 0
 
 
 def test_close_publishes_or_counts_every_tick_in_the_ring():
@@ -737,23 +804,29 @@ def test_a_repeat_after_the_watchdog_ramped_the_stream_down_does_not_bring_the_f
         assert srv.status()["commander"] == "remote"
 
 
-def test_an_io_thread_that_dies_frees_the_device_and_refuses_later_commands():
+def test_a_publisher_process_that_dies_frees_the_device_and_says_so():
+    """The publisher process killed under a remote force: the serving process sees its socket
+    end, frees the device (the remote commander can no longer be heard, nor its silence timed)
+    and says why in status(); a later local command works."""
+    import os
+    import signal
     with served("mock://?hand=none") as (dev, srv, client):
         pub = publisher(client, native_key(0, "/omni", "command"))
         pub.put(native("servo_cf", [[0.0, 0.0, 0.8]], 1))
         wait_for(lambda: dev.controller.mode == "cf", "the remote force applied")
-
-        def boom(timeout):       # fault injection: the I/O thread's wait fails
-            raise RuntimeError("injected I/O thread failure")
-        srv.ring.wait = boom
-        wait_for(lambda: srv.status()["io_error"], "the I/O thread's death")
+        pid = srv.status()["publisher_pid"]
+        assert pid and pid != os.getpid()
+        os.kill(pid, signal.SIGKILL)             # fault injection: the publisher process dies
+        wait_for(lambda: srv.status()["io_error"], "the publisher's death seen")
         wait_for(lambda: dev.controller.mode == "free", "the device freed")
-        errors = srv.status()["command_errors"]
-        pub.put(native("servo_cf", [[0.0, 0.0, 0.8]], 2))
-        wait_for(lambda: srv.status()["command_errors"] > errors, "the later command refused")
-        assert "I/O thread died" in srv.status()["last_command_error"]
-        assert dev.controller.mode == "free" and srv.status()["commands"] == 1
-        assert srv.status()["commander"] == "none"
+        st = srv.status()
+        assert "publisher process exited with code -9" in st["io_error"]
+        assert st["commander"] == "none" and "serving failed" in st["message"]
+        wait_for(lambda: np.allclose(dev.state().force, 0.0, atol=1e-9), "no force any more")
+        dev.servo_cf([0.0, 0.0, 0.5])           # the device itself is fine
+        wait_for(lambda: dev.controller.mode == "cf", "a local command after it")
+        srv.close()
+        assert srv.status()["closed"] and dev.pipeline.taps == ()
 
 
 def test_the_commander_is_none_after_a_remote_free():

@@ -20,6 +20,7 @@ from hapticbridge.net.session import NetError, NetOptions, build_config, command
 from netcerts import make_ca, make_leaf, make_pki  # noqa: E402
 
 DEADLINE = 5.0     # s: for something that must happen
+pytestmark = pytest.mark.slow      # a served device runs a publisher process
 QUIET = 1.0        # s: for something that must not (a good link forms in ~50 ms)
 
 

@@ -93,17 +93,27 @@ def _stat(pid: int) -> Optional[list]:
 
 
 def cpu_seconds(pid: int) -> Optional[float]:
-    """utime + stime (s) of a live process and its live child processes (a process-mode servo
-    process; Linux /proc), None elsewhere."""
+    """utime + stime (s) of a live process and all its live descendants (the serve process's
+    publisher process, a process-mode servo process and its publisher; Linux /proc), None
+    elsewhere."""
     fields = _stat(pid)
     if fields is None:
         return None
-    ticks = int(fields[11]) + int(fields[12])
+    parents: dict = {}
+    stats: dict = {}
     for name in os.listdir("/proc"):
-        if name.isdigit() and int(name) != pid:
+        if name.isdigit():
             f = _stat(int(name))
-            if f is not None and f[1] == str(pid):        # its parent is pid
-                ticks += int(f[11]) + int(f[12])
+            if f is not None:
+                parents.setdefault(int(f[1]), []).append(int(name))
+                stats[int(name)] = f
+    ticks, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        f = stats.get(p, fields if p == pid else None)
+        if f is not None:
+            ticks += int(f[11]) + int(f[12])
+        todo.extend(parents.get(p, ()))
     return ticks / os.sysconf("SC_CLK_TCK")
 
 
@@ -409,7 +419,7 @@ def part_fanout(a) -> dict:
             cases.append({
                 "subscribers": n, "ready": sum(ready), "window_s": window, "serve_cpu_s_per_s": cpu,
                 "serve_cpu_added_s_per_s": None if cpu is None or base_cpu is None else round(cpu - base_cpu, 4),
-                "io_thread_cpu_s_per_device_s": _per(summary.get("serve", {}).get("io_cpu_s"),
+                "publisher_cpu_s_per_device_s": _per(summary.get("serve", {}).get("io_cpu_s"),
                                                      summary.get("device_time_s")),
                 "lost_each": [p.get("lost") for p in per], "samples_each": [p.get("samples") for p in per],
                 "lost_total": sum(p.get("lost") or 0 for p in per),
@@ -481,8 +491,8 @@ def human(res: dict, out=sys.stderr) -> None:
         w(f"  fan-out: `hapticbridge run` of the same device (no serving) {_fmt(r['run_cpu_s_per_s'])} CPU s/s\n")
         for c in r["cases"]:
             w(f"  fan-out {c['subscribers']:2d} subscriber process(es), {c['window_s']:g} s: serving process "
-              f"{_fmt(c['serve_cpu_s_per_s'])} CPU s/s (+{_fmt(c['serve_cpu_added_s_per_s'])} over run; I/O thread "
-              f"{_fmt(c['io_thread_cpu_s_per_device_s'])}); lost {c['lost_total']} (each {c['lost_each']})"
+              f"{_fmt(c['serve_cpu_s_per_s'])} CPU s/s (+{_fmt(c['serve_cpu_added_s_per_s'])} over run; publisher "
+              f"{_fmt(c['publisher_cpu_s_per_device_s'])}); lost {c['lost_total']} (each {c['lost_each']})"
               f"{'; ' + str(c['errors']) if c['errors'] else ''}   [target 0 lost: "
               f"{'met' if c['lost_total'] == 0 else 'NOT met'}]\n")
 

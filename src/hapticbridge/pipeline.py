@@ -84,6 +84,7 @@ class Pipeline:
         self.sample = RawSample()
         self.cmd = MotorCommand()
         self.taps: tuple = ()   # replaced whole by add_tap/remove_tap: safe to iterate
+        self.inputs: tuple = ()  # the same, add_input/remove_input
         self.user_fn: Optional[Callable] = None
         self.commanded = False  # set by the ServoView's commands: recompute this tick's output
         self.observer = TickView(self)       # what taps get (read-only): holds the tick's scalars
@@ -199,6 +200,12 @@ class Pipeline:
                 return False
         if self.on_sample is not None:
             self.on_sample(sample.t)
+        for fn in self.inputs:   # commands from elsewhere, taken before the controller runs
+            try:
+                fn()
+            except Exception as exc:  # noqa: BLE001 - an input never stops the servo
+                self.errors += 1
+                self.last_error = exc
         try:
             self.process(sample, cmd, False)
         finally:   # also when process re-raises SystemExit/KeyboardInterrupt: cmd is zero then
@@ -371,6 +378,18 @@ class Pipeline:
     def remove_tap(self, fn: Callable[[TickView], None]) -> None:
         with self.lock:
             self.taps = tuple(t for t in self.taps if t is not fn)
+
+    def add_input(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` on the servo thread each tick, once the sample is read and before
+        it is processed: where a command from elsewhere is taken (net/server: a remote
+        command in flight is waited for, briefly, so that this tick applies it). An
+        exception is counted in ``errors``, never stops the servo."""
+        with self.lock:
+            self.inputs = self.inputs + (fn,)
+
+    def remove_input(self, fn: Callable[[], None]) -> None:
+        with self.lock:
+            self.inputs = tuple(t for t in self.inputs if t is not fn)
 
     def observe(self, fn: Callable[[TickView], None]) -> None:
         """Call ``fn(view)`` now, outside a tick (at open, at close), with the read-only

@@ -61,7 +61,7 @@ class TickRing:
         if not isinstance(capacity, int) or capacity < 16:
             raise ValueError(f"ring capacity must be an int >= 16 rows, got {capacity!r}")
         self.capacity = capacity
-        self.buf = bytearray(capacity * ROW_SIZE)
+        self.buf: Any = bytearray(capacity * ROW_SIZE)
         self.view = memoryview(self.buf)
         self.clock = clock
         #: one past the newest tick written (0: none yet); written by the tap only
@@ -163,3 +163,175 @@ class TickRing:
             self.view.release()
         except (BufferError, ValueError):
             pass
+
+
+# -- the ring in shared memory: the servo process writes, the publisher process reads -----------
+#: header of a SharedTickRing (bytes before the rows); each field 8 bytes, little-endian
+SHARED_HEADER = 1024
+_H_HEAD = 0            # i64, the tap: one past the newest tick written (0: none yet)
+_H_FIRST = 8           # i64, the tap: the first tick written (-1: none yet)
+# the publisher process's counters (for Server.status()), from offset 64
+COUNTERS = ("published", "rows", "dropped", "publish_errors", "pid", "state")
+_H_COUNTERS = 64
+_H_CPU = 128           # f64, the publisher process's CPU time so far (s)
+_H_SENT = 192          # i64, the publisher: commands sent to the serving process (repeats not counted)
+_H_TEXT = 256          # UTF-8, NUL-terminated: the last publish error (up to 383 bytes)
+_H_IO_ERROR = 640      # UTF-8, NUL-terminated: the publisher's own fatal error (up to 383 bytes)
+_TEXT_LEN = 384
+_I64X6 = struct.Struct("<6q")
+_F64 = struct.Struct("<d")
+
+
+#: shared-memory blocks whose close failed (still in use): kept until exit, not collected
+_UNCLOSED: list = []
+
+
+class SharedTickRing(TickRing):
+    """A TickRing in a ``multiprocessing.shared_memory`` block, with a header: the tap's
+    ``head`` and ``first``, and the reading process's counters (``COUNTERS``, its CPU time and
+    two texts). The servo process creates it (``SharedTickRing(capacity)``) and installs
+    ``make_tap()``, which packs the row and then the head: nothing wakes the reader, which
+    polls ``head`` (a wake-up across processes costs the servo thread a system call and an
+    interrupt of the other CPU each tick; a poll costs it nothing). The publisher process
+    attaches with ``SharedTickRing(capacity, name=...)``; rows and reads are TickRing's."""
+
+    def __init__(self, capacity: int = 4096, *, name: Optional[str] = None,
+                 clock: Callable[[], float] = time.time) -> None:
+        from multiprocessing import shared_memory
+        from ..recording.ring import untrack_shared_memory
+        if not isinstance(capacity, int) or capacity < 16:
+            raise ValueError(f"ring capacity must be an int >= 16 rows, got {capacity!r}")
+        size = SHARED_HEADER + capacity * ROW_SIZE
+        if name is None:
+            self.shm = shared_memory.SharedMemory(create=True, size=size)
+            self.owner = True
+        else:
+            self.shm = shared_memory.SharedMemory(name=name)
+            self.owner = False
+            untrack_shared_memory(self.shm)
+            if self.shm.size < size:
+                self.shm.close()
+                raise ValueError(f"shared memory {name!r} is {self.shm.size} bytes, expected {size}")
+        self.name = self.shm.name
+        mem = self.shm.buf
+        assert mem is not None
+        self.mem: memoryview = mem
+        if self.owner:
+            mem[:SHARED_HEADER] = bytes(SHARED_HEADER)
+            _INDEX.pack_into(mem, _H_FIRST, -1)
+        self.capacity = capacity
+        self.view = mem[SHARED_HEADER:size]
+        self.buf = self.view          # TickRing's reads take a buffer: the rows' region
+        self.clock = clock
+        self.bell = threading.Lock()  # unused across processes (wait() polls); close() wakes nothing
+
+    @property
+    def head(self) -> int:
+        return _INDEX.unpack_from(self.mem, _H_HEAD)[0]
+
+    @head.setter
+    def head(self, value: int) -> None:
+        _INDEX.pack_into(self.mem, _H_HEAD, value)
+
+    @property
+    def first(self) -> Optional[int]:
+        v = _INDEX.unpack_from(self.mem, _H_FIRST)[0]
+        return None if v < 0 else v
+
+    @first.setter
+    def first(self, value: Optional[int]) -> None:
+        _INDEX.pack_into(self.mem, _H_FIRST, -1 if value is None else value)
+
+    def make_tap(self, orientation: bool = False) -> Callable[[Any], None]:
+        """The servo thread's tap: the row (its orientation NaN unless ``orientation``: the
+        publisher computes it), then ``first`` (once) and ``head``; no wake-up."""
+        pack = SLOT_STRUCT.pack_into
+        pack_i = _INDEX.pack_into
+        mem = self.mem
+        rows = self.view
+        cap = self.capacity
+        size = ROW_SIZE
+        clock = self.clock
+        nan = float("nan")
+        started = [False]
+
+        def tap(p: Any) -> None:
+            n = p.tick
+            if orientation:
+                w, x, y, z = p.quat
+            else:
+                w = x = y = z = nan
+            pack(rows, (n % cap) * size, n,
+                 p.t, n, p.seq, *p.raw, *p.raw_gimbal, *p.q, *p.qd, *p.p, *p.v, *p.gimbal,
+                 w, x, y, z, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, p.status, clock())
+            if not started[0]:
+                started[0] = True
+                pack_i(mem, _H_FIRST, n)
+            pack_i(mem, _H_HEAD, n + 1)
+
+        return tap
+
+    def wake(self) -> None:
+        """Nothing to wake: the reader polls."""
+
+    def wait(self, timeout: float) -> None:
+        """The reader: sleep ``timeout`` s (it polls ``head``)."""
+        time.sleep(timeout)
+
+    # -- remote commands in flight --------------------------------------------------------
+    def count_sent(self) -> None:
+        """The publisher: one more command sent to the serving process (after the send)."""
+        _INDEX.pack_into(self.mem, _H_SENT, _INDEX.unpack_from(self.mem, _H_SENT)[0] + 1)
+
+    @property
+    def sent(self) -> int:
+        return _INDEX.unpack_from(self.mem, _H_SENT)[0]
+
+    def sent_reader(self) -> Callable[[], int]:
+        """A fast ``sent`` for the servo thread."""
+        unpack, mem = _INDEX.unpack_from, self.mem
+        return lambda: unpack(mem, _H_SENT)[0]
+
+    # -- the publisher's counters ---------------------------------------------------------
+    def counters(self) -> dict:
+        """The publisher's counters (``COUNTERS``), CPU time (s) and texts, as last written."""
+        out: dict = dict(zip(COUNTERS, _I64X6.unpack_from(self.mem, _H_COUNTERS)))
+        out["cpu_s"] = _F64.unpack_from(self.mem, _H_CPU)[0]
+        out["last_publish_error"] = self._text(_H_TEXT)
+        out["io_error"] = self._text(_H_IO_ERROR)
+        return out
+
+    def set_counters(self, published: int, rows: int, dropped: int, publish_errors: int, pid: int,
+                     state: int, cpu_s: float) -> None:
+        _I64X6.pack_into(self.mem, _H_COUNTERS, published, rows, dropped, publish_errors, pid, state)
+        _F64.pack_into(self.mem, _H_CPU, cpu_s)
+
+    def set_text(self, which: str, text: Optional[str]) -> None:
+        """``which``: "last_publish_error" or "io_error"."""
+        off = _H_TEXT if which == "last_publish_error" else _H_IO_ERROR
+        data = (text or "").encode("utf-8", "replace")[:_TEXT_LEN - 1]
+        self.mem[off:off + len(data) + 1] = data + b"\0"
+
+    def _text(self, off: int) -> Optional[str]:
+        raw = bytes(self.mem[off:off + _TEXT_LEN]).split(b"\0", 1)[0]
+        return raw.decode("utf-8", "replace") or None
+
+    def close(self) -> None:
+        """Detach (and free the block if this side created it). A buffer still in use (a tap
+        in the middle of its pack) is waited for, briefly; a block that cannot be closed stays
+        mapped until exit (kept referenced), its name unlinked all the same."""
+        for _ in range(50):
+            try:
+                self.view.release()
+                self.mem.release()
+                self.shm.close()
+                break
+            except BufferError:
+                time.sleep(0.001)
+        else:
+            _UNCLOSED.append(self.shm)
+        if self.owner:
+            try:
+                self.shm.unlink()
+            except FileNotFoundError:
+                pass

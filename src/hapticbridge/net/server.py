@@ -32,17 +32,21 @@ methods), then ``free()``; operating_state then says commander "silent".
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import math
 import os
+import pickle
+import select
+import socket
+import subprocess
+import sys
 import threading
 import time
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 from ..errors import CommandError, HapticBridgeError
-from .ring import ROW, TickRing
-from .session import NetError, NetOptions, build_config, is_loopback, open_session, parse_endpoint
+from .ring import SharedTickRing
+from .session import NetError, NetOptions, build_config, is_loopback, parse_endpoint
 
 __all__ = ["Server", "ServerProxy", "OUT_TOPICS", "IN_TOPICS", "NATIVE_OPS", "STATE_COMMANDS",
            "native_key", "serve_device"]
@@ -59,8 +63,13 @@ STREAMS = ("servo_cf", "servo_cp", "servo_jp", "servo_jf")
 STATE_COMMANDS = ("free", "hold", "clear_fault")
 #: operating_state is re-published at least this often (s) when nothing changes
 STATE_PERIOD = 0.1
-#: the I/O thread's longest sleep (s) when no tick wakes it (device stopped, lock-step idle)
-IDLE = 0.005
+#: the command thread's longest wait (s) for a message when no remote stream is in force
+IDLE = 0.5
+#: ... while a remote stream is in force (the watchdog's granularity), and while it is ramped down
+WATCH = 0.005
+RAMP_STEP = 0.001
+#: the longest the servo thread waits (s) for a remote command in flight to be applied
+HANDOFF = 0.0002
 #: close(): how long (s) the I/O thread may take to publish the rows still in the ring
 #: (the rest is counted in ``dropped``)
 DRAIN = 1.0
@@ -97,28 +106,6 @@ def _scaled(gain: Any, default: float, scale: float) -> Any:
     return float(gain) * scale
 
 
-class _Topic:
-    """One CRTK topic published: its key, zenoh publishers (the rmw_zenoh key's, and the
-    zenoh-bridge-ros2dds key's when asked), gid, decimation; ``put(payload, attachment)``;
-    ``att(seq, ns)``: its attachment (net/ros2.attachment_encoder: the gid packed once)."""
-
-    __slots__ = ("name", "key", "pubs", "gid", "every", "token_key", "put", "att")
-
-    def __init__(self, name: str, key: str, pubs: tuple, gid: bytes, every: int, token_key: str) -> None:
-        from .ros2 import attachment_encoder
-        self.name, self.key, self.pubs, self.gid, self.every, self.token_key = name, key, pubs, gid, every, token_key
-        self.att = attachment_encoder(gid)
-        if len(pubs) == 1:
-            self.put = pubs[0].put
-        else:
-            puts = tuple(p.put for p in pubs)
-
-            def put(payload: bytes, attachment: bytes) -> None:
-                for fn in puts:
-                    fn(payload, attachment=attachment)
-            self.put = put
-
-
 class Server:
     """A device served on Zenoh (``dev.serve(...)``); see the module doc. ``close()``
     (idempotent, also a context manager's exit, and the device's own close) stops
@@ -135,7 +122,7 @@ class Server:
                  command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
                  node_name: str = "hapticbridge", commands: bool = True, insecure: bool = False,
                  command_subjects: Sequence[str] = (), ros2dds: bool = False,
-                 ring_capacity: int = 4096, url: Optional[str] = None) -> None:
+                 ring_capacity: int = 4096, url: Optional[str] = None, start_timeout: float = 30.0) -> None:
         from . import cdr, ros2
         self._cdr, self._ros2 = cdr, ros2
         self.dev = dev
@@ -197,17 +184,11 @@ class Server:
                                    f"server first, or serve under another namespace")
         self.every = every
         self.url = url if url is not None else _device_url(dev)
-        # -- counters (status) --
-        self.published = 0
-        self.rows = 0                # ticks (ring rows) published
-        self.dropped = 0             # ticks never published (overwritten in the ring, or left at close)
+        # -- counters (status; the publishing ones are the publisher process's, in the ring) --
         self.commands = 0
         self.command_errors = 0
         self.last_command_error: Optional[str] = None
         self.io_error: Optional[str] = None
-        self.io_cpu_s = 0.0          # CPU time of the I/O thread so far (s)
-        self.publish_errors = 0      # rows whose publishing raised (the I/O thread went on)
-        self.last_publish_error: Optional[str] = None
         self.commander = "none"      # "none" | "remote" | "silent"
         self.message: Optional[str] = None
         self._last_cmd = -math.inf   # monotonic time of the last accepted remote command
@@ -218,114 +199,114 @@ class Server:
         self._native_live = False    # whether the stream in force is _stream_msg's
         self.repeats = 0             # native keepalive repeats that refreshed a live stream
         self.repeats_ignored = 0     # repeats of a stream that had ended (ramped, freed, overridden)
-        self._io_dead: Optional[str] = None   # the I/O thread's death: no watchdog, commands refused
+        self._io_dead: Optional[str] = None   # serving failed: no watchdog, commands refused
         self._cmd_lock = threading.RLock()
         self._closed = False
         self._close_lock = threading.Lock()
-        self._tokens: list = []
-        self._subs: list = []
-        self._queryables: list = []
-        self._topics: dict[str, _Topic] = {}
-        self._state_pub: Any = None
-        self._state_gid = b""
         self._thread: Optional[threading.Thread] = None
         self._stop = False
+        self._handlers: dict[str, Callable[[bytes], None]] = {
+            "servo_cf": self._on_servo_cf, "servo_cp": self._on_servo_cp, "servo_jp": self._on_servo_jp,
+            "state_command": self._on_state_command, "command": self._on_native}
         self._tap: Optional[Callable] = None
-        self.ring = TickRing(ring_capacity)
-        # -- the session and its declarations --
-        self.session = open_session(self.options)
+        self._input: Optional[Callable[[], None]] = None
+        self._applied = 0                         # counted commands handled (see _take_commands)
+        self.handoff = HANDOFF                    # s, the servo thread's longest wait for one
+        self.handoff_waits = 0                    # ticks that waited for a command in flight
+        self.handoff_timeouts = 0                 # ... and went on without it
+        self._applied_bell = threading.Lock()     # released when one is: the servo thread waits on it
+        self._applied_bell.acquire()
+        # -- the publisher process: the session and its declarations --
+        build_config(self.options)     # NetError now (TLS files, exposure), before a process starts
+        self.ring = SharedTickRing(ring_capacity)
+        self._sock: Optional[socket.socket] = None
+        self._proc: Optional[subprocess.Popen] = None
+        self._final: Optional[dict] = None      # the publisher's counters at close
+        self.endpoints: tuple[str, ...] = ()
+        #: the Zenoh session id of the publisher process (its liveliness tokens carry it)
+        self.zid: Optional[str] = None
         try:
-            self._declare()
-            self.endpoints: tuple[str, ...] = self._resolve_endpoints(port0, configured)
-            self._thread = threading.Thread(target=self._run, name="hapticbridge-serve-io", daemon=True)
+            self._sock = self._spawn(port0, configured)
+            self.endpoints = self._await_ready(start_timeout)
+            self._thread = threading.Thread(target=self._run, name="hapticbridge-serve-commands", daemon=True)
             self._thread.start()
-            self._tap = self.ring.make_tap(orientation=False)     # the quaternion: _run's
+            self._tap = self.ring.make_tap(orientation=False)     # the quaternion: the publisher's
             dev.add_tap(self._tap)
+            pipeline = getattr(dev, "pipeline", None)
+            if self.commands_enabled and pipeline is not None:
+                self._input = self._take_commands()
+                pipeline.add_input(self._input)
         except BaseException:
             self._teardown()
             raise
 
-    # -- declarations ---------------------------------------------------------------
-    def _declare(self) -> None:
-        import zenoh
-        ros2, s = self._ros2, self.session
-        dom, ns, node = self.domain, self.namespace, self.node_name
-        zid = str(s.zid())
-        qos = ros2.qos_string()
-        liv = s.liveliness()
-        self._tokens.append(liv.declare_token(ros2.node_token(dom, zid, 0, ns, node)))
-        eid = 0
-        for name in OUT_TOPICS:
-            ros_type = ros2.TOPICS[name][0]
-            tname = ros2.topic_name(ns, name)
-            key = ros2.topic_key(dom, tname, ros_type)
-            eid += 1
-            tok = ros2.entity_token(dom, zid, 0, eid, "MP", ns, node, tname, ros_type, qos)
-            cdr_enc = zenoh.Encoding("application/cdr")
-            pubs: tuple = (s.declare_publisher(key, encoding=cdr_enc),)
-            if self.ros2dds:
-                pubs += (s.declare_publisher(ros2dds_key(ns, name), encoding=cdr_enc),)
-            gid = hashlib.sha256(tok.encode()).digest()[:16]
-            self._topics[name] = _Topic(name, key, pubs, gid, self.every.get(name, 1), tok)
-            self._tokens.append(liv.declare_token(tok))
-        skey = native_key(dom, ns, "state")
-        self._state_pub = s.declare_publisher(skey)
-        self._state_gid = hashlib.sha256(f"{zid}/{skey}".encode()).digest()[:16]
-        if self.commands_enabled:
-            handlers = {"servo_cf": self._on_servo_cf, "servo_cp": self._on_servo_cp,
-                        "servo_jp": self._on_servo_jp, "state_command": self._on_state_command}
-            for name in IN_TOPICS:
-                ros_type = ros2.TOPICS[name][0]
-                tname = ros2.topic_name(ns, name)
-                key = ros2.topic_key(dom, tname, ros_type)
-                eid += 1
-                tok = ros2.entity_token(dom, zid, 0, eid, "MS", ns, node, tname, ros_type, qos)
-                self._command_sub(key, name, handlers[name])
-                if self.ros2dds:
-                    self._command_sub(ros2dds_key(ns, name), name, handlers[name])
-                self._tokens.append(liv.declare_token(tok))
-            self._command_sub(native_key(dom, ns, "command"), "command", self._on_native)
-        self._queryables.append(s.declare_queryable(native_key(dom, ns, "info"), self._on_info))
-        self._queryables.append(s.declare_queryable(native_key(dom, ns, "stats"), self._on_stats))
+    def _spawn(self, port0: bool, configured: tuple[str, ...]) -> socket.socket:
+        """Start the publisher process (net/publisher.py), its configuration on its stdin;
+        our end of the socket pair to it."""
+        from ..control import MODE_CODES
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            st = self.dev.state()
+            cfg = {"fd": theirs.fileno(), "ring": self.ring.name, "capacity": self.ring.capacity,
+                   "options": self.options, "port0": port0, "configured": configured, "every": self.every,
+                   "namespace": self.namespace, "domain": self.domain, "node_name": self.node_name,
+                   "ros2dds": self.ros2dds, "commands": self.commands_enabled, "model": self.dev.model,
+                   "period": float(getattr(self.dev, "period", 0.001)),
+                   "initial": (float(st.t), int(st.tick), 1 if st.fault else 0, MODE_CODES.get(st.mode, 0)),
+                   "fault_text": st.fault}
+            env = dict(os.environ)       # this very package, installed or not
+            pkg_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            env["PYTHONPATH"] = os.pathsep.join(x for x in (pkg_root, env.get("PYTHONPATH", "")) if x)
+            # a fresh interpreter (not fork: the servo thread runs; not multiprocessing's spawn:
+            # it would re-run the user's __main__ script), as the recorder's writer
+            proc = subprocess.Popen([sys.executable, "-m", "hapticbridge.net.publisher"],
+                                    stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, close_fds=True,
+                                    pass_fds=(theirs.fileno(),), env=env)
+            self._proc = proc
+            assert proc.stdin is not None
+            try:
+                proc.stdin.write(pickle.dumps(cfg, protocol=pickle.HIGHEST_PROTOCOL))
+                proc.stdin.close()
+            except OSError:
+                pass      # it died at once: _await_ready tells its exit code
+        except BaseException:
+            ours.close()
+            raise
+        finally:
+            theirs.close()
+        return ours
 
-    def _command_sub(self, key: str, what: str, fn: Callable[[Any], None]) -> None:
-        """A command subscription: ``fn(sample)`` decodes, validates and applies it in Zenoh's
-        callback thread, so it is effective at the very next tick. (Handing the samples to the
-        I/O thread instead, through a ring channel taken after each tick, kept Zenoh's threads
-        off the GIL but cost the round trip a period: the command then waited for the tick
-        after its arrival, 1..2 periods instead of 0..1.)"""
-        self._subs.append(self.session.declare_subscriber(key, self._guarded(what, fn, key)))
-
-    def _resolve_endpoints(self, port0: bool, configured: tuple[str, ...]) -> tuple[str, ...]:
-        """The listening locators: the admin space's (real ports) when a port was 0, else as
-        configured (the options' listen endpoints, or the config file's)."""
-        if port0:
-            zid = str(self.session.zid())
-            for reply in self.session.get(f"@/{zid}/*", timeout=2.0):     # peer, router or client
-                if reply.ok is not None:
-                    try:
-                        locs = json.loads(reply.ok.payload.to_string()).get("locators") or []
-                    except (ValueError, AttributeError):
-                        continue
-                    if locs:
-                        return tuple(str(x) for x in locs)
-            raise NetError("serve(): the session gave no listening locator for a port-0 endpoint; "
-                           "pass an explicit port (listen=('tcp/127.0.0.1:7447',))")
-        return configured
+    def _await_ready(self, timeout: float) -> tuple[str, ...]:
+        """The publisher's listening endpoints once its session is open and declared; NetError
+        with its reason when it failed (a port taken, a bad config…) or did not start in time."""
+        assert self._sock is not None and self._proc is not None
+        end = time.monotonic() + timeout
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise NetError(f"serve(): the publisher process did not open its zenoh session within "
+                               f"{timeout:g} s")
+            ready, _, _ = select.select([self._sock], [], [], min(left, 0.5))
+            if not ready:
+                if self._proc.poll() is not None:
+                    raise NetError(f"serve(): the publisher process exited with code {self._proc.returncode} "
+                                   f"before its session was open")
+                continue
+            data = self._sock.recv(1 << 17)
+            if not data:
+                code = self._proc.wait(5.0)
+                raise NetError(f"serve(): the publisher process exited with code {code} before its "
+                               f"session was open")
+            msg = pickle.loads(data)
+            if msg[0] == "ready":
+                self.zid = msg[2]
+                return tuple(msg[1])
+            if msg[0] == "error":
+                kind, text = msg[1], msg[2]
+                raise NetError(text if kind == "NetError" else f"serve(): the publisher process failed: "
+                               f"{kind}: {text}")
 
     # -- commands (Zenoh's callback threads) -------------------------------------------------
-    def _guarded(self, what: str, fn: Callable[[Any], None], key: str = "") -> Callable[[Any], None]:
-        def callback(sample: Any) -> None:
-            try:
-                # exactly the key: a wildcard put that overlaps it (hapticbridge/**) reaches this
-                # subscriber, and command_subjects' access control does not cover it
-                if key and str(sample.key_expr) != key:
-                    raise NetError(f"published on {str(sample.key_expr)!r}, not the command key {key!r}")
-                fn(sample)
-            except Exception as exc:  # noqa: BLE001 - a bad message is counted, never raised
-                self._refused(what, exc)
-        return callback
-
     def _refused(self, what: str, exc: BaseException) -> None:
         with self._cmd_lock:
             self.command_errors += 1
@@ -349,8 +330,8 @@ class Server:
             if self._closed:
                 return
             if self._io_dead is not None:
-                raise CommandError(f"refused: the server's I/O thread died ({self._io_dead}): no "
-                                   f"watchdog would end a remote command; close and serve again")
+                raise CommandError(f"refused: serving failed ({self._io_dead}): no watchdog would "
+                                   f"end a remote command; close and serve again")
             if msg is not None and msg == self._stream_msg:
                 with self._dev_lock():
                     live = (self._native_live and self._stream is not None and self._ramp_start is None
@@ -377,27 +358,24 @@ class Server:
             self.commander = "remote" if op in STREAMS else "none"
             self.message = None if op in STREAMS or op == "free" else f"remote {op}"
 
-    def _payload(self, sample: Any) -> bytes:
-        return bytes(sample.payload.to_bytes())
-
     def _frame(self, frame_id: str, what: str) -> None:
         base = self._ros2.BASE_FRAME
         if frame_id not in ("", base):
             raise CommandError(f"{what}: frame_id {frame_id!r} is not the bridge's base frame {base!r} "
                                f"(no transform here: command in {base!r})")
 
-    def _on_servo_cf(self, sample: Any) -> None:
-        _, frame, force, _torque = self._cdr.decode_wrench_stamped(self._payload(sample))
+    def _on_servo_cf(self, payload: bytes) -> None:
+        _, frame, force, _torque = self._cdr.decode_wrench_stamped(payload)
         self._frame(frame, "servo_cf")
         self._apply("servo_cf", ([float(f) for f in force],))
 
-    def _on_servo_cp(self, sample: Any) -> None:
-        _, frame, p, _quat = self._cdr.decode_pose_stamped(self._payload(sample))
+    def _on_servo_cp(self, payload: bytes) -> None:
+        _, frame, p, _quat = self._cdr.decode_pose_stamped(payload)
         self._frame(frame, "servo_cp")
         self._apply("servo_cp", ([float(x) for x in p],))
 
-    def _on_servo_jp(self, sample: Any) -> None:
-        _, _frame, got_names, got_position, _vel, _eff = self._cdr.decode_joint_state(self._payload(sample))
+    def _on_servo_jp(self, payload: bytes) -> None:
+        _, _frame, got_names, got_position, _vel, _eff = self._cdr.decode_joint_state(payload)
         joints = self._ros2.JOINT_NAMES
         names = list(got_names)
         position = [float(x) for x in got_position]
@@ -409,14 +387,14 @@ class Server:
             raise CommandError(f"servo_jp: {len(position)} joint positions, the device has {len(joints)}")
         self._apply("servo_jp", (position,))
 
-    def _on_state_command(self, sample: Any) -> None:
-        text = self._cdr.decode_string(self._payload(sample)).strip()
+    def _on_state_command(self, payload: bytes) -> None:
+        text = self._cdr.decode_string(payload).strip()
         if text not in STATE_COMMANDS:
             raise CommandError(f"state_command: {text[:40]!r} is not one of {', '.join(STATE_COMMANDS)}")
         self._apply(text)
 
-    def _on_native(self, sample: Any) -> None:
-        raw = self._payload(sample)
+    def _on_native(self, payload: bytes) -> None:
+        raw = payload
         if len(raw) > 65536:
             raise CommandError(f"command: {len(raw)} bytes is too long for a command")
         try:
@@ -438,7 +416,7 @@ class Server:
         self._apply(op, tuple(args), {str(k): v for k, v in kwargs.items()},
                     raw if n is not None else None)
 
-    # -- the watchdog (I/O thread) --------------------------------------------------------
+    # -- the watchdog (the command thread) --------------------------------------------------------
     def _command(self) -> Any:
         """The device controller's active command (a target object, through the facade's
         ``_active_command``; None when the device does not tell)."""
@@ -526,146 +504,115 @@ class Server:
             kw[name] = _scaled(kw.get(name), float(default.get(name, 0.0)), frac)
         getattr(dev, op)(args[0], **kw)
 
-    # -- publishing (I/O thread) ------------------------------------------------------------
+    def _take_commands(self) -> Callable[[], None]:
+        """The servo thread's input (pipeline.add_input): a command the publisher sent and this
+        process's command thread has not applied yet is waited for, up to HANDOFF s, so that
+        the tick about to run applies it. The wait releases the GIL, which is what the command
+        thread needs: without it, a command arriving while the servo thread holds the GIL
+        (its spin before the deadline, the tick, a simulator's physics) waits for the tick
+        after. A count waited for once is not waited for again (a command that never comes)."""
+        sent = self.ring.sent_reader()
+        acquire = self._applied_bell.acquire
+        clock = time.perf_counter
+        server = self
+        waited = [0]
+
+        def take_commands() -> None:
+            n = sent()
+            if n == waited[0] or n <= server._applied:
+                return
+            waited[0] = n
+            server.handoff_waits += 1
+            end = clock() + server.handoff
+            while server._applied < n:
+                left = end - clock()
+                if left <= 0.0:
+                    server.handoff_timeouts += 1
+                    return
+                acquire(True, left)
+        return take_commands
+
+    # -- the serving process's thread: commands, queries, the watchdog ---------------------------
+    def _send(self, *msg: Any) -> None:
+        sock = self._sock
+        if sock is not None:
+            sock.send(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
+
     def _run(self) -> None:
-        from ..control import MODE_CODES
-        ring = self.ring
-        cdr, ros2 = self._cdr, self._ros2
-        read = ring.read_filled
-        quat = [0.0, 0.0, 0.0, 1.0]     # the stylus quaternion, continuous from row to row
-        model = self.dev.model
-        topics = self._topics
-        t_js, t_cp, t_cv = topics["measured_js"], topics["measured_cp"], topics["measured_cv"]
-        t_cf, t_bt, t_os = topics["measured_cf"], topics["buttons"], topics["operating_state"]
-        every_state = self.every["state"]
-        state_put, state_att = self._state_pub.put, ros2.attachment_encoder(self._state_gid)
-        att_cp, att_cf, att_js, att_cv, att_bt, att_os = (t_cp.att, t_cf.att, t_js.att, t_cv.att,
-                                                          t_bt.att, t_os.att)
-        put_cf, put_cp, put_js, put_cv, put_bt, put_os = (t_cf.put, t_cp.put, t_js.put, t_cv.put,
-                                                          t_bt.put, t_os.put)
-        e_cf, e_cp, e_js, e_cv, e_bt = t_cf.every, t_cp.every, t_js.every, t_cv.every, t_bt.every
-        names = ros2.JOINT_NAMES
-        zero3 = (0.0, 0.0, 0.0)
-        Q, QD, P, V, F, TQ = (ROW["q"], ROW["qd"], ROW["position"], ROW["velocity"],
-                              ROW["force"], ROW["torque"])
-        T, BT, FC, MC, HT = (ROW["t"].start, ROW["buttons"].start, ROW["fault_code"].start,
-                             ROW["mode_code"].start, ROW["host_t"].start)
-        enc_js, enc_cp, enc_tw = cdr.encode_joint_state, cdr.encode_pose_stamped, cdr.encode_twist_stamped
-        enc_wr, enc_joy = cdr.encode_wrench_stamped, cdr.encode_joy
-        next_n: Optional[int] = None
-        os_seq = 0              # operating_state's own message counter (rmw_zenoh: a gap = a lost message)
-        os_last = -math.inf
-        # operating_state from the start, before any tick (a stopped or lock-step device too:
-        # it is what a remote device takes for the server's heartbeat)
-        st = self.dev.state()
-        os_key: tuple = (1 if st.fault else 0, MODE_CODES.get(st.mode, 0), self.commander, self.message)
-        os_bytes = cdr.encode_string(self._operating_state(os_key, st.t, st.tick))
-        os_ns = time.time_ns()
-        last_t, last_n, last_ns = st.t, st.tick, os_ns
-        fc_seen: Any = None     # the last row's raw fault and mode codes (os_key rebuilt on a change)
-        mc_seen: Any = None
-        thread_time, monotonic = time.thread_time, time.monotonic
+        """The publisher's messages (commands, queries), the watchdog, and the commander's state
+        told back to the publisher (for operating_state), until close or the publisher's end."""
+        sock = self._sock
+        assert sock is not None
+        told: tuple = ("none", None)
+        recv, loads, monotonic = sock.recv, pickle.loads, time.monotonic
         try:
-            drain_end = math.inf
-            while True:
-                if not self._stop:
-                    ring.wait(IDLE)
-                stopping = self._stop          # close(): publish what the ring holds, then leave
-                if stopping:
-                    drain_end = min(drain_end, time.monotonic() + DRAIN)
-                head = ring.head
-                if next_n is None and ring.first is not None:
-                    next_n = ring.first
-                if next_n is not None:
-                    if head - next_n > ring.capacity:     # overwritten already
-                        self.dropped += head - ring.capacity - next_n
-                        next_n = head - ring.capacity
-                    while next_n < head:
-                        if stopping and time.monotonic() > drain_end:
-                            self.dropped += head - next_n      # not published before close gave up
-                            next_n = head
-                            break
-                        n = next_n
-                        next_n += 1
-                        try:
-                            got = read(n, quat, model)     # the orientation, off the servo thread
-                            if got is None:
-                                self.dropped += 1
-                                continue
-                            raw, v = got
-                            ns = int(v[HT] * 1e9)
-                            put = 0
-                            # latency-critical first: measured_cf (a remote commander's round
-                            # trip waits for it) and measured_cp (followers), then the native
-                            # stream (remote devices), then the rest
-                            if n % e_cf == 0:
-                                put_cf(enc_wr(ns, v[F], zero3), attachment=att_cf(n // e_cf, ns))
-                                put += 1
-                            if n % e_cp == 0:
-                                put_cp(enc_cp(ns, v[P], quat), attachment=att_cp(n // e_cp, ns))
-                                put += 1
-                            if n % every_state == 0:
-                                state_put(raw, attachment=state_att(n, ns))
-                                put += 1
-                            if n % e_js == 0:
-                                put_js(enc_js(ns, names, v[Q], v[QD], v[TQ]), attachment=att_js(n // e_js, ns))
-                                put += 1
-                            if n % e_cv == 0:
-                                put_cv(enc_tw(ns, v[V], zero3), attachment=att_cv(n // e_cv, ns))
-                                put += 1
-                            if n % e_bt == 0:
-                                b = int(v[BT])
-                                put_bt(enc_joy(ns, (), (b & 1, (b >> 1) & 1)), attachment=att_bt(n // e_bt, ns))
-                                put += 1
-                            fc, mc = v[FC], v[MC]
-                            if fc != fc_seen or mc != mc_seen or self.commander is not os_key[2] \
-                                    or self.message is not os_key[3]:
-                                fc_seen, mc_seen = fc, mc
-                                key = (int(fc), int(mc), self.commander, self.message)
-                                if key != os_key:
-                                    os_key = key
-                                    os_bytes = cdr.encode_string(self._operating_state(key, v[T], n))
-                                    os_last = -math.inf
-                                    os_ns = ns
-                            last_t, last_n, last_ns = v[T], n, ns
-                            now = monotonic()
-                            if now - os_last >= STATE_PERIOD:
-                                os_seq += 1
-                                put_os(os_bytes, attachment=att_os(os_seq, os_ns))
-                                os_last = now
-                                put += 1
-                            self.published += put
-                            self.rows += 1
-                            if n & 31 == 0 and not stopping:   # a backlog does not hold up the watchdog
-                                self._watchdog(now)
-                        except Exception as exc:  # noqa: BLE001 - a put that failed: counted, the stream goes on
-                            self.publish_errors += 1
-                            self.last_publish_error = f"{type(exc).__name__}: {exc}"
-                if stopping:
-                    break
-                now = time.monotonic()
-                self._watchdog(now)      # first, and whatever publishing does after it
-                try:
-                    if (self.commander, self.message) != os_key[2:]:
-                        os_key = (os_key[0], os_key[1], self.commander, self.message)
-                        os_bytes = cdr.encode_string(self._operating_state(os_key, last_t, last_n))
-                        os_ns = last_ns
-                        os_last = -math.inf
-                    if now - os_last >= STATE_PERIOD:
-                        os_seq += 1
-                        t_os.put(os_bytes, attachment=att_os(os_seq, os_ns))
-                        os_last = now
-                        self.published += 1
-                except Exception as exc:  # noqa: BLE001 - a failed put: counted, the thread goes on
-                    self.publish_errors += 1
-                    self.last_publish_error = f"operating_state: {type(exc).__name__}: {exc}"
-                self.io_cpu_s = thread_time()
-        except BaseException as exc:  # noqa: BLE001 - kept for status(); the subscribers see silence
-            self._io_died(exc)
+            while not self._stop:
+                # a live remote stream needs the watchdog; otherwise block (nothing to do per tick)
+                wait = IDLE if self._stream is None else (RAMP_STEP if self._ramp_start is not None else WATCH)
+                ready, _, _ = select.select([sock], [], [], wait)
+                if ready:
+                    data = recv(1 << 17)
+                    if not data:
+                        break
+                    self._handle(loads(data))
+                self._watchdog(monotonic())
+                state = (self.commander, self.message)
+                if state != told and not self._stop:
+                    self._send("state", *state)
+                    told = state
+        except BaseException as exc:  # noqa: BLE001 - kept for status(); the device freed
+            if not self._stop:
+                self._io_died(exc)
+            return
+        if not self._stop:     # the publisher process ended by itself (killed, crashed)
+            proc = self._proc
+            code = proc.wait(5.0) if proc is not None else None
+            why = self.ring.counters().get("io_error")
+            self._io_died(NetError(f"the publisher process exited with code {code}"
+                                   + (f" ({why})" if why else "")))
+
+    def _handle(self, msg: tuple) -> None:
+        kind = msg[0]
+        if kind == "cmd":
+            _, what, key, got_key, payload, counted = msg
+            try:
+                # exactly the key: a wildcard put that overlaps it (hapticbridge/**) reaches the
+                # subscriber, and command_subjects' access control does not cover it
+                if got_key != key:
+                    raise NetError(f"published on {got_key!r}, not the command key {key!r}")
+                self._handlers[what](payload)
+            except Exception as exc:  # noqa: BLE001 - a bad message is counted, never raised
+                self._refused(what, exc)
+            finally:
+                if counted:      # the servo thread may be waiting for it (_take_commands)
+                    self._applied += 1
+                    bell = self._applied_bell
+                    if bell.locked():
+                        with contextlib.suppress(RuntimeError):
+                            bell.release()
+        elif kind == "query":
+            _, qid, what = msg
+            try:
+                if what == "info":
+                    text = json.dumps(self.info_dict(), default=str)
+                else:
+                    s = dict(self.dev.stats())
+                    s["serve"] = self.status()
+                    text = json.dumps(s, default=str)
+                self._send("reply", qid, True, text)
+            except Exception as exc:  # noqa: BLE001
+                self._send("reply", qid, False, f"{type(exc).__name__}: {exc}")
+        elif kind == "fault?":
+            try:
+                fault = self.dev.fault
+            except Exception:  # noqa: BLE001 - closing
+                fault = None
+            self._send("fault", fault)
 
     def _io_died(self, exc: BaseException) -> None:
-        """The I/O thread's end by an error: no watchdog any more, so later remote commands are
-        refused (counted, ``last_command_error`` says why) and a remote command in force ends."""
+        """The publisher process's end (killed, crashed) or the command thread's: no network or
+        no watchdog any more, so a remote command in force ends (``free()``) and later ones are
+        refused (counted, ``last_command_error`` says why)."""
         self.io_error = f"{type(exc).__name__}: {exc}"
         with self._cmd_lock, self._dev_lock():
             self._io_dead = self.io_error
@@ -679,25 +626,9 @@ class Server:
                     pass
             if self.commander != "none":
                 self.commander = "none"
-                self.message = "the server's I/O thread died: remote commands refused, device freed"
+                self.message = f"serving failed ({self.io_error}): remote commands refused, device freed"
 
-
-    def _operating_state(self, key: tuple, t: float, tick: int) -> str:
-        from ..control import MODE_NAMES
-        fault_code, mode_code, commander, message = key
-        fault = None
-        if fault_code:
-            try:
-                fault = self.dev.fault
-            except Exception:  # noqa: BLE001 - closing
-                fault = None
-            if fault is None:
-                fault = f"fault code {fault_code}"
-        return json.dumps({"state": "FAULT" if fault_code else "ENABLED",
-                           "mode": MODE_NAMES.get(mode_code, str(mode_code)), "fault": fault,
-                           "commander": commander, "message": message, "t": t, "tick": tick})
-
-    # -- queryables (zenoh callback threads) -------------------------------------------------
+    # -- the info queryable ------------------------------------------------------------------
     def info_dict(self) -> dict:
         """The ``info`` queryable's reply (see net_contract: device identity, model, limits…)."""
         from .. import __version__
@@ -711,49 +642,41 @@ class Server:
                 "url": self.url, "command_timeout": self.command_timeout,
                 "decimation": dict(self.every), "version": __version__}
 
-    def _on_info(self, query: Any) -> None:
-        try:
-            query.reply(query.key_expr, json.dumps(self.info_dict(), default=str))
-        except Exception as exc:  # noqa: BLE001 - never raised in a zenoh thread
-            self._query_failed(query, exc)
-
-    def _on_stats(self, query: Any) -> None:
-        try:
-            s = dict(self.dev.stats())
-            s["serve"] = self.status()
-            query.reply(query.key_expr, json.dumps(s, default=str))
-        except Exception as exc:  # noqa: BLE001
-            self._query_failed(query, exc)
-
-    @staticmethod
-    def _query_failed(query: Any, exc: BaseException) -> None:
-        try:
-            query.reply_err(f"{type(exc).__name__}: {exc}")
-        except Exception:  # noqa: BLE001
-            pass
-
     # -- status and life cycle ----------------------------------------------------------------
+    def _counters(self) -> dict:
+        if self._final is not None:
+            return self._final
+        try:
+            return self.ring.counters()
+        except (ValueError, TypeError):      # closed meanwhile
+            return self._final or {}
+
     def status(self) -> dict:
-        """Counters for display (any thread): samples published, ring rows dropped, remote
-        commands applied and refused, the commander ("none", "remote", "silent"), the age of
-        the last remote command (s, None before one), the I/O thread's error, the endpoints."""
+        """Counters for display (any thread): samples published, ring rows dropped (both the
+        publisher process's), remote commands applied and refused, the commander ("none",
+        "remote", "silent"), the age of the last remote command (s, None before one), the
+        publisher's error, its CPU time (s) and pid, the endpoints."""
         age = time.monotonic() - self._last_cmd
-        return {"published": self.published, "rows": self.rows, "dropped": self.dropped,
+        c = self._counters()
+        return {"published": c.get("published", 0), "rows": c.get("rows", 0), "dropped": c.get("dropped", 0),
                 "commands": self.commands, "repeats": self.repeats, "repeats_ignored": self.repeats_ignored,
                 "command_errors": self.command_errors, "last_command_error": self.last_command_error,
                 "commander": self.commander, "message": self.message,
                 "last_command_age": age if math.isfinite(age) else None,
-                "publish_errors": self.publish_errors, "last_publish_error": self.last_publish_error,
-                "io_error": self.io_error, "io_cpu_s": self.io_cpu_s, "endpoints": list(getattr(self, "endpoints", ())),
-                "closed": self._closed}
+                "publish_errors": c.get("publish_errors", 0), "last_publish_error": c.get("last_publish_error"),
+                "io_error": self.io_error or c.get("io_error"), "io_cpu_s": c.get("cpu_s", 0.0),
+                "publisher_pid": self._proc.pid if self._proc is not None else None,
+                "handoff_waits": self.handoff_waits, "handoff_timeouts": self.handoff_timeouts,
+                "endpoints": list(self.endpoints), "closed": self._closed}
 
     @property
     def closed(self) -> bool:
         return self._closed
 
     def close(self) -> None:
-        """Stop publishing, undeclare the tokens, subscribers and queryables, close the
-        session; a remote commander's stream still active is ended with ``free()``. Idempotent."""
+        """Stop publishing (the rows still in the ring are published first, for up to a
+        second), undeclare everything, end the publisher process; a remote commander's stream
+        still active is ended with ``free()``. Idempotent."""
         with self._close_lock:
             if self._closed:
                 return
@@ -770,37 +693,34 @@ class Server:
 
     def _teardown(self) -> None:
         self._closed = True
+        if self._input is not None:
+            with contextlib.suppress(Exception):
+                self.dev.pipeline.remove_input(self._input)
         if self._tap is not None:
             try:
                 self.dev.remove_tap(self._tap)
             except Exception:  # noqa: BLE001
                 pass
+            _tick_over(self.dev)     # a tick in flight has finished with the ring, closed below
         self._stop = True
-        self.ring.wake()
+        proc = self._proc
+        try:
+            self._send("stop")
+        except OSError:
+            pass
+        if proc is not None:
+            try:
+                proc.wait(DRAIN + 5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
         if self._thread is not None:
             self._thread.join(2.0)
-        for group in (self._subs, self._queryables, self._tokens):
-            for ent in group:
-                try:
-                    ent.undeclare()
-                except Exception:  # noqa: BLE001 - the session may be gone
-                    pass
-            group.clear()
-        for t in self._topics.values():
-            for pub in t.pubs:
-                try:
-                    pub.undeclare()
-                except Exception:  # noqa: BLE001
-                    pass
-        if self._state_pub is not None:
-            try:
-                self._state_pub.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
-        try:
-            self.session.close()
-        except Exception:  # noqa: BLE001
-            pass
+        with contextlib.suppress(Exception):
+            self._final = dict(self.ring.counters())
+        if self._sock is not None:
+            self._sock.close()
+        self.ring.close()
         detach = getattr(self.dev, "_servers", None)
         if isinstance(detach, list) and self in detach:
             detach.remove(self)
@@ -814,6 +734,21 @@ class Server:
     def __repr__(self) -> str:
         state = "closed" if self._closed else ", ".join(self.endpoints) or "no listener"
         return f"<Server {self.namespace} domain={self.domain} {state}>"
+
+
+def _tick_over(dev: Any, timeout: float = 0.1) -> None:
+    """Return once the servo loop of ``dev`` (running) has begun a tick after this call, so that
+    a tap or input removed just before is not running any more (at most ``timeout`` s)."""
+    loop = getattr(dev, "loop", None)
+    try:
+        if loop is None or not loop.running:
+            return
+        n = loop.ticks
+    except Exception:  # noqa: BLE001 - a device closing
+        return
+    end = time.monotonic() + timeout
+    while loop.ticks <= n + 1 and time.monotonic() < end:
+        time.sleep(0.0005)
 
 
 def _listen_endpoints(options: NetOptions) -> tuple[str, ...]:

@@ -653,39 +653,56 @@ def test_inputs_run_after_the_read_and_before_the_controller():
 
 def test_a_remote_command_in_flight_is_waited_for_so_the_next_tick_applies_it():
     """A command the publisher process has sent but the command thread has not applied yet (here
-    a slow one: 50 ms) holds the next tick until it is (up to srv.handoff s): that tick applies it."""
+    one held up) holds the next tick until it is (up to srv.handoff s): that tick applies it."""
     with served("mock://?realtime=0&hand=none", start=False) as (dev, srv, client):
         dev.run(0.002)
         slow = srv._handlers["command"]
+        gate = threading.Event()
 
-        def slowly(payload):      # fault injection: a command thread that takes its time
-            time.sleep(0.05)
+        def slowly(payload):      # fault injection: a command thread held up until the gate opens
+            gate.wait(DEADLINE)
             slow(payload)
+        pub = publisher(client, native_key(0, "/omni", "command"))
+        assert not srv.status()["handoff"]             # nobody commands: the tick does not check
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.3]], 1))       # a first command: the wait installed
+        wait_for(lambda: srv.status()["commands"] == 1, "the first command applied")
+        assert srv.status()["handoff"]
         srv._handlers["command"] = slowly
         srv.handoff = 30.0
-        pub = publisher(client, native_key(0, "/omni", "command"))
-        pub.put(native("servo_cf", [[0.0, 0.0, 0.7]], 1))
-        wait_for(lambda: srv.ring.sent == 1, "the command sent to the serving process")
-        assert srv.status()["commands"] == 0           # still on its way
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.7]], 2))
+        wait_for(lambda: srv.ring.sent == 2, "the command sent to the serving process")
+        assert srv.status()["commands"] == 1           # still on its way (held at the gate)
+        threading.Timer(0.05, gate.set).start()        # opens while the tick below waits
         dev.run(0.001)                                 # one tick: it waits for the command
-        assert dev.state().force[2] == pytest.approx(0.7) and srv.status()["commands"] == 1
+        assert dev.state().force[2] == pytest.approx(0.7) and srv.status()["commands"] == 2
         st = srv.status()
-        assert st["handoff_waits"] == 1 and st["handoff_timeouts"] == 0
-        pub.put(native("servo_cf", [[0.0, 0.0, 0.7]], 1))      # a keepalive repeat: not waited for
+        assert st["handoff_waits"] >= 1 and st["handoff_timeouts"] == 0
+        waits = st["handoff_waits"]
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.7]], 2))      # a keepalive repeat: not waited for
         wait_for(lambda: srv.status()["repeats"] == 1, "the repeat handled")
-        assert srv.ring.sent == 1
+        assert srv.ring.sent == 2
+        dev.run(0.005)
+        assert srv.status()["handoff_waits"] == waits
+        srv.input_idle = 0.05                          # no command for that long: the wait removed
+        wait_for(lambda: not srv.status()["handoff"], "the wait removed")
 
 
 def test_a_command_that_never_comes_is_waited_for_once():
     """``sent`` counted but nothing arrives (a lost message): one tick waits up to srv.handoff,
     the next ones do not wait for the same command again."""
     with served("mock://?realtime=0&hand=none", start=False) as (dev, srv, client):
+        pub = publisher(client, native_key(0, "/omni", "command"))
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.3]], 1))       # the wait installed
+        wait_for(lambda: srv.status()["handoff"] and srv.status()["commands"] == 1 and srv.ring.sent == 1,
+                 "a first command, sent and applied")
         srv.handoff = 0.01
         dev.run(0.002)
+        before = srv.status()
         srv.ring.count_sent()
         dev.run(0.02)
         st = srv.status()
-        assert st["handoff_waits"] == 1 and st["handoff_timeouts"] == 1 and st["commands"] == 0
+        assert st["handoff_waits"] == before["handoff_waits"] + 1
+        assert st["handoff_timeouts"] == before["handoff_timeouts"] + 1 and st["commands"] == 1
 
 
 def test_close_publishes_or_counts_every_tick_in_the_ring():

@@ -300,16 +300,18 @@ def part_roundtrip(a) -> dict:
            "roundtrip": summary_ms(total), "publish_to_tick": summary_ms(to_tick),
            "tick_to_received": summary_ms(from_tick),
            "server_commands": summary.get("commands"), "server_command_errors": summary.get("command_errors"),
-           "server_last_command_error": summary.get("last_command_error")}
+           "server_last_command_error": summary.get("last_command_error"),
+           "server_handoff": {k: (summary.get("serve") or {}).get(k) for k in ("handoff_waits", "handoff_timeouts")}}
     p99 = out["roundtrip"]["p99_ms"]
     out["target_met"] = p99 is not None and p99 <= TARGETS["roundtrip_p99_ms"] and unmatched == 0
     return out
 
 
 # -- 3: the servo thread's cost of serving ---------------------------------------------------
-def _subscriber_proc(endpoint: str, mode: str, keys: list) -> subprocess.Popen:
+def _subscriber_proc(endpoint: str, mode: str, keys: list, channel: bool = False) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, os.path.abspath(__file__), "_subscribe", "--endpoint", endpoint,
-                             "--mode", mode, *sum((["--key", k] for k in keys), [])],
+                             "--mode", mode, *sum((["--key", k] for k in keys), []),
+                             *(["--channel"] if channel else [])],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=_env())
 
@@ -336,7 +338,8 @@ def part_cost(a) -> dict:
     import hapticbridge as hb
     from hapticbridge.net.session import free_port
     listen = f"tcp/127.0.0.1:{free_port()}"
-    sub = _subscriber_proc(listen, "listen", [f"0{NS}/**", f"hapticbridge/0/{NS[1:]}/**"])
+    sub = _subscriber_proc(listen, "listen", [f"0{NS}/**", f"hapticbridge/0/{NS[1:]}/**"],
+                           channel=a.cost_subscriber == "channel")
     keys = ("compute_p50_us", "compute_p99_us", "pipeline_p50_us", "pipeline_p99_us", "period_p99_us", "missed")
     wins: list = []
     try:
@@ -375,7 +378,7 @@ def part_cost(a) -> dict:
     finally:
         got = _finish(sub)
     out: dict = {"rounds": a.cost_rounds, "window_s": a.cost_window, "process": a.process, "fault": fault, "windows": wins,
-                 "subscriber": got}
+                 "subscriber": got, "subscriber_kind": a.cost_subscriber}
     for name, on in (("on", True), ("off", False)):
         for k in keys:
             xs = [w[k] for w in wins if w["serving"] is on and w[k] is not None]
@@ -440,8 +443,23 @@ def subscribe_main(argv: list) -> int:
     ap.add_argument("--endpoint", required=True)
     ap.add_argument("--mode", choices=("connect", "listen"), default="connect")
     ap.add_argument("--key", action="append", default=[])
+    ap.add_argument("--channel", action="store_true",
+                    help="take the samples into zenoh's own ring channel, no Python per sample (the cost "
+                         "part: a consumer that costs this machine little, as one on another machine)")
     a = ap.parse_args(argv)
     s = session(connect=(a.endpoint,)) if a.mode == "connect" else session(listen=(a.endpoint,))
+    if a.channel:
+        import zenoh
+        subs = [s.declare_subscriber(k, zenoh.handlers.RingChannel(1)) for k in a.key]
+        print("ready", flush=True)
+        try:
+            sys.stdin.read()
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            s.close()
+        print(json.dumps({k: {"channel": True} for k in a.key}), flush=True)
+        return 0
     tallies = {k: Tally(keep_latency=False, count_only="*" in k) for k in a.key}
     subs = [s.declare_subscriber(k, t) for k, t in tallies.items()]
     print("ready", flush=True)
@@ -512,6 +530,10 @@ def main(argv: Optional[list] = None) -> int:
     ap.add_argument("--warmup", type=float, default=1.0, help="seconds after the first sample before measuring")
     ap.add_argument("--url", default="mock://", help="the served device (default mock://, real time, 1 kHz)")
     ap.add_argument("--parts", default=",".join(PARTS), help=f"which parts (default {','.join(PARTS)})")
+    ap.add_argument("--cost-subscriber", choices=("channel", "callback"), default="channel",
+                    help="the cost part's subscriber process: zenoh's ring channel (default: no Python per "
+                         "sample, as a consumer on another machine would cost this one) or a Python callback "
+                         "per sample (its load on this 2-CPU machine then counts as serving's)")
     ap.add_argument("--process", action="store_true",
                     help="serve in process mode (serve --process; the cost part opens the device with process=True)")
     ap.add_argument("--rt", action="store_true", help="SCHED_FIFO for the served servo thread when permitted (serve --rt)")

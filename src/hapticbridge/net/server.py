@@ -70,6 +70,8 @@ WATCH = 0.005
 RAMP_STEP = 0.001
 #: the longest the servo thread waits (s) for a remote command in flight to be applied
 HANDOFF = 0.0002
+#: ... a wait installed while commands come, removed after this long (s) without one
+INPUT_IDLE = 1.0
 #: close(): how long (s) the I/O thread may take to publish the rows still in the ring
 #: (the rest is counted in ``dropped``)
 DRAIN = 1.0
@@ -210,6 +212,9 @@ class Server:
             "state_command": self._on_state_command, "command": self._on_native}
         self._tap: Optional[Callable] = None
         self._input: Optional[Callable[[], None]] = None
+        self._input_on = False                    # whether the servo thread runs it (_handoff)
+        self._last_counted = -math.inf            # monotonic time of the last counted command
+        self.input_idle = INPUT_IDLE              # s without a command before it is removed
         self._applied = 0                         # counted commands handled (see _take_commands)
         self.handoff = HANDOFF                    # s, the servo thread's longest wait for one
         self.handoff_waits = 0                    # ticks that waited for a command in flight
@@ -232,10 +237,8 @@ class Server:
             self._thread.start()
             self._tap = self.ring.make_tap(orientation=False)     # the quaternion: the publisher's
             dev.add_tap(self._tap)
-            pipeline = getattr(dev, "pipeline", None)
-            if self.commands_enabled and pipeline is not None:
-                self._input = self._take_commands()
-                pipeline.add_input(self._input)
+            if self.commands_enabled and getattr(dev, "pipeline", None) is not None:
+                self._input = self._take_commands()     # installed while commands come (_handoff)
         except BaseException:
             self._teardown()
             raise
@@ -532,6 +535,19 @@ class Server:
                 acquire(True, left)
         return take_commands
 
+    def _handoff(self, on: bool) -> None:
+        """Install (a command came) or remove (none for ``input_idle`` s) the servo thread's
+        wait for commands in flight: a served device nobody commands pays nothing for it each
+        tick; the first command of a stream may take effect a tick later than the next ones."""
+        pipeline = getattr(self.dev, "pipeline", None)
+        if self._input is None or pipeline is None or on == self._input_on:
+            return
+        if on:
+            pipeline.add_input(self._input)
+        else:
+            pipeline.remove_input(self._input)
+        self._input_on = on
+
     # -- the serving process's thread: commands, queries, the watchdog ---------------------------
     def _send(self, *msg: Any) -> None:
         sock = self._sock
@@ -556,6 +572,8 @@ class Server:
                         break
                     self._handle(loads(data))
                 self._watchdog(monotonic())
+                if self._input_on and monotonic() - self._last_counted > self.input_idle:
+                    self._handoff(False)
                 state = (self.commander, self.message)
                 if state != told and not self._stop:
                     self._send("state", *state)
@@ -575,6 +593,10 @@ class Server:
         kind = msg[0]
         if kind == "cmd":
             _, what, key, got_key, payload, counted = msg
+            if counted:
+                self._last_counted = time.monotonic()
+                if not self._input_on:
+                    self._handoff(True)
             try:
                 # exactly the key: a wildcard put that overlaps it (hapticbridge/**) reaches the
                 # subscriber, and command_subjects' access control does not cover it
@@ -666,7 +688,8 @@ class Server:
                 "publish_errors": c.get("publish_errors", 0), "last_publish_error": c.get("last_publish_error"),
                 "io_error": self.io_error or c.get("io_error"), "io_cpu_s": c.get("cpu_s", 0.0),
                 "publisher_pid": self._proc.pid if self._proc is not None else None,
-                "handoff_waits": self.handoff_waits, "handoff_timeouts": self.handoff_timeouts,
+                "handoff": self._input_on, "handoff_waits": self.handoff_waits,
+                "handoff_timeouts": self.handoff_timeouts,
                 "endpoints": list(self.endpoints), "closed": self._closed}
 
     @property
@@ -696,6 +719,7 @@ class Server:
         if self._input is not None:
             with contextlib.suppress(Exception):
                 self.dev.pipeline.remove_input(self._input)
+            self._input_on = False
         if self._tap is not None:
             try:
                 self.dev.remove_tap(self._tap)

@@ -431,6 +431,18 @@ class Device:
         """Stop calling ``fn`` (also on a closed device: a clean-up)."""
         self.pipeline.remove_tap(fn)
 
+    def add_input(self, fn: Callable[[], Any]) -> None:
+        """Call ``fn()`` on the servo thread each tick, once the sample is read and before the
+        controller runs: where a command from elsewhere is taken (a served device waits there,
+        briefly, for a remote command in flight). An exception is counted in stats()["errors"],
+        never stops the servo."""
+        self._check_open("add_input()")
+        self.pipeline.add_input(fn)
+
+    def remove_input(self, fn: Callable[[], Any]) -> None:
+        """Stop calling ``fn`` (also on a closed device)."""
+        self.pipeline.remove_input(fn)
+
     # -- information ----------------------------------------------------------
     def stats(self) -> dict:
         """Servo timing statistics (see the README for the keys); once closed, those at close."""

@@ -237,7 +237,7 @@ class Server:
             self._thread.start()
             self._tap = self.ring.make_tap(orientation=False)     # the quaternion: the publisher's
             dev.add_tap(self._tap)
-            if self.commands_enabled and getattr(dev, "pipeline", None) is not None:
+            if self.commands_enabled and hasattr(dev, "add_input"):
                 self._input = self._take_commands()     # installed while commands come (_handoff)
         except BaseException:
             self._teardown()
@@ -508,7 +508,7 @@ class Server:
         getattr(dev, op)(args[0], **kw)
 
     def _take_commands(self) -> Callable[[], None]:
-        """The servo thread's input (pipeline.add_input): a command the publisher sent and this
+        """The servo thread's input (Device.add_input): a command the publisher sent and this
         process's command thread has not applied yet is waited for, up to HANDOFF s, so that
         the tick about to run applies it. The wait releases the GIL, which is what the command
         thread needs: without it, a command arriving while the servo thread holds the GIL
@@ -539,13 +539,15 @@ class Server:
         """Install (a command came) or remove (none for ``input_idle`` s) the servo thread's
         wait for commands in flight: a served device nobody commands pays nothing for it each
         tick; the first command of a stream may take effect a tick later than the next ones."""
-        pipeline = getattr(self.dev, "pipeline", None)
-        if self._input is None or pipeline is None or on == self._input_on:
+        if self._input is None or on == self._input_on:
             return
-        if on:
-            pipeline.add_input(self._input)
-        else:
-            pipeline.remove_input(self._input)
+        try:
+            if on:
+                self.dev.add_input(self._input)
+            else:
+                self.dev.remove_input(self._input)
+        except HapticBridgeError:       # the device closed meanwhile: nothing to wait in
+            return
         self._input_on = on
 
     # -- the serving process's thread: commands, queries, the watchdog ---------------------------
@@ -718,7 +720,7 @@ class Server:
         self._closed = True
         if self._input is not None:
             with contextlib.suppress(Exception):
-                self.dev.pipeline.remove_input(self._input)
+                self.dev.remove_input(self._input)
             self._input_on = False
         if self._tap is not None:
             try:

@@ -846,6 +846,27 @@ def test_a_publisher_process_that_dies_frees_the_device_and_says_so():
         assert srv.status()["closed"] and dev.pipeline.taps == ()
 
 
+def test_a_paused_publisher_process_does_not_hold_up_the_watchdog():
+    """The publisher process stopped (SIGSTOP) under a remote force: nothing more comes, and the
+    serving process's watchdog ramps the force down and frees the device all the same (its
+    messages to the paused publisher never block it); the publisher resumes, close ends it."""
+    import os
+    import signal
+    with served("mock://?hand=none") as (dev, srv, client):
+        pub = publisher(client, native_key(0, "/omni", "command"))
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.8]], 1))
+        wait_for(lambda: dev.controller.mode == "cf", "the remote force applied")
+        pid = srv.status()["publisher_pid"]
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            wait_for(lambda: dev.controller.mode == "free", "the silent stream freed")
+            assert srv.status()["commander"] == "silent" or "silent" in (srv.status()["message"] or "")
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        srv.close()
+        assert srv.status()["closed"] and srv.status()["io_error"] is None
+
+
 def test_the_commander_is_none_after_a_remote_free():
     with served("mock://?hand=none") as (dev, srv, client):
         pub = publisher(client, native_key(0, "/omni", "command"))

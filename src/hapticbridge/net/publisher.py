@@ -143,14 +143,17 @@ class Publisher:
         """The serving process's messages (a thread), until ``stop`` or the socket's end."""
         while True:
             try:
-                data = self.sock.recv(1 << 16)
+                data = self.sock.recv(1 << 22)
             except OSError:
                 data = b""
             if not data:
                 self.stop = True
                 return
-            msg = pickle.loads(data)
-            kind = msg[0]
+            try:
+                msg = pickle.loads(data)
+                kind = msg[0]
+            except Exception:  # noqa: BLE001 - never expected from the serving process; not fatal
+                continue
             if kind == "state":
                 self.commander, self.message = msg[1], msg[2]
                 self.changed.set()

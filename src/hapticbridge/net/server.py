@@ -551,10 +551,17 @@ class Server:
         self._input_on = on
 
     # -- the serving process's thread: commands, queries, the watchdog ---------------------------
-    def _send(self, *msg: Any) -> None:
+    def _send(self, *msg: Any) -> bool:
+        """One message to the publisher, never blocking (the command thread runs the watchdog:
+        a publisher that stopped reading must not hold it up). False when it could not go."""
         sock = self._sock
-        if sock is not None:
-            sock.send(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
+        if sock is None:
+            return False
+        try:
+            sock.send(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL), socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return False
+        return True
 
     def _run(self) -> None:
         """The publisher's messages (commands, queries), the watchdog, and the commander's state
@@ -577,12 +584,16 @@ class Server:
                 if self._input_on and monotonic() - self._last_counted > self.input_idle:
                     self._handoff(False)
                 state = (self.commander, self.message)
-                if state != told and not self._stop:
-                    self._send("state", *state)
+                if state != told and not self._stop and self._send("state", *state):
                     told = state
         except BaseException as exc:  # noqa: BLE001 - kept for status(); the device freed
             if not self._stop:
                 self._io_died(exc)
+                # nobody reads the publisher's commands now: end it (its subscribers see the
+                # server leave) rather than let it fill the socket and stall its publishing
+                with contextlib.suppress(OSError):
+                    if self._proc is not None:
+                        self._proc.terminate()
             return
         if not self._stop:     # the publisher process ended by itself (killed, crashed)
             proc = self._proc
@@ -731,9 +742,12 @@ class Server:
         self._stop = True
         proc = self._proc
         try:
-            self._send("stop")
-        except OSError:
-            pass
+            stopped = self._send("stop")
+        except OSError:          # it is gone already
+            stopped = True
+        if proc is not None and not stopped:     # it reads nothing: no drain to wait for
+            with contextlib.suppress(OSError):
+                proc.terminate()
         if proc is not None:
             try:
                 proc.wait(DRAIN + 5.0)

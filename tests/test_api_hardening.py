@@ -216,7 +216,8 @@ _PROPERTIES = ("fault", "buttons", "time")
 
 
 #: what a closed device still does besides the reads: the clean-ups and its identity
-_STILL_FINE = {"close", "stop", "info", "remove_tap", "clock", "lockstep", "simulator", "limits"}
+_STILL_FINE = {"close", "stop", "info", "remove_tap", "remove_input", "clock", "lockstep", "simulator",
+               "limits"}
 
 
 def _assert_closed_everywhere(dev, tmp_path, before):
@@ -224,6 +225,8 @@ def _assert_closed_everywhere(dev, tmp_path, before):
     calls = _REFUSED + [("record", (str(tmp_path / "x.mcap"),))]
     if hasattr(dev, "add_tap"):
         calls.append(("add_tap", (lambda p: None,)))
+    if hasattr(dev, "add_input"):
+        calls.append(("add_input", (lambda: None,)))
     public = {n for n in dir(type(dev)) if not n.startswith("_")}
     assert public == ({n for n, _ in calls} | set(_READS) | set(_PROPERTIES)
                       | (_STILL_FINE & public))   # all covered
@@ -268,6 +271,7 @@ def test_every_call_on_a_closed_device_raises_the_one_closed_error(tmp_path):
     dev.close()
     _assert_closed_everywhere(dev, tmp_path, before)
     dev.remove_tap(lambda p: None)       # a clean-up: fine on a closed device
+    dev.remove_input(lambda: None)
 
 
 @pytest.mark.parametrize("process", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["thread", "process"])

@@ -16,7 +16,7 @@ from hapticbridge.process_device import ProcessDevice
 
 #: public members beyond the interface, declared: thread mode's taps (a tap cannot cross
 #: to the servo process), a remote device's taps on the received stream, and nothing else
-EXTRAS = {Device: {"add_tap", "remove_tap"}, ProcessDevice: set(), RemoteDevice: {"add_tap", "remove_tap"}}
+EXTRAS = {Device: {"add_tap", "remove_tap", "add_input", "remove_input"}, ProcessDevice: set(), RemoteDevice: {"add_tap", "remove_tap"}}
 #: instance attributes of the interface (not on the class)
 ATTRIBUTES = {"model"}
 

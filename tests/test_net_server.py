@@ -404,6 +404,15 @@ def test_bad_payloads_are_counted_and_ignored(typestore):
                                "kwargs": {"stiffness": 100.0}, "n": 1}).encode())
         wait_for(lambda: dev.state().mode == "cp", "the good command applied")
         assert srv.status()["commands"] == 1
+        # a refusal's text is kept short, however long what caused it (a 60 kB op name)
+        native.put(json.dumps({"op": "x" * 60000, "args": []}).encode())
+        wait_for(lambda: srv.status()["command_errors"] == len(bad) + 1, "the long one refused")
+        assert 0 < len(srv.status()["last_command_error"]) <= 300
+        # a put on a wildcard overlapping the command key: refused, and no tick waits for it
+        sent = srv.ring.sent
+        client.put("hapticbridge/0/omni/*", json.dumps({"op": "free", "args": [], "n": 9}).encode())
+        wait_for(lambda: srv.status()["command_errors"] == len(bad) + 2, "the wildcard put refused")
+        assert srv.ring.sent == sent and "not the command key" in srv.status()["last_command_error"]
 
 
 def test_a_latched_fault_shows_in_operating_state_and_refuses_commands(typestore):
@@ -703,6 +712,33 @@ def test_a_command_that_never_comes_is_waited_for_once():
         st = srv.status()
         assert st["handoff_waits"] == before["handoff_waits"] + 1
         assert st["handoff_timeouts"] == before["handoff_timeouts"] + 1 and st["commands"] == 1
+
+
+def test_close_under_a_command_stream_leaves_no_input_behind():
+    """close() while a remote commander streams (each command installs the servo thread's
+    wait if it is not there): afterwards nothing of the server runs in the tick."""
+    with served("mock://?hand=none") as (dev, srv, client):
+        pub = publisher(client, native_key(0, "/omni", "command"))
+        stop = threading.Event()
+
+        def stream():
+            n = 0
+            while not stop.is_set():
+                n += 1
+                pub.put(native("servo_cf", [[0.0, 0.0, 0.2]], n))
+                time.sleep(0.0005)
+        t = threading.Thread(target=stream, daemon=True)
+        t.start()
+        try:
+            wait_for(lambda: srv.status()["handoff"], "the wait installed")
+            srv.close()
+            errors = dev.stats()["errors"]
+            dev.run(0.05)
+            assert dev.pipeline.inputs == () and dev.pipeline.taps == ()
+            assert dev.stats()["errors"] == errors
+        finally:
+            stop.set()
+            t.join(DEADLINE)
 
 
 def test_close_publishes_or_counts_every_tick_in_the_ring():

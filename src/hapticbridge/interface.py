@@ -4,7 +4,8 @@
 every member below with the same parameters; tests/test_device_interface.py
 checks that (inspect.signature), so neither can drift from it. Annotate with
 ``hb.DeviceInterface`` for code that takes either, ``hb.Device`` for thread mode
-(which also has ``add_tap``, ``remove_tap`` and its parts: transport, controller…).
+(which also has ``add_tap``, ``remove_tap``, ``add_input``, ``remove_input`` and its parts:
+transport, controller…).
 Units: SI in the base frame (m, m/s, rad, rad/s, N, N·m, s).
 """
 from __future__ import annotations

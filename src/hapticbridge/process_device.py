@@ -557,8 +557,8 @@ class ProcessDevice:
               command_timeout: Optional[float] = 0.05, ramp: float = 0.02,
               node_name: str = "hapticbridge", commands: bool = True, insecure: bool = False,
               command_subjects: Sequence[str] = (), ros2dds: bool = False) -> Any:
-        """Serve the device on Zenoh from the servo process (as ``Device.serve``; the Zenoh
-        session and its I/O thread live there, beside the pipeline): a handle with
+        """Serve the device on Zenoh from the servo process (as ``Device.serve``: the server
+        runs there, beside the pipeline, and its publisher process beside it): a handle with
         ``endpoints``, ``status()`` and ``close()``, closed with the device."""
         import os
         from .net.server import ServerProxy

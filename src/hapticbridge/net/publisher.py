@@ -10,11 +10,12 @@ doc), polls the servo process's shared ring (net/ring.SharedTickRing) and publis
 row since the last poll. The servo thread only packs its row: no wake-up, no GIL shared
 with Zenoh's threads or with the publishing.
 
-Messages (pickled tuples) to the serving process: ``("ready", endpoints, zid)`` or
-``("error", kind, text)`` once at start; ``("cmd", what, key, key_as_published, payload,
-counted)`` for each sample on a command key (decoded, validated and applied there, where the device is); ``("query", id,
+Messages to the serving process (net/framing.py: a command sample's bytes as they came,
+the rest JSON, nothing pickled): ``("ready", endpoints, zid)`` or ``("error", kind,
+text)`` once at start; ``("cmd", what, key, key_as_published, payload, counted)`` for
+each sample on a command key (decoded, validated and applied there, where the device is); ``("query", id,
 what)`` for the ``info`` and ``stats`` queryables; ``("fault?",)`` when a row shows a new
-fault. From it: ``("state", commander, message)`` whenever those change, ``("fault", text)``,
+fault. From it (pickled: it started us): ``("state", commander, message)`` whenever those change, ``("fault", text)``,
 ``("reply", id, ok, text)`` and ``("stop",)`` (publish what the ring holds, then leave).
 The end of the socket (the serving process gone) is a stop too.
 """
@@ -32,6 +33,7 @@ import threading
 import time
 from typing import Any, Callable, Optional
 
+from .framing import encode_command, encode_json
 from .ring import ROW, SharedTickRing
 
 #: how the shared ring is polled (s): the next row is due one servo period after the last
@@ -43,8 +45,9 @@ EARLY = 0.00006
 POLL = 0.00002
 LATE = 3.0
 IDLE_POLL = 0.001
-#: how long (s) a queryable waits for the serving process's reply
+#: how long (s) a queryable waits for the serving process's reply, and how many wait at once
 QUERY_TIMEOUT = 2.0
+QUERIES = 4
 #: close: how long (s) publishing the rows still in the ring may take (the rest is dropped)
 DRAIN = 1.0
 #: a command sample longer than this is cut (the serving process refuses it as too long)
@@ -112,6 +115,7 @@ class Publisher:
         self._replies: dict = {}
         self._qid = 0
         self._qlock = threading.Lock()
+        self.query_slots = threading.BoundedSemaphore(QUERIES)
         self.changed = threading.Event()     # state or fault text changed: operating_state anew
         self.fault_told = threading.Event()  # the serving process told the text of a new fault
         self.tokens: list = []
@@ -132,7 +136,7 @@ class Publisher:
 
     # -- messages ---------------------------------------------------------------------------
     def send(self, *msg: Any) -> None:
-        data = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
+        data = encode_json(*msg)
         try:
             with self.send_lock:
                 self.sock.send(data)
@@ -221,15 +225,17 @@ class Publisher:
         (its key as published: that side checks it is exactly ``key``), then is counted in
         the ring's ``sent`` (the servo thread waits for a sent command to be applied), except
         a repeat of the last native command (a keepalive: it changes nothing there)."""
-        ring, lock, dumps, sock = self.ring, self.send_lock, pickle.dumps, self.sock
+        ring, lock, sock = self.ring, self.send_lock, self.sock
         last: list = [b""]
 
         def on_sample(sample: Any) -> None:
             try:
                 payload = bytes(sample.payload.to_bytes()[:MAX_COMMAND])
-                counted = what != "command" or payload != last[0]
-                data = dumps(("cmd", what, key, str(sample.key_expr), payload, counted),
-                             protocol=pickle.HIGHEST_PROTOCOL)
+                got_key = str(sample.key_expr)
+                # not waited for: a repeat of the last native command (a keepalive), and a
+                # sample on another key (a wildcard put: refused there, by the key check)
+                counted = got_key == key and (what != "command" or payload != last[0])
+                data = encode_command(what, key, got_key, payload, counted)
                 with lock:
                     sock.send(data)
                     if counted:
@@ -243,29 +249,44 @@ class Publisher:
         self.entities.append(self.session.declare_subscriber(key, on_sample))
 
     def queryable(self, what: str) -> Callable[[Any], None]:
+        slots = self.query_slots
+
         def on_query(query: Any) -> None:
-            event = threading.Event()
-            slot: list = [event, None]
-            with self._qlock:
-                self._qid += 1
-                qid = self._qid
-                self._replies[qid] = slot
+            if not slots.acquire(blocking=False):      # a flood of queries holds no more of
+                try:                                   # Zenoh's threads (command samples need them)
+                    query.reply_err(f"busy: {QUERIES} queries in flight")
+                except Exception:  # noqa: BLE001
+                    pass
+                return
             try:
-                self.send("query", qid, what)
-                if event.wait(QUERY_TIMEOUT) and slot[1] is not None:
-                    ok, text = slot[1]
-                    if ok:
-                        query.reply(query.key_expr, text)
-                    else:
-                        query.reply_err(text)
-                else:
-                    query.reply_err(f"the serving process gave no {what} within {QUERY_TIMEOUT:g} s")
-            except Exception:  # noqa: BLE001 - never raised in a zenoh thread
-                pass
+                self._answer(query, what)
             finally:
-                with self._qlock:
-                    self._replies.pop(qid, None)
+                slots.release()
         return on_query
+
+    def _answer(self, query: Any, what: str) -> None:
+        """Ask the serving process, reply with its answer (or an error after QUERY_TIMEOUT s)."""
+        event = threading.Event()
+        slot: list = [event, None]
+        with self._qlock:
+            self._qid += 1
+            qid = self._qid
+            self._replies[qid] = slot
+        try:
+            self.send("query", qid, what)
+            if event.wait(QUERY_TIMEOUT) and slot[1] is not None:
+                ok, text = slot[1]
+                if ok:
+                    query.reply(query.key_expr, text)
+                else:
+                    query.reply_err(text)
+            else:
+                query.reply_err(f"the serving process gave no {what} within {QUERY_TIMEOUT:g} s")
+        except Exception:  # noqa: BLE001 - never raised in a zenoh thread
+            pass
+        finally:
+            with self._qlock:
+                self._replies.pop(qid, None)
 
     def resolve_endpoints(self, port0: bool, configured: tuple[str, ...]) -> tuple[str, ...]:
         """The listening locators: the admin space's (real ports) when a port was 0, else as
@@ -472,7 +493,7 @@ def main() -> int:
         pub = Publisher(cfg, sock)
     except Exception as exc:  # noqa: BLE001 - told to the serving process, which raises it
         try:
-            sock.send(pickle.dumps(("error", type(exc).__name__, str(exc))))
+            sock.send(encode_json("error", type(exc).__name__, str(exc)))
         except OSError:
             pass
         return 1

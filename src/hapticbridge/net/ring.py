@@ -1,14 +1,20 @@
-"""The servo tick's side of serving: a preallocated in-process ring of tick records.
+"""The servo tick's side of serving: a preallocated ring of tick records.
 
-One writer (a tap on the servo thread), one reader (the server's I/O thread).
-Each slot is one ``recording.layout.SLOT_STRUCT`` record, packed by one
-``pack_into`` per tick, with ``index`` = the tick number (``TickView.tick``) and
-``host_t`` = the wall clock (``time.time()``, s) of the tick: exactly the bytes
-of the native ``hapticbridge/<domain>/<ns>/state`` stream. The slot of tick
-``n`` is ``n % capacity``; a reader that fell more than ``capacity`` ticks behind
-finds a row whose index is not the one it wants and counts it dropped, never
-blocks the tick. After packing, the tap wakes the I/O thread as teleop/io.py's
-``kick`` does (a lock release, after the tick's output is written).
+One writer (a tap on the servo thread), one reader. Each slot is one
+``recording.layout.SLOT_STRUCT`` record, packed by one ``pack_into`` per tick,
+with ``index`` = the tick number (``TickView.tick``) and ``host_t`` = the wall
+clock (``time.time()``, s) of the tick: exactly the bytes of the native
+``hapticbridge/<domain>/<ns>/state`` stream. The slot of tick ``n`` is
+``n % capacity``; a reader that fell more than ``capacity`` ticks behind finds a
+row whose index is not the one it wants and counts it dropped, never blocks the
+tick.
+
+``TickRing`` lives in the process (its tap wakes a reader thread with a lock
+release, as teleop/io.py's ``kick``); ``SharedTickRing`` lives in shared memory,
+for ``Device.serve``'s publisher process, and its tap wakes nobody (the reader
+polls). The shared ring's consistency check (a row's index read before and after
+its copy) relies on stores becoming visible in program order, as on x86-64; on a
+weakly ordered CPU (ARM) a torn row is possible, if rare.
 """
 from __future__ import annotations
 
@@ -270,6 +276,21 @@ class SharedTickRing(TickRing):
             pack_i(mem, _H_HEAD, n + 1)
 
         return tap
+
+    def read_filled(self, n: int, quat: list, model: Any) -> Optional[tuple[bytes, tuple]]:
+        """As TickRing.read_filled, on a copy: the servo process's memory is only read here
+        (the row copied, checked to be tick ``n`` before and after the copy, the orientation
+        written into the copy)."""
+        off = (n % self.capacity) * ROW_SIZE
+        row = bytearray(self.view[off:off + ROW_SIZE])
+        if _INDEX.unpack_from(self.view, off)[0] != n:   # overwritten while copied (or never written)
+            return None
+        v = _UNPACK_FROM(row, 0)
+        if v[0] != n:
+            return None
+        stylus_quaternion_continuous(quat, v[_Q], v[_Q + 1], v[_Q + 2], v[_G], v[_G + 1], v[_G + 2], model)
+        _ORIENTATION.pack_into(row, _OR_AT, quat[0], quat[1], quat[2], quat[3])
+        return bytes(row), v
 
     def wake(self) -> None:
         """Nothing to wake: the reader polls."""

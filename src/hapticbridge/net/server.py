@@ -15,19 +15,22 @@ What a served device puts on the network (keys in net/ros2.py's rmw_zenoh form,
 - the rmw_zenoh liveliness tokens of one node and of each publisher and subscription.
 
 It takes servo_cf, servo_cp, servo_jp, state_command (CRTK, CDR) and the native
-``.../command`` JSON stream, decoded and validated in Zenoh's callback and applied
-through the device's own command methods: effective at the start of the next tick,
-clamps and faults as for local commands. A bad or refused message is counted in
-``status()["command_errors"]`` (its text in ``last_command_error``), never applied,
-never raised here.
+``.../command`` JSON stream: the samples arrive in the publisher process, come here
+unparsed over a socket pair (net/publisher.py's framing, no pickle from the process
+that faces the network), and are decoded, validated and applied by this process's
+command thread through the device's own command methods: effective at the start of
+the next tick (the servo thread waits briefly for a command in flight, see
+``_take_commands``), clamps and faults as for local commands. A bad or refused message
+is counted in ``status()["command_errors"]`` (its text in ``last_command_error``),
+never applied, never raised here.
 
-The servo thread never calls Zenoh: a tap packs each tick into a preallocated ring
-(net/ring.py) and wakes the I/O thread after the tick; the I/O thread publishes every
-row since its last wake (a row overwritten before it was read is counted in
-``dropped``) and runs the remote commander's watchdog: a servo_* stream silent for
-more than ``command_timeout`` s is ramped to zero force over ``ramp`` s (servo_cf:
-the force scaled; servo_cp / servo_jp: the gains scaled, through the same command
-methods), then ``free()``; operating_state then says commander "silent".
+The servo thread never calls Zenoh: a tap packs each tick into a shared-memory ring
+(net/ring.py) and wakes nobody; the publisher process (net/publisher.py) owns the Zenoh
+session and publishes every row (a row overwritten before it was read is counted in
+``dropped``). The command thread runs the remote commander's watchdog: a servo_* stream
+silent for more than ``command_timeout`` s is ramped to zero force over ``ramp`` s
+(servo_cf: the force scaled; servo_cp / servo_jp: the gains scaled, through the same
+command methods), then ``free()``; operating_state then says commander "silent".
 """
 from __future__ import annotations
 
@@ -45,6 +48,7 @@ import time
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 from ..errors import CommandError, HapticBridgeError
+from .framing import decode
 from .ring import SharedTickRing
 from .session import NetError, NetOptions, build_config, is_loopback, parse_endpoint
 
@@ -72,9 +76,14 @@ RAMP_STEP = 0.001
 HANDOFF = 0.0002
 #: ... a wait installed while commands come, removed after this long (s) without one
 INPUT_IDLE = 1.0
-#: close(): how long (s) the I/O thread may take to publish the rows still in the ring
+#: close(): how long (s) the publisher may take to publish the rows still in the ring
 #: (the rest is counted in ``dropped``)
 DRAIN = 1.0
+#: the longest text kept of a refused command or a message (a reply must stay far below a
+#: socket datagram's limit, and a log line readable)
+TEXT_MAX = 300
+#: the longest queryable reply (bytes of JSON) sent to the publisher in one datagram
+REPLY_MAX = 60000
 
 
 def ros2dds_key(namespace: str, topic: str) -> str:
@@ -213,6 +222,7 @@ class Server:
         self._tap: Optional[Callable] = None
         self._input: Optional[Callable[[], None]] = None
         self._input_on = False                    # whether the servo thread runs it (_handoff)
+        self._input_lock = threading.Lock()
         self._last_counted = -math.inf            # monotonic time of the last counted command
         self.input_idle = INPUT_IDLE              # s without a command before it is removed
         self._applied = 0                         # counted commands handled (see _take_commands)
@@ -269,9 +279,11 @@ class Server:
             assert proc.stdin is not None
             try:
                 proc.stdin.write(pickle.dumps(cfg, protocol=pickle.HIGHEST_PROTOCOL))
-                proc.stdin.close()
             except OSError:
                 pass      # it died at once: _await_ready tells its exit code
+            finally:
+                with contextlib.suppress(OSError):
+                    proc.stdin.close()
         except BaseException:
             ours.close()
             raise
@@ -300,7 +312,7 @@ class Server:
                 code = self._proc.wait(5.0)
                 raise NetError(f"serve(): the publisher process exited with code {code} before its "
                                f"session was open")
-            msg = pickle.loads(data)
+            msg = decode(data)
             if msg[0] == "ready":
                 self.zid = msg[2]
                 return tuple(msg[1])
@@ -313,7 +325,7 @@ class Server:
     def _refused(self, what: str, exc: BaseException) -> None:
         with self._cmd_lock:
             self.command_errors += 1
-            self.last_command_error = f"{what}: {type(exc).__name__}: {exc}"
+            self.last_command_error = _short(f"{what}: {type(exc).__name__}: {exc}")
 
     def _dev_lock(self) -> Any:
         """The device's command lock (held while a command is set, local or ours), so that
@@ -359,7 +371,7 @@ class Server:
             # a stream is the remote's until it ends; free / hold / clear_fault leave no stream
             # for the watchdog to keep (a remote hold holds on with no keepalive): "none"
             self.commander = "remote" if op in STREAMS else "none"
-            self.message = None if op in STREAMS or op == "free" else f"remote {op}"
+            self.message = None if op in STREAMS or op == "free" else _short(f"remote {op}")
 
     def _frame(self, frame_id: str, what: str) -> None:
         base = self._ros2.BASE_FRAME
@@ -539,16 +551,17 @@ class Server:
         """Install (a command came) or remove (none for ``input_idle`` s) the servo thread's
         wait for commands in flight: a served device nobody commands pays nothing for it each
         tick; the first command of a stream may take effect a tick later than the next ones."""
-        if self._input is None or on == self._input_on:
-            return
-        try:
-            if on:
-                self.dev.add_input(self._input)
-            else:
-                self.dev.remove_input(self._input)
-        except HapticBridgeError:       # the device closed meanwhile: nothing to wait in
-            return
-        self._input_on = on
+        with self._input_lock:      # close() removes it under the same lock, for good
+            if self._input is None or on == self._input_on or (on and (self._closed or self._stop)):
+                return
+            try:
+                if on:
+                    self.dev.add_input(self._input)
+                else:
+                    self.dev.remove_input(self._input)
+            except HapticBridgeError:       # the device closed meanwhile: nothing to wait in
+                return
+            self._input_on = on
 
     # -- the serving process's thread: commands, queries, the watchdog ---------------------------
     def _send(self, *msg: Any) -> bool:
@@ -569,7 +582,7 @@ class Server:
         sock = self._sock
         assert sock is not None
         told: tuple = ("none", None)
-        recv, loads, monotonic = sock.recv, pickle.loads, time.monotonic
+        recv, monotonic = sock.recv, time.monotonic
         try:
             while not self._stop:
                 # a live remote stream needs the watchdog; otherwise block (nothing to do per tick)
@@ -579,7 +592,12 @@ class Server:
                     data = recv(1 << 17)
                     if not data:
                         break
-                    self._handle(loads(data))
+                    try:
+                        msg = decode(data)
+                    except ValueError as exc:      # never expected of our publisher: counted
+                        self._refused("message", exc)
+                        continue
+                    self._handle(msg)
                 self._watchdog(monotonic())
                 if self._input_on and monotonic() - self._last_counted > self.input_idle:
                     self._handoff(False)
@@ -597,10 +615,20 @@ class Server:
             return
         if not self._stop:     # the publisher process ended by itself (killed, crashed)
             proc = self._proc
-            code = proc.wait(5.0) if proc is not None else None
-            why = self.ring.counters().get("io_error")
-            self._io_died(NetError(f"the publisher process exited with code {code}"
-                                   + (f" ({why})" if why else "")))
+            code: Any = None
+            try:
+                code = proc.wait(2.0) if proc is not None else None
+            except subprocess.TimeoutExpired:      # its socket closed, the process lingers: end it
+                code = "none yet (terminated)"
+                with contextlib.suppress(OSError):
+                    if proc is not None:
+                        proc.terminate()
+            finally:
+                why = None
+                with contextlib.suppress(Exception):
+                    why = self.ring.counters().get("io_error")
+                self._io_died(NetError(f"the publisher process exited with code {code}"
+                                       + (f" ({why})" if why else "")))
 
     def _handle(self, msg: tuple) -> None:
         kind = msg[0]
@@ -634,6 +662,8 @@ class Server:
                     s = dict(self.dev.stats())
                     s["serve"] = self.status()
                     text = json.dumps(s, default=str)
+                if len(text) > REPLY_MAX:
+                    raise ValueError(f"the {what} reply is {len(text)} bytes, more than {REPLY_MAX}")
                 self._send("reply", qid, True, text)
             except Exception as exc:  # noqa: BLE001
                 self._send("reply", qid, False, f"{type(exc).__name__}: {exc}")
@@ -648,7 +678,8 @@ class Server:
         """The publisher process's end (killed, crashed) or the command thread's: no network or
         no watchdog any more, so a remote command in force ends (``free()``) and later ones are
         refused (counted, ``last_command_error`` says why)."""
-        self.io_error = f"{type(exc).__name__}: {exc}"
+        self.io_error = _short(f"{type(exc).__name__}: {exc}")
+        self._handoff(False)         # no command comes any more: nothing to wait for
         with self._cmd_lock, self._dev_lock():
             self._io_dead = self.io_error
             stream, self._stream = self._stream, None
@@ -729,10 +760,11 @@ class Server:
 
     def _teardown(self) -> None:
         self._closed = True
-        if self._input is not None:
-            with contextlib.suppress(Exception):
-                self.dev.remove_input(self._input)
-            self._input_on = False
+        with self._input_lock:
+            if self._input is not None:
+                with contextlib.suppress(Exception):
+                    self.dev.remove_input(self._input)
+                self._input_on = False
         if self._tap is not None:
             try:
                 self.dev.remove_tap(self._tap)
@@ -741,8 +773,8 @@ class Server:
             _tick_over(self.dev)     # a tick in flight has finished with the ring, closed below
         self._stop = True
         proc = self._proc
-        try:
-            stopped = self._send("stop")
+        try:       # a publisher that never said ready reads nothing: end it at once
+            stopped = self.zid is not None and self._send("stop")
         except OSError:          # it is gone already
             stopped = True
         if proc is not None and not stopped:     # it reads nothing: no drain to wait for
@@ -774,6 +806,10 @@ class Server:
     def __repr__(self) -> str:
         state = "closed" if self._closed else ", ".join(self.endpoints) or "no listener"
         return f"<Server {self.namespace} domain={self.domain} {state}>"
+
+
+def _short(text: str) -> str:
+    return text if len(text) <= TEXT_MAX else text[:TEXT_MAX - 1] + "…"
 
 
 def _tick_over(dev: Any, timeout: float = 0.1) -> None:

@@ -71,6 +71,18 @@ def _less_timer_slack() -> None:
         pass
 
 
+def _batch_policy() -> None:
+    """SCHED_BATCH for this process and the threads it starts (Zenoh's, started after): a
+    wake-up of ours never preempts the thread running on that CPU, so when the scheduler puts
+    us beside the servo thread we run once it sleeps, not in the middle of its tick (measured:
+    the tick's compute p99 beside serving 181-192 µs without, 87-89 µs with, p50 alike).
+    Best effort (Linux)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+
+
 class Topic:
     """One CRTK topic published: its key, publishers (the rmw_zenoh key's, and the
     zenoh-bridge-ros2dds key's when asked), gid, decimation; ``put(payload, attachment)``;
@@ -489,6 +501,7 @@ def main() -> int:
     sock = socket.socket(fileno=cfg["fd"])
     logging.getLogger("hapticbridge").setLevel(logging.ERROR)   # the serving process warned already
     _less_timer_slack()
+    _batch_policy()
     try:
         pub = Publisher(cfg, sock)
     except Exception as exc:  # noqa: BLE001 - told to the serving process, which raises it

@@ -223,7 +223,9 @@ class SharedTickRing(TickRing):
         assert mem is not None
         self.mem: memoryview = mem
         if self.owner:
-            mem[:SHARED_HEADER] = bytes(SHARED_HEADER)
+            # every page touched now, not by the servo thread's first lap (a page fault and a
+            # page zeroed in the kernel every 13 ticks of its first 4 s)
+            mem[:size] = bytes(size)
             _INDEX.pack_into(mem, _H_FIRST, -1)
         self.capacity = capacity
         self.view = mem[SHARED_HEADER:size]

@@ -20,7 +20,7 @@ import pytest
 import hapticbridge as hb
 from hapticbridge.errors import CommandError
 from hapticbridge.net import ros2
-from hapticbridge.net.ring import ROW, TickRing
+from hapticbridge.net.ring import ROW, SharedTickRing, TickRing
 from hapticbridge.net.server import IN_TOPICS, OUT_TOPICS, native_key
 from hapticbridge.net.session import NetError, NetOptions, free_port, open_session
 from hapticbridge.recording.layout import SLOT_STRUCT
@@ -541,14 +541,16 @@ def test_a_zenoh_config_file_with_a_port_zero_router_listener(tmp_path):
             client.close()
 
 
-def test_the_tap_allocates_nothing_that_outlives_it():
-    """The servo thread's share of serving: one pack_into into the preallocated ring."""
+@pytest.mark.parametrize("kind", [TickRing, SharedTickRing])
+def test_the_tap_allocates_nothing_that_outlives_it(kind):
+    """The servo thread's share of serving: one pack_into into the preallocated ring (the
+    server's: in shared memory), and the head."""
     with hb.open("mock://?realtime=0") as dev:
         dev.run(0.01)
         view = dev.pipeline.observer
         base = view.tick
         for orientation in (True, False):         # the server's tap leaves the quaternion out
-            ring = TickRing(64)
+            ring = kind(64)
             tap = ring.make_tap(orientation)
             for i in range(100):                  # warm up (the quaternion cache, the ints)
                 tap(view)
@@ -565,9 +567,11 @@ def test_the_tap_allocates_nothing_that_outlives_it():
                         if d.traceback[0].filename.endswith(("net/ring.py", "pipeline.py", "view.py")))
             assert grown <= 0, after.compare_to(before, "lineno")[:5]
             assert sys.getallocatedblocks() - blocks < 200
-            row = ring.read(base)
+            row = ring.read(base)                 # the same view each call: the same tick's row
             assert row is not None and SLOT_STRUCT.unpack(row)[0] == base
+            assert ring.head == base + 1 and ring.first == base
             assert math.isnan(SLOT_STRUCT.unpack(row)[ROW["orientation"].start]) != orientation
+            ring.close()
 
 
 def test_the_servo_thread_never_calls_zenoh():

@@ -256,28 +256,35 @@ class SharedTickRing(TickRing):
         pack = SLOT_STRUCT.pack_into
         pack_i = _INDEX.pack_into
         mem = self.mem
-        rows = self.view
         cap = self.capacity
         size = ROW_SIZE
+        base = SHARED_HEADER
         clock = self.clock
         nan = float("nan")
         started = [False]
 
         def tap(p: Any) -> None:
             n = p.tick
-            if orientation:
-                w, x, y, z = p.quat
-            else:
-                w = x = y = z = nan
-            pack(rows, (n % cap) * size, n,
+            pack(mem, base + (n % cap) * size, n,
                  p.t, n, p.seq, *p.raw, *p.raw_gimbal, *p.q, *p.qd, *p.p, *p.v, *p.gimbal,
-                 w, x, y, z, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, p.status, clock())
+                 nan, nan, nan, nan, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, p.status,
+                 clock())
             if not started[0]:
                 started[0] = True
                 pack_i(mem, _H_FIRST, n)
             pack_i(mem, _H_HEAD, n + 1)
 
-        return tap
+        def tap_orientation(p: Any) -> None:
+            n = p.tick
+            pack(mem, base + (n % cap) * size, n,
+                 p.t, n, p.seq, *p.raw, *p.raw_gimbal, *p.q, *p.qd, *p.p, *p.v, *p.gimbal,
+                 *p.quat, p.buttons, *p.force, *p.torque, p.fault_code, p.mode_code, p.status, clock())
+            if not started[0]:
+                started[0] = True
+                pack_i(mem, _H_FIRST, n)
+            pack_i(mem, _H_HEAD, n + 1)
+
+        return tap_orientation if orientation else tap
 
     def read_filled(self, n: int, quat: list, model: Any) -> Optional[tuple[bytes, tuple]]:
         """As TickRing.read_filled, on a copy: the servo process's memory is only read here

@@ -200,12 +200,17 @@ class Publisher:
         self.tokens.append(liv.declare_token(ros2.node_token(dom, zid, 0, ns, node)))
         eid = 0
         cdr_enc = zenoh.Encoding("application/cdr")
-        for name in OUT_TOPICS:
+
+        def entity(name: str, kind: str) -> tuple[str, str]:
+            """The topic's rmw_zenoh key and the liveliness token of its next entity (MP, MS)."""
+            nonlocal eid
             ros_type = ros2.TOPICS[name][0]
             tname = ros2.topic_name(ns, name)
-            key = ros2.topic_key(dom, tname, ros_type)
             eid += 1
-            tok = ros2.entity_token(dom, zid, 0, eid, "MP", ns, node, tname, ros_type, qos)
+            return (ros2.topic_key(dom, tname, ros_type),
+                    ros2.entity_token(dom, zid, 0, eid, kind, ns, node, tname, ros_type, qos))
+        for name in OUT_TOPICS:
+            key, tok = entity(name, "MP")
             pubs: tuple = (s.declare_publisher(key, encoding=cdr_enc),)
             if self.cfg["ros2dds"]:
                 pubs += (s.declare_publisher(ros2dds_key(ns, name), encoding=cdr_enc),)
@@ -219,11 +224,7 @@ class Publisher:
         self.state_gid = hashlib.sha256(f"{zid}/{skey}".encode()).digest()[:16]
         if self.cfg["commands"]:
             for name in IN_TOPICS:
-                ros_type = ros2.TOPICS[name][0]
-                tname = ros2.topic_name(ns, name)
-                key = ros2.topic_key(dom, tname, ros_type)
-                eid += 1
-                tok = ros2.entity_token(dom, zid, 0, eid, "MS", ns, node, tname, ros_type, qos)
+                key, tok = entity(name, "MS")
                 self.command_sub(key, name)
                 if self.cfg["ros2dds"]:
                     self.command_sub(ros2dds_key(ns, name), name)

@@ -203,21 +203,11 @@ class SharedTickRing(TickRing):
 
     def __init__(self, capacity: int = 4096, *, name: Optional[str] = None,
                  clock: Callable[[], float] = time.time) -> None:
-        from multiprocessing import shared_memory
-        from ..recording.ring import untrack_shared_memory
+        from ..recording.ring import open_shared_memory
         if not isinstance(capacity, int) or capacity < 16:
             raise ValueError(f"ring capacity must be an int >= 16 rows, got {capacity!r}")
         size = SHARED_HEADER + capacity * ROW_SIZE
-        if name is None:
-            self.shm = shared_memory.SharedMemory(create=True, size=size)
-            self.owner = True
-        else:
-            self.shm = shared_memory.SharedMemory(name=name)
-            self.owner = False
-            untrack_shared_memory(self.shm)
-            if self.shm.size < size:
-                self.shm.close()
-                raise ValueError(f"shared memory {name!r} is {self.shm.size} bytes, expected {size}")
+        self.shm, self.owner = open_shared_memory(name, size)
         self.name = self.shm.name
         mem = self.shm.buf
         assert mem is not None

@@ -19,7 +19,7 @@ import numpy as np
 
 from .layout import SLOT_DTYPE, SLOT_SIZE, SLOT_STRUCT
 
-__all__ = ["SharedRing", "HEADER_SIZE", "STATUS"]
+__all__ = ["SharedRing", "HEADER_SIZE", "STATUS", "open_shared_memory"]
 
 HEADER_SIZE = 512
 _U64 = struct.Struct("<Q")
@@ -49,6 +49,20 @@ def untrack_shared_memory(shm: shared_memory.SharedMemory) -> None:
         pass
 
 
+def open_shared_memory(name: Optional[str], size: int) -> tuple[shared_memory.SharedMemory, bool]:
+    """(block, created): a new block of ``size`` bytes when ``name`` is None, else the named
+    one attached (untracked: its creator frees it), ValueError when it is smaller than ``size``."""
+    if name is None:
+        return shared_memory.SharedMemory(create=True, size=size), True
+    shm = shared_memory.SharedMemory(name=name)
+    untrack_shared_memory(shm)
+    if shm.size < size:
+        got = shm.size
+        shm.close()
+        raise ValueError(f"shared memory {name!r} is {got} bytes, expected {size}")
+    return shm, False
+
+
 class SharedRing:
     """The ring in a ``multiprocessing.shared_memory`` block.
 
@@ -61,15 +75,7 @@ class SharedRing:
             raise ValueError(f"ring capacity must be an int >= 16 slots, got {capacity!r}")
         self.capacity = capacity
         size = HEADER_SIZE + capacity * SLOT_SIZE
-        if name is None:
-            self.shm = shared_memory.SharedMemory(create=True, size=size)
-            self.owner = True
-        else:
-            self.shm = shared_memory.SharedMemory(name=name)
-            self.owner = False
-            untrack_shared_memory(self.shm)
-            if self.shm.size < size:
-                raise ValueError(f"shared memory {name!r} is {self.shm.size} bytes, expected {size}")
+        self.shm, self.owner = open_shared_memory(name, size)
         self.name = self.shm.name
         buf = self.shm.buf
         assert buf is not None   # None only after shm.close()

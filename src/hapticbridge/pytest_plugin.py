@@ -23,8 +23,8 @@ import pytest
 
 from .testing import SimulatedOmniHarness, assert_zero_output
 
-EMULATOR_WATCHDOG_MS = 100
-EMULATOR_LINK_TIMEOUT = 0.25
+EMULATOR_WATCHDOG_MS = 1000
+EMULATOR_LINK_TIMEOUT = 1.0
 LOCKSTEP_REASON = "needs the lock-step simulated OMNI; --omni-url={url} is a real device"
 
 
@@ -127,7 +127,9 @@ def omni_emulator(request):
 
     seed = request.config.getoption("--omni-seed")
     # the firmware runs in its own process; watchdog and link timeout are relaxed from the
-    # hardware defaults (10 ms, 20 ms) so that a loaded CI machine does not trip them
+    # hardware defaults (10 ms, 20 ms) so that a loaded CI machine does not trip them (at 100 ms
+    # and 0.25 s, a clean-clone CI run beside a CPU burner tripped the firmware's watchdog once:
+    # the host stalled that long among two test workers, a nested pytest and the burner)
     with emulate("pty", seed=seed, watchdog_ms=EMULATOR_WATCHDOG_MS) as em:
         pair = _Pair()
         pair.emulator = em

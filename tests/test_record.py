@@ -167,6 +167,17 @@ def test_no_space_left_is_a_clear_error_at_start():
         assert dev.run(0.1).fault is None
 
 
+@pytest.mark.slow
+def test_a_device_file_is_not_locked_against_another_recording():
+    """/dev/null is no file a second recording could tear: two recordings to it at once both
+    run (a regular file is still locked: test_cli_recording)."""
+    with hb.open("mock://?realtime=0") as a, hb.open("mock://?realtime=0") as b:
+        with a.record("/dev/null") as first, b.record("/dev/null") as second:
+            a.run(0.2)
+            b.run(0.2)
+        assert first.summary["ticks"] > 0 and second.summary["ticks"] > 0
+
+
 def test_bad_paths_and_options_are_refused(tmp_path):
     with hb.open("mock://?realtime=0") as dev:
         with pytest.raises(RecordingError, match="directory"):

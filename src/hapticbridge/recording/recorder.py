@@ -85,12 +85,16 @@ def device_metadata(dev: Any) -> dict:
 def _lock_output(path: str) -> int:
     """An exclusive lock (flock) on the recording file ``path``, taken before it is
     truncated; the open descriptor that holds it. A second recording of the same
-    file is refused with a RecordingError instead of tearing the first one."""
+    file is refused with a RecordingError instead of tearing the first one. A path
+    that is not a regular file (a device such as /dev/null, a FIFO) is not locked."""
     import fcntl
+    import stat
     try:
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
     except OSError as exc:
         raise RecordingError(f"cannot write {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        return fd    # /dev/null, /dev/full, a FIFO: nothing to tear, and one lock for all who use it
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:

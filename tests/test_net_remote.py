@@ -463,15 +463,17 @@ def test_the_command_line_takes_the_url(served, capsys):
     assert served[0].state().mode == "free" and out["state"]["t"] > 0.2
 
 
-def test_the_contract_stream_from_any_publisher_counts_gaps_and_bad_samples():
-    """A plain zenoh session publishing the contract's keys (no Server): ticks 1-3 then 7-8
-    are 3 lost, a sample of the wrong size is counted as bad, not read; latency from the
-    attachment's source timestamp."""
+@contextlib.contextmanager
+def fake_server(timeout: float):
+    """A plain zenoh session publishing the contract's state key and answering ``info`` (no
+    Server), and a remote device linked to it (keepalive off, ``timeout`` s): yields
+    (session, put, remote, p0), ``put(tick, payload=None, publisher=None)`` one state sample
+    (the arm still at p0) with its attachment."""
     import json
+    import threading
 
     from hapticbridge.net import ros2
     from hapticbridge.net.server import native_key
-    from hapticbridge.net.session import NetOptions, open_session
     from hapticbridge.recording.layout import FIELDS, SLOT_STRUCT
     port = free_port()
     session = open_session(NetOptions(listen=(f"tcp/127.0.0.1:{port}",)))
@@ -496,11 +498,10 @@ def test_the_contract_stream_from_any_publisher_counts_gaps_and_bad_samples():
                 flat.extend(v if isinstance(v, list) else [v])
             return SLOT_STRUCT.pack(*flat)
 
-        def put(tick: int, payload=None) -> None:
-            pub.put(payload if payload is not None else slot(tick),
-                    attachment=ros2.encode_attachment(tick, time.time_ns(), b"\0" * 16))
+        def put(tick: int, payload=None, publisher=None) -> None:
+            (publisher or pub).put(payload if payload is not None else slot(tick),
+                                   attachment=ros2.encode_attachment(tick, time.time_ns(), b"\0" * 16))
 
-        import threading
         stop = threading.Event()
 
         def first_ticks() -> None:          # until the remote's subscription is linked
@@ -510,34 +511,42 @@ def test_the_contract_stream_from_any_publisher_counts_gaps_and_bad_samples():
         feeder = threading.Thread(target=first_ticks, daemon=True)
         feeder.start()
         try:
-            r = hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}&keepalive=0&timeout=1")
+            r = hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}&keepalive=0&timeout={timeout:g}")
         finally:
             stop.set()
             feeder.join()
         try:
-            for tick in (2, 3, 7, 8):
-                put(tick)
-            put(9, b"\0" * 17)                              # not a state slot
-            put(10)
-            wait_for(lambda: r.state().tick == 10, "the last sample")
-            link = r.stats()["link"]
-            assert link["lost"] == 3 + 1 and link["bad_samples"] == 1     # 4-6 and the bad 9
-            assert link["latency_samples"] > 0 and link["latency_max_us"] >= 0.0
-            st = r.state()
-            assert st.buttons == 1 and st.mode == "free" and st.fault is None
-            np.testing.assert_allclose(st.position, p0)
-            assert "error" in r.stats()                     # no stats queryable there: said so
-            # a stream that stops without its node leaving (no token here): lost after the timeout
-            t0 = time.monotonic()
-            with pytest.raises(hb.DeviceLost, match=r"nothing from .* for [0-9.]+ s \(timeout 1 s\)"):
-                r.run(60.0)
-            assert time.monotonic() - t0 < 30.0 and "link_lost" in r.fault
+            yield session, put, r, p0
         finally:
             r.close()
         q.undeclare()
         pub.undeclare()
     finally:
         session.close()
+
+
+def test_the_contract_stream_from_any_publisher_counts_gaps_and_bad_samples():
+    """A plain zenoh session publishing the contract's keys (no Server): ticks 1-3 then 7-8
+    are 3 lost, a sample of the wrong size is counted as bad, not read; latency from the
+    attachment's source timestamp."""
+    with fake_server(1) as (_session, put, r, p0):
+        for tick in (2, 3, 7, 8):
+            put(tick)
+        put(9, b"\0" * 17)                              # not a state slot
+        put(10)
+        wait_for(lambda: r.state().tick == 10, "the last sample")
+        link = r.stats()["link"]
+        assert link["lost"] == 3 + 1 and link["bad_samples"] == 1     # 4-6 and the bad 9
+        assert link["latency_samples"] > 0 and link["latency_max_us"] >= 0.0
+        st = r.state()
+        assert st.buttons == 1 and st.mode == "free" and st.fault is None
+        np.testing.assert_allclose(st.position, p0)
+        assert "error" in r.stats()                     # no stats queryable there: said so
+        # a stream that stops without its node leaving (no token here): lost after the timeout
+        t0 = time.monotonic()
+        with pytest.raises(hb.DeviceLost, match=r"nothing from .* for [0-9.]+ s \(timeout 1 s\)"):
+            r.run(60.0)
+        assert time.monotonic() - t0 < 30.0 and "link_lost" in r.fault
 
 
 def test_another_nodes_token_leaving_the_namespace_is_not_the_server_leaving():
@@ -569,71 +578,19 @@ def test_another_nodes_token_leaving_the_namespace_is_not_the_server_leaving():
 def test_a_reordered_older_state_or_a_wildcard_key_state_is_counted_not_taken():
     """A state sample whose tick is not past the newest is counted as reordered and does not
     replace it; one put on a wildcard key overlapping the state key is a bad sample."""
-    import json
-    import threading
-
-    from hapticbridge.net import ros2
-    from hapticbridge.net.server import native_key
-    from hapticbridge.net.session import NetOptions, open_session
-    from hapticbridge.recording.layout import FIELDS, SLOT_STRUCT
-    port = free_port()
-    session = open_session(NetOptions(listen=(f"tcp/127.0.0.1:{port}",)))
-    try:
-        pub = session.declare_publisher(native_key(0, "/omni", "state"))
+    with fake_server(5) as (session, put, r, _p0):
         wild = session.declare_publisher("hapticbridge/0/omni/*")
-        info = {"info": {"url": "mock://", "transport": "mock", "model": "OMNI", "clock": "host"},
-                "model": "OMNI", "limits": {"max_force": 3.3, "max_stiffness": 2800.0, "max_damping": 20.0},
-                "period": 0.001, "clock": "host", "url": "mock://", "command_timeout": 0.05, "version": "x"}
-        q = session.declare_queryable(native_key(0, "/omni", "info"),
-                                      lambda query: query.reply(query.key_expr, json.dumps(info)))
-        q0 = [0.0, 0.35, 0.35]
-        p0 = list(kin.fk(q0))
-
-        def slot(tick: int) -> bytes:
-            values = {"t": tick * 0.001, "tick": tick, "seq": tick, "raw": [0.0] * 3, "raw_gimbal": [0.0] * 3,
-                      "q": q0, "qd": [0.0] * 3, "position": p0, "velocity": [0.0] * 3, "gimbal": [0.0] * 3,
-                      "orientation": [0.0, 0.0, 0.0, 1.0], "buttons": 1, "force": [0.0] * 3,
-                      "torque": [0.0] * 3, "fault_code": 0, "mode_code": 0, "status": 0, "host_t": time.time()}
-            flat = [tick]
-            for f in FIELDS:
-                v = values[f.name]
-                flat.extend(v if isinstance(v, list) else [v])
-            return SLOT_STRUCT.pack(*flat)
-
-        def put(tick: int, publisher=pub) -> None:
-            publisher.put(slot(tick), attachment=ros2.encode_attachment(tick, time.time_ns(), b"\0" * 16))
-
-        stop = threading.Event()
-
-        def first_ticks() -> None:          # until the remote's subscription is linked
-            while not stop.is_set():
-                put(1)
-                time.sleep(0.01)
-        feeder = threading.Thread(target=first_ticks, daemon=True)
-        feeder.start()
-        try:
-            r = hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}&keepalive=0&timeout=5")
-        finally:
-            stop.set()
-            feeder.join()
-        try:
-            put(10)
-            wait_for(lambda: r.state().tick == 10, "tick 10")
-            before = r.stats()["link"]
-            put(5)                                          # older: reordered
-            put(50, wild)                                   # a wildcard key: bad
-            put(11)
-            wait_for(lambda: r.state().tick == 11, "tick 11")
-            link = r.stats()["link"]
-            assert link["reordered"] == before["reordered"] + 1
-            assert link["bad_samples"] == before["bad_samples"] + 1
-            put(6)
-            wait_for(lambda: r.stats()["link"]["reordered"] == before["reordered"] + 2, "the second reordered")
-            assert r.state().tick == 11                     # the newest stays
-        finally:
-            r.close()
-        q.undeclare()
-        pub.undeclare()
+        put(10)
+        wait_for(lambda: r.state().tick == 10, "tick 10")
+        before = r.stats()["link"]
+        put(5)                                          # older: reordered
+        put(50, publisher=wild)                         # a wildcard key: bad
+        put(11)
+        wait_for(lambda: r.state().tick == 11, "tick 11")
+        link = r.stats()["link"]
+        assert link["reordered"] == before["reordered"] + 1
+        assert link["bad_samples"] == before["bad_samples"] + 1
+        put(6)
+        wait_for(lambda: r.stats()["link"]["reordered"] == before["reordered"] + 2, "the second reordered")
+        assert r.state().tick == 11                     # the newest stays
         wild.undeclare()
-    finally:
-        session.close()

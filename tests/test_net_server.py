@@ -828,7 +828,10 @@ def stays(cond, what: str, seconds: float = 0.2, during=None) -> None:
         time.sleep(0.005)
 
 
-def test_a_local_free_after_a_remote_stream_with_keepalive_stays_free():
+@contextlib.contextmanager
+def remote_force():
+    """A served, running device, and a remote device (hb.open("zenoh:...")) whose servo_cf
+    (0.5 N, kept alive by its keepalive) the device applies."""
     port = free_port()
     with hb.open("mock://?hand=none") as dev:
         dev.start()
@@ -836,12 +839,17 @@ def test_a_local_free_after_a_remote_stream_with_keepalive_stays_free():
         with hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}") as r:
             r.servo_cf([0.0, 0.0, 0.5])
             wait_for(lambda: dev.controller.mode == "cf", "the remote force applied")
-            dev.free()                           # the local operator stops it
-            stays(lambda: dev.controller.mode == "free", "the local free stays (repeats not re-applied)")
-            assert srv.status()["repeats_ignored"] > 0 and srv.status()["commands"] == 1
-            wait_for(lambda: srv.status()["commander"] == "none", "commander none")
-            r.servo_cf([0.0, 0.0, 0.4])          # a new command (a new n) takes it again
-            wait_for(lambda: dev.controller.mode == "cf", "the new remote command applied")
+            yield dev, srv, r
+
+
+def test_a_local_free_after_a_remote_stream_with_keepalive_stays_free():
+    with remote_force() as (dev, srv, r):
+        dev.free()                           # the local operator stops it
+        stays(lambda: dev.controller.mode == "free", "the local free stays (repeats not re-applied)")
+        assert srv.status()["repeats_ignored"] > 0 and srv.status()["commands"] == 1
+        wait_for(lambda: srv.status()["commander"] == "none", "commander none")
+        r.servo_cf([0.0, 0.0, 0.4])          # a new command (a new n) takes it again
+        wait_for(lambda: dev.controller.mode == "cf", "the new remote command applied")
 
 
 def test_a_repeat_after_the_watchdog_ramped_the_stream_down_does_not_bring_the_force_back():
@@ -918,19 +926,13 @@ def test_the_commander_is_none_after_a_remote_free():
 
 
 def test_the_remote_stops_its_keepalive_once_the_server_ended_the_stream():
-    port = free_port()
-    with hb.open("mock://?hand=none") as dev:
-        dev.start()
-        srv = dev.serve(listen=(f"tcp/127.0.0.1:{port}",))
-        with hb.open(f"zenoh:/omni?connect=tcp/127.0.0.1:{port}") as r:
-            r.servo_cf([0.0, 0.0, 0.5])
-            wait_for(lambda: dev.controller.mode == "cf", "the remote force applied")
-            with r._cmd_lock:         # the keepalive held up (a link gap): the watchdog frees
-                wait_for(lambda: srv.status()["commander"] == "silent" and dev.controller.mode == "free",
-                         "the watchdog's free")
-                wait_for(lambda: r._opstate.get("commander") == "silent", "the remote told")
-            wait_for(lambda: r._active is None, "the keepalive stopped")
-            stays(lambda: dev.controller.mode == "free", "the device stays free")
+    with remote_force() as (dev, srv, r):
+        with r._cmd_lock:         # the keepalive held up (a link gap): the watchdog frees
+            wait_for(lambda: srv.status()["commander"] == "silent" and dev.controller.mode == "free",
+                     "the watchdog's free")
+            wait_for(lambda: r._opstate.get("commander") == "silent", "the remote told")
+        wait_for(lambda: r._active is None, "the keepalive stopped")
+        stays(lambda: dev.controller.mode == "free", "the device stays free")
 
 
 def test_a_native_repeat_does_not_keep_a_crtk_stream_that_replaced_it_alive(typestore):

@@ -702,7 +702,8 @@ def test_a_remote_command_in_flight_is_waited_for_so_the_next_tick_applies_it():
 
 def test_a_command_that_never_comes_is_waited_for_once():
     """``sent`` counted but nothing arrives (a lost message): one tick waits up to srv.handoff,
-    the next ones do not wait for the same command again."""
+    the next ones do not wait for the same command again, and the next command that comes is
+    not held up by the lost one."""
     with served("mock://?realtime=0&hand=none", start=False) as (dev, srv, client):
         pub = publisher(client, native_key(0, "/omni", "command"))
         pub.put(native("servo_cf", [[0.0, 0.0, 0.3]], 1))       # the wait installed
@@ -716,6 +717,11 @@ def test_a_command_that_never_comes_is_waited_for_once():
         st = srv.status()
         assert st["handoff_waits"] == before["handoff_waits"] + 1
         assert st["handoff_timeouts"] == before["handoff_timeouts"] + 1 and st["commands"] == 1
+        # the next command carries its number: the two sides agree again, nothing waits in vain
+        pub.put(native("servo_cf", [[0.0, 0.0, 0.4]], 2))
+        wait_for(lambda: srv.status()["commands"] == 2, "the next command applied")
+        dev.run(0.02)
+        assert srv.status()["handoff_timeouts"] == st["handoff_timeouts"]
 
 
 def test_close_under_a_command_stream_leaves_no_input_behind():

@@ -12,7 +12,7 @@ with Zenoh's threads or with the publishing.
 
 Messages to the serving process (net/framing.py: a command sample's bytes as they came,
 the rest JSON, nothing pickled): ``("ready", endpoints, zid)`` or ``("error", kind,
-text)`` once at start; ``("cmd", what, key, key_as_published, payload, counted)`` for
+text)`` once at start; ``("cmd", what, key, key_as_published, payload, seq)`` for
 each sample on a command key (decoded, validated and applied there, where the device is); ``("query", id,
 what)`` for the ``info`` and ``stats`` queryables; ``("fault?",)`` when a row shows a new
 fault. From it (pickled: it started us): ``("state", commander, message)`` whenever those change, ``("fault", text)``,
@@ -248,13 +248,11 @@ class Publisher:
                 # not waited for: a repeat of the last native command (a keepalive), and a
                 # sample on another key (a wildcard put: refused there, by the key check)
                 counted = got_key == key and (what != "command" or payload != last[0])
-                data = encode_command(what, key, got_key, payload, counted)
-                with lock:
-                    sock.send(data)
-                    if counted:
-                        ring.count_sent()
-                        if what == "command":
-                            last[0] = payload
+                with lock:       # counted first, then sent: its number rides with it
+                    seq = ring.count_sent() if counted else 0
+                    sock.send(encode_command(what, key, got_key, payload, seq))
+                    if counted and what == "command":
+                        last[0] = payload
             except OSError:      # the serving process is gone
                 self.stop = True
             except Exception:  # noqa: BLE001 - never raised in a zenoh thread

@@ -299,9 +299,11 @@ class SharedTickRing(TickRing):
         time.sleep(timeout)
 
     # -- remote commands in flight --------------------------------------------------------
-    def count_sent(self) -> None:
-        """The publisher: one more command sent to the serving process (after the send)."""
-        _INDEX.pack_into(self.mem, _H_SENT, _INDEX.unpack_from(self.mem, _H_SENT)[0] + 1)
+    def count_sent(self) -> int:
+        """The publisher: one more command for the serving process; its number (the new count)."""
+        n = _INDEX.unpack_from(self.mem, _H_SENT)[0] + 1
+        _INDEX.pack_into(self.mem, _H_SENT, n)
+        return n
 
     @property
     def sent(self) -> int:

@@ -225,7 +225,7 @@ class Server:
         self._input_lock = threading.Lock()
         self._last_counted = -math.inf            # monotonic time of the last counted command
         self.input_idle = INPUT_IDLE              # s without a command before it is removed
-        self._applied = 0                         # counted commands handled (see _take_commands)
+        self._applied = 0                         # the newest counted command handled (its number)
         self.handoff = HANDOFF                    # s, the servo thread's longest wait for one
         self.handoff_waits = 0                    # ticks that waited for a command in flight
         self.handoff_timeouts = 0                 # ... and went on without it
@@ -321,7 +321,7 @@ class Server:
                 raise NetError(text if kind == "NetError" else f"serve(): the publisher process failed: "
                                f"{kind}: {text}")
 
-    # -- commands (Zenoh's callback threads) -------------------------------------------------
+    # -- commands (the command thread) ----------------------------------------------------------
     def _refused(self, what: str, exc: BaseException) -> None:
         with self._cmd_lock:
             self.command_errors += 1
@@ -633,8 +633,8 @@ class Server:
     def _handle(self, msg: tuple) -> None:
         kind = msg[0]
         if kind == "cmd":
-            _, what, key, got_key, payload, counted = msg
-            if counted:
+            _, what, key, got_key, payload, seq = msg
+            if seq:
                 self._last_counted = time.monotonic()
                 if not self._input_on:
                     self._handoff(True)
@@ -647,8 +647,9 @@ class Server:
             except Exception as exc:  # noqa: BLE001 - a bad message is counted, never raised
                 self._refused(what, exc)
             finally:
-                if counted:      # the servo thread may be waiting for it (_take_commands)
-                    self._applied += 1
+                if seq:      # the servo thread may be waiting for it (_take_commands); by its
+                    # number, not a count: a message lost on the way never leaves the two apart
+                    self._applied = max(self._applied, seq)
                     bell = self._applied_bell
                     if bell.locked():
                         with contextlib.suppress(RuntimeError):

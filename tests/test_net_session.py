@@ -322,3 +322,10 @@ def test_open_session_failure_is_a_net_error_naming_the_endpoint_without_rust_pa
     with pytest.raises(NetError, match=f"cannot open a zenoh session \\(tcp/127.0.0.1:{port}\\)") as err:
         open_session(NetOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",)))
     assert ".rs:" not in str(err.value)
+
+
+def test_no_shared_memory_transport_unless_a_config_file_asks():
+    """The bridge's sessions leave nothing in /dev/shm when their process is killed: Zenoh's
+    shared-memory transport is off (a config file's own setting stands)."""
+    from hapticbridge.net.session import build_config
+    assert json.loads(build_config(NetOptions()).get_json("transport/shared_memory/enabled")) is False

@@ -315,6 +315,10 @@ def build_config(options: NetOptions) -> Any:
         put("mode", options.mode)
     if not options.config_file or options.multicast or _get(cfg, "scouting/multicast/enabled") is None:
         put("scouting/multicast/enabled", bool(options.multicast))
+    # no shared-memory transport (the bridge's messages are small: it would not be used), so a
+    # session that dies unclosed (a killed process) leaves no segment behind in /dev/shm
+    if not options.config_file:
+        put("transport/shared_memory/enabled", False)
     # Zenoh's built-in default listens on every interface ([::]); the bridge listens only where told
     if options.listen or not options.config_file or _get(cfg, "listen/endpoints") == default_listen:
         put("listen/endpoints", list(options.listen))

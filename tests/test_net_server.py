@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import struct
 import sys
 import threading
 import time
@@ -20,7 +21,7 @@ import pytest
 import hapticbridge as hb
 from hapticbridge.errors import CommandError
 from hapticbridge.net import ros2
-from hapticbridge.net.ring import ROW, SharedTickRing, TickRing
+from hapticbridge.net.ring import ROW, SharedTickRing
 from hapticbridge.net.server import IN_TOPICS, OUT_TOPICS, native_key
 from hapticbridge.net.session import NetError, NetOptions, free_port, open_session
 from hapticbridge.recording.layout import SLOT_STRUCT
@@ -541,8 +542,7 @@ def test_a_zenoh_config_file_with_a_port_zero_router_listener(tmp_path):
             client.close()
 
 
-@pytest.mark.parametrize("kind", [TickRing, SharedTickRing])
-def test_the_tap_allocates_nothing_that_outlives_it(kind):
+def test_the_tap_allocates_nothing_that_outlives_it():
     """The servo thread's share of serving: one pack_into into the preallocated ring (the
     server's: in shared memory), and the head."""
     with hb.open("mock://?realtime=0") as dev:
@@ -550,7 +550,7 @@ def test_the_tap_allocates_nothing_that_outlives_it(kind):
         view = dev.pipeline.observer
         base = view.tick
         for orientation in (True, False):         # the server's tap leaves the quaternion out
-            ring = kind(64)
+            ring = SharedTickRing(64)
             tap = ring.make_tap(orientation)
             for i in range(100):                  # warm up (the quaternion cache, the ints)
                 tap(view)
@@ -765,7 +765,7 @@ def test_close_publishes_or_counts_every_tick_in_the_ring():
 
 def test_the_ring_counts_what_it_overwrote():
     with hb.open("mock://?realtime=0") as dev:
-        ring = TickRing(16)
+        ring = SharedTickRing(16)
         tap = ring.make_tap()
         dev.add_tap(tap)
         dev.run(0.04)                                 # 40 ticks into 16 rows
@@ -774,15 +774,18 @@ def test_the_ring_counts_what_it_overwrote():
         assert ring.read(newest) is not None and ring.read(newest - 16) is None
         assert SLOT_STRUCT.unpack(ring.read(newest))[2] == newest
         dev.remove_tap(tap)
+        ring.close()
 
 
 
-def test_read_filled_is_fill_orientation_of_read_in_one_copy():
-    """The I/O thread's read: the row and its quaternion as fill_orientation gives them (the
-    row's bytes, the quaternion continuous from row to row); an overwritten row is None."""
-    from hapticbridge.net.ring import fill_orientation
+def test_read_filled_is_read_with_its_orientation_filled_in():
+    """The publisher's read: the row's bytes with the stylus quaternion of its joint and gimbal
+    angles spliced in (continuous from row to row), the values as unpacked; an overwritten row
+    is None."""
+    from hapticbridge.stylus import stylus_quaternion_continuous
+    o, q, g = ROW["orientation"], ROW["q"].start, ROW["gimbal"].start
     with hb.open("mock://?realtime=0") as dev:
-        ring = TickRing(64)
+        ring = SharedTickRing(64)
         tap = ring.make_tap(orientation=False)
         dev.add_tap(tap)
         dev.servo_cf([0.3, -0.2, 0.1])
@@ -791,15 +794,20 @@ def test_read_filled_is_fill_orientation_of_read_in_one_copy():
         newest = ring.head - 1
         a, b = [0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]
         for n in range(newest - 40, newest + 1):
-            want_raw, want_v = fill_orientation(ring.read(n), a, dev.model)
+            row = ring.read(n)
+            want_v = SLOT_STRUCT.unpack(row)
+            stylus_quaternion_continuous(a, *want_v[q:q + 3], *want_v[g:g + 3], dev.model)
+            want_raw = row[:8 * o.start] + struct.pack("<4d", *a) + row[8 * o.stop:]
             got = ring.read_filled(n, b, dev.model)
             assert got is not None
             raw, v = got
-            assert raw == want_raw and b == a == list(want_v[ROW["orientation"]])
-            assert v[:ROW["orientation"].start] == want_v[:ROW["orientation"].start]
+            assert raw == want_raw and b == a
+            assert v[:o.start] == want_v[:o.start]
             assert math.isclose(sum(x * x for x in b), 1.0)
         assert ring.read_filled(newest - 64, b, dev.model) is None
         assert ring.read_filled(newest + 1, b, dev.model) is None
+        ring.close()
+
 
 @pytest.mark.slow
 def test_process_device_serves_from_its_servo_process(typestore):

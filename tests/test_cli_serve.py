@@ -5,6 +5,7 @@ closed in ``finally`` and every wait has a deadline.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import queue
@@ -86,6 +87,26 @@ def _wait(cond, what: str, timeout: float = DEADLINE) -> None:
         time.sleep(0.01)
 
 
+@contextlib.contextmanager
+def serve_process(argv: list):
+    """``hapticbridge ARGV`` in its own process (cli_helpers.spawn), killed with its group at the
+    end if it still runs."""
+    proc = spawn(argv)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            kill_group(proc)
+            proc.communicate()
+
+
+def interrupt(proc, sig=signal.SIGINT) -> str:
+    """Stop a serve process as Ctrl-C (or ``sig``) does; its stdout (``--json``: the summary)."""
+    proc.send_signal(sig)
+    out, _ = proc.communicate(timeout=DEADLINE + 10)
+    return out
+
+
 def test_serve_publishes_measured_cp_that_rosbags_decodes_and_takes_servo_cf():
     """The README's command on a free port: measured_cp samples on rmw_zenoh's key decode with
     rosbags (base frame, metres, a unit quaternion, the attachment's tick and wall-clock stamp);
@@ -96,9 +117,8 @@ def test_serve_publishes_measured_cp_that_rosbags_decodes_and_takes_servo_cf():
     from hapticbridge.net import cdr, ros2
     ts = get_typestore(Stores.ROS2_JAZZY)
     ep = _endpoint()
-    proc = spawn(["serve", "mock://", "--listen", ep, "--seconds", "60", "--json", "--quiet"])
-    got: list = []
-    try:
+    with serve_process(["serve", "mock://", "--listen", ep, "--seconds", "60", "--json", "--quiet"]) as proc:
+        got: list = []
         err = _Lines(proc.stderr)
         assert ep in err.until("listening on")           # the banner, before the first tick
         s = _session(ep)
@@ -119,14 +139,9 @@ def test_serve_publishes_measured_cp_that_rosbags_decodes_and_takes_servo_cf():
                         return st["commands"] >= 1 and st["command_errors"] >= 1
                 return False
             _wait(counted, "the command and the refusal counted")
-            proc.send_signal(signal.SIGINT)      # Ctrl-C (--seconds is only a cap here)
-            out, _ = proc.communicate(timeout=DEADLINE + 10)
+            out = interrupt(proc, signal.SIGINT)      # Ctrl-C (--seconds is only a cap here)
         finally:
             s.close()
-    finally:
-        if proc.poll() is None:
-            kill_group(proc)
-            proc.communicate()
     assert proc.returncode == 0, err.rest()
     summary = json.loads(out)
     assert summary["endpoints"] == [ep] and summary["namespace"] == "/omni" and summary["fault"] is None
@@ -175,8 +190,8 @@ def test_sigterm_and_ctrl_c_stop_cleanly_with_a_summary(sig, process):
     """Also in process mode (the server in the servo process). While it serves, serving the
     served device again (``serve zenoh:...``) is refused in one line: serve it where it is opened."""
     ep = _endpoint()
-    proc = spawn(["serve", "mock://", "--listen", ep, "--json", "--quiet", *(["--process"] if process else [])])
-    try:
+    argv = ["serve", "mock://", "--listen", ep, "--json", "--quiet", *(["--process"] if process else [])]
+    with serve_process(argv) as proc:
         err = _Lines(proc.stderr)
         err.until("listening on")
         s = _session(ep)
@@ -191,12 +206,7 @@ def test_sigterm_and_ctrl_c_stop_cleanly_with_a_summary(sig, process):
                             timeout=60)
             assert again.returncode == 1 and "already served" in again.stderr, again.stderr
             assert len(again.stderr.strip().splitlines()) == 1 and "listening on" not in again.stdout
-        proc.send_signal(sig)
-        out, _ = proc.communicate(timeout=DEADLINE + 10)
-    finally:
-        if proc.poll() is None:
-            kill_group(proc)
-            proc.communicate()
+        out = interrupt(proc, sig)
     assert proc.returncode == 0, err.rest()
     s = json.loads(out)
     assert s["fault"] is None and s["ticks"] > 0 and s["published"] > 0
@@ -213,8 +223,7 @@ def test_a_latched_fault_shows_in_the_status_line_and_operating_state_and_exits_
     states: list = []
     with hb.emulate("tcp:127.0.0.1:0", seed=1) as emu:
         url = f"{emu.url}?watchdog_ms=1000&link_timeout=1"
-        proc = spawn(["serve", url, "--listen", ep, "--json"])
-        try:
+        with serve_process(["serve", url, "--listen", ep, "--json"]) as proc:
             err = _Lines(proc.stderr)
             err.until("listening on")
             s = _session(ep)
@@ -227,12 +236,7 @@ def test_a_latched_fault_shows_in_the_status_line_and_operating_state_and_exits_
                 _wait(lambda: any(st["state"] == "FAULT" for st in states), "a FAULT operating_state")
             finally:
                 s.close()
-            proc.send_signal(signal.SIGINT)          # Ctrl-C: the summary, and exit 1 for the fault
-            out, _ = proc.communicate(timeout=DEADLINE + 10)
-        finally:
-            if proc.poll() is None:
-                kill_group(proc)
-                proc.communicate()
+            out = interrupt(proc, signal.SIGINT)          # Ctrl-C: the summary, and exit 1 for the fault
     assert proc.returncode == 1, err.rest()
     summary = json.loads(out)
     assert line.startswith("t=") and "zenoh: published=" in line and "FAULT: " in line   # the status line
@@ -305,10 +309,9 @@ def test_serve_over_mutual_tls(tmp_path):
     from netcerts import make_pki
     pki = make_pki(tmp_path)
     ep = f"tls/127.0.0.1:{free_port()}"
-    proc = spawn(["serve", "mock://", "--listen", ep, "--tls-ca", pki.ca, "--tls-cert", pki.server.cert,
-                  "--tls-key", pki.server.key, "--json", "--quiet"])
-    got: list = []
-    try:
+    with serve_process(["serve", "mock://", "--listen", ep, "--tls-ca", pki.ca, "--tls-cert", pki.server.cert,
+                        "--tls-key", pki.server.key, "--json", "--quiet"]) as proc:
+        got: list = []
         err = _Lines(proc.stderr)
         err.until("listening on")
         python = err.until("Python:")
@@ -320,12 +323,7 @@ def test_serve_over_mutual_tls(tmp_path):
             _wait(lambda: len(got) >= 5, "measured_cp over TLS")
         finally:
             s.close()
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=DEADLINE + 10)
-    finally:
-        if proc.poll() is None:
-            kill_group(proc)
-            proc.communicate()
+        out = interrupt(proc, signal.SIGINT)
     assert proc.returncode == 0, err.rest()
     summary = json.loads(out)
     assert summary["tls"] is True and summary["endpoints"] == [ep]

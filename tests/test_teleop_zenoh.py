@@ -5,6 +5,8 @@ Every session: multicast scouting off, ``tcp/127.0.0.1:<free port>`` endpoints, 
 ``finally``; every wait has a deadline and asserts what it waited for, never how fast."""
 from __future__ import annotations
 
+import contextlib
+
 import itertools
 import json
 import math
@@ -221,14 +223,27 @@ def test_a_silent_leader_makes_the_follower_hold_and_a_restarted_one_is_taken(pa
     assert fdev.fault is None and ldev.fault is None
 
 
-def test_stale_replayed_and_foreign_samples_from_a_plain_publisher_are_dropped_and_counted():
+@contextlib.contextmanager
+def plain_leader():
+    """A follower ZenohLink listening on a free loopback port and a plain zenoh session
+    publishing on the leader's key, linked (the follower's subscription is known): yields
+    (follower, session, publisher, namespace)."""
     ep, ns = _endpoint(), _namespace()
     fl = ZenohLink("follower", listen=ep, namespace=ns, session_timeout=0.3)
     s = None
     try:
         s = open_session(NetOptions(connect=(ep,)))
         pub = s.declare_publisher(teleop_key(0, ns, "leader"))
-        assert _until(lambda: pub.matching_status)           # the follower's subscription is known
+        assert _until(lambda: pub.matching_status)
+        yield fl, s, pub, ns
+    finally:
+        if s is not None:
+            s.close()
+        fl.close()
+
+
+def test_stale_replayed_and_foreign_samples_from_a_plain_publisher_are_dropped_and_counted():
+    with plain_leader() as (fl, s, pub, ns):
 
         def state(session, seq, *, kind=KIND_LEADER, x=0.0, energy=0.0, energy_out=0.0):
             return encode_state(kind, session, seq, time.time(), seq * 1e-3, (x, 0.0, 0.0), (0, 0, 0, 1),
@@ -272,10 +287,6 @@ def test_stale_replayed_and_foreign_samples_from_a_plain_publisher_are_dropped_a
         send(state(A, 400))
         assert fl.counters["foreign_session"] == 2 and "ended" in fl.last_error["foreign_session"]
         assert fl.take() is None
-    finally:
-        if s is not None:
-            s.close()
-        fl.close()
 
 
 def test_over_mutual_tls_and_only_from_the_named_certificate(tmp_path):
@@ -450,13 +461,7 @@ def test_leader_and_follower_processes_over_zenoh():
 def test_a_wildcard_key_leader_state_is_dropped_not_followed(wild):
     """A put on a wildcard key overlapping the leader's (which command_subjects' access control
     does not cover) reaches the follower's subscription: dropped as malformed, never taken."""
-    ep, ns = _endpoint(), _namespace()
-    fl = ZenohLink("follower", listen=ep, namespace=ns, session_timeout=0.3)
-    s = None
-    try:
-        s = open_session(NetOptions(connect=(ep,)))
-        pub = s.declare_publisher(teleop_key(0, ns, "leader"))
-        assert _until(lambda: pub.matching_status)           # linked: the follower's subscription is known
+    with plain_leader() as (fl, s, pub, ns):
         wpub = s.declare_publisher(wild.format(ns=ns.strip("/")))
         payload = encode_state(KIND_LEADER, 0xA, 1, time.time(), 1e-3, (0.3, 0.0, 0.0), (0, 0, 0, 1),
                                (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, 0.0, 0, FLAG_ENGAGED)
@@ -471,7 +476,3 @@ def test_a_wildcard_key_leader_state_is_dropped_not_followed(wild):
         assert "not the peer's key" in fl.last_error["malformed"]
         pub.put(payload)                                      # the exact key still works
         assert _until(lambda: fl.poll() is not None or fl.counters["accepted"] == 1), fl.counters
-    finally:
-        if s is not None:
-            s.close()
-        fl.close()

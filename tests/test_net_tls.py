@@ -270,31 +270,10 @@ def test_command_subjects_let_only_those_common_names_publish_commands(tmp_path)
         state = session.declare_publisher("hapticbridge/0/omni/state")
 
         def attempt(options, commander):
-            """The keys the peer's commands arrived on: once it reads the state (it is linked),
-            until all arrive (a commander) or for QUIET s more (anyone else)."""
-            peer = open_session(options)
-            try:
-                seen: list = []
-                peer.declare_subscriber("hapticbridge/0/omni/state", lambda s: seen.append(1))
-                pubs = [peer.declare_publisher(k) for k in keys]
-                tag = uuid.uuid4().hex.encode()
-
-                def step():
-                    for p in pubs:
-                        p.put(tag)
-                    state.put(b"s")
-
-                def arrived():
-                    return {k for k, v in got if v == tag}
-
-                assert wait_for(lambda: seen, DEADLINE, step), "the peer never read the state"
-                if commander:
-                    wait_for(lambda: arrived() == set(keys), DEADLINE, step)
-                else:
-                    wait_for(lambda: arrived(), QUIET, step)
-                return arrived()
-            finally:
-                peer.close()
+            """Until all arrive (a commander) or for QUIET s (anyone else)."""
+            if commander:
+                return peer_commands(options, keys, state, got, lambda a: a == set(keys), DEADLINE)
+            return peer_commands(options, keys, state, got, bool, QUIET)
 
         assert attempt(NetOptions(tls_ca=ca, tls_cert=operator.cert, tls_key=operator.key,
                                   connect=(f"tls/127.0.0.1:{tls_port}",)), True) == set(keys)
@@ -304,6 +283,37 @@ def test_command_subjects_let_only_those_common_names_publish_commands(tmp_path)
             assert attempt(options, False) == set()      # reads the state, commands nothing
     finally:
         session.close()
+
+
+def peer_commands(options, keys, state, got: list, done, timeout: float, query: bool = False) -> set:
+    """The keys on which a peer session opened with ``options`` commanded the server session
+    (``got``: its subscribers' (key, payload) pairs): once the peer reads the state (it is
+    linked; ``state`` the server's state publisher), a fresh tag put on each of ``keys``, again
+    with each state put, until ``done(arrived keys)`` or ``timeout`` s. ``query``: the peer's
+    query of the info queryable must be answered too."""
+    peer = open_session(options)
+    try:
+        seen: list = []
+        peer.declare_subscriber("hapticbridge/0/omni/state", lambda s: seen.append(1))
+        pubs = [peer.declare_publisher(k) for k in keys]
+        tag = uuid.uuid4().hex.encode()
+
+        def step():
+            for p in pubs:
+                p.put(tag)
+            state.put(b"s")
+
+        def arrived() -> set:
+            return {k for k, v in got if v == tag}
+
+        assert wait_for(lambda: seen, DEADLINE, step), "the peer never read the state"
+        if query:
+            replies = [r for r in peer.get("hapticbridge/0/omni/info", timeout=DEADLINE) if r.ok is not None]
+            assert replies, "the peer's query had no answer"
+        wait_for(lambda: done(arrived()), timeout, step)
+        return arrived()
+    finally:
+        peer.close()
 
 
 def test_command_subjects_and_a_config_files_access_control_do_not_mix(pki, tmp_path):
@@ -561,26 +571,8 @@ def test_command_subjects_refuse_an_observers_wildcard_put_and_still_let_it_read
         session.declare_queryable("hapticbridge/0/omni/info", lambda q: q.reply(q.key_expr, b"{}"))
 
         def attempt(leaf, keys, until_all):
-            peer = open_session(mtls(leaf, connect=(ep,)))
-            try:
-                seen: list = []
-                peer.declare_subscriber("hapticbridge/0/omni/state", lambda s: seen.append(1))
-                pubs = [peer.declare_publisher(k) for k in keys]
-                tag = uuid.uuid4().hex.encode()
-
-                def step():
-                    for p in pubs:
-                        p.put(tag)
-                    state.put(b"s")
-
-                assert wait_for(lambda: seen, DEADLINE, step), "the peer never read the state"
-                replies = [r for r in peer.get("hapticbridge/0/omni/info", timeout=DEADLINE) if r.ok is not None]
-                assert replies, "the peer's query had no answer"
-                arrived = lambda: {k for k, v in got if v == tag}   # noqa: E731
-                wait_for(lambda: bool(arrived()), DEADLINE if until_all else QUIET, step)
-                return arrived()
-            finally:
-                peer.close()
+            return peer_commands(mtls(leaf, connect=(ep,)), keys, state, got, bool,
+                                 DEADLINE if until_all else QUIET, query=True)
 
         assert attempt(observer, WILDCARD_COMMAND_KEYS, False) == set()
         assert attempt(operator, ["hapticbridge/0/omni/command"], True) == {"hapticbridge/0/omni/command"}
